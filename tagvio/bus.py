@@ -1,0 +1,390 @@
+"""The message bus: typed publish/subscribe of tagvio messages over eclipse-zenoh.
+
+Only services import this module (the core stays free of sessions). A Bus owns one
+Zenoh session and a HealthStats; it encodes on publish, decodes and validates on receive,
+counts every bad message (``bad_input`` and ``bad_input.<kind>``), logs it once per key
+and kind, and never lets a callback exception kill the session thread.
+
+Profiles (``BusProfile``): by default a peer that connects to a local router at
+``tcp/127.0.0.1:7447`` with multicast scouting off, so nothing leaves loopback and
+processes on one machine find each other as soon as ``tagvio up`` (or ``tagvio run
+router``) is running; a peer keeps retrying while the router is down. ``client`` talks to
+a remote router (drone <-> ground), ``router`` is the router itself; a Zenoh JSON5 file
+(``configs/zenoh/*.json5``, TLS and credentials) may be given instead.
+Env: TAGVIO_ZENOH_MODE, TAGVIO_ZENOH_CONNECT, TAGVIO_ZENOH_LISTEN, TAGVIO_ZENOH_CONFIG
+(comma-separated endpoint lists).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import zenoh
+
+from tagvio import keys, wire
+from tagvio.errors import ConfigError, WireError
+from tagvio.health import HealthStats
+
+log = logging.getLogger("tagvio.bus")
+
+Mode = Literal["peer", "client", "router"]
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+Message = dict[str, Any]
+
+
+@dataclass(frozen=True)
+class BusProfile:
+    """How to open the Zenoh session."""
+
+    mode: Mode = "peer"
+    connect: tuple[str, ...] = (DEFAULT_ROUTER,)
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast: bool = False
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_env(cls, env: Mapping[str, str] | None = None, **overrides: Any) -> BusProfile:
+        """Profile from TAGVIO_ZENOH_* variables, then explicit overrides."""
+        e = os.environ if env is None else env
+        kw: dict[str, Any] = {}
+        if e.get("TAGVIO_ZENOH_MODE"):
+            kw["mode"] = e["TAGVIO_ZENOH_MODE"]
+        if e.get("TAGVIO_ZENOH_CONNECT") is not None and "TAGVIO_ZENOH_CONNECT" in e:
+            kw["connect"] = tuple(x for x in e["TAGVIO_ZENOH_CONNECT"].split(",") if x)
+        if e.get("TAGVIO_ZENOH_LISTEN"):
+            kw["listen"] = tuple(x for x in e["TAGVIO_ZENOH_LISTEN"].split(",") if x)
+        if e.get("TAGVIO_ZENOH_CONFIG"):
+            kw["config_file"] = e["TAGVIO_ZENOH_CONFIG"]
+        kw.update({k: v for k, v in overrides.items() if v is not None})
+        prof = cls(**kw)
+        if prof.mode not in ("peer", "client", "router"):
+            raise ConfigError(f"TAGVIO_ZENOH_MODE={prof.mode!r}: expected peer, client or router")
+        return prof
+
+    def to_config(self) -> zenoh.Config:
+        """The zenoh.Config of this profile."""
+        if self.config_file:
+            try:
+                return zenoh.Config.from_file(self.config_file)
+            except Exception as err:  # zenoh raises ZError with the parser's message
+                raise ConfigError(f"{self.config_file}: invalid Zenoh config: {err}") from err
+        doc: dict[str, Any] = {
+            "mode": self.mode,
+            "scouting": {"multicast": {"enabled": self.multicast}},
+        }
+        if self.connect and self.mode != "router":
+            doc["connect"] = {"endpoints": list(self.connect)}
+        if self.listen or self.mode == "router":
+            doc["listen"] = {"endpoints": list(self.listen or (DEFAULT_ROUTER,))}
+        doc.update(self.extra)
+        return zenoh.Config.from_json5(json.dumps(doc))
+
+
+class _Once:
+    """Log a message once per (key, kind) so a flood of bad input cannot flood the log."""
+
+    def __init__(self) -> None:
+        self._seen: set[tuple[str, str]] = set()
+        self._lock = threading.Lock()
+
+    def first(self, key: str, kind: str) -> bool:
+        with self._lock:
+            if (key, kind) in self._seen:
+                return False
+            self._seen.add((key, kind))
+            return True
+
+
+class Publisher:
+    """Encodes and puts messages on one key; numbers its messages with ``seq``."""
+
+    def __init__(self, bus: Bus, key: str, heavy: bool) -> None:
+        self.key = key
+        self._bus = bus
+        self._pub = bus.session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.DROP if heavy else zenoh.CongestionControl.BLOCK,
+            express=True,
+            priority=zenoh.Priority.DATA,
+        )
+        self.seq = 0
+
+    def next_seq(self) -> int:
+        """The seq for the next message (monotonic per publisher)."""
+        self.seq += 1
+        return self.seq
+
+    def put(self, msg: Message) -> None:
+        """Validate, encode and publish; a message that does not validate raises WireError."""
+        self._pub.put(wire.encode(msg))
+        self._bus.stats.tick(f"out:{self.key.rsplit('/', 1)[-1]}")
+
+    def put_bytes(self, payload: bytes) -> None:
+        """Publish pre-encoded bytes (already validated by the caller)."""
+        self._pub.put(payload)
+
+    def close(self) -> None:
+        """Undeclare the publisher."""
+        self._pub.undeclare()
+
+
+class LatestSubscriber:
+    """Keeps only the newest sample of a key (a ring of one): a slow reader skips, never queues.
+
+    ``recv`` returns the newest valid message or None on timeout; samples overwritten
+    before being read are counted as ``dropped`` (by seq gaps of the publisher).
+    """
+
+    def __init__(self, bus: Bus, key: str, expect: str | Iterable[str] | None) -> None:
+        self.key = key
+        self._bus = bus
+        self._expect = expect
+        self._sub = bus.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._last_seq: dict[str, int] = {}
+        self.dropped = 0
+
+    def recv(self, timeout: float | None = None) -> Message | None:
+        """Wait up to ``timeout`` s (None: forever) for the newest valid message."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            sample = self._recv_sample(remaining)
+            if sample is None:
+                return None
+            msg = self._bus.decode_sample(sample, self._expect)
+            if msg is not None:
+                src, seq = msg["source"], msg["seq"]
+                last = self._last_seq.get(src)
+                if last is not None and seq > last + 1:
+                    gap = seq - last - 1
+                    self.dropped += gap
+                    self._bus.stats.count("dropped", gap)
+                self._last_seq[src] = seq
+                return msg
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+
+    def _recv_sample(self, timeout: float | None) -> zenoh.Sample | None:
+        if timeout is None:
+            return self._sub.recv()
+        # RingChannel has try_recv only; poll with a short sleep (sub-ms wake-up cost).
+        deadline = time.monotonic() + timeout
+        while True:
+            s = self._sub.try_recv()
+            if s is not None:
+                return s
+            if time.monotonic() >= deadline:
+                return None
+            time.sleep(0.0005)
+
+    def close(self) -> None:
+        """Undeclare the subscriber."""
+        self._sub.undeclare()
+
+
+class Bus:
+    """One Zenoh session of one service, with health reporting. Use as a context manager."""
+
+    def __init__(
+        self,
+        service: str,
+        *,
+        profile: BusProfile | None = None,
+        vehicle: str = keys.DEFAULT_VEHICLE,
+        instance: str | None = None,
+        health_period_s: float = 1.0,
+    ) -> None:
+        self.service = service
+        self.vehicle = vehicle
+        self.source = instance or service
+        self.profile = profile or BusProfile.from_env()
+        self.stats = HealthStats(service, self.source)
+        self._once = _Once()
+        self._closables: list[Any] = []
+        self._stop = threading.Event()
+        self._health_period_s = health_period_s
+        self._health_thread: threading.Thread | None = None
+        try:
+            self.session = zenoh.open(self.profile.to_config())
+        except ConfigError:
+            raise
+        except Exception as err:
+            raise ConfigError(f"cannot open a Zenoh session ({self.profile.mode}): {err}") from err
+
+    # -- lifecycle --------------------------------------------------------------------
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Publish a last 'stopped' Health, undeclare everything and close the session."""
+        if self._stop.is_set():
+            return
+        self._stop.set()
+        if self._health_thread is not None:
+            self._health_thread.join(timeout=2.0)
+            try:
+                self.stats.set_state("stopped")
+                self._publish_health()
+            except Exception as err:  # the session may already be gone; closing must not raise
+                log.debug("final health not sent: %s", err)
+        for c in reversed(self._closables):
+            try:
+                c.undeclare() if hasattr(c, "undeclare") else c.close()
+            except Exception as err:  # undeclare after a dead link raises; nothing to do
+                log.debug("undeclare failed: %s", err)
+        self.session.close()
+
+    @property
+    def closed(self) -> bool:
+        """True once close() ran."""
+        return self._stop.is_set()
+
+    # -- health -----------------------------------------------------------------------
+
+    def start_health(self) -> None:
+        """Publish Health on ``tagvio/<v>/health/<instance>`` every period, from a thread."""
+        if self._health_thread is not None:
+            return
+        self._health_pub = self.session.declare_publisher(keys.health(self.vehicle, self.source))
+        self._closables.append(self._health_pub)
+
+        def loop() -> None:
+            while not self._stop.wait(self._health_period_s):
+                try:
+                    self._publish_health()
+                except Exception as err:  # a dead session must not kill the service thread
+                    log.warning("health publish failed: %s", err)
+
+        self._health_thread = threading.Thread(target=loop, name=f"{self.service}-health", daemon=True)
+        self._health_thread.start()
+
+    def _publish_health(self) -> None:
+        self._health_pub.put(wire.encode(self.stats.snapshot(), check=False))
+
+    # -- decode -----------------------------------------------------------------------
+
+    def bad_input(self, key: str, err: WireError) -> None:
+        """Count a bad message and log it once per key and kind."""
+        self.stats.count("bad_input")
+        self.stats.count(f"bad_input.{err.kind}")
+        if self._once.first(key, err.kind):
+            log.warning("%s: dropped bad message on %s (%s): %s", self.source, key, err.kind, err)
+
+    def decode_sample(self, sample: zenoh.Sample, expect: str | Iterable[str] | None) -> Message | None:
+        """Decode a sample's payload; None (counted, logged) when it is bad."""
+        key = str(sample.key_expr)
+        try:
+            msg = wire.decode(sample.payload.to_bytes(), expect)
+        except WireError as err:
+            self.bad_input(key, err)
+            return None
+        self.stats.tick(f"in:{key.rsplit('/', 1)[-1]}")
+        return msg
+
+    # -- pub/sub ------------------------------------------------------------------------
+
+    def publisher(self, key: str, *, heavy: bool = False) -> Publisher:
+        """A publisher on ``key``; ``heavy`` streams (images) drop under congestion instead of blocking."""
+        pub = Publisher(self, key, heavy)
+        self._closables.append(pub)
+        return pub
+
+    def subscribe(
+        self,
+        key: str,
+        callback: Callable[[Message, str], None],
+        *,
+        expect: str | Iterable[str] | None = None,
+    ) -> zenoh.Subscriber:
+        """Call ``callback(msg, key)`` for every valid message; bad ones are counted and skipped.
+
+        An exception in the callback is logged and counted (``callback_error``); the
+        subscription lives on.
+        """
+
+        def handler(sample: zenoh.Sample) -> None:
+            msg = self.decode_sample(sample, expect)
+            if msg is None:
+                return
+            try:
+                callback(msg, str(sample.key_expr))
+            except Exception:
+                self.stats.count("callback_error")
+                if self._once.first(key, "callback"):
+                    log.exception("%s: callback for %s failed", self.source, key)
+
+        sub = self.session.declare_subscriber(key, handler)
+        self._closables.append(sub)
+        return sub
+
+    def subscribe_latest(self, key: str, *, expect: str | Iterable[str] | None = None) -> LatestSubscriber:
+        """A latest-only subscriber for heavy streams (frames): never a backlog."""
+        sub = LatestSubscriber(self, key, expect)
+        self._closables.append(sub)
+        return sub
+
+    # -- latched data ----------------------------------------------------------------------
+
+    def serve(self, key: str, payload: Callable[[], bytes | None]) -> zenoh.Queryable:
+        """Answer queries on ``key`` with ``payload()`` (latched data such as CameraInfo or the map)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                data = payload()
+                if data is not None:
+                    query.reply(key, data)
+            except Exception:
+                self.stats.count("query_error")
+                if self._once.first(key, "query"):
+                    log.exception("%s: serving %s failed", self.source, key)
+
+        q = self.session.declare_queryable(key, on_query)
+        self._closables.append(q)
+        return q
+
+    def get(
+        self, key: str, *, expect: str | Iterable[str] | None = None, timeout: float = 2.0
+    ) -> Message | None:
+        """Query ``key`` and return the first valid reply, or None after ``timeout`` s."""
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is None:
+                continue
+            msg = self.decode_sample(reply.ok, expect)
+            if msg is not None:
+                return msg
+        return None
+
+    def get_bytes(self, key: str, *, timeout: float = 2.0) -> bytes | None:
+        """Query ``key`` for raw bytes (the map's YAML text)."""
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+        return None
+
+
+def run_router(listen: Iterable[str] = (DEFAULT_ROUTER,), config_file: str | None = None) -> None:
+    """Run a Zenoh router in this process until SIGINT/SIGTERM (no zenohd binary needed)."""
+    import signal
+
+    prof = BusProfile(mode="router", connect=(), listen=tuple(listen), config_file=config_file)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    session = zenoh.open(prof.to_config())
+    log.info("zenoh router listening on %s", ", ".join(prof.listen))
+    try:
+        stop.wait()
+    finally:
+        session.close()

@@ -1,0 +1,100 @@
+"""The ``tagvio`` command: a registry of subcommands, each a module with ``main(argv) -> int``.
+
+Subcommand modules are imported only when used, so ``tagvio --help`` is instant and a
+command whose module is not built yet says so and exits 2. Errors from the core
+(TagvioError) become one line on stderr and exit code 1.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import sys
+from collections.abc import Sequence
+
+from tagvio import __version__
+from tagvio.errors import TagvioError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("tagvio.runner", "run one service: tagvio run SERVICE [--config F] [options]"),
+    "up": ("tagvio.up", "start a stack of services as processes (tagvio up --profile sim)"),
+    "demo": ("tagvio.demo", "fly the simulated square through the live stack and print the report"),
+    "mapgen": ("tagvio.mapgen", "generate a seed-layout tag map: map.yaml + printable map.png/.pdf"),
+    "map": ("tagvio.mapcli", "inspect or convert maps: tagvio map info|convert"),
+    "render": ("tagvio.render_cli", "render what a camera at a pose sees of a map"),
+    "detect": ("services.detector.cli", "detect AprilTags in images, print JSON"),
+    "estimate": ("services.estimator.cli", "re-estimate poses from recorded detections (CSV/MCAP)"),
+    "experiment": ("tagvio.experiment", "run a closed-loop simulated flight and analyse it"),
+    "replay": ("services.recorder.replay", "republish an MCAP recording"),
+    "certs": ("tagvio.certs", "create TLS certificates for the Zenoh profiles"),
+}
+
+SERVICES: tuple[str, ...] = (
+    "router",
+    "camera",
+    "detector",
+    "estimator",
+    "px4bridge",
+    "viz",
+    "sim",
+    "offboard",
+    "recorder",
+)
+
+
+def _usage() -> str:
+    width = max(len(c) for c in COMMANDS)
+    lines = [
+        f"tagvio {__version__}: AprilTag visual odometry for PX4",
+        "",
+        "usage: tagvio COMMAND [args]",
+        "",
+    ]
+    lines += [f"  {name:<{width}}  {desc}" for name, (_, desc) in COMMANDS.items()]
+    lines += ["", "tagvio COMMAND --help for the options of one command."]
+    return "\n".join(lines)
+
+
+def setup_logging() -> None:
+    """Log lines as '<time> <level> <logger>: message' on stderr (TAGVIO_LOG sets the level)."""
+    logging.basicConfig(
+        level=os.environ.get("TAGVIO_LOG", "INFO").upper(),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0 if args else 2
+    if args[0] == "--version":
+        print(f"tagvio {__version__}")
+        return 0
+    name, rest = args[0], args[1:]
+    if name not in COMMANDS:
+        print(f"tagvio: unknown command {name!r}; run 'tagvio --help' for the list", file=sys.stderr)
+        return 2
+    module_name = COMMANDS[name][0]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if err.name and module_name.startswith(err.name):
+            print(f"tagvio {name}: not built yet in this version ({module_name} is missing)", file=sys.stderr)
+            return 2
+        raise
+    setup_logging()
+    try:
+        return int(module.main(rest) or 0)
+    except TagvioError as err:
+        print(f"tagvio {name}: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

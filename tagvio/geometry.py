@@ -1,0 +1,255 @@
+"""Rigid transforms, quaternions and the frames of tagvio.
+
+Conventions (DESIGN.md section 2):
+
+- A transform ``T_AB`` is a 4x4 homogeneous matrix that maps coordinates expressed in
+  frame B into frame A: ``p_A = T_AB @ p_B``. Chains read right to left:
+  ``T_WB = T_WA @ T_AC @ T_CB``.
+- Quaternions are ``[w, x, y, z]`` (scalar first, as PX4 and MAVLink) and Hamilton. The
+  quaternion of ``T_AB`` rotates vectors from B to A. We return them with ``w >= 0``.
+- Map frame W: right-handed, z down (into the floor). Body B: FRD. Camera C: OpenCV
+  optical (x right, y down, z forward). Tag A: x right, y down (towards the tag's bottom
+  row), z into the tag.
+
+scipy's ``Rotation`` does the numerical work (including Markley's quaternion mean); this
+module adds the frame vocabulary and the seed's conventions on top of it.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+F64 = NDArray[np.float64]
+
+__all__ = [
+    "R_ENU_NED",
+    "R_FLU_FRD",
+    "R_NED_ENU",
+    "align_quaternion_signs",
+    "apply",
+    "attitude_enu_flu_to_ned_frd",
+    "attitude_ned_frd_to_enu_flu",
+    "invert",
+    "is_rotation",
+    "pq_from_transform",
+    "quat_angle",
+    "quat_canonical",
+    "quat_conjugate",
+    "quat_multiply",
+    "quat_to_rot",
+    "rot_cam_body_seed",
+    "rot_to_quat",
+    "rotation_angle",
+    "transform",
+    "transform_cam_body_seed",
+    "transform_from_pq",
+    "weighted_mean_position",
+    "weighted_mean_quaternion",
+]
+
+
+# --- quaternions -----------------------------------------------------------------------
+
+
+def quat_canonical(q: ArrayLike) -> F64:
+    """Return the unit quaternion [w, x, y, z] equal to ``q`` with ``w >= 0``.
+
+    q and -q are the same rotation; one canonical sign makes results comparable.
+    Raises ValueError for a zero or non-finite quaternion.
+    """
+    qa = np.asarray(q, dtype=np.float64).reshape(4)
+    n = float(np.linalg.norm(qa))
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f"not a valid quaternion: {qa.tolist()}")
+    qa = qa / n
+    return -qa if qa[0] < 0 else qa
+
+
+def quat_to_rot(q: ArrayLike) -> F64:
+    """Rotation matrix (3x3) of the quaternion ``q = [w, x, y, z]``."""
+    qa = np.asarray(q, dtype=np.float64)
+    return Rotation.from_quat(qa, scalar_first=True).as_matrix()
+
+
+def rot_to_quat(R: ArrayLike) -> F64:
+    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix."""
+    return quat_canonical(Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat(scalar_first=True))
+
+
+def quat_multiply(a: ArrayLike, b: ArrayLike) -> F64:
+    """Hamilton product ``a ⊗ b`` of two [w, x, y, z] quaternions (rotation a after b)."""
+    aw, ax, ay, az = np.asarray(a, dtype=np.float64)
+    bw, bx, by, bz = np.asarray(b, dtype=np.float64)
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
+def quat_conjugate(q: ArrayLike) -> F64:
+    """Conjugate (the inverse of a unit quaternion) of ``[w, x, y, z]``."""
+    qa = np.asarray(q, dtype=np.float64)
+    return np.array([qa[0], -qa[1], -qa[2], -qa[3]])
+
+
+def quat_angle(a: ArrayLike, b: ArrayLike) -> float:
+    """Angle in radians of the rotation between two quaternions, sign-safe (q ~ -q)."""
+    qa = np.asarray(a, dtype=np.float64)
+    qb = np.asarray(b, dtype=np.float64)
+    d = abs(float(np.dot(qa / np.linalg.norm(qa), qb / np.linalg.norm(qb))))
+    return 2.0 * float(np.arccos(min(1.0, d)))
+
+
+def rotation_angle(R_a: ArrayLike, R_b: ArrayLike) -> float:
+    """Angle in radians of ``R_a^T R_b`` (geodesic distance on SO(3))."""
+    Ra = np.asarray(R_a, dtype=np.float64)
+    Rb = np.asarray(R_b, dtype=np.float64)
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def is_rotation(R: ArrayLike, tol: float = 1e-6) -> bool:
+    """True when R is orthonormal with determinant +1 within ``tol``."""
+    Ra = np.asarray(R, dtype=np.float64)
+    return (
+        Ra.shape == (3, 3)
+        and bool(np.allclose(Ra.T @ Ra, np.eye(3), atol=tol))
+        and abs(float(np.linalg.det(Ra)) - 1.0) < tol
+    )
+
+
+def align_quaternion_signs(q: ArrayLike, ref: ArrayLike) -> F64:
+    """Flip each row of ``q`` (N x 4) into the hemisphere of ``ref``.
+
+    Needed before any linear combination of quaternions (a FIR, a weighted sum): q and
+    -q are the same rotation but cancel in a sum. The seed's FIR skipped this step.
+    """
+    qa = np.array(q, dtype=np.float64, ndmin=2)
+    r = np.asarray(ref, dtype=np.float64)
+    flip = qa @ r < 0.0
+    qa[flip] *= -1.0
+    return qa
+
+
+# --- transforms ------------------------------------------------------------------------
+
+
+def transform(R: ArrayLike, t: ArrayLike) -> F64:
+    """4x4 homogeneous transform from rotation ``R`` (3x3) and translation ``t`` (3,)."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(R, dtype=np.float64)
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def transform_from_pq(p: ArrayLike, q: ArrayLike) -> F64:
+    """T_AB from the position of B's origin in A and the quaternion [w, x, y, z] of B in A."""
+    return transform(quat_to_rot(q), p)
+
+
+def pq_from_transform(T: ArrayLike) -> tuple[F64, F64]:
+    """Position (3,) and quaternion [w, x, y, z] (w >= 0) of a 4x4 transform T_AB."""
+    Ta = np.asarray(T, dtype=np.float64)
+    return Ta[:3, 3].copy(), rot_to_quat(Ta[:3, :3])
+
+
+def invert(T: ArrayLike) -> F64:
+    """Inverse of a rigid transform: T_BA from T_AB, without a general matrix inverse."""
+    Ta = np.asarray(T, dtype=np.float64)
+    R = Ta[:3, :3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ Ta[:3, 3]
+    return out
+
+
+def apply(T: ArrayLike, points: ArrayLike) -> F64:
+    """Map points (N x 3, or (3,)) from frame B to frame A with T_AB."""
+    Ta = np.asarray(T, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    out = pts @ Ta[:3, :3].T + Ta[:3, 3]
+    return out
+
+
+# --- the seed's camera-to-body convention ------------------------------------------------
+
+
+def rot_cam_body_seed(roll_deg: float, pitch_deg: float, yaw_deg: float) -> F64:
+    """R_CB (body axes in camera coordinates) from the seed's ``roll_cam, pitch_cam, yaw_cam``.
+
+    The original node composes tf2 ``setRPY`` of each elementary rotation as
+    ``R_cam<-body = Rx(roll) · Ry(pitch) · Rz(yaw)`` with angles in degrees
+    (ORIGINAL-CODE.md section 5.2). For QR01 (yaw +90) body x = camera +y.
+    """
+    return Rotation.from_euler("XYZ", [roll_deg, pitch_deg, yaw_deg], degrees=True).as_matrix()
+
+
+def transform_cam_body_seed(
+    roll_deg: float, pitch_deg: float, yaw_deg: float, offset_camera_body: ArrayLike
+) -> F64:
+    """T_CB from the seed's angles and ``offset_camera_body`` (body origin in camera coordinates)."""
+    return transform(rot_cam_body_seed(roll_deg, pitch_deg, yaw_deg), offset_camera_body)
+
+
+# --- world/body frame families -----------------------------------------------------------
+
+R_NED_ENU: Final[F64] = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+"""Maps ENU coordinates into NED: north = y_enu, east = x_enu, down = -z_enu."""
+R_ENU_NED: Final[F64] = R_NED_ENU.T
+R_FLU_FRD: Final[F64] = np.diag([1.0, -1.0, -1.0])
+"""Maps FRD body coordinates into FLU (ROS body): 180 deg about x."""
+
+
+def attitude_ned_frd_to_enu_flu(q_ned_frd: ArrayLike) -> F64:
+    """Convert an attitude q (FRD body -> NED) to ROS's q (FLU body -> ENU).
+
+    R_ENU_FLU = R_ENU_NED · R_NED_FRD · R_FRD_FLU, as in PX4's frame_transforms.
+    """
+    R = R_ENU_NED @ quat_to_rot(q_ned_frd) @ R_FLU_FRD.T
+    return rot_to_quat(R)
+
+
+def attitude_enu_flu_to_ned_frd(q_enu_flu: ArrayLike) -> F64:
+    """Inverse of :func:`attitude_ned_frd_to_enu_flu`."""
+    R = R_NED_ENU @ quat_to_rot(q_enu_flu) @ R_FLU_FRD
+    return rot_to_quat(R)
+
+
+# --- averages ----------------------------------------------------------------------------
+
+
+def _check_weights(w: ArrayLike, n: int) -> F64:
+    wa = np.asarray(w, dtype=np.float64).reshape(-1)
+    if wa.shape[0] != n:
+        raise ValueError(f"{wa.shape[0]} weights for {n} samples")
+    if not np.all(np.isfinite(wa)) or np.any(wa < 0) or wa.sum() <= 0:
+        raise ValueError("weights must be finite, non-negative and not all zero")
+    return wa
+
+
+def weighted_mean_position(p: ArrayLike, w: ArrayLike | None = None) -> F64:
+    """Weighted mean sum(w_i p_i) / sum(w_i) of N x 3 positions (thesis eq. 12)."""
+    pa = np.array(p, dtype=np.float64, ndmin=2)
+    wa = np.ones(len(pa)) if w is None else _check_weights(w, len(pa))
+    return (wa[:, None] * pa).sum(axis=0) / wa.sum()
+
+
+def weighted_mean_quaternion(q: ArrayLike, w: ArrayLike | None = None) -> F64:
+    """Markley's weighted quaternion mean of N x 4 [w, x, y, z] quaternions, sign-safe.
+
+    The eigenvector of the largest eigenvalue of sum(w_i q_i q_i^T) (Markley, Cheng,
+    Crassidis, Oshman, "Averaging Quaternions", JGCD 2007); q_i and -q_i contribute the
+    same outer product, so input signs do not matter. Returned with w >= 0.
+    """
+    qa = np.array(q, dtype=np.float64, ndmin=2)
+    wa = np.ones(len(qa)) if w is None else _check_weights(w, len(qa))
+    rot = Rotation.from_quat(qa, scalar_first=True)
+    return quat_canonical(rot.mean(weights=wa).as_quat(scalar_first=True))

@@ -1,0 +1,96 @@
+"""Drawing tag bitmaps into images through a homography, anti-aliased.
+
+One primitive serves the printable map (an orthographic view) and the synthetic camera
+(a perspective view of each tag): ``draw_tag`` maps tag-plane coordinates (x right, y
+down, in units of the tag size, centre at 0) to pixels with a 3x3 homography and warps
+the bitmap into the canvas. A texel smaller than a pixel is averaged (the bitmap is taken
+from a mip level close to the on-screen size), so a far tag blurs instead of aliasing
+into another code.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from tagvio.tagfamily import family_info, tag_bitmap
+
+_UPSCALE = 16
+"""Texels per bitmap cell at mip level 0: edges blur over 1/16 of a cell at most."""
+
+
+@cache
+def tag_texture(family: str, tag_id: int, level: int = 0) -> NDArray[np.float32]:
+    """The tag bitmap as float32 [0, 1] with ``_UPSCALE >> level`` texels per cell (min 1)."""
+    cells = tag_bitmap(family, tag_id).astype(np.float32) / 255.0
+    k = max(1, _UPSCALE >> level)
+    tex = np.kron(cells, np.ones((k, k), dtype=np.float32))
+    tex.setflags(write=False)
+    return tex
+
+
+def texture_to_tag(family: str, texels: int) -> NDArray[np.float64]:
+    """Homography from texel coordinates (pixel centres at integer + 0.5) to the tag plane.
+
+    Tag plane units: the tag size s = the black-border edge = 1, centre at 0; the printed
+    bitmap spans ±total/(2·border) (±0.9 for tagStandard41h12).
+    """
+    info = family_info(family)
+    half = info.total_width / (2.0 * info.width_at_border)
+    scale = 2.0 * half / texels
+    return np.array([[scale, 0.0, -half], [0.0, scale, -half], [0.0, 0.0, 1.0]])
+
+
+def draw_tag(
+    canvas: NDArray[np.float32],
+    family: str,
+    tag_id: int,
+    H_px_tag: NDArray[np.float64],
+) -> None:
+    """Draw one tag into ``canvas`` (float32, H x W, values 0..1) in place.
+
+    ``H_px_tag`` maps tag-plane points (x, y, 1) in units of the tag size to pixel
+    coordinates in OpenCV's convention: the centre of pixel (row i, column j) is (j, i).
+    (The AprilTag C library reports coordinates 0.5 px larger: its pixel centres are at
+    +0.5; the detector core converts.)
+    """
+    info = family_info(family)
+    half = info.total_width / (2.0 * info.width_at_border)
+    outline = np.array(
+        [[-half, -half, 1], [half, -half, 1], [half, half, 1], [-half, half, 1]], dtype=np.float64
+    )
+    px = outline @ H_px_tag.T
+    if np.any(px[:, 2] <= 1e-9):
+        return
+    px = px[:, :2] / px[:, 2:]
+    h, w = canvas.shape[:2]
+    x0 = int(np.floor(px[:, 0].min())) - 1
+    y0 = int(np.floor(px[:, 1].min())) - 1
+    x1 = int(np.ceil(px[:, 0].max())) + 1
+    y1 = int(np.ceil(px[:, 1].max())) + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 <= x0 or y1 <= y0:
+        return
+    edge_px = float(np.max(np.linalg.norm(np.roll(px, -1, axis=0) - px, axis=1)))
+    cell_px = edge_px / info.total_width
+    level = 0
+    while level < 4 and (_UPSCALE >> level) > 1 and cell_px < (_UPSCALE >> (level + 1)):
+        level += 1
+    tex = tag_texture(family, tag_id, level)
+    A = texture_to_tag(family, tex.shape[0])
+    # warpPerspective puts texel and pixel centres at integers; texture_to_tag has texel
+    # centres at +0.5, hence shift_src. The destination is already OpenCV-convention.
+    shift_src = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+    shift_dst = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    M = shift_dst @ H_px_tag @ A @ shift_src
+    size = (x1 - x0, y1 - y0)
+    # premultiplied alpha: the warped texture (border 0) already carries its coverage
+    warp = {"flags": cv2.INTER_LINEAR, "borderMode": cv2.BORDER_CONSTANT, "borderValue": 0.0}
+    patch = cv2.warpPerspective(tex, M, size, **warp)
+    cover = cv2.warpPerspective(np.ones_like(tex), M, size, **warp)
+    region = canvas[y0:y1, x0:x1]
+    region *= 1.0 - cover
+    region += patch
