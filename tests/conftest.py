@@ -1,0 +1,121 @@
+"""Shared fixtures: a real Zenoh router on a free loopback port, and service processes.
+
+Every live test talks through its own router (``zenoh_router``) so tests never see each
+other's traffic; processes get ``TAGVIO_ZENOH_CONNECT`` pointing at it. Nothing leaves
+127.0.0.1 (multicast scouting is off in every tagvio profile).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def free_udp_port() -> int:
+    """A UDP port free on 127.0.0.1 right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_port(port: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise TimeoutError(f"nothing listening on 127.0.0.1:{port} after {timeout} s")
+
+
+class Procs:
+    """Child processes of one test, always terminated (then killed) at teardown."""
+
+    def __init__(self, env: dict[str, str]) -> None:
+        self.env = env
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def start(self, *args: str, env: dict[str, str] | None = None, **kw: object) -> subprocess.Popen[bytes]:
+        """Start ``python -m tagvio.cli ARGS...`` (or a full argv if args[0] ends in .py)."""
+        argv = (
+            [sys.executable, *args]
+            if args[0].endswith(".py")
+            else [sys.executable, "-m", "tagvio.cli", *args]
+        )
+        p = subprocess.Popen(
+            argv,
+            env={**self.env, **(env or {})},
+            cwd=REPO,
+            stdout=kw.pop("stdout", subprocess.PIPE),
+            stderr=kw.pop("stderr", subprocess.PIPE),
+            **kw,  # type: ignore[arg-type]
+        )
+        self.procs.append(p)
+        return p
+
+    def stop_all(self) -> None:
+        """SIGTERM everything, then SIGKILL what did not exit within 3 s."""
+        for p in self.procs:
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + 3.0
+        for p in self.procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+@pytest.fixture
+def zenoh_router(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+    """A Zenoh router process on a free port; yields its endpoint and sets TAGVIO_ZENOH_CONNECT."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint}
+    p = subprocess.Popen(
+        [sys.executable, "-m", "tagvio.cli", "run", "router", "--listen", endpoint],
+        env=env,
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        _wait_port(port, 15.0)
+        monkeypatch.setenv("TAGVIO_ZENOH_CONNECT", endpoint)
+        yield endpoint
+    finally:
+        p.terminate()
+        try:
+            p.wait(timeout=3)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+@pytest.fixture
+def procs(zenoh_router: str) -> Iterator[Procs]:
+    """Start tagvio processes connected to this test's router; all stopped at teardown."""
+    env = {**os.environ, "TAGVIO_ZENOH_CONNECT": zenoh_router, "PYTHONUNBUFFERED": "1"}
+    p = Procs(env)
+    try:
+        yield p
+    finally:
+        p.stop_all()
