@@ -25,7 +25,7 @@ HERE = Path(__file__).resolve().parent
 
 def machine() -> dict[str, object]:
     """Facts about the machine the numbers came from."""
-    import cv2  # noqa: PLC0415
+    import cv2
 
     cpu = "unknown"
     try:
