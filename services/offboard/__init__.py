@@ -1,0 +1,1 @@
+"""Offboard: the seed's square / step trajectories (quintic segments) as Setpoint messages."""
