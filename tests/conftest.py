@@ -82,6 +82,9 @@ class Procs:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+            for stream in (p.stdin, p.stdout, p.stderr):
+                if stream is not None:
+                    stream.close()
 
 
 @pytest.fixture
@@ -95,7 +98,7 @@ def zenoh_router(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
         env=env,
         cwd=REPO,
         stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
     )
     try:
         _wait_port(port, 15.0)
