@@ -102,7 +102,8 @@ class CameraModel:
             out = cv2.fisheye.undistortPoints(px, self.K, self.D)
         elif self.has_distortion:
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-            out = cv2.undistortPointsIter(px, self.K, self.D, None, None, crit)
+            # OpenCV 5 dropped undistortPointsIter; undistortPoints takes the criteria
+            out = cv2.undistortPoints(px, self.K, self.D, criteria=crit)
         else:
             out = (px - self.K[:2, 2]) / np.array([self.fx, self.fy])
             return out.reshape(-1, 2)
