@@ -1,0 +1,112 @@
+"""The bus over real Zenoh sessions in separate processes, through a real router."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from conftest import Procs
+from samples import sample_messages
+
+from tagvio import keys, wire
+from tagvio.bus import Bus, BusProfile
+from tagvio.errors import ConfigError
+
+PEER = str(Path(__file__).resolve().parent / "bus_peer.py")
+
+
+@pytest.mark.slow
+def test_two_processes_exchange_1000_detections_and_garbage_is_counted(procs: Procs) -> None:
+    """1. a subscriber process; 2. a publisher of 1000 Detections; 3. a garbage publisher (40 bad).
+
+    Result: all 1000 received in order, exactly 40 counted as bad input, nobody crashed.
+    """
+    sub = procs.start(PEER, "sub", "1000", env={"PYTHONPATH": str(Path(PEER).parent.parent)})
+    assert sub.stdout is not None
+    assert sub.stdout.readline().strip() == b"ready"
+    pub = procs.start(PEER, "pub", "1000", env={"PYTHONPATH": str(Path(PEER).parent.parent)})
+    junk = procs.start(PEER, "garbage", "40", env={"PYTHONPATH": str(Path(PEER).parent.parent)})
+    out, err = sub.communicate(timeout=90)
+    assert sub.returncode == 0, err.decode()[-2000:]
+    result = json.loads(out.decode().strip().splitlines()[-1])
+    assert result["received"] == 1000 and result["unique"] == 1000 and result["in_order"]
+    assert result["bad_input"] == 40
+    assert result["bad_msgpack"] == 20 and result["bad_invalid"] == 20
+    assert pub.wait(timeout=30) == 0 and junk.wait(timeout=30) == 0
+
+
+@pytest.mark.slow
+def test_latest_subscriber_never_backlogs_and_counts_drops(zenoh_router: str) -> None:
+    with Bus("a", vehicle="t1") as a, Bus("b", vehicle="t1") as b:
+        sub = b.subscribe_latest(keys.truth("t1"), expect="tagvio.Truth/1")
+        pub = a.publisher(keys.truth("t1"))
+        time.sleep(0.8)
+        msg = sample_messages()["tagvio.Truth/1"]
+        msg["seq"] = pub.next_seq()
+        pub.put(msg)
+        assert sub.recv(timeout=2.0)["seq"] == 1
+        for _ in range(49):
+            msg["seq"] = pub.next_seq()
+            pub.put(msg)
+        time.sleep(0.5)
+        got = sub.recv(timeout=2.0)
+        assert got is not None and got["seq"] == 50  # only the newest survives
+        assert sub.recv(timeout=0.2) is None  # nothing queued behind it
+        assert sub.dropped == 48 and b.stats.counter("dropped") == 48
+
+
+@pytest.mark.slow
+def test_latched_queryable_and_health(zenoh_router: str) -> None:
+    info = sample_messages()["tagvio.CameraInfo/1"]
+    with Bus("cam", vehicle="t2") as cam, Bus("user", vehicle="t2") as user:
+        cam.serve(keys.camera_info("t2"), lambda: wire.encode(info))
+        cam.stats.count("bad_input", 3)
+        healths: list[dict] = []
+        ev = threading.Event()
+
+        def on_health(m: dict, _k: str) -> None:
+            healths.append(m)
+            ev.set()
+
+        user.subscribe(keys.health("t2"), on_health, expect="tagvio.Health/1")
+        time.sleep(0.5)
+        cam.start_health()
+        got = user.get(keys.camera_info("t2"), expect="tagvio.CameraInfo/1", timeout=3.0)
+        assert got is not None and got["K"] == info["K"]
+        assert ev.wait(5.0)
+        assert healths[0]["service"] == "cam" and healths[0]["counters"]["bad_input"] == 3
+
+
+def test_callback_exception_is_counted_not_fatal(zenoh_router: str) -> None:
+    with Bus("x", vehicle="t3") as bus:
+        calls: list[int] = []
+
+        def cb(m: dict, _k: str) -> None:
+            calls.append(m["seq"])
+            raise RuntimeError("boom")
+
+        bus.subscribe(keys.setpoint("t3"), cb)
+        pub = bus.publisher(keys.setpoint("t3"))
+        time.sleep(0.3)
+        msg = sample_messages()["tagvio.Setpoint/1"]
+        for i in (1, 2):
+            msg["seq"] = i
+            pub.put(msg)
+        deadline = time.monotonic() + 3
+        while len(calls) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert calls == [1, 2] and bus.stats.counter("callback_error") == 2
+
+
+def test_profile_from_env_and_errors() -> None:
+    p = BusProfile.from_env(
+        {"TAGVIO_ZENOH_MODE": "client", "TAGVIO_ZENOH_CONNECT": "tcp/10.0.0.1:7447,tcp/x:1"}
+    )
+    assert p.mode == "client" and p.connect == ("tcp/10.0.0.1:7447", "tcp/x:1")
+    with pytest.raises(ConfigError, match="expected peer, client or router"):
+        BusProfile.from_env({"TAGVIO_ZENOH_MODE": "mesh"})
+    with pytest.raises(ConfigError, match="invalid Zenoh config"):
+        BusProfile(config_file="/nonexistent.json5").to_config()

@@ -1,0 +1,189 @@
+"""Geometry: conventions checked against independent constructions, plus property tests."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tagvio import geometry as g
+
+unit = st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4).filter(
+    lambda v: np.linalg.norm(v) > 0.1
+)
+angle = st.floats(-math.pi, math.pi, allow_nan=False)
+
+
+def Rx(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def Ry(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def Rz(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def hand_quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """Textbook Hamilton [w, x, y, z] -> R (independent of scipy)."""
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+@given(unit)
+def test_quat_to_rot_matches_textbook_formula(q: list[float]) -> None:
+    qa = np.array(q)
+    assert np.allclose(g.quat_to_rot(qa / np.linalg.norm(qa)), hand_quat_to_rot(qa), atol=1e-9)
+
+
+@given(unit)
+def test_rot_quat_round_trip_and_canonical_sign(q: list[float]) -> None:
+    qa = g.quat_canonical(q)
+    back = g.rot_to_quat(g.quat_to_rot(qa))
+    assert back[0] >= 0
+    assert np.allclose(back, qa, atol=1e-9) or (abs(qa[0]) < 1e-9 and np.allclose(back, -qa, atol=1e-9))
+
+
+def test_quaternion_is_wxyz_scalar_first() -> None:
+    """90 deg about z is [cos45, 0, 0, sin45] in [w, x, y, z] and maps x to y."""
+    q = np.array([math.cos(math.pi / 4), 0, 0, math.sin(math.pi / 4)])
+    assert np.allclose(g.quat_to_rot(q) @ [1, 0, 0], [0, 1, 0])
+
+
+@given(unit, unit)
+def test_quat_multiply_composes_rotations(a: list[float], b: list[float]) -> None:
+    qa, qb = g.quat_canonical(a), g.quat_canonical(b)
+    assert np.allclose(
+        g.quat_to_rot(g.quat_multiply(qa, qb)), g.quat_to_rot(qa) @ g.quat_to_rot(qb), atol=1e-9
+    )
+    assert np.allclose(g.quat_to_rot(g.quat_conjugate(qa)), g.quat_to_rot(qa).T, atol=1e-9)
+
+
+@given(unit, st.lists(st.floats(-10, 10, allow_nan=False), min_size=3, max_size=3))
+def test_invert_and_chain(q: list[float], t: list[float]) -> None:
+    T = g.transform_from_pq(t, g.quat_canonical(q))
+    assert np.allclose(T @ g.invert(T), np.eye(4), atol=1e-9)
+    p, qq = g.pq_from_transform(T)
+    assert np.allclose(p, t)
+    assert g.quat_angle(qq, q) < 1e-6
+    pts = np.array([[1.0, 2.0, 3.0], [-1.0, 0.5, 0.0]])
+    assert np.allclose(g.apply(T, pts), (T @ np.c_[pts, np.ones(2)].T).T[:, :3])
+
+
+@given(angle, angle, angle)
+def test_seed_camera_angles_are_rx_ry_rz_in_degrees(r: float, p: float, y: float) -> None:
+    """R_CB = Rx(roll)·Ry(pitch)·Rz(yaw) composed from elementary matrices (ORIGINAL-CODE 5.2)."""
+    R = g.rot_cam_body_seed(math.degrees(r), math.degrees(p), math.degrees(y))
+    assert np.allclose(R, Rx(r) @ Ry(p) @ Rz(y), atol=1e-9)
+
+
+def test_seed_qr01_and_hr01_axes() -> None:
+    """QR01 yaw +90: body x = camera +y, body y = camera -x; HR01 yaw -90: body x = camera -y."""
+    R = g.rot_cam_body_seed(0, 0, 90)
+    assert np.allclose(R @ [1, 0, 0], [0, 1, 0]) and np.allclose(R @ [0, 1, 0], [-1, 0, 0])
+    R = g.rot_cam_body_seed(0, 0, -90)
+    assert np.allclose(R @ [1, 0, 0], [0, -1, 0]) and np.allclose(R @ [0, 1, 0], [1, 0, 0])
+    # offset_camera_body [0, -0.105, 0] = the body origin seen from the camera: the camera sits 0.105 m ahead
+    T_CB = g.transform_cam_body_seed(0, 0, 90, [0, -0.105, 0])
+    camera_in_body = g.invert(T_CB)[:3, 3]
+    assert np.allclose(camera_in_body, [0.105, 0, 0])
+
+
+def test_ned_enu_against_compass_construction() -> None:
+    """A point 1 m north, 2 m east, 3 m up is NED (1, 2, -3) and ENU (2, 1, 3)."""
+    assert np.allclose(g.R_NED_ENU @ [2, 1, 3], [1, 2, -3])
+    assert np.allclose(g.R_ENU_NED @ [1, 2, -3], [2, 1, 3])
+    # a proper rotation (180 deg about the north-east diagonal), not a reflection
+    assert g.is_rotation(g.R_NED_ENU)
+    assert np.allclose(g.R_NED_ENU @ [1, 1, 0], [1, 1, 0])
+
+
+def test_attitude_ned_frd_to_enu_flu_by_construction() -> None:
+    """A vehicle facing east, level: yaw 90 deg in NED/FRD; in ENU/FLU it faces +x_enu: identity."""
+    q_ned = g.rot_to_quat(Rz(math.pi / 2))
+    q_enu = g.attitude_ned_frd_to_enu_flu(q_ned)
+    assert g.quat_angle(q_enu, [1, 0, 0, 0]) < 1e-9
+    # facing north, level: FRD->NED identity; in ENU/FLU the nose (x_flu) points to +y_enu
+    R = g.quat_to_rot(g.attitude_ned_frd_to_enu_flu([1, 0, 0, 0]))
+    assert np.allclose(R @ [1, 0, 0], [0, 1, 0]) and np.allclose(R @ [0, 0, 1], [0, 0, 1])
+
+
+@given(unit)
+def test_attitude_conversions_are_inverse(q: list[float]) -> None:
+    qa = g.quat_canonical(q)
+    assert g.quat_angle(g.attitude_enu_flu_to_ned_frd(g.attitude_ned_frd_to_enu_flu(qa)), qa) < 1e-6
+
+
+def test_frd_flu_flip() -> None:
+    """FRD forward/right/down = FLU forward/-left/-up."""
+    assert np.allclose(g.R_FLU_FRD @ [1, 2, 3], [1, -2, -3])
+
+
+def test_opencv_camera_looking_down_at_z_down_floor() -> None:
+    """Camera frame identity to the z-down map: optical axis (z) points into the floor, image x = map x."""
+    T_WC = g.transform(np.eye(3), [1.0, 2.0, -1.5])
+    floor_point_W = np.array([1.2, 2.0, 0.0])
+    p_C = g.apply(g.invert(T_WC), floor_point_W)
+    assert p_C[2] == pytest.approx(1.5) and p_C[0] == pytest.approx(0.2) and p_C[1] == pytest.approx(0.0)
+
+
+@settings(max_examples=50)
+@given(st.lists(unit, min_size=1, max_size=8), st.data())
+def test_markley_mean_ignores_sign_flips_and_is_weight_scale_invariant(qs: list[list[float]], data) -> None:
+    Q = np.array([g.quat_canonical(q) for q in qs])
+    w = np.array(data.draw(st.lists(st.floats(0.1, 10), min_size=len(Q), max_size=len(Q))))
+    flips = np.array(data.draw(st.lists(st.sampled_from([-1.0, 1.0]), min_size=len(Q), max_size=len(Q))))
+    m1 = g.weighted_mean_quaternion(Q, w)
+    m2 = g.weighted_mean_quaternion(Q * flips[:, None], 3.0 * w)
+    assert g.quat_angle(m1, m2) < 1e-6
+
+
+@given(unit, st.floats(0.0, 0.3))
+def test_markley_mean_of_symmetric_pair_is_the_middle(q: list[float], a: float) -> None:
+    """Rotations q·Rz(+a) and q·Rz(-a), equal weights: the mean is q (independent construction)."""
+    q0 = g.quat_canonical(q)
+    dz = lambda s: g.rot_to_quat(Rz(s))  # noqa: E731
+    pair = np.array([g.quat_multiply(q0, dz(a)), -g.quat_multiply(q0, dz(-a))])
+    assert g.quat_angle(g.weighted_mean_quaternion(pair, [1, 1]), q0) < 1e-6
+
+
+def test_markley_weights_pull_towards_heavier() -> None:
+    a, b = np.array([1.0, 0, 0, 0]), g.rot_to_quat(Rz(0.4))
+    m = g.weighted_mean_quaternion([a, b], [1, 3])
+    assert g.quat_angle(m, b) < g.quat_angle(m, a)
+
+
+def test_weighted_mean_position() -> None:
+    p = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0]], dtype=float)
+    assert np.allclose(g.weighted_mean_position(p, [1, 1, 2]), [0.25, 1.0, 0])
+    with pytest.raises(ValueError, match="weights"):
+        g.weighted_mean_position(p, [1, -1, 1])
+    with pytest.raises(ValueError, match="3 samples"):
+        g.weighted_mean_position(p, [1, 1])
+
+
+def test_align_quaternion_signs() -> None:
+    q = np.array([[1.0, 0, 0, 0], [-0.9, 0.1, 0, 0]])
+    out = g.align_quaternion_signs(q, [1, 0, 0, 0])
+    assert out[1, 0] > 0 and q[1, 0] < 0  # input untouched
+
+
+def test_invalid_quaternion_raises() -> None:
+    with pytest.raises(ValueError, match="not a valid quaternion"):
+        g.quat_canonical([0, 0, 0, 0])
+    with pytest.raises(ValueError, match="not a valid quaternion"):
+        g.quat_canonical([float("nan"), 0, 0, 1])

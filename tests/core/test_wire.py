@@ -1,0 +1,168 @@
+"""Wire codec: round trips for every type, golden bytes, typed rejection of bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jsonschema
+import msgpack
+import numpy as np
+import pytest
+from samples import sample_messages, tag
+
+from tagvio import schema, wire
+from tagvio.errors import WireError
+
+SCHEMAS = Path(__file__).resolve().parents[2] / "schemas"
+
+
+def same(a: object, b: object) -> bool:
+    """Equality that treats NaN == NaN (velocity 'unknown')."""
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+@pytest.mark.parametrize("name", list(schema.MESSAGES))
+def test_round_trip_every_message(name: str) -> None:
+    msg = sample_messages()[name]
+    back = wire.decode(wire.encode(msg), expect=name)
+    assert same(back, msg)
+
+
+def test_every_schema_has_a_sample() -> None:
+    assert set(sample_messages()) == set(schema.MESSAGES)
+
+
+@pytest.mark.parametrize("name", list(schema.MESSAGES))
+def test_schema_files_match_the_specs(name: str) -> None:
+    """schemas/*.json are generated from tagvio.schema (python -m tagvio.schema schemas)."""
+    path = SCHEMAS / f"{schema.schema_family(name).removeprefix('tagvio.')}.json"
+    assert json.loads(path.read_text()) == schema.json_schema(name)
+
+
+@pytest.mark.parametrize("name", list(schema.MESSAGES))
+def test_json_schema_agrees_with_the_validator(name: str) -> None:
+    """The published JSON Schema accepts the sample (bytes shown as a string, NaN as null)."""
+
+    def jsonable(v: object) -> object:
+        if isinstance(v, bytes):
+            return "<bin>"
+        if isinstance(v, float) and math.isnan(v):
+            return 0.0
+        if isinstance(v, dict):
+            return {k: jsonable(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [jsonable(x) for x in v]
+        return v
+
+    msg = jsonable(sample_messages()[name])
+    jsonschema.validate(msg, schema.json_schema(name))
+    bad = dict(msg)  # type: ignore[arg-type]
+    bad.pop("stamp_ns")
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, schema.json_schema(name))
+    with pytest.raises(WireError):
+        wire.validate({**sample_messages()[name], "stamp_ns": "x"})
+
+
+def test_golden_bytes_of_a_setpoint() -> None:
+    """msgpack layout is fixed: a map, keys in insertion order, floats as float64."""
+    msg = sample_messages()["tagvio.Setpoint/1"]
+    data = wire.encode(msg)
+    assert data[:1] == b"\x8a"  # fixmap of 10 entries
+    assert data[1:8] == b"\xa6schema"
+    assert b"\xcb\x3f\xf0\x00\x00\x00\x00\x00\x00" in data  # 1.0 as float64
+    assert msgpack.unpackb(data)["schema"] == "tagvio.Setpoint/1"
+
+
+@pytest.mark.parametrize(
+    ("mutate", "kind", "match"),
+    [
+        (lambda m: m.update(schema="tagvio.Detections/9"), "schema", "reads tagvio.Detections/1"),
+        (lambda m: m.pop("schema"), "schema", "without a 'schema'"),
+        (
+            lambda m: m.update(tags=[{**tag(), "corners_px": [[0, 0]] * 3}]),
+            "invalid",
+            r"tags\[0\].corners_px",
+        ),
+        (lambda m: m.update(tags=[{**tag(), "id": -1}]), "invalid", r"tags\[0\].id"),
+        (lambda m: m.update(tags=[{**tag(), "center_px": [float("nan"), 0.0]}]), "invalid", "finite"),
+        (lambda m: m.update(tags=[{**tag(), "decision_margin": float("inf")}]), "invalid", "finite"),
+        (lambda m: m.update(detector_ms="fast"), "invalid", "detector_ms"),
+        (lambda m: m.update(tags=[tag()] * 2001), "invalid", "2000 items"),
+        (lambda m: m.update(stamp_ns=-5), "invalid", "stamp_ns"),
+        (lambda m: m.update(seq=True), "invalid", "seq"),
+    ],
+)
+def test_bad_detections_are_rejected_with_a_kind(mutate, kind: str, match: str) -> None:
+    msg = sample_messages()["tagvio.Detections/1"]
+    mutate(msg)
+    with pytest.raises(WireError, match=match) as err:
+        wire.decode(msgpack.packb(msg))
+    assert err.value.kind == kind
+
+
+def test_nan_allowed_only_where_declared() -> None:
+    vp = sample_messages()["tagvio.VisionPose/1"]
+    wire.validate(vp)  # v may be NaN (unknown velocity)
+    vp["cov"] = [float("nan")] * 36
+    with pytest.raises(WireError, match="cov"):
+        wire.validate(vp)
+    vp = sample_messages()["tagvio.VisionPose/1"]
+    vp["p"] = [0.0, float("nan"), 0.0]
+    with pytest.raises(WireError, match="VisionPose/1.p"):
+        wire.validate(vp)
+
+
+@pytest.mark.parametrize(
+    "data", [b"", b"\xc1", b"\x92\x01", b"\xa3abc", bytes(range(40)), b"\xdf\xff\xff\xff\xff"]
+)
+def test_garbage_bytes_raise_wire_error(data: bytes) -> None:
+    with pytest.raises(WireError):
+        wire.decode(data)
+
+
+def test_frame_size_must_match_encoding() -> None:
+    f = sample_messages()["tagvio.Frame/1"]
+    f["data"] = b"\x00" * 7
+    with pytest.raises(WireError, match="needs 8 bytes"):
+        wire.validate(f)
+    f.update(encoding="jpeg", data=b"\xff\xd8 not checked here")
+    wire.validate(f)
+
+
+def test_expect_rejects_other_types() -> None:
+    data = wire.encode(sample_messages()["tagvio.Truth/1"])
+    with pytest.raises(WireError, match="expected tagvio.Detections/1") as err:
+        wire.decode(data, expect="tagvio.Detections/1")
+    assert err.value.kind == "schema"
+
+
+def test_numpy_values_encode_and_arrays_travel_as_bin() -> None:
+    msg = sample_messages()["tagvio.Truth/1"]
+    msg["p"] = np.array([1.0, 2.0, 3.0])
+    msg["seq"] = np.int64(4)
+    back = wire.decode(wire.encode(msg))
+    assert back["p"] == [1.0, 2.0, 3.0] and back["seq"] == 4
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    packed = msgpack.unpackb(msgpack.packb(wire.pack_array(a)))
+    out = wire.unpack_array(packed)
+    assert out.dtype == np.float32 and np.array_equal(out, a)
+    with pytest.raises(WireError, match="needs 48 bytes"):
+        wire.unpack_array({**packed, "data": packed["data"][:-1]})
+    with pytest.raises(WireError, match="object arrays"):
+        wire.unpack_array({"dtype": "O", "shape": [1], "data": b"12345678"})
+
+
+def test_encode_refuses_an_invalid_message() -> None:
+    msg = sample_messages()["tagvio.Setpoint/1"]
+    msg["yaw"] = float("nan")
+    with pytest.raises(WireError, match="yaw"):
+        wire.encode(msg)
