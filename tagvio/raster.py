@@ -5,12 +5,13 @@ One primitive serves the printable map (an orthographic view) and the synthetic 
 down, in units of the tag size, centre at 0) to pixels with a 3x3 homography and warps
 the bitmap into the canvas. A texel smaller than a pixel is averaged (the bitmap is taken
 from a mip level close to the on-screen size), so a far tag blurs instead of aliasing
-into another code.
+into another code; a tag drawn larger than 16 pixels per cell is warped from a magnified
+bitmap (up to 128 texels per cell) so its edges stay sharp.
 """
 
 from __future__ import annotations
 
-from functools import cache
+from functools import cache, lru_cache
 
 import cv2
 import numpy as np
@@ -22,14 +23,46 @@ _UPSCALE = 16
 """Texels per bitmap cell at mip level 0: edges blur over 1/16 of a cell at most."""
 
 
+_LEVEL = {_UPSCALE >> i: i for i in range(5)}
+_MAX_MAGNIFIED = 128
+"""Most texels per cell used when a tag is drawn large (the printable map, close views)."""
+
+
 @cache
 def tag_texture(family: str, tag_id: int, level: int = 0) -> NDArray[np.float32]:
     """The tag bitmap as float32 [0, 1] with ``_UPSCALE >> level`` texels per cell (min 1)."""
+    return _texture(family, tag_id, max(1, _UPSCALE >> level))
+
+
+@lru_cache(maxsize=32)
+def _magnified_texture(family: str, tag_id: int, k: int) -> NDArray[np.float32]:
+    return _texture(family, tag_id, k)
+
+
+def _texture(family: str, tag_id: int, k: int) -> NDArray[np.float32]:
     cells = tag_bitmap(family, tag_id).astype(np.float32) / 255.0
-    k = max(1, _UPSCALE >> level)
     tex = np.kron(cells, np.ones((k, k), dtype=np.float32))
     tex.setflags(write=False)
     return tex
+
+
+def texels_per_cell(cell_px: float) -> int:
+    """Texels per bitmap cell to warp from when a cell covers ``cell_px`` output pixels.
+
+    Minification (cell_px < 16) picks a mip level of the 16-texel texture whose texels
+    are not smaller than half a pixel, so bilinear sampling averages instead of aliasing.
+    Magnification picks the next power of two >= cell_px (at most 128), so a cell edge
+    stays a one-pixel ramp instead of being smeared by bilinear upsampling.
+    """
+    if cell_px > _UPSCALE:
+        k = _UPSCALE
+        while k < cell_px and k < _MAX_MAGNIFIED:
+            k *= 2
+        return k
+    level = 0
+    while level < 4 and (_UPSCALE >> level) > 1 and cell_px < (_UPSCALE >> (level + 1)):
+        level += 1
+    return max(1, _UPSCALE >> level)
 
 
 def texture_to_tag(family: str, texels: int) -> NDArray[np.float64]:
@@ -76,10 +109,8 @@ def draw_tag(
         return
     edge_px = float(np.max(np.linalg.norm(np.roll(px, -1, axis=0) - px, axis=1)))
     cell_px = edge_px / info.total_width
-    level = 0
-    while level < 4 and (_UPSCALE >> level) > 1 and cell_px < (_UPSCALE >> (level + 1)):
-        level += 1
-    tex = tag_texture(family, tag_id, level)
+    k = texels_per_cell(cell_px)
+    tex = _magnified_texture(family, tag_id, k) if k > _UPSCALE else tag_texture(family, tag_id, _LEVEL[k])
     A = texture_to_tag(family, tex.shape[0])
     # warpPerspective puts texel and pixel centres at integers; texture_to_tag has texel
     # centres at +0.5, hence shift_src. The destination is already OpenCV-convention.
@@ -88,9 +119,9 @@ def draw_tag(
     M = shift_dst @ H_px_tag @ A @ shift_src
     size = (x1 - x0, y1 - y0)
     # premultiplied alpha: the warped texture (border 0) already carries its coverage
-    warp = {"flags": cv2.INTER_LINEAR, "borderMode": cv2.BORDER_CONSTANT, "borderValue": 0.0}
-    patch = cv2.warpPerspective(tex, M, size, **warp)
-    cover = cv2.warpPerspective(np.ones_like(tex), M, size, **warp)
+    lin, const = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT
+    patch = cv2.warpPerspective(tex, M, size, flags=lin, borderMode=const, borderValue=0.0)
+    cover = cv2.warpPerspective(np.ones_like(tex), M, size, flags=lin, borderMode=const, borderValue=0.0)
     region = canvas[y0:y1, x0:x1]
     region *= 1.0 - cover
     region += patch

@@ -1,0 +1,585 @@
+"""The synthetic camera: what a calibrated camera at a pose sees of a tag map.
+
+Pure (numpy + OpenCV, no I/O, no clock): the camera service, ``tagvio render`` and the
+lockstep experiment all call :class:`Renderer`, which is the stable API::
+
+    r = Renderer(tag_map, camera, Effects(noise_sigma=2.0), seed=1)
+    img = r.render(T_WC)                         # uint8, camera.height x camera.width
+    img = r.render(T_WC, v_W=v, w_C=w)           # with motion blur / rolling shutter
+
+``T_WC`` is the camera pose in the map frame (4x4; camera frame = OpenCV optical: x right,
+y down, z forward); ``v_W`` the camera's linear velocity in the map frame (m/s) and
+``w_C`` its angular velocity in the camera frame (rad/s), constant over one frame. The
+pose is the one at mid-exposure of the middle image row, the instant a Frame is stamped.
+
+How a frame is made (each output pixel is traced, distortion is exact):
+
+1. Tags are grouped by plane (same normal and offset: all the floor tags of a seed map
+   are one plane). Each plane gets a texture once, at construction: the tags drawn by
+   :func:`tagvio.raster.draw_tag` through their own homography onto white paper at
+   ``texel_m`` per texel (1 mm), plus box-filtered mip levels (2, 4, 8, ... mm).
+2. Once per camera, every output pixel centre (OpenCV convention: pixel (row i, column
+   j) is at (j, i)) is turned into its ideal ray with ``CameraModel.normalize``, the very
+   function the detector uses to undo distortion (plumb_bob or equidistant).
+3. Per frame and plane, the ray -> plane intersection is a homography of the normalized
+   coordinates, so the texture coordinates of all pixels are one ``cv2.perspectiveTransform``
+   and the image one ``cv2.remap`` (bilinear) from the mip level whose texel is closest
+   below the pixel footprint: a far tag blurs to grey, it never aliases into another code.
+   The floor plane (the one with the most tags) is opaque and continues as a grey floor
+   beyond the paper; other planes are composited over it, far to near, with coverage.
+4. Effects (:class:`Effects`, all off by default), in the order a sensor applies them:
+   motion blur (the mean of sub-frames spread over ``exposure_s``, as many as the image
+   motion needs), rolling shutter (row r is exposed ``(r - (H-1)/2)/(H-1) *
+   rolling_shutter_s`` after the middle row: one pose per row), vignetting (gain
+   ``1 - vignetting * (r / r_corner)^2``), per-frame gain jitter, shot noise (variance
+   ``shot_noise * DN``) and Gaussian read noise (``noise_sigma`` DN), then rounding to uint8.
+
+Determinism: the noise and gain of frame ``index`` come from a generator seeded with
+``(seed, index)``; ``index`` counts ``render`` calls unless given. Gaussian fields are
+cut at random offsets from a bank drawn once per renderer (cheap, and deterministic).
+
+Speed (``make bench``, bench/bench_render.py): a clean 720x480 frame costs a few ms here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from tagvio.camera_model import CameraModel
+from tagvio.geometry import invert
+from tagvio.raster import draw_tag
+from tagvio.tagfamily import family_info
+from tagvio.tagmap import Tag, TagMap
+
+F64 = NDArray[np.float64]
+F32 = NDArray[np.float32]
+U8 = NDArray[np.uint8]
+
+__all__ = ["Effects", "Photometry", "Renderer", "pose_at"]
+
+_MAX_LEVELS = 7
+_EPS_W = 1e-9
+
+
+@dataclass(frozen=True)
+class Effects:
+    """Image effects of the synthetic camera; every default is 'off' (a clean frame).
+
+    Attributes:
+        noise_sigma: Gaussian read noise, standard deviation in DN (0..255 scale).
+        shot_noise: photon noise: variance in DN^2 per DN of signal (0.1 -> a 200 DN
+            pixel has sigma 4.5 DN).
+        exposure_s: exposure time; with a velocity given and ``motion_blur`` on, the
+            frame is the mean over this interval (centred on the stamp).
+        motion_blur: turn the exposure-time blur on or off.
+        max_blur_samples: most sub-frames averaged for motion blur (cost grows linearly).
+        vignetting: relative darkening at the image corners (0.2 = corners at 80 %).
+        gain_jitter: standard deviation of a per-frame global gain around 1.
+        rolling_shutter_s: readout time from the first to the last row (0 = global shutter).
+    """
+
+    noise_sigma: float = 0.0
+    shot_noise: float = 0.0
+    exposure_s: float = 0.0
+    motion_blur: bool = True
+    max_blur_samples: int = 16
+    vignetting: float = 0.0
+    gain_jitter: float = 0.0
+    rolling_shutter_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("noise_sigma", "shot_noise", "exposure_s", "vignetting", "gain_jitter"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0:
+                raise ValueError(f"Effects.{name} must be a finite number >= 0, got {v!r}")
+        if not math.isfinite(self.rolling_shutter_s) or self.rolling_shutter_s < 0:
+            raise ValueError(f"Effects.rolling_shutter_s must be >= 0, got {self.rolling_shutter_s!r}")
+        if self.vignetting >= 1.0:
+            raise ValueError("Effects.vignetting must be < 1 (1 = black corners)")
+        if self.max_blur_samples < 1:
+            raise ValueError("Effects.max_blur_samples must be >= 1")
+
+    @property
+    def photometric(self) -> bool:
+        """True when any per-pixel intensity effect is on (noise, gain, vignetting)."""
+        return bool(self.noise_sigma or self.shot_noise or self.vignetting or self.gain_jitter)
+
+
+@dataclass(frozen=True)
+class Photometry:
+    """Scene brightness in DN at the nominal exposure: paper, ink and the bare floor."""
+
+    paper_dn: float = 215.0
+    ink_dn: float = 22.0
+    floor_dn: float = 95.0
+    paper_margin_m: float = 0.03
+    """White paper kept around the outermost tags of a plane."""
+
+
+def pose_at(T_WC: F64, t_s: float | F64, v_W: F64 | None, w_C: F64 | None) -> F64:
+    """Camera pose(s) ``t_s`` seconds after ``T_WC`` at constant velocity.
+
+    Rotation R_WC(t) = R_WC · exp([w_C]x t) (w_C in the camera frame), position
+    p(t) = p + v_W t. ``t_s`` scalar -> (4, 4); array of n times -> (n, 4, 4).
+    """
+    t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
+    out = np.repeat(np.asarray(T_WC, dtype=np.float64)[None], len(t), axis=0)
+    if w_C is not None and np.any(w_C):
+        w = np.asarray(w_C, dtype=np.float64)
+        theta = np.linalg.norm(w) * t
+        k = w / np.linalg.norm(w)
+        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+        dR = np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+        out[:, :3, :3] = out[:, :3, :3] @ dR
+    if v_W is not None and np.any(v_W):
+        out[:, :3, 3] += t[:, None] * np.asarray(v_W, dtype=np.float64)[None]
+    return out[0] if np.ndim(t_s) == 0 else out
+
+
+@dataclass
+class _Plane:
+    """A textured plane: P frame (x, y in the plane, z its normal = the tags' z)."""
+
+    T_WP: F64
+    a0: float
+    b0: float
+    texel_m: float
+    levels: list[U8]
+    opaque: bool
+    extent_P: F64  # (4, 2) paper corners in plane coordinates, m
+    tag_ids: tuple[int, ...]
+    alpha: list[U8] = field(default_factory=list)
+
+    def texel_from_plane(self, level: int) -> F64:
+        """3x3 from plane metric (a, b, 1) to texel coordinates (OpenCV centres) at a level."""
+        tau = self.texel_m * (1 << level)
+        return np.array(
+            [[1.0 / tau, 0.0, -self.a0 / tau - 0.5], [0.0, 1.0 / tau, -self.b0 / tau - 0.5], [0.0, 0.0, 1.0]]
+        )
+
+
+def _plane_key(tag: Tag) -> tuple[tuple[float, ...], float]:
+    n = tag.T_WA[:3, 2]
+    d = float(n @ tag.T_WA[:3, 3])
+    return tuple(np.round(n, 6) + 0.0), round(d, 6) + 0.0
+
+
+def _group_planes(tags: Iterable[Tag]) -> list[list[Tag]]:
+    groups: dict[tuple[tuple[float, ...], float], list[Tag]] = {}
+    for t in tags:
+        groups.setdefault(_plane_key(t), []).append(t)
+    return sorted(groups.values(), key=len, reverse=True)
+
+
+def _build_plane(tags: list[Tag], family: str, texel_m: float, look: Photometry, opaque: bool) -> _Plane:
+    """Draw a group of coplanar tags on paper; P = the floor frame W if the tags lie on z = 0."""
+    first = tags[0].T_WA
+    floorlike = np.allclose(first[:3, 2], [0, 0, 1], atol=1e-6) and abs(first[2, 3]) < 1e-6
+    T_WP = np.eye(4) if floorlike else first.copy()
+    T_PW = invert(T_WP)
+    info = family_info(family)
+    half = info.total_width / (2.0 * info.width_at_border)  # printed half-width in tag sizes
+    outline = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
+    tag_2d = []
+    pts = []
+    for t in tags:
+        T_PA = T_PW @ t.T_WA
+        A = np.array([[*(t.size * T_PA[:2, 0]), 0.0], [*(t.size * T_PA[:2, 1]), 0.0], [0.0, 0.0, 1.0]]).T
+        A[:2, 2] = T_PA[:2, 3]
+        tag_2d.append((t, A))
+        pts.append((np.c_[outline, np.ones(4)] @ A.T)[:, :2])
+    allp = np.concatenate(pts)
+    m = look.paper_margin_m
+    lo = np.floor((allp.min(axis=0) - m) / texel_m) * texel_m
+    hi = allp.max(axis=0) + m
+    step = 1 << (_MAX_LEVELS - 1)
+    n = np.ceil((hi - lo) / texel_m / step).astype(int) * step
+    w, h = int(n[0]), int(n[1])
+    a0, b0 = float(lo[0]), float(lo[1])
+    canvas = np.full((h, w), look.paper_dn, dtype=np.uint8)
+    S = np.array(
+        [
+            [1.0 / texel_m, 0.0, -a0 / texel_m - 0.5],
+            [0.0, 1.0 / texel_m, -b0 / texel_m - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    contrast = look.paper_dn - look.ink_dn
+    for (t, A), p in zip(tag_2d, pts, strict=True):
+        H = S @ A
+        px = np.c_[p, np.ones(4)] @ S.T
+        x0, y0 = np.floor(px[:, :2].min(axis=0)).astype(int) - 2
+        x1, y1 = np.ceil(px[:, :2].max(axis=0)).astype(int) + 3
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        patch = np.ones((y1 - y0, x1 - x0), dtype=np.float32)
+        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+        draw_tag(patch, family, t.id, shift @ H)
+        region = canvas[y0:y1, x0:x1]
+        drawn = np.rint(look.ink_dn + contrast * np.clip(patch, 0.0, 1.0))
+        # tags never overlap in a valid map; min() keeps the darker ink if they touch
+        np.minimum(region, drawn.astype(np.uint8), out=region)
+    levels = [canvas]
+    for _ in range(_MAX_LEVELS - 1):
+        prev = levels[-1]
+        half_size = (prev.shape[1] // 2, prev.shape[0] // 2)
+        levels.append(np.asarray(cv2.resize(prev, half_size, interpolation=cv2.INTER_AREA), dtype=np.uint8))
+    alpha = []
+    if not opaque:
+        alpha = [np.full(lv.shape, 255, dtype=np.uint8) for lv in levels]
+    extent = np.array(
+        [[a0, b0], [a0 + w * texel_m, b0], [a0 + w * texel_m, b0 + h * texel_m], [a0, b0 + h * texel_m]]
+    )
+    return _Plane(
+        T_WP=T_WP,
+        a0=a0,
+        b0=b0,
+        texel_m=texel_m,
+        levels=levels,
+        opaque=opaque,
+        extent_P=extent,
+        tag_ids=tuple(t.id for t in tags),
+        alpha=alpha,
+    )
+
+
+class Renderer:
+    """Renders uint8 mono frames of ``tag_map`` as seen by ``camera`` (see the module doc).
+
+    Args:
+        tag_map: the tags to draw (any poses; coplanar tags share one texture).
+        camera: intrinsics, distortion and image size of the output frames.
+        effects: image effects (default: none).
+        seed: seed of the per-frame noise and gain (frame ``index`` -> ``(seed, index)``).
+        texel_m: texel of the finest texture level, m (1 mm; memory ~ area / texel^2 bytes).
+        look: scene brightness.
+    """
+
+    def __init__(
+        self,
+        tag_map: TagMap,
+        camera: CameraModel,
+        effects: Effects | None = None,
+        seed: int = 0,
+        *,
+        texel_m: float = 0.001,
+        look: Photometry | None = None,
+    ) -> None:
+        if texel_m <= 0:
+            raise ValueError("texel_m must be positive")
+        self.tag_map = tag_map
+        self.camera = camera
+        self.effects = effects or Effects()
+        self.seed = int(seed)
+        self.look = look or Photometry()
+        self.index = 0
+        groups = _group_planes(tag_map)
+        self._planes = [
+            _build_plane(g, tag_map.family, texel_m, self.look, opaque=(i == 0)) for i, g in enumerate(groups)
+        ]
+        self._texel_m = texel_m
+        h, w = camera.height, camera.width
+        jj, ii = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        pix = np.stack([jj.ravel(), ii.ravel()], axis=1)
+        norm = camera.normalize(pix)
+        self._norm = norm.astype(np.float32).reshape(h * w, 1, 2)
+        self._nx = norm[:, 0].reshape(h, w).astype(np.float32)
+        self._ny = norm[:, 1].reshape(h, w).astype(np.float32)
+        self._nbox = np.array(
+            [[norm[:, 0].min(), norm[:, 1].min()], [norm[:, 0].max(), norm[:, 1].max()]], dtype=np.float64
+        )
+        self._row_t = (
+            (np.arange(h) - (h - 1) / 2.0) / max(h - 1, 1) if h > 1 else np.zeros(1)
+        )  # rolling-shutter row offsets in units of the readout time
+        self._vignette: F32 | None = None
+        self._bank: F32 | None = None
+
+    # -- public ---------------------------------------------------------------------------
+
+    @property
+    def planes(self) -> int:
+        """Number of textured planes (1 for a seed floor map)."""
+        return len(self._planes)
+
+    def render(
+        self,
+        T_WC: F64,
+        *,
+        v_W: F64 | None = None,
+        w_C: F64 | None = None,
+        index: int | None = None,
+    ) -> U8:
+        """The frame seen from ``T_WC`` (mid-exposure of the middle row), uint8 H x W.
+
+        Args:
+            T_WC: camera pose in the map frame, 4x4.
+            v_W: camera linear velocity in the map frame, m/s (motion blur, rolling shutter).
+            w_C: camera angular velocity in the camera frame, rad/s.
+            index: frame number seeding noise and gain; default: the count of render calls.
+        """
+        T_WC = np.asarray(T_WC, dtype=np.float64)
+        if index is None:
+            index = self.index
+        self.index = index + 1
+        fx = self.effects
+        moving = (v_W is not None and np.any(v_W)) or (w_C is not None and np.any(w_C))
+        rs = fx.rolling_shutter_s if moving else 0.0
+        offsets = [0.0]
+        if moving and fx.motion_blur and fx.exposure_s > 0:
+            n = self._blur_samples(T_WC, v_W, w_C)
+            offsets = [((k + 0.5) / n - 0.5) * fx.exposure_s for k in range(n)]
+        if len(offsets) == 1 and not fx.photometric:
+            img = self._geometry(T_WC, offsets[0], rs, v_W, w_C)
+            if img.dtype == np.uint8:
+                return np.asarray(img, dtype=np.uint8)
+            return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        acc = np.zeros((self.camera.height, self.camera.width), dtype=np.float32)
+        for dt in offsets:
+            acc += self._geometry(T_WC, dt, rs, v_W, w_C)
+        if len(offsets) > 1:
+            acc *= np.float32(1.0 / len(offsets))
+        return self._photometric(acc, index)
+
+    def visible_corners(self, T_WC: F64, margin_px: float = 0.0) -> dict[int, F64]:
+        """Distorted pixel corners (4, 2) (C library order) of every tag wholly in view.
+
+        Ground truth for tests and the lockstep experiment: a tag is listed when all four
+        corners are in front of the camera and at least ``margin_px`` inside the image.
+        """
+        T_CW = invert(np.asarray(T_WC, dtype=np.float64))
+        out: dict[int, F64] = {}
+        cam = self.camera
+        for tag in self.tag_map:
+            c = tag.corners_world() @ T_CW[:3, :3].T + T_CW[:3, 3]
+            if np.any(c[:, 2] <= 1e-6):
+                continue
+            n = c[:, :2] / c[:, 2:]
+            if np.any(np.abs(n) > 5.0):
+                continue
+            px = cam.project(c)
+            lo, hi = margin_px - 0.5, np.array([cam.width, cam.height]) - 0.5 - margin_px
+            if np.all(px >= lo) and np.all(px <= hi):
+                out[tag.id] = px
+        return out
+
+    # -- geometry -------------------------------------------------------------------------
+
+    def _blur_samples(self, T_WC: F64, v_W: F64 | None, w_C: F64 | None) -> int:
+        """Sub-frames needed so that consecutive ones move the image by < 0.5 px."""
+        fx = self.effects
+        cam = self.camera
+        floor = self._planes[0] if self._planes else None
+        probes = np.array([[u * cam.width, v * cam.height] for u in (0.1, 0.5, 0.9) for v in (0.1, 0.5, 0.9)])
+        rays = np.c_[cam.normalize(probes), np.ones(len(probes))]
+        R, p = T_WC[:3, :3], T_WC[:3, 3]
+        if floor is not None:
+            n_W = floor.T_WP[:3, 2]
+            d = float(n_W @ floor.T_WP[:3, 3])
+            dirs = rays @ R.T
+            denom = dirs @ n_W
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = (d - n_W @ p) / denom
+            s = np.where((denom > 1e-9) & (s > 0), s, 3.0)
+        else:
+            s = np.full(len(rays), 3.0)
+        X = p + (rays @ R.T) * s[:, None]
+        ends = pose_at(T_WC, np.array([-fx.exposure_s / 2, fx.exposure_s / 2]), v_W, w_C)
+        pix = []
+        for T in ends:
+            T_CW = invert(T)
+            Xc = X @ T_CW[:3, :3].T + T_CW[:3, 3]
+            Xc[:, 2] = np.maximum(Xc[:, 2], 1e-3)
+            pix.append(cam.project(Xc))
+        blur_px = float(np.max(np.linalg.norm(pix[1] - pix[0], axis=1)))
+        return int(min(fx.max_blur_samples, max(1, math.ceil(blur_px / 0.5))))
+
+    def _geometry(self, T_WC: F64, dt: float, rs: float, v_W: F64 | None, w_C: F64 | None) -> U8 | F32:
+        """Planes traced at time offset ``dt`` (rows offset further by rolling shutter)."""
+        h, w = self.camera.height, self.camera.width
+        if rs > 0:
+            T_rows = pose_at(T_WC, dt + rs * self._row_t, v_W, w_C)
+        else:
+            T_rows = pose_at(T_WC, dt, v_W, w_C)[None]
+        T_mid = T_rows[len(T_rows) // 2]
+        out: U8 | F32 | None = None
+        order = self._planes[:1] + sorted(
+            self._planes[1:], key=lambda pl: -float(np.linalg.norm(pl.T_WP[:3, 3] - T_mid[:3, 3]))
+        )
+        for plane in order:
+            if plane.opaque:
+                out = self._trace(plane, T_rows, None)
+                continue
+            if out is None:
+                out = np.full((h, w), self.look.floor_dn, dtype=np.uint8)
+            self._composite(plane, T_rows, out)
+        if out is None:
+            out = np.full((h, w), self.look.floor_dn, dtype=np.uint8)
+        return out
+
+    def _homographies(self, plane: _Plane, T_rows: F64) -> F64:
+        """(n, 3, 3): normalized camera coordinates (x, y, 1) -> plane metric (a, b, 1)/depth."""
+        T_CP = np.linalg.inv(T_rows) @ plane.T_WP
+        M = np.stack([T_CP[:, :3, 0], T_CP[:, :3, 1], T_CP[:, :3, 3]], axis=2)
+        return np.asarray(np.linalg.inv(M), dtype=np.float64)
+
+    def _level(self, plane: _Plane, H: F64, box: F64) -> int:
+        """Mip level: the coarsest whose texel is not larger than the median pixel footprint."""
+        cam = self.camera
+        (x0, y0), (x1, y1) = box
+        xs = np.linspace(x0, x1, 5)
+        ys = np.linspace(y0, y1, 5)
+        g = np.array([[x, y, 1.0] for x in xs for y in ys])
+        du = 1.0 / cam.fx
+        foot = []
+        for dx, dy in ((du, 0.0), (0.0, du)):
+            a = g @ H.T
+            b = (g + np.array([dx, dy, 0.0])) @ H.T
+            ok = (a[:, 2] > _EPS_W) & (b[:, 2] > _EPS_W)
+            if not np.any(ok):
+                return 0
+            pa = a[ok, :2] / a[ok, 2:]
+            pb = b[ok, :2] / b[ok, 2:]
+            foot.append(np.linalg.norm(pb - pa, axis=1))
+        f = float(np.median(np.maximum(foot[0], foot[1]))) / plane.texel_m
+        if not math.isfinite(f) or f < 2.0:
+            return 0
+        return int(min(len(plane.levels) - 1, math.floor(math.log2(f))))
+
+    def _maps(
+        self, plane: _Plane, T_rows: F64, level: int | None, rows: slice, cols: slice
+    ) -> tuple[F32, int]:
+        """Texture coordinates (h, w, 2) of the pixels in (rows, cols) and the level used."""
+        Hs = self._homographies(plane, T_rows)
+        if level is None:
+            mid = Hs[len(Hs) // 2]
+            level = self._level(plane, mid, self._nbox)
+        G = plane.texel_from_plane(level) @ Hs
+        nx = self._nx[rows, cols]
+        ny = self._ny[rows, cols]
+        if len(G) == 1:
+            g = G[0]
+            wmin = min(g[2] @ [x, y, 1.0] for x in self._nbox[:, 0] for y in self._nbox[:, 1])
+            hh, ww = nx.shape
+            if wmin > _EPS_W:
+                if nx.shape == self._nx.shape:
+                    src = self._norm
+                else:
+                    src = np.ascontiguousarray(np.stack([nx, ny], axis=2)).reshape(-1, 1, 2)
+                xy = cv2.perspectiveTransform(src, g).reshape(hh, ww, 2)
+                return xy.astype(np.float32, copy=False), level
+            G = np.repeat(G, hh, axis=0)
+        else:
+            G = G[rows]
+        c = G.astype(np.float32)[:, :, :, None]  # (h, 3, 3, 1) broadcast over columns
+        wz = c[:, 2, 0] * nx + c[:, 2, 1] * ny + c[:, 2, 2]
+        valid = wz > _EPS_W
+        inv = np.where(valid, 1.0 / np.where(valid, wz, 1.0), np.float32(0.0)).astype(np.float32)
+        u = (c[:, 0, 0] * nx + c[:, 0, 1] * ny + c[:, 0, 2]) * inv
+        v = (c[:, 1, 0] * nx + c[:, 1, 1] * ny + c[:, 1, 2]) * inv
+        u[~valid] = -1e6
+        v[~valid] = -1e6
+        return np.stack([u, v], axis=2), level
+
+    def _trace(self, plane: _Plane, T_rows: F64, level: int | None) -> U8:
+        full = slice(None)
+        xy, lv = self._maps(plane, T_rows, level, full, full)
+        img = cv2.remap(
+            plane.levels[lv],
+            xy,
+            None,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=float(self.look.floor_dn),
+        )
+        return np.asarray(img, dtype=np.uint8)
+
+    def _composite(self, plane: _Plane, T_rows: F64, out: U8 | F32) -> None:
+        """Draw a non-floor plane over ``out`` in place, within its projected bounding box."""
+        cam = self.camera
+        T_mid = T_rows[len(T_rows) // 2]
+        # seen from behind (camera on the +z side of the tags): paper back, not drawn
+        n_W = plane.T_WP[:3, 2]
+        if float(n_W @ (T_mid[:3, 3] - plane.T_WP[:3, 3])) >= 0:
+            return
+        e = plane.extent_P
+        edge = np.concatenate([e + (np.roll(e, -1, axis=0) - e) * f for f in (0.0, 0.25, 0.5, 0.75)])
+        pts_W = edge @ plane.T_WP[:3, :2].T + plane.T_WP[:3, 3]
+        boxes = []
+        for T in (T_rows[0], T_rows[-1]):
+            T_CW = invert(T)
+            Xc = pts_W @ T_CW[:3, :3].T + T_CW[:3, 3]
+            if np.any(Xc[:, 2] <= 1e-6):
+                boxes.append(np.array([[0.0, 0.0], [cam.width, cam.height]]))
+                continue
+            px = cam.project(Xc)
+            boxes.append(np.array([px.min(axis=0), px.max(axis=0)]))
+        b = np.array([np.min([bx[0] for bx in boxes], axis=0), np.max([bx[1] for bx in boxes], axis=0)])
+        x0, y0 = np.floor(b[0]).astype(int) - 2
+        x1, y1 = np.ceil(b[1]).astype(int) + 3
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, cam.width), min(y1, cam.height)
+        if x1 <= x0 or y1 <= y0:
+            return
+        rows, cols = slice(y0, y1), slice(x0, x1)
+        Hs = self._homographies(plane, T_rows[len(T_rows) // 2][None])
+        box = np.array(
+            [
+                [self._nx[rows, cols].min(), self._ny[rows, cols].min()],
+                [self._nx[rows, cols].max(), self._ny[rows, cols].max()],
+            ]
+        )
+        level = self._level(plane, Hs[0], box)
+        xy, lv = self._maps(plane, T_rows, level, rows, cols)
+        lin, const = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT
+        col = cv2.remap(plane.levels[lv], xy, None, lin, borderMode=const, borderValue=0.0).astype(np.float32)
+        a = cv2.remap(plane.alpha[lv], xy, None, lin, borderMode=const, borderValue=0.0).astype(np.float32)
+        a *= np.float32(1.0 / 255.0)
+        region = out[rows, cols]
+        blended = region.astype(np.float32) * (1.0 - a) + col * a
+        if out.dtype == np.uint8:
+            region[...] = np.clip(blended + 0.5, 0, 255).astype(np.uint8)
+        else:
+            region[...] = blended
+
+    # -- photometry -----------------------------------------------------------------------
+
+    def _vignette_map(self) -> F32:
+        if self._vignette is None:
+            cam = self.camera
+            jj, ii = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+            r2 = (jj - cam.cx) ** 2 + (ii - cam.cy) ** 2
+            corners = [(0, 0), (cam.width - 1, 0), (0, cam.height - 1), (cam.width - 1, cam.height - 1)]
+            r2max = max((x - cam.cx) ** 2 + (y - cam.cy) ** 2 for x, y in corners)
+            self._vignette = (1.0 - self.effects.vignetting * r2 / r2max).astype(np.float32)
+        return self._vignette
+
+    def _noise(self, rng: np.random.Generator) -> F32:
+        """A standard-normal field cut at a random offset from the renderer's noise bank."""
+        h, w = self.camera.height, self.camera.width
+        if self._bank is None:
+            bank_rng = np.random.default_rng([self.seed, 0x5EED])
+            self._bank = bank_rng.standard_normal((2 * h + 61, 2 * w + 67), dtype=np.float32)
+        oy = int(rng.integers(0, self._bank.shape[0] - h))
+        ox = int(rng.integers(0, self._bank.shape[1] - w))
+        field_ = self._bank[oy : oy + h, ox : ox + w]
+        return field_[::-1] if rng.integers(0, 2) else field_
+
+    def _photometric(self, img: F32, index: int) -> U8:
+        fx = self.effects
+        rng = np.random.default_rng([self.seed, int(index)])
+        out = img.astype(np.float32, copy=True) if img.dtype != np.float32 else img
+        if fx.vignetting:
+            out *= self._vignette_map()
+        if fx.gain_jitter:
+            out *= np.float32(max(0.05, 1.0 + fx.gain_jitter * rng.standard_normal()))
+        if fx.shot_noise:
+            sig = np.sqrt(np.maximum(out, 0.0) * np.float32(fx.shot_noise))
+            out += sig * self._noise(rng)
+        if fx.noise_sigma:
+            out += np.float32(fx.noise_sigma) * self._noise(rng)
+        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
