@@ -190,7 +190,10 @@ class Vec(Node):
             raise _fail(path, f"a list of {self.n} numbers", value)
         for v in value:
             t = type(v)
-            if (t is not float and t is not int) or not (math.isfinite(v) or (self.nan_ok and v != v)):
+            if t is not float and t is not int:
+                raise _fail(path, f"a list of {self.n} numbers", value)
+            # v - v == 0 holds exactly for finite numbers (inf - inf and NaN - NaN are NaN)
+            if v - v != 0 and not (self.nan_ok and v != v):
                 raise _fail(path, f"a list of {self.n} finite numbers", value)
 
     def json(self) -> dict[str, Any]:
