@@ -1,0 +1,27 @@
+# The whole simulated stack on one machine: what `make demo` (tagvio demo) and
+# `docker compose up` run. Simulated vehicle + autopilot (MAVLink like PX4 SITL), synthetic
+# camera, detector, estimator, px4bridge (offboard enabled: it is a simulator), the offboard
+# square, recorder and viz saving an .rrd. Ends by itself when offboard finishes the trajectory.
+tagvio_stack: 1
+description: simulated flight of the square, everything on this machine
+vehicle: uav0
+router: {listen: tcp/127.0.0.1:7447}
+defaults: {restart: on-failure, backoff_s: 0.5, backoff_max_s: 10, stop_timeout_s: 5}
+services:
+  sim:
+    args: [--set, mavlink_bind=127.0.0.1:14580, --set, mavlink_remote=127.0.0.1:14540]
+  camera:
+    args: [--source, sim]
+  detector: {}
+  estimator: {}
+  px4bridge:
+    args: [--set, "connection=udpin:127.0.0.1:14540", --set, offboard=true]
+  recorder:
+    args: [--out, "${out}/recording.mcap"]
+  viz:
+    args: [--set, mode=save, --set, "rrd_path=${out}/viz.rrd"]
+  offboard:
+    args: [--set, trajectory=configs/trajectories/square.yaml, --set, arm=true, --set, exit_when_done=true]
+    restart: never
+until: {exit: offboard}
+timeout_s: 400

@@ -1,0 +1,766 @@
+"""``tagvio up``: run a stack of tagvio services as supervised child processes.
+
+A stack file (``configs/stack/<profile>.yaml``) names the services, their arguments, the
+Zenoh router (if this machine hosts it) and an optional ``until`` condition. ``tagvio up``
+
+1. starts the router (``tagvio run router --listen EP [--config F]``) and waits for its port,
+   or uses the one already listening there;
+2. starts every service as ``python -m tagvio.cli run SERVICE ARGS... [--vehicle V]`` in its
+   own process group, with ``PYTHONUNBUFFERED=1``, ``TAGVIO_ZENOH_CONNECT`` set to the router
+   and ``TAGVIO_ZENOH_CONFIG`` set to the entry's Zenoh profile if it has one;
+3. prefixes each child's output lines with its name (``camera   | ...``);
+4. subscribes to ``tagvio/<v>/health/*`` and reports when each service's first Health
+   arrives (and any ``failed`` state);
+5. restarts a service that died (non-zero exit or a signal) after a backoff that doubles
+   from ``backoff_s`` to ``backoff_max_s`` and resets once it has run ``stable_s``;
+6. stops when the ``until`` condition holds (``exit: SERVICE``: that service exited 0;
+   ``setpoint_phase: done``: the vehicle's Setpoint reports that phase for ``hold_s``), after
+   ``timeout_s``, or on SIGINT/SIGTERM: the signal is forwarded to every service (router last),
+   each gets ``stop_timeout_s`` to exit, then its process group is killed. A second Ctrl-C
+   kills at once. Exit code 0 on a requested stop or a met ``until``, 1 if a service kept
+   failing (``max_restarts``) or the timeout passed first.
+
+A service whose module does not exist yet (``services/<name>/service.py``) is skipped with
+a message (``optional: false`` entries make that an error).
+
+Stack file (every key but ``services`` optional)::
+
+    tagvio_stack: 1
+    description: one line
+    vehicle: uav0
+    router: {listen: tcp/127.0.0.1:7447, config: null}   # null/absent: this machine has none
+    monitor: {zenoh: null}          # Zenoh profile of tagvio up's own Health subscription
+    defaults: {restart: on-failure, backoff_s: 0.5, backoff_max_s: 10, stable_s: 10,
+               stop_timeout_s: 5, max_restarts: 20}
+    services:
+      camera:                       # the instance name (log prefix)
+        service: camera             # default: the instance name
+        args: [--config, configs/...]   # ${vehicle} ${router} ${out} ${repo} ${certs} expand
+        vehicle: true               # pass --vehicle (true: the stack's; a string: that one)
+        zenoh: ${certs}/zenoh/drone.json5   # TAGVIO_ZENOH_CONFIG for this service
+        env: {KEY: value}
+        restart: on-failure         # always | on-failure | never
+        optional: true
+    until: {exit: offboard}         # or {setpoint_phase: done, hold_s: 1}
+    timeout_s: 300
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import importlib.util
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import IO, Any, Literal
+
+import yaml
+
+from tagvio.errors import ConfigError
+
+__all__ = ["ServiceSpec", "Stack", "Supervisor", "build_argv", "load_stack", "main"]
+
+REPO = Path(__file__).resolve().parent.parent
+STACK_DIR = REPO / "configs" / "stack"
+PROFILES = ("sim", "onboard", "ground")
+Restart = Literal["always", "on-failure", "never"]
+_VAR = re.compile(r"\$\{([a-z_]+)\}")
+
+
+# -- the stack file ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ServiceSpec:
+    """One supervised process of a stack."""
+
+    name: str
+    service: str
+    args: tuple[str, ...] = ()
+    vehicle: str | None = None
+    zenoh: str | None = None
+    env: Mapping[str, str] = field(default_factory=dict)
+    restart: Restart = "on-failure"
+    optional: bool = True
+    backoff_s: float = 0.5
+    backoff_max_s: float = 10.0
+    stable_s: float = 10.0
+    stop_timeout_s: float = 5.0
+    max_restarts: int = 20
+    command: tuple[str, ...] = ()  # a raw argv instead of ``tagvio run`` (tests, tools)
+
+
+@dataclass(frozen=True)
+class Stack:
+    """A parsed stack file with its variables expanded."""
+
+    path: Path | None
+    description: str
+    vehicle: str
+    router_listen: str | None
+    router_config: str | None
+    monitor_zenoh: str | None
+    services: tuple[ServiceSpec, ...]
+    until_exit: str | None = None
+    until_phase: str | None = None
+    until_hold_s: float = 1.0
+    timeout_s: float | None = None
+
+
+def _expand(value: str, variables: Mapping[str, str], where: str) -> str:
+    def sub(m: re.Match[str]) -> str:
+        name = m.group(1)
+        if name not in variables:
+            raise ConfigError(f"{where}: unknown variable ${{{name}}}; known: {', '.join(sorted(variables))}")
+        return variables[name]
+
+    return _VAR.sub(sub, value)
+
+
+def _num(doc: Mapping[str, Any], key: str, default: float, where: str) -> float:
+    v = doc.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int | float) or v < 0:
+        raise ConfigError(f"{where}.{key}: expected a non-negative number, got {v!r}")
+    return float(v)
+
+
+def load_stack(
+    path: str | Path,
+    *,
+    vehicle: str | None = None,
+    router: str | None = None,
+    out: str | None = None,
+    certs: str | None = None,
+    overrides: Sequence[str] = (),
+) -> Stack:
+    """Read a stack file.
+
+    Args:
+        path: the YAML stack file.
+        vehicle: replaces the stack's ``vehicle`` (``--vehicle``).
+        router: replaces the router endpoint (``--router``): where the router listens and
+            where every service connects.
+        out: value of ``${out}`` (output directory for recordings); default ``runs/<stack>``.
+        certs: value of ``${certs}`` (a ``tagvio certs`` bundle); default ``certs``.
+        overrides: ``SERVICE.key=value`` items, passed to that service as ``--set key=value``.
+
+    Returns:
+        The stack with every ``${var}`` expanded.
+
+    Raises:
+        ConfigError: naming the file and key of anything wrong.
+    """
+    p = Path(path)
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read stack file: {err.strerror}") from err
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{p}: not valid YAML: {err}") from err
+    if not isinstance(doc, dict) or not isinstance(doc.get("services"), dict):
+        raise ConfigError(f"{p}: a stack file is a mapping with a 'services' mapping")
+    unknown = set(doc) - {
+        "tagvio_stack",
+        "description",
+        "vehicle",
+        "router",
+        "monitor",
+        "defaults",
+        "services",
+        "until",
+        "timeout_s",
+    }
+    if unknown:
+        raise ConfigError(f"{p}: unknown keys {sorted(unknown)}")
+    veh = vehicle or str(doc.get("vehicle") or "uav0")
+    rdoc = doc.get("router") or {}
+    if not isinstance(rdoc, dict):
+        raise ConfigError(f"{p}: router: expected a mapping (listen, config) or null")
+    router_listen = router or rdoc.get("listen")
+    connect = router or rdoc.get("connect") or router_listen or "tcp/127.0.0.1:7447"
+    variables = {
+        "vehicle": veh,
+        "router": str(connect),
+        "out": out or str(Path("runs") / p.stem),
+        "repo": str(REPO),
+        "certs": certs or "certs",
+    }
+    where = str(p)
+    router_config = (
+        _expand(str(rdoc["config"]), variables, f"{where}: router.config") if rdoc.get("config") else None
+    )
+    mdoc = doc.get("monitor") or {}
+    monitor = _expand(str(mdoc["zenoh"]), variables, f"{where}: monitor.zenoh") if mdoc.get("zenoh") else None
+    defaults = doc.get("defaults") or {}
+    sets: dict[str, list[str]] = {}
+    for item in overrides:
+        name, dot, kv = item.partition(".")
+        if not dot or "=" not in kv:
+            raise ConfigError(f"--set {item!r}: expected SERVICE.key=value (e.g. camera.rate_hz=10)")
+        sets.setdefault(name, []).append(kv)
+    specs = []
+    for name, sdoc in doc["services"].items():
+        w = f"{where}: services.{name}"
+        if sdoc is None:
+            sdoc = {}
+        if not isinstance(sdoc, dict):
+            raise ConfigError(f"{w}: expected a mapping")
+        bad = set(sdoc) - {
+            "service",
+            "args",
+            "vehicle",
+            "zenoh",
+            "env",
+            "restart",
+            "optional",
+            "command",
+            "backoff_s",
+            "backoff_max_s",
+            "stable_s",
+            "stop_timeout_s",
+            "max_restarts",
+            "enabled",
+        }
+        if bad:
+            raise ConfigError(f"{w}: unknown keys {sorted(bad)}")
+        if sdoc.get("enabled", True) is False:
+            continue
+        args = sdoc.get("args") or []
+        if not isinstance(args, list):
+            raise ConfigError(f"{w}.args: expected a list of strings")
+        args = [_expand(str(a), variables, f"{w}.args") for a in args]
+        for kv in sets.pop(name, []):
+            args += ["--set", kv]
+        v = sdoc.get("vehicle", True)
+        spec_vehicle = (
+            veh if v is True else (None if v is False or v is None else _expand(str(v), variables, w))
+        )
+        restart = sdoc.get("restart", defaults.get("restart", "on-failure"))
+        if restart not in ("always", "on-failure", "never"):
+            raise ConfigError(f"{w}.restart: expected always, on-failure or never, got {restart!r}")
+        merged = {**defaults, **sdoc}
+        command = sdoc.get("command") or []
+        env = {str(k): _expand(str(val), variables, f"{w}.env") for k, val in (sdoc.get("env") or {}).items()}
+        specs.append(
+            ServiceSpec(
+                name=str(name),
+                service=str(sdoc.get("service", name)),
+                args=tuple(args),
+                vehicle=spec_vehicle,
+                zenoh=_expand(str(sdoc["zenoh"]), variables, f"{w}.zenoh") if sdoc.get("zenoh") else None,
+                env=env,
+                restart=restart,
+                optional=bool(sdoc.get("optional", True)),
+                backoff_s=_num(merged, "backoff_s", 0.5, w),
+                backoff_max_s=_num(merged, "backoff_max_s", 10.0, w),
+                stable_s=_num(merged, "stable_s", 10.0, w),
+                stop_timeout_s=_num(merged, "stop_timeout_s", 5.0, w),
+                max_restarts=int(_num(merged, "max_restarts", 20, w)),
+                command=tuple(_expand(str(c), variables, f"{w}.command") for c in command),
+            )
+        )
+    if sets:
+        raise ConfigError(
+            f"--set: no service named {sorted(sets)} in {p}; services: {[s.name for s in specs]}"
+        )
+    udoc = doc.get("until") or {}
+    if not isinstance(udoc, dict) or set(udoc) - {"exit", "setpoint_phase", "hold_s"}:
+        raise ConfigError(
+            f"{where}: until: expected {{exit: SERVICE}} or {{setpoint_phase: PHASE, hold_s: S}}"
+        )
+    if udoc.get("exit") and udoc["exit"] not in [s.name for s in specs]:
+        raise ConfigError(f"{where}: until.exit: no service named {udoc['exit']!r}")
+    timeout = doc.get("timeout_s")
+    return Stack(
+        path=p,
+        description=str(doc.get("description", "")),
+        vehicle=veh,
+        router_listen=str(router_listen) if router_listen else None,
+        router_config=router_config,
+        monitor_zenoh=monitor,
+        services=tuple(specs),
+        until_exit=udoc.get("exit"),
+        until_phase=udoc.get("setpoint_phase"),
+        until_hold_s=_num(udoc, "hold_s", 1.0, f"{where}: until"),
+        timeout_s=_num(doc, "timeout_s", 0, where) if timeout is not None else None,
+    )
+
+
+def build_argv(spec: ServiceSpec, python: str = sys.executable) -> list[str]:
+    """The command line of one service: ``python -m tagvio.cli run SERVICE ARGS [--vehicle V]``."""
+    if spec.command:
+        return list(spec.command)
+    argv = [python, "-m", "tagvio.cli", "run", spec.service, *spec.args]
+    if spec.vehicle is not None and spec.service != "router":
+        argv += ["--vehicle", spec.vehicle]
+    return argv
+
+
+def router_spec(stack: Stack) -> ServiceSpec | None:
+    """The router of a stack as a service (None when this machine hosts no router)."""
+    if not stack.router_listen:
+        return None
+    args: list[str] = ["--listen", stack.router_listen]
+    if stack.router_config:
+        args += ["--config", stack.router_config]
+    return ServiceSpec(name="router", service="router", args=tuple(args), restart="always", optional=False)
+
+
+def service_exists(service: str) -> bool:
+    """True if ``tagvio run SERVICE`` has a module to run (router is built in)."""
+    if service == "router":
+        return True
+    try:
+        return importlib.util.find_spec(f"services.{service}.service") is not None
+    except ModuleNotFoundError:
+        return False
+
+
+def _endpoint_addr(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a tcp/tls/quic endpoint, None for anything else."""
+    m = re.match(r"^(tcp|tls|quic)/(\[?[^\]]+\]?|[^:]+):(\d+)", endpoint)
+    if not m:
+        return None
+    host = m.group(2).strip("[]")
+    return ("127.0.0.1" if host in ("0.0.0.0", "localhost") else host, int(m.group(3)))
+
+
+def port_open(endpoint: str, timeout: float = 0.2) -> bool:
+    """True if something accepts TCP connections at the endpoint's address."""
+    addr = _endpoint_addr(endpoint)
+    if addr is None:
+        return False
+    try:
+        with socket.create_connection(addr, timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+# -- supervision --------------------------------------------------------------------------
+
+_PR_SET_PDEATHSIG = 1
+try:
+    _LIBC: Any = ctypes.CDLL(None, use_errno=True)
+except OSError:  # not Linux/glibc: children are still stopped by process group
+    _LIBC = None
+
+
+def _child_setup() -> None:
+    # Runs in the child between fork and exec: die with the supervisor, even on SIGKILL.
+    if _LIBC is not None:
+        _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def _describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+@dataclass
+class _Child:
+    spec: ServiceSpec
+    proc: subprocess.Popen[bytes] | None = None
+    started_at: float = 0.0
+    restarts: int = 0
+    failures: int = 0  # consecutive quick failures (backoff exponent)
+    next_start: float | None = 0.0
+    last_exit: int | None = None
+    done: bool = False
+    first_health: float | None = None
+    health_state: str | None = None
+    reader: threading.Thread | None = None
+
+
+class Supervisor:
+    """Runs one Stack: start, prefix logs, watch Health, restart with backoff, stop cleanly."""
+
+    def __init__(
+        self,
+        stack: Stack,
+        *,
+        out: IO[str] | None = None,
+        env: Mapping[str, str] | None = None,
+        python: str = sys.executable,
+        health: bool = True,
+        color: bool | None = None,
+    ) -> None:
+        self.stack = stack
+        self.out = out or sys.stdout
+        self.python = python
+        self.health_enabled = health
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._force = False
+        self._stop_reason = ""
+        self._signal: int | None = None
+        self._t0 = time.monotonic()
+        self.missing: list[str] = []
+        self.exit_codes: dict[str, int] = {}
+        base = dict(os.environ if env is None else env)
+        base["PYTHONUNBUFFERED"] = "1"
+        connect = self._connect_endpoint()
+        if connect:
+            base["TAGVIO_ZENOH_CONNECT"] = connect
+        self.base_env = base
+        self.children: list[_Child] = []
+        self.router: _Child | None = None
+        r = router_spec(stack)
+        if r is not None:
+            self.router = _Child(r)
+        for s in stack.services:
+            if not s.command and not service_exists(s.service):
+                if not s.optional:
+                    raise ConfigError(
+                        f"{s.name}: service {s.service!r} is not built yet (services/{s.service}/)"
+                    )
+                self.missing.append(s.name)
+                continue
+            self.children.append(_Child(s))
+        names = [c.spec.name for c in self.children] + ["router", "up"]
+        self._width = max(len(n) for n in names)
+        self._color = self.out.isatty() if color is None else color
+        self._phase_since: float | None = None
+        self.until_met = False
+        self.health_seen: dict[str, float] = {}
+
+    def _connect_endpoint(self) -> str | None:
+        if self.stack.router_listen:
+            listen = self.stack.router_listen
+            addr = _endpoint_addr(listen)
+            if addr and listen.split("/", 1)[1].startswith("0.0.0.0"):
+                return f"{listen.split('/', 1)[0]}/127.0.0.1:{addr[1]}"
+            return listen
+        return None
+
+    # -- output -----------------------------------------------------------------------------
+
+    def say(self, text: str, name: str = "up") -> None:
+        """Print one line with a name prefix (thread-safe)."""
+        prefix = f"{name:<{self._width}} | "
+        if self._color:
+            colour = 30 + 1 + (sum(map(ord, name)) % 6)
+            prefix = f"\x1b[{colour}m{prefix}\x1b[0m"
+        with self._lock:
+            self.out.write(prefix + text + "\n")
+            self.out.flush()
+
+    def _pump(self, child: _Child, stream: IO[bytes]) -> None:
+        for raw in iter(stream.readline, b""):
+            self.say(raw.decode("utf-8", "replace").rstrip("\r\n"), child.spec.name)
+        stream.close()
+
+    # -- processes ----------------------------------------------------------------------------
+
+    def _start(self, child: _Child) -> None:
+        spec = child.spec
+        env = {**self.base_env, **spec.env}
+        if spec.zenoh:
+            env["TAGVIO_ZENOH_CONFIG"] = spec.zenoh
+        argv = build_argv(spec, self.python)
+        child.proc = subprocess.Popen(
+            argv,
+            cwd=REPO,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            process_group=0,
+            preexec_fn=_child_setup,  # prctl only: no Python state touched
+        )
+        child.started_at = time.monotonic()
+        child.next_start = None
+        assert child.proc.stdout is not None
+        child.reader = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True)
+        child.reader.start()
+        what = "started" if child.restarts == 0 else f"restarted (#{child.restarts})"
+        self.say(f"{spec.name} {what}: pid {child.proc.pid}")
+
+    def _on_exit(self, child: _Child, code: int, now: float) -> None:
+        spec = child.spec
+        child.last_exit = code
+        self.exit_codes[spec.name] = code
+        child.proc = None
+        if self.stack.until_exit == spec.name and code == 0:
+            self.say(f"{spec.name} finished (exit code 0): until condition met")
+            child.done = True
+            self.until_met = True
+            self.request_stop("until condition met")
+            return
+        failed = code != 0
+        if spec.restart == "never" or (spec.restart == "on-failure" and not failed):
+            self.say(f"{spec.name} ended ({_describe_exit(code)}); not restarted (restart: {spec.restart})")
+            child.done = True
+            return
+        ran = now - child.started_at
+        child.failures = 0 if ran >= spec.stable_s else child.failures + 1
+        if child.restarts >= spec.max_restarts:
+            self.say(f"{spec.name} {_describe_exit(code)}; gave up after {child.restarts} restarts")
+            child.done = True
+            self._stop_reason = f"{spec.name} kept failing"
+            self.request_stop(self._stop_reason, failure=True)
+            return
+        delay = min(spec.backoff_max_s, spec.backoff_s * (2 ** max(0, child.failures - 1)))
+        child.next_start = now + delay
+        child.restarts += 1
+        what = _describe_exit(code)
+        self.say(f"{spec.name} {what} after {ran:.1f} s; restart #{child.restarts} in {delay:.1f} s")
+
+    def _terminate(self, children: Sequence[_Child], sig: int) -> None:
+        live = [c for c in children if c.proc is not None and c.proc.poll() is None]
+        for c in live:
+            assert c.proc is not None
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(c.proc.pid, sig)
+        timeout = max((c.spec.stop_timeout_s for c in live), default=0.0)
+        deadline = time.monotonic() + timeout
+        for c in live:
+            assert c.proc is not None
+            while c.proc.poll() is None and time.monotonic() < deadline and not self._force:
+                time.sleep(0.02)
+            if c.proc.poll() is None:
+                self.say(f"{c.spec.name} did not stop in {timeout:.0f} s: killing it")
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(c.proc.pid, signal.SIGKILL)
+                c.proc.wait()
+            code = c.proc.returncode
+            self.exit_codes[c.spec.name] = code
+            self.say(f"{c.spec.name} stopped ({_describe_exit(code)})")
+            # make sure nothing of its group survives (grandchildren)
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(c.proc.pid, signal.SIGKILL)
+            if c.reader is not None:
+                c.reader.join(timeout=1.0)
+            c.proc = None
+
+    # -- stop requests ---------------------------------------------------------------------------
+
+    def request_stop(self, reason: str, *, failure: bool = False) -> None:
+        """Ask the main loop to stop everything."""
+        if not self._stop.is_set():
+            self._stop_reason = reason
+            self._failure = failure
+        self._stop.set()
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        if self._stop.is_set():
+            self._force = True
+            return
+        self._signal = signum
+        self.request_stop(f"{signal.Signals(signum).name} received")
+
+    # -- health ------------------------------------------------------------------------------------
+
+    def _open_monitor(self) -> Any:
+        try:
+            from tagvio import keys
+            from tagvio.bus import Bus, BusProfile
+
+            prof = BusProfile.from_env(self.base_env)
+            if self.stack.monitor_zenoh:
+                prof = BusProfile(config_file=self.stack.monitor_zenoh)
+            bus = Bus("up", profile=prof, vehicle=self.stack.vehicle, instance="up")
+            vehicles = sorted(
+                {c.spec.vehicle or self.stack.vehicle for c in self.children} | {self.stack.vehicle}
+            )
+            for v in vehicles:
+                bus.subscribe(keys.health(v, "*"), self._on_health, expect="tagvio.Health/1")
+            if self.stack.until_phase:
+                bus.subscribe(
+                    keys.setpoint(self.stack.vehicle), self._on_setpoint, expect="tagvio.Setpoint/1"
+                )
+            return bus
+        except Exception as err:  # the stack runs without the monitor; say why
+            self.say(f"health monitor unavailable ({err}); supervising processes only")
+            return None
+
+    def _on_health(self, msg: dict[str, Any], key: str) -> None:
+        v = key.split("/")[1]
+        source, service, state = msg["source"], msg["service"], msg["state"]
+        now = time.monotonic()
+        for c in self.children:
+            spec_v = c.spec.vehicle or self.stack.vehicle
+            if spec_v != v or (
+                c.spec.name not in (source, service) and c.spec.service not in (source, service)
+            ):
+                continue
+            if c.first_health is None or c.first_health < c.started_at:
+                c.first_health = now
+                self.say(f"{c.spec.name} reports Health ({state}) {now - c.started_at:.1f} s after start")
+            if state == "failed" and c.health_state != "failed":
+                self.say(f"{c.spec.name} reports state failed: {msg.get('message', '')}")
+            c.health_state = state
+            break
+        self.health_seen[f"{v}/{source}"] = now
+
+    def _on_setpoint(self, msg: dict[str, Any], _key: str) -> None:
+        if msg.get("phase") == self.stack.until_phase:
+            if self._phase_since is None:
+                self._phase_since = time.monotonic()
+            elif time.monotonic() - self._phase_since >= self.stack.until_hold_s and not self.until_met:
+                self.until_met = True
+                self.say(f"setpoint phase {self.stack.until_phase!r}: until condition met")
+                self.request_stop("until condition met")
+        else:
+            self._phase_since = None
+
+    # -- main loop ---------------------------------------------------------------------------------
+
+    def run(self, *, install_signals: bool = True) -> int:
+        """Run until the until-condition, a timeout, a signal or a permanent failure; the exit code."""
+        self._failure = False
+        if install_signals:
+            old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        monitor = None
+        all_healthy_said = False
+        try:
+            title = self.stack.path.name if self.stack.path else "stack"
+            self.say(f"stack {title}: {self.stack.description}".rstrip(": "))
+            for name in self.missing:
+                self.say(f"{name}: not built yet in this version; skipped")
+            if self.router is not None:
+                listen = self.router.spec.args[1]
+                if port_open(listen):
+                    self.say(f"a router is already listening at {listen}; using it")
+                    self.router = None
+                else:
+                    self._start(self.router)
+                    deadline = time.monotonic() + 15.0
+                    while not port_open(listen) and time.monotonic() < deadline and not self._stop.is_set():
+                        if self.router.proc is not None and self.router.proc.poll() is not None:
+                            raise ConfigError(
+                                f"the router exited at start ({_describe_exit(self.router.proc.returncode)})"
+                            )
+                        time.sleep(0.05)
+                    if not self._stop.is_set():
+                        self.say(f"router ready at {listen}")
+            if self.health_enabled and not self._stop.is_set():
+                monitor = self._open_monitor()
+            for c in self.children:
+                if self._stop.is_set():
+                    break
+                self._start(c)
+            while not self._stop.wait(0.05):
+                now = time.monotonic()
+                for c in [*([self.router] if self.router else []), *self.children]:
+                    if c.proc is not None:
+                        code = c.proc.poll()
+                        if code is not None:
+                            if c.reader is not None:
+                                c.reader.join(timeout=1.0)
+                            self._on_exit(c, code, now)
+                    elif (
+                        not c.done
+                        and c.next_start is not None
+                        and now >= c.next_start
+                        and not self._stop.is_set()
+                    ):
+                        self._start(c)
+                if (
+                    not all_healthy_said
+                    and monitor is not None
+                    and self.children
+                    and all(c.first_health is not None for c in self.children if not c.done)
+                ):
+                    all_healthy_said = True
+                    self.say(f"all {len(self.children)} services report Health ({now - self._t0:.1f} s)")
+                if self.children and all(c.done for c in self.children) and not self._stop.is_set():
+                    self.request_stop("every service ended")
+                if self.stack.timeout_s and now - self._t0 > self.stack.timeout_s:
+                    until = bool(self.stack.until_exit or self.stack.until_phase)
+                    self.request_stop(f"timeout of {self.stack.timeout_s:.0f} s reached", failure=until)
+        finally:
+            self.say(f"stopping: {self._stop_reason or 'exiting'}")
+            sig = signal.SIGTERM if self._signal == signal.SIGTERM else signal.SIGINT
+            self._terminate(self.children, sig)
+            if monitor is not None:
+                try:
+                    monitor.close()
+                except Exception as err:  # the router may be gone already
+                    self.say(f"monitor close: {err}")
+            if self.router is not None:
+                self._terminate([self.router], signal.SIGTERM)
+            if install_signals:
+                for s, h in old.items():
+                    signal.signal(s, h)
+        if self._failure:
+            self.say(f"stopped with an error: {self._stop_reason}")
+            return 1
+        self.say("all stopped")
+        return 0
+
+
+# -- CLI ----------------------------------------------------------------------------------------
+
+
+def stack_path(profile: str | None, stack: str | None) -> Path:
+    """The stack file for ``--stack`` or ``--profile`` (default: sim)."""
+    if stack:
+        return Path(stack)
+    name = profile or "sim"
+    if name not in PROFILES:
+        raise ConfigError(f"--profile {name!r}: expected one of {', '.join(PROFILES)} (or --stack FILE)")
+    return STACK_DIR / f"{name}.yaml"
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """Command-line options of ``tagvio up``."""
+    ap = argparse.ArgumentParser(
+        prog="tagvio up", description="start a stack of tagvio services as processes"
+    )
+    ap.add_argument("--profile", choices=PROFILES, help="configs/stack/<profile>.yaml (default sim)")
+    ap.add_argument("--stack", help="a stack file instead of a profile")
+    ap.add_argument("--vehicle", help="vehicle namespace tagvio/<v>/... (default: the stack's, uav0)")
+    ap.add_argument("--router", help="router endpoint to listen on / connect to (e.g. tcp/127.0.0.1:7447)")
+    ap.add_argument("--certs", help="a `tagvio certs` bundle directory (${certs} in the stack)")
+    ap.add_argument("--out", help="output directory (${out} in the stack; default runs/<stack>)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="SERVICE.KEY=VALUE", help="override a service key"
+    )
+    ap.add_argument("--timeout", type=float, help="stop after this many seconds")
+    ap.add_argument("--no-health", action="store_true", help="do not subscribe to Health")
+    ap.add_argument("--dry-run", action="store_true", help="print the commands and exit")
+    return ap.parse_args(list(argv))
+
+
+def main(argv: Sequence[str], *, configure: Callable[[Stack], Stack] | None = None) -> int:
+    """``tagvio up``: run a stack until its until-condition, a timeout or Ctrl-C."""
+    a = parse_args(argv)
+    # paths the user typed are relative to where they typed them; the children run in the repo
+    absolute = {
+        k: str(Path(getattr(a, k)).resolve()) if getattr(a, k) else None for k in ("stack", "out", "certs")
+    }
+    st = load_stack(
+        stack_path(a.profile, absolute["stack"]),
+        vehicle=a.vehicle,
+        router=a.router,
+        out=absolute["out"],
+        certs=absolute["certs"],
+        overrides=a.set,
+    )
+    if a.timeout is not None:
+        st = replace(st, timeout_s=a.timeout)
+    if configure is not None:
+        st = configure(st)
+    if a.dry_run:
+        r = router_spec(st)
+        for spec in [*([r] if r else []), *st.services]:
+            flag = "" if spec.command or service_exists(spec.service) else "   # not built yet"
+            zen = f"TAGVIO_ZENOH_CONFIG={spec.zenoh} " if spec.zenoh else ""
+            print(f"{spec.name}: {zen}{' '.join(build_argv(spec, 'python'))}{flag}")
+        return 0
+    return Supervisor(st, health=not a.no_health).run()

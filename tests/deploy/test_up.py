@@ -1,0 +1,208 @@
+"""``tagvio up``: a real stack of processes (router + services) supervised end to end.
+
+The stacks here use the built-in router, the real offboard service where it helps and a
+toy service (tests/deploy/toy_service.py: a real Bus publishing Health) so that the
+supervision itself is under test whatever other services exist yet.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+import yaml
+from conftest import free_port
+from deploy_helpers import REPO, TOY, UpProcess, pid_alive
+
+from tagvio.errors import ConfigError
+from tagvio.up import build_argv, load_stack, router_spec
+
+
+def toy(name: str, *extra: str) -> dict:
+    return {"command": [sys.executable, str(TOY), "--name", name, "--vehicle", "${vehicle}", *extra]}
+
+
+def write_stack(tmp_path: Path, doc: dict) -> Path:
+    p = tmp_path / "stack.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    return p
+
+
+@pytest.mark.slow
+def test_up_prefixes_logs_restarts_killed_service_and_stops_on_sigint(tmp_path: Path) -> None:
+    """Steps: start router + toys a, b; kill -9 b; then SIGINT tagvio up.
+
+    Result: lines are prefixed with the service name, Health of every service is seen, b is
+    restarted after the configured backoff and reports Health again, SIGINT stops everything
+    with exit code 0 and no process of the stack survives.
+    """
+    port = free_port()
+    stack = write_stack(
+        tmp_path,
+        {
+            "tagvio_stack": 1,
+            "description": "test stack",
+            "router": {"listen": f"tcp/127.0.0.1:{port}"},
+            "defaults": {"backoff_s": 0.3, "stop_timeout_s": 5},
+            "services": {"a": toy("a"), "b": toy("b")},
+        },
+    )
+    up = UpProcess("--stack", str(stack))
+    try:
+        up.expect(r"^router\s+\| ", timeout=20)  # the router's own log, prefixed
+        pid_a = int(up.expect(r"^up\s+\| a started: pid (\d+)").group(1))
+        pid_b = int(up.expect(r"^up\s+\| b started: pid (\d+)").group(1))
+        up.expect(r"^a\s+\| toy a running on uav0")
+        up.expect(r"^b\s+\| toy b running on uav0")
+        up.expect(r"all 2 services report Health", timeout=30)
+        children = psutil.Process(up.proc.pid).children(recursive=True)
+        pids = {c.pid for c in children}
+        assert {pid_a, pid_b} <= pids and len(pids) >= 3  # router, a, b
+        psutil.Process(pid_b).kill()  # kill -9
+        m = up.expect(r"b killed by SIGKILL after [\d.]+ s; restart #1 in ([\d.]+) s")
+        assert float(m.group(1)) == pytest.approx(0.3)
+        new_b = int(up.expect(r"b restarted \(#1\): pid (\d+)").group(1))
+        assert new_b != pid_b
+        up.expect(r"b reports Health \(ok\)", timeout=20)
+        pids |= {c.pid for c in psutil.Process(up.proc.pid).children(recursive=True)}
+        up.proc.send_signal(signal.SIGINT)
+        assert up.wait(30) == 0
+        log = "\n".join(up.lines)
+        assert "toy a got a stop signal" in log and "toy b got a stop signal" in log
+        assert re.search(r"a stopped \(exit code 0\)", log)
+        assert re.search(r"router stopped", log)
+        deadline = time.monotonic() + 5
+        while any(pid_alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert [p for p in pids if pid_alive(p)] == []
+    finally:
+        up.stop()
+
+
+@pytest.mark.slow
+def test_up_backoff_doubles_and_gives_up(tmp_path: Path) -> None:
+    """Steps: a service that fails at once (exit 3), backoff 0.2 s, max 3 restarts.
+
+    Result: restarts are scheduled after 0.2, 0.4, 0.8 s, then tagvio up gives up and exits 1.
+    """
+    port = free_port()
+    stack = write_stack(
+        tmp_path,
+        {
+            "router": {"listen": f"tcp/127.0.0.1:{port}"},
+            "defaults": {"backoff_s": 0.2, "max_restarts": 3},
+            "services": {"bad": toy("bad", "--exit-after", "0", "--code", "3")},
+        },
+    )
+    up = UpProcess("--stack", str(stack), "--no-health")
+    try:
+        assert up.wait(60) == 1
+        delays = [
+            float(x)
+            for x in re.findall(
+                r"bad exit code 3 after [\d.]+ s; restart #\d in ([\d.]+) s", "\n".join(up.lines)
+            )
+        ]
+        assert delays == pytest.approx([0.2, 0.4, 0.8])
+        assert any("gave up after 3 restarts" in line for line in up.lines)
+    finally:
+        up.stop()
+
+
+@pytest.mark.slow
+def test_up_until_exit_ends_by_itself(tmp_path: Path) -> None:
+    """Steps: a stack whose ``until: {exit: job}`` service exits 0 after 1 s, beside a long runner.
+
+    Result: tagvio up stops the rest and exits 0 without any signal.
+    """
+    port = free_port()
+    stack = write_stack(
+        tmp_path,
+        {
+            "router": {"listen": f"tcp/127.0.0.1:{port}"},
+            "services": {"runner": toy("runner"), "job": toy("job", "--exit-after", "1.0")},
+            "until": {"exit": "job"},
+            "timeout_s": 40,
+        },
+    )
+    up = UpProcess("--stack", str(stack))
+    try:
+        assert up.wait(45) == 0
+        log = "\n".join(up.lines)
+        assert "job finished (exit code 0): until condition met" in log
+        assert "toy runner got a stop signal" in log
+    finally:
+        up.stop()
+
+
+@pytest.mark.slow
+def test_up_until_setpoint_phase_with_real_offboard(tmp_path: Path) -> None:
+    """Steps: router + the real offboard service on a 3 s hover trajectory; until phase 'done'.
+
+    Result: tagvio up sees the Setpoint phase 'done' on the bus and stops by itself, exit 0.
+    """
+    if not (REPO / "services" / "offboard" / "service.py").exists():
+        pytest.skip("services/offboard not built yet")
+    traj = tmp_path / "hover.yaml"
+    traj.write_text(
+        yaml.safe_dump(
+            {"test": 2, "MotionStart": 0.5, "Tmotion": 0.5, "Trest": 0.5, "StartingPoint": [1.0, 1.0, -0.5]}
+        )
+    )
+    port = free_port()
+    stack = write_stack(
+        tmp_path,
+        {
+            "router": {"listen": f"tcp/127.0.0.1:{port}"},
+            "services": {"offboard": {"args": ["--trajectory", str(traj)]}},
+            "until": {"setpoint_phase": "done", "hold_s": 0.5},
+            "timeout_s": 40,
+        },
+    )
+    up = UpProcess("--stack", str(stack))
+    try:
+        assert up.wait(45) == 0, "\n".join(up.lines)
+        assert any("setpoint phase 'done': until condition met" in line for line in up.lines)
+        assert any(re.match(r"^offboard\s+\| ", line) for line in up.lines)
+    finally:
+        up.stop()
+
+
+def test_shipped_stacks_load_and_build_tagvio_run_commands() -> None:
+    """Result: every configs/stack/*.yaml loads and each entry is a ``tagvio run SERVICE`` line."""
+    from tagvio.cli import SERVICES
+
+    files = sorted((REPO / "configs" / "stack").glob("*.yaml"))
+    assert {f.stem for f in files} >= {"sim", "onboard", "ground"}
+    for f in files:
+        st = load_stack(f, vehicle="uav7")
+        for spec in st.services:
+            argv = build_argv(spec, "python")
+            assert argv[1:4] == ["-m", "tagvio.cli", "run"] and argv[4] in SERVICES, (f, argv)
+            if spec.vehicle is not None:
+                assert argv[-2:] == ["--vehicle", "uav7"]
+        r = router_spec(st)
+        if r is not None:
+            assert build_argv(r, "python")[4:6] == ["router", "--listen"]
+
+
+def test_stack_errors_name_the_file_and_key(tmp_path: Path) -> None:
+    """Result: unknown keys, unknown variables and bad --set items are ConfigErrors naming them."""
+    p = write_stack(tmp_path, {"services": {"camera": {"argz": []}}})
+    with pytest.raises(ConfigError, match=r"stack.yaml: services.camera: unknown keys \['argz'\]"):
+        load_stack(p)
+    p = write_stack(tmp_path, {"services": {"camera": {"args": ["${nope}"]}}})
+    with pytest.raises(ConfigError, match=r"unknown variable \$\{nope\}"):
+        load_stack(p)
+    p = write_stack(tmp_path, {"services": {"camera": {}}})
+    with pytest.raises(ConfigError, match="expected SERVICE.key=value"):
+        load_stack(p, overrides=["rate=3"])
+    with pytest.raises(ConfigError, match=r"no service named \['viz'\]"):
+        load_stack(p, overrides=["viz.rate=3"])
+    st = load_stack(p, overrides=["camera.rate_hz=5"], vehicle="uav3")
+    assert st.services[0].args == ("--set", "rate_hz=5") and st.services[0].vehicle == "uav3"
