@@ -1,0 +1,662 @@
+"""BridgeCore: tagvio messages <-> MAVLink bytes for a PX4 autopilot, without owning a socket.
+
+The core API (the same object runs live in ``service.py`` and in-process in lockstep):
+
+    core = BridgeCore(config, clock)               # clock: tagvio.clock.WallClock | SimClock
+    out: list[bytes] = core.on_vision_pose(msg)    # VisionPose -> ODOMETRY (or [] if dropped)
+    out: list[bytes] = core.on_setpoint(msg)       # Setpoint -> SET_POSITION_TARGET_LOCAL_NED (+ commands)
+    pub: list[dict]  = core.receive(data)          # MAVLink bytes in -> tagvio messages (Odometry)
+    out: list[bytes] = core.take_outgoing()        # replies queued by receive() (TIMESYNC answers)
+    out: list[bytes] = core.tick()                 # call >= 50 Hz: heartbeats, TIMESYNC requests,
+                                                   # setpoint stream, offboard handshake, link watchdog
+                                                   # (tick() also returns what take_outgoing() would)
+
+Each ``bytes`` item is one complete MAVLink 2 packet (one UDP datagram). ``receive(data,
+datagram=True)`` treats ``data`` as one datagram: a packet cut short at its end is counted
+(``mav_truncated``) and discarded so that it cannot swallow the next datagram; pass
+``datagram=False`` for a byte stream (serial), where a packet may span two reads.
+
+Every message dict returned by ``receive`` carries its ``schema``; the only one today is
+``tagvio.Odometry/1`` (publish it on ``keys.ekf_odometry(v)``).
+
+State is per MAVLink component, keyed by (sysid, compid). The core binds to one autopilot
+(``target_system``, or the first autopilot HEARTBEAT when 0), talks as sysid = that
+autopilot's, compid 197 (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY), and ignores (counts) traffic
+of every other system. Counters, rates and latencies go to a ``tagvio.health.HealthStats``.
+
+pymavlink is used only as a codec here (``MAVLink(file=None)``: ``pack`` / ``parse_buffer``);
+no I/O, no time read except through ``clock``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from services.px4bridge.config import Config
+from services.px4bridge.convert import (
+    VARIANCE_INDICES,
+    PoseRejectedError,
+    body_velocity,
+    check_vision_pose,
+    map_velocity,
+    pose_covariance_urt,
+)
+from services.px4bridge.timesync import TimesyncEstimator
+from tagvio.clock import Clock
+from tagvio.health import HealthStats
+from tagvio.wire import header
+
+log = logging.getLogger("tagvio.px4bridge")
+
+NAN = math.nan
+PX4_MAIN_MODE_OFFBOARD = 6
+PX4_CUSTOM_MAIN_MODE_SHIFT = 16
+_SETPOINT_FRAME = mavlink.MAV_FRAME_LOCAL_NED
+_IGNORE_V = 8 | 16 | 32
+_IGNORE_A = 64 | 128 | 256
+_IGNORE_YAW_RATE = 2048
+_TERMINAL_REFUSALS = (
+    mavlink.MAV_RESULT_DENIED,
+    mavlink.MAV_RESULT_UNSUPPORTED,
+    mavlink.MAV_RESULT_FAILED,
+)
+
+
+@dataclass
+class Component:
+    """What we know of one MAVLink component (sysid, compid)."""
+
+    sysid: int
+    compid: int
+    last_heartbeat: float = -math.inf
+    mav_type: int = 0
+    autopilot: int = mavlink.MAV_AUTOPILOT_INVALID
+    base_mode: int = 0
+    custom_mode: int = 0
+    messages: int = 0
+
+    @property
+    def armed(self) -> bool:
+        """HEARTBEAT base_mode has MAV_MODE_FLAG_SAFETY_ARMED."""
+        return bool(self.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    @property
+    def px4_main_mode(self) -> int:
+        """PX4 custom main mode (6 = OFFBOARD) from custom_mode bits 16..23."""
+        return (self.custom_mode >> PX4_CUSTOM_MAIN_MODE_SHIFT) & 0xFF
+
+
+@dataclass
+class PendingCommand:
+    """A COMMAND_LONG waiting for its COMMAND_ACK."""
+
+    command: int
+    params: tuple[float, ...]
+    sent_at: float
+    attempts: int = 1
+
+
+@dataclass
+class Offboard:
+    """The offboard handshake: idle -> streaming -> mode -> arm -> active (-> landing)."""
+
+    state: str = "idle"
+    streamed: int = 0
+    pending: PendingCommand | None = None
+    land_sent: bool = False
+    reason: str = ""
+    history: list[str] = field(default_factory=list)
+
+
+class BridgeCore:
+    """See the module docstring for the API; one instance per autopilot link."""
+
+    def __init__(
+        self,
+        config: Config,
+        clock: Clock,
+        *,
+        stats: HealthStats | None = None,
+        source: str = "px4bridge",
+    ) -> None:
+        self.config = config
+        self.clock = clock
+        self.stats = stats or HealthStats("px4bridge", source)
+        self.source = source
+        self._sysid = config.source_system or config.target_system or 1
+        self._mav = mavlink.MAVLink(None, srcSystem=self._sysid, srcComponent=config.source_component)
+        self._rx = mavlink.MAVLink(None, srcSystem=self._sysid, srcComponent=config.source_component)
+        self._rx.robust_parsing = True
+        self.components: dict[tuple[int, int], Component] = {}
+        self.autopilot: tuple[int, int] | None = None
+        self.link_up = False
+        self.timesync = TimesyncEstimator(
+            window=config.timesync_window,
+            min_samples=config.timesync_min_samples,
+            max_rtt_ns=round(config.timesync_max_rtt_s * 1e9),
+            jump_ns=round(config.timesync_jump_s * 1e9),
+        )
+        self._ts_pending: OrderedDict[int, None] = OrderedDict()
+        self._outbox: list[bytes] = []
+        self._next_heartbeat = -math.inf
+        self._next_timesync = -math.inf
+        self._next_setpoint = -math.inf
+        self._last_vo_stamp = 0
+        self._setpoint: dict[str, Any] | None = None
+        self._setpoint_at = -math.inf
+        self._offboard = Offboard()
+        self._last_attitude: tuple[int, list[float]] | None = None
+        self._last_odometry_rx = -math.inf
+        self._odom_seq = 0
+        self._logged: set[str] = set()
+        self._was_converged = False
+
+    # -- small helpers ----------------------------------------------------------------
+
+    def _once(self, kind: str, text: str, *args: object) -> None:
+        if kind not in self._logged:
+            self._logged.add(kind)
+            log.warning(text + " (logged once; counted in Health)", *args)
+
+    def _gauge(self, name: str, value: int) -> None:
+        self.stats.count(name, int(value) - self.stats.counter(name))
+
+    def _pack(self, msg: Any) -> bytes:
+        data = bytes(msg.pack(self._mav))
+        self.stats.count("mav_tx")
+        return data
+
+    def take_outgoing(self) -> list[bytes]:
+        """Packets queued by receive() (TIMESYNC answers, command resends); empties the queue."""
+        out, self._outbox = self._outbox, []
+        return out
+
+    @property
+    def offboard_state(self) -> str:
+        """The handshake state: idle, streaming, mode, arm, active, land_pending, landing, refused."""
+        return self._offboard.state
+
+    def to_autopilot_ns(self, unix_ns: int) -> int | None:
+        """A local (UNIX) time in the autopilot's clock, None before timesync converged."""
+        return self.timesync.to_remote(unix_ns) if self.timesync.converged else None
+
+    def _presented_now_ns(self) -> int | None:
+        """The clock we answer TIMESYNC with (see Config.time_domain)."""
+        now = self.clock.now_ns()
+        if self.config.time_domain == "companion":
+            return now
+        return self.to_autopilot_ns(now)
+
+    # -- Zenoh side ----------------------------------------------------------------------
+
+    def on_vision_pose(self, msg: dict[str, Any]) -> list[bytes]:
+        """One VisionPose -> one ODOMETRY packet, or [] when it is dropped (counted, logged once)."""
+        self.stats.tick("vo_in")
+        try:
+            p, q, cov = check_vision_pose(msg)
+            stamp = int(msg["stamp_ns"])
+            now = self.clock.now_ns()
+            age = (now - stamp) / 1e9
+            if age > self.config.max_age_s:
+                raise PoseRejectedError(
+                    "stale", f"{age * 1e3:.0f} ms old (max_age_s {self.config.max_age_s})"
+                )
+            if -age > self.config.max_future_s:
+                raise PoseRejectedError("future", f"stamped {-age * 1e3:.0f} ms in the future")
+            if stamp <= self._last_vo_stamp:
+                raise PoseRejectedError("duplicate", "not newer than the last forwarded pose")
+            if self.autopilot is None or not self.link_up:
+                raise PoseRejectedError("no_autopilot", "no autopilot heartbeat yet")
+        except PoseRejectedError as rej:
+            self.stats.count("vo_dropped")
+            self.stats.count(f"vo_dropped.{rej.reason}")
+            self._once(f"vo.{rej.reason}", "px4bridge: VisionPose dropped, %s", rej)
+            return []
+        self._last_vo_stamp = stamp
+        urt = pose_covariance_urt(cov, q)
+        v_body = body_velocity(msg.get("v"), q) if self.config.send_velocity else None
+        mapped = self.to_autopilot_ns(stamp) if self.config.time_domain == "autopilot" else None
+        if self.config.time_domain == "autopilot" and mapped is None:
+            self.stats.count("vo_sent_unsynced")
+        time_usec = max(1, (mapped if mapped is not None else stamp) // 1000)
+        frame = mavlink.MAV_FRAME_LOCAL_NED if self.config.north_aligned else mavlink.MAV_FRAME_LOCAL_FRD
+        vel = v_body if v_body is not None else [NAN, NAN, NAN]
+        pkt = self._mav.odometry_encode(
+            time_usec,
+            frame,
+            mavlink.MAV_FRAME_BODY_FRD,
+            p[0],
+            p[1],
+            p[2],
+            q,
+            vel[0],
+            vel[1],
+            vel[2],
+            NAN,
+            NAN,
+            NAN,
+            urt,
+            [NAN] + [0.0] * 20,
+            int(msg.get("reset_counter", 0)),
+            mavlink.MAV_ESTIMATOR_TYPE_VISION,
+            int(msg["quality"]),
+        )
+        data = self._pack(pkt)
+        self.stats.count("vo_forwarded")
+        self.stats.tick("odometry_out")
+        self.stats.observe_ms("e2e", (now - stamp) / 1e6)
+        return [data]
+
+    def on_setpoint(self, msg: dict[str, Any]) -> list[bytes]:
+        """Store the newest Setpoint; returns its SET_POSITION_TARGET_LOCAL_NED right away (if linked)."""
+        self.stats.tick("setpoint_in")
+        if not self.config.forward_setpoints:
+            return []
+        try:
+            vals = [*msg["p"], *msg["v"], *msg["a"], msg["yaw"], msg["yaw_rate"]]
+            ok = len(vals) == 11 and all(
+                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in vals
+            )
+        except (KeyError, TypeError):
+            ok = False
+        if not ok:
+            self.stats.count("setpoint_dropped.malformed")
+            self._once("setpoint.malformed", "px4bridge: malformed Setpoint dropped")
+            return []
+        self._setpoint = msg
+        self._setpoint_at = self.clock.monotonic()
+        out = self._offboard_step(self.clock.monotonic())
+        if self.autopilot is not None and self.link_up and self._streaming():
+            out.append(self._setpoint_packet())
+            self._offboard.streamed += 1
+            self._next_setpoint = self.clock.monotonic() + 1.0 / self.config.setpoint_hz
+        return out
+
+    # -- MAVLink side ----------------------------------------------------------------------
+
+    def receive(self, data: bytes, *, datagram: bool = True) -> list[dict[str, Any]]:
+        """Parse MAVLink bytes; returns tagvio messages to publish. Replies go to take_outgoing()."""
+        try:
+            msgs = self._rx.parse_buffer(data) or []
+        except mavlink.MAVError as err:  # robust_parsing makes this rare (a bad length field)
+            msgs = []
+            self.stats.count("mav_bad")
+            self._once("mav.error", "px4bridge: undecodable MAVLink: %s", err)
+        if datagram and self._rx.buf_len() > 0:
+            self.stats.count("mav_truncated")
+            self._once("mav.truncated", "px4bridge: truncated MAVLink packet discarded")
+            self._rx.buf = bytearray()
+            self._rx.buf_index = 0
+            self._rx.expected_length = mavlink.HEADER_LEN_V1 + 2
+        out: list[dict[str, Any]] = []
+        for m in msgs:
+            out.extend(self._handle(m))
+        return out
+
+    def _handle(self, m: Any) -> list[dict[str, Any]]:
+        mtype = m.get_type()
+        if mtype == "BAD_DATA":
+            self.stats.count("mav_bad")
+            self._once("mav.bad", "px4bridge: bad MAVLink data (%s)", getattr(m, "reason", "?"))
+            return []
+        sysid, compid = m.get_srcSystem(), m.get_srcComponent()
+        self.stats.count("mav_rx")
+        now = self.clock.monotonic()
+        if mtype == "HEARTBEAT":
+            self._on_heartbeat(m, sysid, compid, now)
+        if self.autopilot is None:
+            self.stats.count("mav_unbound")
+            return []
+        if sysid != self.autopilot[0]:
+            self.stats.count("mav_foreign")
+            self._once("mav.foreign", "px4bridge: ignoring MAVLink from system %d", sysid)
+            return []
+        if compid != self.autopilot[1]:
+            self.stats.count("mav_other_component")
+            return []
+        self.components[(sysid, compid)].messages += 1
+        if mtype == "TIMESYNC":
+            self._on_timesync(m)
+        elif mtype == "COMMAND_ACK":
+            self._on_command_ack(m)
+        elif mtype == "ODOMETRY":
+            return self._on_odometry(m, now)
+        elif mtype == "ATTITUDE_QUATERNION":
+            self._last_attitude = (int(m.time_boot_ms), [m.q1, m.q2, m.q3, m.q4])
+        elif mtype == "LOCAL_POSITION_NED":
+            return self._on_local_position(m, now)
+        return []
+
+    def _on_heartbeat(self, m: Any, sysid: int, compid: int, now: float) -> None:
+        comp = self.components.setdefault((sysid, compid), Component(sysid, compid))
+        comp.last_heartbeat = now
+        comp.mav_type, comp.autopilot = int(m.type), int(m.autopilot)
+        comp.base_mode, comp.custom_mode = int(m.base_mode), int(m.custom_mode)
+        is_autopilot = comp.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+        if self.autopilot is None:
+            wanted = self.config.target_system in (0, sysid) and compid == self.config.target_component
+            if is_autopilot and wanted:
+                self.autopilot = (sysid, compid)
+                if not self.config.source_system:
+                    self._sysid = sysid
+                    self._mav.srcSystem = sysid
+                log.info("px4bridge: bound to autopilot sysid %d compid %d", sysid, compid)
+        if self.autopilot == (sysid, compid) and not self.link_up:
+            self.link_up = True
+            self.stats.count("link_up")
+            log.info("px4bridge: autopilot link up (sysid %d)", sysid)
+
+    def _on_timesync(self, m: Any) -> None:
+        tc1, ts1 = int(m.tc1), int(m.ts1)
+        if tc1 == 0:  # a request from the autopilot: answer with our presented clock
+            now = self._presented_now_ns()
+            if now is None:
+                self.stats.count("timesync_unanswered")
+                return
+            self._outbox.append(self._pack(self._mav.timesync_encode(now, ts1)))
+            self.stats.count("timesync_answered")
+            return
+        if ts1 not in self._ts_pending:  # an answer to someone else's request (PX4 broadcasts)
+            self.stats.count("timesync_not_ours")
+            return
+        del self._ts_pending[ts1]
+        if self.timesync.add(ts1, tc1, self.clock.now_ns()):
+            self.stats.count("timesync_samples")
+            if self.timesync.best_rtt_ns is not None:
+                self.stats.observe_ms("timesync_rtt", (self.clock.now_ns() - ts1) / 1e6)
+        else:
+            self.stats.count("timesync_rejected")
+        if self.timesync.converged and not self._was_converged:
+            log.info(
+                "px4bridge: timesync converged, offset %.3f ms, best rtt %.3f ms",
+                (self.timesync.offset_ns or 0) / 1e6,
+                (self.timesync.best_rtt_ns or 0) / 1e6,
+            )
+        self._was_converged = self.timesync.converged
+        self._gauge("timesync_converged", int(self.timesync.converged))
+
+    def _on_command_ack(self, m: Any) -> None:
+        tgt_sys = getattr(m, "target_system", 0)
+        tgt_comp = getattr(m, "target_component", 0)
+        if tgt_sys not in (0, self._sysid) or tgt_comp not in (0, self.config.source_component):
+            return
+        ob = self._offboard
+        pend = ob.pending
+        if pend is None or int(m.command) != pend.command:
+            self.stats.count("command_ack_unexpected")
+            return
+        result = int(m.result)
+        self.stats.count(f"command_ack.{pend.command}.{result}")
+        if result == mavlink.MAV_RESULT_ACCEPTED:
+            ob.pending = None
+            if pend.command == mavlink.MAV_CMD_DO_SET_MODE:
+                self._set_offboard("arm")
+            elif pend.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+                self._set_offboard("active")
+            elif pend.command == mavlink.MAV_CMD_NAV_LAND:
+                self._set_offboard("landing")
+        elif result == mavlink.MAV_RESULT_IN_PROGRESS:
+            pend.sent_at = self.clock.monotonic()
+        elif result in _TERMINAL_REFUSALS:
+            ob.pending = None
+            self._set_offboard("refused", f"command {pend.command} refused (MAV_RESULT {result})")
+        # TEMPORARILY_REJECTED: the timeout resends it
+
+    def _stamp_from_autopilot_us(self, t_us: int) -> int:
+        local = self.timesync.to_local(t_us * 1000) if self.timesync.converged else None
+        return local if local is not None and local > 0 else self.clock.now_ns()
+
+    def _odometry_msg(self, stamp_ns: int, time_usec: int, p: list[float], q: list[float]) -> dict[str, Any]:
+        self._odom_seq += 1
+        msg = header("tagvio.Odometry/1", stamp_ns=stamp_ns, seq=self._odom_seq, source=self.source)
+        msg.update(frame="ned" if self.config.north_aligned else "local_frd", p=p, q=q, time_usec=time_usec)
+        return msg
+
+    def _on_odometry(self, m: Any, now: float) -> list[dict[str, Any]]:
+        p = [float(m.x), float(m.y), float(m.z)]
+        q = [float(x) for x in m.q]
+        if not all(math.isfinite(x) for x in p + q) or abs(math.sqrt(sum(x * x for x in q)) - 1) > 0.05:
+            self.stats.count("ekf_invalid")
+            return []
+        self._last_odometry_rx = now
+        if not self.config.publish_ekf:
+            return []
+        v = [float(m.vx), float(m.vy), float(m.vz)]
+        if int(m.child_frame_id) in (mavlink.MAV_FRAME_BODY_FRD, mavlink.MAV_FRAME_BODY_NED):
+            v = map_velocity(v, q)
+        v = [x if math.isfinite(x) else NAN for x in v]
+        cov = [float(x) for x in m.pose_covariance]
+        var = [NAN] * 6 if not math.isfinite(cov[0]) else [cov[i] for i in VARIANCE_INDICES]
+        var = [x if math.isfinite(x) else NAN for x in var]
+        msg = self._odometry_msg(self._stamp_from_autopilot_us(int(m.time_usec)), int(m.time_usec), p, q)
+        msg.update(v=v, pose_var=var)
+        self.stats.tick("ekf_out")
+        return [msg]
+
+    def _on_local_position(self, m: Any, now: float) -> list[dict[str, Any]]:
+        if not self.config.publish_ekf or now - self._last_odometry_rx < 1.0 or self._last_attitude is None:
+            return []
+        t_att, q = self._last_attitude
+        if abs(int(m.time_boot_ms) - t_att) > 100:
+            return []
+        p = [float(m.x), float(m.y), float(m.z)]
+        v = [float(m.vx), float(m.vy), float(m.vz)]
+        if not all(math.isfinite(x) for x in p + q):
+            self.stats.count("ekf_invalid")
+            return []
+        t_us = int(m.time_boot_ms) * 1000
+        msg = self._odometry_msg(self._stamp_from_autopilot_us(t_us), t_us, p, [float(x) for x in q])
+        msg.update(v=[x if math.isfinite(x) else NAN for x in v])
+        self.stats.tick("ekf_out")
+        return [msg]
+
+    # -- periodic ------------------------------------------------------------------------
+
+    def tick(self) -> list[bytes]:
+        """Periodic work; returns the packets to send now (call it at >= 50 Hz)."""
+        now = self.clock.monotonic()
+        out = self.take_outgoing()
+        self._watchdog(now)
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + 1.0 / self.config.heartbeat_hz
+            out.append(
+                self._pack(
+                    self._mav.heartbeat_encode(
+                        mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                        mavlink.MAV_AUTOPILOT_INVALID,
+                        0,
+                        0,
+                        mavlink.MAV_STATE_ACTIVE,
+                    )
+                )
+            )
+        if self.autopilot is None or not self.link_up:
+            return out
+        if now >= self._next_timesync:
+            self._next_timesync = now + 1.0 / self.config.timesync_hz
+            ts1 = self.clock.now_ns()
+            self._ts_pending[ts1] = None
+            while len(self._ts_pending) > 64:
+                self._ts_pending.popitem(last=False)
+            out.append(self._pack(self._mav.timesync_encode(0, ts1)))
+        out.extend(self._offboard_step(now))
+        if self._streaming() and now >= self._next_setpoint:
+            self._next_setpoint = now + 1.0 / self.config.setpoint_hz
+            out.append(self._setpoint_packet())
+            self._offboard.streamed += 1
+        return out
+
+    def _watchdog(self, now: float) -> None:
+        if self.autopilot is None:
+            return
+        comp = self.components[self.autopilot]
+        if self.link_up and now - comp.last_heartbeat > self.config.link_timeout_s:
+            self.link_up = False
+            self.stats.count("link_lost")
+            log.warning("px4bridge: autopilot link lost (no HEARTBEAT for %.1f s)", now - comp.last_heartbeat)
+            self.timesync.reset()
+            self._ts_pending.clear()
+            self._was_converged = False
+            self._gauge("timesync_converged", 0)
+            self._offboard = Offboard()
+            if self.config.target_system == 0:
+                self.autopilot = None  # re-bind to whichever autopilot shows up next
+
+    # -- setpoints and the offboard handshake ------------------------------------------------
+
+    def _streaming(self) -> bool:
+        fresh = self.clock.monotonic() - self._setpoint_at <= self.config.setpoint_timeout_s
+        return (
+            self.config.forward_setpoints
+            and self._setpoint is not None
+            and fresh
+            and self._offboard.state != "landing"
+        )
+
+    def _setpoint_packet(self) -> bytes:
+        sp = self._setpoint
+        assert sp is not None
+        mask = 0
+        if not self.config.use_velocity:
+            mask |= _IGNORE_V
+        if not self.config.use_acceleration:
+            mask |= _IGNORE_A
+        if not self.config.use_yaw_rate:
+            mask |= _IGNORE_YAW_RATE
+        ap_now = self.to_autopilot_ns(self.clock.now_ns())
+        boot_ms = min(max(0, (ap_now or 0) // 1_000_000), 0xFFFFFFFF)
+        assert self.autopilot is not None
+        self.stats.tick("setpoint_out")
+        return self._pack(
+            self._mav.set_position_target_local_ned_encode(
+                boot_ms,
+                self.autopilot[0],
+                self.autopilot[1],
+                _SETPOINT_FRAME,
+                mask,
+                *[float(x) for x in sp["p"]],
+                *[float(x) for x in sp["v"]],
+                *[float(x) for x in sp["a"]],
+                float(sp["yaw"]),
+                float(sp["yaw_rate"]),
+            )
+        )
+
+    def _set_offboard(self, state: str, reason: str = "") -> None:
+        ob = self._offboard
+        if ob.state != state:
+            ob.history.append(state)
+            log.info("px4bridge: offboard %s -> %s %s", ob.state, state, reason)
+        ob.state, ob.reason = state, reason
+        if state == "refused":
+            self.stats.count("offboard_refused")
+            log.warning("px4bridge: offboard handshake stopped: %s", reason)
+
+    def _command(self, command: int, params: tuple[float, ...], confirmation: int = 0) -> bytes:
+        assert self.autopilot is not None
+        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        self.stats.count(f"command_sent.{command}")
+        return self._pack(
+            self._mav.command_long_encode(self.autopilot[0], self.autopilot[1], command, confirmation, *p)
+        )
+
+    def _send_pending(self, now: float, command: int, params: tuple[float, ...]) -> bytes:
+        self._offboard.pending = PendingCommand(command, params, now)
+        return self._command(command, params)
+
+    def _offboard_step(self, now: float) -> list[bytes]:
+        """Advance the handshake; only ever acts with Config.offboard true and Setpoint.arm true."""
+        ob = self._offboard
+        sp = self._setpoint
+        if not self.config.offboard or sp is None or self.autopilot is None or not self.link_up:
+            return []
+        comp = self.components[self.autopilot]
+        out: list[bytes] = []
+        if ob.pending is not None and now - ob.pending.sent_at > self.config.command_timeout_s:
+            pend = ob.pending
+            if pend.attempts >= self.config.command_retries:
+                ob.pending = None
+                self._set_offboard("refused", f"command {pend.command}: no ACK after {pend.attempts} tries")
+            else:
+                pend.attempts += 1
+                pend.sent_at = now
+                out.append(self._command(pend.command, pend.params, confirmation=pend.attempts - 1))
+        wants_arm = sp.get("arm") is True
+        if sp.get("phase") == "land" and ob.state in ("active", "arm", "mode", "streaming"):
+            if comp.armed and not ob.land_sent:
+                ob.land_sent = True
+                self._set_offboard("land_pending")
+                out.append(
+                    self._send_pending(now, mavlink.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, NAN, NAN, NAN, NAN))
+                )
+            return out
+        if ob.state == "idle":
+            if wants_arm and self._streaming():
+                ob.streamed = 0
+                self._set_offboard("streaming")
+        elif ob.state == "streaming":
+            if not wants_arm:
+                self._set_offboard("idle")
+            elif ob.streamed >= self.config.offboard_warmup:
+                if comp.px4_main_mode == PX4_MAIN_MODE_OFFBOARD:
+                    self._set_offboard("arm")
+                else:
+                    self._set_offboard("mode")
+                    out.append(
+                        self._send_pending(
+                            now,
+                            mavlink.MAV_CMD_DO_SET_MODE,
+                            (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(PX4_MAIN_MODE_OFFBOARD)),
+                        )
+                    )
+        elif ob.state == "mode" and not wants_arm and ob.pending is None:
+            self._set_offboard("idle")
+        if ob.state == "arm" and ob.pending is None:
+            if comp.armed:
+                self._set_offboard("active")
+            elif wants_arm:
+                out.append(self._send_pending(now, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,)))
+            else:
+                self._set_offboard("idle")
+        if ob.state == "refused" and not wants_arm:
+            self._offboard = Offboard()  # the user toggles arm to try again
+        return out
+
+    # -- status ------------------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        """A summary for Health's message and tests."""
+        ts = self.timesync
+        return {
+            "link_up": self.link_up,
+            "autopilot": self.autopilot,
+            "timesync_converged": ts.converged,
+            "timesync_offset_ms": None if ts.offset_ns is None else ts.offset_ns / 1e6,
+            "timesync_rtt_ms": None if ts.best_rtt_ns is None else ts.best_rtt_ns / 1e6,
+            "timesync_samples": ts.n_samples,
+            "offboard": self._offboard.state,
+            "offboard_reason": self._offboard.reason,
+        }
+
+    def health_state(self) -> tuple[str, str]:
+        """(state, message) for Health: ok only with a live link and a converged timesync."""
+        s = self.status()
+        ts = (
+            f"timesync offset {s['timesync_offset_ms']:.3f} ms rtt {s['timesync_rtt_ms']:.3f} ms"
+            if s["timesync_converged"]
+            else f"timesync not converged ({s['timesync_samples']} samples): PX4 uses arrival time"
+        )
+        if self.autopilot is None:
+            return "starting" if self.stats.counter(
+                "link_lost"
+            ) == 0 else "degraded", "no autopilot heartbeat"
+        if not self.link_up:
+            return "degraded", "autopilot link lost"
+        msg = f"autopilot {s['autopilot'][0]}/{s['autopilot'][1]}; {ts}; offboard {s['offboard']}"
+        return ("ok" if s["timesync_converged"] else "degraded"), msg
