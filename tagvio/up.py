@@ -50,7 +50,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
-import importlib.util
 import os
 import re
 import signal
@@ -320,10 +319,8 @@ def service_exists(service: str) -> bool:
     """True if ``tagvio run SERVICE`` has a module to run (router is built in)."""
     if service == "router":
         return True
-    try:
-        return importlib.util.find_spec(f"services.{service}.service") is not None
-    except ModuleNotFoundError:
-        return False
+    # by file, not by import: the children run from the repo, whatever this process's sys.path
+    return (REPO / "services" / service / "service.py").is_file()
 
 
 def _endpoint_addr(endpoint: str) -> tuple[str, int] | None:

@@ -1,0 +1,32 @@
+# One image for every tagvio service: `docker compose up` runs one container per service
+# (compose.yaml), each `tagvio run <service>`; the Zenoh router is the eclipse/zenoh image.
+# Build: docker build -t tagvio .     Run one service: docker run --rm tagvio tagvio run detector --help
+FROM python:3.11-slim-bookworm
+
+# libgl/libglib: OpenCV's and pupil-apriltags' shared-library needs on a slim base
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libglib2.0-0 libgl1 \
+    && rm -rf /var/lib/apt/lists/*
+
+ENV PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+WORKDIR /app
+# dependencies first (cached layer), then the code
+COPY pyproject.toml README.md ./
+RUN mkdir -p tagvio services \
+    && touch tagvio/__init__.py services/__init__.py \
+    && pip install . \
+    && pip uninstall -y tagvio
+COPY tagvio/ tagvio/
+COPY services/ services/
+COPY configs/ configs/
+COPY schemas/ schemas/
+RUN pip install --no-deps -e . && tagvio --version
+
+# run as an unprivileged user; /app/runs is where recordings and .rrd files go (a volume)
+RUN useradd --create-home --uid 1000 tagvio && mkdir -p /app/runs && chown tagvio /app/runs
+USER tagvio
+ENTRYPOINT []
+CMD ["tagvio", "--help"]
