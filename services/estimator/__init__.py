@@ -1,0 +1,1 @@
+"""Estimator service: per-frame body pose T_WB from tag detections (thesis methods + multitag)."""

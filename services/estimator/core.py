@@ -1,0 +1,368 @@
+"""The estimator core: per-tag body poses, the Estimator interface, VisionPose messages.
+
+Per tag i (DESIGN.md section 2)::
+
+    T_WB,i = T_WA,i · T_AC,i · T_CB        T_AC,i = inv(T_CA,i) from the Detections poses
+
+Everything here is pure (no Zenoh, no clocks read): an estimator takes a decoded
+``tagvio.Detections/1`` dict and the latest ``tagvio.Odometry/1`` (or None) and returns a
+``tagvio.VisionPose/1`` dict. compute_ms is the only wall-time figure (perf_counter).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tagvio.geometry import invert, pq_from_transform, quat_to_rot
+from tagvio.tagmap import SEED_CLASSES, TagMap
+from tagvio.wire import header
+
+F64 = NDArray[np.float64]
+VP = "tagvio.VisionPose/1"
+
+_SEED_SIZES = np.array([size for _, _, size in reversed(SEED_CLASSES)])  # S, M, L, XL
+
+
+def size_class_index(size: float) -> int:
+    """Index 0..3 (S, M, L, XL) of the seed size class nearest in log-size to ``size``."""
+    return int(np.argmin(np.abs(np.log(_SEED_SIZES) - math.log(size))))
+
+
+def size_weight(size: float, frame_weight: tuple[float, ...]) -> float:
+    """Thesis weight of a tag: frame_weight of its size class, area-proportional beyond XL/S.
+
+    Seed sizes get exactly frame_weight[class]. Other sizes (outside maps) are weighted by
+    area relative to the nearest class: w = fw[c] * (size / size_c)^2.
+    """
+    c = size_class_index(size)
+    return float(frame_weight[c]) * (size / float(_SEED_SIZES[c])) ** 2
+
+
+def quats_to_rots(q: F64) -> F64:
+    """Rotation matrices (N, 3, 3) of quaternions (N, 4) [w, x, y, z] (normalised here)."""
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    R = np.empty((len(q), 3, 3))
+    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
+    R[:, 0, 1] = 2 * (x * y - w * z)
+    R[:, 0, 2] = 2 * (x * z + w * y)
+    R[:, 1, 0] = 2 * (x * y + w * z)
+    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
+    R[:, 1, 2] = 2 * (y * z - w * x)
+    R[:, 2, 0] = 2 * (x * z - w * y)
+    R[:, 2, 1] = 2 * (y * z + w * x)
+    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
+
+
+def rots_to_quats(R: F64) -> F64:
+    """Quaternions (N, 4) [w, x, y, z], w >= 0, of rotation matrices (N, 3, 3) (Shepperd)."""
+    n = len(R)
+    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    tr = m00 + m11 + m22
+    cands = np.stack([tr, m00, m11, m22], axis=1)
+    k = np.argmax(cands, axis=1)
+    q = np.empty((n, 4))
+    for case in range(4):
+        sel = k == case
+        if not sel.any():
+            continue
+        r = R[sel]
+        if case == 0:
+            s = np.sqrt(1.0 + tr[sel]) * 2
+            q[sel] = np.stack(
+                [
+                    0.25 * s,
+                    (r[:, 2, 1] - r[:, 1, 2]) / s,
+                    (r[:, 0, 2] - r[:, 2, 0]) / s,
+                    (r[:, 1, 0] - r[:, 0, 1]) / s,
+                ],
+                1,
+            )
+        elif case == 1:
+            s = np.sqrt(1.0 + 2 * r[:, 0, 0] - tr[sel]) * 2
+            q[sel] = np.stack(
+                [
+                    (r[:, 2, 1] - r[:, 1, 2]) / s,
+                    0.25 * s,
+                    (r[:, 0, 1] + r[:, 1, 0]) / s,
+                    (r[:, 0, 2] + r[:, 2, 0]) / s,
+                ],
+                1,
+            )
+        elif case == 2:
+            s = np.sqrt(1.0 + 2 * r[:, 1, 1] - tr[sel]) * 2
+            q[sel] = np.stack(
+                [
+                    (r[:, 0, 2] - r[:, 2, 0]) / s,
+                    (r[:, 0, 1] + r[:, 1, 0]) / s,
+                    0.25 * s,
+                    (r[:, 1, 2] + r[:, 2, 1]) / s,
+                ],
+                1,
+            )
+        else:
+            s = np.sqrt(1.0 + 2 * r[:, 2, 2] - tr[sel]) * 2
+            q[sel] = np.stack(
+                [
+                    (r[:, 1, 0] - r[:, 0, 1]) / s,
+                    (r[:, 0, 2] + r[:, 2, 0]) / s,
+                    (r[:, 1, 2] + r[:, 2, 1]) / s,
+                    0.25 * s,
+                ],
+                1,
+            )
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q[q[:, 0] < 0] *= -1.0
+    return q
+
+
+def invert_many(T: F64) -> F64:
+    """Inverse of rigid transforms (N, 4, 4)."""
+    Ri = np.transpose(T[:, :3, :3], (0, 2, 1))
+    out = np.zeros_like(T)
+    out[:, :3, :3] = Ri
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", Ri, T[:, :3, 3])
+    out[:, 3, 3] = 1.0
+    return out
+
+
+@dataclass
+class ObsSet:
+    """The map tags of one Detections message, struct-of-arrays (N tags, ids ascending).
+
+    Attributes:
+        ids, sizes, weights: (N,) id, map size (m), thesis size weight.
+        T_WA: (N, 4, 4) tag poses in the map.
+        corners_world: (N, 4, 3) map-frame corners, C library order.
+        corners_undist: (N, 4, 2) undistorted pixels (NaN where the message had none).
+        T_CA: (N, 2, 4, 4) IPPE solutions best first; errs (N, 2) their RMS px (inf = none).
+        T_WB: (N, 4, 4) body pose from the best solution (valid where has_pose).
+        has_pose: (N,) bool. ambiguity: (N,) err_best / err_alt (1 = fully ambiguous).
+        n_tags: tags in the message (including ids not in the map).
+    """
+
+    ids: NDArray[np.int64]
+    sizes: F64
+    weights: F64
+    T_WA: F64
+    corners_world: F64
+    corners_undist: F64
+    T_CA: F64
+    errs: F64
+    T_WB: F64
+    has_pose: NDArray[np.bool_]
+    ambiguity: F64
+    n_tags: int
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def body_pq(self) -> tuple[F64, F64]:
+        """Positions (N, 3) and quaternions (N, 4) of T_WB (rows without a pose are junk)."""
+        if len(self) == 0:
+            return np.zeros((0, 3)), np.zeros((0, 4))
+        return self.T_WB[:, :3, 3].copy(), rots_to_quats(self.T_WB[:, :3, :3])
+
+
+class MapCache:
+    """Per-map arrays looked up by id (T_WA, corners, size) so each frame does no map math."""
+
+    def __init__(self, tag_map: TagMap, frame_weight: tuple[float, ...]) -> None:
+        self.tag_map = tag_map
+        self._entries: dict[int, tuple[float, float, F64, F64]] = {}
+        for tag in tag_map:
+            self._entries[tag.id] = (
+                tag.size,
+                size_weight(tag.size, frame_weight),
+                np.asarray(tag.T_WA, dtype=np.float64),
+                tag.corners_world(),
+            )
+
+    def get(self, tag_id: int) -> tuple[float, float, F64, F64] | None:
+        """(size, weight, T_WA, corners_world) or None."""
+        return self._entries.get(tag_id)
+
+
+def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
+    """The map tags of a Detections message as an ObsSet.
+
+    Tags not in the map are skipped (they have no T_WA). A detection whose ``size_m``
+    differs from the map's has its IPPE translations rescaled to the map size (a planar
+    square's pose scales linearly with its size).
+    """
+    tags = det.get("tags") or []
+    rows = []
+    for t in tags:
+        e = cache.get(int(t["id"]))
+        if e is not None:
+            rows.append((int(t["id"]), e, t))
+    rows.sort(key=lambda r: r[0])
+    n = len(rows)
+    ids = np.array([r[0] for r in rows], dtype=np.int64)
+    sizes = np.array([r[1][0] for r in rows], dtype=np.float64)
+    weights = np.array([r[1][1] for r in rows], dtype=np.float64)
+    T_WA = np.array([r[1][2] for r in rows]).reshape(n, 4, 4)
+    cw = np.array([r[1][3] for r in rows]).reshape(n, 4, 3)
+    und = np.full((n, 4, 2), np.nan)
+    ident = [1.0, 0.0, 0.0, 0.0]
+    zero3 = [0.0, 0.0, 0.0]
+    pl: list[list[float]] = []
+    ql: list[list[float]] = []
+    el: list[float] = []
+    scales: list[float] = []
+    amb = np.zeros(n)
+    for i, (_, e, t) in enumerate(rows):
+        c = t.get("corners_undist_px")
+        if c is not None:
+            und[i] = c
+        sd = t.get("size_m")
+        scales.append(e[0] / float(sd) if sd else 1.0)
+        poses = t.get("poses") or []
+        for k in range(2):
+            if k < len(poses):
+                pose = poses[k]
+                pl.append(pose["p"])
+                ql.append(pose["q"])
+                el.append(pose["reproj_err_px"])
+            else:
+                pl.append(zero3)
+                ql.append(ident)
+                el.append(np.inf)
+        a = t.get("ambiguity_ratio")
+        if a is None:
+            e0, e1 = el[-2], el[-1]
+            a = e0 / e1 if np.isfinite(e1) and e1 > 0 else 0.0
+        amb[i] = a
+    ps = np.array(pl, dtype=np.float64).reshape(n, 2, 3) * np.array(scales).reshape(n, 1, 1)
+    qs = np.array(ql, dtype=np.float64).reshape(n, 2, 4)
+    errs = np.array(el, dtype=np.float64).reshape(n, 2)
+    T_CA = np.zeros((n, 2, 4, 4))
+    if n:
+        T_CA[:, :, :3, :3] = quats_to_rots(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
+    T_CA[:, :, :3, 3] = ps
+    T_CA[:, :, 3, 3] = 1.0
+    has_pose = np.isfinite(errs[:, 0])
+    T_WB = np.zeros((n, 4, 4))
+    if n:
+        T_WB = T_WA @ invert_many(T_CA[:, 0]) @ T_CB
+    return ObsSet(ids, sizes, weights, T_WA, cw, und, T_CA, errs, T_WB, has_pose, amb, len(tags))
+
+
+@dataclass
+class Candidate:
+    """A per-tag body pose and its verdict, as published in VisionPose.candidates."""
+
+    id: int
+    size: float
+    weight: float
+    p: F64
+    q: F64
+    inlier: bool = True
+    reason: str = ""
+
+    def to_msg(self) -> dict[str, Any]:
+        """The wire form."""
+        return {
+            "id": self.id,
+            "p": self.p.tolist(),
+            "q": self.q.tolist(),
+            "inlier": bool(self.inlier),
+            "reason": self.reason[:128],
+            "size_m": float(self.size),
+            "weight": float(self.weight),
+        }
+
+
+def body_pose(T_WA: F64, T_CA: F64, T_CB: F64) -> F64:
+    """T_WB = T_WA · inv(T_CA) · T_CB."""
+    return T_WA @ invert(T_CA) @ T_CB
+
+
+def candidates_of(obs: ObsSet) -> list[Candidate]:
+    """One Candidate (inlier, no reason yet) per observation with a pose."""
+    p, q = obs.body_pq()
+    return [
+        Candidate(int(obs.ids[i]), float(obs.sizes[i]), float(obs.weights[i]), p[i], q[i])
+        for i in range(len(obs))
+        if obs.has_pose[i]
+    ]
+
+
+@dataclass
+class PoseOut:
+    """What an estimator decided for one frame (turned into a VisionPose by :func:`vision_pose`)."""
+
+    valid: bool = False
+    p: F64 = field(default_factory=lambda: np.zeros(3))
+    q: F64 = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    cov: F64 = field(default_factory=lambda: np.zeros((6, 6)))
+    quality: int = -1
+    n_used: int = 0
+    n_tags: int = 0
+    candidates: list[Candidate] = field(default_factory=list)
+
+
+def vision_pose(
+    det: dict[str, Any], estimator: str, out: PoseOut, *, reset_counter: int, compute_ms: float
+) -> dict[str, Any]:
+    """A VisionPose/1 dict stamped with the detections' capture time (seq/source set by the caller)."""
+    msg = header(VP, stamp_ns=int(det.get("stamp_ns", 0)), seq=int(det.get("seq", 0)), source=estimator)
+    cov = np.asarray(out.cov, dtype=np.float64)
+    if out.valid:
+        cov = 0.5 * (cov + cov.T)
+        if not np.all(np.isfinite(cov)):
+            cov = np.diag([1.0] * 6)
+    else:
+        cov = np.zeros((6, 6))
+    msg.update(
+        estimator=estimator[:64],
+        valid=bool(out.valid),
+        p=[float(v) for v in (out.p if out.valid else np.zeros(3))],
+        q=[float(v) for v in (out.q if out.valid else np.array([1.0, 0, 0, 0]))],
+        cov=[float(v) for v in cov.reshape(-1)],
+        quality=int(out.quality if out.valid else -1),
+        n_used=int(out.n_used),
+        n_tags=int(out.n_tags),
+        reset_counter=int(reset_counter) % 256,
+        compute_ms=float(max(0.0, compute_ms)),
+        candidates=[c.to_msg() for c in out.candidates],
+    )
+    return msg
+
+
+class Estimator(Protocol):
+    """What every method implements: one VisionPose per Detections message."""
+
+    name: str
+
+    def update(self, det: dict[str, Any], ekf: dict[str, Any] | None) -> dict[str, Any]:
+        """Estimate T_WB for one frame; ``ekf`` is the latest Odometry/1 or None."""
+        ...
+
+    def reset(self) -> None:
+        """Forget all temporal state."""
+        ...
+
+
+def pose_of(msg: dict[str, Any]) -> tuple[F64, F64]:
+    """(p, q) of a VisionPose or Odometry dict."""
+    return np.asarray(msg["p"], dtype=np.float64), np.asarray(msg["q"], dtype=np.float64)
+
+
+def rotvec_between(q_ref: F64, q: F64) -> F64:
+    """Small-angle vector (map axes) of R(q) · R(q_ref)^T."""
+    from scipy.spatial.transform import Rotation
+
+    R = quat_to_rot(q) @ quat_to_rot(q_ref).T
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def T_pq(T: F64) -> tuple[F64, F64]:
+    """(p, q) of a transform (alias kept short for the methods)."""
+    return pq_from_transform(T)

@@ -1,0 +1,498 @@
+"""``multitag``: one pose from all corners of all tags at once (joint PnP over the map).
+
+1. Hypotheses: both IPPE solutions T_CA of every tag, as T_CW = T_CA · inv(T_WA), plus
+   the previous pose when it is recent; each is scored by a truncated squared
+   reprojection error over the corners of ALL tags (min(r^2, reject_px^2)), so a wrong
+   hypothesis or a misdecoded tag cannot win by being consistent with itself alone.
+2. Refinement: Levenberg-Marquardt on the 6 parameters of T_CW (left perturbation
+   X_C' = exp([dθ]) X_C + dt), analytic Jacobian, robust loss (Huber or Cauchy, IRLS).
+3. Rejection: a tag whose worst corner stays more than ``reject_px`` from the joint
+   solution is rejected with a reason (one corner off: occluded or displaced corner;
+   all corners off: misdecoded id or wrong map entry); the inliers are re-solved with
+   plain least squares (the maximum-likelihood estimate under Gaussian corner noise).
+4. Covariance: (J^T J)^-1 sigma_px^2 for (dt, dθ), propagated to (x, y, z, rx, ry, rz)
+   of T_WB (rotation as small angles about the map axes).
+5. Ambiguity: with one or two inlier tags the best alternative hypothesis is refined too;
+   if its error is comparable (ratio above ambiguity_ratio_max) the previous pose decides
+   (quality capped at 30) or, without one, no pose is published.
+6. Optional temporal stage (``temporal: fir | cv``) and a jump gate; reset_counter counts
+   re-initialisations (first pose after a gap > prior_max_age_s) and jumps.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.estimator.config import Params
+from services.estimator.core import (
+    MapCache,
+    PoseOut,
+    candidates_of,
+    invert_many,
+    observations,
+    vision_pose,
+)
+from services.estimator.detections import ippe_square
+from services.estimator.fir import Fir
+from tagvio.camera_model import CameraModel
+from tagvio.geometry import invert, quat_angle, rot_to_quat
+from tagvio.tagmap import TagMap
+
+F64 = NDArray[np.float64]
+NAME = "multitag"
+
+
+def exp_so3(w: F64) -> F64:
+    """Rotation matrix of a rotation vector (Rodrigues)."""
+    th = float(np.sqrt(w @ w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + (np.sin(th) / th) * K + ((1 - np.cos(th)) / (th * th)) * (K @ K)
+
+
+def skew(v: F64) -> F64:
+    """3x3 cross-product matrix [v]x."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+class Projector:
+    """Pinhole projection in the (undistorted) K, residuals and the analytic Jacobian."""
+
+    def __init__(self, K: F64) -> None:
+        self.fx, self.fy = float(K[0, 0]), float(K[1, 1])
+        self.cx, self.cy = float(K[0, 2]), float(K[1, 2])
+
+    def residuals(self, R: F64, t: F64, X: F64, U: F64) -> tuple[F64, F64]:
+        """(r (M, 2) = projection - observation in px, X_C (M, 3))."""
+        Xc = X @ R.T + t
+        z = Xc[:, 2]
+        zs = np.where(z > 1e-9, z, 1e-9)
+        r = np.empty((len(X), 2))
+        r[:, 0] = self.fx * Xc[:, 0] / zs + self.cx - U[:, 0]
+        r[:, 1] = self.fy * Xc[:, 1] / zs + self.cy - U[:, 1]
+        return r, Xc
+
+    def jacobian(self, Xc: F64) -> F64:
+        """D r / d (dt, dθ): (M, 2, 6)."""
+        x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+        iz = 1.0 / z
+        iz2 = iz * iz
+        M = len(Xc)
+        J = np.empty((M, 2, 6))
+        fx, fy = self.fx, self.fy
+        # d proj / d Xc
+        a0, a2 = fx * iz, -fx * x * iz2
+        b1, b2 = fy * iz, -fy * y * iz2
+        J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = a0, 0.0, a2
+        J[:, 1, 0], J[:, 1, 1], J[:, 1, 2] = 0.0, b1, b2
+        # d Xc / d dθ = -[Xc]x  ->  columns: (0, z, -y), (-z, 0, x), (y, -x, 0)
+        J[:, 0, 3] = a2 * y
+        J[:, 0, 4] = a0 * z - a2 * x
+        J[:, 0, 5] = -a0 * y
+        J[:, 1, 3] = -b1 * z + b2 * y
+        J[:, 1, 4] = -b2 * x
+        J[:, 1, 5] = b1 * x
+        return J
+
+
+def _rho_w(s: F64, loss: str, k: float) -> tuple[F64, F64]:
+    """Robust cost rho(s) and IRLS weight w(s) of corner residual norms s."""
+    if loss == "huber":
+        quad = s <= k
+        rho = np.where(quad, 0.5 * s * s, k * (s - 0.5 * k))
+        w = np.where(quad, 1.0, k / np.maximum(s, 1e-12))
+    elif loss == "cauchy":
+        u = (s / k) ** 2
+        rho = 0.5 * k * k * np.log1p(u)
+        w = 1.0 / (1.0 + u)
+    else:
+        rho, w = 0.5 * s * s, np.ones_like(s)
+    return rho, w
+
+
+def solve_pose(
+    proj: Projector,
+    R: F64,
+    t: F64,
+    X: F64,
+    U: F64,
+    *,
+    loss: str = "none",
+    scale: float = 1.0,
+    max_iter: int = 10,
+) -> tuple[F64, F64, F64]:
+    """Levenberg-Marquardt refinement of T_CW (R, t) on world points X and pixels U.
+
+    Points behind the camera get zero weight and a constant penalty (they cannot pull the
+    solution, and a step that moves more points behind costs more). Returns (R, t, r)
+    with r the final residuals (M, 2).
+    """
+    big = 1e4 * scale
+
+    def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64, float]:
+        r, Xc = proj.residuals(R, t, X, U)
+        front = Xc[:, 2] > 1e-6
+        s = np.sqrt((r * r).sum(axis=1))
+        s = np.where(front, s, big)
+        rho, w = _rho_w(s, loss, scale)
+        w = np.where(front, w, 0.0)
+        return r, Xc, w, float(rho.sum())
+
+    r, Xc, w, cost = evaluate(R, t)
+    lam = 1e-4
+    for _ in range(max_iter):
+        front = Xc[:, 2] > 1e-6
+        if front.sum() < 3:
+            break
+        J = proj.jacobian(np.where(front[:, None], Xc, 1.0)).reshape(-1, 6)
+        Jw = J * np.repeat(w, 2)[:, None]
+        H = Jw.T @ J
+        g = Jw.T @ r.reshape(-1)
+        step_ok = False
+        while lam < 1e8:
+            A = H + lam * np.diag(np.diag(H) + 1e-12)
+            try:
+                d = -np.linalg.solve(A, g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            dR = exp_so3(d[3:])
+            R2 = dR @ R
+            t2 = dR @ t + d[:3]
+            r2, Xc2, w2, cost2 = evaluate(R2, t2)
+            if cost2 <= cost:
+                step_ok = True
+                break
+            lam *= 10
+        if not step_ok:
+            break
+        done = cost - cost2 <= 1e-10 * max(cost, 1e-30) or float(d @ d) < 1e-18
+        R, t, r, Xc, w, cost = R2, t2, r2, Xc2, w2, cost2
+        lam = max(lam * 0.1, 1e-9)
+        if done:
+            break
+    return R, t, r
+
+
+def _orthonormal(R: F64) -> F64:
+    U, _, Vt = np.linalg.svd(R)
+    Rn = U @ Vt
+    if np.linalg.det(Rn) < 0:
+        Rn = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+    return Rn
+
+
+class ConstantVelocity:
+    """Per-axis constant-velocity Kalman filter on position (white-acceleration model)."""
+
+    def __init__(self, accel_sigma: float) -> None:
+        self.q = accel_sigma**2
+        self.x: F64 | None = None  # (6,) p, v
+        self.P = np.zeros((6, 6))
+        self.stamp = 0
+
+    def reset(self) -> None:
+        """Forget the state."""
+        self.x = None
+
+    def update(self, stamp_ns: int, p: F64, Rp: F64) -> tuple[F64, F64]:
+        """Filter one position measurement with covariance Rp; returns (p, cov_p)."""
+        if self.x is None or stamp_ns <= self.stamp:
+            self.x = np.concatenate([p, np.zeros(3)])
+            self.P = np.zeros((6, 6))
+            self.P[:3, :3] = Rp
+            self.P[3:, 3:] = np.eye(3) * 1.0
+            self.stamp = stamp_ns
+            return p.copy(), Rp.copy()
+        dt = (stamp_ns - self.stamp) * 1e-9
+        self.stamp = stamp_ns
+        F = np.eye(6)
+        F[:3, 3:] = np.eye(3) * dt
+        G = np.zeros((6, 3))
+        G[:3] = np.eye(3) * 0.5 * dt * dt
+        G[3:] = np.eye(3) * dt
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + self.q * (G @ G.T)
+        S = self.P[:3, :3] + Rp
+        Kg = self.P[:, :3] @ np.linalg.inv(S)
+        self.x = self.x + Kg @ (p - self.x[:3])
+        self.P = self.P - Kg @ self.P[:3, :]
+        return self.x[:3].copy(), self.P[:3, :3].copy()
+
+
+class MultiTagEstimator:
+    """Joint multi-tag pose (see the module docstring)."""
+
+    name = NAME
+
+    def __init__(self, tag_map: TagMap, T_BC: F64, camera: CameraModel | None, params: Params) -> None:
+        self.params = params
+        self.cache = MapCache(tag_map, params.frame_weight)
+        self.T_BC = np.asarray(T_BC, dtype=np.float64)
+        self.T_CB = invert(self.T_BC)
+        self.camera = camera
+        self.proj = None if camera is None else Projector(camera.K)
+        self.reset_counter = 0
+        self.prev: tuple[int, F64, F64] | None = None  # (stamp, R_CW, t_CW)
+        self.had_pose = False
+        self.fir = Fir(params.fir_weight, params.fir_reset_gap_s)
+        self.cv = ConstantVelocity(params.cv_accel_sigma)
+        self.last_flags: list[str] = []
+
+    def set_camera(self, camera: CameraModel) -> None:
+        """Use this camera (e.g. once CameraInfo arrives)."""
+        self.camera = camera
+        self.proj = Projector(camera.K)
+
+    def reset(self) -> None:
+        """Forget the previous pose and the temporal state."""
+        self.prev = None
+        self.fir.reset()
+        self.cv.reset()
+
+    # -- helpers ---------------------------------------------------------------------
+
+    def _fill_poses(self, det: dict[str, Any]) -> dict[str, Any]:
+        """Compute IPPE solutions for tags that came without them (needs the camera)."""
+        tags = det.get("tags") or []
+        if self.camera is None or all(t.get("poses") for t in tags):
+            return det
+        new_tags = []
+        for t in tags:
+            e = self.cache.get(int(t["id"]))
+            if not t.get("poses") and e is not None and t.get("corners_undist_px") is not None:
+                t = {
+                    **t,
+                    "poses": ippe_square(np.asarray(t["corners_undist_px"]), e[0], self.camera.K),
+                    "size_m": e[0],
+                }
+            new_tags.append(t)
+        return {**det, "tags": new_tags}
+
+    def _fresh_prev(self, stamp: int) -> tuple[int, F64, F64] | None:
+        if self.prev is None:
+            return None
+        age = (stamp - self.prev[0]) * 1e-9
+        return self.prev if 0 <= age <= self.params.prior_max_age_s else None
+
+    # -- the estimate ------------------------------------------------------------------
+
+    def update(self, det: dict[str, Any], ekf: dict[str, Any] | None) -> dict[str, Any]:
+        """One VisionPose from one Detections message (ekf is not used by this method)."""
+        t0 = time.perf_counter()
+        flags: list[str] = []
+        self.last_flags = flags
+        stamp = int(det.get("stamp_ns", 0))
+        det = self._fill_poses(det)
+        obs = observations(det, self.cache, self.T_CB)
+        cands = candidates_of(obs)
+        out = PoseOut(n_tags=obs.n_tags, candidates=cands)
+        by_id = {c.id: c for c in cands}
+
+        def finish(out: PoseOut) -> dict[str, Any]:
+            return vision_pose(
+                det,
+                self.name,
+                out,
+                reset_counter=self.reset_counter,
+                compute_ms=(time.perf_counter() - t0) * 1e3,
+            )
+
+        usable = (
+            np.nonzero(np.isfinite(obs.corners_undist).all(axis=(1, 2)))[0] if len(obs) else np.zeros(0, int)
+        )
+        if self.proj is None:
+            for c in cands:
+                c.inlier, c.reason = False, "multitag: no camera model yet"
+            flags.append("no_camera")
+            return finish(out)
+        if len(usable) == 0:
+            return finish(out)
+        p = self.params
+        proj = self.proj
+        X = obs.corners_world[usable].reshape(-1, 3)
+        U = obs.corners_undist[usable].reshape(-1, 2)
+        n_u = len(usable)
+
+        # 1. hypotheses: T_CW = T_CA · inv(T_WA) for both IPPE solutions of every tag
+        has = np.isfinite(obs.errs[usable])  # (n, 2)
+        T_AW = invert_many(obs.T_WA[usable])
+        hyp = (obs.T_CA[usable] @ T_AW[:, None]).reshape(-1, 4, 4)[has.reshape(-1)]
+        prev = self._fresh_prev(stamp)
+        if prev is not None:
+            Tp = np.eye(4)
+            Tp[:3, :3], Tp[:3, 3] = prev[1], prev[2]
+            hyp = np.concatenate([hyp, Tp[None]])
+        if len(hyp) == 0:
+            return finish(out)
+        Xc = hyp[:, :3, :3] @ X.T + hyp[:, :3, 3:4]  # (H, 3, M)
+        z = Xc[:, 2]
+        zs = np.where(z > 1e-9, z, 1e-9)
+        du = proj.fx * Xc[:, 0] / zs + proj.cx - U[:, 0]
+        dv = proj.fy * Xc[:, 1] / zs + proj.cy - U[:, 1]
+        c2 = p.reject_px**2
+        e2 = np.where(z > 1e-9, np.minimum(du * du + dv * dv, c2), c2)
+        score = e2.sum(axis=1)
+        best = int(np.argmin(score))
+        R0, t0v = hyp[best, :3, :3], hyp[best, :3, 3]
+
+        # 2. robust refinement on all usable corners
+        R, t, r = solve_pose(
+            proj, R0, t0v, X, U, loss=p.robust_loss, scale=p.robust_scale_px, max_iter=p.max_iter
+        )
+
+        # 3. reject inconsistent tags, re-solve the inliers with plain least squares
+        inl = np.ones(n_u, dtype=bool)
+        reasons: dict[int, str] = {}
+        front = (proj.residuals(R, t, X, U)[1][:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
+        for _ in range(n_u):
+            s = np.sqrt((r * r).sum(axis=1)).reshape(n_u, 4)
+            worst = np.where(front, s.max(axis=1), np.inf)
+            bad = inl & (worst > p.reject_px)
+            if not bad.any():
+                break
+            if bad.sum() >= inl.sum():
+                for i in np.nonzero(bad)[0]:
+                    reasons[i] = self._reason(s[i], p.reject_px)
+                inl[:] = False
+                break
+            # gross offenders all at once, marginal ones one at a time (worst first):
+            # one bad tag can drag good ones a little off before it is removed
+            gross = bad & (worst > 3.0 * p.reject_px)
+            drop = np.nonzero(gross)[0] if gross.any() else [int(np.argmax(np.where(bad, worst, -1.0)))]
+            for i in drop:
+                reasons[int(i)] = self._reason(s[i], p.reject_px)
+                inl[i] = False
+            sel = np.repeat(inl, 4)
+            R, t, _ = solve_pose(
+                proj, R, t, X[sel], U[sel], loss=p.robust_loss, scale=p.robust_scale_px, max_iter=p.max_iter
+            )
+            r, Xc_all = proj.residuals(R, t, X, U)
+            front = (Xc_all[:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
+        for i, why in reasons.items():
+            c = by_id.get(int(obs.ids[usable[i]]))
+            if c is not None:
+                c.inlier, c.reason = False, why
+        if not inl.any():
+            flags.append("no_consistent_tags")
+            return finish(out)
+        sel = np.repeat(inl, 4)
+        Xi, Ui = X[sel], U[sel]
+        R, t, r_in = solve_pose(proj, R, t, Xi, Ui, loss="none", max_iter=p.max_iter)
+        n_in = int(inl.sum())
+
+        # 5. ambiguity with few tags: refine the best alternative hypothesis
+        quality_cap = 100
+        if n_in <= 2:
+            rms = float(np.sqrt(np.mean((r_in * r_in).sum(axis=1))))
+            alt = None
+            order = np.argsort(score)
+            for h in order:
+                Rh = hyp[h, :3, :3]
+                if np.arccos(np.clip((np.trace(Rh.T @ R) - 1) / 2, -1, 1)) > np.radians(5):
+                    alt = h
+                    break
+            ambiguous = False
+            if alt is not None:
+                Ra, ta, ra = solve_pose(
+                    proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter
+                )
+                rms_a = float(np.sqrt(np.mean((ra * ra).sum(axis=1))))
+                ang = np.arccos(np.clip((np.trace(Ra.T @ R) - 1) / 2, -1, 1))
+                if ang > np.radians(5) and rms / max(rms_a, 1e-12) > p.ambiguity_ratio_max:
+                    ambiguous = True
+                    if prev is not None:
+                        d_best = np.arccos(np.clip((np.trace(prev[1].T @ R) - 1) / 2, -1, 1))
+                        d_alt = np.arccos(np.clip((np.trace(prev[1].T @ Ra) - 1) / 2, -1, 1))
+                        if d_alt < d_best:
+                            R, t, r_in = Ra, ta, ra
+                        quality_cap = 30
+                        flags.append("ambiguity_resolved_by_prior")
+            if ambiguous and prev is None:
+                for i in np.nonzero(inl)[0]:
+                    c = by_id.get(int(obs.ids[usable[i]]))
+                    if c is not None:
+                        c.reason = "multitag: ambiguous (two poses fit), no previous pose"
+                flags.append("ambiguous_no_prior")
+                out.n_used = 0
+                return finish(out)
+
+        R = _orthonormal(R)
+        # 4. covariance of (dt, dθ) -> (p_WB, φ_W)
+        Xc_in = Xi @ R.T + t
+        J = proj.jacobian(Xc_in).reshape(-1, 6)
+        H = J.T @ J
+        try:
+            cov_d = np.linalg.inv(H) * p.sigma_px**2
+        except np.linalg.LinAlgError:
+            cov_d = np.eye(6)
+        RT = R.T
+        p_CB = self.T_CB[:3, 3]
+        A = np.zeros((6, 6))
+        A[:3, :3] = -RT
+        A[:3, 3:] = RT @ skew(p_CB)
+        A[3:, 3:] = -RT
+        cov = A @ cov_d @ A.T
+        T_WC = np.eye(4)
+        T_WC[:3, :3], T_WC[:3, 3] = RT, -RT @ t
+        T_WB = T_WC @ self.T_CB
+        pos = T_WB[:3, 3].copy()
+        q = rot_to_quat(T_WB[:3, :3])
+
+        # 6. re-initialisation / jump gate, temporal stage
+        if prev is None:
+            if self.had_pose:
+                self.reset_counter += 1
+                self.fir.reset()
+                self.cv.reset()
+        elif p.jump_gate_m > 0 or p.jump_gate_rad > 0:
+            T_WCp = np.eye(4)
+            T_WCp[:3, :3], T_WCp[:3, 3] = prev[1].T, -prev[1].T @ prev[2]
+            T_WBp = T_WCp @ self.T_CB
+            jump_p = float(np.linalg.norm(T_WBp[:3, 3] - pos))
+            jump_r = quat_angle(rot_to_quat(T_WBp[:3, :3]), q)
+            if (p.jump_gate_m > 0 and jump_p > p.jump_gate_m) or (
+                p.jump_gate_rad > 0 and jump_r > p.jump_gate_rad
+            ):
+                self.reset_counter += 1
+                self.fir.reset()
+                self.cv.reset()
+                flags.append("jump")
+        self.prev = (stamp, R.copy(), t.copy())
+        self.had_pose = True
+        if p.temporal == "fir":
+            pos, q = self.fir.push(stamp, pos, q)
+        elif p.temporal == "cv":
+            pos, cpos = self.cv.update(stamp, pos, cov[:3, :3])
+            cov[:3, :3] = cpos
+            cov[:3, 3:] = 0.0
+            cov[3:, :3] = 0.0
+
+        rms = float(np.sqrt(np.mean((r_in * r_in).sum(axis=1))))
+        n_corners = 4 * n_in
+        qual = 100.0 * min(1.0, n_corners / 12.0) * min(1.0, 2.0 * p.sigma_px / max(rms, 2.0 * p.sigma_px))
+        for i in range(n_u):
+            c = by_id.get(int(obs.ids[usable[i]]))
+            if c is not None and inl[i]:
+                c.inlier, c.reason = True, ""
+        out.valid = True
+        out.p, out.q, out.cov = pos, q, cov
+        out.n_used = n_in
+        out.quality = int(np.clip(round(min(qual, quality_cap)), 1, 100))
+        return finish(out)
+
+    @staticmethod
+    def _reason(s: F64, thr: float) -> str:
+        off = s > thr
+        if off.sum() == 1:
+            k = int(np.argmax(s))
+            return f"multitag: corner {k} off by {s[k]:.1f} px (> {thr:g}): occluded or displaced corner"
+        return f"multitag: corners {s.mean():.1f} px from the joint pose (> {thr:g}): misdecoded id or wrong map entry"
+
+
+ESTIMATOR = MultiTagEstimator

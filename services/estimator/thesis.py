@@ -1,0 +1,125 @@
+"""The thesis' pipeline (section 3.6): per-tag body poses -> outlier filters -> weighted means.
+
+A thesis estimator is a chain of filters (``two-size+iqr``: just_two_size, then the IQR,
+the V3 order), then the size-weighted translation mean (eq. 15) and Markley's quaternion
+mean (eq. 16) over the surviving tags. Each filter lives in its own file under
+``methods/`` and marks candidates as outliers with a reason; it never deletes them, so
+the viewer can show what was rejected and why.
+
+Reported covariance: the weighted spread of the inlier positions (and rotations) divided
+by the effective sample count, floored by pos_sigma_floor_m / rot_sigma_floor_rad. It is
+an empirical figure, not a propagated one (multitag gives the propagated one).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from services.estimator.config import Params
+from services.estimator.core import (
+    Candidate,
+    MapCache,
+    PoseOut,
+    candidates_of,
+    observations,
+    vision_pose,
+)
+from tagvio.geometry import invert, weighted_mean_position, weighted_mean_quaternion
+from tagvio.tagmap import TagMap
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class FilterContext:
+    """What a filter may look at besides the candidates."""
+
+    params: Params
+    stamp_ns: int
+    ekf: dict[str, Any] | None
+    previous: tuple[int, F64, F64] | None  # (stamp_ns, p, q) of the last output pose
+    flags: list[str] = field(default_factory=list)  # anomalies (counted in Health by the service)
+
+
+class Filter(Protocol):
+    """An outlier filter: marks ``inlier=False`` with a reason on the candidates it rejects."""
+
+    name: str
+
+    def apply(self, cands: list[Candidate], ctx: FilterContext) -> None:
+        """Judge the candidates that are still inliers."""
+        ...
+
+
+def active(cands: list[Candidate]) -> list[Candidate]:
+    """The candidates still marked inlier."""
+    return [c for c in cands if c.inlier]
+
+
+def small_angles(Q: F64, q: F64) -> F64:
+    """Small-angle vectors (N, 3), map axes, of R(Q_i) R(q)^T: 2 * vec(Q_i ⊗ q*) sign-aligned."""
+    w0, v0 = q[0], q[1:]
+    w1, v1 = Q[:, 0], Q[:, 1:]
+    # (w1, v1) ⊗ (w0, -v0)
+    w = w1 * w0 + v1 @ v0
+    v = -w1[:, None] * v0 + w0 * v1 - np.cross(v1, v0)
+    return 2.0 * v * np.sign(np.where(w == 0, 1.0, w))[:, None]
+
+
+class ThesisEstimator:
+    """Filters in sequence, then the weighted means (thesis eq. 15 and 16)."""
+
+    def __init__(self, name: str, filters: list[Filter], tag_map: TagMap, T_BC: F64, params: Params) -> None:
+        self.name = name
+        self.filters = filters
+        self.params = params
+        self.cache = MapCache(tag_map, params.frame_weight)
+        self.T_CB = invert(T_BC)
+        self.previous: tuple[int, F64, F64] | None = None
+        self.last_flags: list[str] = []
+
+    def reset(self) -> None:
+        """Forget the previous pose."""
+        self.previous = None
+
+    def update(self, det: dict[str, Any], ekf: dict[str, Any] | None) -> dict[str, Any]:
+        """One VisionPose from one Detections message."""
+        t0 = time.perf_counter()
+        obs = observations(det, self.cache, self.T_CB)
+        cands = candidates_of(obs)
+        stamp = int(det.get("stamp_ns", 0))
+        ctx = FilterContext(self.params, stamp, ekf, self.previous)
+        out = PoseOut(n_tags=obs.n_tags, candidates=cands)
+        for f in self.filters:
+            if cands:
+                f.apply(cands, ctx)
+        keep = active(cands)
+        if keep:
+            w = np.array([c.weight for c in keep])
+            P = np.array([c.p for c in keep])
+            Q = np.array([c.q for c in keep])
+            p = weighted_mean_position(P, w)
+            q = weighted_mean_quaternion(Q, w)
+            out.valid, out.p, out.q, out.n_used = True, p, q, len(keep)
+            out.cov = self._spread(P, Q, w, p, q)
+            out.quality = int(np.clip(round(100 * (1 - np.exp(-len(keep) / 3.0))), 1, 100))
+            self.previous = (stamp, p, q)
+        self.last_flags = ctx.flags
+        return vision_pose(det, self.name, out, reset_counter=0, compute_ms=(time.perf_counter() - t0) * 1e3)
+
+    def _spread(self, P: F64, Q: F64, w: F64, p: F64, q: F64) -> F64:
+        W = w.sum()
+        n_eff = W * W / float((w * w).sum())
+        dp = P - p
+        Sp = (w[:, None, None] * dp[:, :, None] * dp[:, None, :]).sum(axis=0) / W
+        dr = small_angles(Q, q)
+        Sr = (w[:, None, None] * dr[:, :, None] * dr[:, None, :]).sum(axis=0) / W
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = Sp / n_eff + np.eye(3) * self.params.pos_sigma_floor_m**2
+        cov[3:, 3:] = Sr / n_eff + np.eye(3) * self.params.rot_sigma_floor_rad**2
+        return cov
