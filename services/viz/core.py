@@ -169,35 +169,50 @@ def _tag_atlas(tag_map: TagMap, cell_px: int) -> tuple[NDArray[np.uint8], dict[i
     return np.repeat(atlas[:, :, None], 3, axis=2), uv
 
 
-def tag_map_mesh(tag_map: TagMap, cell_px: int = 4) -> rr.Mesh3D:
-    """The whole map as one textured mesh: one quad of the printed tag (with its margin) per tag.
+def tag_quads(
+    tag_map: TagMap, cell_px: int = 4
+) -> tuple[
+    NDArray[np.float32], NDArray[np.uint32], NDArray[np.float32], NDArray[np.float32], NDArray[np.uint8]
+]:
+    """One quad of the printed tag (with its margin) per tag: vertices, triangles, uv, normals, atlas.
 
     The quad spans the printed width (tag size x total_width / width_at_border) so that the
-    black border of the texture lands exactly on the tag's size. Texture rows run along the
-    tag's y (down) and columns along its x (right), as tag_bitmap lays them out.
+    black border of the texture lands exactly on the tag's size. Texture columns run along
+    the tag's x (right) and rows along its y (down), as tag_bitmap lays them out, so the tag
+    reads unmirrored from above (looking along the tag's +z, into the floor).
     """
     info = family_info(tag_map.family)
+    atlas, uv = _tag_atlas(tag_map, cell_px)
     verts, tris, uvs, normals = [], [], [], []
-    _, uv = atlas_uv = _tag_atlas(tag_map, cell_px)
     for k, tag_id in enumerate(tag_map.ids()):
         tag = tag_map.tags[tag_id]
         h = tag.size * info.total_width / info.width_at_border / 2.0
         # tag frame A: x right, y down; corners top-left, top-right, bottom-right, bottom-left
-        local = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0], [0, 0, 0]])
-        world = (tag.T_WA[:3, :3] @ local.T).T + tag.T_WA[:3, 3]
-        verts.extend(world[:4])
-        n = -tag.T_WA[:3, 2]  # the tag's face looks along -z_A (out of the floor)
-        normals.extend([n] * 4)
+        local = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+        verts.extend((tag.T_WA[:3, :3] @ local.T).T + tag.T_WA[:3, 3])
+        normals.extend([-tag.T_WA[:3, 2]] * 4)  # the printed face looks along -z_A (out of the floor)
         u0, v0, u1, v1 = uv[tag_id]
         uvs.extend([(u0, v0), (u1, v0), (u1, v1), (u0, v1)])
         b = 4 * k
         tris.extend([(b, b + 1, b + 2), (b, b + 2, b + 3)])
+    return (
+        np.asarray(verts, dtype=np.float32).reshape(-1, 3),
+        np.asarray(tris, dtype=np.uint32).reshape(-1, 3),
+        np.asarray(uvs, dtype=np.float32).reshape(-1, 2),
+        np.asarray(normals, dtype=np.float32).reshape(-1, 3),
+        atlas,
+    )
+
+
+def tag_map_mesh(tag_map: TagMap, cell_px: int = 4) -> rr.Mesh3D:
+    """The whole map as one textured mesh (see ``tag_quads``): one entity, one texture."""
+    verts, tris, uvs, normals, atlas = tag_quads(tag_map, cell_px)
     return rr.Mesh3D(
-        vertex_positions=np.asarray(verts, dtype=np.float32),
-        triangle_indices=np.asarray(tris, dtype=np.uint32),
-        vertex_normals=np.asarray(normals, dtype=np.float32),
-        vertex_texcoords=np.asarray(uvs, dtype=np.float32),
-        albedo_texture=atlas_uv[0],
+        vertex_positions=verts,
+        triangle_indices=tris,
+        vertex_normals=normals,
+        vertex_texcoords=uvs,
+        albedo_texture=atlas,
         face_rendering=rr.components.MeshFaceRendering.DoubleSided,
     )
 
@@ -215,19 +230,28 @@ def tag_map_boxes(tag_map: TagMap) -> rr.Boxes3D:
     )
 
 
-def cov_ellipsoid(p: Sequence[float], cov36: Sequence[float], sigma: float) -> rr.Ellipsoids3D:
-    """The position covariance (upper-left 3x3 of the 6x6) as a ``sigma``-sigma ellipsoid."""
+def ellipsoid_axes(cov36: Sequence[float], sigma: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Half-axes (3,) and rotation [w, x, y, z] of the ``sigma`` ellipsoid of a 6x6 pose covariance.
+
+    Uses the position block (upper-left 3x3): C = R diag(a^2) R^T / sigma^2 with the columns
+    of R the eigenvectors (made a proper rotation) and a the half-axes.
+    """
     C = np.asarray(cov36, dtype=np.float64).reshape(6, 6)[:3, :3]
     C = 0.5 * (C + C.T)
     vals, vecs = np.linalg.eigh(C)
     if np.linalg.det(vecs) < 0:
         vecs[:, 0] = -vecs[:, 0]
     half = sigma * np.sqrt(np.clip(vals, 0.0, None))
-    half = np.maximum(half, 1e-3)  # a degenerate covariance still shows as a dot
+    return half, rot_to_quat(vecs)
+
+
+def cov_ellipsoid(p: Sequence[float], cov36: Sequence[float], sigma: float) -> rr.Ellipsoids3D:
+    """The position covariance as a translucent ``sigma``-sigma ellipsoid centred on ``p``."""
+    half, q = ellipsoid_axes(cov36, sigma)
     return rr.Ellipsoids3D(
         centers=[p],
-        half_sizes=[half],
-        quaternions=[xyzw(rot_to_quat(vecs))],
+        half_sizes=[np.maximum(half, 1e-3)],  # a degenerate covariance still shows as a dot
+        quaternions=[xyzw(q)],
         colors=[(*COLORS["vo"], 90)],
         fill_mode="solid",
     )

@@ -1,0 +1,262 @@
+"""``tagvio run viz``: subscribe to a vehicle's keys and feed the Rerun view (services/viz/core.py).
+
+A thin adapter. Zenoh callbacks only append to a bounded queue (or, for images, overwrite a
+one-slot "latest frame"), so the viz never slows a publisher and never builds a backlog of
+images; one logging thread owns the RecordingStream. See README.md for keys and config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from collections import deque
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import psutil
+import rerun as rr
+import yaml
+
+from services.viz.config import Config
+from services.viz.core import VizLogger, default_blueprint
+from tagvio import keys
+from tagvio.bus import Bus
+from tagvio.camera_model import CameraModel
+from tagvio.config import load_config, parse_overrides
+from tagvio.errors import ConfigError, TagvioError
+from tagvio.tagmap import TagMap, load_map, parse_map
+from tagvio.vehicle import load_vehicle
+
+log = logging.getLogger("tagvio.viz")
+
+SUBSCRIBED = ("detections", "vo", "ekf", "setpoint", "truth", "info")
+
+
+class _Gauges:
+    """Instantaneous values published through Health counters (counted as deltas)."""
+
+    def __init__(self, bus: Bus) -> None:
+        self._bus = bus
+        self._last: dict[str, int] = {}
+
+    def set(self, name: str, value: int) -> None:
+        value = max(0, int(value))
+        delta = value - self._last.get(name, 0)
+        if delta:
+            self._bus.stats.count(name, delta)
+            self._last[name] = value
+
+
+class VizService:
+    """Subscriptions, the bounded queue and the logging loop around one VizLogger."""
+
+    def __init__(self, cfg: Config, bus: Bus, rec: rr.RecordingStream, viz: VizLogger) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.rec = rec
+        self.viz = viz
+        self.queue: deque[tuple[str, dict[str, Any], int]] = deque()
+        self.frame: tuple[str, dict[str, Any], int] | None = None
+        self._frame_lock = threading.Lock()
+        self.wake = threading.Event()
+        self.stop = threading.Event()
+        self.gauges = _Gauges(bus)
+        self.proc = psutil.Process()
+
+    # -- callbacks (Zenoh threads): never block, never log to Rerun -------------------------
+
+    def on_message(self, msg: dict[str, Any], key: str) -> None:
+        """Queue a message for the logging thread; the oldest is dropped when the queue is full."""
+        if len(self.queue) >= self.cfg.queue_max:
+            try:
+                self.queue.popleft()
+                self.bus.stats.count("dropped_queue")
+            except IndexError:  # drained concurrently
+                pass
+        self.queue.append((key, msg, time.time_ns()))
+        self.wake.set()
+
+    def on_frame(self, msg: dict[str, Any], key: str) -> None:
+        """Keep only the newest image (a slot of one): an unlogged older one is skipped."""
+        with self._frame_lock:
+            if self.frame is not None:
+                self.bus.stats.count("frames_overwritten")
+            self.frame = (key, msg, time.time_ns())
+        self.wake.set()
+
+    def subscribe(self, vehicle: str) -> None:
+        """Declare every subscription of this vehicle."""
+        b, cam = self.bus, self.cfg.camera
+        b.subscribe(keys.image(vehicle, cam), self.on_frame, expect="tagvio.Frame/1")
+        b.subscribe(keys.camera_info(vehicle, cam), self.on_message, expect="tagvio.CameraInfo/1")
+        b.subscribe(keys.detections(vehicle), self.on_message, expect="tagvio.Detections/1")
+        if self.cfg.estimators:
+            for name in self.cfg.estimators:
+                b.subscribe(keys.vo(vehicle, name), self.on_message, expect="tagvio.VisionPose/1")
+        else:
+            b.subscribe(f"{keys.root(vehicle)}/vo/*", self.on_message, expect="tagvio.VisionPose/1")
+        b.subscribe(keys.ekf_odometry(vehicle), self.on_message, expect="tagvio.Odometry/1")
+        b.subscribe(keys.setpoint(vehicle), self.on_message, expect="tagvio.Setpoint/1")
+        b.subscribe(keys.truth(vehicle), self.on_message, expect="tagvio.Truth/1")
+
+    # -- the logging thread -------------------------------------------------------------
+
+    def _log_one(self, key: str, msg: dict[str, Any], recv_ns: int, what: str) -> None:
+        t0 = time.perf_counter()
+        try:
+            done = self.viz.handle(key, msg, recv_ns)
+        except (KeyError, TypeError, ValueError, TagvioError) as err:  # valid wire, unusable content
+            self.bus.stats.count("log_error")
+            log.warning("viz: cannot show %s message from %s: %s", what, key, err)
+            return
+        self.bus.stats.observe_ms("log_ms", (time.perf_counter() - t0) * 1e3)
+        self.bus.stats.observe_ms("queue_wait_ms", (time.time_ns() - recv_ns) / 1e6)
+        if done:
+            self.bus.stats.tick("logged")
+
+    def step(self) -> int:
+        """Log everything queued, then the newest frame; returns the number of messages handled."""
+        n = 0
+        while self.queue and not self.stop.is_set():
+            key, msg, recv_ns = self.queue.popleft()
+            self._log_one(key, msg, recv_ns, msg.get("schema", "?"))
+            n += 1
+        with self._frame_lock:
+            frame, self.frame = self.frame, None
+        if frame is not None:
+            before = self.viz.counts.get("frames_logged", 0)
+            self._log_one(*frame, "Frame")
+            if self.viz.counts.get("frames_logged", 0) == before:
+                self.bus.stats.count("frames_skipped")
+            n += 1
+        return n
+
+    def run(self, duration_s: float | None = None) -> None:
+        """The logging loop until stop (or ``duration_s``); health gauges once a second."""
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        next_gauge = 0.0
+        self.bus.stats.set_state("ok")
+        while not self.stop.is_set():
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+            self.wake.wait(0.05)
+            self.wake.clear()
+            self.step()
+            now = time.monotonic()
+            if now >= next_gauge:
+                next_gauge = now + 1.0
+                depth = len(self.queue)
+                self.gauges.set("queue_len", depth)
+                self.gauges.set("rss_mb", self.proc.memory_info().rss // (1024 * 1024))
+                if depth > self.cfg.queue_max // 2:
+                    self.bus.stats.set_state("degraded", f"logging backlog {depth} messages")
+                else:
+                    self.bus.stats.set_state("ok")
+
+
+def _get_map(cfg: Config, bus: Bus, vehicle: str) -> TagMap | None:
+    if cfg.map_path:
+        return load_map(cfg.map_path)
+    raw = bus.get_bytes(keys.map_key(vehicle), timeout=2.0)
+    if raw is None:
+        log.warning(
+            "viz: no map (set map_path or run a service serving %s); tags not shown", keys.map_key(vehicle)
+        )
+        return None
+    try:
+        return parse_map(yaml.safe_load(raw.decode()), source=keys.map_key(vehicle))
+    except (UnicodeDecodeError, yaml.YAMLError, TagvioError) as err:
+        log.warning("viz: the map served on %s is unusable: %s", keys.map_key(vehicle), err)
+        return None
+
+
+def open_sink(cfg: Config, rec: rr.RecordingStream, blueprint: Any) -> str:
+    """Connect the recording to its sink by ``cfg.mode``; returns a description."""
+    if cfg.mode == "save":
+        Path(cfg.rrd_path).parent.mkdir(parents=True, exist_ok=True)
+        rec.save(cfg.rrd_path, default_blueprint=blueprint)
+        return f"writing {cfg.rrd_path}"
+    if cfg.mode == "spawn":
+        rec.spawn(port=cfg.grpc_port, memory_limit=cfg.memory_limit, default_blueprint=blueprint)
+        return f"spawned a viewer on port {cfg.grpc_port} (memory limit {cfg.memory_limit})"
+    if cfg.mode == "connect":
+        rec.connect_grpc(cfg.url, default_blueprint=blueprint)
+        return f"streaming to {cfg.url}"
+    url = rec.serve_grpc(
+        grpc_port=cfg.grpc_port, default_blueprint=blueprint, server_memory_limit=cfg.memory_limit
+    )
+    rr.serve_web_viewer(web_port=cfg.web_port, open_browser=False, connect_to=url)
+    return f"serving {url} and a web viewer on http://127.0.0.1:{cfg.web_port}"
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    """Command-line options of ``tagvio run viz``."""
+    ap = argparse.ArgumentParser(prog="tagvio run viz", description="live Rerun view of a tagvio vehicle")
+    ap.add_argument("--config", help="YAML config file (keys of services/viz/config.py)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    ap.add_argument("--vehicle", default=keys.DEFAULT_VEHICLE, help="vehicle namespace (default uav0)")
+    ap.add_argument("--mode", choices=["save", "spawn", "connect", "serve"], help="same as --set mode=...")
+    ap.add_argument("--rrd", help="same as --set mode=save --set rrd_path=...")
+    ap.add_argument("--url", help="same as --set mode=connect --set url=...")
+    ap.add_argument("--map", help="same as --set map_path=...")
+    ap.add_argument("--estimator", action="append", help="estimator name to show (repeatable; default all)")
+    ap.add_argument("--duration", type=float, help="stop after this many seconds (tests, batch runs)")
+    return ap
+
+
+def main(argv: Sequence[str]) -> int:
+    """Entry point: parse, open the bus and the sink, log until SIGINT/SIGTERM."""
+    a = build_arg_parser().parse_args(list(argv))
+    over = parse_overrides(a.set)
+    if a.mode:
+        over["mode"] = a.mode
+    if a.rrd:
+        over.setdefault("mode", "save")
+        over["rrd_path"] = a.rrd
+    if a.url:
+        over.setdefault("mode", "connect")
+        over["url"] = a.url
+    if a.map:
+        over["map_path"] = a.map
+    if a.estimator:
+        over["estimators"] = list(a.estimator)
+    cfg = load_config(Config, a.config, overrides=over, env_prefix="TAGVIO_VIZ_")
+    try:
+        vehicle_model = load_vehicle(cfg.vehicle_model)
+    except ConfigError as err:
+        raise ConfigError(f"viz: vehicle_model: {err}") from err
+
+    with Bus("viz", vehicle=a.vehicle) as bus:
+        tag_map = _get_map(cfg, bus, a.vehicle)
+        info = bus.get(keys.camera_info(a.vehicle, cfg.camera), expect="tagvio.CameraInfo/1", timeout=1.0)
+        camera = CameraModel.from_message(info) if info else None
+        rec = rr.RecordingStream("tagvio", recording_id=f"tagvio-{a.vehicle}-{time.time_ns()}")
+        where = open_sink(cfg, rec, default_blueprint(tag_map, camera))
+        viz = VizLogger(
+            rec,
+            tag_map,
+            camera=camera,
+            T_BC=vehicle_model.T_BC,
+            config=cfg,
+            vehicle_size_m=vehicle_model.size_m,
+        )
+        viz.log_map()
+        if info:
+            viz.log_camera_info(info)
+        svc = VizService(cfg, bus, rec, viz)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: (svc.stop.set(), svc.wake.set()))
+        svc.subscribe(a.vehicle)
+        bus.start_health()
+        log.info("viz: vehicle %s, %s", a.vehicle, where)
+        try:
+            svc.run(a.duration)
+        finally:
+            viz.finish()
+            rec.flush(timeout_sec=5.0)
+            rec.disconnect()
+    return 0
