@@ -281,3 +281,51 @@ def make_lockstep(
     up = Link(clock, base_s, jitter_s, seed=seed)
     down = Link(clock, base_s, jitter_s, seed=seed + 1000)
     return Lockstep(clock, core, peer, up, down)
+
+
+class UdpPX4:
+    """FakePX4 on a real UDP socket in a thread (wall clock): binds ``port``, sends to ``to``.
+
+    Use as a context manager; ``peer`` (the FakePX4) is read under ``lock``.
+    """
+
+    def __init__(self, port: int, to: tuple[str, int], **peer_kw: Any) -> None:
+        import socket
+        import threading
+
+        from tagvio.clock import WallClock
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.005)
+        self.to = to
+        self.lock = threading.Lock()
+        self.peer = FakePX4(WallClock(), **peer_kw)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="udp-px4", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except TimeoutError:
+                data = b""
+            with self.lock:
+                if data:
+                    self.peer.receive(data)
+                out = self.peer.tick()
+            for pkt in out:
+                self.sock.sendto(pkt, self.to)
+
+    def send_raw(self, data: bytes) -> None:
+        """Put arbitrary bytes on the wire (garbage tests)."""
+        self.sock.sendto(data, self.to)
+
+    def __enter__(self) -> UdpPX4:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.sock.close()

@@ -1,0 +1,160 @@
+"""px4bridge service: a thin adapter around BridgeCore (see core.py and README.md).
+
+Zenoh callbacks (VisionPose, Setpoint) and the MAVLink loop (receive, tick every 10 ms)
+share the core under one lock; packets go out through a pymavlink connection, which is
+reopened after an I/O error or a lost link (serial/TCP). SIGINT/SIGTERM exit cleanly (0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from services.px4bridge.config import ENV_PREFIX, Config
+from services.px4bridge.core import BridgeCore
+from services.px4bridge.link import MavLink, parse_connection
+from tagvio import keys
+from tagvio.bus import Bus
+from tagvio.clock import WallClock
+from tagvio.config import load_config, parse_overrides
+from tagvio.errors import TagvioError
+
+log = logging.getLogger("tagvio.px4bridge")
+
+TICK_S = 0.01
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """The command line of ``tagvio run px4bridge``."""
+    ap = argparse.ArgumentParser(prog="tagvio run px4bridge", description="Zenoh <-> MAVLink bridge for PX4")
+    ap.add_argument("--config", help="YAML config file (see services/px4bridge/README.md)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    ap.add_argument("--vehicle", default=keys.DEFAULT_VEHICLE, help="vehicle namespace (default uav0)")
+    ap.add_argument("--instance", default=None, help="instance name in Health (default px4bridge)")
+    ap.add_argument("--connection", default=None, help="shortcut for --set connection=URL")
+    return ap.parse_args(list(argv))
+
+
+class Service:
+    """The running bridge: owns the Bus, the MAVLink connection and the core."""
+
+    def __init__(self, cfg: Config, bus: Bus, link: MavLink) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.link = link
+        self.core = BridgeCore(cfg, WallClock(), stats=bus.stats, source=bus.source)
+        self.lock = threading.Lock()
+        self.pub = bus.publisher(keys.ekf_odometry(bus.vehicle))
+        self._io_failed = False
+        self._opened_at = -1e9
+        self._was_up = False
+
+    def send(self, packets: list[bytes]) -> None:
+        """Write packets; an I/O error marks the link for reopening (counted)."""
+        for p in packets:
+            try:
+                self.link.write(p)
+            except OSError as err:
+                self.bus.stats.count("link_io_error")
+                if not self._io_failed:
+                    log.warning("px4bridge: MAVLink write failed: %s", err)
+                self._io_failed = True
+                return
+
+    def on_vision_pose(self, msg: dict[str, Any], _key: str) -> None:
+        """Zenoh callback: VisionPose -> ODOMETRY."""
+        with self.lock:
+            self.send(self.core.on_vision_pose(msg))
+
+    def on_setpoint(self, msg: dict[str, Any], _key: str) -> None:
+        """Zenoh callback: Setpoint -> SET_POSITION_TARGET_LOCAL_NED (+ handshake)."""
+        with self.lock:
+            self.send(self.core.on_setpoint(msg))
+
+    def _ensure_link(self) -> None:
+        now = time.monotonic()
+        lost = self._was_up and not self.core.link_up and self.link.endpoint.kind != "udp"
+        if (
+            self._io_failed or lost or not self.link.is_open
+        ) and now - self._opened_at >= self.cfg.reconnect_s:
+            self._opened_at = now
+            try:
+                self.link.reopen()
+                self._io_failed = False
+                if lost:
+                    self.bus.stats.count("link_reopened")
+                    self._was_up = False
+            except (OSError, TagvioError) as err:
+                self.bus.stats.count("link_open_failed")
+                self.link.close()
+                log.warning("px4bridge: cannot open %s: %s (retrying)", self.link.endpoint.device, err)
+
+    def step(self) -> None:
+        """One loop iteration: read (<= TICK_S), feed the core, tick, publish."""
+        self._ensure_link()
+        try:
+            data = self.link.recv(TICK_S) if self.link.is_open else b""
+        except OSError as err:
+            data = b""
+            self.bus.stats.count("link_io_error")
+            self._io_failed = True
+            log.warning("px4bridge: MAVLink read failed: %s", err)
+        if not self.link.is_open:
+            time.sleep(TICK_S)
+        with self.lock:
+            msgs = self.core.receive(data, datagram=self.link.datagram) if data else []
+            self.send(self.core.take_outgoing())
+            self.send(self.core.tick())
+            state, message = self.core.health_state()
+            self.bus.stats.set_state(state, message)
+            self._was_up = self._was_up or self.core.link_up
+        for m in msgs:
+            m["seq"] = self.pub.next_seq()
+            try:
+                self.pub.put(m)
+            except TagvioError as err:  # never expected: the core builds valid messages
+                self.bus.stats.count("publish_error")
+                log.warning("px4bridge: Odometry not published: %s", err)
+
+
+def main(argv: Sequence[str]) -> int:
+    """Entry point of ``tagvio run px4bridge`` / ``python -m services.px4bridge``."""
+    args = parse_args(argv)
+    try:
+        overrides = parse_overrides(args.set)
+        if args.connection:
+            overrides["connection"] = args.connection
+        cfg = load_config(Config, args.config, overrides=overrides, env_prefix=ENV_PREFIX)
+        endpoint = parse_connection(cfg.connection, cfg.baud)
+    except TagvioError as err:
+        log.error("px4bridge: %s", err)
+        return 1
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    src_sys = cfg.source_system or cfg.target_system or 1
+    with (
+        Bus("px4bridge", vehicle=args.vehicle, instance=args.instance) as bus,
+        MavLink(endpoint, source_system=src_sys, source_component=cfg.source_component) as link,
+    ):
+        svc = Service(cfg, bus, link)
+        bus.subscribe(
+            keys.vo(args.vehicle, cfg.estimator_name), svc.on_vision_pose, expect="tagvio.VisionPose/1"
+        )
+        bus.subscribe(keys.setpoint(args.vehicle), svc.on_setpoint, expect="tagvio.Setpoint/1")
+        bus.start_health()
+        log.info(
+            "px4bridge: %s <-> %s (vo/%s, offboard %s)",
+            keys.root(args.vehicle),
+            cfg.connection,
+            cfg.estimator_name,
+            "ENABLED" if cfg.offboard else "off",
+        )
+        while not stop.is_set():
+            svc.step()
+    return 0
