@@ -1,0 +1,1 @@
+"""The detector service: AprilTag 3 detection with both IPPE poses per tag (see README.md)."""

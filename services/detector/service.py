@@ -1,0 +1,176 @@
+"""``tagvio run detector``: Frames in, Detections out, over Zenoh (a thin adapter over core.py).
+
+Subscribes ``tagvio/<v>/camera/<c>/image`` latest-only (a slow detector skips frames, never
+queues), takes the calibration from ``tagvio/<v>/camera/<c>/info`` (queried once at start,
+then every update), publishes ``tagvio/<v>/detections`` and Health. See README.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import yaml
+
+from services.detector.config import Config, load
+from services.detector.core import DetectorCore, DetectorStats, FrameError, frame_to_gray
+from tagvio import keys
+from tagvio.bus import Bus
+from tagvio.camera_model import CameraModel, load_camera
+from tagvio.config import parse_overrides
+from tagvio.errors import TagvioError, WireError
+from tagvio.tagmap import TagMap, load_map, parse_map
+
+log = logging.getLogger("tagvio.detector")
+
+FRAME = "tagvio.Frame/1"
+CAMERA_INFO = "tagvio.CameraInfo/1"
+
+
+class _Latest:
+    """The newest CameraInfo handed over from the subscriber thread to the detect loop."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._msg: dict[str, Any] | None = None
+
+    def put(self, msg: dict[str, Any]) -> None:
+        with self._lock:
+            self._msg = msg
+
+    def take(self) -> dict[str, Any] | None:
+        with self._lock:
+            msg, self._msg = self._msg, None
+            return msg
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="tagvio run detector", description="AprilTag detector service")
+    ap.add_argument("--config", help="config YAML (native or the seed's apriltag_ros parameters)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override")
+    ap.add_argument("--vehicle", default=keys.DEFAULT_VEHICLE, help="vehicle namespace (default uav0)")
+    ap.add_argument("--instance", help="service instance name (Health key), default 'detector'")
+    ap.add_argument("--map", help="tag map file (same as --set map=FILE)")
+    ap.add_argument("--camera", help="camera name (same as --set camera=NAME)")
+    return ap
+
+
+def _initial_map(cfg: Config, bus: Bus, vehicle: str) -> TagMap | None:
+    if cfg.map:
+        return load_map(cfg.map)
+    raw = bus.get_bytes(keys.map_key(vehicle), timeout=cfg.map_timeout_s)
+    if raw is None:
+        log.warning("no map file and none served on %s: every id kept", keys.map_key(vehicle))
+        return None
+    try:
+        return parse_map(yaml.safe_load(raw.decode("utf-8")), keys.map_key(vehicle))
+    except (TagvioError, yaml.YAMLError, UnicodeDecodeError) as err:
+        bus.bad_input(keys.map_key(vehicle), WireError(f"served map unusable: {err}", kind="map"))
+        return None
+
+
+def _mirror(stats: DetectorStats, seen: dict[str, int], bus: Bus) -> None:
+    """Copy the core's counters into Health as increments."""
+    for name in ("unknown_ids", "low_margin", "pose_failed", "camera_size_mismatch", "tags", "frames"):
+        value = getattr(stats, name)
+        if value != seen.get(name, 0):
+            bus.stats.count(name, value - seen.get(name, 0))
+            seen[name] = value
+
+
+def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) -> int:
+    """The service loop until ``stop`` is set."""
+    with Bus("detector", vehicle=vehicle, instance=instance) as bus:
+        info_key = keys.camera_info(vehicle, cfg.camera)
+        image_key = keys.image(vehicle, cfg.camera)
+        tag_map = _initial_map(cfg, bus, vehicle)
+        camera = load_camera(cfg.camera_file) if cfg.camera_file else None
+        infos = _Latest()
+        bus.subscribe(info_key, lambda msg, _key: infos.put(msg), expect=CAMERA_INFO)
+        sub = bus.subscribe_latest(image_key, expect=FRAME)
+        pub = bus.publisher(keys.detections(vehicle))
+        core = DetectorCore(cfg, tag_map, camera, source=bus.source)
+        bus.start_health()
+        first = bus.get(info_key, expect=CAMERA_INFO, timeout=cfg.camera_info_timeout_s)
+        if first is not None and infos.take() is None:
+            infos.put(first)
+        seen: dict[str, int] = {}
+        log.info(
+            "detector %s: %s on %s, map %s, camera %s",
+            bus.source,
+            core.family,
+            image_key,
+            f"{len(tag_map)} tags" if tag_map else "none",
+            "from file" if camera else "waiting for CameraInfo",
+        )
+        while not stop.is_set():
+            info = infos.take()
+            if info is not None:
+                try:
+                    core.set_camera(CameraModel.from_message(info))
+                except TagvioError as err:
+                    bus.bad_input(info_key, WireError(f"unusable CameraInfo: {err}", kind="camera_info"))
+            _state(bus, core)
+            frame = sub.recv(timeout=0.2)
+            if frame is None:
+                continue
+            t0 = time.perf_counter()
+            try:
+                gray = frame_to_gray(frame)
+            except FrameError as err:
+                bus.bad_input(image_key, WireError(str(err), kind="frame"))
+                continue
+            try:
+                msg = core.detect(
+                    gray,
+                    stamp_ns=frame["stamp_ns"],
+                    seq=pub.next_seq(),
+                    frame_seq=frame["seq"],
+                    camera_name=frame["camera"],
+                )
+                pub.put(msg)
+            except (TagvioError, ValueError) as err:
+                bus.stats.count("detect_error")
+                if bus.stats.counter("detect_error") == 1:
+                    log.exception("detector %s: frame %s failed: %s", bus.source, frame["seq"], err)
+                continue
+            bus.stats.observe_ms("detect", msg["detector_ms"])
+            bus.stats.observe_ms("process", (time.perf_counter() - t0) * 1e3)
+            bus.stats.observe_ms("age", (time.time_ns() - frame["stamp_ns"]) / 1e6)
+            _mirror(core.stats, seen, bus)
+        core.close()
+    return 0
+
+
+def _state(bus: Bus, core: DetectorCore) -> None:
+    if core.camera is None:
+        bus.stats.set_state("degraded", "no CameraInfo yet: corners not undistorted, no poses")
+    elif core.tag_map is None and core.config.tag_size <= 0.0:
+        bus.stats.set_state("degraded", "no map and no tag_size: no poses")
+    else:
+        bus.stats.set_state("ok")
+
+
+def main(argv: Sequence[str]) -> int:
+    """Parse arguments, run until SIGINT/SIGTERM, exit 0 (1 on a bad config or map)."""
+    a = _parser().parse_args(list(argv))
+    overrides = parse_overrides(a.set)
+    if a.map:
+        overrides["map"] = a.map
+    if a.camera:
+        overrides["camera"] = a.camera
+    cfg = load(a.config, overrides)
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    return run(cfg, a.vehicle, a.instance, stop)
