@@ -43,6 +43,7 @@ Speed (``make bench``, bench/bench_render.py): a clean 720x480 frame costs a few
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -301,6 +302,17 @@ class Renderer:
         self._bank: F32 | None = None
 
     # -- public ---------------------------------------------------------------------------
+
+    def with_effects(self, effects: Effects, seed: int | None = None) -> Renderer:
+        """A renderer of the same map and camera with other effects (textures shared, no rebuild)."""
+        r = copy.copy(self)
+        r.effects = effects
+        r.seed = self.seed if seed is None else int(seed)
+        r.index = 0
+        r._vignette = None
+        if r.seed != self.seed:
+            r._bank = None
+        return r
 
     @property
     def planes(self) -> int:

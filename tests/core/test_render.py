@@ -1,0 +1,275 @@
+"""The synthetic camera checked from outside: bare pupil-apriltags + OpenCV PnP on its frames.
+
+The renderer traces rays through CameraModel.normalize; the checks here use only OpenCV's
+forward projection (cv2.solvePnP / cv2.fisheye.solvePnP with the camera's distortion) and
+the map's own corner coordinates, so a wrong sign, a half-pixel shift or a distortion
+applied the wrong way round shows up as a pose error.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import cv2
+import numpy as np
+import pupil_apriltags
+import pytest
+from conftest import REPO
+
+from tagvio.camera_model import CameraModel, load_camera
+from tagvio.geometry import invert, rotation_angle
+from tagvio.render import Effects, Renderer, pose_at
+from tagvio.tagmap import Tag, TagMap, load_map
+
+SEED_MAP = REPO / "configs" / "maps" / "seed-737.yaml"
+FAMILY = "tagStandard41h12"
+
+
+def _rx(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _ry(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _pose(h: float, tilt_deg: float, x: float = 2.41, y: float = 1.69) -> np.ndarray:
+    """Camera h above the floor (z = -h in the z-down map), tilted by tilt_deg in total."""
+    T = np.eye(4)
+    # 0.6 / 0.8 split over two axes: |angle| of Ry(0.6 t) Rx(0.8 t) is t within 0.3 %
+    T[:3, :3] = _ry(np.radians(0.6 * tilt_deg)) @ _rx(np.radians(0.8 * tilt_deg))
+    T[:3, 3] = [x, y, -h]
+    return T
+
+
+@pytest.fixture(scope="module")
+def seed_map() -> TagMap:
+    return load_map(SEED_MAP)
+
+
+@pytest.fixture(scope="module")
+def cameras() -> dict[str, CameraModel]:
+    return {
+        # the shipped QR01 calibration (plumb_bob, k1 = 0.15, k2 = -0.30)
+        "plumb_bob": load_camera(REPO / "configs" / "cameras" / "qr01-picam.yaml"),
+        # a wide equidistant (fisheye) lens: 81 deg horizontal field of view
+        "equidistant": CameraModel.simple(
+            720, 480, 420.0, 421.0, 361.2, 238.4, dist=[0.05, -0.02, 0.01, -0.003], model="equidistant"
+        ),
+    }
+
+
+@pytest.fixture(scope="module")
+def renderers(seed_map: TagMap, cameras: dict[str, CameraModel]) -> dict[str, Renderer]:
+    return {name: Renderer(seed_map, cam) for name, cam in cameras.items()}
+
+
+@pytest.fixture(scope="module")
+def detector() -> pupil_apriltags.Detector:
+    return pupil_apriltags.Detector(families=FAMILY, quad_decimate=1.0)
+
+
+def _solve(cam: CameraModel, obj: np.ndarray, img: np.ndarray) -> np.ndarray:
+    """T_WC from 3-D map corners and their pixels, OpenCV only."""
+    if cam.model == "equidistant":
+        o, i = obj.reshape(-1, 1, 3), img.reshape(-1, 1, 2)
+        _, rv, tv = cv2.fisheye.solvePnP(o, i, cam.K, cam.D, flags=cv2.SOLVEPNP_SQPNP)
+        _, rv, tv = cv2.fisheye.solvePnP(o, i, cam.K, cam.D, rv, tv, True, cv2.SOLVEPNP_ITERATIVE)
+    else:
+        _, rv, tv = cv2.solvePnP(obj, img, cam.K, cam.D, flags=cv2.SOLVEPNP_SQPNP)
+        rv, tv = cv2.solvePnPRefineLM(obj, img, cam.K, cam.D, rv, tv)
+    T_CW = np.eye(4)
+    T_CW[:3, :3] = cv2.Rodrigues(rv)[0]
+    T_CW[:3, 3] = tv.ravel()
+    return invert(T_CW)
+
+
+@pytest.mark.parametrize("model", ["plumb_bob", "equidistant"])
+@pytest.mark.parametrize("h", [0.5, 1.0, 1.7, 3.0])
+@pytest.mark.parametrize("tilt", [0.0, 20.0])
+def test_pose_from_rendered_frame(model, h, tilt, renderers, seed_map, detector) -> None:
+    """Render the 737-tag map (noise off), detect, PnP over all corners: the pose comes back.
+
+    1. render from T_WC (camera h above the floor, optical axis down, tilted by `tilt`);
+    2. detect with bare pupil-apriltags (its corners are +0.5 px: subtract it);
+    3. drop tags touching the image border (clipped quads give wrong corners on real
+       cameras too) and solvePnP over every remaining corner with the camera's distortion.
+    Result: position within 2 mm, rotation within 0.1 deg; every decoded id is a map id
+    whose projected centre is where it was found (no tag aliased into another code).
+    """
+    r = renderers[model]
+    cam = r.camera
+    T = _pose(h, tilt)
+    frame = r.render(T)
+    dets = detector.detect(frame)
+    T_CW = invert(T)
+    for d in dets:
+        tag = seed_map.get(d.tag_id)
+        assert tag is not None, f"decoded id {d.tag_id} is not in the map"
+        c = T_CW[:3, :3] @ tag.position + T_CW[:3, 3]
+        centre = cam.project(c[None])[0]
+        assert np.linalg.norm(d.center - 0.5 - centre) < 3.0, f"id {d.tag_id} decoded at the wrong place"
+    inner = [
+        d
+        for d in dets
+        if np.all(d.corners - 0.5 >= 5) and np.all(d.corners - 0.5 <= [cam.width - 6, cam.height - 6])
+    ]
+    assert len(inner) >= 6
+    obj = np.concatenate([seed_map.corners_world(d.tag_id) for d in inner])
+    px = np.concatenate([d.corners - 0.5 for d in inner])
+    T_est = _solve(cam, obj, px)
+    dp_mm = np.linalg.norm(T_est[:3, 3] - T[:3, 3]) * 1e3
+    da_deg = np.degrees(rotation_angle(T_est[:3, :3], T[:3, :3]))
+    assert dp_mm < 2.0, f"{model} h={h} tilt={tilt}: position error {dp_mm:.3f} mm ({len(inner)} tags)"
+    assert da_deg < 0.1, f"{model} h={h} tilt={tilt}: rotation error {da_deg:.4f} deg"
+
+
+@pytest.mark.parametrize("model", ["plumb_bob", "equidistant"])
+def test_ray_grid_reprojects_to_pixel_centres(model, renderers) -> None:
+    """Each output pixel's ray, projected with OpenCV's forward model, lands on that pixel's centre."""
+    r = renderers[model]
+    cam = r.camera
+    rng = np.random.default_rng(0)
+    rows = rng.integers(0, cam.height, 500)
+    cols = rng.integers(0, cam.width, 500)
+    rays = np.c_[r._nx[rows, cols], r._ny[rows, cols], np.ones(500)].astype(np.float64)
+    px = cam.project(rays)
+    # float32 storage of the normalized grid: ~1e-7 relative, well below 1e-3 px
+    assert np.abs(px - np.c_[cols, rows]).max() < 1e-3
+
+
+def test_tags_in_general_pose(seed_map, detector) -> None:
+    """Tags off the floor plane (tilted 40 and -35 deg, raised 0.3 m) are drawn where they project.
+
+    Each is its own plane (own texture and homography) composited over the floor; the
+    detector finds both with corners within 0.5 px of the OpenCV projection of the map
+    corners.
+    """
+    tags = dict(seed_map.tags)
+    for i, (tid, ang) in enumerate([(2000, 40.0), (2001, -35.0)]):
+        T = np.eye(4)
+        T[:3, :3] = _rx(np.radians(ang))
+        T[:3, 3] = [2.2 + 0.4 * i, 1.7, -0.3]
+        tags[tid] = Tag(tid, 0.15, T)
+    m = TagMap(seed_map.family, seed_map.frame, tags)
+    cam = CameraModel.simple(720, 480, 600.0, dist=[-0.1, 0.02, 0.0, 0.0, 0.0])
+    r = Renderer(m, cam)
+    assert r.planes == 3
+    T = _pose(1.3, 0.0)
+    frame = r.render(T)
+    found = {d.tag_id: d for d in detector.detect(frame)}
+    T_CW = invert(T)
+    for tid in (2000, 2001):
+        assert tid in found
+        c = m.corners_world(tid) @ T_CW[:3, :3].T + T_CW[:3, 3]
+        assert np.abs(found[tid].corners - 0.5 - cam.project(c)).max() < 0.5
+
+
+def test_far_view_never_aliases(seed_map, sweep_base) -> None:
+    """From 3.0 and 4.5 m the small tags blur away; nothing decodes as a tag that is not there."""
+    r = sweep_base
+    cam = r.camera
+    for h in (3.0, 4.5):
+        T = _pose(h, 10.0)
+        frame = r.render(T)
+        T_CW = invert(T)
+        for d in pupil_apriltags.Detector(families=FAMILY, quad_decimate=2.0).detect(frame):
+            tag = seed_map.get(d.tag_id)
+            assert tag is not None
+            centre = cam.project((T_CW[:3, :3] @ tag.position + T_CW[:3, 3])[None])[0]
+            assert np.linalg.norm(d.center - 0.5 - centre) < 3.0
+
+
+def test_deterministic_for_a_seed(seed_map) -> None:
+    """Same seed and frame index: identical bytes; another seed or index: different noise."""
+    cam = CameraModel.simple(360, 240, 300.0)
+    fx = Effects(noise_sigma=4.0, shot_noise=0.2, gain_jitter=0.05, vignetting=0.2)
+    T = _pose(1.0, 5.0)
+    a = Renderer(seed_map, cam, fx, seed=7)
+    b = Renderer(seed_map, cam, fx, seed=7)
+    c = b.with_effects(fx, seed=8)
+    fa = [a.render(T) for _ in range(3)]
+    fb = [b.render(T) for _ in range(3)]
+    assert all(np.array_equal(x, y) for x, y in zip(fa, fb, strict=True))
+    assert not np.array_equal(fa[0], fa[1])  # a new index draws new noise
+    assert not np.array_equal(fa[0], c.render(T, index=0))
+    assert np.array_equal(fa[2], b.render(T, index=2))
+
+
+def _count(renderer: Renderer, det: pupil_apriltags.Detector, T, v=None, w=None, n: int = 2) -> float:
+    return sum(len(det.detect(renderer.render(T, v_W=v, w_C=w))) for _ in range(n)) / n
+
+
+def _with(base: Renderer, fx: Effects) -> Renderer:
+    return base.with_effects(fx)
+
+
+@pytest.fixture(scope="module")
+def sweep_base(seed_map) -> Renderer:
+    return Renderer(seed_map, CameraModel.simple(720, 480, 600.0), seed=3)
+
+
+@pytest.mark.parametrize(
+    ("what", "levels"),
+    [
+        ("noise", [0.0, 45.0, 70.0, 100.0]),
+        ("blur", [0.0, 1.0, 2.0, 4.0]),
+        ("rolling_shutter", [0.0, 0.03, 0.06, 0.1]),
+    ],
+)
+def test_effects_change_the_frame_and_lower_detections(what, levels, sweep_base) -> None:
+    """Each effect changes the pixels and, as it grows, detections never rise and end lower.
+
+    noise: Gaussian sigma in DN; blur: speed (m/s) along x with a 10 ms exposure; rolling
+    shutter: readout time (s) at 3 m/s along x and 2 rad/s about the camera x axis.
+    """
+    det = pupil_apriltags.Detector(families=FAMILY, quad_decimate=2.0)
+    T = _pose(1.2, 0.0)
+    clean = sweep_base.render(T)
+    counts = []
+    for lv in levels:
+        v = w = None
+        if what == "noise":
+            fx = Effects(noise_sigma=lv)
+        elif what == "blur":
+            fx = Effects(exposure_s=0.01)
+            v = np.array([lv, 0.0, 0.0])
+        else:
+            fx = Effects(rolling_shutter_s=lv, motion_blur=False)
+            v, w = np.array([3.0, 0.0, 0.0]), np.array([2.0, 0.0, 0.0])
+        r = _with(sweep_base, fx)
+        frame = r.render(T, v_W=v, w_C=w)
+        if lv > 0:
+            assert np.abs(frame.astype(int) - clean).mean() > 2.0, f"{what}={lv} did not change the frame"
+        counts.append(_count(r, det, T, v, w))
+    assert all(b <= a for a, b in itertools.pairwise(counts)), f"{what}: {counts}"
+    assert counts[-1] < counts[0] * 0.9, f"{what}: {counts}"
+
+
+def test_motion_blur_samples_follow_the_image_motion(sweep_base) -> None:
+    """Blur length in px = speed * exposure * f / depth; one sub-frame per 0.5 px, capped."""
+    r = _with(sweep_base, Effects(exposure_s=0.01, max_blur_samples=64))
+    T = _pose(1.2, 0.0)
+    n = r._blur_samples(T, np.array([0.6, 0.0, 0.0]), None)
+    # 0.6 m/s * 0.01 s * 600 px / 1.2 m = 3 px -> 6 sub-frames (7 when rounding tips it over)
+    assert n in (6, 7)
+    assert _with(sweep_base, Effects(exposure_s=0.01))._blur_samples(T, np.array([9.0, 0, 0]), None) == 16
+
+
+def test_pose_at_constant_velocity() -> None:
+    """pose_at integrates v_W in the map frame and w_C about the camera's own axes."""
+    T = _pose(1.0, 0.0)
+    T1 = pose_at(T, 0.5, np.array([1.0, 2.0, 0.0]), np.array([0.0, 0.0, np.pi]))
+    assert np.allclose(T1[:3, 3], T[:3, 3] + [0.5, 1.0, 0.0])
+    # half a turn about the optical axis in 0.5 s at pi rad/s = pi/2
+    assert np.isclose(np.degrees(rotation_angle(T1[:3, :3], T[:3, :3])), 90.0)
+    assert np.allclose(T1[:3, :3][:, 2], T[:3, :3][:, 2])
+
+
+def test_effects_validation() -> None:
+    with pytest.raises(ValueError, match="noise_sigma"):
+        Effects(noise_sigma=-1.0)
+    with pytest.raises(ValueError, match="vignetting"):
+        Effects(vignetting=1.0)
