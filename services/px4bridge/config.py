@@ -84,6 +84,9 @@ class Config:
     """the user's consent: only then does the bridge switch to OFFBOARD, arm, and command LAND."""
     offboard_warmup: int = 10
     """setpoints streamed before requesting OFFBOARD (PX4 refuses without a live stream)."""
+    offboard_require_vision_s: float = 1.0
+    """start the handshake only after VisionPose has been forwarded without a gap (> 0.5 s) for
+    this long, so that EKF2 has a position to arm with; 0 = do not wait (e.g. GPS flights)."""
     command_timeout_s: float = 1.0
     """resend a COMMAND_LONG without an ACK after this (confirmation incremented)."""
     command_retries: int = 5

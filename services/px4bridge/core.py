@@ -148,6 +148,8 @@ class BridgeCore:
         self._next_timesync = -math.inf
         self._next_setpoint = -math.inf
         self._last_vo_stamp = 0
+        self._vo_last_at = -math.inf
+        self._vo_streak_since = math.inf
         self._setpoint: dict[str, Any] | None = None
         self._setpoint_at = -math.inf
         self._offboard = Offboard()
@@ -219,6 +221,10 @@ class BridgeCore:
             self._once(f"vo.{rej.reason}", "px4bridge: VisionPose dropped, %s", rej)
             return []
         self._last_vo_stamp = stamp
+        mono = self.clock.monotonic()
+        if mono - self._vo_last_at > 0.5:
+            self._vo_streak_since = mono
+        self._vo_last_at = mono
         urt = pose_covariance_urt(cov, q)
         v_body = body_velocity(msg.get("v"), q) if self.config.send_velocity else None
         mapped = self.to_autopilot_ns(stamp) if self.config.time_domain == "autopilot" else None
@@ -570,6 +576,12 @@ class BridgeCore:
         self._offboard.pending = PendingCommand(command, params, now)
         return self._command(command, params)
 
+    def _vision_ready(self, now: float) -> bool:
+        need = self.config.offboard_require_vision_s
+        if need <= 0:
+            return True
+        return now - self._vo_last_at <= 0.5 and now - self._vo_streak_since >= need
+
     def _offboard_step(self, now: float) -> list[bytes]:
         """Advance the handshake; only ever acts with Config.offboard true and Setpoint.arm true."""
         ob = self._offboard
@@ -603,7 +615,7 @@ class BridgeCore:
         elif ob.state == "streaming":
             if not wants_arm:
                 self._set_offboard("idle")
-            elif ob.streamed >= self.config.offboard_warmup:
+            elif ob.streamed >= self.config.offboard_warmup and self._vision_ready(now):
                 if comp.px4_main_mode == PX4_MAIN_MODE_OFFBOARD:
                     self._set_offboard("arm")
                 else:

@@ -433,13 +433,16 @@ def test_type_mask_follows_config() -> None:
     assert ls.peer.of_type("SET_POSITION_TARGET_LOCAL_NED")[-1].msg.type_mask == 56 | 448 | 2048
 
 
-def _fly(ls: Any, seconds: float, **sp_kw: Any) -> None:
+def _fly(ls: Any, seconds: float, vision: bool = True, **sp_kw: Any) -> None:
+    """Setpoints at 10 Hz (and VisionPose at 20 Hz when ``vision``) for ``seconds``."""
     k = [0]
 
     def every(lk: Any) -> None:
         k[0] += 1
         if k[0] % 20 == 0:
             lk.send_to_autopilot(lk.core.on_setpoint(setpoint(lk.clock.now_ns(), k[0], **sp_kw)))
+        if vision and k[0] % 10 == 0:
+            lk.send_to_autopilot(lk.core.on_vision_pose(vision_pose(lk.clock.now_ns() - 20_000_000, k[0])))
 
     ls.run(seconds, dt_s=0.005, every=every)
 
@@ -448,7 +451,8 @@ def test_offboard_handshake_only_when_enabled_and_requested() -> None:
     """Offboard: stream first, then DO_SET_MODE(1, 6), then ARM, each checked by COMMAND_ACK.
 
     1. offboard false + arm true: 3 s -> no COMMAND_LONG.
-    2. offboard true + arm false: 3 s -> no COMMAND_LONG.
+    2. offboard true + arm true, but no VisionPose flowing: 3 s -> no COMMAND_LONG (waits);
+       then offboard true + arm false (vision flowing): 3 s -> no COMMAND_LONG.
     3. offboard true + arm true: 3 s -> DO_SET_MODE (param1 1 = custom, param2 6 = OFFBOARD)
        after >= offboard_warmup setpoints, then ARM (param1 1), both ACCEPTED; state active;
        the peer is armed in OFFBOARD.
@@ -458,8 +462,10 @@ def test_offboard_handshake_only_when_enabled_and_requested() -> None:
     _fly(ls, 3.0, arm=True)
     assert ls.peer.of_type("COMMAND_LONG") == []
     ls = linked(Config(offboard=True))
+    _fly(ls, 3.0, vision=False, arm=True)
+    assert ls.peer.of_type("COMMAND_LONG") == [] and ls.core.offboard_state == "streaming"
     _fly(ls, 3.0, arm=False)
-    assert ls.peer.of_type("COMMAND_LONG") == []
+    assert ls.peer.of_type("COMMAND_LONG") == [] and ls.core.offboard_state == "idle"
     _fly(ls, 3.0, arm=True)
     cmds = ls.peer.of_type("COMMAND_LONG")
     assert [c.msg.command for c in cmds] == [
