@@ -59,12 +59,15 @@ services:
 
   recorder:
     <<: *tagvio
-    command: ["tagvio", "run", "recorder", "--vehicle", "uav0", "--out", "runs/compose/recording.mcap"]
+    command: ["tagvio", "run", "recorder", "--vehicle", "uav0", "--out", "runs/compose/recording.mcap",
+              "--exclude", "**/image"]
 
   viz:
     <<: *tagvio
     command: ["tagvio", "run", "viz", "--vehicle", "uav0",
-              "--set", "mode=save", "--set", "rrd_path=runs/compose/viz.rrd"]
+              "--set", "mode=save", "--set", "rrd_path=runs/compose/viz.rrd",
+              "--set", "map_path=configs/maps/seed-737.yaml"]
+    stop_grace_period: 20s  # it finishes writing the .rrd on SIGTERM
 
   offboard:
     <<: *tagvio

@@ -149,7 +149,7 @@ def load_stack(
         vehicle: replaces the stack's ``vehicle`` (``--vehicle``).
         router: replaces the router endpoint (``--router``): where the router listens and
             where every service connects.
-        out: value of ``${out}`` (output directory for recordings); default ``runs/<stack>``.
+        out: value of ``${out}`` (output directory for recordings); default ``runs/<stack>-<vehicle>``.
         certs: value of ``${certs}`` (a ``tagvio certs`` bundle); default ``certs``.
         overrides: ``SERVICE.key=value`` items, passed to that service as ``--set key=value``.
 
@@ -190,7 +190,7 @@ def load_stack(
     variables = {
         "vehicle": veh,
         "router": str(connect),
-        "out": out or str(Path("runs") / p.stem),
+        "out": out or str(REPO / "runs" / f"{p.stem}-{veh}"),
         "repo": str(REPO),
         "certs": certs or "certs",
     }
@@ -724,7 +724,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     ap.add_argument("--vehicle", help="vehicle namespace tagvio/<v>/... (default: the stack's, uav0)")
     ap.add_argument("--router", help="router endpoint to listen on / connect to (e.g. tcp/127.0.0.1:7447)")
     ap.add_argument("--certs", help="a `tagvio certs` bundle directory (${certs} in the stack)")
-    ap.add_argument("--out", help="output directory (${out} in the stack; default runs/<stack>)")
+    ap.add_argument("--out", help="output directory (${out} in the stack; default runs/<stack>-<vehicle>)")
     ap.add_argument(
         "--set", action="append", default=[], metavar="SERVICE.KEY=VALUE", help="override a service key"
     )

@@ -12,7 +12,7 @@ router: null                      # the router runs on the ground station
 monitor: {zenoh: "${certs}/zenoh/drone.json5"}
 services:
   camera:
-    args: [--source, device, --set, encoding=jpeg]
+    args: [--source, device, --set, jpeg=true]
     zenoh: "${certs}/zenoh/drone.json5"
   px4bridge:
     args: [--set, "connection=/dev/ttyACM0,921600"]

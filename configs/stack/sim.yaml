@@ -17,9 +17,11 @@ services:
   px4bridge:
     args: [--set, "connection=udpin:127.0.0.1:14540", --set, offboard=true]
   recorder:
-    args: [--out, "${out}/recording.mcap"]
+    # frames stay out of the recording (7 MB/s raw); detections, poses, odometry, truth go in
+    args: [--out, "${out}/recording.mcap", --exclude, "**/image"]
   viz:
-    args: [--set, mode=save, --set, "rrd_path=${out}/viz.rrd"]
+    args: [--set, mode=save, --set, "rrd_path=${out}/viz.rrd", --set, map_path=configs/maps/seed-737.yaml]
+    stop_timeout_s: 20            # it finishes writing the .rrd on SIGINT
   offboard:
     args: [--set, trajectory=configs/trajectories/square.yaml, --set, arm=true, --set, exit_when_done=true]
     restart: never

@@ -135,7 +135,7 @@ def test_every_container_command_runs_locally(zenoh_router: str, tmp_path: Path)
                     stdout=subprocess.DEVNULL,
                     stderr=subprocess.PIPE,
                 )
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + 90  # eight interpreters importing numpy/cv2/rerun on 2 cores
             while time.monotonic() < deadline and not set(built) <= set(seen):
                 if any(p.poll() not in (None, 0) for p in procs.values()):
                     break
