@@ -39,13 +39,15 @@ import contextlib
 import ctypes
 import time
 from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
 import pupil_apriltags
 from numpy.typing import NDArray
-from pupil_apriltags.bindings import _ImageU8, _ZArray
+from pupil_apriltags.bindings import _ApriltagDetector, _ImageU8, _ZArray
 
 from services.detector.config import Config
 from tagvio.camera_model import CameraModel
@@ -136,15 +138,29 @@ def _empty_raw() -> RawDetections:
     )
 
 
+@cache
+def _library_path() -> str:
+    """The libapriltag shared library bundled with pupil-apriltags."""
+    base = Path(pupil_apriltags.__file__).resolve().parent
+    for sub in ("lib64", "lib"):
+        hits = sorted((base / sub).glob("libapriltag*.so*")) + sorted((base / sub).glob("libapriltag*.dylib"))
+        if hits:
+            return str(hits[0])
+    raise TagvioError(f"libapriltag not found beside {base} (is pupil-apriltags installed?)")
+
+
 class LibDetector:
-    """One libapriltag detector (built by pupil-apriltags) with a lean detect loop.
+    """One AprilTag 3 detector from the libapriltag that pupil-apriltags bundles, lean ctypes loop.
 
-    pupil_apriltags.Detector creates the C detector and family; this class then (a) sets
-    ``decode_sharpening`` as a double (pupil-apriltags 1.0.4 casts it to int, turning the
-    upstream default 0.25 into 0), (b) re-adds the family with ``max_hamming`` corrected
-    bits (pupil fixes 2), and (c) reads all detections in one pass.
+    Built directly on the C API (``apriltag_detector_create``, ``<family>_create``,
+    ``apriltag_detector_add_family_bits``) instead of through ``pupil_apriltags.Detector``,
+    because that wrapper (1.0.4) (a) casts ``decode_sharpening`` to int (the upstream default
+    0.25 becomes 0), (b) always corrects 2 bits (no ``max_hamming``), (c) frees the family
+    before the detector in ``__del__`` (a use-after-free that segfaults now and then), and
+    (d) builds one Python object per detection. Here the knobs are set as the C library
+    declares them, and all detections are read in one pass.
 
-    Not thread-safe: one instance per thread.
+    Not thread-safe: one instance per thread. ``close()`` (or garbage collection) frees it.
     """
 
     def __init__(
@@ -161,25 +177,26 @@ class LibDetector:
         if family not in FAMILIES:
             raise ValueError(f"unknown tag family {family!r}; expected one of {', '.join(FAMILIES)}")
         self.family = family
-        self.pupil = pupil_apriltags.Detector(
-            families=family,
-            nthreads=nthreads,
-            quad_decimate=quad_decimate,
-            quad_sigma=quad_sigma,
-            refine_edges=int(refine_edges),
-            decode_sharpening=decode_sharpening,
-        )
-        self._ptr = self.pupil.tag_detector_ptr
-        self._ptr.contents.decode_sharpening = float(decode_sharpening)
-        lib = self.pupil.libc
-        if max_hamming != 2:
-            lib.apriltag_detector_clear_families.restype = None
-            lib.apriltag_detector_add_family_bits.restype = None
-            lib.apriltag_detector_clear_families(self._ptr)
-            lib.apriltag_detector_add_family_bits(
-                self._ptr, self.pupil.tag_families[family], int(max_hamming)
-            )
+        lib = ctypes.CDLL(_library_path())
         self._lib = lib
+        lib.apriltag_detector_create.restype = ctypes.POINTER(_ApriltagDetector)
+        lib.apriltag_detector_destroy.restype = None
+        lib.apriltag_detector_add_family_bits.restype = None
+        create = getattr(lib, f"{family}_create")
+        create.restype = ctypes.c_void_p
+        self._family_destroy = getattr(lib, f"{family}_destroy")
+        self._family_destroy.restype = None
+        self._family_destroy.argtypes = [ctypes.c_void_p]
+        self._ptr: Any = lib.apriltag_detector_create()
+        self._fam = ctypes.c_void_p(create())
+        lib.apriltag_detector_add_family_bits(self._ptr, self._fam, int(max_hamming))
+        d = self._ptr.contents
+        d.nthreads = int(nthreads)
+        d.quad_decimate = float(quad_decimate)
+        d.quad_sigma = float(quad_sigma)
+        d.refine_edges = int(bool(refine_edges))
+        d.decode_sharpening = float(decode_sharpening)
+        d.debug = 0
         self._detect = lib.apriltag_detector_detect
         self._detect.restype = ctypes.POINTER(_ZArray)
         self._destroy = lib.apriltag_detections_destroy
@@ -189,6 +206,18 @@ class LibDetector:
         self._img: Any = None
         self._buf: NDArray[np.uint8] | None = None
         self._size = (0, 0)
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        """The knobs as the C detector holds them (read back from its struct)."""
+        d = self._ptr.contents
+        return {
+            "nthreads": d.nthreads,
+            "quad_decimate": d.quad_decimate,
+            "quad_sigma": d.quad_sigma,
+            "refine_edges": bool(d.refine_edges),
+            "decode_sharpening": d.decode_sharpening,
+        }
 
     def _image(self, width: int, height: int) -> NDArray[np.uint8]:
         """The C image buffer for this size, reused across frames of the same size."""
@@ -211,25 +240,13 @@ class LibDetector:
             self._size = (0, 0)
 
     def close(self) -> None:
-        """Free the image buffer, the C detector and the family (idempotent).
-
-        pupil-apriltags 1.0.4's own ``__del__`` frees the family before the detector, whose
-        destructor then reads the freed family (a use-after-free that segfaults now and
-        then); so the detector is destroyed here first, and pupil's ``__del__`` disarmed.
-        """
+        """Free the image buffer, then the detector, then the family (idempotent)."""
         self._free_image()
-        pupil = self.pupil
-        if pupil.tag_detector_ptr is None:
+        if self._ptr is None:
             return
-        lib = self._lib
-        lib.apriltag_detector_destroy.restype = None
-        lib.apriltag_detector_destroy(pupil.tag_detector_ptr)
-        pupil.tag_detector_ptr = None
-        for name, fam in pupil.tag_families.items():
-            destroy = getattr(lib, f"{name}_destroy")
-            destroy.restype = None
-            destroy(fam)
-        pupil.tag_families = {}
+        self._lib.apriltag_detector_destroy(self._ptr)
+        self._ptr = None
+        self._family_destroy(self._fam)
 
     def __del__(self) -> None:
         with contextlib.suppress(Exception):  # interpreter shutdown: the library may be gone
@@ -239,7 +256,7 @@ class LibDetector:
         """Detect tags in a 2-D uint8 image; coordinates OpenCV-convention (library - 0.5)."""
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"expected a 2-D uint8 image, got {gray.dtype} of shape {gray.shape}")
-        if self.pupil.tag_detector_ptr is None:
+        if self._ptr is None:
             raise ValueError("detect() after close()")
         h, w = gray.shape
         buf = self._image(w, h)
