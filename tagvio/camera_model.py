@@ -185,7 +185,7 @@ def parse_camera(doc: Any, source: str = "<memory>") -> CameraModel:
         D = np.asarray(dist.get("data") if isinstance(dist, dict) else dist, dtype=np.float64).reshape(-1)
     except KeyError as err:
         raise CameraError(f"{source}: missing key {err.args[0]!r} (expected a ROS camera_info YAML)") from err
-    except (TypeError, ValueError) as err:
+    except (TypeError, ValueError, OverflowError, AttributeError) as err:
         raise CameraError(f"{source}: {err}") from err
     if model_name not in MODELS:
         raise CameraError(
