@@ -46,11 +46,11 @@ services:
 
   detector:
     <<: *tagvio
-    command: ["tagvio", "run", "detector", "--vehicle", "uav0"]
+    command: ["tagvio", "run", "detector", "--vehicle", "uav0", "--set", "map=configs/maps/seed-737.yaml"]
 
   estimator:
     <<: *tagvio
-    command: ["tagvio", "run", "estimator", "--vehicle", "uav0"]
+    command: ["tagvio", "run", "estimator", "--vehicle", "uav0", "--set", "map=configs/maps/seed-737.yaml"]
 
   px4bridge:
     <<: *tagvio

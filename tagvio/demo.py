@@ -62,7 +62,8 @@ def apply_scenario(stack: Stack, scenario: dict[str, Any]) -> Stack:
     """The sim stack with the scenario applied.
 
     Trajectory (offboard), vehicle and seed (sim), map, vehicle, seed and image effects
-    (camera), map (detector).
+    (camera), map (detector, viz), map and estimator name (estimator; a mapping-form
+    estimator is left to the stack's default).
     """
     out = []
     for s in stack.services:
@@ -75,6 +76,12 @@ def apply_scenario(stack: Stack, scenario: dict[str, Any]) -> Stack:
             s = _with_args(s, [x for kv in extra for x in ("--set", kv)])
         if s.service == "detector" and scenario.get("map"):
             s = _with_args(s, ["--set", f"map={scenario['map']}"])
+        if s.service == "estimator":
+            est = scenario.get("estimator")
+            extra = [f"map={scenario['map']}"] if scenario.get("map") else []
+            if isinstance(est, str):
+                extra.append(f"estimator={est}")
+            s = _with_args(s, [x for kv in extra for x in ("--set", kv)])
         if s.service == "viz" and scenario.get("map"):
             s = _with_args(s, ["--set", f"map_path={scenario['map']}"])
         if s.service == "sim":

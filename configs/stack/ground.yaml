@@ -10,8 +10,10 @@ router: {listen: "tls/0.0.0.0:7447", connect: "tls/localhost:7447", config: "${c
 monitor: {zenoh: "${certs}/zenoh/ground.json5"}
 services:
   detector:
+    args: [--set, map=configs/maps/seed-737.yaml]   # the map printed on the floor
     zenoh: "${certs}/zenoh/detector.json5"
   estimator:
+    args: [--set, map=configs/maps/seed-737.yaml]
     zenoh: "${certs}/zenoh/estimator.json5"
   recorder:
     args: [--out, "${out}/recording.mcap", --exclude, "**/image"]

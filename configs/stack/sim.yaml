@@ -12,8 +12,10 @@ services:
     args: [--set, mavlink_bind=127.0.0.1:14580, --set, mavlink_remote=127.0.0.1:14540]
   camera:
     args: [--source, sim]
-  detector: {}
-  estimator: {}
+  detector:
+    args: [--set, map=configs/maps/seed-737.yaml]
+  estimator:
+    args: [--set, map=configs/maps/seed-737.yaml]
   px4bridge:
     args: [--set, "connection=udpin:127.0.0.1:14540", --set, offboard=true]
   recorder:
