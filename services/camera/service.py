@@ -1,0 +1,359 @@
+"""``tagvio run camera``: publish Frames and CameraInfo from a simulated or real camera.
+
+Thin adapter: config -> source (services/camera/sources.py, or the renderer for ``sim``)
+-> FrameEncoder (core.py) -> Zenoh. See README.md for keys, config and failure behaviour.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.camera.config import Config
+from services.camera.core import FrameEncoder, SimCamera, camera_info_message, scaled_camera
+from services.camera.sources import CaptureSource, ImageSource, SourceError
+from tagvio import keys, wire
+from tagvio.camera_model import CameraModel, load_camera
+from tagvio.clock import WallClock
+from tagvio.config import load_config, parse_overrides
+from tagvio.errors import TagvioError
+from tagvio.vehicle import load_vehicle
+
+log = logging.getLogger("tagvio.camera")
+REPO = Path(__file__).resolve().parent.parent.parent
+DEFAULT_CAMERA_INFO = REPO / "configs" / "cameras" / "default.yaml"
+END_LINGER_S = 0.5
+"""Pause before exiting at the end of input so the last frames leave the session."""
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """Command-line options of the service."""
+    ap = argparse.ArgumentParser(prog="tagvio run camera", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", help="YAML config file (keys of services/camera/config.py)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    ap.add_argument("--vehicle", default=keys.DEFAULT_VEHICLE, help="key namespace tagvio/<v>/...")
+    ap.add_argument("--source", choices=("sim", "device", "video", "images"), help="same as --set source=")
+    ap.add_argument("--path", help="video file or image folder/glob (same as --set path=)")
+    ap.add_argument("--camera-info", help="ROS camera_info YAML (same as --set camera_info=)")
+    return ap.parse_args(list(argv))
+
+
+def _repo_path(p: str) -> Path:
+    """A path as given, or relative to the repository when it does not exist as given."""
+    path = Path(p)
+    if path.exists() or path.is_absolute():
+        return path
+    return REPO / path
+
+
+def resolve_calibration(cfg: Config, vehicle_calibration: str | None) -> CameraModel:
+    """The camera model: camera_info, else the vehicle's calibration, else default.yaml."""
+    if cfg.camera_info:
+        return load_camera(_repo_path(cfg.camera_info))
+    if vehicle_calibration:
+        return load_camera(_repo_path(vehicle_calibration))
+    return load_camera(DEFAULT_CAMERA_INFO)
+
+
+class CameraService:
+    """State of one running camera service: publishers, the calibration, the stop flag."""
+
+    def __init__(self, cfg: Config, bus: Any, camera: CameraModel, T_BC: np.ndarray | None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.camera = camera
+        self.T_BC = T_BC
+        self.clock = WallClock()
+        self.stop = threading.Event()
+        v = bus.vehicle
+        self.encoder = FrameEncoder(cfg.camera, cfg.encoding, cfg.jpeg, cfg.jpeg_quality)
+        heavy = not (cfg.rate_hz == 0 and cfg.source in ("images", "video"))
+        self.image_key = keys.image(v, cfg.camera)
+        self.frame_pub = bus.publisher(self.image_key, heavy=heavy)
+        self.info_key = keys.camera_info(v, cfg.camera)
+        self.info_pub = bus.publisher(self.info_key)
+        self.health_pub = bus.publisher(keys.health(v, bus.source))
+        self._info_seq = 0
+        self._next_info = 0.0
+        self._size_checked = False
+        bus.serve(self.info_key, self.info_bytes)
+
+    # -- CameraInfo ---------------------------------------------------------------------
+
+    def info_message(self) -> dict[str, Any]:
+        """A fresh CameraInfo of the current calibration."""
+        self._info_seq += 1
+        return camera_info_message(
+            self.camera,
+            name=self.cfg.camera,
+            stamp_ns=self.clock.now_ns(),
+            seq=self._info_seq,
+            source=self.bus.source,
+            T_BC=self.T_BC,
+        )
+
+    def info_bytes(self) -> bytes:
+        """CameraInfo answer of the queryable (latched)."""
+        return wire.encode(self.info_message())
+
+    def tick_info(self) -> None:
+        """Publish CameraInfo when its period has passed."""
+        now = self.clock.monotonic()
+        if now >= self._next_info:
+            self.info_pub.put(self.info_message())
+            self._next_info = now + self.cfg.info_period_s
+
+    def health_now(self, state: str, message: str = "") -> None:
+        """Set the state and publish a Health at once (a failure must not wait for the next tick)."""
+        self.bus.stats.set_state(state, message)
+        try:
+            self.health_pub.put_bytes(wire.encode(self.bus.stats.snapshot(), check=False))
+        except Exception as err:  # a dead session cannot report; the exit code still does
+            log.warning("health publish failed: %s", err)
+
+    # -- frames -------------------------------------------------------------------------
+
+    def check_size(self, img: np.ndarray) -> None:
+        """On the first frame: scale K if the calibration is for another image size."""
+        if self._size_checked:
+            return
+        self._size_checked = True
+        h, w = img.shape[:2]
+        if (w, h) != (self.camera.width, self.camera.height):
+            msg = (
+                f"camera_info is {self.camera.width}x{self.camera.height} but frames are {w}x{h}: "
+                "intrinsics scaled (calibrate this size for real use)"
+            )
+            log.warning(msg)
+            self.camera = scaled_camera(self.camera, w, h)
+            self.bus.stats.count("info_size_mismatch")
+            self.health_now("degraded", msg)
+            self._next_info = 0.0
+
+    def publish(self, img: np.ndarray, stamp_ns: int, exposure_s: float | None = None) -> None:
+        """Encode and publish one frame."""
+        self.check_size(img)
+        t0 = time.perf_counter()
+        msg = self.encoder.encode(
+            img,
+            stamp_ns=stamp_ns,
+            seq=self.frame_pub.next_seq(),
+            source=self.bus.source,
+            exposure_s=exposure_s,
+        )
+        self.frame_pub.put(msg)
+        self.bus.stats.observe_ms("encode_publish", (time.perf_counter() - t0) * 1e3)
+
+    def wait_for_subscriber(self) -> bool:
+        """Rate 0: wait (bounded) until someone subscribes to the images; True if someone did."""
+        probe = self.bus.session.declare_publisher(self.image_key)
+        try:
+            deadline = time.monotonic() + self.cfg.wait_subscribers_s
+            while not self.stop.is_set() and time.monotonic() < deadline:
+                if probe.matching_status.matching:
+                    return True
+                self.tick_info()
+                self.stop.wait(0.05)
+            return False
+        finally:
+            probe.undeclare()
+
+    # -- source loops ---------------------------------------------------------------------
+
+    def run_sim(self) -> int:
+        """Render a frame for each due Truth until stopped."""
+        from tagvio.render import Effects, Renderer
+        from tagvio.tagmap import load_map
+
+        cfg = self.cfg
+        effects = Effects(
+            noise_sigma=cfg.noise_sigma,
+            shot_noise=cfg.shot_noise,
+            exposure_s=cfg.exposure_s,
+            motion_blur=cfg.motion_blur,
+            vignetting=cfg.vignetting,
+            gain_jitter=cfg.gain_jitter,
+            rolling_shutter_s=cfg.rolling_shutter_s,
+        )
+        renderer = Renderer(load_map(_repo_path(cfg.map)), self.camera, effects, seed=cfg.seed)
+        T_BC = self.T_BC if self.T_BC is not None else np.eye(4)
+        sim = SimCamera(renderer, T_BC, cfg.rate_hz)
+        latest: list[dict[str, Any]] = []
+        lock = threading.Lock()
+        arrived = threading.Event()
+
+        def on_truth(msg: dict[str, Any], _key: str) -> None:
+            with lock:
+                latest[:] = [msg]
+            arrived.set()
+
+        self.bus.subscribe(keys.truth(self.bus.vehicle), on_truth, expect="tagvio.Truth/1")
+        self.health_now("starting", "waiting for sim/truth")
+        last_truth = time.monotonic()
+        while not self.stop.is_set():
+            self.tick_info()
+            if not arrived.wait(0.2):
+                if time.monotonic() - last_truth > 2.0 and self.bus.stats.state == "ok":
+                    self.health_now("degraded", "no sim/truth for 2 s")
+                continue
+            arrived.clear()
+            with lock:
+                truth = latest.pop() if latest else None
+            if truth is None:
+                continue
+            last_truth = time.monotonic()
+            t0 = time.perf_counter()
+            out = sim.on_truth(truth)
+            if out is None:
+                continue
+            self.bus.stats.observe_ms("render", (time.perf_counter() - t0) * 1e3)
+            img, stamp = out
+            self.publish(img, stamp, cfg.exposure_s)
+            if self.bus.stats.state != "ok":
+                self.health_now("ok")
+        return 0
+
+    def _open_source(self) -> Any:
+        cfg = self.cfg
+        loop = cfg.on_end == "loop"
+        if cfg.source == "images":
+            return ImageSource(cfg.path, cfg.encoding, loop=loop)
+        if cfg.source == "video":
+            return CaptureSource(str(_repo_path(cfg.path)), live=False, encoding=cfg.encoding, loop=loop)
+        return CaptureSource(
+            cfg.device,
+            live=True,
+            encoding=cfg.encoding,
+            width=cfg.width,
+            height=cfg.height,
+            fps=cfg.fps,
+            exposure=cfg.device_exposure,
+        )
+
+    def _fail(self, err: Exception, attempt: int) -> bool:
+        """Report a source failure; True to retry, False to give up."""
+        cfg = self.cfg
+        self.bus.stats.count("source_errors")
+        retry = cfg.on_failure == "retry" and (cfg.max_retries == 0 or attempt <= cfg.max_retries)
+        if retry:
+            log.warning("source failed (%s); retry %d in %.1f s", err, attempt, cfg.retry_delay_s)
+            self.health_now("degraded", f"source failed, retrying: {err}")
+            return not self.stop.wait(cfg.retry_delay_s)
+        log.error("source failed: %s", err)
+        self.health_now("failed", f"source failed: {err}")
+        return False
+
+    def run_capture(self) -> int:
+        """Device, video or images: read, publish, pace; handle the end and failures."""
+        cfg = self.cfg
+        src = self._open_source()
+        attempt = 0
+        while True:
+            try:
+                src.open()
+                break
+            except SourceError as err:
+                attempt += 1
+                if not self._fail(err, attempt):
+                    return 0 if self.stop.is_set() else 1
+        period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0  # 0: as fast as subscribers keep up
+        self.health_now("ok")
+        if period == 0.0 and cfg.source in ("images", "video") and not self.wait_for_subscriber():
+            log.warning("no subscriber after %.1f s; publishing anyway", cfg.wait_subscribers_s)
+        next_t = time.monotonic()
+        try:
+            while not self.stop.is_set():
+                self.tick_info()
+                try:
+                    cap = src.read()
+                except SourceError as err:
+                    attempt += 1
+                    if not self._fail(err, attempt):
+                        return 0 if self.stop.is_set() else 1
+                    src.close()
+                    try:
+                        src.open()
+                    except SourceError as err2:
+                        log.warning("reopen failed: %s", err2)
+                    continue
+                if cap is None:
+                    return self._at_end()
+                attempt = 0
+                stamp = cap.stamp_ns if cap.stamp_ns is not None else self.clock.now_ns()
+                exposure = cfg.device_exposure if cfg.source == "device" and cfg.device_exposure else None
+                self.publish(cap.image, stamp, exposure)
+                if period > 0:
+                    next_t += period
+                    delay = next_t - time.monotonic()
+                    if delay < -period:
+                        self.bus.stats.count("late_frames")
+                        next_t = time.monotonic()
+                    elif delay > 0:
+                        self.stop.wait(delay)
+            return 0
+        finally:
+            src.close()
+
+    def _at_end(self) -> int:
+        cfg = self.cfg
+        n = self.frame_pub.seq
+        if cfg.on_end == "hold":
+            self.health_now("degraded", f"end of input after {n} frames; holding (CameraInfo still served)")
+            while not self.stop.wait(0.2):
+                self.tick_info()
+            return 0
+        state = "failed" if cfg.on_end == "fail" else "stopped"
+        self.health_now(state, f"end of input after {n} frames")
+        log.info("end of input after %d frames", n)
+        self.stop.wait(END_LINGER_S)
+        return 1 if cfg.on_end == "fail" else 0
+
+
+def main(argv: Sequence[str]) -> int:
+    """Run the camera service until the source ends (as configured) or SIGINT/SIGTERM."""
+    from tagvio.bus import Bus
+
+    a = parse_args(argv)
+    overrides = parse_overrides(a.set)
+    for key, value in (("source", a.source), ("path", a.path), ("camera_info", a.camera_info)):
+        if value:
+            overrides[key] = value
+    try:
+        cfg = load_config(Config, a.config, overrides=overrides, env_prefix="TAGVIO_CAMERA_")
+        vehicle = load_vehicle(cfg.vehicle) if cfg.vehicle else None
+        camera = resolve_calibration(cfg, vehicle.camera_calibration if vehicle else None)
+    except TagvioError as err:
+        print(f"tagvio run camera: {err}", file=sys.stderr)
+        return 2
+    stop_handlers: list[Callable[[], None]] = []
+
+    def on_signal(*_: object) -> None:
+        for h in stop_handlers:
+            h()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    with Bus("camera", vehicle=a.vehicle) as bus:
+        svc = CameraService(cfg, bus, camera, vehicle.T_BC if vehicle else None)
+        stop_handlers.append(svc.stop.set)
+        bus.start_health()
+        log.info(
+            "camera %s: source %s, %dx%d %s%s on %s",
+            cfg.camera,
+            cfg.source,
+            camera.width,
+            camera.height,
+            cfg.encoding,
+            " (jpeg)" if cfg.jpeg else "",
+            svc.image_key,
+        )
+        return svc.run_sim() if cfg.source == "sim" else svc.run_capture()

@@ -1,0 +1,163 @@
+"""Frame sources at the edge of the camera service: OpenCV devices, video files, image folders.
+
+Each source has ``open()``, ``read() -> Captured | None`` (None = end of input) and
+``close()``; a source that fails raises :class:`SourceError` (the service then reports it
+in Health and exits or retries, as configured). No Zenoh here.
+"""
+
+from __future__ import annotations
+
+import glob
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from tagvio.errors import TagvioError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
+
+
+class SourceError(TagvioError):
+    """A frame source cannot deliver (device gone, unreadable file)."""
+
+
+@dataclass(frozen=True)
+class Captured:
+    """One captured image: pixels, the capture stamp if the source knows it, and a label."""
+
+    image: NDArray[np.uint8]
+    stamp_ns: int | None = None
+    label: str = ""
+
+
+def _imread_flag(encoding: str) -> int:
+    return cv2.IMREAD_GRAYSCALE if encoding == "mono8" else cv2.IMREAD_COLOR
+
+
+def list_images(path: str) -> list[Path]:
+    """Image files of a folder (sorted by name) or of a glob pattern (sorted)."""
+    p = Path(path)
+    if p.is_dir():
+        files = [f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES]
+    elif p.is_file():
+        files = [p]
+    else:
+        files = [Path(f) for f in glob.glob(path) if Path(f).suffix.lower() in IMAGE_SUFFIXES]
+    return sorted(files)
+
+
+class ImageSource:
+    """Images of a folder or glob, decoded by OpenCV (mono8: IMREAD_GRAYSCALE, else IMREAD_COLOR)."""
+
+    def __init__(self, path: str, encoding: str = "mono8", loop: bool = False) -> None:
+        self.path = path
+        self.encoding = encoding
+        self.loop = loop
+        self.files: list[Path] = []
+        self._i = 0
+
+    def open(self) -> None:
+        """List the files; SourceError when there are none."""
+        self.files = list_images(self.path)
+        if not self.files:
+            raise SourceError(f"no images at {self.path!r} (a folder, file or glob of {IMAGE_SUFFIXES})")
+        self._i = 0
+
+    def read(self) -> Captured | None:
+        """The next image, or None after the last one (unless looping)."""
+        if self._i >= len(self.files):
+            if not self.loop:
+                return None
+            self._i = 0
+        f = self.files[self._i]
+        self._i += 1
+        img = cv2.imread(str(f), _imread_flag(self.encoding))
+        if img is None:
+            raise SourceError(f"{f}: not a readable image")
+        return Captured(np.asarray(img, dtype=np.uint8), None, f.name)
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class CaptureSource:
+    """A cv2.VideoCapture over a device index/path (``live``) or a video file."""
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        live: bool,
+        encoding: str = "mono8",
+        width: int = 0,
+        height: int = 0,
+        fps: float = 0.0,
+        exposure: float = 0.0,
+        loop: bool = False,
+    ) -> None:
+        self.target = target
+        self.live = live
+        self.encoding = encoding
+        self.width, self.height, self.fps, self.exposure = width, height, fps, exposure
+        self.loop = loop
+        self._cap: cv2.VideoCapture | None = None
+
+    def open(self) -> None:
+        """Open the device or file; SourceError if OpenCV cannot."""
+        arg: int | str = int(self.target) if self.target.isdigit() else self.target
+        if not self.live and not Path(self.target).exists():
+            raise SourceError(f"video file {self.target!r} does not exist")
+        cap = cv2.VideoCapture(arg)
+        if not cap.isOpened():
+            cap.release()
+            raise SourceError(f"cannot open {'device' if self.live else 'video'} {self.target!r}")
+        if self.live:
+            if self.width:
+                cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
+            if self.height:
+                cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
+            if self.fps:
+                cap.set(cv2.CAP_PROP_FPS, self.fps)
+            if self.exposure:
+                cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1)  # V4L2: 1 = manual
+                cap.set(cv2.CAP_PROP_EXPOSURE, self.exposure)
+        self._cap = cap
+
+    @property
+    def source_fps(self) -> float:
+        """The frame rate the device or file reports (0 if unknown)."""
+        if self._cap is None:
+            return 0.0
+        v = float(self._cap.get(cv2.CAP_PROP_FPS))
+        return v if np.isfinite(v) and v > 0 else 0.0
+
+    def read(self) -> Captured | None:
+        """The next frame; None at the end of a file; SourceError when a device stops."""
+        if self._cap is None:
+            raise SourceError("source not open")
+        ok, img = self._cap.read()
+        stamp = time.time_ns() if self.live else None
+        if not ok or img is None:
+            if self.live:
+                raise SourceError(f"device {self.target!r} delivered no frame (gone?)")
+            if self.loop:
+                self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+                ok, img = self._cap.read()
+                if not ok or img is None:
+                    raise SourceError(f"video {self.target!r}: cannot rewind")
+            else:
+                return None
+        img = np.asarray(img, dtype=np.uint8)
+        if self.encoding == "mono8" and img.ndim == 3:
+            img = np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
+        return Captured(img, stamp, "")
+
+    def close(self) -> None:
+        """Release the capture."""
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None

@@ -1,0 +1,154 @@
+"""Camera service core: Frame encoding, the simulated camera's pose, velocities and schedule."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from conftest import DATA, REPO
+from scipy.spatial.transform import Rotation
+
+from services.camera.config import Config
+from services.camera.core import (
+    FrameEncoder,
+    FrameSchedule,
+    SimCamera,
+    camera_info_message,
+    camera_motion,
+    decode_frame,
+    scaled_camera,
+)
+from services.camera.sources import CaptureSource, ImageSource, SourceError, list_images
+from tagvio import wire
+from tagvio.camera_model import CameraModel, load_camera
+from tagvio.geometry import invert, transform_from_pq
+from tagvio.render import Renderer
+from tagvio.tagmap import load_map
+from tagvio.vehicle import load_vehicle
+
+PHOTOS = DATA / "apriltag-c"
+
+
+def _truth(stamp_ns: int, p=(1.0, 1.0, -1.0), q=(1.0, 0.0, 0.0, 0.0), v=(0.0, 0.0, 0.0), w=(0.0, 0.0, 0.0)):
+    return {
+        **wire.header("tagvio.Truth/1", stamp_ns=stamp_ns, seq=1, source="sim"),
+        "p": list(p),
+        "q": list(q),
+        "v": list(v),
+        "w": list(w),
+    }
+
+
+@pytest.mark.parametrize(
+    ("encoding", "jpeg"), [("mono8", False), ("bgr8", False), ("mono8", True), ("bgr8", True)]
+)
+def test_frame_round_trip(encoding, jpeg) -> None:
+    """A real photo encoded as each kind of Frame decodes back (raw: byte-identical)."""
+    img = cv2.imread(str(PHOTOS / "33369213973_9d9bb4cc96_c.jpg"), cv2.IMREAD_COLOR)
+    enc = FrameEncoder("down", encoding, jpeg=jpeg, jpeg_quality=95)
+    msg = wire.decode(wire.encode(enc.encode(img, stamp_ns=5, seq=1, source="t", exposure_s=0.01)))
+    out = decode_frame(msg)
+    ref = enc.pixels(img)
+    assert (msg["width"], msg["height"]) == (799, 533)
+    assert out.shape == ref.shape
+    if jpeg:
+        assert msg["encoding"] == "jpeg"
+        assert np.abs(out.astype(int) - ref).mean() < 3.0
+    else:
+        assert msg["encoding"] == encoding
+        assert np.array_equal(out, ref)
+
+
+def test_camera_info_message_validates() -> None:
+    cam = load_camera(REPO / "configs" / "cameras" / "qr01-picam.yaml")
+    T_BC = load_vehicle("qr01").T_BC
+    msg = camera_info_message(cam, name="down", stamp_ns=1, seq=1, source="camera", T_BC=T_BC)
+    back = CameraModel.from_message(wire.decode(wire.encode(msg), expect="tagvio.CameraInfo/1"))
+    assert np.allclose(back.K, cam.K) and np.allclose(back.D, cam.D)
+    assert np.allclose(np.reshape(msg["T_BC"], (4, 4)), T_BC)
+
+
+def test_scaled_camera_keeps_field_of_view() -> None:
+    """Scaling K to another size keeps the ray through each image corner."""
+    cam = CameraModel.simple(720, 480, 600.0, cx=359.5, cy=239.5)
+    s = scaled_camera(cam, 1440, 960)
+    assert np.allclose(s.normalize([[-0.5, -0.5]]), cam.normalize([[-0.5, -0.5]]))
+    assert np.allclose(s.normalize([[1439.5, 959.5]]), cam.normalize([[719.5, 479.5]]))
+
+
+def test_camera_motion_matches_finite_differences() -> None:
+    """T_WC = T_WB T_BC; v_C and w_C equal the numerical derivatives of a rigidly moving camera.
+
+    Independent construction: scipy rotations, R_WB(t) = R_WB exp([w_B] t) (w in the body
+    frame), p_B(t) = p + v t; the camera is T_WB(t) T_BC.
+    """
+    T_BC = load_vehicle("hr01").T_BC
+    q = Rotation.from_euler("xyz", [0.1, -0.2, 0.7])
+    p, v, w = np.array([1.0, 2.0, -1.5]), np.array([0.3, -0.4, 0.1]), np.array([0.5, -0.2, 1.1])
+    qw = q.as_quat(scalar_first=True)
+    m = camera_motion(_truth(0, p, qw, v, w), T_BC)
+    assert np.allclose(m.T_WC, transform_from_pq(p, qw) @ T_BC)
+
+    def T_WC(t: float) -> np.ndarray:
+        R = q * Rotation.from_rotvec(w * t)
+        return transform_from_pq(p + v * t, R.as_quat(scalar_first=True)) @ T_BC
+
+    dt = 1e-6
+    v_num = (T_WC(dt)[:3, 3] - T_WC(-dt)[:3, 3]) / (2 * dt)
+    dR = T_WC(0.0)[:3, :3].T @ T_WC(dt)[:3, :3]
+    w_num = Rotation.from_matrix(dR).as_rotvec() / dt
+    assert np.allclose(m.v_W, v_num, atol=1e-6)
+    assert np.allclose(m.w_C, w_num, atol=1e-4)
+
+
+def test_schedule_one_frame_per_period() -> None:
+    """100 Hz truth, 20 Hz camera: every 5th truth (on the 50 ms grid) makes a frame; jumps skip."""
+    s = FrameSchedule(20.0)
+    due = [t for t in range(0, 1_000_000_000, 10_000_000) if s.due(t)]
+    assert due == list(range(0, 1_000_000_000, 50_000_000))
+    s.due(1_330_000_000)  # a 330 ms gap: one frame, the missed ones counted
+    assert s.skipped == 6
+    assert not s.due(1_340_000_000)
+    assert s.due(1_350_000_000)
+
+
+def test_sim_camera_renders_the_body_pose() -> None:
+    """The sim camera renders T_WB T_BC and stamps the truth's own (mid-exposure) time."""
+    cam = CameraModel.simple(360, 240, 300.0)
+    r = Renderer(load_map(REPO / "configs" / "maps" / "seed-737.yaml"), cam)
+    T_BC = load_vehicle("qr01").T_BC
+    sim = SimCamera(r, T_BC, 10.0)
+    out = sim.on_truth(_truth(1_000_000_000, p=(2.0, 1.5, -1.0)))
+    assert out is not None
+    img, stamp = out
+    assert stamp == 1_000_000_000
+    T_WB = transform_from_pq([2.0, 1.5, -1.0], [1, 0, 0, 0])
+    assert np.array_equal(img, r.render(T_WB @ T_BC))
+    assert sim.on_truth(_truth(1_050_000_000)) is None
+    # the camera sits 0.105 m ahead of the body along +x (QR01 seed extrinsics)
+    assert np.allclose(invert(T_WB) @ (T_WB @ T_BC)[:, 3], [0.105, 0.0, 0.0, 1.0])
+
+
+def test_image_source_reads_sorted_and_ends(tmp_path) -> None:
+    src = ImageSource(str(PHOTOS), "mono8")
+    src.open()
+    names = [src.read().label for _ in range(3)]
+    assert names == sorted(p.name for p in PHOTOS.glob("*.jpg"))
+    assert src.read() is None
+    assert len(list_images(str(PHOTOS / "*.jpg"))) == 3
+    with pytest.raises(SourceError, match="no images"):
+        ImageSource(str(tmp_path)).open()
+
+
+def test_capture_source_missing_file_and_device() -> None:
+    with pytest.raises(SourceError, match="does not exist"):
+        CaptureSource("/nonexistent/video.avi", live=False).open()
+    with pytest.raises(SourceError, match="cannot open device"):
+        CaptureSource("/dev/video-not-there", live=True).open()
+
+
+def test_config_checks() -> None:
+    with pytest.raises(ValueError, match="needs path"):
+        Config(source="images")
+    with pytest.raises(ValueError, match="jpeg_quality"):
+        Config(jpeg_quality=0)
