@@ -55,7 +55,7 @@ def _wait_exit(p, timeout: float) -> int:
         raise AssertionError(f"process did not exit: {err.decode()[-2000:]}") from None
 
 
-@pytest.mark.parametrize("encoding", ["mono8", "bgr8"])
+@pytest.mark.parametrize("encoding", ["mono8"])  # bgr8: same path, covered in test_camera_core
 def test_images_source_publishes_the_photos_byte_identical(procs, encoding) -> None:
     """`tagvio run camera --source images` on the 3 apriltag-c photos.
 
