@@ -37,9 +37,9 @@ from services.sim.config import Config
 from services.sim.control import AttitudeController, Mixer, PositionController, RateController, Setpoint
 from services.sim.dynamics import Multirotor
 from services.sim.ekf import Ekf, VisionSample
-from services.sim.imu import Imu
+from services.sim.imu import Imu, ImuSample
 from services.sim.params import VehicleParams, vehicle_params
-from services.sim.quat import F64, q_from_yaw, qrot, yaw_of
+from services.sim.quat import F64, q_from_yaw, qexp, qmul, qnorm, qrot, yaw_of
 from tagvio.clock import Clock, WallClock
 from tagvio.vehicle import load_vehicle
 
@@ -154,10 +154,17 @@ class Autopilot:
         self._pos_invalid_since: float | None = None
         self._hold_sp = Setpoint()
         self.thrust = 0.0
-        self.last_imu = None
+        self.last_imu: ImuSample | None = None
+        self.ekf_every = max(1, round(self.cfg.imu_hz / self.cfg.ekf_hz))
+        self._imu_gyro = np.zeros(3)
+        self._imu_acc = np.zeros(3)
+        self._imu_n = 0
+        self._q_out = self.ekf.x.q.copy()
+        self._q_sp: F64 | None = None
         self.events = Events()
         self.failsafe: str | None = None
         self.history: list[dict[str, Any]] = []
+        self.home = self.body.state.p.copy()
         self._rec_period_ns = round(1e9 / self.cfg.record_hz) if self.cfg.record_hz > 0 else 0
         self._next_rec_ns = 0
 
@@ -220,6 +227,7 @@ class Autopilot:
             if self.nav is NavState.OFFBOARD and not self.offboard_signal_ok():
                 return CommandResult(MAV_RESULT_DENIED, "arming denied: no offboard signal")
         self.armed = True
+        self.home = self.ekf.x.p.copy()
         self._armed_at = self.time_s()
         self._took_off = False
         self.failsafe = None
@@ -336,32 +344,35 @@ class Autopilot:
             return None
         return self._hold_sp
 
-    def _control(self, dt: float, gyro: F64) -> None:
+    def _control(self, dt: float, gyro: F64, outer: bool, dt_outer: float) -> None:
+        """Rate (and attitude) loop every IMU sample; position loop when ``outer`` (EKF update)."""
         if not self.armed:
             self.motor_cmd[:] = 0.0
             self.thrust = 0.0
             self.pos_ctl.reset()
             self.rate_ctl.reset()
+            self._q_sp = None
             return
         x = self.ekf.x
         w = gyro - x.bg
-        yaw = yaw_of(x.q)
-        sp = self._active_setpoint()
-        if sp is None:  # DESCEND: level, heading held, reduced hover thrust
-            if self._hold_sp is None or not math.isfinite(self._hold_sp.yaw):
-                self._hold_sp = Setpoint(yaw=yaw)
-            q_sp = q_from_yaw(self._hold_sp.yaw)
-            thr = self.vp.hover_thrust * self.vp.controller.descend_thrust_factor
-            if self.landed:
-                thr = self.vp.controller.thr_min
-        else:
-            q_sp, thr = self.pos_ctl.update(dt, sp, x.p, x.v, yaw)
-            if self.landed and thr < self.vp.hover_thrust:
-                self.pos_ctl.reset()
-        rate_sp = self.att_ctl.update(x.q, q_sp)
+        if outer or self._q_sp is None:
+            yaw = yaw_of(x.q)
+            sp = self._active_setpoint()
+            if sp is None:  # DESCEND: level, heading held, reduced hover thrust
+                if not math.isfinite(self._hold_sp.yaw):
+                    self._hold_sp = Setpoint(yaw=yaw)
+                q_sp = q_from_yaw(self._hold_sp.yaw)
+                thr = self.vp.hover_thrust * self.vp.controller.descend_thrust_factor
+                if self.landed:
+                    thr = self.vp.controller.thr_min
+            else:
+                q_sp, thr = self.pos_ctl.update(dt_outer, sp, x.p, x.v, yaw)
+                if self.landed and thr < self.vp.hover_thrust:
+                    self.pos_ctl.reset()
+            self._q_sp, self.thrust = q_sp, thr
+        rate_sp = self.att_ctl.update(self._q_out, self._q_sp)
         torque = self.rate_ctl.update(dt, rate_sp, w, integrate=not self.landed)
-        self.motor_cmd = self.mixer.mix(thr, torque)
-        self.thrust = thr
+        self.motor_cmd = self.mixer.mix(self.thrust, torque)
 
     def _imu_tick(self, dt_imu: float) -> None:
         mean_w = self._acc_w / self.phys_per_imu
@@ -371,10 +382,24 @@ class Autopilot:
         s = self.body.state
         imu = self.imu.sample(self.time_us(), dt_imu, mean_w, mean_a, qrot(s.q))
         self.last_imu = imu
-        self.ekf.predict(imu)
-        self._land_detector()
-        self._commander()
-        self._control(dt_imu, imu.gyro)
+        # EKF2 runs its filter on IMU samples downsampled to ~100 Hz (EKF2_PREDICT_US);
+        # between filter updates an output predictor integrates the gyro for attitude control.
+        self._imu_gyro += imu.gyro
+        self._imu_acc += imu.accel
+        self._imu_n += 1
+        outer = self._imu_n >= self.ekf_every
+        if outer:
+            n = self._imu_n
+            self.ekf.predict(ImuSample(imu.t_us, dt_imu * n, self._imu_gyro / n, self._imu_acc / n))
+            self._imu_gyro = np.zeros(3)
+            self._imu_acc = np.zeros(3)
+            self._imu_n = 0
+            self._q_out = self.ekf.x.q
+            self._land_detector()
+            self._commander()
+        else:
+            self._q_out = qnorm(qmul(self._q_out, qexp((imu.gyro - self.ekf.x.bg) * dt_imu)))
+        self._control(dt_imu, imu.gyro, outer, dt_imu * self.ekf_every)
 
     def step(self, dt: float) -> None:
         """Advance the simulation by dt seconds (physics at physics_hz, loops at imu_hz)."""

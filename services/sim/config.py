@@ -21,8 +21,9 @@ class Config:
     seed: int = 1  # IMU noise and biases
     start_position: tuple[float, float, float] = (1.0, 1.0, 0.0)  # map frame W (z down), m
     start_yaw_deg: float = 0.0
-    physics_hz: float = 1000.0  # must divide 1e9 ns and be a multiple of imu_hz
-    imu_hz: float = 250.0  # IMU, EKF prediction and control loops
+    physics_hz: float = 500.0  # must divide 1e9 ns and be a multiple of imu_hz
+    imu_hz: float = 250.0  # IMU, attitude and rate loops
+    ekf_hz: float = 125.0  # EKF filter update and position loop (EKF2_PREDICT_US ~ 10 ms)
     truth_hz: float = 100.0  # tagvio.Truth/1 on Zenoh
     record_hz: float = 0.0  # >0: keep a truth/EKF history in memory (lockstep experiments)
     # commander (PX4 parameter names)

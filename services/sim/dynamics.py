@@ -11,7 +11,7 @@ Each rotor i at r_i makes thrust T_i = k_f omega_i^2 along body -z and reaction 
 s_i k_m T_i about body z; omega_i follows its command with a first-order lag tau_m
 (motor lag). Drag: linear per body axis plus quadratic in airspeed, and rotational damping.
 The floor z = -clearance holds the vehicle up (no penetration, no bounce, friction stops it).
-Integration: semi-implicit Euler at the physics rate (1 kHz default), quaternion by the
+Integration: semi-implicit Euler at the physics rate (500 Hz default), quaternion by the
 exponential map.
 """
 

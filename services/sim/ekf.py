@@ -139,6 +139,10 @@ class Ekf:
         self.landed = True
         self._fake_pos = np.zeros(3)
         self._was_aided = False
+        self._next_fake_us = 0
+        self._F = np.eye(15)
+        self._F_dt = -1.0
+        self._Q = np.zeros((15, 15))
 
     # -- time update ---------------------------------------------------------------------
 
@@ -151,22 +155,23 @@ class Ekf:
         xn = _Nominal(
             x.p + x.v * dt + 0.5 * a * dt * dt, x.v + a * dt, qnorm(qmul(x.q, qexp(w * dt))), x.ba, x.bg
         )
-        F = np.eye(15)
-        F[0:3, 3:6] = _I3 * dt
-        F[3:6, 6:9] = -R @ skew(f) * dt
+        F = self._F
+        if dt != self._F_dt:  # blocks that depend on dt only
+            self._F_dt = dt
+            F[0:3, 3:6] = _I3 * dt
+            F[6:9, 12:15] = -_I3 * dt
+            pr = self.prm
+            q = np.zeros(15)
+            q[3:6] = (pr.acc_noise * dt) ** 2
+            q[6:9] = (pr.gyr_noise * dt) ** 2
+            q[9:12] = pr.acc_b_noise**2 * dt
+            q[12:15] = pr.gyr_b_noise**2 * dt
+            self._Q = np.diag(q)
+        F[3:6, 6:9] = -(R @ skew(f)) * dt
         F[3:6, 9:12] = -R * dt
         F[6:9, 6:9] = _I3 - skew(w) * dt
-        F[6:9, 12:15] = -_I3 * dt
-        pr = self.prm
-        q = np.empty(15)
-        q[0:3] = 0.0
-        q[3:6] = (pr.acc_noise * dt) ** 2
-        q[6:9] = (pr.gyr_noise * dt) ** 2
-        q[9:12] = pr.acc_b_noise**2 * dt
-        q[12:15] = pr.gyr_b_noise**2 * dt
-        Pn = F @ P @ F.T
-        Pn[np.diag_indices(15)] += q
-        return xn, 0.5 * (Pn + Pn.T)
+        Pn = F @ P @ F.T + self._Q
+        return xn, Pn
 
     def predict(self, imu: ImuSample) -> None:
         """One IMU step; then fuse every pending vision sample whose time has come."""
@@ -183,7 +188,9 @@ class Ekf:
         if not aided:
             if self._was_aided:
                 self._fake_pos = self.x.p.copy()
-            self._fuse_fake_pos()
+            if self.t_us >= self._next_fake_us:  # EKF2 fuses fake position at ~5 Hz
+                self._next_fake_us = self.t_us + 200_000
+                self._fuse_fake_pos()
         self._was_aided = aided
 
     def _align_tilt(self, f: F64) -> None:

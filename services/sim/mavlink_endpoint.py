@@ -304,7 +304,10 @@ class MavlinkEndpoint:
         cmd = m.command
         res = self._command(cmd, [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7])
         if res.reason:
-            log.info("command %d -> result %d: %s", cmd, res.result, res.reason)
+            key = f"command.{cmd}.{res.result}"
+            if key not in self._logged:
+                self._logged.add(key)
+                log.info("command %d -> result %d: %s (repeats not logged)", cmd, res.result, res.reason)
         self._send(self.mav.command_ack_encode(cmd, res.result, 0, 0, src[0], src[1]))
         return res.result == MAV_RESULT_ACCEPTED
 
@@ -340,6 +343,9 @@ class MavlinkEndpoint:
             mid = int(p[0])
             if mid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 self._send_autopilot_version()
+                return CommandResult(MAV_RESULT_ACCEPTED)
+            if mid == mav.MAVLINK_MSG_ID_HOME_POSITION:
+                self._send_home_position()
                 return CommandResult(MAV_RESULT_ACCEPTED)
             name = _ID_STREAMS.get(mid)
             if name is None:
@@ -499,6 +505,25 @@ class MavlinkEndpoint:
         health = sensors if self.ap.ekf.pos_valid() else sensors & ~mav.MAV_SYS_STATUS_SENSOR_VISION_POSITION
         self._send(
             self.mav.sys_status_encode(sensors, sensors, health, 200, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
+        )
+
+    def _send_home_position(self) -> None:
+        """HOME_POSITION: the local home (where the vehicle armed), no global origin (indoors)."""
+        h = self.ap.home
+        self._send(
+            self.mav.home_position_encode(
+                0,
+                0,
+                0,
+                float(h[0]),
+                float(h[1]),
+                float(h[2]),
+                [1.0, 0.0, 0.0, 0.0],
+                0.0,
+                0.0,
+                0.0,
+                self.ap.time_us(),
+            )
         )
 
     def _send_autopilot_version(self) -> None:
