@@ -125,7 +125,7 @@ class Config:
         name: instance name; publishes VisionPose on ``tagvio/<v>/vo/<name>``.
         estimator: method spec, e.g. ``multitag``, ``iqr+fir``, ``two-size+iqr``.
         map: tag map file (native or seed); required.
-        vehicle: vehicle preset or file giving T_BC (None: body = camera).
+        vehicle_model: vehicle preset or file giving T_BC (None: body = camera).
         camera: camera file for multitag (None: take CameraInfo from the bus).
         camera_name: the camera whose CameraInfo is used.
         roll_cam, pitch_cam, yaw_cam, offset_camera_body: seed extrinsics; when given
@@ -137,7 +137,7 @@ class Config:
     name: str = "main"
     estimator: str = "multitag"
     map: str | None = None
-    vehicle: str | None = "qr01"
+    vehicle_model: str | None = "qr01"
     camera: str | None = None
     camera_name: str = "down"
     roll_cam: float | None = None
@@ -198,7 +198,7 @@ def translate_seed(values: dict[str, Any], source: str) -> dict[str, Any]:
         return values
     out: dict[str, Any] = {}
     params: dict[str, Any] = dict(values.get("params") or {})
-    for k in ("name", "estimator", "map", "vehicle", "camera", "camera_name"):
+    for k in ("name", "estimator", "map", "vehicle_model", "camera", "camera_name"):
         if k in values:
             out[k] = values[k]
     if "tag_ids" in values and "map" not in out:

@@ -105,3 +105,37 @@ def detections_from_corners(
         unknown_ids=unknown,
     )
     return msg
+
+
+def make_assembler(tag_map: TagMap, camera: CameraModel, *, source: str = "estimate") -> Any:
+    """``assemble(stamp_ns, tags, seq) -> Detections dict`` for raw corners.
+
+    Uses the detector's own path (services.detector.core.DetectorCore.assemble: map filter,
+    undistortion, IPPE + refinement) when it is importable, so offline re-estimation sees
+    exactly what the live detector would publish; otherwise :func:`detections_from_corners`.
+    """
+    try:
+        from services.detector.config import Config as DetectorConfig
+        from services.detector.core import DetectorCore, RawDetections
+    except ImportError:  # pragma: no cover - the detector ships with this repository
+        DetectorCore = None  # noqa: N806
+
+    if DetectorCore is None:
+        return lambda stamp, tags, seq=0: detections_from_corners(stamp, tags, camera, tag_map, seq=seq, source=source)
+    core = DetectorCore(DetectorConfig(family=tag_map.family), tag_map, camera, source=source)
+
+    def assemble(stamp_ns: int, tags: list[tuple[int, Any]], seq: int = 0) -> dict[str, Any]:
+        n = len(tags)
+        corners = np.array([np.asarray(c, dtype=np.float64).reshape(4, 2) for _, c in tags]).reshape(n, 4, 2)
+        raw = RawDetections(
+            np.array([int(t) for t, _ in tags], dtype=np.int64),
+            np.zeros(n, dtype=np.int64),
+            np.zeros(n),
+            corners.mean(axis=1) if n else np.zeros((0, 2)),
+            corners,
+        )
+        msg = core.assemble(raw, width=camera.width, height=camera.height, stamp_ns=stamp_ns, seq=seq, camera_name=camera.name)
+        msg["detector_ms"] = 0.0
+        return msg
+
+    return assemble

@@ -144,7 +144,7 @@ def solve_pose(
         return r, Xc, w, float(rho.sum())
 
     r, Xc, w, cost = evaluate(R, t)
-    lam = 1e-4
+    lam = 1e-6
     for _ in range(max_iter):
         front = Xc[:, 2] > 1e-6
         if front.sum() < 3:
@@ -154,7 +154,7 @@ def solve_pose(
         H = Jw.T @ J
         g = Jw.T @ r.reshape(-1)
         step_ok = False
-        while lam < 1e8:
+        for _attempt in range(4):  # at the optimum no step helps: give up fast
             A = H + lam * np.diag(np.diag(H) + 1e-12)
             try:
                 d = -np.linalg.solve(A, g)
@@ -171,7 +171,7 @@ def solve_pose(
             lam *= 10
         if not step_ok:
             break
-        done = cost - cost2 <= 1e-10 * max(cost, 1e-30) or float(d @ d) < 1e-18
+        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-9
         R, t, r, Xc, w, cost = R2, t2, r2, Xc2, w2, cost2
         lam = max(lam * 0.1, 1e-9)
         if done:
@@ -341,10 +341,18 @@ class MultiTagEstimator:
         best = int(np.argmin(score))
         R0, t0v = hyp[best, :3, :3], hyp[best, :3, 3]
 
-        # 2. robust refinement on all usable corners
-        R, t, r = solve_pose(
-            proj, R0, t0v, X, U, loss=p.robust_loss, scale=p.robust_scale_px, max_iter=p.max_iter
-        )
+        # 2. refinement on all usable corners. Fast path: when every corner is already
+        # within reject_px of the best hypothesis, plain least squares from it; if the
+        # result is still consistent there is nothing to reject and no robust stage runs.
+        r = None
+        if float(e2[best].max()) < c2:
+            R, t, r = solve_pose(proj, R0, t0v, X, U, loss="none", max_iter=p.max_iter)
+            if float((r * r).sum(axis=1).max()) >= c2:
+                r = None
+        if r is None:
+            R, t, r = solve_pose(
+                proj, R0, t0v, X, U, loss=p.robust_loss, scale=p.robust_scale_px, max_iter=min(4, p.max_iter)
+            )
 
         # 3. reject inconsistent tags, re-solve the inliers with plain least squares
         inl = np.ones(n_u, dtype=bool)

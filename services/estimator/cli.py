@@ -1,0 +1,332 @@
+"""``tagvio estimate``: run any estimator over recorded detections (CSV or MCAP).
+
+    tagvio estimate --map MAP --camera CAM --detections FILE --estimator NAME --out poses.csv
+    tagvio estimate import-tagslam FOLDER OUT      # TagSLAM test -> map, camera, CSV, reference
+    tagvio estimate compare poses.csv reference.csv [--json]
+
+CSV input: header ``stamp_ns,tag_id,c0x,c0y,c1x,c1y,c2x,c2y,c3x,c3y`` (raw pixel corners,
+OpenCV pixel convention, the C library's corner order), rows of one frame share stamp_ns.
+Each frame runs the same core as the live service: corners -> undistort -> IPPE per tag
+(services.estimator.detections) -> the estimator. MCAP input: the ``tagvio.Detections/1``
+messages of every channel whose topic ends in ``/detections`` (msgpack payloads), the
+latest ``tagvio.Odometry/1`` on ``.../ekf/odometry`` as EKF input and, without --camera,
+the first ``tagvio.CameraInfo/1`` in the file.
+
+Without ``--vehicle`` (or seed extrinsics in ``--config``) the body is the camera.
+Output header: ``stamp_ns,x,y,z,qw,qx,qy,qz,var_x,var_y,var_z,var_rx,var_ry,var_rz,n_used,quality``;
+a frame without a pose keeps its row with the pose fields empty.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.estimator.detections import make_assembler
+from services.estimator.factory import make_estimator, method_names
+from tagvio.camera_model import CameraModel, load_camera
+from tagvio.errors import TagvioError
+from tagvio.tagmap import TagMap, load_map
+
+POSE_HEADER = [
+    "stamp_ns",
+    "x",
+    "y",
+    "z",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
+    "var_x",
+    "var_y",
+    "var_z",
+    "var_rx",
+    "var_ry",
+    "var_rz",
+    "n_used",
+    "quality",
+]
+CSV_HEADER = ["stamp_ns", "tag_id", "c0x", "c0y", "c1x", "c1y", "c2x", "c2y", "c3x", "c3y"]
+
+
+class InputError(TagvioError):
+    """A detections file that cannot be read."""
+
+
+def read_corner_csv(path: Path) -> Iterator[tuple[int, list[tuple[int, np.ndarray]]]]:
+    """Frames (stamp_ns, [(tag_id, corners (4, 2))]) of a corner CSV, in file order."""
+    try:
+        f = path.open(newline="")
+    except OSError as err:
+        raise InputError(f"{path}: cannot read: {err.strerror}") from err
+    with f:
+        reader = csv.reader(f)
+        head = next(reader, None)
+        if head is None or [h.strip() for h in head[: len(CSV_HEADER)]] != CSV_HEADER:
+            raise InputError(f"{path}: expected the header {','.join(CSV_HEADER)}")
+        cur: int | None = None
+        tags: list[tuple[int, np.ndarray]] = []
+        for n, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            try:
+                stamp = int(row[0])
+                tid = int(row[1])
+                c = np.array([float(v) for v in row[2:10]]).reshape(4, 2)
+            except (ValueError, IndexError) as err:
+                raise InputError(f"{path}:{n}: bad row: {err}") from err
+            if not np.all(np.isfinite(c)):
+                raise InputError(f"{path}:{n}: non-finite corner")
+            if cur is not None and stamp != cur:
+                yield cur, tags
+                tags = []
+            cur = stamp
+            tags.append((tid, c))
+        if cur is not None:
+            yield cur, tags
+
+
+def read_mcap(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], CameraModel | None]:
+    """(("det" | "ekf", message) in log-time order, first CameraInfo camera) of a recording."""
+    from mcap.reader import make_reader
+
+    from tagvio import wire
+    from tagvio.errors import WireError
+
+    events: list[tuple[int, str, dict[str, Any]]] = []
+    camera = None
+    try:
+        with path.open("rb") as f:
+            reader = make_reader(f)
+            for _schema, channel, message in reader.iter_messages():
+                topic = channel.topic
+                kind = None
+                expect = None
+                if topic.endswith("/detections"):
+                    kind, expect = "det", "tagvio.Detections/1"
+                elif topic.endswith("/ekf/odometry"):
+                    kind, expect = "ekf", "tagvio.Odometry/1"
+                elif topic.endswith("/info") and camera is None:
+                    kind, expect = "info", "tagvio.CameraInfo/1"
+                if kind is None:
+                    continue
+                try:
+                    msg = wire.decode(message.data, expect)
+                except WireError:
+                    continue
+                if kind == "info":
+                    camera = CameraModel.from_message(msg)
+                    continue
+                events.append((message.log_time, kind, msg))
+    except OSError as err:
+        raise InputError(f"{path}: cannot read: {err.strerror}") from err
+    except Exception as err:  # the mcap reader raises its own error types for bad files
+        if isinstance(err, InputError):
+            raise
+        raise InputError(f"{path}: not a readable MCAP file: {err}") from err
+    events.sort(key=lambda e: e[0])
+    return [(k, m) for _, k, m in events], camera
+
+
+def pose_row(msg: dict[str, Any]) -> list[Any]:
+    """One output row of a VisionPose."""
+    if not msg["valid"]:
+        return [msg["stamp_ns"], *[""] * 13, msg["n_used"], msg["quality"]]
+    cov = np.asarray(msg["cov"]).reshape(6, 6)
+    vals = [*msg["p"], *msg["q"], *np.diag(cov)]
+    return [msg["stamp_ns"], *[f"{float(v):.9g}" for v in vals], msg["n_used"], msg["quality"]]
+
+
+def run_estimate(
+    *,
+    tag_map: TagMap,
+    camera: CameraModel | None,
+    detections: Path,
+    estimator: str | dict[str, Any],
+    out: Path,
+    T_BC: np.ndarray | None = None,
+    params: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run ``estimator`` over a CSV or MCAP file and write poses.csv; returns a summary."""
+    is_mcap = detections.suffix.lower() == ".mcap"
+    events: list[tuple[str, dict[str, Any]]] = []
+    if is_mcap:
+        events, cam_rec = read_mcap(detections)
+        camera = camera or cam_rec
+    elif camera is None:
+        raise InputError("a CSV of raw corners needs --camera (to undistort and solve each tag)")
+    est = make_estimator(estimator, tag_map, T_BC, camera, params)
+    frames = valid = 0
+    ms: list[float] = []
+    with out.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(POSE_HEADER)
+        ekf: dict[str, Any] | None = None
+        source = events if is_mcap else None
+        if source is None:
+            assert camera is not None
+            assemble = make_assembler(tag_map, camera)
+            it: Iterator[tuple[str, dict[str, Any]]] = (
+                ("det", assemble(stamp, tags, i))
+                for i, (stamp, tags) in enumerate(read_corner_csv(detections))
+            )
+        else:
+            it = iter(source)
+        for kind, msg in it:
+            if kind == "ekf":
+                ekf = msg
+                continue
+            res = est.update(msg, ekf)
+            frames += 1
+            valid += int(res["valid"])
+            ms.append(res["compute_ms"])
+            w.writerow(pose_row(res))
+    return {
+        "frames": frames,
+        "poses": valid,
+        "estimator": est.name,
+        "compute_ms_p50": float(np.median(ms)) if ms else 0.0,
+        "out": str(out),
+    }
+
+
+def read_poses(path: Path) -> dict[int, np.ndarray]:
+    """{stamp_ns: [x, y, z, qw, qx, qy, qz]} of a poses.csv or reference.csv (empty rows skipped)."""
+    out: dict[int, np.ndarray] = {}
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("x", "") == "":
+                continue
+            out[int(row["stamp_ns"])] = np.array([float(row[k]) for k in ("x", "y", "z", "qw", "qx", "qy", "qz")])
+    return out
+
+
+def compare(poses: Path, reference: Path) -> dict[str, Any]:
+    """Position/rotation error statistics of poses against a reference, by equal stamps."""
+    from tagvio.geometry import quat_angle
+
+    est = read_poses(poses)
+    with poses.open(newline="") as f:
+        n_frames = sum(1 for _ in csv.DictReader(f))
+    ref = read_poses(reference)
+    common = sorted(set(est) & set(ref))
+    if not common:
+        return {"frames": n_frames, "matched": 0}
+    e = np.array([np.linalg.norm(est[s][:3] - ref[s][:3]) for s in common])
+    r = np.degrees([quat_angle(est[s][3:], ref[s][3:]) for s in common])
+    ref_frames = len(set(ref))
+    return {
+        "frames": n_frames,
+        "reference_frames": ref_frames,
+        "matched": len(common),
+        "availability": len(common) / ref_frames,
+        "pos_mm": {
+            "p50": float(np.percentile(e, 50) * 1e3),
+            "p95": float(np.percentile(e, 95) * 1e3),
+            "max": float(e.max() * 1e3),
+            "rmse": float(np.sqrt(np.mean(e * e)) * 1e3),
+        },
+        "rot_deg": {"p50": float(np.percentile(r, 50)), "p95": float(np.percentile(r, 95)), "max": float(r.max())},
+    }
+
+
+def _compare_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="tagvio estimate compare", description="error of poses.csv against a reference")
+    ap.add_argument("poses")
+    ap.add_argument("reference", help="CSV with stamp_ns,x,y,z,qw,qx,qy,qz (e.g. from import-tagslam)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    try:
+        res = compare(Path(a.poses), Path(a.reference))
+    except (OSError, KeyError, ValueError) as err:
+        print(f"tagvio estimate compare: {err}", file=sys.stderr)
+        return 1
+    if a.json:
+        print(json.dumps(res, indent=2))
+    elif res["matched"] == 0:
+        print("no common stamps")
+    else:
+        pm, rd = res["pos_mm"], res["rot_deg"]
+        print(
+            f"matched {res['matched']}/{res['reference_frames']} frames; position mm p50 {pm['p50']:.3f} "
+            f"p95 {pm['p95']:.3f} max {pm['max']:.3f}; rotation deg p95 {rd['p95']:.4f}"
+        )
+    return 0 if res["matched"] else 1
+
+
+def main(argv: list[str]) -> int:
+    """Entry point of ``tagvio estimate``."""
+    argv = list(argv)
+    if argv and argv[0] == "import-tagslam":
+        from services.estimator.tagslam import main as import_main
+
+        return import_main(argv[1:])
+    if argv and argv[0] == "compare":
+        return _compare_main(argv[1:])
+    ap = argparse.ArgumentParser(
+        prog="tagvio estimate",
+        description="re-estimate poses from recorded detections (CSV of raw corners, or MCAP)",
+        epilog="also: tagvio estimate import-tagslam FOLDER OUT | tagvio estimate compare POSES REF",
+    )
+    ap.add_argument("--map", required=True, help="tag map (native or seed YAML)")
+    ap.add_argument("--camera", help="camera file (ROS camera_info YAML); MCAP: default its CameraInfo")
+    ap.add_argument("--detections", required=True, help="CSV of raw corners or an MCAP recording")
+    ap.add_argument("--estimator", default="multitag", help=f"method spec; methods: {', '.join(method_names())}")
+    ap.add_argument("--out", required=True, help="poses.csv to write")
+    ap.add_argument("--vehicle", help="vehicle preset or file for T_BC (default: body = camera)")
+    ap.add_argument("--config", help="estimator config (native or a seed apriltag_virtual_map.yaml)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="estimator parameter")
+    a = ap.parse_args(argv)
+    try:
+        from services.estimator.service import resolve_T_BC
+        from tagvio.config import parse_overrides
+
+        tag_map = load_map(a.map)
+        camera = load_camera(a.camera) if a.camera else None
+        params: dict[str, Any] = {}
+        T_BC = None
+        spec: str | dict[str, Any] = a.estimator
+        if a.config:
+            from services.estimator.config import Config, translate_seed
+            from tagvio.config import load_config
+
+            cfg = load_config(Config, a.config, translate=translate_seed, ignore=_seed_ignored())
+            params.update(cfg.params)
+            if "--estimator" not in argv:
+                spec = cfg.estimator
+            T_BC = resolve_T_BC(cfg, default_vehicle=None)
+        params.update(parse_overrides(a.set))
+        if a.vehicle:
+            from tagvio.vehicle import load_vehicle
+
+            T_BC = load_vehicle(a.vehicle).T_BC
+        res = run_estimate(
+            tag_map=tag_map,
+            camera=camera,
+            detections=Path(a.detections),
+            estimator=spec,
+            out=Path(a.out),
+            T_BC=T_BC,
+            params=params,
+        )
+    except (TagvioError, OSError) as err:
+        print(f"tagvio estimate: {err}", file=sys.stderr)
+        return 1
+    print(
+        f"{res['estimator']}: {res['poses']}/{res['frames']} frames with a pose, "
+        f"median {res['compute_ms_p50']:.3f} ms/frame -> {res['out']}"
+    )
+    return 0
+
+
+def _seed_ignored() -> frozenset[str]:
+    from services.estimator.config import SEED_IGNORED
+
+    return SEED_IGNORED
