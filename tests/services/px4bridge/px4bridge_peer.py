@@ -329,3 +329,76 @@ class UdpPX4:
         self._stop.set()
         self._thread.join(timeout=2.0)
         self.sock.close()
+
+
+class SimLockstep:
+    """BridgeCore <-> the real simulator's MavlinkEndpoint (services/sim), in memory, one SimClock.
+
+    Packets travel over two seeded Links and are delivered at their exact due time with the
+    autopilot's exact clock (``now_us``), so timestamps are not quantised by the step; the
+    vehicle itself is stepped every ``dt`` (4 ms = the sim's IMU/EKF/control period).
+    """
+
+    def __init__(
+        self,
+        bridge_config: Any = None,
+        sim_config: Any = None,
+        *,
+        base_s: float = 0.001,
+        jitter_s: float = 0.0,
+        seed: int = 1,
+    ) -> None:
+        from services.px4bridge.config import Config
+        from services.px4bridge.core import BridgeCore
+        from services.sim.autopilot import Autopilot
+        from services.sim.config import Config as SimConfig
+        from services.sim.mavlink_endpoint import MavlinkEndpoint
+        from tagvio.clock import SimClock
+
+        self.clock = SimClock()
+        self.ap = Autopilot(sim_config or SimConfig(), clock=self.clock)
+        self.ep = MavlinkEndpoint(self.ap)
+        self.core = BridgeCore(bridge_config or Config(), self.clock)
+        self.up = Link(self.clock, base_s, jitter_s, seed=seed)
+        self.down = Link(self.clock, base_s, jitter_s, seed=seed + 1000)
+        self.published: list[dict[str, Any]] = []
+        self.sent: list[bytes] = []  # everything the bridge put on the wire
+
+    def ap_us(self) -> int:
+        """The autopilot clock now (us since its boot), exact between steps."""
+        return (self.clock.now_ns() - self.ap.boot_unix_ns) // 1000
+
+    def ap_us_of(self, unix_ns: int) -> float:
+        """The autopilot clock at a local (UNIX) instant, us (ground truth for stamps)."""
+        return (unix_ns - self.ap.boot_unix_ns) / 1000
+
+    def to_autopilot(self, packets: list[bytes]) -> None:
+        """Bridge output onto the up link (recorded)."""
+        self.sent.extend(packets)
+        self.up.send(packets)
+
+    def step(self, dt_s: float = 0.004) -> None:
+        """Advance by dt_s: exact-time deliveries, then the vehicle step and both ticks."""
+        target = self.clock.now_ns() + round(dt_s * 1e9)
+        while True:
+            nxt = min(self.up.next_due(), self.down.next_due())
+            if nxt > target:
+                break
+            self.clock.set_ns(max(nxt, self.clock.now_ns()))
+            for pkt in self.down.due():
+                self.published.extend(self.core.receive(pkt))
+                self.to_autopilot(self.core.take_outgoing())
+            for pkt in self.up.due():
+                self.ep.receive(pkt, now_us=self.ap_us())
+                self.down.send(self.ep.poll_outgoing(now_us=self.ap_us()))
+        self.clock.set_ns(target)
+        self.ap.step(dt_s)
+        self.to_autopilot(self.core.tick())
+        self.down.send(self.ep.poll_outgoing())
+
+    def run(self, seconds: float, dt_s: float = 0.004, every: Any = None) -> None:
+        """Step for ``seconds``; ``every(self)`` after each step."""
+        for _ in range(round(seconds / dt_s)):
+            self.step(dt_s)
+            if every is not None:
+                every(self)
