@@ -66,6 +66,7 @@ __all__ = ["Effects", "Photometry", "Renderer", "pose_at"]
 
 _MAX_LEVELS = 7
 _EPS_W = 1e-9
+_BLUR_STEP_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -383,7 +384,7 @@ class Renderer:
     # -- geometry -------------------------------------------------------------------------
 
     def _blur_samples(self, T_WC: F64, v_W: F64 | None, w_C: F64 | None) -> int:
-        """Sub-frames needed so that consecutive ones move the image by < 0.5 px."""
+        """Sub-frames needed so that consecutive ones move the image by <= 1 px (bilinear fills in)."""
         fx = self.effects
         cam = self.camera
         floor = self._planes[0] if self._planes else None
@@ -409,7 +410,7 @@ class Renderer:
             Xc[:, 2] = np.maximum(Xc[:, 2], 1e-3)
             pix.append(cam.project(Xc))
         blur_px = float(np.max(np.linalg.norm(pix[1] - pix[0], axis=1)))
-        return int(min(fx.max_blur_samples, max(1, math.ceil(blur_px / 0.5))))
+        return int(min(fx.max_blur_samples, max(1, math.ceil(blur_px / _BLUR_STEP_PX))))
 
     def _geometry(self, T_WC: F64, dt: float, rs: float, v_W: F64 | None, w_C: F64 | None) -> U8 | F32:
         """Planes traced at time offset ``dt`` (rows offset further by rolling shutter)."""
@@ -446,7 +447,8 @@ class Renderer:
         (x0, y0), (x1, y1) = box
         xs = np.linspace(x0, x1, 5)
         ys = np.linspace(y0, y1, 5)
-        g = np.array([[x, y, 1.0] for x in xs for y in ys])
+        gx, gy = np.meshgrid(xs, ys)
+        g = np.stack([gx.ravel(), gy.ravel(), np.ones(gx.size)], axis=1)
         du = 1.0 / cam.fx
         foot = []
         for dx, dy in ((du, 0.0), (0.0, du)):

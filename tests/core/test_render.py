@@ -249,12 +249,12 @@ def test_effects_change_the_frame_and_lower_detections(what, levels, sweep_base)
 
 
 def test_motion_blur_samples_follow_the_image_motion(sweep_base) -> None:
-    """Blur length in px = speed * exposure * f / depth; one sub-frame per 0.5 px, capped."""
+    """Blur length in px = speed * exposure * f / depth; one sub-frame per pixel, capped."""
     r = _with(sweep_base, Effects(exposure_s=0.01, max_blur_samples=64))
     T = _pose(1.2, 0.0)
     n = r._blur_samples(T, np.array([0.6, 0.0, 0.0]), None)
-    # 0.6 m/s * 0.01 s * 600 px / 1.2 m = 3 px -> 6 sub-frames (7 when rounding tips it over)
-    assert n in (6, 7)
+    # 0.6 m/s * 0.01 s * 600 px / 1.2 m = 3 px -> 3 sub-frames (4 when rounding tips it over)
+    assert n in (3, 4)
     assert _with(sweep_base, Effects(exposure_s=0.01))._blur_samples(T, np.array([9.0, 0, 0]), None) == 16
 
 
