@@ -402,3 +402,58 @@ class SimLockstep:
             self.step(dt_s)
             if every is not None:
                 every(self)
+
+
+class Tap:
+    """A tiny MAVLink router (like mavlink-router on a companion computer), in a thread.
+
+    Forwards datagrams between an autopilot (it sends to ``autopilot_side`` port) and the
+    bridge (``udpin`` on ``bridge``), and mirrors every datagram of both directions to
+    ``mirror`` (MAVSDK) from one socket, so a third program sees the whole link.
+    """
+
+    def __init__(
+        self,
+        autopilot_side: int,
+        autopilot: tuple[str, int],
+        bridge: tuple[str, int],
+        mirror: tuple[str, int],
+    ) -> None:
+        import socket
+        import threading
+
+        self.a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.a.bind(("127.0.0.1", autopilot_side))
+        self.b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.b.bind(("127.0.0.1", 0))
+        self.c = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.c.bind(("127.0.0.1", 0))
+        self.autopilot, self.bridge, self.mirror = autopilot, bridge, mirror
+        self.counts = {"to_bridge": 0, "to_autopilot": 0}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mavlink-tap", daemon=True)
+
+    def _run(self) -> None:
+        import select
+
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.a, self.b], [], [], 0.05)
+            for s in ready:
+                data, _ = s.recvfrom(65535)
+                if s is self.a:
+                    self.b.sendto(data, self.bridge)
+                    self.counts["to_bridge"] += 1
+                else:
+                    self.a.sendto(data, self.autopilot)
+                    self.counts["to_autopilot"] += 1
+                self.c.sendto(data, self.mirror)
+
+    def __enter__(self) -> Tap:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        for s in (self.a, self.b, self.c):
+            s.close()
