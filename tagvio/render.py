@@ -45,8 +45,9 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Iterable
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import cv2
 import numpy as np
@@ -106,6 +107,15 @@ class Effects:
             raise ValueError("Effects.vignetting must be < 1 (1 = black corners)")
         if self.max_blur_samples < 1:
             raise ValueError("Effects.max_blur_samples must be >= 1")
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> Effects:
+        """Effects from the keys of a mapping that name its fields (others, e.g. fx, are ignored).
+
+        A scenario's ``camera:`` section (DESIGN.md section 5) can be passed as it is.
+        """
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in names})
 
     @property
     def photometric(self) -> bool:
@@ -366,19 +376,26 @@ class Renderer:
         corners are in front of the camera and at least ``margin_px`` inside the image.
         """
         T_CW = invert(np.asarray(T_WC, dtype=np.float64))
-        out: dict[int, F64] = {}
         cam = self.camera
-        for tag in self.tag_map:
-            c = tag.corners_world() @ T_CW[:3, :3].T + T_CW[:3, 3]
-            if np.any(c[:, 2] <= 1e-6):
-                continue
-            n = c[:, :2] / c[:, 2:]
-            if np.any(np.abs(n) > 5.0):
-                continue
-            px = cam.project(c)
-            lo, hi = margin_px - 0.5, np.array([cam.width, cam.height]) - 0.5 - margin_px
-            if np.all(px >= lo) and np.all(px <= hi):
-                out[tag.id] = px
+        tags = list(self.tag_map)
+        if not tags:
+            return {}
+        corners = np.stack([t.corners_world() for t in tags])  # (n, 4, 3)
+        c = corners @ T_CW[:3, :3].T + T_CW[:3, 3]
+        front = np.all(c[:, :, 2] > 1e-6, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            n = c[:, :, :2] / c[:, :, 2:]
+        front &= np.all(np.abs(np.nan_to_num(n, nan=99.0)) < 5.0, axis=(1, 2))
+        out: dict[int, F64] = {}
+        if not np.any(front):
+            return out
+        px = cam.project(c[front].reshape(-1, 3)).reshape(-1, 4, 2)
+        lo = margin_px - 0.5
+        hi = np.array([cam.width, cam.height]) - 0.5 - margin_px
+        inside = np.all((px >= lo) & (px <= hi), axis=(1, 2))
+        for tag, p, ok in zip((t for t, f in zip(tags, front, strict=True) if f), px, inside, strict=True):
+            if ok:
+                out[tag.id] = p
         return out
 
     # -- geometry -------------------------------------------------------------------------

@@ -273,3 +273,17 @@ def test_effects_validation() -> None:
         Effects(noise_sigma=-1.0)
     with pytest.raises(ValueError, match="vignetting"):
         Effects(vignetting=1.0)
+
+
+def test_effects_from_a_scenario_camera_section() -> None:
+    """A DESIGN.md scenario ``camera:`` mapping gives its effects; intrinsics keys are ignored."""
+    section = {
+        "width": 720,
+        "fx": 600,
+        "rate_hz": 20,
+        "exposure_s": 0.008,
+        "noise_sigma": 2.0,
+        "vignetting": 0.2,
+    }
+    fx = Effects.from_mapping(section)
+    assert (fx.exposure_s, fx.noise_sigma, fx.vignetting, fx.rolling_shutter_s) == (0.008, 2.0, 0.2, 0.0)
