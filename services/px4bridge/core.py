@@ -61,6 +61,11 @@ _SETPOINT_FRAME = mavlink.MAV_FRAME_LOCAL_NED
 _IGNORE_V = 8 | 16 | 32
 _IGNORE_A = 64 | 128 | 256
 _IGNORE_YAW_RATE = 2048
+_LOOPBACK_TYPES = (
+    mavlink.MAV_ESTIMATOR_TYPE_VISION,
+    mavlink.MAV_ESTIMATOR_TYPE_VIO,
+    mavlink.MAV_ESTIMATOR_TYPE_MOCAP,
+)
 _TERMINAL_REFUSALS = (
     mavlink.MAV_RESULT_DENIED,
     mavlink.MAV_RESULT_UNSUPPORTED,
@@ -425,6 +430,10 @@ class BridgeCore:
         return msg
 
     def _on_odometry(self, m: Any, now: float) -> list[dict[str, Any]]:
+        if int(m.estimator_type) in _LOOPBACK_TYPES:  # MAV_ODOM_LP=1 echoes our own vision back
+            self.stats.count("ekf_loopback_ignored")
+            self._once("ekf.loopback", "px4bridge: ODOMETRY loopback (MAV_ODOM_LP=1) ignored, not the EKF")
+            return []
         p = [float(m.x), float(m.y), float(m.z)]
         q = [float(x) for x in m.q]
         if not all(math.isfinite(x) for x in p + q) or abs(math.sqrt(sum(x * x for x in q)) - 1) > 0.05:

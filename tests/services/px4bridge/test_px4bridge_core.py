@@ -385,6 +385,18 @@ def test_autopilot_odometry_and_local_position_to_ekf_odometry() -> None:
     assert m["p"] == [3.0, 4.0, -1.0] and m["v"] == [0.5, 0.0, 0.0] and m.get("pose_var") is None
 
 
+def test_odometry_loopback_is_not_taken_for_the_ekf() -> None:
+    """With MAV_ODOM_LP=1 PX4 echoes our vision as ODOMETRY (estimator_type VISION): ignored, counted."""
+    ls = linked(telemetry_hz=0.0)
+    mav1 = ls.peer.mav
+    us = ls.peer.now_ns() // 1000
+    echo = mav1.odometry_encode(
+        us, 1, 12, 1.0, 2.0, -1.0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0, [0.0] * 21, [0.0] * 21, 0, 2, 80
+    )
+    assert ls.core.receive(bytes(echo.pack(mav1))) == []
+    assert ls.core.stats.counter("ekf_loopback_ignored") == 1
+
+
 def test_setpoints_stream_at_20hz_with_feed_forward_and_stop_when_stale() -> None:
     """Setpoint -> SET_POSITION_TARGET_LOCAL_NED re-sent at setpoint_hz, stops after the timeout.
 
