@@ -237,8 +237,10 @@ class Ekf:
                 idx = i
                 break
         if idx is None:
-            self.counters.ev_too_old += 1
-            return
+            if not self.ring or self.t_us - tm > self.prm.buffer_s * 1e6:
+                self.counters.ev_too_old += 1
+                return
+            idx = 0  # just after boot: the ring does not reach back that far yet
         slot = self.ring[idx]
         x, P = slot.x.copy(), slot.P.copy()
         x, P = self._fuse_ev(x, P, s, tm)
@@ -317,11 +319,12 @@ class Ekf:
         if fused_any:
             self.last_pos_fuse_us = tm
             c.ev_fused += 1
-            self.first_reject_us = None
-        elif rejected_any:
+        if rejected_any:  # horizontal and vertical are gated separately, as EKF2 does
             c.ev_rejected_gate += 1
             if self.first_reject_us is None:
                 self.first_reject_us = tm
+        else:
+            self.first_reject_us = None
         return x, P
 
     def _yaw_jacobian(self, q: F64) -> F64:

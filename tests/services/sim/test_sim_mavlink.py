@@ -1,0 +1,283 @@
+"""The simulator's MAVLink endpoint against PX4's rules, byte for byte, in lockstep.
+
+Every message is built with plain pymavlink by the test (sim_helpers.Companion), so the
+endpoint is checked against the MAVLink standard, not against itself.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mav
+from sim_helpers import DT, Companion, acks, make_sim
+
+from services.sim.ekf import EkfParams
+from services.sim.quat import qrot
+
+NAN = math.nan
+
+
+def _decoded(peer: Companion, kind: str) -> list:
+    return [m for m in peer.received if m.get_type() == kind]
+
+
+def _run(clock, ap, ep, peer: Companion, seconds: float) -> None:
+    for _ in range(round(seconds / DT)):
+        for b in peer.outbox:
+            ep.receive(b)
+        peer.outbox.clear()
+        clock.advance(DT)
+        ap.step(DT)
+        peer.take(ep.poll_outgoing())
+
+
+# -- identity, modes, commands ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("vehicle", "mav_type"), [("qr01", mav.MAV_TYPE_QUADROTOR), ("hr01", mav.MAV_TYPE_HEXAROTOR)]
+)
+def test_heartbeat_is_a_px4_autopilot(vehicle: str, mav_type: int) -> None:
+    """HEARTBEAT: sysid 1 / compid 1, MAV_AUTOPILOT_PX4, the frame type, PX4 custom_mode.
+
+    Result: HOLD at boot = AUTO (4) / LOITER (3); after OFFBOARD + arm: main mode 6 and
+    SAFETY_ARMED in base_mode; COMMAND_ACKs ACCEPTED and addressed to the sender.
+    """
+    clock, ap, ep = make_sim(vehicle=vehicle)
+    peer = Companion(clock)
+    _run(clock, ap, ep, peer, 1.2)
+    hb = _decoded(peer, "HEARTBEAT")[-1]
+    assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
+    assert hb.autopilot == mav.MAV_AUTOPILOT_PX4 and hb.type == mav_type
+    assert hb.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert (hb.custom_mode >> 16) & 0xFF == 4 and (hb.custom_mode >> 24) & 0xFF == 3
+    assert not hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+    peer.send(peer.command(mav.MAV_CMD_DO_SET_MODE, 1, 6))  # no setpoint stream yet
+    _run(clock, ap, ep, peer, 0.1)
+    assert acks(peer, mav.MAV_CMD_DO_SET_MODE) == [mav.MAV_RESULT_TEMPORARILY_REJECTED]
+    for _ in range(5):
+        peer.send(peer.vo_from_truth(ap))
+        peer.send(peer.position_setpoint(1.0, 1.0, -1.0))
+        _run(clock, ap, ep, peer, 0.1)
+    peer.send(peer.command(mav.MAV_CMD_DO_SET_MODE, 1, 6))
+    peer.send(peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    _run(clock, ap, ep, peer, 1.1)
+    assert acks(peer, mav.MAV_CMD_DO_SET_MODE)[-1] == mav.MAV_RESULT_ACCEPTED
+    assert acks(peer, mav.MAV_CMD_COMPONENT_ARM_DISARM) == [mav.MAV_RESULT_ACCEPTED]
+    ack = _decoded(peer, "COMMAND_ACK")[-1]
+    assert (ack.target_system, ack.target_component) == (peer.sysid, peer.compid)
+    hb = _decoded(peer, "HEARTBEAT")[-1]
+    assert (hb.custom_mode >> 16) & 0xFF == 6 and hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
+
+
+def test_arming_refused_without_position_and_unknown_commands_unsupported() -> None:
+    """No vision -> no local position -> arming DENIED (PX4 preflight); unknown command UNSUPPORTED."""
+    clock, ap, ep = make_sim()
+    peer = Companion(clock)
+    peer.send(peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    peer.send(peer.command(mav.MAV_CMD_DO_SET_SERVO, 1, 1500))
+    _run(clock, ap, ep, peer, 0.1)
+    assert acks(peer, mav.MAV_CMD_COMPONENT_ARM_DISARM) == [mav.MAV_RESULT_DENIED]
+    assert acks(peer, mav.MAV_CMD_DO_SET_SERVO) == [mav.MAV_RESULT_UNSUPPORTED]
+    assert not ap.armed
+
+
+def test_streams_rates_frames_and_message_interval() -> None:
+    """Telemetry streams at their configured rates; outgoing ODOMETRY is PX4's (LOCAL_NED,
+    BODY_FRD, velocity in body axes); SET_MESSAGE_INTERVAL changes a rate (ACCEPTED).
+    """
+    clock, ap, ep = make_sim()
+    peer = Companion(clock)
+    _run(clock, ap, ep, peer, 2.0)
+    counts = {
+        k: len(_decoded(peer, k)) / 2.0
+        for k in ("ODOMETRY", "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "HIGHRES_IMU")
+    }
+    assert counts == pytest.approx(
+        {"ODOMETRY": 30, "ATTITUDE_QUATERNION": 50, "LOCAL_POSITION_NED": 30, "HIGHRES_IMU": 50}, rel=0.1
+    )
+    # a known estimate (heading east, moving north at 1 m/s), requested on demand
+    ap.ekf.x.q = np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])
+    ap.ekf.x.v = np.array([1.0, 0.0, 0.0])
+    ep.receive(peer.pack(peer.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_ODOMETRY)))
+    od = next(m for m in peer.take(ep.poll_outgoing()) if m.get_type() == "ODOMETRY")
+    assert (od.frame_id, od.child_frame_id) == (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD)
+    assert np.allclose(od.q, ap.ekf.x.q, atol=1e-6)
+    assert np.allclose([od.vx, od.vy, od.vz], [0.0, -1.0, 0.0], atol=1e-6)  # north = body left
+    assert np.allclose([od.vx, od.vy, od.vz], qrot(ap.ekf.x.q).T @ ap.ekf.x.v, atol=1e-6)
+    imu = _decoded(peer, "HIGHRES_IMU")[-1]
+    assert imu.zacc == pytest.approx(-9.81, abs=0.3)  # at rest: specific force -g on body z (FRD)
+    peer.received.clear()
+    peer.send(peer.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 100_000))
+    _run(clock, ap, ep, peer, 2.0)
+    assert acks(peer, mav.MAV_CMD_SET_MESSAGE_INTERVAL) == [mav.MAV_RESULT_ACCEPTED]
+    assert len(_decoded(peer, "ATTITUDE_QUATERNION")) == pytest.approx(20, abs=2)
+
+
+def test_setpoint_type_mask_is_honoured() -> None:
+    """SET_POSITION_TARGET_LOCAL_NED: ignored fields become NaN, others pass; BODY_NED rotates."""
+    clock, ap, ep = make_sim(start_yaw_deg=90.0)
+    peer = Companion(clock)
+    velocity_only = 0b100111000111  # ignore position, acceleration, yaw rate; use yaw
+    peer.send(
+        peer.mav.set_position_target_local_ned_encode(
+            0, 1, 1, 1, velocity_only, 9, 9, 9, 0.5, -0.2, 0.1, 7, 7, 7, 0.3, 0
+        )
+    )
+    _run(clock, ap, ep, peer, 0.02)
+    sp = ap.offboard_sp
+    assert sp is not None and np.all(np.isnan(sp.pos)) and np.all(np.isnan(sp.acc))
+    assert np.allclose(sp.vel, [0.5, -0.2, 0.1]) and sp.yaw == pytest.approx(0.3) and math.isnan(sp.yaw_rate)
+    pos_acc = 0b110000111000  # position + acceleration feed-forward, yaw and yaw rate ignored
+    peer.send(
+        peer.mav.set_position_target_local_ned_encode(
+            0, 1, 1, 1, pos_acc, 1, 2, -1, 9, 9, 9, 0.1, 0.2, 0.3, 9, 9
+        )
+    )
+    _run(clock, ap, ep, peer, 0.02)
+    sp = ap.offboard_sp
+    assert (
+        np.allclose(sp.pos, [1, 2, -1]) and np.allclose(sp.acc, [0.1, 0.2, 0.3]) and np.all(np.isnan(sp.vel))
+    )
+    assert math.isnan(sp.yaw)
+    tr = ap.truth()
+    peer.send(peer.odometry(tr["p"], tr["q"]))  # the EKF learns its heading (90 deg) from vision
+    _run(clock, ap, ep, peer, 0.04)
+    body = 0b110111000111
+    peer.send(
+        peer.mav.set_position_target_local_ned_encode(
+            0, 1, 1, mav.MAV_FRAME_BODY_NED, body, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
+    _run(clock, ap, ep, peer, 0.02)
+    assert np.allclose(ap.offboard_sp.vel, [0.0, 1.0, 0.0], atol=0.05)  # forward = east at the EKF's yaw
+    peer.send(
+        peer.mav.set_position_target_local_ned_encode(
+            0, 1, 1, mav.MAV_FRAME_GLOBAL, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        )
+    )
+    _run(clock, ap, ep, peer, 0.02)
+    assert ep.counters["setpoint_bad_frame"] == 1
+
+
+# -- vision input: PX4's ODOMETRY rules -------------------------------------------------
+
+
+def test_odometry_rules() -> None:
+    """LOCAL_FRD/NED + VISION fused; MOCAP routed to mocap; NAIVE drops the covariance;
+    ENU converted; unsupported frame / estimator / empty messages counted, not fused;
+    VISION_POSITION_ESTIMATE (always NED, Euler) fused.
+    """
+    clock, ap, ep = make_sim()
+    peer = Companion(clock)
+    tr = ap.truth()
+    p, q = tr["p"], tr["q"]
+
+    def send(msg) -> None:
+        peer.send(msg)
+        _run(clock, ap, ep, peer, 0.04)
+
+    send(peer.odometry(p, q))
+    assert ap.ekf.counters.ev_resets == 1  # the first sample starts fusion (a reset)
+    assert np.allclose(ep.last_vision.pos_var, 0.01**2)  # the message's variance ...
+    assert np.allclose(ap.ekf._ev_pos_var(ep.last_vision), 0.1**2)  # ... lower-bounded by EKF2_EVP_NOISE
+    send(peer.odometry(p, q, frame=mav.MAV_FRAME_LOCAL_NED))
+    assert ap.ekf.counters.ev_fused == 1
+    fused = ap.ekf.counters.ev_fused
+    send(peer.odometry(p + 5.0, q, estimator=mav.MAV_ESTIMATOR_TYPE_MOCAP))
+    assert ep.counters["odometry_mocap"] == 1 and ap.ekf.counters.ev_fused == fused
+    send(peer.odometry(p, q, estimator=mav.MAV_ESTIMATOR_TYPE_NAIVE))
+    assert ep.last_vision.pos_var is None and ep.last_vision.yaw_var is None
+    send(peer.odometry(np.array([p[1], p[0], -p[2]]), q, frame=mav.MAV_FRAME_LOCAL_ENU))
+    assert np.allclose(ep.last_vision.p, p)
+    send(peer.odometry(p, q, frame=mav.MAV_FRAME_BODY_FRD))
+    assert ep.counters["odometry_bad_frame"] == 1
+    n = ap.ekf.counters.ev_fused
+    send(peer.odometry(p, q, estimator=mav.MAV_ESTIMATOR_TYPE_GPS))
+    assert ep.counters["odometry_unsupported_estimator"] == 1 and ap.ekf.counters.ev_fused == n
+    send(peer.odometry(np.full(3, NAN), [NAN] * 4))
+    assert ep.counters["odometry_empty"] == 1
+    vpe = peer.mav.vision_position_estimate_encode(clock.now_ns() // 1000, *p, 0.0, 0.0, 0.5, [NAN] * 21, 0)
+    send(vpe)
+    assert ep.last_vision.source == "vision_position_estimate"
+    assert ep.last_vision.q == pytest.approx([math.cos(0.25), 0, 0, math.sin(0.25)])
+
+
+def test_quality_minimum_and_reset_counter() -> None:
+    """EKF2_EV_QMIN rejects low quality; a reset_counter change resets the position to the
+    measurement (no filtering), as EKF2 does on an EV reset.
+    """
+    clock, ap, ep = make_sim(ekf=EkfParams(ev_qmin=50))
+    peer = Companion(clock)
+    tr = ap.truth()
+    peer.send(peer.odometry(tr["p"], tr["q"], quality=20))
+    _run(clock, ap, ep, peer, 0.04)
+    assert ap.ekf.counters.ev_rejected_quality == 1 and not ap.ekf_state()["aided"]
+    for _ in range(10):
+        peer.send(peer.odometry(tr["p"], tr["q"], quality=80))
+        _run(clock, ap, ep, peer, 0.04)
+    assert ap.ekf_state()["aided"] and ap.ekf.counters.ev_resets == 1
+    jumped = tr["p"] + np.array([0.3, 0.0, 0.0])  # a filtered fusion would move only part-way
+    peer.send(peer.odometry(jumped, tr["q"], quality=80, reset_counter=1))
+    _run(clock, ap, ep, peer, 0.012)
+    assert ap.ekf.counters.ev_resets == 2
+    assert ap.ekf_state()["p"][0] == pytest.approx(jumped[0], abs=0.01)
+
+
+def test_innovation_gate_rejects_outliers() -> None:
+    """A pose 2 m off (same reset_counter) fails the 5-sigma gate and is not fused."""
+    clock, ap, ep = make_sim()
+    peer = Companion(clock)
+    tr = ap.truth()
+    for _ in range(10):
+        peer.send(peer.odometry(tr["p"], tr["q"]))
+        _run(clock, ap, ep, peer, 0.04)
+    before = ap.ekf_state()["p"]
+    peer.send(peer.odometry(tr["p"] + np.array([2.0, 0.0, 0.0]), tr["q"]))
+    _run(clock, ap, ep, peer, 0.04)
+    assert ap.ekf.counters.ev_rejected_gate == 1
+    assert np.allclose(ap.ekf_state()["p"], before, atol=0.01)
+
+
+# -- robustness ------------------------------------------------------------------------
+
+
+def test_garbage_truncated_and_foreign_traffic_never_acted_on() -> None:
+    """Random bytes, a bad CRC, a datagram cut short, another system's or target's command,
+    our own echo and an ODOMETRY from a system outside peer_sysids are counted, never acted on.
+    Result: not armed, no EV fused, no COMMAND_ACK; a well-formed forced arm then works.
+    """
+    clock, ap, ep = make_sim(peer_sysids=(1, 255))
+    peer = Companion(clock)
+    rng = np.random.default_rng(3)
+    arm = peer.pack(peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196))
+    bad_crc = bytearray(arm)
+    bad_crc[-2] ^= 0xFF
+    stranger = Companion(clock, sysid=42)
+    echo = Companion(clock, sysid=1, compid=1)
+    tr = ap.truth()
+    datagrams = [
+        rng.integers(0, 256, 300, dtype=np.uint8).tobytes(),
+        bytes(bad_crc),
+        arm[: len(arm) // 2],  # truncated ...
+        peer.pack(peer.mav.heartbeat_encode(18, 8, 0, 0, 4)),  # ... must not eat this one
+        peer.pack(peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196, target=(7, 1))),
+        peer.pack(peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196, target=(1, 99))),
+        echo.pack(echo.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)),
+        stranger.pack(stranger.odometry(tr["p"], tr["q"])),
+        b"\xfd\x09\x00\x00",  # a header and nothing else
+    ]
+    acted = [ep.receive(d) for d in datagrams]
+    _run(clock, ap, ep, peer, 0.1)
+    assert acted == [0, 0, 0, 1, 0, 0, 0, 0, 0]  # only the heartbeat was handled
+    c = ep.counters
+    assert c["bad_crc"] >= 1 and c["bad_prefix"] >= 1 and c["truncated"] == 2
+    assert c["foreign_target"] == 2 and c["own_echo"] == 1 and c["foreign_system"] == 1
+    assert (peer.sysid, peer.compid) in ep.peers
+    assert not ap.armed and ap.ekf.counters.ev_fused + ap.ekf.counters.ev_resets == 0
+    assert acks(peer, mav.MAV_CMD_COMPONENT_ARM_DISARM) == []
+    peer.send(peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196))
+    _run(clock, ap, ep, peer, 0.05)
+    assert ap.armed and acks(peer, mav.MAV_CMD_COMPONENT_ARM_DISARM) == [mav.MAV_RESULT_ACCEPTED]
