@@ -16,12 +16,12 @@ REPO = Path(__file__).resolve().parents[2]
 TOY = REPO / "tests" / "deploy" / "toy_service.py"
 
 
-class UpProcess:
-    """``python -m tagvio.cli up ARGS`` with its merged output read line by line in a thread."""
+class LineProcess:
+    """A process (``argv``) with its merged output read line by line in a thread."""
 
-    def __init__(self, *args: str, env: dict[str, str] | None = None) -> None:
+    def __init__(self, argv: list[str], env: dict[str, str] | None = None) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "tagvio.cli", "up", *args],
+            argv,
             cwd=REPO,
             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
             stdout=subprocess.PIPE,
@@ -76,12 +76,19 @@ class UpProcess:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
             try:
-                self.proc.wait(timeout=10)
+                self.proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
         self._t.join(timeout=2.0)
         self._close()
+
+
+class UpProcess(LineProcess):
+    """``python -m tagvio.cli up ARGS``."""
+
+    def __init__(self, *args: str, env: dict[str, str] | None = None, prefix: tuple[str, ...] = ()) -> None:
+        super().__init__([*prefix, sys.executable, "-m", "tagvio.cli", "up", *args], env=env)
 
 
 def pid_alive(pid: int) -> bool:
