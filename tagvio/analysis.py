@@ -436,6 +436,9 @@ def write_plots(data: FlightData, metrics: Mapping[str, Any], out_dir: Path) -> 
     title = f"{metrics.get('estimator')}, {metrics.get('trajectory')}, {metrics.get('vehicle')}"
     ts, te, tt, tv = (data.rel(x) for x in (data.setpoint_t, data.ekf_t, data.truth_t, data.vo_t))
     v = data.vo_valid
+    # the EKF before its first vision fusion sits at its origin: plot it from the first pose on
+    ekf_from = int(data.vo_t[v][0]) if v.any() else 0
+    ek = data.ekf_t >= ekf_from
     written = []
 
     fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
@@ -447,8 +450,8 @@ def write_plots(data: FlightData, metrics: Mapping[str, Any], out_dir: Path) -> 
             ax.plot(tv[v], data.vo_p[v, k], ".", ms=1.5, color="0.6", label="VO (vision pose)")
         if len(tt):
             ax.plot(tt, data.truth_p[:, k], "-", lw=0.8, color="tab:green", label="truth")
-        if len(te):
-            ax.plot(te, data.ekf_p[:, k], "-", lw=1.0, color="tab:blue", label="EKF estimate")
+        if ek.any():
+            ax.plot(te[ek], data.ekf_p[ek, k], "-", lw=1.0, color="tab:blue", label="EKF estimate")
         if len(ts):
             ax.plot(ts, data.setpoint_p[:, k], "--", lw=1.0, color="tab:red", label="reference")
         ax.set_ylabel(f"{'xyz'[k]} [m]" + (" (down)" if k == 2 else ""))
@@ -474,11 +477,11 @@ def write_plots(data: FlightData, metrics: Mapping[str, Any], out_dir: Path) -> 
             color="tab:red",
             label="reference",
         )
-    if len(te):
+    if ek.any():
         ax3.plot(
-            data.ekf_p[:, 0],
-            data.ekf_p[:, 1],
-            -data.ekf_p[:, 2],
+            data.ekf_p[ek, 0],
+            data.ekf_p[ek, 1],
+            -data.ekf_p[ek, 2],
             "-",
             color="tab:blue",
             lw=1,
@@ -512,10 +515,10 @@ def write_plots(data: FlightData, metrics: Mapping[str, Any], out_dir: Path) -> 
             ev = data.vo_p[v] - _interp_p(data.vo_t[v], data.truth_t, data.truth_p)
             for k in range(3):
                 axes[0].plot(tv[v], 100 * ev[:, k], ".", ms=1.5, label=f"VO e_{'xyz'[k]}")
-        if len(te):
-            ee = data.ekf_p - _interp_p(data.ekf_t, data.truth_t, data.truth_p)
+        if ek.any():
+            ee = data.ekf_p[ek] - _interp_p(data.ekf_t[ek], data.truth_t, data.truth_p)
             for k in range(3):
-                axes[1].plot(te, 100 * ee[:, k], "-", lw=0.8, label=f"EKF e_{'xyz'[k]}")
+                axes[1].plot(te[ek], 100 * ee[:, k], "-", lw=0.8, label=f"EKF e_{'xyz'[k]}")
     axes[0].set_ylabel("VO - truth [cm]")
     axes[1].set_ylabel("EKF - truth [cm]")
     for ax in axes:

@@ -111,8 +111,8 @@ class McapRecorder:
         flush_s: float = 1.0,
         metadata: dict[str, str] | None = None,
     ) -> None:
-        self._own = not hasattr(out, "write")
-        self._f: IO[bytes] = open(out, "wb") if self._own else out  # type: ignore[arg-type]  # noqa: SIM115
+        self._own = isinstance(out, str | Path)
+        self._f: IO[bytes] = open(out, "wb") if isinstance(out, str | Path) else out  # noqa: SIM115
         self.clock = clock
         self.flush_s = flush_s
         self._writer = Writer(self._f, chunk_size=chunk_size, compression=_COMPRESSION[compression])

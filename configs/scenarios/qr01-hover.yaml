@@ -1,0 +1,22 @@
+# A short closed-loop flight for tests (about 16 s): take off to 0.8 m, hover, one 0.3 m
+# step up at t = 4 s, hover, land. The trajectory is inline (seed trajectoryParameters keys,
+# test 2 = the humble branch's hover).
+name: qr01-hover
+map: configs/maps/seed-737.yaml
+vehicle: qr01
+camera: {width: 720, height: 480, fx: 600, fy: 600, cx: 360, cy: 240, dist: [0, 0, 0, 0, 0],
+         rate_hz: 20, exposure_s: 0.008, noise_sigma: 2.0, vignetting: 0.2, rolling_shutter_s: 0.0, max_blur_samples: 4}
+trajectory: {test: 2, MotionStart: 5.0, Tmotion: 2.0, Trest: 3.0, StartingPoint: [2.45, 1.725, -0.8], deltaZ: 0.3}
+estimator: iqr+fir
+seed: 1
+# Speed: at most 4 motion-blur sub-frames per frame, physics at the IMU rate (250 Hz).
+sim: {physics_hz: 250}
+# Ground clearance: with the seed extrinsics the camera sits 5 cm above the mat when landed
+# (QR01: camera at body height, body 0.05 m up) and sees no whole tag, so the
+# EKF has no position on the ground and PX4 (and our bridge) refuse offboard. The thesis'
+# vehicles armed and took off on the offboard setpoint at t = 1 s, so their cameras saw the
+# mat when landed: here the legs put the camera 0.25 m above it (footprint 0.30 x 0.20 m),
+# and the vehicle stands where at least 3 tags are in full view (launch; then the seed's
+# step setpoint to StartingPoint is the take-off).
+vehicle_overrides: {dynamics: {ground_clearance_m: 0.25}}
+launch: [2.45, 1.675]

@@ -1,0 +1,152 @@
+"""``tagvio experiment``: closed-loop simulated flights and their analysis (DESIGN.md section 5).
+
+::
+
+    tagvio experiment SCENARIO.yaml --out DIR [--estimator NAME] [--seed N] [--lockstep|--live] [--rrd]
+    tagvio experiment [SCENARIO.yaml ...] --matrix --out DIR [--estimators jbo,iqr+fir,...] [--jobs N]
+
+writes into DIR: metrics.json (exactly the keys of DESIGN.md section 5), report.md (the
+thesis-style table and the truth metrics), plots/*.png, recording.mcap, timing.json (wall
+and compute times) and viz.rrd with ``--rrd``. ``--matrix`` flies every estimator on every
+scenario (default: the four thesis cases in configs/scenarios) into DIR/<scenario>/<estimator>/
+and writes DIR/matrix.md and DIR/matrix.json.
+
+Lockstep (default): one process, simulated clock, deterministic for a seed (see
+lockstep.py). Live: the real services as processes over Zenoh (a private router) and
+MAVLink (UDP on loopback) in real time, recorded by the recorder service and analysed from
+the recording (see live.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from tagvio.experiment.scenario import REPO, Scenario, load_scenario
+
+__all__ = ["MATRIX_ESTIMATORS", "THESIS_SCENARIOS", "main", "run_one"]
+
+log = logging.getLogger("tagvio.experiment")
+
+MATRIX_ESTIMATORS = ("jbo", "jbo+fir", "euc", "euc+fir", "iqr", "iqr+fir", "multitag")
+THESIS_SCENARIOS = tuple(
+    str(REPO / "configs" / "scenarios" / f"{v}-{t}.yaml")
+    for v in ("qr01", "hr01")
+    for t in ("square", "step")
+)
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """Command-line options."""
+    ap = argparse.ArgumentParser(prog="tagvio experiment", description=__doc__.split("\n\n")[0])
+    ap.add_argument("scenarios", nargs="*", help="scenario file(s) (DESIGN.md section 5)")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument(
+        "--estimator", help="estimator name (overrides the scenario's): jbo, iqr+fir, multitag, ..."
+    )
+    ap.add_argument("--seed", type=int, help="seed (overrides the scenario's)")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--lockstep", action="store_true", help="one process, simulated clock (default)")
+    mode.add_argument("--live", action="store_true", help="real processes over Zenoh and MAVLink, real time")
+    ap.add_argument("--rrd", action="store_true", help="also write viz.rrd (Rerun)")
+    ap.add_argument("--record-images", action="store_true", help="record camera frames too (large)")
+    ap.add_argument("--matrix", action="store_true", help="every estimator on every scenario, one table")
+    ap.add_argument(
+        "--estimators", help=f"matrix estimators, comma-separated (default {','.join(MATRIX_ESTIMATORS)})"
+    )
+    ap.add_argument("--jobs", type=int, default=1, help="matrix runs in parallel (processes)")
+    ap.add_argument("--progress", action="store_true", help="log the simulated time every 10 s")
+    return ap.parse_args(list(argv))
+
+
+def run_one(
+    scn: Scenario,
+    out: Path,
+    *,
+    live: bool = False,
+    rrd: bool = False,
+    record_images: bool = False,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Fly one scenario (lockstep or live) into ``out``; return its metrics."""
+    if live:
+        from tagvio.experiment.live import run_live
+
+        return run_live(scn, out, rrd=rrd, record_images=record_images)
+    from tagvio.experiment.lockstep import run_lockstep
+
+    res = run_lockstep(scn, out, rrd=rrd, record_images=record_images, progress=progress)
+    log.info(
+        "%s / %s: sigma_e %s cm, VO RMSE %s m, %.1f s sim in %.1f s wall",
+        scn.name,
+        scn.estimator_name,
+        res.metrics["thesis"]["sigma_e_cm"],
+        res.metrics["vo"]["rmse_m"],
+        res.sim_s,
+        res.wall_s,
+    )
+    return res.metrics
+
+
+def _matrix_job(args: tuple[str, str, int | None, str, bool]) -> dict[str, Any]:
+    path, est, seed, out, live = args
+    scn = load_scenario(path)
+    scn = scn.with_(estimator=est, **({"seed": seed} if seed is not None else {}))
+    return run_one(scn, Path(out), live=live)
+
+
+def run_matrix(
+    paths: Sequence[str], out: Path, estimators: Sequence[str], *, seed: int | None, jobs: int, live: bool
+) -> list[dict[str, Any]]:
+    """Every estimator on every scenario; writes matrix.md and matrix.json into ``out``."""
+    from tagvio.analysis import matrix_table
+
+    jobs_args = []
+    for path in paths:
+        name = load_scenario(path).name
+        for est in estimators:
+            jobs_args.append((path, est, seed, str(out / name / est.replace("+", "_")), live))
+    if jobs > 1 and not live:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(jobs) as pool:
+            results = pool.map(_matrix_job, jobs_args, chunksize=1)
+    else:
+        results = [_matrix_job(a) for a in jobs_args]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "matrix.json").write_text(json.dumps(results, indent=2) + "\n")
+    (out / "matrix.md").write_text("# Estimator matrix\n\n" + matrix_table(results) + "\n")
+    return results
+
+
+def main(argv: Sequence[str]) -> int:
+    """Entry point of ``tagvio experiment``."""
+    a = parse_args(argv)
+    out = Path(a.out)
+    if a.matrix:
+        paths = a.scenarios or list(THESIS_SCENARIOS)
+        ests = a.estimators.split(",") if a.estimators else list(MATRIX_ESTIMATORS)
+        results = run_matrix(paths, out, ests, seed=a.seed, jobs=a.jobs, live=a.live)
+        print((out / "matrix.md").read_text())
+        return 0 if results else 1
+    if len(a.scenarios) != 1:
+        print("tagvio experiment: give one SCENARIO.yaml (or --matrix)", file=sys.stderr)
+        return 2
+    scn = load_scenario(a.scenarios[0])
+    if a.estimator:
+        scn = scn.with_(estimator=a.estimator)
+    if a.seed is not None:
+        scn = scn.with_(seed=a.seed)
+    metrics = run_one(scn, out, live=a.live, rrd=a.rrd, record_images=a.record_images, progress=a.progress)
+    print(
+        json.dumps(
+            {k: metrics[k] for k in ("availability", "vo", "ekf")}
+            | {"thesis_sigma_e_cm": metrics["thesis"]["sigma_e_cm"]}
+        )
+    )
+    return 0
