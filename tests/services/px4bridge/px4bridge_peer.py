@@ -170,7 +170,7 @@ class FakePX4:
                     cov,
                     cov,
                     0,
-                    mavlink.MAV_ESTIMATOR_TYPE_NAIVE,
+                    mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT,
                     100,
                 )
             )
