@@ -93,10 +93,10 @@ def table(result: dict[str, Any]) -> list[str]:
     """Lines of the printed table."""
     lines = [
         f"renderer build (737 tags, 1 mm texels): {result['build_s']:.2f} s",
-        "case | ms/frame (720x480)",
+        "case | wall ms/frame (720x480) | CPU ms (all threads)",
     ]
     for name, ms in result["frame_ms"].items():
-        lines.append(f"{name} | {ms:.2f}")
+        lines.append(f"{name} | {ms:.2f} | {result['frame_cpu_ms'][name]:.2f}")
     lines.append(
         f"motion blur sub-frames at 0.8 m/s, 1 m: {result['blur_subframes']}; goal {result['goal_ms']} ms"
     )

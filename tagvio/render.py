@@ -363,11 +363,50 @@ class Renderer:
                 return np.asarray(img, dtype=np.uint8)
             return np.clip(img + 0.5, 0, 255).astype(np.uint8)
         acc = np.zeros((self.camera.height, self.camera.width), dtype=np.float32)
-        for dt in offsets:
-            acc += self._geometry(T_WC, dt, rs, v_W, w_C)
+        if len(offsets) > 2 and len(self._planes) == 1:
+            self._blur_floor(acc, T_WC, offsets, rs, v_W, w_C)
+        else:
+            for dt in offsets:
+                acc += self._geometry(T_WC, dt, rs, v_W, w_C)
         if len(offsets) > 1:
             acc *= np.float32(1.0 / len(offsets))
         return self._photometric(acc, index)
+
+    def _rows(self, T_WC: F64, dt: float, rs: float, v_W: F64 | None, w_C: F64 | None) -> F64:
+        """Poses (n, 4, 4) at offset ``dt``: one per row with a rolling shutter, else one."""
+        if rs > 0:
+            return np.asarray(pose_at(T_WC, dt + rs * self._row_t, v_W, w_C))
+        return np.asarray(pose_at(T_WC, dt, v_W, w_C))[None]
+
+    def _blur_floor(
+        self, acc: F32, T_WC: F64, offsets: list[float], rs: float, v_W: F64 | None, w_C: F64 | None
+    ) -> None:
+        """Motion blur of a single-plane map, one remap per sub-frame.
+
+        Texture coordinates are exact at the first and last sub-frame and linear in
+        between; the neglected term is second order in the motion during one exposure
+        (tests/core/test_render.py measures it against exact sub-frames).
+        """
+        plane = self._planes[0]
+        full = slice(None)
+        mid = self._homographies(plane, self._rows(T_WC, 0.0, rs, v_W, w_C))
+        level = self._level(plane, mid[len(mid) // 2], self._nbox)
+        xy0, _ = self._maps(plane, self._rows(T_WC, offsets[0], rs, v_W, w_C), level, full, full)
+        xy1, _ = self._maps(plane, self._rows(T_WC, offsets[-1], rs, v_W, w_C), level, full, full)
+        tex = plane.levels[level]
+        n = len(offsets)
+        for k in range(n):
+            w = k / (n - 1)
+            xy = cv2.addWeighted(xy0, 1.0 - w, xy1, w, 0.0)
+            img = cv2.remap(
+                tex,
+                xy,
+                None,
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=float(self.look.floor_dn),
+            )
+            cv2.accumulate(img, acc)
 
     def visible_corners(self, T_WC: F64, margin_px: float = 0.0) -> dict[int, F64]:
         """Distorted pixel corners (4, 2) (C library order) of every tag wholly in view.

@@ -287,3 +287,22 @@ def test_effects_from_a_scenario_camera_section() -> None:
     }
     fx = Effects.from_mapping(section)
     assert (fx.exposure_s, fx.noise_sigma, fx.vignetting, fx.rolling_shutter_s) == (0.008, 2.0, 0.2, 0.0)
+
+
+def test_fast_motion_blur_matches_exact_sub_frames(sweep_base) -> None:
+    """Interpolated sub-frame maps (single-plane fast path) vs every sub-frame traced exactly.
+
+    At 1 m/s and 1 rad/s over 8 ms from 1.2 m the two frames differ by under 1 DN on
+    average and under 12 DN anywhere (the neglected term is second order in the motion).
+    """
+    r = sweep_base.with_effects(Effects(exposure_s=0.008))
+    T = _pose(1.2, 10.0)
+    v, w = np.array([1.0, 0.2, 0.3]), np.array([0.5, 0.3, 1.0])
+    fast = r.render(T, v_W=v, w_C=w)
+    n = r._blur_samples(T, v, w)
+    assert n > 2
+    offsets = [((k + 0.5) / n - 0.5) * 0.008 for k in range(n)]
+    exact = np.mean([r._geometry(T, dt, 0.0, v, w).astype(np.float32) for dt in offsets], axis=0)
+    diff = np.abs(fast.astype(np.float32) - exact)
+    assert diff.mean() < 1.0
+    assert diff.max() < 12.0
