@@ -204,7 +204,9 @@ def read_poses(path: Path) -> dict[int, np.ndarray]:
         for row in csv.DictReader(f):
             if row.get("x", "") == "":
                 continue
-            out[int(row["stamp_ns"])] = np.array([float(row[k]) for k in ("x", "y", "z", "qw", "qx", "qy", "qz")])
+            out[int(row["stamp_ns"])] = np.array(
+                [float(row[k]) for k in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+            )
     return out
 
 
@@ -233,12 +235,18 @@ def compare(poses: Path, reference: Path) -> dict[str, Any]:
             "max": float(e.max() * 1e3),
             "rmse": float(np.sqrt(np.mean(e * e)) * 1e3),
         },
-        "rot_deg": {"p50": float(np.percentile(r, 50)), "p95": float(np.percentile(r, 95)), "max": float(r.max())},
+        "rot_deg": {
+            "p50": float(np.percentile(r, 50)),
+            "p95": float(np.percentile(r, 95)),
+            "max": float(r.max()),
+        },
     }
 
 
 def _compare_main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="tagvio estimate compare", description="error of poses.csv against a reference")
+    ap = argparse.ArgumentParser(
+        prog="tagvio estimate compare", description="error of poses.csv against a reference"
+    )
     ap.add_argument("poses")
     ap.add_argument("reference", help="CSV with stamp_ns,x,y,z,qw,qx,qy,qz (e.g. from import-tagslam)")
     ap.add_argument("--json", action="store_true")
@@ -278,7 +286,9 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--map", required=True, help="tag map (native or seed YAML)")
     ap.add_argument("--camera", help="camera file (ROS camera_info YAML); MCAP: default its CameraInfo")
     ap.add_argument("--detections", required=True, help="CSV of raw corners or an MCAP recording")
-    ap.add_argument("--estimator", default="multitag", help=f"method spec; methods: {', '.join(method_names())}")
+    ap.add_argument(
+        "--estimator", default="multitag", help=f"method spec; methods: {', '.join(method_names())}"
+    )
     ap.add_argument("--out", required=True, help="poses.csv to write")
     ap.add_argument("--vehicle", help="vehicle preset or file for T_BC (default: body = camera)")
     ap.add_argument("--config", help="estimator config (native or a seed apriltag_virtual_map.yaml)")

@@ -118,10 +118,12 @@ def make_assembler(tag_map: TagMap, camera: CameraModel, *, source: str = "estim
         from services.detector.config import Config as DetectorConfig
         from services.detector.core import DetectorCore, RawDetections
     except ImportError:  # pragma: no cover - the detector ships with this repository
-        DetectorCore = None  # noqa: N806
+        DetectorCore = None
 
     if DetectorCore is None:
-        return lambda stamp, tags, seq=0: detections_from_corners(stamp, tags, camera, tag_map, seq=seq, source=source)
+        return lambda stamp, tags, seq=0: detections_from_corners(
+            stamp, tags, camera, tag_map, seq=seq, source=source
+        )
     core = DetectorCore(DetectorConfig(family=tag_map.family), tag_map, camera, source=source)
 
     def assemble(stamp_ns: int, tags: list[tuple[int, Any]], seq: int = 0) -> dict[str, Any]:
@@ -134,7 +136,9 @@ def make_assembler(tag_map: TagMap, camera: CameraModel, *, source: str = "estim
             corners.mean(axis=1) if n else np.zeros((0, 2)),
             corners,
         )
-        msg = core.assemble(raw, width=camera.width, height=camera.height, stamp_ns=stamp_ns, seq=seq, camera_name=camera.name)
+        msg = core.assemble(
+            raw, width=camera.width, height=camera.height, stamp_ns=stamp_ns, seq=seq, camera_name=camera.name
+        )
         msg["detector_ms"] = 0.0
         return msg
 

@@ -38,7 +38,10 @@ def resolve_T_BC(cfg: Config, default_vehicle: str | None = "qr01") -> np.ndarra
     """T_BC from the seed extrinsics in the config, else the vehicle model, else None (body = camera)."""
     if any(v is not None for v in (cfg.roll_cam, cfg.pitch_cam, cfg.yaw_cam, cfg.offset_camera_body)):
         T_CB = transform_cam_body_seed(
-            cfg.roll_cam or 0.0, cfg.pitch_cam or 0.0, cfg.yaw_cam or 0.0, cfg.offset_camera_body or (0.0, 0.0, 0.0)
+            cfg.roll_cam or 0.0,
+            cfg.pitch_cam or 0.0,
+            cfg.yaw_cam or 0.0,
+            cfg.offset_camera_body or (0.0, 0.0, 0.0),
         )
         return invert(T_CB)
     name = cfg.vehicle_model if cfg.vehicle_model is not None else default_vehicle
@@ -52,7 +55,12 @@ def resolve_T_BC(cfg: Config, default_vehicle: str | None = "qr01") -> np.ndarra
 def load(path: str | None, overrides: dict[str, Any]) -> Config:
     """The service config (native YAML or a seed apriltag_virtual_map.yaml)."""
     return load_config(
-        Config, path, overrides=overrides, env_prefix="TAGVIO_ESTIMATOR_", translate=translate_seed, ignore=SEED_IGNORED
+        Config,
+        path,
+        overrides=overrides,
+        env_prefix="TAGVIO_ESTIMATOR_",
+        translate=translate_seed,
+        ignore=SEED_IGNORED,
     )
 
 
@@ -103,7 +111,9 @@ class EstimatorService:
         try:
             out = self.est.update(det, ekf)
         except (KeyError, TypeError, ValueError, IndexError, np.linalg.LinAlgError) as err:
-            self.bus.bad_input(keys.detections(self.bus.vehicle), WireError(f"unusable Detections: {err}", kind="semantic"))
+            self.bus.bad_input(
+                keys.detections(self.bus.vehicle), WireError(f"unusable Detections: {err}", kind="semantic")
+            )
             return None
         inner = getattr(self.est, "inner", self.est)
         for flag in getattr(inner, "last_flags", []):
@@ -142,7 +152,13 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
             if first is not None:
                 svc.on_camera_info(first, info_key)
         bus.stats.set_state("ok")
-        log.info("estimator %s (%s) on %s -> %s", cfg.name, est.name, keys.detections(vehicle), keys.vo(vehicle, cfg.name))
+        log.info(
+            "estimator %s (%s) on %s -> %s",
+            cfg.name,
+            est.name,
+            keys.detections(vehicle),
+            keys.vo(vehicle, cfg.name),
+        )
         while not stop.is_set():
             try:
                 det = inbox.get(timeout=0.2)

@@ -171,7 +171,15 @@ def write_camera_yaml(camera: CameraModel, path: Path) -> None:
 def import_folder(folder: Path, out: Path) -> dict[str, Path]:
     """Write map.yaml, camera.yaml, detections.csv (tagvio layout) and reference.csv into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    paths = {k: out / n for k, n in (("map", "map.yaml"), ("camera", "camera.yaml"), ("detections", "detections.csv"), ("reference", "reference.csv"))}
+    paths = {
+        k: out / n
+        for k, n in (
+            ("map", "map.yaml"),
+            ("camera", "camera.yaml"),
+            ("detections", "detections.csv"),
+            ("reference", "reference.csv"),
+        )
+    }
     save_map(load_map(folder), paths["map"])
     write_camera_yaml(load_camera(folder), paths["camera"])
     with paths["detections"].open("w", newline="") as f:

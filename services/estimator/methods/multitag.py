@@ -405,8 +405,22 @@ class MultiTagEstimator:
                 if np.arccos(np.clip((np.trace(Rh.T @ R) - 1) / 2, -1, 1)) > np.radians(5):
                     alt = h
                     break
-            ambiguous = False
-            if alt is not None:
+            # a lone tag whose own IPPE solutions fit about equally well is ambiguous even
+            # when both refine to nearby minima (the rotation is then poorly determined)
+            lone = int(np.nonzero(inl)[0][0]) if n_in == 1 else None
+            ambiguous = lone is not None and float(obs.ambiguity[usable[lone]]) > p.ambiguity_ratio_max
+            if ambiguous and prev is not None:
+                quality_cap = 30
+                flags.append("ambiguity_resolved_by_prior")
+                # both solutions of the lone tag, the one nearer the previous rotation wins
+                sols = obs.T_CA[usable[lone]] @ T_AW[lone]
+                d = [np.arccos(np.clip((np.trace(prev[1].T @ T[:3, :3]) - 1) / 2, -1, 1)) for T in sols]
+                k = int(np.argmin(d))
+                R, t, r_in = solve_pose(
+                    proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter
+                )
+                alt = None
+            if alt is not None and not ambiguous:
                 Ra, ta, ra = solve_pose(
                     proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter
                 )
@@ -446,6 +460,10 @@ class MultiTagEstimator:
         A[:3, 3:] = RT @ skew(p_CB)
         A[3:, 3:] = -RT
         cov = A @ cov_d @ A.T
+        if n_in == 1:
+            # a lone tag pins its rotation poorly and the linearisation is optimistic there
+            # (errors of several linear sigmas seen in tests): report 3x the sigma
+            cov *= 9.0
         T_WC = np.eye(4)
         T_WC[:3, :3], T_WC[:3, 3] = RT, -RT @ t
         T_WB = T_WC @ self.T_CB
@@ -491,6 +509,8 @@ class MultiTagEstimator:
         out.valid = True
         out.p, out.q, out.cov = pos, q, cov
         out.n_used = n_in
+        if n_in == 1:
+            quality_cap = min(quality_cap, 30)
         out.quality = int(np.clip(round(min(qual, quality_cap)), 1, 100))
         return finish(out)
 
