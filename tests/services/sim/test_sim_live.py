@@ -23,7 +23,7 @@ from tagvio.bus import Bus
 
 
 @pytest.mark.slow
-def test_mavsdk_sees_px4_and_reads_position_and_attitude(procs) -> None:  # noqa: ANN001
+def test_mavsdk_sees_px4_and_reads_position_and_attitude(procs) -> None:
     """1. Start ``tagvio run sim`` with an onboard link and a GCS link on free ports.
     2. Read Truth from Zenoh; send it back as ODOMETRY (VISION, LOCAL_FRD) at ~30 Hz.
     3. MAVSDK (GROUND_STATION) on the GCS link: first_autopilot finds it, the autopilot
@@ -58,11 +58,11 @@ def test_mavsdk_sees_px4_and_reads_position_and_attitude(procs) -> None:  # noqa
             got: dict[str, tuple[float, ...]] = {}
             lock = threading.Lock()
 
-            def on_pos(pv, *_) -> None:  # noqa: ANN001
+            def on_pos(pv, *_) -> None:
                 with lock:
                     got["p"] = (pv.position.north_m, pv.position.east_m, pv.position.down_m)
 
-            def on_q(q, *_) -> None:  # noqa: ANN001
+            def on_q(q, *_) -> None:
                 with lock:
                     got["q"] = (q.w, q.x, q.y, q.z)
 

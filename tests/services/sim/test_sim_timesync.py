@@ -39,7 +39,7 @@ def test_unsynchronised_stamps_are_replaced_by_arrival_time_then_mapped() -> Non
        the autopilot clock, within 1 ms.
     Result: as asserted; the estimate equals boot-to-UNIX offset within 1 ms.
     """
-    clock, ap, ep = make_sim()
+    clock, _ap, ep = make_sim()
     peer = Companion(clock)
     rng = np.random.default_rng(5)
     t_us = 2_000_000
@@ -60,7 +60,7 @@ def test_unsynchronised_stamps_are_replaced_by_arrival_time_then_mapped() -> Non
 
 def test_timesync_answers_requests_and_issues_its_own() -> None:
     """tc1 == 0 -> answered with tc1 = autopilot now (ns), ts1 echoed; requests go out at 10 Hz."""
-    clock, ap, ep = make_sim()
+    clock, _ap, ep = make_sim()
     peer = Companion(clock, answer_timesync=False)
     ep.receive(peer.pack(peer.mav.timesync_encode(0, 123_456_789)), 5_000_000)
     replies = [m for m in peer.take(ep.poll_outgoing(5_000_000)) if m.get_type() == "TIMESYNC" and m.tc1 != 0]
