@@ -95,7 +95,8 @@ def read_corner_csv(path: Path) -> Iterator[tuple[int, list[tuple[int, np.ndarra
 
 def read_mcap(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], CameraModel | None]:
     """(("det" | "ekf", message) in log-time order, first CameraInfo camera) of a recording."""
-    from mcap.reader import make_reader
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
 
     from tagvio import wire
     from tagvio.errors import WireError
@@ -103,34 +104,40 @@ def read_mcap(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], CameraModel
     events: list[tuple[int, str, dict[str, Any]]] = []
     camera = None
     try:
-        with path.open("rb") as f:
-            reader = make_reader(f)
-            for _schema, channel, message in reader.iter_messages():
-                topic = channel.topic
-                kind = None
-                expect = None
-                if topic.endswith("/detections"):
-                    kind, expect = "det", "tagvio.Detections/1"
-                elif topic.endswith("/ekf/odometry"):
-                    kind, expect = "ekf", "tagvio.Odometry/1"
-                elif topic.endswith("/info") and camera is None:
-                    kind, expect = "info", "tagvio.CameraInfo/1"
-                if kind is None:
-                    continue
-                try:
-                    msg = wire.decode(message.data, expect)
-                except WireError:
-                    continue
-                if kind == "info":
-                    camera = CameraModel.from_message(msg)
-                    continue
-                events.append((message.log_time, kind, msg))
+        f = path.open("rb")
     except OSError as err:
         raise InputError(f"{path}: cannot read: {err.strerror}") from err
-    except Exception as err:  # the mcap reader raises its own error types for bad files
-        if isinstance(err, InputError):
-            raise
-        raise InputError(f"{path}: not a readable MCAP file: {err}") from err
+    with f:
+        # linear read: a recording without footer (recorder killed) is fine up to its torn tail
+        it = NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False)
+        n = 0
+        while True:
+            try:
+                _schema, channel, message = next(it)
+            except StopIteration:
+                break
+            except (McapError, EOFError, ValueError, OSError) as err:
+                if n == 0:
+                    raise InputError(f"{path}: not a readable MCAP file: {err}") from err
+                break
+            n += 1
+            topic = channel.topic
+            if topic.endswith("/detections"):
+                kind, expect = "det", "tagvio.Detections/1"
+            elif topic.endswith("/ekf/odometry"):
+                kind, expect = "ekf", "tagvio.Odometry/1"
+            elif topic.endswith("/info") and camera is None:
+                kind, expect = "info", "tagvio.CameraInfo/1"
+            else:
+                continue
+            try:
+                msg = wire.decode(message.data, expect)
+            except WireError:
+                continue
+            if kind == "info":
+                camera = CameraModel.from_message(msg)
+                continue
+            events.append((message.log_time, kind, msg))
     events.sort(key=lambda e: e[0])
     return [(k, m) for _, k, m in events], camera
 
@@ -311,7 +318,9 @@ def main(argv: list[str]) -> int:
             params.update(cfg.params)
             if "--estimator" not in argv:
                 spec = cfg.estimator
-            T_BC = resolve_T_BC(cfg, default_vehicle=None)
+            T_BC = (
+                resolve_T_BC(cfg) if (cfg.yaw_cam is not None or cfg.offset_camera_body is not None) else None
+            )
         params.update(parse_overrides(a.set))
         if a.vehicle:
             from tagvio.vehicle import load_vehicle

@@ -34,8 +34,8 @@ log = logging.getLogger("tagvio.estimator")
 REPO = Path(__file__).resolve().parents[2]
 
 
-def resolve_T_BC(cfg: Config, default_vehicle: str | None = "qr01") -> np.ndarray | None:
-    """T_BC from the seed extrinsics in the config, else the vehicle model, else None (body = camera)."""
+def resolve_T_BC(cfg: Config) -> np.ndarray | None:
+    """T_BC from the seed extrinsics in the config, else ``vehicle_model``, else None (body = camera)."""
     if any(v is not None for v in (cfg.roll_cam, cfg.pitch_cam, cfg.yaw_cam, cfg.offset_camera_body)):
         T_CB = transform_cam_body_seed(
             cfg.roll_cam or 0.0,
@@ -44,9 +44,9 @@ def resolve_T_BC(cfg: Config, default_vehicle: str | None = "qr01") -> np.ndarra
             cfg.offset_camera_body or (0.0, 0.0, 0.0),
         )
         return invert(T_CB)
-    name = cfg.vehicle_model if cfg.vehicle_model is not None else default_vehicle
-    if not name:
+    if not cfg.vehicle_model:
         return None
+    name = cfg.vehicle_model
     from tagvio.vehicle import load_vehicle
 
     return load_vehicle(name).T_BC

@@ -121,3 +121,34 @@ def test_bad_inputs_exit_nonzero(tmp_path, capsys):
         ["--map", str(tmp_path / "nope.yaml"), "--detections", str(bad), "--out", str(tmp_path / "p.csv")]
     )
     assert rc == 1
+
+
+def test_mcap_recording_is_re_estimated(tmp_path):
+    """An MCAP written by the recorder's writer (Detections + CameraInfo channels) runs through
+    ``tagvio estimate`` without --camera and gives the same poses as the CSV path."""
+    from services.estimator.detections import make_assembler
+    from services.recorder.mcapio import McapRecorder
+    from tagvio import keys, wire
+    from tagvio.clock import SimClock
+
+    out = tmp_path / "imp"
+    main(["import-tagslam", str(TS / "test_17"), str(out)])
+    m = tagslam.load_map(TS / "test_17")
+    cam = tagslam.load_camera(TS / "test_17")
+    frames = tagslam.load_detections(TS / "test_17")[:30]
+    assemble = make_assembler(m, cam)
+    rec_path = tmp_path / "rec.mcap"
+    clock = SimClock(frames[0][0])
+    info = wire.header("tagvio.CameraInfo/1", stamp_ns=frames[0][0], seq=1, source="cam")
+    info.update(cam.to_message_fields())
+    with McapRecorder(rec_path, clock=clock) as rec:
+        rec.write(keys.camera_info("uav0", "cam0"), wire.encode(info), log_time_ns=frames[0][0])
+        for i, (stamp, tags) in enumerate(frames):
+            det = assemble(stamp, tags, i)
+            rec.write(keys.detections("uav0"), wire.encode(det), log_time_ns=stamp + 1)
+    poses_mcap = tmp_path / "pm.csv"
+    assert (
+        main(["--map", str(out / "map.yaml"), "--detections", str(rec_path), "--out", str(poses_mcap)]) == 0
+    )
+    res = compare(poses_mcap, out / "reference.csv")
+    assert res["matched"] == 30 and res["pos_mm"]["p95"] < 1.0
