@@ -44,6 +44,7 @@ Speed (``make bench``, bench/bench_render.py): a clean 720x480 frame costs a few
 from __future__ import annotations
 
 import copy
+import logging
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
@@ -65,8 +66,12 @@ U8 = NDArray[np.uint8]
 
 __all__ = ["Effects", "Photometry", "Renderer", "pose_at"]
 
+log = logging.getLogger("tagvio.render")
+
 _MAX_LEVELS = 7
 _EPS_W = 1e-9
+_MAX_TEXELS = 1 << 26
+"""Largest finest-level texture of one plane (64 MB); a larger map gets coarser texels."""
 _BLUR_STEP_PX = 1.0
 
 
@@ -209,10 +214,20 @@ def _build_plane(tags: list[Tag], family: str, texel_m: float, look: Photometry,
         pts.append((np.c_[outline, np.ones(4)] @ A.T)[:, :2])
     allp = np.concatenate(pts)
     m = look.paper_margin_m
-    lo = np.floor((allp.min(axis=0) - m) / texel_m) * texel_m
-    hi = allp.max(axis=0) + m
     step = 1 << (_MAX_LEVELS - 1)
-    n = np.ceil((hi - lo) / texel_m / step).astype(int) * step
+    while True:
+        lo = np.floor((allp.min(axis=0) - m) / texel_m) * texel_m
+        hi = allp.max(axis=0) + m
+        n = np.ceil((hi - lo) / texel_m / step).astype(int) * step
+        if int(n[0]) * int(n[1]) <= _MAX_TEXELS:
+            break
+        texel_m *= 2.0
+        log.warning(
+            "plane of %d tags larger than %d texels: texel raised to %.1f mm",
+            len(tags),
+            _MAX_TEXELS,
+            texel_m * 1e3,
+        )
     w, h = int(n[0]), int(n[1])
     a0, b0 = float(lo[0]), float(lo[1])
     canvas = np.full((h, w), look.paper_dn, dtype=np.uint8)
