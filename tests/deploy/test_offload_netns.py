@@ -141,11 +141,13 @@ def _stop(up: UpProcess) -> int:
 
 
 def test_detection_offloaded_to_ground_raw_vs_jpeg(netns: Netns, tmp_path: Path) -> None:
-    """Steps: ground = router + detector + estimator; drone = camera at 20 Hz, raw then JPEG.
+    """Steps: ground = router + detector + estimator; camera at 20 Hz on the ground side
+    (baseline), then on the drone side with raw frames, then with JPEG.
 
-    Result: with both encodings the drone's frames are detected on the ground (the map tags
-    of the rendered view), the estimator's valid poses come back to the drone through the
-    router, every process stops with exit 0; latency and link bandwidth are measured.
+    Result: in every phase the frames are detected on the ground (the map tags of the
+    rendered view) and the estimator's valid poses reach the camera's side through the
+    router; offloaded frames cross the veth (its counters), JPEG with fewer bytes; every
+    process stops with exit 0. Latency and link bandwidth are measured and printed.
     """
     ns = netns
     router_ep = f"tls/{ns.ground_ip}:7447"
@@ -199,18 +201,17 @@ def test_detection_offloaded_to_ground_raw_vs_jpeg(netns: Netns, tmp_path: Path)
     ground = _up(ns, ns.ground, ground_stack, b.outdir)
     try:
         ground.expect(r"all 2 services report Health", 90)
-        for enc, extra in (
-            ("raw", []),
-            ("jpeg", ["--set", "camera.jpeg=true", "--set", "camera.jpeg_quality=90"]),
-        ):
-            drone = _up(ns, ns.drone, drone_stack, b.outdir, *extra)
+        jpeg = ["--set", "camera.jpeg=true", "--set", "camera.jpeg_quality=90"]
+        # local: the camera on the ground side too (the no-offload baseline); then raw and JPEG offloaded
+        for enc, side, extra in (("local", ns.ground, []), ("raw", ns.drone, []), ("jpeg", ns.drone, jpeg)):
+            drone = _up(ns, side, drone_stack, b.outdir, *extra)
             try:
                 drone.expect(r"all 1 services report Health", 60)
                 time.sleep(2.0)  # steady state
                 keys = ["tagvio/uav0/camera/down/image", "tagvio/uav0/detections", "tagvio/uav0/vo/main"]
                 gp = ns.run(ns.ground, [sys.executable, "tests/deploy/probe.py", "--config", str(b.profiles["ground"])]
                             + [x for k in keys for x in ("--key", k)] + ["--seconds", "6"])  # fmt: skip
-                dp = ns.run(ns.drone, [sys.executable, "tests/deploy/probe.py", "--config", str(b.profiles["drone"])]
+                dp = ns.run(side, [sys.executable, "tests/deploy/probe.py", "--config", str(b.profiles["drone"])]
                             + ["--key", keys[0], "--key", keys[2], "--seconds", "6"])  # fmt: skip
                 time.sleep(1.0)  # both probes subscribed (they print SUBSCRIBED within ~0.5 s)
                 tx0, t0 = ns.tx_bytes(), time.monotonic()
@@ -234,13 +235,13 @@ def test_detection_offloaded_to_ground_raw_vs_jpeg(netns: Netns, tmp_path: Path)
     if os.environ.get("TAGVIO_DEPLOY_RESULTS"):
         Path(os.environ["TAGVIO_DEPLOY_RESULTS"]).write_text(json.dumps(results, indent=1))
     img, det, vo = "tagvio/uav0/camera/down/image", "tagvio/uav0/detections", "tagvio/uav0/vo/main"
-    for enc in ("raw", "jpeg"):
+    for enc in ("local", "raw", "jpeg"):
         g, d = results[enc]["ground"], results[enc]["drone"]
-        assert g[img]["encodings"] == (["mono8"] if enc == "raw" else ["jpeg"])
+        assert g[img]["encodings"] == (["jpeg"] if enc == "jpeg" else ["mono8"])
         assert g[img]["n"] >= 30 and g[det]["n"] >= 30, (enc, g)
         assert set(expected_ids) <= set(g[det]["ids"]), (enc, expected_ids, g[det]["ids"])
         assert d[vo]["valid"] >= 20, (enc, d)  # the pose made it back to the drone
-    assert (
-        results["jpeg"]["link_drone_to_ground_bytes_per_s"]
-        < results["raw"]["link_drone_to_ground_bytes_per_s"]
-    )
+    link = {enc: r["link_drone_to_ground_bytes_per_s"] for enc, r in results.items()}
+    # offloaded raw frames really cross the veth (>= most of their payload rate), JPEG less, local ~nothing
+    assert link["raw"] > 0.8 * results["raw"]["ground"][img]["bytes_per_s"]
+    assert link["jpeg"] < link["raw"] and link["local"] < 0.05 * link["raw"]
