@@ -161,6 +161,7 @@ class Autopilot:
         self._imu_n = 0
         self._q_out = self.ekf.x.q.copy()
         self._q_sp: F64 | None = None
+        self._yaw_sp_int: float | None = None
         self.events = Events()
         self.failsafe: str | None = None
         self.history: list[dict[str, Any]] = []
@@ -366,6 +367,13 @@ class Autopilot:
                 if self.landed:
                     thr = self.vp.controller.thr_min
             else:
+                if not math.isfinite(sp.yaw) and math.isfinite(sp.yaw_rate):
+                    # yaw-rate setpoint: integrate a heading setpoint (PX4 offboard yawspeed)
+                    base = self._yaw_sp_int if self._yaw_sp_int is not None else yaw
+                    self._yaw_sp_int = base + sp.yaw_rate * dt_outer
+                    sp = Setpoint(pos=sp.pos, vel=sp.vel, acc=sp.acc, yaw=self._yaw_sp_int)
+                else:
+                    self._yaw_sp_int = None
                 q_sp, thr = self.pos_ctl.update(dt_outer, sp, x.p, x.v, yaw)
                 if self.landed and thr < self.vp.hover_thrust:
                     self.pos_ctl.reset()

@@ -88,11 +88,13 @@ class PositionController:
         self.prev_v = v.copy()
         a_lp = 1.0 - math.exp(-dt * 2 * math.pi * 5.0)
         self.dv_filt += a_lp * (dv - self.dv_filt)
-        e = v_sp - v
+        # axes with neither a position nor a velocity setpoint: acceleration only (PX4)
+        vel_ctl = has_pos | np.isfinite(sp.vel)
+        e = np.where(vel_ctl, v_sp - v, 0.0)
         P = np.array([c.vel_p_xy, c.vel_p_xy, c.vel_p_z])
         Ki = np.array([c.vel_i_xy, c.vel_i_xy, c.vel_i_z])
         D = np.array([c.vel_d_xy, c.vel_d_xy, c.vel_d_z])
-        acc = P * e + self.i_vel - D * self.dv_filt
+        acc = np.where(vel_ctl, P * e + self.i_vel - D * self.dv_filt, 0.0)
         acc = acc + np.where(np.isfinite(sp.acc), sp.acc, 0.0)
         axy = math.hypot(acc[0], acc[1])
         if axy > c.acc_max_xy:

@@ -153,3 +153,24 @@ def test_delayed_fusion_horizon() -> None:
           f"uncompensated {naive * 100:.2f} cm")  # fmt: skip
     assert compensated < 0.01 and synced < 0.01
     assert naive > 3 * compensated
+
+
+def test_position_controller_modes() -> None:
+    """Acceleration-only axes get exactly the feed-forward; velocity setpoints drive the
+    velocity error; the thrust vector points along (acc - g e3) and the collective is
+    m |acc - g e3| / max thrust (mass model)."""
+    from services.sim.control import PositionController, Setpoint
+
+    p = _params("qr01")
+    ctl = PositionController(p)
+    nan3 = np.full(3, np.nan)
+    acc = np.array([1.0, -0.5, -0.3])
+    q_sp, thr = ctl.update(
+        0.008, Setpoint(pos=nan3, vel=nan3, acc=acc), np.zeros(3), np.array([0.4, 0.2, 0.1]), 0.0
+    )
+    f = acc - np.array([0.0, 0.0, G])
+    assert qrot(q_sp)[:, 2] == pytest.approx(-f / np.linalg.norm(f))
+    assert thr == pytest.approx(p.mass_kg * np.linalg.norm(f) / (4 * p.dynamics.motor_max_thrust_n))
+    ctl.reset()
+    _, thr_up = ctl.update(0.008, Setpoint(vel=np.array([0.0, 0.0, -0.5])), np.zeros(3), np.zeros(3), 0.0)
+    assert thr_up > p.hover_thrust  # climbing (z down) needs more than hover thrust
