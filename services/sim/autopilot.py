@@ -162,6 +162,7 @@ class Autopilot:
         self._q_out = self.ekf.x.q.copy()
         self._q_sp: F64 | None = None
         self._yaw_sp_int: float | None = None
+        self._yaw_rate_ff = 0.0
         self.events = Events()
         self.failsafe: str | None = None
         self.history: list[dict[str, Any]] = []
@@ -360,6 +361,7 @@ class Autopilot:
             yaw = yaw_of(x.q)
             sp = self._active_setpoint()
             if sp is None:  # DESCEND: level, heading held, reduced hover thrust
+                self._yaw_rate_ff = 0.0
                 if not math.isfinite(self._hold_sp.yaw):
                     self._hold_sp = Setpoint(yaw=yaw)
                 q_sp = q_from_yaw(self._hold_sp.yaw)
@@ -371,14 +373,16 @@ class Autopilot:
                     # yaw-rate setpoint: integrate a heading setpoint (PX4 offboard yawspeed)
                     base = self._yaw_sp_int if self._yaw_sp_int is not None else yaw
                     self._yaw_sp_int = base + sp.yaw_rate * dt_outer
+                    self._yaw_rate_ff = sp.yaw_rate  # and fed forward to the rate loop
                     sp = Setpoint(pos=sp.pos, vel=sp.vel, acc=sp.acc, yaw=self._yaw_sp_int)
                 else:
                     self._yaw_sp_int = None
+                    self._yaw_rate_ff = 0.0
                 q_sp, thr = self.pos_ctl.update(dt_outer, sp, x.p, x.v, yaw)
                 if self.landed and thr < self.vp.hover_thrust:
                     self.pos_ctl.reset()
             self._q_sp, self.thrust = q_sp, thr
-        rate_sp = self.att_ctl.update(self._q_out, self._q_sp)
+        rate_sp = self.att_ctl.update(self._q_out, self._q_sp, self._yaw_rate_ff)
         torque = self.rate_ctl.update(dt, rate_sp, w, integrate=not self.landed)
         self.motor_cmd = self.mixer.mix(self.thrust, torque)
 

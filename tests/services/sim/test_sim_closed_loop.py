@@ -11,6 +11,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 from sim_helpers import DT, Companion, acks, fly, make_sim
 
+from services.sim.quat import wrap_pi, yaw_of
+
 SIGMA = 0.01  # VO noise, m (per axis)
 HOVER = (1.0, 1.0, -1.0)  # 1 m above the floor (map frame z down)
 # the closed loop needs no telemetry; fewer streams keep the test fast (streams: test_sim_mavlink)
@@ -103,3 +105,39 @@ def test_step_is_deterministic_and_dt_independent() -> None:
                 ap.step(DT / split)
         outs.append(ap.truth()["p"])
     assert np.array_equal(outs[0], outs[1])
+
+
+@pytest.mark.slow
+def test_yaw_rate_setpoint_then_nav_land() -> None:
+    """1. Hover on VO in OFFBOARD at 1 m.
+    2. 2 s of setpoints with position + yaw_rate 0.5 rad/s (yaw ignored in type_mask).
+    3. COMMAND_LONG NAV_LAND.
+    Result: heading turned by ~1 rad (truth); NAV_LAND ACCEPTED, HEARTBEAT reports AUTO/LAND
+    (4/6), the vehicle lands and disarms itself.
+    """
+    clock, ap, ep, peer = _takeoff("qr01")
+    fly(clock, ap, ep, peer, 4.0, setpoint=HOVER)
+    yaw0 = yaw_of(ap.truth()["q"])
+    mask = 0b010111111000  # position + yaw rate; velocity, acceleration, yaw ignored
+
+    def yaw_rate_sp(t: float) -> None:
+        if round(t / DT) % 10 == 0:
+            peer.send(
+                peer.mav.set_position_target_local_ned_encode(
+                    0, 1, 1, 1, mask, *HOVER, 0, 0, 0, 0, 0, 0, 0, 0.5
+                )
+            )
+
+    fly(clock, ap, ep, peer, 2.0, each=yaw_rate_sp)
+    turned = wrap_pi(yaw_of(ap.truth()["q"]) - yaw0)
+    print(f"turned {turned:.3f} rad in 2 s at 0.5 rad/s")
+    assert turned == pytest.approx(1.0, abs=0.15)
+    yaw_now = yaw_of(ap.truth()["q"])
+    peer.send(peer.command(mav.MAV_CMD_NAV_LAND))
+    fly(clock, ap, ep, peer, 0.5, setpoint=None)
+    assert acks(peer, mav.MAV_CMD_NAV_LAND) == [mav.MAV_RESULT_ACCEPTED]
+    hb = [m for m in peer.received if m.get_type() == "HEARTBEAT"][-1]
+    assert ((hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF) == (4, 6)
+    fly(clock, ap, ep, peer, 5.0, setpoint=None)
+    assert ap.truth()["on_ground"] and not ap.armed
+    assert abs(wrap_pi(yaw_of(ap.truth()["q"]) - yaw_now)) < 0.1  # heading held while landing
