@@ -1,0 +1,81 @@
+"""Estimator time per frame with 5, 30 and 100 tags, every method side by side.
+
+Frames: synthetic views of the seed-737 map (services/estimator/synth.py) from 2 m with a
+wide camera, 0.3 px corner noise, subsampled to exactly N tags. Each method runs over the
+same frames; the figure is the median of the estimator's own ``compute_ms`` (wall clock,
+inside ``update``; message parsing included, Zenoh excluded). The machine is shared: the
+ratios measured together are the figures to quote. Goal: multitag <= 1 ms median at 30.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from services.estimator.factory import make_estimator
+from services.estimator.synth import make_frame
+from tagvio.camera_model import CameraModel
+from tagvio.tagmap import load_map
+from tagvio.vehicle import load_vehicle
+
+METHODS = ("jbo", "two-size", "iqr", "euc", "mean", "iqr+fir", "multitag")
+SIZES = (5, 30, 100)
+
+
+def run(quick: bool = False) -> dict[str, dict[str, float]]:
+    """``{method: {"5": us, "30": us, "100": us}}`` medians per frame (wall, microseconds).
+
+    ``cpu:<method>`` entries hold the same medians in process CPU time: on a shared,
+    overloaded machine the wall figure includes time the process was not running.
+    """
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    tag_map = load_map(repo / "configs/maps/seed-737.yaml")
+    cam = CameraModel.simple(1280, 960, 500)
+    T_BC = load_vehicle("qr01").T_BC
+    rng = np.random.default_rng(11)
+    count = 10 if quick else 40
+    reps = 1 if quick else 3
+    out: dict[str, dict[str, float]] = {m: {} for m in METHODS}
+    for n in SIZES:
+        frames = []
+        while len(frames) < count:
+            f = make_frame(
+                rng,
+                tag_map,
+                cam,
+                T_BC,
+                stamp_ns=10**18 + len(frames) * 10**9,
+                noise_px=0.3,
+                alt=(1.9, 2.2),
+                tilt_deg=10.0,
+                max_tags=n,
+            )
+            if len(f.det["tags"]) == n:
+                frames.append(f)
+        ekf = [{"stamp_ns": f.det["stamp_ns"], "p": f.T_WB[:3, 3].tolist()} for f in frames]
+        for m in METHODS:
+            est = make_estimator(m, tag_map, T_BC, cam)
+            ms, cpu = [], []
+            for _ in range(reps):
+                for f, e in zip(frames, ekf, strict=True):
+                    c0 = time.process_time()
+                    ms.append(est.update(f.det, e)["compute_ms"])
+                    cpu.append(time.process_time() - c0)
+            out[m][str(n)] = round(float(np.median(ms)) * 1e3, 1)
+            out.setdefault(f"cpu:{m}", {})[str(n)] = round(float(np.median(cpu)) * 1e6, 1)
+    return out
+
+
+def table(res: dict[str, dict[str, float]]) -> list[str]:
+    """Markdown table: method x tags -> median microseconds per frame."""
+    lines = ["| method | 5 tags (us) | 30 tags (us) | 100 tags (us) |", "|---|---:|---:|---:|"]
+    for m, row in res.items():
+        lines.append(
+            f"| {m} | {row.get('5', float('nan')):.0f} | {row.get('30', float('nan')):.0f} | "
+            f"{row.get('100', float('nan')):.0f} |"
+        )
+    lines.append(f"(goal: multitag <= 1000 us at 30 tags; {time.strftime('%H:%M UTC', time.gmtime())})")
+    return lines
