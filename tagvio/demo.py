@@ -176,7 +176,37 @@ def report(out_dir: Path, scenario: Path | None) -> tuple[Path | None, list[str]
             f"no valid vision pose in the recording ({metrics.get('frames')} frames): the vehicle could not "
             "localise, so it did not fly; the report shows that flight as it was"
         )
+    missing += flight_check(analysis.load_recording(rec))
     return rep, missing
+
+
+def flight_check(recording: dict[str, list[tuple[int, dict[str, Any]]]], vehicle: str = "uav0") -> list[str]:
+    """Did the simulated vehicle arm and take off? Problems found, as sentences (empty: it flew).
+
+    Reads the simulator's Truth (armed flag, altitude; z is down) and how far its stamps
+    trailed the recorder's clock (a simulator that cannot keep real time makes every
+    vision pose stale at px4bridge, so the vehicle never gets a position to arm with).
+    """
+    from tagvio import keys
+
+    truth = recording.get(keys.truth(vehicle), [])
+    if not truth:
+        return ["no simulator truth in the recording: cannot tell whether the vehicle flew"]
+    armed = any(m.get("armed") for _, m in truth)
+    height = max(-float(m["p"][2]) for _, m in truth)
+    lag_s = float(np.median([(t - m["stamp_ns"]) / 1e9 for t, m in truth]))
+    print(
+        f"flight:    armed {armed}, max height {height:.2f} m, sim clock {lag_s:.2f} s behind real time (median)"
+    )
+    if armed and height > 0.2:
+        return []
+    why = f"the vehicle never {'took off' if armed else 'armed'} (max height {height:.2f} m)"
+    if lag_s > 0.25:
+        why += (
+            f"; the simulator ran {lag_s:.1f} s behind real time (machine too busy?), so vision poses were"
+            " stale at px4bridge"
+        )
+    return [why]
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:

@@ -57,3 +57,19 @@ def test_demo_says_what_is_missing_instead_of_faking(tmp_path: Path) -> None:
     assert r.returncode == 1, r.stdout + r.stderr
     assert "incomplete demo" in r.stdout and "no recording at" in r.stdout and "no .rrd at" in r.stdout
     assert not (tmp_path / "report.md").exists()
+
+
+def _truth(t_ns: int, z: float, armed: bool, lag_ns: int = 0) -> tuple[int, dict]:
+    return t_ns + lag_ns, {"stamp_ns": t_ns, "p": [1.0, 1.0, z], "armed": armed}
+
+
+def test_flight_check_tells_a_flight_from_a_vehicle_that_stayed_down() -> None:
+    """Result: armed + 0.8 m up is a flight; never armed with a lagging sim names both facts."""
+    from tagvio.demo import flight_check
+
+    flew = {"tagvio/uav0/sim/truth": [_truth(i * 10**8, -0.8 * min(1, i / 20), True) for i in range(50)]}
+    assert flight_check(flew) == []
+    down = {"tagvio/uav0/sim/truth": [_truth(i * 10**8, 0.0, False, lag_ns=2 * 10**9) for i in range(50)]}
+    (why,) = flight_check(down)
+    assert "never armed" in why and "2.0 s behind real time" in why
+    assert "no simulator truth" in flight_check({})[0]
