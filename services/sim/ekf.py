@@ -13,7 +13,8 @@ fuses there, and re-predicts through the buffered IMU samples to now, so a late
 measurement corrects the past, not the present. Samples older than the ring are rejected
 (``ev_too_old``), samples from the future wait (and are dropped beyond 1 s).
 
-Per measurement (EV_CTRL bits: 0 horizontal position, 1 vertical position, 3 yaw):
+Per measurement (EV_CTRL bits: 0 horizontal position, 1 vertical position, 2 velocity,
+3 yaw; velocity in the local frame, or in the body frame through the estimated attitude):
 - noise: the message's variances lower-bounded by EKF2_EVP_NOISE / EKF2_EVA_NOISE
   (EKF2_EV_NOISE_MD = 0), or the parameters alone (EV_NOISE_MD = 1, or covariance
   absent/NaN, or the NAIVE estimator type whose covariance PX4 drops);
@@ -48,12 +49,14 @@ _I3 = np.eye(3)
 class EkfParams:
     """EKF2 parameters (names in brackets), SI units."""
 
-    ev_ctrl: int = 11  # [EKF2_EV_CTRL] bits: 1 hpos, 2 vpos, 4 vel (not fused here), 8 yaw
+    ev_ctrl: int = 15  # [EKF2_EV_CTRL] bits: 1 hpos, 2 vpos, 4 vel, 8 yaw (PX4 default 15)
     ev_delay_ms: float = 0.0  # [EKF2_EV_DELAY]
     ev_noise_md: int = 0  # [EKF2_EV_NOISE_MD] 0: message variance (lower-bounded), 1: params
     evp_noise: float = 0.1  # [EKF2_EVP_NOISE] m
     eva_noise: float = 0.05  # [EKF2_EVA_NOISE] rad
+    evv_noise: float = 0.1  # [EKF2_EVV_NOISE] m/s
     evp_gate: float = 5.0  # [EKF2_EVP_GATE] SD
+    evv_gate: float = 3.0  # [EKF2_EVV_GATE] SD
     eva_gate: float = 5.0  # [EKF2_EVA_GATE] SD
     ev_qmin: int = 0  # [EKF2_EV_QMIN]
     acc_noise: float = 0.35  # [EKF2_ACC_NOISE] m/s^2
@@ -81,6 +84,9 @@ class VisionSample:
     quality: int
     reset_counter: int
     source: str = "vision"
+    vel: F64 | None = None  # velocity, m/s, or None (NaN in the message)
+    vel_frame: str = "local"  # "local" (LOCAL_NED/FRD child frame) or "body" (BODY_FRD)
+    vel_var: F64 | None = None
 
 
 @dataclass
@@ -115,6 +121,8 @@ class EkfCounters:
     ev_resets: int = 0
     yaw_fused: int = 0
     yaw_rejected_gate: int = 0
+    vel_fused: int = 0
+    vel_rejected_gate: int = 0
     last_innov: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
@@ -297,6 +305,8 @@ class Ekf:
             return x, P
         if use_yaw and s.q is not None:
             x, P = self._fuse_yaw(x, P, yaw_of(s.q), self._ev_yaw_var(s), tm)
+        if pr.ev_ctrl & 4 and s.vel is not None and np.all(np.isfinite(s.vel)):
+            x, P = self._fuse_vel(x, P, s)
         fused_any = False
         rejected_any = False
         for axes, ok in (((0, 1), use_h), ((2,), use_v)):
@@ -326,6 +336,31 @@ class Ekf:
         else:
             self.first_reject_us = None
         return x, P
+
+    def _fuse_vel(self, x: _Nominal, P: F64, s: VisionSample) -> tuple[_Nominal, F64]:
+        """EV velocity: local frame as is; body frame through the estimated attitude."""
+        floor = self.prm.evv_noise**2
+        var = np.full(3, floor)
+        if self.prm.ev_noise_md == 0 and s.vel_var is not None and np.all(np.isfinite(s.vel_var)):
+            var = np.maximum(s.vel_var, floor)
+        assert s.vel is not None
+        H = np.zeros((3, 15))
+        if s.vel_frame == "body":  # z = R^T v: d z / d dv = R^T, d z / d dtheta = [R^T v]x
+            R = qrot(x.q)
+            vb = R.T @ x.v
+            H[:, 3:6] = R.T
+            H[:, 6:9] = skew(vb)
+            y = s.vel - vb
+        else:
+            H[:, 3:6] = _I3
+            y = s.vel - x.v
+        Rm = np.diag(var)
+        S = H @ P @ H.T + Rm
+        if np.any(y**2 > self.prm.evv_gate**2 * np.diag(S)):
+            self.counters.vel_rejected_gate += 1
+            return x, P
+        self.counters.vel_fused += 1
+        return self._update(x, P, H, y, Rm)
 
     def _yaw_jacobian(self, q: F64) -> F64:
         H = np.zeros((1, 15))

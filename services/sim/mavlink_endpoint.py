@@ -238,7 +238,11 @@ class MavlinkEndpoint:
         if qv is None and not np.any(np.isfinite(pos)):
             self._count("odometry_empty", "neither a finite position nor attitude")
             return False
-        s = VisionSample(t_us, pos, qv, pos_var, yaw_var, int(m.quality), int(m.reset_counter))
+        vel, vel_frame, vel_var = self._odometry_velocity(m, naive)
+        s = VisionSample(
+            t_us, pos, qv, pos_var, yaw_var, int(m.quality), int(m.reset_counter),
+            vel=vel, vel_frame=vel_frame, vel_var=vel_var,
+        )  # fmt: skip
         if m.estimator_type in _VISION_TYPES:
             self.last_vision = s
             self.ap.push_vision(s)
@@ -250,6 +254,32 @@ class MavlinkEndpoint:
             return True
         self._count("odometry_unsupported_estimator", f"estimator_type {m.estimator_type}")
         return False
+
+    def _odometry_velocity(self, m: Any, naive: bool) -> tuple[np.ndarray | None, str, np.ndarray | None]:
+        """Velocity by child_frame_id, as PX4.
+
+        LOCAL_NED/FRD as is, ENU/FLU converted, BODY_FRD (and the deprecated BODY_NED /
+        BODY_OFFSET_NED) in body axes; other frames dropped (counted).
+        """
+        v = np.array([m.vx, m.vy, m.vz], dtype=float)
+        if not np.all(np.isfinite(v)):
+            return None, "local", None
+        cv = list(m.velocity_covariance)
+        var = [cv[0], cv[6], cv[11]]
+        cf = m.child_frame_id
+        if cf in (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_FRD):
+            out, frame = v, "local"
+        elif cf == mav.MAV_FRAME_LOCAL_ENU:
+            out, frame, var = np.array([v[1], v[0], -v[2]]), "local", [cv[6], cv[0], cv[11]]
+        elif cf == mav.MAV_FRAME_LOCAL_FLU:
+            out, frame = np.array([v[0], -v[1], -v[2]]), "local"
+        elif cf in (mav.MAV_FRAME_BODY_FRD, mav.MAV_FRAME_BODY_NED, mav.MAV_FRAME_BODY_OFFSET_NED):
+            out, frame = v, "body"
+        else:
+            self._count("odometry_bad_child_frame", f"child_frame_id {cf}")
+            return None, "local", None
+        vv = np.array(var) if not naive and all(math.isfinite(x) for x in var) else None
+        return out, frame, vv
 
     def _on_vision_position_estimate(self, m: Any, now: int, src: tuple[int, int]) -> bool:
         t_us = self.timesync.sync_stamp(m.usec, now)

@@ -281,3 +281,31 @@ def test_garbage_truncated_and_foreign_traffic_never_acted_on() -> None:
     peer.send(peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196))
     _run(clock, ap, ep, peer, 0.05)
     assert ap.armed and acks(peer, mav.MAV_CMD_COMPONENT_ARM_DISARM) == [mav.MAV_RESULT_ACCEPTED]
+
+
+def test_odometry_velocity_fused_in_body_frame() -> None:
+    """EV velocity (EKF2_EV_CTRL bit 2): BODY_FRD velocity is rotated by the attitude.
+
+    Heading east (yaw 90 deg), a companion reports 0.5 m/s forward in BODY_FRD while the
+    vehicle sits still: the EKF velocity moves towards +east (y), not +north.
+    """
+    clock, ap, ep = make_sim(start_yaw_deg=90.0)
+    peer = Companion(clock)
+    tr = ap.truth()
+    for _ in range(5):
+        peer.send(peer.odometry(tr["p"], tr["q"]))
+        _run(clock, ap, ep, peer, 0.04)
+    cov = [NAN] * 21
+    cov[0] = cov[6] = cov[11] = 0.01
+    pose_cov = [NAN] * 21
+    pose_cov[0] = pose_cov[6] = pose_cov[11] = 1e-4
+    nan = NAN
+    msg = peer.mav.odometry_encode(
+        clock.now_ns() // 1000, mav.MAV_FRAME_LOCAL_FRD, mav.MAV_FRAME_BODY_FRD, *tr["p"], list(tr["q"]),
+        0.5, 0.0, 0.0, nan, nan, nan, pose_cov, cov, 0, mav.MAV_ESTIMATOR_TYPE_VISION, 100,
+    )  # fmt: skip
+    peer.send(msg)
+    _run(clock, ap, ep, peer, 0.02)
+    assert ep.last_vision.vel_frame == "body" and ap.ekf.counters.vel_fused == 1
+    v = ap.ekf_state()["v"]
+    assert v[1] > 0.1 and abs(v[0]) < 0.05
