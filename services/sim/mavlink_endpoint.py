@@ -194,6 +194,13 @@ class MavlinkEndpoint:
         self.peers[src] = {"type": m.type, "autopilot": m.autopilot, "last_us": now}
         return True
 
+    def _on_ping(self, m: Any, now: int, src: tuple[int, int]) -> bool:
+        """A PING request (target 0/0) is answered to its sender (PX4 handle_message_ping)."""
+        if m.target_system == 0 and m.target_component == 0:
+            self._send(self.mav.ping_encode(m.time_usec, m.seq, src[0], src[1]))
+            return True
+        return False
+
     def _on_timesync(self, m: Any, now: int, src: tuple[int, int]) -> bool:
         if m.tc1 == 0:
             self._send(self.mav.timesync_encode(now * 1000, m.ts1))

@@ -91,6 +91,17 @@ def test_mavsdk_sees_px4_and_reads_position_and_attitude(procs) -> None:
             angle = 2 * math.degrees(math.acos(min(1.0, abs(float(q @ np.array(truth["q"]))))))
             assert angle < 1.0
             assert mode == "HOLD" and landed == "ON_GROUND"
+            # garbage over UDP is counted in the sim's Health, and the sim keeps running
+            health = bus.subscribe_latest(keys.health(service="sim"), expect="tagvio.Health/1")
+            link.port.sendto(b"\x00garbage\xfd\x09", ("127.0.0.1", ob_local))
+            deadline = time.monotonic() + 10.0
+            counters: dict[str, int] = {}
+            while time.monotonic() < deadline and counters.get("mavlink.bad_prefix", 0) < 1:
+                h = health.recv(timeout=2.0)
+                counters = h["counters"] if h else counters
+            print("sim health counters:", counters)
+            assert counters.get("mavlink.bad_prefix", 0) >= 1 and counters.get("mavlink.truncated", 0) >= 1
+            assert sim.poll() is None
     finally:
         if telemetry is not None:
             telemetry.destroy()
@@ -98,3 +109,11 @@ def test_mavsdk_sees_px4_and_reads_position_and_attitude(procs) -> None:
         link.close()
     sim.send_signal(signal.SIGTERM)
     assert sim.wait(timeout=10) == 0
+
+
+def test_bad_config_exits_2() -> None:
+    """An unparsable address or an unknown key: exit code 2 with the key named, no traceback."""
+    from services.sim.service import main
+
+    assert main(["--no-bus", "--set", "mavlink_bind=nonsense"]) == 2
+    assert main(["--no-bus", "--set", "no_such_key=1"]) == 2
