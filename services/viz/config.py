@@ -17,6 +17,11 @@ class Config:
         mode: where the data goes: ``save`` an .rrd file, ``spawn`` a local viewer, ``connect``
             to a running viewer at ``url`` (gRPC), ``serve`` a gRPC server plus the web viewer.
         rrd_path: file written in ``save`` mode.
+        rrd_segment_s: in ``save`` mode start a new file every this many seconds
+            (``viz.rrd``, ``viz-001.rrd``, ...; 0 = one file). The Rerun SDK keeps the chunk
+            index of the open file (its footer, needed by ``rerun rrd verify``) in memory until
+            the file is closed, about 0.3-0.6 MB per second of a 20 Hz flight, so segments
+            bound the service's memory. All segments share one recording id: open them together.
         url: the viewer's gRPC url in ``connect`` mode (``rerun+http://HOST:9876/proxy``).
         grpc_port: port of the gRPC server in ``serve`` mode (and of a spawned viewer).
         web_port: port of the web viewer in ``serve`` mode.
@@ -45,6 +50,7 @@ class Config:
 
     mode: Mode = "spawn"
     rrd_path: str = "viz.rrd"
+    rrd_segment_s: float = 120.0
     url: str = "rerun+http://127.0.0.1:9876/proxy"
     grpc_port: int = 9876
     web_port: int = 9090
@@ -72,5 +78,7 @@ class Config:
             raise ValueError("image_jpeg_quality must be in 0..100")
         if self.trajectory_max_points < 2 or self.queue_max < 1 or self.texture_px < 1:
             raise ValueError("trajectory_max_points >= 2, queue_max >= 1, texture_px >= 1")
+        if self.rrd_segment_s < 0:
+            raise ValueError("rrd_segment_s must be >= 0")
         if self.cov_sigma <= 0:
             raise ValueError("cov_sigma must be > 0")

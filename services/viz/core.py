@@ -449,6 +449,14 @@ class VizLogger:
         )
         self._camera_logged = True
 
+    def relog_static(self) -> None:
+        """Log every static thing again (a new .rrd segment starts without them)."""
+        self._styled.clear()
+        self.log_map()
+        for tr in self.tracks.values():
+            tr.dirty = True
+            tr.last_logged_ns = -(2**62)
+
     # -- per message --------------------------------------------------------------------
 
     def handle(self, key: str, msg: dict[str, Any], recv_ns: int | None = None) -> bool:

@@ -54,8 +54,12 @@ class _Gauges:
 class VizService:
     """Subscriptions, the bounded queue and the logging loop around one VizLogger."""
 
-    def __init__(self, cfg: Config, bus: Bus, rec: rr.RecordingStream, viz: VizLogger) -> None:
+    def __init__(
+        self, cfg: Config, bus: Bus, rec: rr.RecordingStream, viz: VizLogger, blueprint: Any = None
+    ) -> None:
         self.cfg = cfg
+        self.blueprint = blueprint
+        self.segment = 0
         self.bus = bus
         self.rec = rec
         self.viz = viz
@@ -135,10 +139,23 @@ class VizService:
             n += 1
         return n
 
+    def rotate(self) -> Path:
+        """Close the current .rrd (its footer is written) and continue in the next segment."""
+        self.segment += 1
+        base = Path(self.cfg.rrd_path)
+        path = base.with_name(f"{base.stem}-{self.segment:03d}{base.suffix or '.rrd'}")
+        self.rec.save(path, default_blueprint=self.blueprint)
+        self.viz.relog_static()
+        self.bus.stats.count("rrd_segments")
+        log.info("viz: continuing in %s", path)
+        return path
+
     def run(self, duration_s: float | None = None) -> None:
         """The logging loop until stop (or ``duration_s``); health gauges once a second."""
         t_end = None if duration_s is None else time.monotonic() + duration_s
         next_gauge = 0.0
+        seg_s = self.cfg.rrd_segment_s if self.cfg.mode == "save" else 0.0
+        next_rotate = time.monotonic() + seg_s if seg_s > 0 else None
         self.bus.stats.set_state("ok")
         while not self.stop.is_set():
             if t_end is not None and time.monotonic() >= t_end:
@@ -147,6 +164,9 @@ class VizService:
             self.wake.clear()
             self.step()
             now = time.monotonic()
+            if next_rotate is not None and now >= next_rotate:
+                next_rotate = now + seg_s
+                self.rotate()
             if now >= next_gauge:
                 next_gauge = now + 1.0
                 depth = len(self.queue)
@@ -234,8 +254,13 @@ def main(argv: Sequence[str]) -> int:
         tag_map = _get_map(cfg, bus, a.vehicle)
         info = bus.get(keys.camera_info(a.vehicle, cfg.camera), expect="tagvio.CameraInfo/1", timeout=1.0)
         camera = CameraModel.from_message(info) if info else None
-        rec = rr.RecordingStream("tagvio", recording_id=f"tagvio-{a.vehicle}-{time.time_ns()}")
-        where = open_sink(cfg, rec, default_blueprint(tag_map, camera))
+        # a file gains nothing from 200 ms chunks: 1 s batches mean fewer, larger chunks
+        batcher = rr.ChunkBatcherConfig(flush_tick=1.0) if cfg.mode == "save" else None
+        rec = rr.RecordingStream(
+            "tagvio", recording_id=f"tagvio-{a.vehicle}-{time.time_ns()}", batcher_config=batcher
+        )
+        blueprint = default_blueprint(tag_map, camera)
+        where = open_sink(cfg, rec, blueprint)
         viz = VizLogger(
             rec,
             tag_map,
@@ -247,7 +272,7 @@ def main(argv: Sequence[str]) -> int:
         viz.log_map()
         if info:
             viz.log_camera_info(info)
-        svc = VizService(cfg, bus, rec, viz)
+        svc = VizService(cfg, bus, rec, viz, blueprint)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, lambda *_: (svc.stop.set(), svc.wake.set()))
         svc.subscribe(a.vehicle)
