@@ -187,8 +187,11 @@ def run(
             ap.step(tick)
             n += 1
             if n >= MAX_CATCHUP_TICKS:  # cannot keep up: drop time rather than spiral
+                # the simulated world pauses for the dropped time; moving the UNIX time of
+                # boot keeps Truth stamps (boot + t_sim) on the wall clock the camera uses
                 behind = elapsed - ap.time_s()
                 t0 += behind
+                ap.boot_unix_ns += round(behind * 1e9)
                 if bus is not None:
                     bus.stats.count("overruns")
                 break
