@@ -572,6 +572,11 @@ class Renderer:
         return np.stack([u, v], axis=2), level
 
     def _trace(self, plane: _Plane, T_rows: F64, level: int | None) -> U8:
+        h, w = self.camera.height, self.camera.width
+        T_mid = T_rows[len(T_rows) // 2]
+        if float(plane.T_WP[:3, 2] @ (T_mid[:3, 3] - plane.T_WP[:3, 3])) >= 0:
+            # camera behind the floor (on the tags' +z side): it sees the floor's underside
+            return np.full((h, w), self.look.floor_dn, dtype=np.uint8)
         full = slice(None)
         xy, lv = self._maps(plane, T_rows, level, full, full)
         img = cv2.remap(

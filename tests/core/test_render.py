@@ -143,16 +143,23 @@ def test_ray_grid_reprojects_to_pixel_centres(model, renderers) -> None:
 def test_tags_in_general_pose(seed_map, detector) -> None:
     """Tags off the floor plane (tilted 40 and -35 deg, raised 0.3 m) are drawn where they project.
 
-    Each is its own plane (own texture and homography) composited over the floor; the
-    detector finds both with corners within 0.5 px of the OpenCV projection of the map
-    corners.
+    Each is its own plane (own texture and homography) composited over the floor; a floor
+    tag turned 30 deg about z is drawn into the floor texture. The detector finds all
+    three with corners within 0.5 px of the OpenCV projection of the map corners.
     """
     tags = dict(seed_map.tags)
     for i, (tid, ang) in enumerate([(2000, 40.0), (2001, -35.0)]):
         T = np.eye(4)
         T[:3, :3] = _rx(np.radians(ang))
-        T[:3, 3] = [2.2 + 0.4 * i, 1.7, -0.3]
+        T[:3, 3] = [2.2 + 0.4 * i, 1.45, -0.3]
         tags[tid] = Tag(tid, 0.15, T)
+    # a floor tag turned 30 deg about z: drawn into the floor texture through its own homography
+    c, s_ = np.cos(np.radians(30)), np.sin(np.radians(30))
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
+    T[:3, 3] = [2.811, 1.716, 0.0]
+    tags[2002] = Tag(2002, 0.09, T)
+    del tags[150]  # the L tag that was there (its 0.23 m print covers the turned one)
     m = TagMap(seed_map.family, seed_map.frame, tags)
     cam = CameraModel.simple(720, 480, 600.0, dist=[-0.1, 0.02, 0.0, 0.0, 0.0])
     r = Renderer(m, cam)
@@ -161,7 +168,7 @@ def test_tags_in_general_pose(seed_map, detector) -> None:
     frame = r.render(T)
     found = {d.tag_id: d for d in detector.detect(frame)}
     T_CW = invert(T)
-    for tid in (2000, 2001):
+    for tid in (2000, 2001, 2002):
         assert tid in found
         c = m.corners_world(tid) @ T_CW[:3, :3].T + T_CW[:3, 3]
         assert np.abs(found[tid].corners - 0.5 - cam.project(c)).max() < 0.5
