@@ -2,8 +2,8 @@
 
 Example::
 
-    tagvio render --map configs/maps/seed-737.yaml --camera qr01-picam \\
-        --pose 2.45,1.72,-1.0,1,0,0,0 --out frame.png --noise 2
+    tagvio render --map configs/maps/seed-737.yaml --camera qr01-picam
+                  --pose 2.45,1.72,-1.0,1,0,0,0 --out frame.png --noise 2   (one line)
 
 ``--pose`` is T_WC: the camera position in the map frame (m) and its rotation [w, x, y, z]
 (camera frame = OpenCV optical). In the z-down seed maps a camera 1 m above the floor
