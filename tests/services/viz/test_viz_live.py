@@ -73,7 +73,7 @@ def test_viz_keeps_up_at_20hz_with_bounded_memory(procs: Any, tmp_path: Path) ->
     c = last["counters"]
     assert c.get("dropped_queue", 0) == 0
     assert c.get("bad_input", 0) >= 1
-    assert "ok" == last["state"]
+    assert last["state"] == "ok"
     # keeps up: the logging thread handled about what came in (5 non-image messages per tick)
     mid = healths[len(healths) // 2]
     assert mid["rates_hz"]["logged"] > 0.8 * 5 * 20 * 0.9
