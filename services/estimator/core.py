@@ -25,6 +25,7 @@ from tagvio.wire import header
 F64 = NDArray[np.float64]
 VP = "tagvio.VisionPose/1"
 
+_NAN4 = [[0.0, 0.0]] * 4
 _SEED_SIZES = np.array([size for _, _, size in reversed(SEED_CLASSES)])  # S, M, L, XL
 
 
@@ -217,10 +218,18 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
     el: list[float] = []
     scales: list[float] = []
     amb = np.zeros(n)
-    for i, (_, e, t) in enumerate(rows):
+    missing: list[int] = []
+    und_l: list[Any] = []
+    for i, (_, _e, t) in enumerate(rows):
         c = t.get("corners_undist_px")
-        if c is not None:
-            und[i] = c
+        if c is None:
+            missing.append(i)
+            c = _NAN4
+        und_l.append(c)
+    if n:
+        und = np.array(und_l, dtype=np.float64).reshape(n, 4, 2)
+        und[missing] = np.nan
+    for i, (_, e, t) in enumerate(rows):
         sd = t.get("size_m")
         scales.append(e[0] / float(sd) if sd else 1.0)
         poses = t.get("poses") or []

@@ -34,12 +34,13 @@ from services.estimator.core import (
     candidates_of,
     invert_many,
     observations,
+    rots_to_quats,
     vision_pose,
 )
 from services.estimator.detections import ippe_square
 from services.estimator.fir import Fir
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import invert, quat_angle, rot_to_quat
+from tagvio.geometry import invert
 from tagvio.tagmap import TagMap
 
 F64 = NDArray[np.float64]
@@ -345,9 +346,11 @@ class MultiTagEstimator:
         # within reject_px of the best hypothesis, plain least squares from it; if the
         # result is still consistent there is nothing to reject and no robust stage runs.
         r = None
+        ls_done = False
         if float(e2[best].max()) < c2:
             R, t, r = solve_pose(proj, R0, t0v, X, U, loss="none", max_iter=p.max_iter)
-            if float((r * r).sum(axis=1).max()) >= c2:
+            ls_done = float((r * r).sum(axis=1).max()) < c2
+            if not ls_done:
                 r = None
         if r is None:
             R, t, r = solve_pose(
@@ -391,7 +394,10 @@ class MultiTagEstimator:
             return finish(out)
         sel = np.repeat(inl, 4)
         Xi, Ui = X[sel], U[sel]
-        R, t, r_in = solve_pose(proj, R, t, Xi, Ui, loss="none", max_iter=p.max_iter)
+        if ls_done and inl.all():
+            r_in = r  # the fast path's least squares is already the final solution
+        else:
+            R, t, r_in = solve_pose(proj, R, t, Xi, Ui, loss="none", max_iter=p.max_iter)
         n_in = int(inl.sum())
 
         # 5. ambiguity with few tags: refine the best alternative hypothesis
@@ -444,7 +450,6 @@ class MultiTagEstimator:
                 out.n_used = 0
                 return finish(out)
 
-        R = _orthonormal(R)
         # 4. covariance of (dt, dθ) -> (p_WB, φ_W)
         Xc_in = Xi @ R.T + t
         J = proj.jacobian(Xc_in).reshape(-1, 6)
@@ -468,7 +473,7 @@ class MultiTagEstimator:
         T_WC[:3, :3], T_WC[:3, 3] = RT, -RT @ t
         T_WB = T_WC @ self.T_CB
         pos = T_WB[:3, 3].copy()
-        q = rot_to_quat(T_WB[:3, :3])
+        q = rots_to_quats(T_WB[None, :3, :3])[0]
 
         # 6. re-initialisation / jump gate, temporal stage
         if prev is None:
@@ -481,7 +486,8 @@ class MultiTagEstimator:
             T_WCp[:3, :3], T_WCp[:3, 3] = prev[1].T, -prev[1].T @ prev[2]
             T_WBp = T_WCp @ self.T_CB
             jump_p = float(np.linalg.norm(T_WBp[:3, 3] - pos))
-            jump_r = quat_angle(rot_to_quat(T_WBp[:3, :3]), q)
+            c = (np.trace(T_WBp[:3, :3].T @ T_WB[:3, :3]) - 1.0) / 2.0
+            jump_r = float(np.arccos(min(1.0, max(-1.0, c))))
             if (p.jump_gate_m > 0 and jump_p > p.jump_gate_m) or (
                 p.jump_gate_rad > 0 and jump_r > p.jump_gate_rad
             ):
