@@ -309,10 +309,10 @@ class Ekf:
             x, P = self._fuse_vel(x, P, s)
         fused_any = False
         rejected_any = False
-        for axes, ok in (((0, 1), use_h), ((2,), use_v)):
+        for group, ok in (((0, 1), use_h), ((2,), use_v)):
             if not ok:
                 continue
-            idx = list(axes)
+            idx = list(group)
             H = np.zeros((len(idx), 15))
             for r, i in enumerate(idx):
                 H[r, i] = 1.0
