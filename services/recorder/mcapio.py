@@ -144,9 +144,23 @@ class McapRecorder:
             self._channels[(key, schema)] = cid
         return cid
 
-    def write(self, key: str, payload: bytes, *, log_time_ns: int | None = None) -> None:
-        """Record one message received on ``key`` (log time = now unless given)."""
-        schema, stamp = peek_header(payload)
+    def write(
+        self,
+        key: str,
+        payload: bytes,
+        *,
+        log_time_ns: int | None = None,
+        schema: str | None = None,
+        stamp_ns: int | None = None,
+    ) -> None:
+        """Record one message received on ``key`` (log time = now unless given).
+
+        ``schema`` and ``stamp_ns`` spare decoding the payload when the caller knows them.
+        """
+        if schema is None or stamp_ns is None:
+            schema, stamp = peek_header(payload)
+        else:
+            stamp = stamp_ns
         cid = self._channel_id(key, schema)
         seq = self._seq.get(cid, 0) + 1
         self._seq[cid] = seq

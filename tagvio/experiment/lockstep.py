@@ -173,7 +173,9 @@ def run_lockstep(
     def publish(key: str, msg: dict[str, Any], t_ns: int | None = None) -> None:
         t = clock.now_ns() if t_ns is None else t_ns
         flog.add(key, t, msg)
-        rec.write(key, wire.encode(msg, check=False), log_time_ns=t)
+        rec.write(
+            key, wire.encode(msg, check=False), log_time_ns=t, schema=msg["schema"], stamp_ns=msg["stamp_ns"]
+        )
 
     info_msg = {
         **wire.header("tagvio.CameraInfo/1", stamp_ns=clock.now_ns(), seq=1, source="camera"),
@@ -262,8 +264,11 @@ def run_lockstep(
     sim_t0 = clock.now_ns()
     next_report = 10.0
     offboard.start()
+    traj_end_ns = clock.now_ns() + round(traj.duration * 1e9)
     while clock.now_ns() < t_end_ns:
         now = clock.now_ns()
+        if now >= traj_end_ns and not ap.armed:
+            break  # landed and disarmed: the flight is over
         if now >= next_sp:
             next_sp += sp_period
             sp = offboard.tick()
