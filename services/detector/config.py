@@ -54,7 +54,7 @@ class Config:
     refine_iters: int = 2
     """Gauss-Newton iterations refining each IPPE solution on the pixel reprojection error."""
     camera_info_timeout_s: float = 2.0
-    """How long the service waits for the latched CameraInfo at start."""
+    """Timeout of each query for the latched CameraInfo (repeated every second until one arrives)."""
     map_timeout_s: float = 1.0
     """How long the service waits for a map served on the bus when ``map`` is empty."""
 

@@ -96,9 +96,21 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
         pub = bus.publisher(keys.detections(vehicle))
         core = DetectorCore(cfg, tag_map, camera, source=bus.source)
         bus.start_health()
-        first = bus.get(info_key, expect=CAMERA_INFO, timeout=cfg.camera_info_timeout_s)
-        if first is not None and infos.take() is None:
-            infos.put(first)
+        have_info = threading.Event()
+        if camera is not None:
+            have_info.set()
+
+        def query_info() -> None:
+            # the latched CameraInfo: asked at start, then once per period until one arrives
+            # (the camera may start after the detector); updates come by the subscription
+            while not stop.is_set() and not have_info.is_set():
+                got = bus.get(info_key, expect=CAMERA_INFO, timeout=cfg.camera_info_timeout_s)
+                if got is not None:
+                    infos.put(got)
+                    return
+                stop.wait(1.0)
+
+        threading.Thread(target=query_info, name="detector-camera-info", daemon=True).start()
         seen: dict[str, int] = {}
         log.info(
             "detector %s: %s on %s, map %s, camera %s",
@@ -113,6 +125,7 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
             if info is not None:
                 try:
                     core.set_camera(CameraModel.from_message(info))
+                    have_info.set()
                 except TagvioError as err:
                     bus.bad_input(info_key, WireError(f"unusable CameraInfo: {err}", kind="camera_info"))
             _state(bus, core)
