@@ -11,7 +11,8 @@ from the MAVLink receiver). The filter keeps a ring of past states and covarianc
 "fusion time horizon", ``buffer_s``); it rewinds to the state at the measurement time,
 fuses there, and re-predicts through the buffered IMU samples to now, so a late
 measurement corrects the past, not the present. Samples older than the ring are rejected
-(``ev_too_old``), samples from the future wait (and are dropped beyond 1 s).
+(``ev_too_old``), so are samples older than one already fused (``ev_out_of_order``, EKF2's
+time-ordered buffer); samples from the future wait (and are dropped beyond 1 s).
 
 Per measurement (EV_CTRL bits: 0 horizontal position, 1 vertical position, 2 velocity,
 3 yaw; velocity in the local frame, or in the body frame through the estimated attitude):
@@ -117,6 +118,7 @@ class EkfCounters:
     ev_rejected_gate: int = 0
     ev_rejected_quality: int = 0
     ev_too_old: int = 0
+    ev_out_of_order: int = 0
     ev_future_dropped: int = 0
     ev_resets: int = 0
     yaw_fused: int = 0
@@ -239,6 +241,11 @@ class Ekf:
 
     def _fuse_delayed(self, s: VisionSample) -> None:
         tm = self._meas_time(s)
+        if self.last_ev_time_us is not None and tm <= self.last_ev_time_us:
+            # EKF2 buffers observations in time order: an older sample than one already
+            # used is dropped (re-fusing the past would also undo the newer fusion)
+            self.counters.ev_out_of_order += 1
+            return
         idx = None
         for i in range(len(self.ring) - 1, -1, -1):
             if self.ring[i].t_us <= tm:

@@ -174,3 +174,27 @@ def test_position_controller_modes() -> None:
     ctl.reset()
     _, thr_up = ctl.update(0.008, Setpoint(vel=np.array([0.0, 0.0, -0.5])), np.zeros(3), np.zeros(3), 0.0)
     assert thr_up > p.hover_thrust  # climbing (z down) needs more than hover thrust
+
+
+def test_ekf_drops_out_of_order_and_too_old_samples() -> None:
+    """A sample older than one already fused is dropped; one older than the 0.5 s horizon too."""
+    q = np.array([1.0, 0, 0, 0])
+    f = np.array([0.0, 0.0, -G])
+
+    def rested() -> Ekf:
+        ekf = Ekf(EkfParams())
+        for k in range(1, 101):  # 0.8 s of IMU at rest
+            ekf.predict(ImuSample(k * 8000, 0.008, np.zeros(3), f))
+        return ekf
+
+    ekf = rested()
+    ekf.push_vision(VisionSample(700_000, np.zeros(3), q, None, None, 100, 0))
+    ekf.predict(ImuSample(101 * 8000, 0.008, np.zeros(3), f))
+    ekf.push_vision(VisionSample(690_000, np.ones(3), q, None, None, 100, 0))  # older than the last
+    ekf.predict(ImuSample(102 * 8000, 0.008, np.zeros(3), f))
+    assert (ekf.counters.ev_resets, ekf.counters.ev_out_of_order) == (1, 1)
+    assert np.allclose(ekf.x.p, 0.0, atol=0.01)
+    ekf = rested()
+    ekf.push_vision(VisionSample(100_000, np.ones(3), q, None, None, 100, 0))  # 0.7 s old
+    ekf.predict(ImuSample(101 * 8000, 0.008, np.zeros(3), f))
+    assert (ekf.counters.ev_too_old, ekf.counters.ev_resets) == (1, 0)
