@@ -45,6 +45,8 @@ class Params:
         reject_px: a tag whose worst corner residual exceeds this after the joint solve
             is rejected (misdecoded id, wrong map entry, occluded corner).
         max_iter: Levenberg-Marquardt iterations per solve.
+        raw_pixel_metric: measure corner residuals in raw (distorted) pixels through the
+            local undistortion Jacobian (the ML weighting for a distorting lens).
         ambiguity_ratio_max: a lone tag with err_best/err_alt above this is ambiguous.
         prior_max_age_s: a previous pose younger than this may resolve a lone tag.
         jump_gate_m / jump_gate_rad: a pose this far from the previous one (within
@@ -73,6 +75,7 @@ class Params:
     robust_scale_px: float = 2.0
     reject_px: float = 3.0
     max_iter: int = 10
+    raw_pixel_metric: bool = True
     ambiguity_ratio_max: float = 0.5
     prior_max_age_s: float = 0.5
     jump_gate_m: float = 0.3

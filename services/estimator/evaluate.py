@@ -28,7 +28,9 @@ REPO = Path(__file__).resolve().parents[2]
 METHODS = ("multitag", "jbo", "two-size", "iqr", "euc", "mean", "two-size+iqr")
 
 
-def evaluate(n_frames: int = 200, seed: int = 1, noise_px: float = 0.3) -> dict[str, dict[str, float]]:
+def evaluate(
+    n_frames: int = 200, seed: int = 1, noise_px: float = 0.3, p_fault: float = 0.05
+) -> dict[str, dict[str, float]]:
     """Per method: rmse_mm, p95_mm, max_mm, rot_p95_deg, availability (+ crb_ratio, max_sigma)."""
     tag_map = load_map(REPO / "configs/maps/seed-737.yaml")
     cam = CameraModel.simple(720, 480, 600)
@@ -101,9 +103,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m services.estimator.evaluate")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--fault", type=float, default=0.05, help="probability per tag of each fault")
     ap.add_argument("--json", help="write the figures here")
     a = ap.parse_args(argv)
-    res = evaluate(a.frames, a.seed)
+    res = evaluate(a.frames, a.seed, p_fault=a.fault)
     print("\n".join(table(res)))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=2) + "\n")

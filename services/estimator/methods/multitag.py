@@ -68,17 +68,19 @@ class Projector:
         self.fx, self.fy = float(K[0, 0]), float(K[1, 1])
         self.cx, self.cy = float(K[0, 2]), float(K[1, 2])
 
-    def residuals(self, R: F64, t: F64, X: F64, U: F64) -> tuple[F64, F64]:
-        """(r (M, 2) = projection - observation in px, X_C (M, 3))."""
+    def residuals(self, R: F64, t: F64, X: F64, U: F64, W: F64 | None = None) -> tuple[F64, F64]:
+        """(r (M, 2) = projection - observation in px (whitened by W), X_C (M, 3))."""
         Xc = X @ R.T + t
         z = Xc[:, 2]
         zs = np.where(z > 1e-9, z, 1e-9)
         r = np.empty((len(X), 2))
         r[:, 0] = self.fx * Xc[:, 0] / zs + self.cx - U[:, 0]
         r[:, 1] = self.fy * Xc[:, 1] / zs + self.cy - U[:, 1]
+        if W is not None:
+            r = np.einsum("mij,mj->mi", W, r)
         return r, Xc
 
-    def jacobian(self, Xc: F64) -> F64:
+    def jacobian(self, Xc: F64, W: F64 | None = None) -> F64:
         """D r / d (dt, dθ): (M, 2, 6)."""
         x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
         iz = 1.0 / z
@@ -98,6 +100,8 @@ class Projector:
         J[:, 1, 3] = -b1 * z + b2 * y
         J[:, 1, 4] = -b2 * x
         J[:, 1, 5] = b1 * x
+        if W is not None:
+            J = np.einsum("mij,mjk->mik", W, J)
         return J
 
 
@@ -126,8 +130,12 @@ def solve_pose(
     loss: str = "none",
     scale: float = 1.0,
     max_iter: int = 10,
+    W: F64 | None = None,
 ) -> tuple[F64, F64, F64]:
     """Levenberg-Marquardt refinement of T_CW (R, t) on world points X and pixels U.
+
+    ``W`` (M, 2, 2), optional: per-corner d(raw px)/d(undistorted px), so that residuals and
+    the loss are measured in raw image pixels, where the corner noise lives.
 
     Points behind the camera get zero weight and a constant penalty (they cannot pull the
     solution, and a step that moves more points behind costs more). Returns (R, t, r)
@@ -136,7 +144,7 @@ def solve_pose(
     big = 1e4 * scale
 
     def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64, float]:
-        r, Xc = proj.residuals(R, t, X, U)
+        r, Xc = proj.residuals(R, t, X, U, W)
         front = Xc[:, 2] > 1e-6
         s = np.sqrt((r * r).sum(axis=1))
         s = np.where(front, s, big)
@@ -150,7 +158,7 @@ def solve_pose(
         front = Xc[:, 2] > 1e-6
         if front.sum() < 3:
             break
-        J = proj.jacobian(np.where(front[:, None], Xc, 1.0)).reshape(-1, 6)
+        J = proj.jacobian(np.where(front[:, None], Xc, 1.0), W).reshape(-1, 6)
         Jw = J * np.repeat(w, 2)[:, None]
         H = Jw.T @ J
         g = Jw.T @ r.reshape(-1)
@@ -275,6 +283,30 @@ class MultiTagEstimator:
             new_tags.append(t)
         return {**det, "tags": new_tags}
 
+    def _raw_metric(self, U: F64) -> F64 | None:
+        """d(raw px)/d(undistorted px) (M, 2, 2) at undistorted corners U, or None without distortion.
+
+        The corner noise is isotropic in the raw image; measuring residuals through this
+        Jacobian makes the least squares the maximum-likelihood estimate to first order
+        (it matters for strong lenses such as fisheyes, where undistortion stretches the
+        periphery).
+        """
+        cam = self.camera
+        if (
+            cam is None
+            or not (cam.has_distortion or cam.model == "equidistant")
+            or not self.params.raw_pixel_metric
+        ):
+            return None
+        h = 0.05  # px
+        xn = (U - cam.K[:2, 2]) / np.array([cam.fx, cam.fy])
+        pts = np.concatenate([xn, xn + [h / cam.fx, 0.0], xn + [0.0, h / cam.fy]])
+        raw = cam.distort_normalized(pts).reshape(3, -1, 2)
+        W = np.empty((len(U), 2, 2))
+        W[:, :, 0] = (raw[1] - raw[0]) / h
+        W[:, :, 1] = (raw[2] - raw[0]) / h
+        return W
+
     def _fresh_prev(self, stamp: int) -> tuple[int, F64, F64] | None:
         if self.prev is None:
             return None
@@ -319,6 +351,7 @@ class MultiTagEstimator:
         X = obs.corners_world[usable].reshape(-1, 3)
         U = obs.corners_undist[usable].reshape(-1, 2)
         n_u = len(usable)
+        Wt = self._raw_metric(U)
 
         # 1. hypotheses: T_CW = T_CA · inv(T_WA) for both IPPE solutions of every tag
         has = np.isfinite(obs.errs[usable])  # (n, 2)
@@ -336,6 +369,8 @@ class MultiTagEstimator:
         zs = np.where(z > 1e-9, z, 1e-9)
         du = proj.fx * Xc[:, 0] / zs + proj.cx - U[:, 0]
         dv = proj.fy * Xc[:, 1] / zs + proj.cy - U[:, 1]
+        if Wt is not None:
+            du, dv = Wt[:, 0, 0] * du + Wt[:, 0, 1] * dv, Wt[:, 1, 0] * du + Wt[:, 1, 1] * dv
         c2 = p.reject_px**2
         e2 = np.where(z > 1e-9, np.minimum(du * du + dv * dv, c2), c2)
         score = e2.sum(axis=1)
@@ -348,13 +383,21 @@ class MultiTagEstimator:
         r = None
         ls_done = False
         if float(e2[best].max()) < c2:
-            R, t, r = solve_pose(proj, R0, t0v, X, U, loss="none", max_iter=p.max_iter)
+            R, t, r = solve_pose(proj, R0, t0v, X, U, loss="none", max_iter=p.max_iter, W=Wt)
             ls_done = float((r * r).sum(axis=1).max()) < c2
             if not ls_done:
                 r = None
         if r is None:
             R, t, r = solve_pose(
-                proj, R0, t0v, X, U, loss=p.robust_loss, scale=p.robust_scale_px, max_iter=min(4, p.max_iter)
+                proj,
+                R0,
+                t0v,
+                X,
+                U,
+                loss=p.robust_loss,
+                scale=p.robust_scale_px,
+                max_iter=min(4, p.max_iter),
+                W=Wt,
             )
 
         # 3. reject inconsistent tags, re-solve the inliers with plain least squares
@@ -381,9 +424,17 @@ class MultiTagEstimator:
                 inl[i] = False
             sel = np.repeat(inl, 4)
             R, t, _ = solve_pose(
-                proj, R, t, X[sel], U[sel], loss=p.robust_loss, scale=p.robust_scale_px, max_iter=p.max_iter
+                proj,
+                R,
+                t,
+                X[sel],
+                U[sel],
+                loss=p.robust_loss,
+                scale=p.robust_scale_px,
+                max_iter=p.max_iter,
+                W=None if Wt is None else Wt[sel],
             )
-            r, Xc_all = proj.residuals(R, t, X, U)
+            r, Xc_all = proj.residuals(R, t, X, U, Wt)
             front = (Xc_all[:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
         for i, why in reasons.items():
             c = by_id.get(int(obs.ids[usable[i]]))
@@ -394,10 +445,11 @@ class MultiTagEstimator:
             return finish(out)
         sel = np.repeat(inl, 4)
         Xi, Ui = X[sel], U[sel]
+        Wi = None if Wt is None else Wt[sel]
         if ls_done and inl.all():
             r_in = r  # the fast path's least squares is already the final solution
         else:
-            R, t, r_in = solve_pose(proj, R, t, Xi, Ui, loss="none", max_iter=p.max_iter)
+            R, t, r_in = solve_pose(proj, R, t, Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi)
         n_in = int(inl.sum())
 
         # 5. ambiguity with few tags: refine the best alternative hypothesis
@@ -423,12 +475,12 @@ class MultiTagEstimator:
                 d = [np.arccos(np.clip((np.trace(prev[1].T @ T[:3, :3]) - 1) / 2, -1, 1)) for T in sols]
                 k = int(np.argmin(d))
                 R, t, r_in = solve_pose(
-                    proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter
+                    proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
                 )
                 alt = None
             if alt is not None and not ambiguous:
                 Ra, ta, ra = solve_pose(
-                    proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter
+                    proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
                 )
                 rms_a = float(np.sqrt(np.mean((ra * ra).sum(axis=1))))
                 ang = np.arccos(np.clip((np.trace(Ra.T @ R) - 1) / 2, -1, 1))
@@ -452,7 +504,7 @@ class MultiTagEstimator:
 
         # 4. covariance of (dt, dθ) -> (p_WB, φ_W)
         Xc_in = Xi @ R.T + t
-        J = proj.jacobian(Xc_in).reshape(-1, 6)
+        J = proj.jacobian(Xc_in, Wi).reshape(-1, 6)
         H = J.T @ J
         try:
             cov_d = np.linalg.inv(H) * p.sigma_px**2
