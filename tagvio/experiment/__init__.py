@@ -97,7 +97,16 @@ def _matrix_job(args: tuple[str, str, int | None, str, bool]) -> dict[str, Any]:
     path, est, seed, out, live = args
     scn = load_scenario(path)
     scn = scn.with_(estimator=est, **({"seed": seed} if seed is not None else {}))
-    return run_one(scn, Path(out), live=live)
+    done = Path(out) / "metrics.json"
+    if done.exists():  # resume an interrupted matrix
+        cached: dict[str, Any] = json.loads(done.read_text())
+        if cached.get("estimator") == est and cached.get("seed") == scn.seed:
+            return cached
+    try:
+        return run_one(scn, Path(out), live=live)
+    except Exception as err:  # one failed flight must not lose the others
+        log.exception("%s / %s failed", scn.name, est)
+        return {**scn.info(), "error": f"{type(err).__name__}: {err}"}
 
 
 def run_matrix(
@@ -120,7 +129,12 @@ def run_matrix(
         results = [_matrix_job(a) for a in jobs_args]
     out.mkdir(parents=True, exist_ok=True)
     (out / "matrix.json").write_text(json.dumps(results, indent=2) + "\n")
-    (out / "matrix.md").write_text("# Estimator matrix\n\n" + matrix_table(results) + "\n")
+    ok = [r for r in results if "error" not in r]
+    failed = [f"- {r['scenario']} / {r['estimator']}: {r['error']}" for r in results if "error" in r]
+    text = "# Estimator matrix\n\n" + matrix_table(ok) + "\n"
+    if failed:
+        text += "\n## Failed runs\n\n" + "\n".join(failed) + "\n"
+    (out / "matrix.md").write_text(text)
     return results
 
 

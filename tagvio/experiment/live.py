@@ -1,0 +1,293 @@
+"""Live flights: the real services as processes over Zenoh and MAVLink, in real time.
+
+``run_live`` starts, in this order, each as ``python -m tagvio.cli run SERVICE ...`` with its
+output in ``DIR/logs/<service>.log``:
+
+1. a private Zenoh router on a free loopback port (``TAGVIO_ZENOH_CONNECT`` points every
+   other process at it, so nothing else on the machine sees the flight);
+2. recorder (every key but the frames, into ``DIR/recording.mcap``);
+3. sim (the autopilot on a free UDP port pair), camera (source ``sim``), detector,
+   estimator (``vo/main``), px4bridge (offboard enabled);
+4. once each of them reports Health, offboard (the trajectory, ``arm`` true, exits when done).
+
+After the offboard service exits (and a few seconds for the landing and disarm) every
+process gets SIGTERM (the recorder last, so the file is complete) and the recording is
+analysed with ``tagvio.analysis.report_from_recording`` into the same files a lockstep run
+writes. Real time here means the flight takes the trajectory's duration plus ~15 s.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import IO, Any
+
+import yaml
+
+from tagvio.experiment.scenario import REPO, Scenario
+
+log = logging.getLogger("tagvio.experiment.live")
+
+TAIL_S = 6.0
+SERVICES_BEFORE_OFFBOARD = ("sim", "camera", "detector", "estimator-main", "px4bridge", "recorder")
+
+
+def _free_tcp() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _free_udp() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _flow(v: Any) -> str:
+    """A value as one line of YAML (for --set key=value)."""
+    text: str = yaml.safe_dump(v, default_flow_style=True, width=10_000).strip()
+    return text.removesuffix("...").strip()
+
+
+def _sets(values: dict[str, Any]) -> list[str]:
+    out: list[str] = []
+    for k, v in values.items():
+        out += ["--set", f"{k}={_flow(v)}"]
+    return out
+
+
+class _Procs:
+    """Child processes with log files; stopped in reverse start order."""
+
+    def __init__(self, env: dict[str, str], log_dir: Path) -> None:
+        self.env = env
+        self.log_dir = log_dir
+        self.procs: list[tuple[str, subprocess.Popen[bytes], IO[bytes]]] = []
+
+    def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+        f = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop_all
+        p = subprocess.Popen(
+            [sys.executable, "-m", "tagvio.cli", *args],
+            env=self.env,
+            cwd=REPO,
+            stdout=f,
+            stderr=subprocess.STDOUT,
+        )
+        self.procs.append((name, p, f))
+        return p
+
+    def dead(self) -> list[str]:
+        return [n for n, p, _ in self.procs if p.poll() is not None]
+
+    def stop(self, name: str, timeout: float = 5.0) -> None:
+        for n, p, _ in self.procs:
+            if n == name and p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=timeout)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+
+    def stop_all(self) -> dict[str, int | None]:
+        for n, _, _ in reversed(self.procs):
+            self.stop(n)
+        codes = {n: p.returncode for n, p, _ in self.procs}
+        for _, _, f in self.procs:
+            f.close()
+        return codes
+
+
+def _camera_info_file(scn: Scenario, out: Path) -> Path:
+    cam = scn.camera_model()
+    K = [float(x) for x in cam.K.reshape(-1)]
+    D = [float(x) for x in cam.D.reshape(-1)]
+    doc = {
+        "image_width": cam.width,
+        "image_height": cam.height,
+        "camera_name": cam.name,
+        "camera_matrix": {"rows": 3, "cols": 3, "data": K},
+        "distortion_model": cam.model,
+        "distortion_coefficients": {"rows": 1, "cols": len(D), "data": D},
+    }
+    p = out / "camera_info.yaml"
+    p.write_text(f"# camera of scenario {scn.name}\n" + yaml.safe_dump(doc, sort_keys=False))
+    return p
+
+
+def _trajectory_file(scn: Scenario, out: Path) -> Path:
+    from tagvio.experiment.scenario import resolve_path
+
+    if isinstance(scn.trajectory, str):
+        return resolve_path(scn.trajectory, scn.path).resolve()
+    p = out / "trajectory.yaml"
+    p.write_text(yaml.safe_dump({"offboard_control": {"ros__parameters": scn.trajectory}}, sort_keys=False))
+    return p
+
+
+def run_live(
+    scn: Scenario, out_dir: str | Path, *, rrd: bool = False, record_images: bool = False
+) -> dict[str, Any]:
+    """Fly the scenario with the real processes; analyse the recording; return the metrics."""
+    from tagvio import keys
+    from tagvio.analysis import report_from_recording
+    from tagvio.bus import Bus, BusProfile
+
+    out = Path(out_dir).resolve()
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    traj = scn.trajectory_params()
+    from services.offboard.trajectory import Trajectory
+
+    duration = Trajectory(traj).duration
+    vehicle_file = scn.vehicle_file(out)
+    start = scn.launch or (float(traj.StartingPoint[0]), float(traj.StartingPoint[1]))
+    port = _free_tcp()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    udp_sim, udp_bridge = _free_udp(), _free_udp()
+    env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint, "PYTHONUNBUFFERED": "1"}
+    procs = _Procs(env, out / "logs")
+    c = scn.camera
+    effects = {
+        k: c[k]
+        for k in ("exposure_s", "noise_sigma", "shot_noise", "vignetting", "gain_jitter", "rolling_shutter_s")
+        if k in c
+    }
+    wall0 = time.monotonic()
+    codes: dict[str, int | None] = {}
+    try:
+        procs.start("router", "run", "router", "--listen", endpoint)
+        _wait_port(port, 20.0)
+        health_seen: dict[str, str] = {}
+        lock = threading.Lock()
+        with Bus("experiment", profile=BusProfile.from_env(env)) as bus:
+
+            def on_health(msg: dict[str, Any], key: str) -> None:
+                with lock:
+                    health_seen[key.rsplit("/", 1)[-1]] = msg["state"]
+
+            bus.subscribe(keys.health("uav0", "*"), on_health, expect="tagvio.Health/1")
+            exclude = [] if record_images else ["--exclude", "**/image"]
+            procs.start("recorder", "run", "recorder", "--out", str(out / "recording.mcap"), *exclude)
+            sim_set: dict[str, Any] = {
+                "seed": scn.seed,
+                "start_position": [start[0], start[1], 0.0],
+                "start_yaw_deg": math.degrees(traj.yaw),
+                "mavlink_bind": f"127.0.0.1:{udp_sim}",
+                "mavlink_remote": f"127.0.0.1:{udp_bridge}",
+                **scn.sim,
+            }
+            procs.start("sim", "run", "sim", "--airframe", vehicle_file, *_sets(sim_set))
+            cam_set: dict[str, Any] = {
+                "source": "sim",
+                "camera": str(c.get("name", "down")),
+                "camera_info": str(_camera_info_file(scn, out)),
+                "vehicle": vehicle_file,
+                "map": str(scn.map_path.resolve()),
+                "rate_hz": scn.rate_hz,
+                "seed": scn.seed,
+                **effects,
+            }
+            procs.start("camera", "run", "camera", *_sets(cam_set))
+            det_set: dict[str, Any] = {"quad_decimate": 2.0, **scn.detector}
+            procs.start("detector", "run", "detector", "--map", str(scn.map_path.resolve()), *_sets(det_set))
+            est_set: dict[str, Any] = {
+                "estimator": scn.estimator,
+                "name": "main",
+                "vehicle_model": vehicle_file,
+            }
+            procs.start(
+                "estimator", "run", "estimator", "--map", str(scn.map_path.resolve()), *_sets(est_set)
+            )
+            br_set: dict[str, Any] = {"offboard": True, **scn.px4bridge}
+            procs.start(
+                "px4bridge",
+                "run",
+                "px4bridge",
+                "--connection",
+                f"udpin:127.0.0.1:{udp_bridge}",
+                *_sets(br_set),
+            )
+            deadline = time.monotonic() + 90.0
+            while time.monotonic() < deadline:
+                with lock:
+                    ready = all(s in health_seen for s in SERVICES_BEFORE_OFFBOARD)
+                if ready:
+                    break
+                dead = procs.dead()
+                if dead:
+                    raise RuntimeError(f"live run: {dead} exited before the flight; see {out / 'logs'}")
+                time.sleep(0.2)
+            else:
+                with lock:
+                    missing = [s for s in SERVICES_BEFORE_OFFBOARD if s not in health_seen]
+                raise RuntimeError(f"live run: no Health from {missing} after 90 s; see {out / 'logs'}")
+            log.info(
+                "all services up after %.1f s; flying %s (%.0f s)",
+                time.monotonic() - wall0,
+                traj.name,
+                duration,
+            )
+            off = procs.start(
+                "offboard",
+                "run",
+                "offboard",
+                "--trajectory",
+                str(_trajectory_file(scn, out)),
+                *_sets({"arm": True, "exit_when_done": True, "done_hold_s": 1.0}),
+            )
+            off.wait(timeout=duration + 120.0)
+            time.sleep(TAIL_S)
+    finally:
+        codes = procs.stop_all()
+    wall = time.monotonic() - wall0
+    notes = [
+        f"Live run: real processes over Zenoh ({endpoint}) and MAVLink (UDP {udp_sim}/{udp_bridge}); "
+        f"{wall:.0f} s of wall time; exit codes {codes}. Latencies are measured (arrival at the "
+        "recorder minus the capture stamp).",
+    ]
+    metrics = report_from_recording(
+        out / "recording.mcap", out, {**scn.info(), "name": scn.name}, notes=notes
+    )
+    (out / "timing.json").write_text(
+        json.dumps({"mode": "live", "wall_s": round(wall, 1), "exit_codes": codes}, indent=2)
+    )
+    if rrd:
+        _rrd_from_recording(scn, out, vehicle_file)
+    return metrics
+
+
+def _rrd_from_recording(scn: Scenario, out: Path, vehicle_file: str) -> None:
+    from services.viz.core import write_rrd
+    from tagvio.analysis import load_recording
+    from tagvio.tagmap import load_map
+    from tagvio.vehicle import load_vehicle
+
+    per_key = load_recording(out / "recording.mcap")
+    msgs = sorted(((t, k, m) for k, lst in per_key.items() for t, m in lst), key=lambda x: x[0])
+    write_rrd(
+        str(out / "viz.rrd"),
+        load_map(scn.map_path),
+        scn.camera_model(),
+        load_vehicle(vehicle_file).T_BC,
+        [(k, m, t) for t, k, m in msgs],
+    )
+
+
+def _wait_port(port: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise RuntimeError(f"the Zenoh router did not listen on 127.0.0.1:{port} within {timeout} s")
