@@ -2,7 +2,8 @@
 
 ``probe.py --config PROFILE --key K [--key K2] --seconds S`` prints one JSON line at the end:
 ``{key: {"n", "bytes", "lat_ms_p50", "lat_ms_p99", "ids"}}`` (``ids``: sorted tag ids seen in
-Detections; ``valid``: valid VisionPose count). Both ends run on one host clock (network
+Detections; ``valid``: valid VisionPose count; ``armed``/``max_height``: Truth). SIGTERM ends it
+early (results still printed). Both ends run on one host clock (network
 namespaces share it), so arrival - capture stamp is a true latency.
 """
 
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import threading
 import time
@@ -51,12 +53,18 @@ def main() -> int:
                 d["valid"] += 1
             if "encoding" in msg:
                 d["enc"].add(str(msg["encoding"]))
+            if msg.get("armed"):
+                d["armed"] = d.get("armed", 0) + 1
+            if msg.get("schema") == "tagvio.Truth/1":
+                d["max_height"] = max(d.get("max_height", 0.0), -float(msg["p"][2]))
 
     session = zenoh.open(BusProfile(config_file=a.config).to_config())
     subs = [session.declare_subscriber(k, on_sample) for k in a.key]
     print("SUBSCRIBED", flush=True)
     t0 = time.monotonic()
-    time.sleep(a.seconds)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())  # stop early, still print the results
+    stop.wait(a.seconds)
     span = time.monotonic() - t0
     for s in subs:
         s.undeclare()
@@ -74,6 +82,8 @@ def main() -> int:
                 "ids": sorted(d["ids"]),
                 "valid": d["valid"],
                 "encodings": sorted(d["enc"]),
+                "armed": d.get("armed", 0),
+                "max_height": round(d.get("max_height", 0.0), 3),
             }
     print("RESULT " + json.dumps(out), flush=True)
     return 0

@@ -245,3 +245,99 @@ def test_detection_offloaded_to_ground_raw_vs_jpeg(netns: Netns, tmp_path: Path)
     # offloaded raw frames really cross the veth (>= most of their payload rate), JPEG less, local ~nothing
     assert link["raw"] > 0.8 * results["raw"]["ground"][img]["bytes_per_s"]
     assert link["jpeg"] < link["raw"] and link["local"] < 0.05 * link["raw"]
+
+
+def _stack_args(sets: dict[str, dict], svc: str) -> list[str]:
+    from tagvio.demo import _value
+
+    return [x for k, v in sets.get(svc, {}).items() for x in ("--set", f"{k}={_value(v)}")]
+
+
+def test_simulated_flight_with_detection_offloaded(netns: Netns, tmp_path: Path) -> None:
+    """Steps: the hover scenario; drone namespace = sim + camera (JPEG) + px4bridge, ground
+    namespace = router + detector + estimator + offboard; ``until`` offboard's exit.
+
+    Result: the ground side sees the drone's frames, detects them and its valid poses reach
+    px4bridge on the drone; offboard finishes and both stacks stop with exit 0. The flight
+    itself (armed, height) is asserted only if the simulator kept real time (the measured
+    lag is printed; on an overloaded machine the poses are stale at px4bridge and the
+    vehicle cannot arm, which is then reported as a skip with the numbers).
+    """
+    from tagvio.demo import scenario_overrides
+
+    ns = netns
+    router_ep = f"tls/{ns.ground_ip}:7447"
+    b = make_bundle(tmp_path / "certs", ips=[ns.ground_ip], router_endpoint=router_ep, listen=router_ep)
+    sets, _ = scenario_overrides(REPO / "configs" / "scenarios" / "qr01-hover.yaml", tmp_path)
+    sets["offboard"] = {**sets["offboard"], "arm": True, "exit_when_done": True}
+    sets["camera"] = {**sets["camera"], "jpeg": True}
+    z = "${certs}/zenoh/"
+    ground_stack = tmp_path / "ground.yaml"
+    ground_stack.write_text(
+        yaml.safe_dump(
+            {
+                "router": {"listen": router_ep, "config": z + "router.json5"},
+                "monitor": {"zenoh": z + "ground.json5"},
+                "services": {
+                    "detector": {"args": _stack_args(sets, "detector"), "zenoh": z + "detector.json5"},
+                    "estimator": {"args": _stack_args(sets, "estimator"), "zenoh": z + "estimator.json5"},
+                    "offboard": {
+                        "args": _stack_args(sets, "offboard"),
+                        "zenoh": z + "offboard.json5",
+                        "restart": "never",
+                    },
+                },
+                "until": {"exit": "offboard"},
+                "timeout_s": 150,
+            }
+        )
+    )
+    drone_stack = tmp_path / "drone.yaml"
+    drone_stack.write_text(
+        yaml.safe_dump(
+            {
+                "monitor": {"zenoh": z + "drone.json5"},
+                "services": {
+                    "sim": {"args": _stack_args(sets, "sim"), "zenoh": z + "drone.json5"},
+                    "camera": {
+                        "args": ["--source", "sim", *_stack_args(sets, "camera")],
+                        "zenoh": z + "drone.json5",
+                    },
+                    "px4bridge": {"args": ["--set", "offboard=true"], "zenoh": z + "drone.json5"},
+                },
+            }
+        )
+    )
+    drone = _up(ns, ns.drone, drone_stack, b.outdir)
+    ground = None
+    probe = None
+    try:
+        drone.expect(r"all 3 services report Health", 90)
+        keys = ["tagvio/uav0/camera/down/image", "tagvio/uav0/detections", "tagvio/uav0/vo/main"]
+        keys += ["tagvio/uav0/sim/truth"]
+        probe = ns.run(ns.ground, [sys.executable, "tests/deploy/probe.py", "--config", str(b.profiles["ground"])]
+                       + [x for k in keys for x in ("--key", k)] + ["--seconds", "200"])  # fmt: skip
+        ground = _up(ns, ns.ground, ground_stack, b.outdir)
+        code = ground.wait(200)
+    finally:
+        if ground is not None:
+            ground.stop()
+        if probe is not None and probe.poll() is None:
+            probe.terminate()
+        pout, _ = probe.communicate(timeout=30) if probe is not None else ("", None)
+        dcode = _stop(drone)
+    assert code == 0, "\n".join(ground.lines[-40:])
+    assert dcode == 0, "\n".join(drone.lines[-40:])
+    assert any("offboard finished (exit code 0): until condition met" in x for x in ground.lines)
+    res = json.loads(pout.split("RESULT ", 1)[1])
+    print("\nFLIGHT RESULTS " + json.dumps(res, indent=1))
+    img, det, vo, truth = keys
+    assert res[img]["encodings"] == ["jpeg"] and res[det]["n"] > 50 and res[vo]["valid"] > 50, res
+    lag_ms = res[truth]["lat_ms_p50"]
+    if lag_ms > 250:
+        pytest.skip(
+            f"offload worked ({res[vo]['valid']} valid poses from {res[det]['n']} detections on the ground) but"
+            f" the simulator ran {lag_ms:.0f} ms behind real time, so the poses were stale at px4bridge and the"
+            f" vehicle could not arm (armed samples {res[truth]['armed']}, max height {res[truth]['max_height']} m)"
+        )
+    assert res[truth]["armed"] > 0 and res[truth]["max_height"] > 0.5, res[truth]

@@ -54,12 +54,15 @@ def test_up_prefixes_logs_restarts_killed_service_and_stops_on_sigint(tmp_path: 
     )
     up = UpProcess("--stack", str(stack))
     try:
-        up.expect(r"^router\s+\| ", timeout=20)  # the router's own log, prefixed
-        pid_a = int(up.expect(r"^up\s+\| a started: pid (\d+)").group(1))
-        pid_b = int(up.expect(r"^up\s+\| b started: pid (\d+)").group(1))
-        up.expect(r"^a\s+\| toy a running on uav0")
-        up.expect(r"^b\s+\| toy b running on uav0")
-        up.expect(r"all 2 services report Health", timeout=30)
+        up.expect(r"all 2 services report Health", timeout=40)
+        log = "\n".join(up.lines)
+        assert re.search(
+            r"^router\s+\| .*zenoh router listening", log, re.M
+        )  # the router's own log, prefixed
+        pid_a = int(re.search(r"^up\s+\| a started: pid (\d+)", log, re.M).group(1))
+        pid_b = int(re.search(r"^up\s+\| b started: pid (\d+)", log, re.M).group(1))
+        for name in "ab":  # each child's own output, prefixed with its name (in any order)
+            assert re.search(rf"^{name}\s+\| toy {name} running on uav0$", log, re.M), log
         children = psutil.Process(up.proc.pid).children(recursive=True)
         pids = {c.pid for c in children}
         assert {pid_a, pid_b} <= pids and len(pids) >= 3  # router, a, b
