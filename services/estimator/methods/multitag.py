@@ -300,7 +300,9 @@ class MultiTagEstimator:
             return None
         h = 0.05  # px
         xn = (U - cam.K[:2, 2]) / np.array([cam.fx, cam.fy])
-        pts = np.concatenate([xn, xn + [h / cam.fx, 0.0], xn + [0.0, h / cam.fy]])
+        dx = np.array([h / cam.fx, 0.0])
+        dy = np.array([0.0, h / cam.fy])
+        pts = np.concatenate([xn, xn + dx, xn + dy])
         raw = cam.distort_normalized(pts).reshape(3, -1, 2)
         W = np.empty((len(U), 2, 2))
         W[:, :, 0] = (raw[1] - raw[0]) / h
