@@ -157,7 +157,7 @@ def run_live(
     env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint, "PYTHONUNBUFFERED": "1"}
     procs = _Procs(env, out / "logs")
     c = scn.camera
-    effects = {
+    effects: dict[str, Any] = {
         k: c[k]
         for k in ("exposure_s", "noise_sigma", "shot_noise", "vignetting", "gain_jitter", "rolling_shutter_s")
         if k in c
