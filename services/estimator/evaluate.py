@@ -44,8 +44,8 @@ def evaluate(
             T_BC,
             stamp_ns=10**18 + k * 10**9,
             noise_px=noise_px,
-            p_misdecode=0.05,
-            p_displace=0.05,
+            p_misdecode=p_fault,
+            p_displace=p_fault,
         )
         for k in range(n_frames)
     ]
