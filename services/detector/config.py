@@ -51,8 +51,9 @@ class Config:
     """Detections with a smaller decision margin are dropped (0 keeps all)."""
     poses: bool = True
     """Compute both IPPE poses per tag (needs a camera and a tag size)."""
-    refine_iters: int = 2
-    """Gauss-Newton iterations refining each IPPE solution on the pixel reprojection error."""
+    refine_iters: int = 1
+    """Gauss-Newton iterations refining each IPPE solution on the pixel reprojection error
+    (1 converges: the dt-apriltags rotation set moves < 0.2 deg with more; 0 = raw IPPE)."""
     camera_info_timeout_s: float = 2.0
     """Timeout of each query for the latched CameraInfo (repeated every second until one arrives)."""
     map_timeout_s: float = 1.0

@@ -426,10 +426,12 @@ def rot_to_quat_batch(R: F64) -> F64:
     C[..., 1, 2] = C[..., 2, 1] = R[..., 1, 0] + R[..., 0, 1]
     C[..., 1, 3] = C[..., 3, 1] = R[..., 0, 2] + R[..., 2, 0]
     C[..., 2, 3] = C[..., 3, 2] = R[..., 2, 1] + R[..., 1, 2]
-    T = np.diagonal(C, axis1=-2, axis2=-1)
-    k = np.argmax(T, axis=-1)[..., None]
-    row = np.take_along_axis(C, k[..., None], axis=-2)[..., 0, :]
-    q = row * (0.5 / np.sqrt(np.take_along_axis(T, k, axis=-1)))
+    shape = R.shape[:-2]
+    Cf = C.reshape(-1, 4, 4)
+    rows = np.arange(Cf.shape[0])
+    k = np.argmax(np.diagonal(Cf, axis1=1, axis2=2), axis=1)
+    q = Cf[rows, k] * (0.5 / np.sqrt(Cf[rows, k, k]))[:, None]
+    q = q.reshape(*shape, 4)
     return q * np.where(q[..., :1] < 0.0, -1.0, 1.0)
 
 
@@ -455,34 +457,40 @@ def refine_poses(R: F64, t: F64, obj: F64, obs: F64, K: F64, iters: int = 2) -> 
     """
     fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
     m = R.shape[0]
+    ou, ov = obs[:, :, 0], obs[:, :, 1]
     for it in range(iters + 1):
-        RX = obj @ R.transpose(0, 2, 1)  # (M, 4, 3)
-        P = RX + t[:, None, :]
+        a = obj @ R.transpose(0, 2, 1)  # (M, 4, 3) rotated corners R X
+        P = a + t[:, None, :]
         iz = 1.0 / P[:, :, 2]
         x = P[:, :, 0] * iz
         y = P[:, :, 1] * iz
-        ru = fx * x + s * y + cx - obs[:, :, 0]
-        rv = fy * y + cy - obs[:, :, 1]
+        ru = fx * x + s * y + cx - ou
+        rv = fy * y + cy - ov
         if it == iters:
             return R, t, np.sqrt((ru * ru + rv * rv).mean(axis=1))
-        # d(u, v)/dP (M, 4, 2, 3)
-        dP = np.zeros((m, 4, 2, 3))
-        dP[:, :, 0, 0] = fx * iz
-        dP[:, :, 0, 1] = s * iz
-        dP[:, :, 0, 2] = -(fx * x + s * y) * iz
-        dP[:, :, 1, 1] = fy * iz
-        dP[:, :, 1, 2] = -fy * y * iz
-        # dP/dw = -[RX]x (left perturbation), dP/dt = I
-        a0, a1, a2 = RX[:, :, 0], RX[:, :, 1], RX[:, :, 2]
-        Sx = np.zeros((m, 4, 3, 3))
-        Sx[:, :, 0, 1], Sx[:, :, 0, 2] = a2, -a1
-        Sx[:, :, 1, 0], Sx[:, :, 1, 2] = -a2, a0
-        Sx[:, :, 2, 0], Sx[:, :, 2, 1] = a1, -a0
-        J = np.concatenate([dP @ Sx, dP], axis=3).reshape(m, 8, 6)
+        # gradients of u and v w.r.t. P; w.r.t. the rotation (left perturbation) a x g
+        gu0, gu1, gu2 = fx * iz, s * iz, -(fx * x + s * y) * iz
+        gv1, gv2 = fy * iz, -fy * y * iz
+        a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
+        J = np.empty((m, 4, 2, 6))
+        J[:, :, 0, 0] = a1 * gu2 - a2 * gu1
+        J[:, :, 0, 1] = a2 * gu0 - a0 * gu2
+        J[:, :, 0, 2] = a0 * gu1 - a1 * gu0
+        J[:, :, 0, 3] = gu0
+        J[:, :, 0, 4] = gu1
+        J[:, :, 0, 5] = gu2
+        J[:, :, 1, 0] = a1 * gv2 - a2 * gv1
+        J[:, :, 1, 1] = -a0 * gv2
+        J[:, :, 1, 2] = a0 * gv1
+        J[:, :, 1, 3] = 0.0
+        J[:, :, 1, 4] = gv1
+        J[:, :, 1, 5] = gv2
+        J = J.reshape(m, 8, 6)
         r = np.stack([ru, rv], axis=2).reshape(m, 8, 1)
-        JtJ = J.transpose(0, 2, 1) @ J
+        Jt = J.transpose(0, 2, 1)
+        JtJ = Jt @ J
         JtJ += np.eye(6) * (1e-9 * np.trace(JtJ, axis1=1, axis2=2))[:, None, None]
-        delta = -np.linalg.solve(JtJ, J.transpose(0, 2, 1) @ r)[:, :, 0]
+        delta = -np.linalg.solve(JtJ, Jt @ r)[:, :, 0]
         w = delta[:, :3]
         th = np.sqrt((w * w).sum(axis=1))
         k = w / np.where(th > 0.0, th, 1.0)[:, None]
