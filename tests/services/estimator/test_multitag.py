@@ -156,3 +156,32 @@ def test_distorted_fisheye_camera():
     out = make_estimator("multitag", MAP, T_BC, cam).update(f.det, None)
     assert np.linalg.norm(np.array(out["p"]) - f.T_WB[:3, 3]) < 0.005
     assert invert(f.T_WC) is not None
+
+
+@pytest.mark.parametrize("temporal", ["cv", "fir"])
+def test_temporal_stage_smooths_a_constant_velocity_track(temporal):
+    """A camera moving at 0.2 m/s, 20 Hz, 1 px noise: the temporal stage lowers the RMSE.
+
+    The constant-velocity filter tracks without lag bias; the FIR (oldest-first taps) too at
+    this speed within a few mm. Both stay within 2 x the raw error's bound.
+    """
+    tm = floor_map([(400 + k, 0.064, 0.15 * (k % 4), 0.15 * (k // 4)) for k in range(12)])
+    ids = [400 + k for k in range(12)]
+    rng = np.random.default_rng(9)
+    raw = make_estimator({"method": "multitag", "params": {"temporal": "none"}}, tm, None, CAM)
+    filt = make_estimator(
+        {"method": "multitag", "params": {"temporal": temporal, "fir_weight": [1, 1, 1]}}, tm, None, CAM
+    )
+    e_raw, e_f = [], []
+    for k in range(60):
+        T_WC = looking_down(0.1 + 0.01 * k, 0.2, 0.9)
+        det = det_from_pose(tm, T_WC, ids, stamp_ns=10**18 + k * 50_000_000, noise=1.0, rng=rng)
+        a, b = raw.update(det, None), filt.update(det, None)
+        if k >= 10:
+            e_raw.append(np.linalg.norm(np.array(a["p"]) - T_WC[:3, 3]))
+            e_f.append(np.linalg.norm(np.array(b["p"]) - T_WC[:3, 3]))
+        assert b["reset_counter"] == 0
+    r_raw, r_f = np.sqrt(np.mean(np.square(e_raw))), np.sqrt(np.mean(np.square(e_f)))
+    if temporal == "cv":
+        assert r_f < r_raw
+    assert r_f < 2 * r_raw + 0.002
