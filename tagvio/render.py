@@ -25,6 +25,8 @@ How a frame is made (each output pixel is traced, distortion is exact):
    coordinates, so the texture coordinates of all pixels are one ``cv2.perspectiveTransform``
    and the image one ``cv2.remap`` (bilinear) from the mip level whose texel is closest
    below the pixel footprint: a far tag blurs to grey, it never aliases into another code.
+   One level serves the whole frame unless the footprints span more than 1.5 levels (an
+   oblique or wide-angle view): then each pixel takes its own level (one remap per level).
    The floor plane (the one with the most tags) is opaque and continues as a grey floor
    beyond the paper; other planes are composited over it, far to near, with coverage.
 4. Effects (:class:`Effects`, all off by default), in the order a sensor applies them:
@@ -73,6 +75,9 @@ _EPS_W = 1e-9
 _MAX_TEXELS = 1 << 26
 """Largest finest-level texture of one plane (64 MB); a larger map gets coarser texels."""
 _BLUR_STEP_PX = 1.0
+_PER_PIXEL_SPREAD = 1.5
+"""Footprint spread (in mip levels, log2) over a view above which each pixel picks its own
+level; below it one level per frame (no seams, no flicker at a level boundary)."""
 
 
 @dataclass(frozen=True)
@@ -276,6 +281,18 @@ def _build_plane(tags: list[Tag], family: str, texel_m: float, look: Photometry,
     )
 
 
+def _interp_weights(nodes: NDArray[np.int_], size: int) -> F64:
+    """(size, len(nodes)) linear-interpolation weights from samples at ``nodes`` to 0..size-1."""
+    x = np.arange(size, dtype=np.float64)
+    idx = np.clip(np.searchsorted(nodes, x, side="right") - 1, 0, len(nodes) - 2)
+    x0, x1 = nodes[idx], nodes[idx + 1]
+    t = np.clip((x - x0) / np.maximum(x1 - x0, 1), 0.0, 1.0)
+    W = np.zeros((size, len(nodes)))
+    W[np.arange(size), idx] = 1.0 - t
+    W[np.arange(size), idx + 1] += t
+    return W
+
+
 class Renderer:
     """Renders uint8 mono frames of ``tag_map`` as seen by ``camera`` (see the module doc).
 
@@ -408,20 +425,12 @@ class Renderer:
         level = self._level(plane, mid[len(mid) // 2], self._nbox)
         xy0, _ = self._maps(plane, self._rows(T_WC, offsets[0], rs, v_W, w_C), level, full, full)
         xy1, _ = self._maps(plane, self._rows(T_WC, offsets[-1], rs, v_W, w_C), level, full, full)
-        tex = plane.levels[level]
+        per_pixel = self._pixel_levels(plane, mid[len(mid) // 2], len(plane.levels) - 1)
         n = len(offsets)
         for k in range(n):
             w = k / (n - 1)
-            xy = cv2.addWeighted(xy0, 1.0 - w, xy1, w, 0.0)
-            img = cv2.remap(
-                tex,
-                xy,
-                None,
-                cv2.INTER_LINEAR,
-                borderMode=cv2.BORDER_CONSTANT,
-                borderValue=float(self.look.floor_dn),
-            )
-            cv2.accumulate(img, acc)
+            xy = np.asarray(cv2.addWeighted(xy0, 1.0 - w, xy1, w, 0.0), dtype=np.float32)
+            cv2.accumulate(self._sample(plane, xy, level, per_pixel), acc)
 
     def visible_corners(self, T_WC: F64, margin_px: float = 0.0) -> dict[int, F64]:
         """Distorted pixel corners (4, 2) (C library order) of every tag wholly in view.
@@ -579,15 +588,65 @@ class Renderer:
             return np.full((h, w), self.look.floor_dn, dtype=np.uint8)
         full = slice(None)
         xy, lv = self._maps(plane, T_rows, level, full, full)
-        img = cv2.remap(
-            plane.levels[lv],
-            xy,
-            None,
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=float(self.look.floor_dn),
+        per_pixel = None
+        if level is None:
+            H_mid = self._homographies(plane, T_mid[None])[0]
+            per_pixel = self._pixel_levels(plane, H_mid, len(plane.levels) - 1)
+        return self._sample(plane, xy, lv, per_pixel)
+
+    def _sample(self, plane: _Plane, xy: F32, lv: int, per_pixel: NDArray[np.int8] | None) -> U8:
+        """Bilinear lookup of texture coordinates ``xy`` (level ``lv``), per-pixel levels if given.
+
+        An oblique view spans several mip levels: each pixel then takes the level of its
+        own footprint (the coordinates of level l are those of lv scaled by 2^(lv - l)).
+        """
+        border = float(self.look.floor_dn)
+        lin, const = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT
+        out = np.asarray(
+            cv2.remap(plane.levels[lv], xy, None, lin, borderMode=const, borderValue=border), dtype=np.uint8
         )
-        return np.asarray(img, dtype=np.uint8)
+        if per_pixel is None:
+            return out
+        for lvl in range(int(per_pixel.min()), int(per_pixel.max()) + 1):
+            mask = per_pixel == lvl
+            if lvl == lv or not np.any(mask):
+                continue
+            scale = 2.0 ** (lv - lvl)
+            xy_l = cv2.addWeighted(xy, scale, xy, 0.0, 0.5 * scale - 0.5)  # texel centres of level lvl
+            img_l = cv2.remap(plane.levels[lvl], xy_l, None, lin, borderMode=const, borderValue=border)
+            np.copyto(out, np.asarray(img_l, dtype=np.uint8), where=mask)
+        return out
+
+    def _pixel_levels(self, plane: _Plane, H: F64, max_level: int) -> NDArray[np.int8] | None:
+        """Per-pixel mip level (H x W) from footprints probed on a 9 x 9 pixel grid.
+
+        None (one level for the frame) unless the footprints span _PER_PIXEL_SPREAD levels.
+        """
+        cam = self.camera
+        n = 9
+        cols = np.linspace(0, cam.width - 1, n).round().astype(int)
+        rows = np.linspace(0, cam.height - 1, n).round().astype(int)
+        nx = self._nx[np.ix_(rows, cols)].astype(np.float64).ravel()
+        ny = self._ny[np.ix_(rows, cols)].astype(np.float64).ravel()
+        g = np.stack([nx, ny, np.ones(nx.size)], axis=1)
+        du = 1.0 / cam.fx
+        a = g @ H.T
+        foot = np.zeros(len(g))
+        for d in (np.array([du, 0.0, 0.0]), np.array([0.0, du, 0.0])):
+            b = (g + d) @ H.T
+            ok = (a[:, 2] > _EPS_W) & (b[:, 2] > _EPS_W)
+            step = np.full(len(g), np.inf)
+            step[ok] = np.linalg.norm(b[ok, :2] / b[ok, 2:] - a[ok, :2] / a[ok, 2:], axis=1)
+            foot = np.maximum(foot, step)
+        with np.errstate(divide="ignore"):
+            lam = np.log2(np.maximum(foot / plane.texel_m, 1e-9))
+        lam = np.clip(np.nan_to_num(lam, posinf=max_level), 0.0, max_level).reshape(n, n)
+        if lam.max() - lam.min() < _PER_PIXEL_SPREAD:
+            return None
+        Wy = _interp_weights(rows, cam.height)
+        Wx = _interp_weights(cols, cam.width)
+        field_ = Wy @ lam @ Wx.T
+        return np.clip(np.floor(field_), 0, max_level).astype(np.int8)
 
     def _composite(self, plane: _Plane, T_rows: F64, out: U8 | F32) -> None:
         """Draw a non-floor plane over ``out`` in place, within its projected bounding box."""

@@ -313,3 +313,35 @@ def test_fast_motion_blur_matches_exact_sub_frames(sweep_base) -> None:
     diff = np.abs(fast.astype(np.float32) - exact)
     assert diff.mean() < 1.0
     assert diff.max() < 12.0
+
+
+def test_oblique_view_takes_a_mip_level_per_pixel(sweep_base, seed_map) -> None:
+    """Looking 60 deg off nadir the footprint spans ~5 mip levels: near rows stay sharp, far
+    rows are averaged, and still no tag decodes as one that is not there."""
+    r = sweep_base
+    cam = r.camera
+    T = np.eye(4)
+    T[:3, :3] = _rx(np.radians(-60.0))  # optical axis tilted towards +y (into the map)
+    T[:3, 3] = [2.4, 0.3, -1.0]
+    plane = r._planes[0]
+    levels = r._pixel_levels(plane, r._homographies(plane, T[None])[0], len(plane.levels) - 1)
+    assert levels is not None and levels.max() - levels.min() >= 2
+    assert levels[0].mean() < levels[-1].mean()  # image top = near floor = finer level
+    frame = r.render(T)
+    # against one level for the whole frame, the near (top) rows keep more contrast
+    single = r._sample(
+        plane, r._maps(plane, T[None], None, slice(None), slice(None))[0], int(levels.mean()), None
+    )
+    near = slice(0, 120)
+    assert (
+        np.abs(np.diff(frame[near].astype(int), axis=1)).mean()
+        > np.abs(np.diff(single[near].astype(int), axis=1)).mean()
+    )
+    T_CW = invert(T)
+    dets = pupil_apriltags.Detector(families=FAMILY, quad_decimate=1.0).detect(frame)
+    assert len(dets) > 20
+    for d in dets:
+        tag = seed_map.get(d.tag_id)
+        assert tag is not None
+        c = T_CW[:3, :3] @ tag.position + T_CW[:3, 3]
+        assert c[2] > 0 and np.linalg.norm(d.center - 0.5 - cam.project(c[None])[0]) < 3.0
