@@ -212,7 +212,10 @@ class CameraService:
                 continue
             last_truth = time.monotonic()
             t0 = time.perf_counter()
+            skipped = sim.schedule.skipped
             out = sim.on_truth(truth)
+            if sim.schedule.skipped > skipped:  # rendering fell behind the truth stream
+                self.bus.stats.count("skipped_frames", sim.schedule.skipped - skipped)
             if out is None:
                 continue
             self.bus.stats.observe_ms("render", (time.perf_counter() - t0) * 1e3)

@@ -140,6 +140,14 @@ def test_image_source_reads_sorted_and_ends(tmp_path) -> None:
         ImageSource(str(tmp_path)).open()
 
 
+def test_image_source_loops() -> None:
+    src = ImageSource(str(PHOTOS / "*.jpg"), "bgr8", loop=True)
+    src.open()
+    labels = [src.read().label for _ in range(4)]
+    assert labels[3] == labels[0]
+    assert src.read().image.shape == (533, 799, 3)
+
+
 def test_capture_source_missing_file_and_device() -> None:
     with pytest.raises(SourceError, match="does not exist"):
         CaptureSource("/nonexistent/video.avi", live=False).open()
