@@ -257,6 +257,8 @@ def pose_accuracy(n_frames: int, seed: int = 3) -> dict[str, Any]:
                         "rot_err_deg": float(e_best),
                         "flipped": bool(e_best > e_alt and e_best > 2.0),
                         "ratio": float(t["ambiguity_ratio"]),
+                        "err_best_px": float(best["reproj_err_px"]),
+                        "err_alt_px": float(alt["reproj_err_px"]),
                     }
                 )
     finally:
@@ -286,15 +288,27 @@ def pose_accuracy(n_frames: int, seed: int = 3) -> dict[str, Any]:
             )
     right = np.array([x["ratio"] for x in rows if not x["flipped"]])
     flip = np.array([x["ratio"] for x in rows if x["flipped"]])
+    flipped = np.array([x["flipped"] for x in rows], dtype=bool)
+    eb = np.array([x["err_best_px"] for x in rows])
+    ea = np.array([x["err_alt_px"] for x in rows])
     sep = []
-    for thr in (0.2, 0.3, 0.5, 0.7, 0.9):
-        sep.append(
-            {
-                "threshold": thr,
-                "right_kept_pct": float(np.mean(right < thr) * 100) if right.size else float("nan"),
-                "flips_rejected_pct": float(np.mean(flip >= thr) * 100) if flip.size else float("nan"),
-            }
-        )
+    for floor in (0.0, 0.05, 0.1, 0.2):
+        with np.errstate(all="ignore"):
+            ratio = np.maximum(eb, floor) / np.maximum(ea, floor)
+        ratio = np.where(np.isfinite(ratio), ratio, 1.0)
+        for thr in (0.2, 0.3, 0.5, 0.7, 0.9):
+            sep.append(
+                {
+                    "floor_px": floor,
+                    "threshold": thr,
+                    "right_kept_pct": float(np.mean(ratio[~flipped] < thr) * 100)
+                    if (~flipped).any()
+                    else np.nan,
+                    "flips_rejected_pct": float(np.mean(ratio[flipped] >= thr) * 100)
+                    if flipped.any()
+                    else np.nan,
+                }
+            )
     return {
         "frames": n_frames,
         "tags": len(rows),
@@ -375,10 +389,13 @@ def table(res: dict[str, Any]) -> list[str]:
         "",
         f"ambiguity ratio: right p50 {pa['ratio_right_p50']:.3f}, flipped p50 {pa['ratio_flipped_p50']:.3f} "
         f"(min {pa['ratio_flipped_min']:.3f})",
-        f"{'keep if ratio <':>16} {'right kept %':>12} {'flips rejected %':>16}",
+        "ratio_f = max(err_best, f) / max(err_alt, f); keep a tag's best pose if ratio_f < threshold",
+        f"{'floor f px':>10} {'threshold':>9} {'right kept %':>12} {'flips rejected %':>16}",
     ]
     for s in pa["separation"]:
-        lines.append(f"{s['threshold']:>16g} {s['right_kept_pct']:>12.1f} {s['flips_rejected_pct']:>16.1f}")
+        lines.append(
+            f"{s['floor_px']:>10g} {s['threshold']:>9g} {s['right_kept_pct']:>12.1f} {s['flips_rejected_pct']:>16.1f}"
+        )
     return lines
 
 

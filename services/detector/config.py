@@ -54,6 +54,11 @@ class Config:
     refine_iters: int = 1
     """Gauss-Newton iterations refining each IPPE solution on the pixel reprojection error
     (1 converges: the dt-apriltags rotation set moves < 0.2 deg with more; 0 = raw IPPE)."""
+    ambiguity_floor_px: float = 0.0
+    """ambiguity_ratio = max(err_best, floor) / max(err_alt, floor); 0 = the plain err_best / err_alt.
+    Both solutions of a small or far tag may reproject far below the corner noise, making
+    the plain ratio small though the pose is ambiguous; a floor near the corner noise
+    (0.05-0.2 px on rendered frames, see bench_detector) makes such tags read as ambiguous."""
     camera_info_timeout_s: float = 2.0
     """Timeout of each query for the latched CameraInfo (repeated every second until one arrives)."""
     map_timeout_s: float = 1.0
@@ -76,6 +81,8 @@ class Config:
             raise ValueError(f"refine_iters must be in 0..20, got {self.refine_iters}")
         if not (math.isfinite(self.tag_size) and self.tag_size >= 0.0):
             raise ValueError(f"tag_size must be >= 0 m, got {self.tag_size}")
+        if not (math.isfinite(self.ambiguity_floor_px) and self.ambiguity_floor_px >= 0.0):
+            raise ValueError(f"ambiguity_floor_px must be >= 0, got {self.ambiguity_floor_px}")
         if not math.isfinite(self.min_decision_margin):
             raise ValueError("min_decision_margin must be finite")
 

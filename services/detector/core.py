@@ -765,6 +765,7 @@ class DetectorCore:
             q_l = rot_to_quat_batch(R).tolist()
         t_l = t.tolist()
         e_l = err.tolist()
+        floor = self.config.ambiguity_floor_px
         out_ok = np.zeros(len(sized), dtype=bool)
         out: dict[int, tuple[list[dict[str, Any]], float]] = {}
         ok_l = ok.tolist()
@@ -773,7 +774,8 @@ class DetectorCore:
                 self.stats.pose_failed += 1
                 continue
             eb, ea = e_l[j]
-            ratio = eb / ea if ea > 0.0 else 1.0
+            fb, fa = max(eb, floor), max(ea, floor)
+            ratio = fb / fa if fa > 0.0 else 1.0
             out[i] = (
                 [
                     {"p": t_l[j][0], "q": q_l[j][0], "reproj_err_px": eb},

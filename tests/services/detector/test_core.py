@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -292,3 +293,52 @@ def test_config_seed_names_and_validation(tmp_path) -> None:
     with pytest.raises(ConfigError, match="family"):
         load(None, {"family": "tag99h1"})
     assert Config().family == ""
+
+
+def test_ambiguity_floor() -> None:
+    """ambiguity_ratio = max(err_best, f) / max(err_alt, f): plain ratio at f = 0, 1 when f dominates."""
+    T = transform(_rot(0.4, 0.1, 0.2), [0.05, 0.0, 0.9])
+    img = _one_tag(T, 0.128)
+    plain = _core(Config(tag_size=0.128), None, PINHOLE).detect(img, stamp_ns=1)["tags"][0]
+    b, a = (p["reproj_err_px"] for p in plain["poses"])
+    assert plain["ambiguity_ratio"] == pytest.approx(b / a)
+    floored = _core(Config(tag_size=0.128, ambiguity_floor_px=50.0), None, PINHOLE).detect(img, stamp_ns=1)
+    assert floored["tags"][0]["ambiguity_ratio"] == 1.0
+
+
+def test_poses_on_rendered_map_frames_against_truth() -> None:
+    """tagvio.render.Renderer frames of the seed map (qr01-picam lens, 2 DN noise) from 1.0-1.4 m.
+
+    Per detected tag, the best pose vs the truth T_CA = inv(T_WC) T_WA: for the XL and L tags
+    (0.256 / 0.128 m) the median position error is below 0.3 % of the distance and the median
+    rotation error below 1 deg; the best solution is the right one for >= 95 % of them.
+    """
+    from tagvio.camera_model import load_camera
+    from tagvio.geometry import invert
+    from tagvio.render import Effects, Renderer
+    from tagvio.tagmap import load_map, seed_size_class
+
+    repo = Path(__file__).resolve().parents[3]
+    tag_map = load_map(repo / "configs" / "maps" / "seed-737.yaml")
+    cam = load_camera(repo / "configs" / "cameras" / "qr01-picam.yaml")
+    r = Renderer(tag_map, cam, Effects(noise_sigma=2.0), seed=1)
+    core = _core(Config(), tag_map, cam)
+    pos, rot, right = [], [], []
+    for x, y, h, yaw in [(1.2, 1.0, 1.0, 0.3), (2.5, 1.7, 1.2, 2.0), (3.6, 2.2, 1.4, -1.0)]:
+        T_WC = transform(_rot(0.05, -0.08, yaw), [x, y, -h])
+        T_CW = invert(T_WC)
+        for t in core.detect(r.render(T_WC), stamp_ns=1)["tags"]:
+            if seed_size_class(t["id"]) not in ("XL", "L"):
+                continue
+            T_true = T_CW @ tag_map.get(t["id"]).T_WA
+            best, alt = t["poses"]
+            e_b = rotation_angle(quat_to_rot(best["q"]), T_true[:3, :3])
+            e_a = rotation_angle(quat_to_rot(alt["q"]), T_true[:3, :3])
+            d = np.linalg.norm(T_true[:3, 3])
+            pos.append(np.linalg.norm(np.asarray(best["p"]) - T_true[:3, 3]) / d)
+            rot.append(np.degrees(e_b))
+            right.append(e_b <= e_a)
+    assert len(pos) >= 15
+    assert np.median(pos) < 0.003
+    assert np.median(rot) < 1.0
+    assert np.mean(right) >= 0.95
