@@ -33,7 +33,7 @@ What it does, as PX4 (src/modules/mavlink/mavlink_receiver.cpp, src/lib/timesync
 - VISION_POSITION_ESTIMATE (#102): always NED, Euler angles, same stamping.
 - SET_POSITION_TARGET_LOCAL_NED: type_mask honoured (position, velocity, acceleration
   feed-forward, yaw, yaw rate), LOCAL_NED / LOCAL_FRD / BODY_NED frames.
-- COMMAND_LONG -> COMMAND_ACK: DO_SET_MODE, COMPONENT_ARM_DISARM (21196 = force), NAV_LAND,
+- COMMAND_LONG / COMMAND_INT -> COMMAND_ACK: DO_SET_MODE, COMPONENT_ARM_DISARM (21196 = force), NAV_LAND,
   NAV_TAKEOFF, SET_MESSAGE_INTERVAL, REQUEST_MESSAGE; anything else MAV_RESULT_UNSUPPORTED.
 - Streams ODOMETRY, ATTITUDE_QUATERNION, ATTITUDE, LOCAL_POSITION_NED, HIGHRES_IMU,
   EXTENDED_SYS_STATE, SYS_STATUS at Config.stream_rates_hz. Outgoing ODOMETRY is PX4's:
@@ -92,6 +92,11 @@ _VISION_TYPES = {
 
 def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
+
+
+def _int(x: float) -> int:
+    """A command parameter as an integer; NaN/inf (MAVLink's "unused") -> 0."""
+    return round(x) if math.isfinite(x) else 0
 
 
 class MavlinkEndpoint:
@@ -188,7 +193,12 @@ class MavlinkEndpoint:
         if handler is None:
             self.counters["ignored"] += 1
             return False
-        return bool(handler(m, now, src))
+        try:
+            return bool(handler(m, now, src))
+        except (ValueError, OverflowError, TypeError, ArithmeticError) as err:
+            # hostile values (NaN/inf where an integer is meant, ...): count, never crash
+            self._count("handler_error", f"{t}: {err!r}")
+            return False
 
     def _on_heartbeat(self, m: Any, now: int, src: tuple[int, int]) -> bool:
         self.peers[src] = {"type": m.type, "autopilot": m.autopilot, "last_us": now}
@@ -348,26 +358,32 @@ class MavlinkEndpoint:
         self._send(self.mav.command_ack_encode(cmd, res.result, 0, 0, src[0], src[1]))
         return res.result == MAV_RESULT_ACCEPTED
 
+    def _on_command_int(self, m: Any, now: int, src: tuple[int, int]) -> bool:
+        """COMMAND_INT: the same commands (x, y are integers, z a float) and the same ACK."""
+        res = self._command(m.command, [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z])
+        self._send(self.mav.command_ack_encode(m.command, res.result, 0, 0, src[0], src[1]))
+        return res.result == MAV_RESULT_ACCEPTED
+
     def _command(self, cmd: int, p: list[float]) -> CommandResult:
         ap = self.ap
         if cmd == mav.MAV_CMD_DO_SET_MODE:
-            if not int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            if not _int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return CommandResult(MAV_RESULT_DENIED, "only custom (PX4) modes are supported")
-            nav = NavState.from_px4(int(p[1]), int(p[2]))
+            nav = NavState.from_px4(_int(p[1]), _int(p[2]))
             if nav is None:
-                return CommandResult(MAV_RESULT_DENIED, f"mode {int(p[1])}/{int(p[2])} not simulated")
+                return CommandResult(MAV_RESULT_DENIED, f"mode {_int(p[1])}/{_int(p[2])} not simulated")
             return ap.set_mode(nav)
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
-            return ap.arm(p[0] > 0.5, force=round(p[1]) == FORCE_MAGIC)
+            return ap.arm(p[0] > 0.5, force=_int(p[1]) == FORCE_MAGIC)
         if cmd == mav.MAV_CMD_NAV_LAND:
             return ap.land()
         if cmd == mav.MAV_CMD_NAV_TAKEOFF:
             return ap.takeoff()
         if cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
-            name = _ID_STREAMS.get(int(p[0]))
+            name = _ID_STREAMS.get(_int(p[0]))
             if name is None:
-                return CommandResult(MAV_RESULT_DENIED, f"message {int(p[0])} not streamed")
-            interval = p[1]
+                return CommandResult(MAV_RESULT_DENIED, f"message {_int(p[0])} not streamed")
+            interval = p[1] if math.isfinite(p[1]) else 0.0
             if interval < 0:
                 self.rates[name] = 0.0
             elif interval == 0:
@@ -377,7 +393,7 @@ class MavlinkEndpoint:
             self._next_due.pop(name, None)
             return CommandResult(MAV_RESULT_ACCEPTED)
         if cmd == mav.MAV_CMD_REQUEST_MESSAGE:
-            mid = int(p[0])
+            mid = _int(p[0])
             if mid == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
                 self._send_autopilot_version()
                 return CommandResult(MAV_RESULT_ACCEPTED)

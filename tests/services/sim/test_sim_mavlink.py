@@ -309,3 +309,51 @@ def test_odometry_velocity_fused_in_body_frame() -> None:
     assert ep.last_vision.vel_frame == "body" and ap.ekf.counters.vel_fused == 1
     v = ap.ekf_state()["v"]
     assert v[1] > 0.1 and abs(v[0]) < 0.05
+
+
+def test_hostile_field_values_never_crash() -> None:
+    """Well-formed messages (valid CRC) with NaN/inf/huge values in every field the endpoint
+    reads — COMMAND_LONG/INT, ODOMETRY, VISION_POSITION_ESTIMATE, setpoints, TIMESYNC — are
+    handled or counted; the simulation keeps stepping and produces finite truth.
+    Result: no exception; a NaN-parameter arm (MAVSDK sends NaN for unused params) is a
+    normal, non-forced arm request and is ACKed.
+    """
+    clock, ap, ep = make_sim()
+    peer = Companion(clock)
+    rng = np.random.default_rng(11)
+    specials = [NAN, math.inf, -math.inf, 1e38, -1e38, 0.0]
+
+    def val() -> float:
+        return float(rng.choice(specials)) if rng.random() < 0.7 else float(rng.normal(0, 100))
+
+    for _ in range(60):
+        msgs = [
+            peer.mav.command_long_encode(1, 1, int(rng.choice([176, 400, 21, 22, 511, 512, 520])), 0, *[val() for _ in range(7)]),
+            peer.mav.command_int_encode(1, 1, 1, int(rng.choice([176, 400, 21])), 0, 0, *[val() for _ in range(4)], 0, 0, val()),
+            peer.mav.odometry_encode(
+                int(rng.integers(0, 2**63)), int(rng.choice([1, 20, 16, 21, 12, 99])), int(rng.choice([12, 1, 99])),
+                val(), val(), val(), [val() for _ in range(4)], val(), val(), val(), val(), val(), val(),
+                [val() for _ in range(21)], [val() for _ in range(21)], int(rng.integers(0, 256)),
+                int(rng.choice([0, 1, 2, 3, 6, 4])), int(rng.integers(-128, 128)),
+            ),
+            peer.mav.vision_position_estimate_encode(int(rng.integers(0, 2**63)), *[val() for _ in range(6)], [val() for _ in range(21)], 0),
+            peer.mav.set_position_target_local_ned_encode(0, 1, 1, int(rng.choice([1, 8, 20])), int(rng.integers(0, 4096)), *[val() for _ in range(11)]),
+            peer.mav.timesync_encode(int(rng.integers(-(2**62), 2**62)), int(rng.integers(-(2**62), 2**62))),
+        ]  # fmt: skip
+        for msg in msgs:
+            ep.receive(peer.pack(msg))
+        clock.advance(DT)
+        ap.step(DT)
+        peer.take(ep.poll_outgoing())
+    tr = ap.truth()
+    assert np.all(np.isfinite(tr["p"])) and np.all(np.isfinite(tr["q"]))
+    nan_arm = peer.mav.command_long_encode(
+        1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, NAN, NAN, NAN, NAN, NAN, NAN
+    )
+    peer.received.clear()
+    ep.receive(peer.pack(nan_arm))
+    peer.take(ep.poll_outgoing())
+    assert acks(peer, mav.MAV_CMD_COMPONENT_ARM_DISARM) in (
+        [mav.MAV_RESULT_DENIED],
+        [mav.MAV_RESULT_ACCEPTED],
+    )
