@@ -6,6 +6,7 @@ Lockstep use (one process, simulated clock; see mavlink_endpoint.py for the byte
     ap.step(0.004)                                  # advance physics/IMU/EKF/control by dt
     ap.truth()       # dict: p, q, v, w (map frame W, z down; body FRD), armed, t_sim_ns, stamp_ns
     ap.ekf_state()   # dict: p, v, q, biases, variances, aided, pos_valid (the autopilot's estimate)
+    ap.history_arrays()  # with Config.record_hz > 0: t_s, truth_p/v, ekf_p/v, pos_valid, armed, mode
     ap.time_us()     # the autopilot's clock: microseconds since boot (PX4 hrt_absolute_time)
 
 The clock passed in is read once, at construction, for the UNIX time of boot; after that
@@ -448,6 +449,12 @@ class Autopilot:
             "armed": self.armed,
             "mode": self.nav.name,
         }
+
+    def history_arrays(self) -> dict[str, np.ndarray]:
+        """The recorded history (``record_hz`` > 0) as arrays: t_s (N,), truth_p (N, 3), ..."""
+        if not self.history:
+            return {}
+        return {k: np.array([h[k] for h in self.history]) for k in self.history[0]}
 
     def truth(self) -> dict[str, Any]:
         """Ground truth now: p, q (T_WB), v (world), w (body), armed, times."""
