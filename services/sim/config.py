@@ -55,6 +55,9 @@ class Config:
             "TIMESYNC": 10.0,
         }
     )
+    # outgoing ODOMETRY velocity: "local_ned" (child LOCAL_NED, PX4 >= 1.14, EKF2 publishes NED
+    # velocity) or "body_frd" (child BODY_FRD, velocity in body axes, PX4 <= 1.13)
+    odometry_velocity_frame: Literal["local_ned", "body_frd"] = "local_ned"
     timesync_convergence_window: int = 500  # PX4 Timesync CONVERGENCE_WINDOW (samples)
     timesync_max_rtt_ms: float = 10.0  # PX4 MAX_RTT_SAMPLE
     ekf: EkfParams = field(default_factory=EkfParams)

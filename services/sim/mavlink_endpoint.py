@@ -37,7 +37,9 @@ What it does, as PX4 (src/modules/mavlink/mavlink_receiver.cpp, src/lib/timesync
   NAV_TAKEOFF, SET_MESSAGE_INTERVAL, REQUEST_MESSAGE; anything else MAV_RESULT_UNSUPPORTED.
 - Streams ODOMETRY, ATTITUDE_QUATERNION, ATTITUDE, LOCAL_POSITION_NED, HIGHRES_IMU,
   EXTENDED_SYS_STATE, SYS_STATUS at Config.stream_rates_hz. Outgoing ODOMETRY is PX4's:
-  frame_id LOCAL_NED, child_frame_id BODY_FRD, velocity in the BODY frame.
+  frame_id LOCAL_NED, time_usec = the estimate's IMU sample time, child_frame_id LOCAL_NED
+  with NED velocity (PX4 >= 1.14) or, with ``odometry_velocity_frame: body_frd``, BODY_FRD
+  with the velocity in body axes (PX4 <= 1.13).
 - Never acts on: undecodable bytes (bad CRC, bad prefix, unknown id, truncated), our own
   echo, systems outside Config.peer_sysids, messages targeted at another system or
   component. Each is counted in ``counters`` and logged once per kind.
@@ -486,7 +488,10 @@ class MavlinkEndpoint:
     def _tx_odometry(self, now: int) -> None:
         e = self.ap.ekf
         x = e.x
-        v_body = qrot(x.q).T @ x.v
+        if self.cfg.odometry_velocity_frame == "body_frd":
+            child, vel = mav.MAV_FRAME_BODY_FRD, qrot(x.q).T @ x.v
+        else:
+            child, vel = mav.MAV_FRAME_LOCAL_NED, x.v
         d = np.diag(e.P)
         pose_cov = [math.nan] * 21
         vel_cov = [math.nan] * 21
@@ -496,12 +501,12 @@ class MavlinkEndpoint:
             vel_cov[k] = float(d[3 + i])
         self._send(
             self.mav.odometry_encode(
-                now,
+                e.t_us,  # timestamp_sample: the IMU time of the estimate
                 mav.MAV_FRAME_LOCAL_NED,
-                mav.MAV_FRAME_BODY_FRD,
+                child,
                 *[float(v) for v in x.p],
                 [float(v) for v in x.q],
-                *[float(v) for v in v_body],
+                *[float(v) for v in vel],
                 *self._rates(),
                 pose_cov,
                 vel_cov,

@@ -84,11 +84,13 @@ def test_arming_refused_without_position_and_unknown_commands_unsupported() -> N
     assert not ap.armed
 
 
-def test_streams_rates_frames_and_message_interval() -> None:
+@pytest.mark.parametrize("vel_frame", ["local_ned", "body_frd"])
+def test_streams_rates_frames_and_message_interval(vel_frame: str) -> None:
     """Telemetry streams at their configured rates; outgoing ODOMETRY is PX4's (LOCAL_NED,
-    BODY_FRD, velocity in body axes); SET_MESSAGE_INTERVAL changes a rate (ACCEPTED).
+    child LOCAL_NED with NED velocity, or BODY_FRD with body-axis velocity); SET_MESSAGE_INTERVAL
+    changes a rate (ACCEPTED).
     """
-    clock, ap, ep = make_sim()
+    clock, ap, ep = make_sim(odometry_velocity_frame=vel_frame)
     peer = Companion(clock)
     _run(clock, ap, ep, peer, 2.0)
     counts = {
@@ -103,10 +105,14 @@ def test_streams_rates_frames_and_message_interval() -> None:
     ap.ekf.x.v = np.array([1.0, 0.0, 0.0])
     ep.receive(peer.pack(peer.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_ODOMETRY)))
     od = next(m for m in peer.take(ep.poll_outgoing()) if m.get_type() == "ODOMETRY")
-    assert (od.frame_id, od.child_frame_id) == (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD)
-    assert np.allclose(od.q, ap.ekf.x.q, atol=1e-6)
-    assert np.allclose([od.vx, od.vy, od.vz], [0.0, -1.0, 0.0], atol=1e-6)  # north = body left
-    assert np.allclose([od.vx, od.vy, od.vz], qrot(ap.ekf.x.q).T @ ap.ekf.x.v, atol=1e-6)
+    assert np.allclose(od.q, ap.ekf.x.q, atol=1e-6) and od.time_usec == ap.ekf.t_us
+    if vel_frame == "body_frd":
+        assert (od.frame_id, od.child_frame_id) == (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD)
+        assert np.allclose([od.vx, od.vy, od.vz], [0.0, -1.0, 0.0], atol=1e-6)  # north = body left
+        assert np.allclose([od.vx, od.vy, od.vz], qrot(ap.ekf.x.q).T @ ap.ekf.x.v, atol=1e-6)
+    else:
+        assert (od.frame_id, od.child_frame_id) == (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_NED)
+        assert np.allclose([od.vx, od.vy, od.vz], [1.0, 0.0, 0.0], atol=1e-6)
     imu = _decoded(peer, "HIGHRES_IMU")[-1]
     assert imu.zacc == pytest.approx(-9.81, abs=0.3)  # at rest: specific force -g on body z (FRD)
     peer.received.clear()
