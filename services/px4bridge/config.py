@@ -105,5 +105,9 @@ class Config:
             raise ValueError("timesync_window must be >= 1")
         if self.timesync_min_samples < 1:
             raise ValueError("timesync_min_samples must be >= 1")
-        if self.max_age_s <= 0 or self.link_timeout_s <= 0:
-            raise ValueError("max_age_s and link_timeout_s must be > 0")
+        if self.max_age_s <= 0:
+            raise ValueError("max_age_s must be > 0")
+        if self.link_timeout_s < 1.5:
+            raise ValueError(
+                "link_timeout_s must be >= 1.5 (PX4 sends HEARTBEAT at 1 Hz: a shorter timeout flaps)"
+            )

@@ -219,7 +219,7 @@ class BridgeCore:
             if stamp <= self._last_vo_stamp:
                 raise PoseRejectedError("duplicate", "not newer than the last forwarded pose")
             if self.autopilot is None or not self.link_up:
-                raise PoseRejectedError("no_autopilot", "no autopilot heartbeat yet")
+                raise PoseRejectedError("no_autopilot", "no autopilot link")
         except PoseRejectedError as rej:
             self.stats.count("vo_dropped")
             self.stats.count(f"vo_dropped.{rej.reason}")
@@ -674,9 +674,9 @@ class BridgeCore:
             else f"timesync not converged ({s['timesync_samples']} samples): PX4 uses arrival time"
         )
         if self.autopilot is None:
-            return "starting" if self.stats.counter(
-                "link_lost"
-            ) == 0 else "degraded", "no autopilot heartbeat"
+            if self.stats.counter("link_lost") == 0:
+                return "starting", "no autopilot heartbeat yet"
+            return "degraded", "autopilot link lost (no heartbeat)"
         if not self.link_up:
             return "degraded", "autopilot link lost"
         msg = f"autopilot {s['autopilot'][0]}/{s['autopilot'][1]}; {ts}; offboard {s['offboard']}"

@@ -66,6 +66,7 @@ class FakePX4:
         self._t0 = self.clock.now_ns()
         self._next_hb = self._next_ts = self._next_tel = -math.inf
         self.ts_answers: list[tuple[int, int, int]] = []
+        self.hb_sent: list[float] = []
 
     # the autopilot's clock --------------------------------------------------------------
     def now_ns(self) -> int:
@@ -136,6 +137,7 @@ class FakePX4:
         now = self.now_ns()
         if self.heartbeats and t >= self._next_hb:
             self._next_hb = t + 1.0
+            self.hb_sent.append(t)
             base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
                 mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
             )
@@ -301,6 +303,7 @@ class UdpPX4:
         self.to = to
         self.lock = threading.Lock()
         self.peer = FakePX4(WallClock(), **peer_kw)
+        self.errors: list[str] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="udp-px4", daemon=True)
 
@@ -310,12 +313,18 @@ class UdpPX4:
                 data, _ = self.sock.recvfrom(65535)
             except TimeoutError:
                 data = b""
+            except OSError as err:  # e.g. ICMP port unreachable before the bridge binds
+                self.errors.append(repr(err))
+                data = b""
             with self.lock:
                 if data:
                     self.peer.receive(data)
                 out = self.peer.tick()
             for pkt in out:
-                self.sock.sendto(pkt, self.to)
+                try:
+                    self.sock.sendto(pkt, self.to)
+                except OSError as err:
+                    self.errors.append(repr(err))
 
     def send_raw(self, data: bytes) -> None:
         """Put arbitrary bytes on the wire (garbage tests)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 import time
@@ -101,3 +102,59 @@ def test_estimator_to_px4bridge_to_udp_autopilot(procs: Any) -> None:
         )
     proc.terminate()
     assert proc.wait(timeout=10) == 0
+
+
+def _gaps(px4: UdpPX4) -> list[float]:
+    """Heartbeat send intervals of the peer (diagnostics)."""
+    with px4.lock:
+        hb = list(px4.peer.hb_sent)
+    return [round(b - a, 2) for a, b in itertools.pairwise(hb)]
+
+
+def _wait(pred: Any, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_link_loss_and_reconnect_live(procs: Any) -> None:
+    """The autopilot goes silent (no HEARTBEAT) and comes back.
+
+    1. px4bridge process with link_timeout_s 2.5 (PX4 heartbeats at 1 Hz), linked to the UDP PX4-like peer.
+    2. The peer stops its heartbeats until the loss is reported (+1 s), then resumes.
+    Result: Health goes degraded with link_lost 1 ("autopilot link lost"), then ok again with
+    link_up 2 and timesync re-converged; the process never exits.
+    """
+    bridge_port, px4_port = free_udp_port(), free_udp_port()
+    healths: list[dict[str, Any]] = []
+    with UdpPX4(px4_port, ("127.0.0.1", bridge_port), telemetry_hz=0.0) as px4, Bus("est") as bus:
+        bus.subscribe(
+            keys.health("uav0", "px4bridge"), lambda m, k: healths.append(m), expect="tagvio.Health/1"
+        )
+        proc = procs.start(
+            "run",
+            "px4bridge",
+            "--connection",
+            f"udpin:127.0.0.1:{bridge_port}",
+            "--set",
+            "link_timeout_s=2.5",
+        )
+        assert _wait(lambda: any(h["state"] == "ok" for h in healths), 25), healths[-1:]
+        with px4.lock:
+            px4.peer.heartbeats = False
+        assert _wait(
+            lambda: (
+                healths[-1]["counters"].get("link_lost") == 1
+                and healths[-1]["state"] == "degraded"
+                and "link lost" in healths[-1]["message"]
+            ),
+            10,
+        ), (healths[-1]["state"], healths[-1]["message"], healths[-1]["counters"], _gaps(px4))
+        time.sleep(1.0)
+        with px4.lock:
+            px4.peer.heartbeats = True
+        assert _wait(lambda: healths[-1]["state"] == "ok" and healths[-1]["counters"].get("link_up") == 2, 15)
+        assert proc.poll() is None
