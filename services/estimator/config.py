@@ -45,6 +45,8 @@ class Params:
         reject_px: a tag whose worst corner residual exceeds this after the joint solve
             is rejected (misdecoded id, wrong map entry, occluded corner).
         max_iter: Levenberg-Marquardt iterations per solve.
+        max_hypothesis_tags: hypotheses come from this many tags (the largest in the image).
+        max_score_tags: hypotheses are scored on the corners of at most this many tags.
         raw_pixel_metric: measure corner residuals in raw (distorted) pixels through the
             local undistortion Jacobian (the ML weighting for a distorting lens).
         ambiguity_ratio_max: a lone tag with err_best/err_alt above this is ambiguous.
@@ -76,6 +78,8 @@ class Params:
     reject_px: float = 3.0
     max_iter: int = 10
     raw_pixel_metric: bool = True
+    max_hypothesis_tags: int = 8
+    max_score_tags: int = 48
     ambiguity_ratio_max: float = 0.5
     prior_max_age_s: float = 0.5
     jump_gate_m: float = 0.3
@@ -96,7 +100,7 @@ class Params:
             raise ValueError(f"temporal must be none, fir or cv, got {self.temporal!r}")
         if self.sigma_px <= 0 or self.reject_px <= 0 or self.robust_scale_px <= 0:
             raise ValueError("sigma_px, reject_px and robust_scale_px must be positive")
-        if self.euc_dist_iteration < 1 or self.two_size_classes < 1 or self.max_iter < 1:
+        if min(self.euc_dist_iteration, self.two_size_classes, self.max_iter, self.max_hypothesis_tags) < 1:
             raise ValueError("euc_dist_iteration, two_size_classes and max_iter must be >= 1")
 
 

@@ -355,10 +355,19 @@ class MultiTagEstimator:
         n_u = len(usable)
         Wt = self._raw_metric(U)
 
-        # 1. hypotheses: T_CW = T_CA · inv(T_WA) for both IPPE solutions of every tag
+        # 1. hypotheses: T_CW = T_CA · inv(T_WA) for both IPPE solutions of the tags that
+        # look largest (their single-tag poses are the best determined), scored on the
+        # corners of at most max_score_tags tags spread over the list: O(N), not O(N^2)
         has = np.isfinite(obs.errs[usable])  # (n, 2)
         T_AW = invert_many(obs.T_WA[usable])
-        hyp = (obs.T_CA[usable] @ T_AW[:, None]).reshape(-1, 4, 4)[has.reshape(-1)]
+        if n_u > p.max_hypothesis_tags:
+            c = obs.corners_undist[usable]
+            d1, d2 = c[:, 2] - c[:, 0], c[:, 3] - c[:, 1]
+            area = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+            src = np.sort(np.argsort(-area, kind="stable")[: p.max_hypothesis_tags])
+        else:
+            src = np.arange(n_u)
+        hyp = (obs.T_CA[usable[src]] @ T_AW[src][:, None]).reshape(-1, 4, 4)[has[src].reshape(-1)]
         prev = self._fresh_prev(stamp)
         if prev is not None:
             Tp = np.eye(4)
@@ -366,17 +375,29 @@ class MultiTagEstimator:
             hyp = np.concatenate([hyp, Tp[None]])
         if len(hyp) == 0:
             return finish(out)
-        Xc = hyp[:, :3, :3] @ X.T + hyp[:, :3, 3:4]  # (H, 3, M)
-        z = Xc[:, 2]
-        zs = np.where(z > 1e-9, z, 1e-9)
-        du = proj.fx * Xc[:, 0] / zs + proj.cx - U[:, 0]
-        dv = proj.fy * Xc[:, 1] / zs + proj.cy - U[:, 1]
-        if Wt is not None:
-            du, dv = Wt[:, 0, 0] * du + Wt[:, 0, 1] * dv, Wt[:, 1, 0] * du + Wt[:, 1, 1] * dv
         c2 = p.reject_px**2
-        e2 = np.where(z > 1e-9, np.minimum(du * du + dv * dv, c2), c2)
-        score = e2.sum(axis=1)
-        best = int(np.argmin(score))
+
+        def trunc_err2(hyp: F64, X: F64, U: F64, W: F64 | None) -> F64:
+            Xc = hyp[:, :3, :3] @ X.T + hyp[:, :3, 3:4]  # (H, 3, M)
+            z = Xc[:, 2]
+            zs = np.where(z > 1e-9, z, 1e-9)
+            du = proj.fx * Xc[:, 0] / zs + proj.cx - U[:, 0]
+            dv = proj.fy * Xc[:, 1] / zs + proj.cy - U[:, 1]
+            if W is not None:
+                du, dv = W[:, 0, 0] * du + W[:, 0, 1] * dv, W[:, 1, 0] * du + W[:, 1, 1] * dv
+            return np.where(z > 1e-9, np.minimum(du * du + dv * dv, c2), c2)
+
+        if n_u > p.max_score_tags:
+            st = np.unique(np.linspace(0, n_u - 1, p.max_score_tags).round().astype(int))
+            cols = (st[:, None] * 4 + np.arange(4)).reshape(-1)
+            score = trunc_err2(hyp, X[cols], U[cols], None if Wt is None else Wt[cols]).sum(axis=1)
+            best = int(np.argmin(score))
+            e2_best = trunc_err2(hyp[best : best + 1], X, U, Wt)[0]
+        else:
+            e2 = trunc_err2(hyp, X, U, Wt)
+            score = e2.sum(axis=1)
+            best = int(np.argmin(score))
+            e2_best = e2[best]
         R0, t0v = hyp[best, :3, :3], hyp[best, :3, 3]
 
         # 2. refinement on all usable corners. Fast path: when every corner is already
@@ -384,7 +405,7 @@ class MultiTagEstimator:
         # result is still consistent there is nothing to reject and no robust stage runs.
         r = None
         ls_done = False
-        if float(e2[best].max()) < c2:
+        if float(e2_best.max()) < c2:
             R, t, r = solve_pose(proj, R0, t0v, X, U, loss="none", max_iter=p.max_iter, W=Wt)
             ls_done = float((r * r).sum(axis=1).max()) < c2
             if not ls_done:
