@@ -250,7 +250,7 @@ def test_innovation_gate_rejects_outliers() -> None:
 # -- robustness ------------------------------------------------------------------------
 
 
-def test_garbage_truncated_and_foreign_traffic_never_acted_on() -> None:
+def test_garbage_truncated_and_foreign_traffic_never_acted_on(caplog: pytest.LogCaptureFixture) -> None:
     """Random bytes, a bad CRC, a datagram cut short, another system's or target's command,
     our own echo and an ODOMETRY from a system outside peer_sysids are counted, never acted on.
     Result: not armed, no EV fused, no COMMAND_ACK; a well-formed forced arm then works.
@@ -282,6 +282,9 @@ def test_garbage_truncated_and_foreign_traffic_never_acted_on() -> None:
     assert c["bad_crc"] >= 1 and c["bad_prefix"] >= 1 and c["truncated"] == 2
     assert c["foreign_target"] == 2 and c["own_echo"] == 1 and c["foreign_system"] == 1
     assert (peer.sysid, peer.compid) in ep.peers
+    logged = [r.getMessage() for r in caplog.records if r.name == "tagvio.sim.mavlink"]
+    for kind in ("bad_crc", "bad_prefix", "truncated", "foreign_target", "own_echo", "foreign_system"):
+        assert sum(f" {kind} " in m for m in logged) == 1, kind  # logged once per kind
     assert not ap.armed and ap.ekf.counters.ev_fused + ap.ekf.counters.ev_resets == 0
     assert acks(peer, mav.MAV_CMD_COMPONENT_ARM_DISARM) == []
     peer.send(peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196))
