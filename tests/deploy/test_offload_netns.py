@@ -254,8 +254,9 @@ def _stack_args(sets: dict[str, dict], svc: str) -> list[str]:
 
 
 def test_simulated_flight_with_detection_offloaded(netns: Netns, tmp_path: Path) -> None:
-    """Steps: the hover scenario; drone namespace = sim + camera (JPEG) + px4bridge, ground
-    namespace = router + detector + estimator + offboard; ``until`` offboard's exit.
+    """Steps: the hover scenario; ground namespace = router + detector + estimator, then the
+    drone namespace = sim + camera (JPEG) + px4bridge, then the mission (offboard, ``until``
+    its exit) on the ground.
 
     Result: the ground side sees the drone's frames, detects them and its valid poses reach
     px4bridge on the drone; offboard finishes and both stacks stop with exit 0. The flight
@@ -281,14 +282,20 @@ def test_simulated_flight_with_detection_offloaded(netns: Netns, tmp_path: Path)
                 "services": {
                     "detector": {"args": _stack_args(sets, "detector"), "zenoh": z + "detector.json5"},
                     "estimator": {"args": _stack_args(sets, "estimator"), "zenoh": z + "estimator.json5"},
-                    "offboard": {
-                        "args": _stack_args(sets, "offboard"),
-                        "zenoh": z + "offboard.json5",
-                        "restart": "never",
-                    },
                 },
+            }
+        )
+    )
+    # the mission (offboard) starts once the drone is up, so its trajectory clock starts with a live vehicle
+    mission_stack = tmp_path / "mission.yaml"
+    off = {"args": _stack_args(sets, "offboard"), "zenoh": z + "offboard.json5", "restart": "never"}
+    mission_stack.write_text(
+        yaml.safe_dump(
+            {
+                "monitor": {"zenoh": z + "ground.json5"},
+                "services": {"offboard": off},
                 "until": {"exit": "offboard"},
-                "timeout_s": 150,
+                "timeout_s": 120,
             }
         )
     )
@@ -308,27 +315,31 @@ def test_simulated_flight_with_detection_offloaded(netns: Netns, tmp_path: Path)
             }
         )
     )
-    drone = _up(ns, ns.drone, drone_stack, b.outdir)
-    ground = None
-    probe = None
+    keys = ["tagvio/uav0/camera/down/image", "tagvio/uav0/detections", "tagvio/uav0/vo/main"]
+    keys += ["tagvio/uav0/sim/truth"]
+    ground = _up(ns, ns.ground, ground_stack, b.outdir)
+    drone = mission = probe = None
     try:
+        ground.expect(r"all 2 services report Health", 90)
+        drone = _up(ns, ns.drone, drone_stack, b.outdir)
         drone.expect(r"all 3 services report Health", 90)
-        keys = ["tagvio/uav0/camera/down/image", "tagvio/uav0/detections", "tagvio/uav0/vo/main"]
-        keys += ["tagvio/uav0/sim/truth"]
         probe = ns.run(ns.ground, [sys.executable, "tests/deploy/probe.py", "--config", str(b.profiles["ground"])]
                        + [x for k in keys for x in ("--key", k)] + ["--seconds", "200"])  # fmt: skip
-        ground = _up(ns, ns.ground, ground_stack, b.outdir)
-        code = ground.wait(200)
+        mission = _up(ns, ns.ground, mission_stack, b.outdir)
+        mcode = mission.wait(150)
     finally:
-        if ground is not None:
-            ground.stop()
+        if mission is not None:
+            mission.stop()
         if probe is not None and probe.poll() is None:
             probe.terminate()
         pout, _ = probe.communicate(timeout=30) if probe is not None else ("", None)
-        dcode = _stop(drone)
-    assert code == 0, "\n".join(ground.lines[-40:])
+        dcode = _stop(drone) if drone is not None else None
+        gcode = _stop(ground)
+    assert mission is not None and drone is not None
+    assert mcode == 0, "\n".join(mission.lines[-40:])
     assert dcode == 0, "\n".join(drone.lines[-40:])
-    assert any("offboard finished (exit code 0): until condition met" in x for x in ground.lines)
+    assert gcode == 0, "\n".join(ground.lines[-40:])
+    assert any("offboard finished (exit code 0): until condition met" in x for x in mission.lines)
     res = json.loads(pout.split("RESULT ", 1)[1])
     print("\nFLIGHT RESULTS " + json.dumps(res, indent=1))
     img, det, vo, truth = keys
