@@ -316,6 +316,9 @@ class BridgeCore:
             self.stats.count("mav_bad")
             self._once("mav.bad", "px4bridge: bad MAVLink data (%s)", getattr(m, "reason", "?"))
             return []
+        if mtype.startswith("UNKNOWN_"):  # an id outside common.xml: its CRC cannot be checked
+            self.stats.count("mav_unknown")
+            return []
         sysid, compid = m.get_srcSystem(), m.get_srcComponent()
         self.stats.count("mav_rx")
         now = self.clock.monotonic()

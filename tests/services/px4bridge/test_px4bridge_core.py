@@ -566,3 +566,35 @@ def test_autopilot_time_domain_answers_px4_with_the_autopilot_clock() -> None:
     ls = linked()
     offsets = [tc1 - (ts1 + t3) / 2 for ts1, tc1, t3 in ls.peer.ts_answers[-10:]]
     assert ls.peer.ts_answers and max(abs(o) for o in offsets) < 3_000_000
+
+
+def test_fuzzed_autopilot_traffic_never_raises_or_emits_invalid_messages() -> None:
+    """3000 mutated copies of real autopilot datagrams (byte flips, cuts, random tails), fed as
+    datagrams and as a stream: no exception, every published message validates against the
+    wire schema, and everything rejected is counted (mav_bad / mav_truncated / mav_unknown)."""
+    ls = linked(telemetry_hz=20.0)
+    core = ls.core
+    samples: list[bytes] = []
+    for _ in range(20):
+        samples.extend(ls.peer.tick())
+        ls.clock.advance(0.05)
+    rng = random.Random(11)
+    published = 0
+    for _ in range(3000):
+        b = bytearray(rng.choice(samples))
+        op = rng.random()
+        if op < 0.4:
+            for _ in range(rng.randint(1, 4)):
+                b[rng.randrange(len(b))] = rng.getrandbits(8)
+        elif op < 0.6:
+            b = b[: rng.randrange(1, len(b))]
+        elif op < 0.8:
+            b += bytes(rng.getrandbits(8) for _ in range(rng.randint(1, 30)))
+        for m in core.receive(bytes(b), datagram=rng.random() < 0.7):
+            wire.validate(m, "tagvio.Odometry/1")
+            published += 1
+        core.take_outgoing()
+        core.tick()
+    s = core.stats
+    assert published > 0
+    assert s.counter("mav_bad") > 0 and s.counter("mav_truncated") > 0 and s.counter("mav_unknown") > 0
