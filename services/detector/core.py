@@ -512,6 +512,7 @@ class DetectorStats:
     unknown_ids: int = 0
     low_margin: int = 0
     pose_failed: int = 0
+    undistort_failed: int = 0
     camera_size_mismatch: int = 0
     by_id_unknown: dict[int, int] = field(default_factory=dict)
 
@@ -671,8 +672,12 @@ class DetectorCore:
             undist_flat[:, 0] = xn[:, 0] * cam.fx + xn[:, 1] * cam.K[0, 1] + cam.cx
             undist_flat[:, 1] = xn[:, 1] * cam.fy + cam.cy
             undist = undist_flat.reshape(n, 4, 2)
+            bad = ~np.isfinite(undist).all(axis=(1, 2))  # outside the model's valid field
+            if bad.any():
+                undist = np.where(bad[:, None, None], corners, undist)
+                self.stats.undistort_failed += int(bad.sum())
             if cfg.poses:
-                sized = sizes > 0.0
+                sized = (sizes > 0.0) & ~bad
                 if sized.any():
                     poses_ok, pose_out = self._poses(xn.reshape(n, 4, 2), undist, sizes, sized, cam)
         # --- the message ---------------------------------------------------------------

@@ -76,7 +76,15 @@ def _initial_map(cfg: Config, bus: Bus, vehicle: str) -> TagMap | None:
 
 def _mirror(stats: DetectorStats, seen: dict[str, int], bus: Bus) -> None:
     """Copy the core's counters into Health as increments."""
-    for name in ("unknown_ids", "low_margin", "pose_failed", "camera_size_mismatch", "tags", "frames"):
+    for name in (
+        "unknown_ids",
+        "low_margin",
+        "pose_failed",
+        "undistort_failed",
+        "camera_size_mismatch",
+        "tags",
+        "frames",
+    ):
         value = getattr(stats, name)
         if value != seen.get(name, 0):
             bus.stats.count(name, value - seen.get(name, 0))
@@ -154,7 +162,11 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
                 continue
             bus.stats.observe_ms("detect", msg["detector_ms"])
             bus.stats.observe_ms("process", (time.perf_counter() - t0) * 1e3)
-            bus.stats.observe_ms("age", (time.time_ns() - frame["stamp_ns"]) / 1e6)
+            age_ms = (time.time_ns() - frame["stamp_ns"]) / 1e6
+            if age_ms >= 0.0:
+                bus.stats.observe_ms("age", age_ms)
+            else:  # a capture stamp from the future: camera and detector clocks disagree
+                bus.stats.count("stamp_in_future")
             _mirror(core.stats, seen, bus)
         core.close()
     return 0

@@ -59,10 +59,12 @@ def test_frames_to_detections_and_bad_input_counted(procs: Any, tmp_path: Path) 
     """1. Start a router and `tagvio run detector` with a 2-tag map (ids 5, 120).
     2. The test process serves the CameraInfo (latched) and publishes rendered mono8 Frames of
        tags 5, 120 and 7 (7 is not in the map) until Detections come back.
-    3. It publishes malformed bytes on the image key, then a JPEG Frame.
+    3. It publishes malformed bytes on the image key, then a JPEG Frame, then a burst of 25
+       Frames in a few milliseconds.
     Result: Detections carry ids [5, 120], unknown_ids [7], the Frame's stamp_ns and seq, both
     IPPE poses with the true distance; Health counts the bad input; the JPEG frame is still
-    detected (nothing crashed); SIGTERM stops the service with exit code 0.
+    detected (nothing crashed); of the burst fewer than 25 are served, the newest always, and
+    Health counts the skipped ones as dropped (latest-only, no queue); SIGTERM stops the service with exit code 0.
     """
     tag_map = build_map([Tag(5, 0.128, np.eye(4)), Tag(120, 0.128, np.eye(4))], family=FAM)
     map_path = tmp_path / "map.yaml"
@@ -114,6 +116,21 @@ def test_frames_to_detections_and_bad_input_counted(procs: Any, tmp_path: Path) 
         pub.put(_frame(img, seq, jpeg_stamp, encoding="jpeg"))
         jp = dets.wait_for(lambda m: m["stamp_ns"] == jpeg_stamp, 10.0)
         assert jp is not None and [t["id"] for t in jp["tags"]] == [5, 120]
+
+        # latest-only: a burst far faster than detection is skipped, not queued; the newest is served
+        burst = {}
+        for _ in range(25):
+            seq = pub.next_seq()
+            burst[seq] = 1_900_000_000_000_000_000 + seq
+            pub.put(_frame(img, seq, burst[seq]))
+        last = max(burst.values())
+        assert dets.wait_for(lambda m: m["stamp_ns"] == last, 10.0) is not None
+        time.sleep(0.3)
+        served = {m["stamp_ns"] for m in dets.items} & set(burst.values())
+        assert len(served) < len(burst)
+        skipped = health.wait_for(lambda m: m["counters"].get("dropped", 0) >= 1, 5.0)
+        assert skipped is not None, "Health never reported dropped frames"
+        assert skipped["counters"].get("stamp_in_future", 0) >= 1  # the 2027+ stamps above
         assert svc.poll() is None
     svc.terminate()
     assert svc.wait(timeout=10) == 0
