@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.sim.params import G, VehicleParams
-from services.sim.quat import F64, cross, norm3, qconj, qmul, qnorm, qrot, rot_to_q_fast, yaw_of
+from services.sim.quat import F64, cross, norm3, qconj, qmul, qnorm, qrot, rot_to_q_fast
 
 _NAN3 = np.full(3, np.nan)
 
@@ -243,8 +243,3 @@ class Mixer:
             self.saturated = True
         T = T + max(0.0, s) * yw
         return np.clip(T / tm, 0.0, 1.0)
-
-
-def heading(q: F64) -> float:
-    """Yaw of q (re-exported for the autopilot)."""
-    return yaw_of(q)

@@ -17,6 +17,7 @@ from typing import Literal
 import numpy as np
 
 from tagvio.config import coerce
+from tagvio.errors import ConfigError
 from tagvio.vehicle import Vehicle
 
 G = 9.80665  # m/s^2, standard gravity
@@ -131,8 +132,6 @@ def vehicle_params(vehicle: Vehicle) -> VehicleParams:
     ctl = coerce(vehicle.sections.get("controller", {}), ControllerParams, f"{where}: controller")
     p = VehicleParams(vehicle.name, vehicle.mass_kg, vehicle.size_m, dyn, ctl)
     if not 0.1 < p.hover_thrust < 0.8 or not math.isfinite(p.hover_thrust):
-        from tagvio.errors import ConfigError
-
         raise ConfigError(
             f"{where}: hover thrust {p.hover_thrust:.2f} of max is implausible "
             "(check mass_kg, thrust_coeff, motor_omega_max_rad_s)"

@@ -198,3 +198,20 @@ def test_ekf_drops_out_of_order_and_too_old_samples() -> None:
     ekf.push_vision(VisionSample(100_000, np.ones(3), q, None, None, 100, 0))  # 0.7 s old
     ekf.predict(ImuSample(101 * 8000, 0.008, np.zeros(3), f))
     assert (ekf.counters.ev_too_old, ekf.counters.ev_resets) == (1, 0)
+
+
+@pytest.mark.parametrize(
+    ("section", "match"),
+    [
+        ({"dynamics": {"bogus": 1}}, "dynamics: unknown key"),
+        ({"dynamics": {"thrust_coeff": 1e-9}}, "hover thrust"),
+    ],
+)
+def test_bad_vehicle_sections_name_the_file_and_key(section: dict, match: str) -> None:
+    """Typos and implausible physics in a vehicle file are ConfigErrors naming the file."""
+    from tagvio.errors import ConfigError
+    from tagvio.vehicle import Vehicle
+
+    v = Vehicle("x", 0.5, 0.25, np.eye(4), None, section, "configs/vehicles/x.yaml")
+    with pytest.raises(ConfigError, match=f"x.yaml: .*{match}|x.yaml: {match}"):
+        vehicle_params(v)
