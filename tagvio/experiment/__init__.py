@@ -4,6 +4,7 @@
 
     tagvio experiment SCENARIO.yaml --out DIR [--estimator NAME] [--seed N] [--lockstep|--live] [--rrd]
     tagvio experiment [SCENARIO.yaml ...] --matrix --out DIR [--estimators jbo,iqr+fir,...] [--jobs N]
+    tagvio experiment SCENARIO.yaml --replay RECORDING --estimator NAME --out DIR [--rate R]
 
 writes into DIR: metrics.json (exactly the keys of DESIGN.md section 5), report.md (the
 thesis-style table and the truth metrics), plots/*.png, recording.mcap, timing.json (wall
@@ -61,6 +62,12 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     )
     ap.add_argument("--jobs", type=int, default=1, help="matrix runs in parallel (processes)")
     ap.add_argument("--progress", action="store_true", help="log the simulated time every 10 s")
+    ap.add_argument(
+        "--replay",
+        metavar="RECORDING",
+        help="re-estimate RECORDING: replay it without vo/** into a fresh --estimator process, analyse",
+    )
+    ap.add_argument("--rate", type=float, default=1.0, help="--replay speed (0 = as fast as possible)")
     return ap.parse_args(list(argv))
 
 
@@ -156,6 +163,12 @@ def main(argv: Sequence[str]) -> int:
         scn = scn.with_(estimator=a.estimator)
     if a.seed is not None:
         scn = scn.with_(seed=a.seed)
+    if a.replay:
+        from tagvio.experiment.live import run_replay
+
+        metrics = run_replay(scn, a.replay, out, rate=a.rate)
+        print(json.dumps({"vo": metrics["vo"], "availability": metrics["availability"]}))
+        return 0
     metrics = run_one(scn, out, live=a.live, rrd=a.rrd, record_images=a.record_images, progress=a.progress)
     print(
         json.dumps(

@@ -291,3 +291,79 @@ def _wait_port(port: int, timeout: float) -> None:
                 return
         time.sleep(0.05)
     raise RuntimeError(f"the Zenoh router did not listen on 127.0.0.1:{port} within {timeout} s")
+
+
+def run_replay(
+    scn: Scenario, recording: str | Path, out_dir: str | Path, *, rate: float = 1.0
+) -> dict[str, Any]:
+    """Re-estimate a recorded flight: replay it without its ``vo/**`` into a fresh estimator.
+
+    Processes: a private router, the recorder (``DIR/recording.mcap``), an estimator
+    (``scn.estimator``, ``vo/main``), then ``tagvio replay RECORDING --exclude
+    'tagvio/*/vo/**' --exclude 'tagvio/*/health/**' --rate R``. The new recording holds the
+    original detections, truth, setpoints and EKF, plus the new poses: its VO metrics are
+    the second estimator's on identical detections (the EKF and thesis metrics are those of
+    the original flight, whose EKF fused the first estimator's poses).
+    """
+    from tagvio import keys
+    from tagvio.analysis import report_from_recording
+    from tagvio.bus import Bus, BusProfile
+
+    out = Path(out_dir).resolve()
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    vehicle_file = scn.vehicle_file(out)
+    port = _free_tcp()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint, "PYTHONUNBUFFERED": "1"}
+    procs = _Procs(env, out / "logs")
+    wall0 = time.monotonic()
+    try:
+        procs.start("router", "run", "router", "--listen", endpoint)
+        _wait_port(port, 20.0)
+        seen: set[str] = set()
+        with Bus("experiment", profile=BusProfile.from_env(env)) as bus:
+            bus.subscribe(
+                keys.health("uav0", "*"),
+                lambda m, k: seen.add(k.rsplit("/", 1)[-1]),
+                expect="tagvio.Health/1",
+            )
+            procs.start("recorder", "run", "recorder", "--out", str(out / "recording.mcap"))
+            est_set: dict[str, Any] = {
+                "estimator": scn.estimator,
+                "name": "main",
+                "vehicle_model": vehicle_file,
+            }
+            procs.start(
+                "estimator", "run", "estimator", "--map", str(scn.map_path.resolve()), *_sets(est_set)
+            )
+            deadline = time.monotonic() + 60.0
+            while not {"recorder", "estimator-main"} <= seen:
+                if time.monotonic() > deadline or procs.dead():
+                    raise RuntimeError(f"replay: recorder/estimator did not come up; see {out / 'logs'}")
+                time.sleep(0.2)
+            rp = procs.start(
+                "replay",
+                "replay",
+                str(Path(recording).resolve()),
+                "--exclude",
+                "tagvio/*/vo/**",
+                "--exclude",
+                "tagvio/*/health/**",
+                "--rate",
+                str(rate),
+            )
+            rp.wait()
+            time.sleep(1.5)
+    finally:
+        codes = procs.stop_all()
+    wall = time.monotonic() - wall0
+    notes = [
+        f"Replay of {recording} into a fresh {scn.estimator_name} estimator at rate {rate} "
+        f"({wall:.0f} s wall, exit codes {codes}). VO metrics: this estimator on the recorded "
+        "detections; EKF and thesis metrics: the original flight. Latency is not meaningful "
+        "for a replay (the stamps are the original capture times) and is left out.",
+    ]
+    timing = {"latency_ms": {"p50": None, "p99": None}}
+    return report_from_recording(
+        out / "recording.mcap", out, {**scn.info(), "name": scn.name}, timing=timing, notes=notes
+    )

@@ -49,29 +49,40 @@ def test_bad_scenario_names_the_key(tmp_path: Path) -> None:
         load_scenario(p)
 
 
+@pytest.fixture(scope="module")
+def short_flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A 8 s take-off / step / land flown in lockstep (seed 3): (scenario file, output dir)."""
+    tmp = tmp_path_factory.mktemp("short")
+    scn = _short_scenario(tmp)
+    out = tmp / "a"
+    assert experiment.main([str(scn), "--out", str(out), "--estimator", "iqr+fir", "--seed", "3"]) == 0
+    return scn, out
+
+
 @pytest.mark.slow
-def test_lockstep_flight_is_complete_and_deterministic(tmp_path: Path) -> None:
-    """1. fly a 8 s take-off / step / land in lockstep, twice with the same seed.
+def test_lockstep_flight_is_complete_and_deterministic(
+    short_flight: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """1. fly the short flight in lockstep a second time with the same seed.
     Result: every file of DESIGN.md section 5, identical metrics.json, the flight tracked
     (poses on every frame at altitude, VO within 5 cm of truth), a recording that reads back.
     """
-    scn = _short_scenario(tmp_path)
-    outs = [tmp_path / "a", tmp_path / "b"]
-    for out in outs:
-        assert experiment.main([str(scn), "--out", str(out), "--estimator", "iqr+fir", "--seed", "3"]) == 0
-    a, b = ((o / "metrics.json").read_text() for o in outs)
+    scn, first = short_flight
+    again = tmp_path / "b"
+    assert experiment.main([str(scn), "--out", str(again), "--estimator", "iqr+fir", "--seed", "3"]) == 0
+    a, b = ((o / "metrics.json").read_text() for o in (first, again))
     assert a == b
     m = json.loads(a)
     assert (m["scenario"], m["estimator"], m["vehicle"], m["trajectory"], m["seed"]) == (
         "short", "iqr+fir", "qr01", "hover", 3,
     )  # fmt: skip
     for f in ("metrics.json", "report.md", "recording.mcap", "plots/position.png", "plots/path3d.png"):
-        assert (outs[0] / f).stat().st_size > 0, f
+        assert (first / f).stat().st_size > 0, f
     assert m["availability"] >= 0.95 and m["frames"] >= 50
     assert m["vo"]["rmse_m"] < 0.05 and m["ekf"]["rmse_m"] < 0.1
     assert [w["axis"] for w in m["thesis"]["windows"]] == ["X", "Y"]  # the 1.5 s hover is under 2 s
     assert m["thesis"]["sigma_e_cm"] < 15
-    keys_seen = {r.key for r in iter_recording(outs[0] / "recording.mcap")}
+    keys_seen = {r.key for r in iter_recording(first / "recording.mcap")}
     assert {
         keys.setpoint(),
         keys.detections(),
@@ -79,3 +90,26 @@ def test_lockstep_flight_is_complete_and_deterministic(tmp_path: Path) -> None:
         keys.ekf_odometry(),
         keys.truth(),
     } <= keys_seen
+
+
+@pytest.mark.slow
+def test_replay_into_another_estimator(short_flight: tuple[Path, Path], tmp_path: Path) -> None:
+    """1. replay the lockstep recording without its vo/** (tagvio replay, real time) into a
+    multitag estimator process through a private router, recording everything again.
+    Result: the new poses come from multitag on the identical detections, cover almost every
+    frame and agree with truth as well as the lockstep estimator's did (within 2 cm RMSE).
+    """
+    scn, first = short_flight
+    out = tmp_path / "replay"
+    rec = first / "recording.mcap"
+    argv = [str(scn), "--replay", str(rec), "--estimator", "multitag", "--out", str(out)]
+    assert experiment.main(argv) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    base = json.loads((first / "metrics.json").read_text())
+    assert m["frames"] == base["frames"]
+    assert m["availability"] >= 0.8
+    assert abs(m["vo"]["rmse_m"] - base["vo"]["rmse_m"]) < 0.02
+    from tagvio.analysis import load_recording
+
+    vo = load_recording(out / "recording.mcap")[keys.vo(name="main")]
+    assert {msg["estimator"] for _, msg in vo} == {"multitag"}
