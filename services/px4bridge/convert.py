@@ -42,7 +42,7 @@ class PoseRejectedError(ValueError):
         self.reason = reason
 
 
-def quat_to_rot(q: Sequence[float]) -> F64:
+def quat_to_rot(q: Sequence[float] | F64) -> F64:
     """Rotation matrix of a unit quaternion [w, x, y, z].
 
     The closed form: scipy's is 50x slower per call, and this runs per message.
@@ -147,6 +147,7 @@ def check_vision_pose(msg: Any) -> tuple[list[float], list[float], list[float]]:
         raise PoseRejectedError("bad_cov", "cov is not symmetric")
     if np.min(np.diag(C)) < 0:
         raise PoseRejectedError("bad_cov", "cov has a negative variance")
+    assert isinstance(p, list | tuple) and isinstance(cov, list | tuple)  # checked by _finite_list
     return [float(x) for x in p], [float(x) for x in qa], [float(x) for x in cov]
 
 

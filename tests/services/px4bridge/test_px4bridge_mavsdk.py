@@ -63,7 +63,8 @@ def test_mavsdk_decodes_bridge_odometry(procs: Any) -> None:
     x/y/z variances, [1] = the xy covariance, [15, 18, 20] = roll/pitch/yaw variances;
     velocity = the map velocity in body axes; velocity_covariance[0] unknown (NaN -> null);
     reset_counter 3, quality 77; once timesync converged, time_usec is in the autopilot's
-    boot-time clock (seconds since boot, not UNIX time).
+    boot-time clock (seconds since boot, not UNIX time). The sim's Health shows it received
+    the ODOMETRY with no frame/estimator rejection.
     """
     from mavsdk import ComponentType, Configuration, Mavsdk
     from mavsdk.plugins.mavlink_direct.mavlink_direct import MavlinkDirect
@@ -88,8 +89,10 @@ def test_mavsdk_decodes_bridge_odometry(procs: Any) -> None:
         bus.subscribe(
             keys.health("uav0", "px4bridge"), lambda m, k: healths.append(m), expect="tagvio.Health/1"
         )
+        sim_health: list[dict[str, Any]] = []
+        bus.subscribe(keys.health("uav0", "sim"), lambda m, k: sim_health.append(m), expect="tagvio.Health/1")
         procs.start(
-            "run", "sim", "--no-bus",
+            "run", "sim",
             "--set", f"mavlink_bind=127.0.0.1:{sim_port}",
             "--set", f"mavlink_remote=127.0.0.1:{tap_port}",
         )  # fmt: skip
@@ -115,6 +118,8 @@ def test_mavsdk_decodes_bridge_odometry(procs: Any) -> None:
             msgs = list(got)
         for close in closers:
             close()
+        time.sleep(1.2)  # one more sim Health with its MAVLink counters
+        sim_counters = sim_health[-1]["counters"] if sim_health else {}
     assert len(msgs) >= 20, (len(msgs), healths[-1:] if healths else None)
     m = msgs[-1]
     assert (m["frame_id"], m["child_frame_id"], m["estimator_type"]) == (20, 12, 2)
@@ -130,6 +135,9 @@ def test_mavsdk_decodes_bridge_odometry(procs: Any) -> None:
     assert m["velocity_covariance"][0] is None  # NaN = unknown, as MAVLink specifies
     assert m["rollspeed"] is None and m["reset_counter"] == 3 and m["quality"] == 77
     assert m["time_usec"] < 10**9, "not mapped into the autopilot's boot-time clock"
+    # and the simulated autopilot (PX4's receive rules) accepted them as vision
+    assert sim_counters.get("mavlink.rx.ODOMETRY", 0) >= 20, sim_counters
+    assert not any("odometry_" in k for k in sim_counters), sim_counters
     print(
         f"MAVSDK decoded {len(msgs)} ODOMETRY from compid 197; last time_usec {m['time_usec']} us since boot"
     )
