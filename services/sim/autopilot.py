@@ -130,6 +130,8 @@ class Autopilot:
         yaw0 = math.radians(self.cfg.start_yaw_deg)
         self.body = Multirotor(self.vp, np.array(self.cfg.start_position, dtype=float), yaw0)
         self.imu = Imu(self.cfg.imu, self.rng)
+        self._wind_rng = np.random.default_rng([self.cfg.seed, 0x57])
+        self._gust = np.zeros(3)
         self.ekf = Ekf(self.cfg.ekf)
         self.pos_ctl = PositionController(self.vp)
         self.att_ctl = AttitudeController(self.vp)
@@ -387,6 +389,16 @@ class Autopilot:
         torque = self.rate_ctl.update(dt, rate_sp, w, integrate=not self.landed)
         self.motor_cmd = self.mixer.mix(self.thrust, torque)
 
+    def _update_wind(self, dt: float) -> None:
+        """Mean wind plus first-order Gauss-Markov gusts (own RNG: IMU noise stays the same)."""
+        c = self.cfg
+        if c.gust_sigma_mps > 0:
+            a = math.exp(-dt / c.gust_tau_s)
+            self._gust = a * self._gust + math.sqrt(1 - a * a) * c.gust_sigma_mps * self._wind_rng.normal(
+                0, 1, 3
+            )
+        self.body.wind = np.asarray(c.wind_mps, dtype=float) + self._gust
+
     def _imu_tick(self, dt_imu: float) -> None:
         mean_w = self._acc_w / self.phys_per_imu
         mean_a = self._acc_a / self.phys_per_imu
@@ -423,6 +435,8 @@ class Autopilot:
         self._remainder_ns = total - n * self.dt_phys_ns
         dt_phys = self.dt_phys_ns / 1e9
         for _ in range(n):
+            if self._phys_count % self.phys_per_imu == 0:
+                self._update_wind(dt_phys * self.phys_per_imu)
             self.body.step(dt_phys, self.motor_cmd)
             self._acc_w += self.body.state.w
             self._acc_a += self.body.state.a

@@ -26,6 +26,9 @@ class Config:
     ekf_hz: float = 125.0  # EKF filter update and position loop (EKF2_PREDICT_US ~ 10 ms)
     truth_hz: float = 100.0  # tagvio.Truth/1 on Zenoh
     record_hz: float = 0.0  # >0: keep a truth/EKF history in memory (lockstep experiments)
+    wind_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)  # mean air velocity in W (indoors: 0)
+    gust_sigma_mps: float = 0.0  # gusts: Gauss-Markov per axis, this standard deviation
+    gust_tau_s: float = 2.0  # gust correlation time
     # commander (PX4 parameter names)
     com_of_loss_t: float = 1.0  # [COM_OF_LOSS_T] s without an offboard setpoint = lost
     com_obl_act: Literal["land", "hold"] = "land"  # [COM_OBL_ACT]

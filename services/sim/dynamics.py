@@ -7,6 +7,7 @@ body rate w_B, rotor speeds omega_i.
     m dv/dt = m g e3 + R (F_thrust + F_drag,B)          (1a, z down: gravity is +g e3)
     J dw/dt = -w x J w + tau_rotors + tau_drag           (1b)
 
+Drag acts on the airspeed v - wind (``wind`` set by the autopilot's environment model).
 Each rotor i at r_i makes thrust T_i = k_f omega_i^2 along body -z and reaction torque
 s_i k_m T_i about body z; omega_i follows its command with a first-order lag tau_m
 (motor lag). Drag: linear per body axis plus quadratic in airspeed, and rotational damping.
@@ -58,6 +59,7 @@ class Multirotor:
             self.state.p[2] = self.floor_z
         self.state.q = np.array([math.cos(yaw0 / 2), 0.0, 0.0, math.sin(yaw0 / 2)])
         self.omega = np.zeros(self.n)
+        self.wind = np.zeros(3)  # air velocity in W, m/s (set by the environment)
         # allocation: [T_total; tau_x; tau_y; tau_z] = A @ T_i
         A = np.zeros((4, self.n))
         A[0] = 1.0
@@ -93,9 +95,11 @@ class Multirotor:
         r21 = 2 * (qy * qz + qw * qx)
         r22 = 1 - 2 * (qx * qx + qy * qy)
         vx, vy, vz = s.v.tolist()
-        bx = r00 * vx + r10 * vy + r20 * vz
-        by = r01 * vx + r11 * vy + r21 * vz
-        bz = r02 * vx + r12 * vy + r22 * vz
+        wnx, wny, wnz = self.wind.tolist()
+        ax_, ay_, az_ = vx - wnx, vy - wny, vz - wnz  # airspeed (world)
+        bx = r00 * ax_ + r10 * ay_ + r20 * az_
+        by = r01 * ax_ + r11 * ay_ + r21 * az_
+        bz = r02 * ax_ + r12 * ay_ + r22 * az_
         speed = math.sqrt(bx * bx + by * by + bz * bz)
         cl0, cl1, cl2 = d.drag_linear_n_s_m
         cq = d.drag_quadratic_n_s2_m2 * speed

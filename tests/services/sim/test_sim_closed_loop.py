@@ -11,7 +11,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 from sim_helpers import DT, Companion, acks, fly, make_sim
 
-from services.sim.quat import wrap_pi, yaw_of
+from services.sim.quat import qrot, wrap_pi, yaw_of
 
 SIGMA = 0.01  # VO noise, m (per axis)
 HOVER = (1.0, 1.0, -1.0)  # 1 m above the floor (map frame z down)
@@ -141,3 +141,17 @@ def test_yaw_rate_setpoint_then_nav_land() -> None:
     fly(clock, ap, ep, peer, 5.0, setpoint=None)
     assert ap.truth()["on_ground"] and not ap.armed
     assert abs(wrap_pi(yaw_of(ap.truth()["q"]) - yaw_now)) < 0.1  # heading held while landing
+
+
+@pytest.mark.slow
+def test_hover_in_wind_leans_into_it() -> None:
+    """Air moving at 2 m/s towards +x pushes a hovering vehicle towards +x (drag).
+    Result: the velocity integrator holds the hover point within 10 cm, and the thrust
+    vector (body -z) leans towards -x, against the drag.
+    """
+    clock, ap, ep, peer = _takeoff("qr01", wind_mps=(2.0, 0.0, 0.0))
+    fly(clock, ap, ep, peer, 10.0, setpoint=HOVER)
+    tr = ap.truth()
+    assert np.linalg.norm(tr["p"] - np.array(HOVER)) < 0.10
+    thrust_dir = -qrot(tr["q"])[:, 2]  # thrust acts along body -z
+    assert thrust_dir[0] < -0.01  # leaning against the +x drag
