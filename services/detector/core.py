@@ -742,32 +742,26 @@ class DetectorCore:
         half = sizes[idx] / 2.0
         t = t_unit * half[:, None, None]
         mm = len(idx)
-        obj = np.zeros((mm, 4, 3))
-        obj[:, :, :2] = _UNIT[None] * half[:, None, None]
-        obs = undist[idx]
+        half2 = np.repeat(half, 2)
+        obj = np.zeros((2 * mm, 4, 3))
+        obj[:, :, :2] = _UNIT[None] * half2[:, None, None]
         with np.errstate(all="ignore"):
-            # both solutions of every tag as one batch of 2M poses; ok masks degenerate quads
-            R = np.where(ok[:, None, None, None], R, np.eye(3))
-            t = np.where(ok[:, None, None], t, np.array([0.0, 0.0, 1.0]))
+            if not ok.all():  # degenerate quads: any finite start, dropped below
+                R = np.where(ok[:, None, None, None], R, np.eye(3))
+                t = np.where(ok[:, None, None], t, np.array([0.0, 0.0, 1.0]))
+            # both solutions of every tag as one batch of 2M poses
             Rr, tr, err = refine_poses(
                 R.reshape(-1, 3, 3),
                 t.reshape(-1, 3),
-                np.repeat(obj, 2, axis=0),
-                np.repeat(obs, 2, axis=0),
+                obj,
+                np.repeat(undist[idx], 2, axis=0),
                 cam.K,
                 self.config.refine_iters,
             )
-        R = Rr.reshape(mm, 2, 3, 3)
+            q_l = rot_to_quat_batch(Rr).reshape(mm, 2, 4).tolist()
         t = tr.reshape(mm, 2, 3)
         err = err.reshape(mm, 2)
-        ok &= (t[:, :, 2] > 0.0).all(axis=1)
-        ok &= np.isfinite(err).all(axis=1)
-        swap = err[:, 1] < err[:, 0]
-        R = np.where(swap[:, None, None, None], R[:, ::-1], R)
-        t = np.where(swap[:, None, None], t[:, ::-1], t)
-        err = np.where(swap[:, None], err[:, ::-1], err)
-        with np.errstate(all="ignore"):
-            q_l = rot_to_quat_batch(R).tolist()
+        ok &= (t[:, :, 2] > 0.0).all(axis=1) & np.isfinite(err).all(axis=1)
         t_l = t.tolist()
         e_l = err.tolist()
         floor = self.config.ambiguity_floor_px
@@ -778,15 +772,16 @@ class DetectorCore:
             if not ok_l[j]:
                 self.stats.pose_failed += 1
                 continue
-            eb, ea = e_l[j]
+            e0, e1 = e_l[j]
+            b, a = (1, 0) if e1 < e0 else (0, 1)  # best first
+            eb, ea = e_l[j][b], e_l[j][a]
             fb, fa = max(eb, floor), max(ea, floor)
-            ratio = fb / fa if fa > 0.0 else 1.0
             out[i] = (
                 [
-                    {"p": t_l[j][0], "q": q_l[j][0], "reproj_err_px": eb},
-                    {"p": t_l[j][1], "q": q_l[j][1], "reproj_err_px": ea},
+                    {"p": t_l[j][b], "q": q_l[j][b], "reproj_err_px": eb},
+                    {"p": t_l[j][a], "q": q_l[j][a], "reproj_err_px": ea},
                 ],
-                ratio,
+                fb / fa if fa > 0.0 else 1.0,
             )
             out_ok[i] = True
         return out_ok, out
