@@ -650,6 +650,8 @@ class BridgeCore:
                 self._set_offboard("idle")
         if ob.state == "refused" and not wants_arm:
             self._offboard = Offboard()  # the user toggles arm to try again
+        elif ob.state in ("active", "land_pending", "landing") and not wants_arm and not comp.armed:
+            self._offboard = Offboard()  # landed and disarmed: a later arm request starts over
         return out
 
     # -- status ------------------------------------------------------------------------------

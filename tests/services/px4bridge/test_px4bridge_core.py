@@ -598,3 +598,19 @@ def test_fuzzed_autopilot_traffic_never_raises_or_emits_invalid_messages() -> No
     s = core.stats
     assert published > 0
     assert s.counter("mav_bad") > 0 and s.counter("mav_truncated") > 0 and s.counter("mav_unknown") > 0
+
+
+def test_after_landing_and_disarm_a_new_arm_request_starts_over() -> None:
+    """Flight 1 ends (land, the vehicle disarms, Setpoint.arm false): the handshake resets to idle,
+    and a second arm request runs DO_SET_MODE + ARM again."""
+    ls = linked(Config(offboard=True))
+    _fly(ls, 3.0, arm=True)
+    _fly(ls, 1.0, arm=True, phase="land")
+    assert ls.core.offboard_state == "landing"
+    ls.peer.armed = False  # PX4's COM_DISARM_LAND after touchdown
+    _fly(ls, 1.5, arm=False, phase="done")
+    assert ls.core.offboard_state == "idle"
+    ls.peer.main_mode = 3
+    _fly(ls, 3.0, arm=True)
+    cmds = [c.msg.command for c in ls.peer.of_type("COMMAND_LONG")]
+    assert cmds == [176, 400, 21, 176, 400] and ls.core.offboard_state == "active"
