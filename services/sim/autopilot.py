@@ -251,7 +251,9 @@ class Autopilot:
         return CommandResult(MAV_RESULT_ACCEPTED)
 
     def takeoff(self, alt_m: float | None = None) -> CommandResult:
-        """MAV_CMD_NAV_TAKEOFF: climb above the current point, then hold."""
+        """MAV_CMD_NAV_TAKEOFF: climb above the current point, then hold (armed only)."""
+        if not self.armed:
+            return CommandResult(MAV_RESULT_TEMPORARILY_REJECTED, "takeoff needs an armed vehicle")
         if not self.ekf.pos_valid():
             return CommandResult(MAV_RESULT_TEMPORARILY_REJECTED, "no valid local position")
         alt = alt_m if alt_m is not None and math.isfinite(alt_m) and alt_m > 0 else self.cfg.mis_takeoff_alt

@@ -155,3 +155,24 @@ def test_hover_in_wind_leans_into_it() -> None:
     assert np.linalg.norm(tr["p"] - np.array(HOVER)) < 0.10
     thrust_dir = -qrot(tr["q"])[:, 2]  # thrust acts along body -z
     assert thrust_dir[0] < -0.01  # leaning against the +x drag
+
+
+@pytest.mark.slow
+def test_arm_in_hold_and_nav_takeoff() -> None:
+    """NAV_TAKEOFF while disarmed is rejected; armed in HOLD it climbs MIS_TAKEOFF_ALT (1 m)
+    above the start and switches to HOLD there."""
+    clock, ap, ep = make_sim(record_hz=50, stream_rates_hz=LEAN_STREAMS)
+    peer = Companion(clock, vo_sigma=SIGMA)
+    fly(clock, ap, ep, peer, 1.0)
+    peer.send(peer.command(mav.MAV_CMD_NAV_TAKEOFF))
+    peer.send(peer.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1))
+    peer.send(peer.command(mav.MAV_CMD_NAV_TAKEOFF))
+    fly(clock, ap, ep, peer, 6.0)
+    assert acks(peer, mav.MAV_CMD_NAV_TAKEOFF) == [
+        mav.MAV_RESULT_TEMPORARILY_REJECTED,
+        mav.MAV_RESULT_ACCEPTED,
+    ]
+    modes = [h["mode"] for h in ap.history]
+    assert "TAKEOFF" in modes and modes[-1] == "HOLD"
+    start_z = -ap.vp.dynamics.ground_clearance_m
+    assert ap.truth()["p"][2] == pytest.approx(start_z - ap.cfg.mis_takeoff_alt, abs=0.1)
