@@ -59,6 +59,10 @@ class Config:
     Both solutions of a small or far tag may reproject far below the corner noise, making
     the plain ratio small though the pose is ambiguous; a floor near the corner noise
     (0.05-0.2 px on rendered frames, see bench_detector) makes such tags read as ambiguous."""
+    validate_output: bool = False
+    """Validate each Detections against the schema before publishing (about 1.5 ms per 50 tags
+    here, 10x the encoding). Off: the core's messages are valid by construction (its tests
+    validate them) and every receiver validates anyway (bad ones counted, never used)."""
     camera_info_timeout_s: float = 2.0
     """Timeout of each query for the latched CameraInfo (repeated every second until one arrives)."""
     map_timeout_s: float = 1.0

@@ -19,7 +19,7 @@ import yaml
 
 from services.detector.config import Config, load
 from services.detector.core import DetectorCore, DetectorStats, FrameError, frame_to_gray
-from tagvio import keys
+from tagvio import keys, wire
 from tagvio.bus import Bus
 from tagvio.camera_model import CameraModel, load_camera
 from tagvio.config import parse_overrides
@@ -154,7 +154,11 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
                     frame_seq=frame["seq"],
                     camera_name=frame["camera"],
                 )
-                pub.put(msg)
+                if cfg.validate_output:
+                    pub.put(msg)
+                else:
+                    pub.put_bytes(wire.encode(msg, check=False))
+                    bus.stats.tick("out:detections")
             except (TagvioError, ValueError) as err:
                 bus.stats.count("detect_error")
                 if bus.stats.counter("detect_error") == 1:

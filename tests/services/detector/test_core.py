@@ -311,7 +311,8 @@ def test_poses_on_rendered_map_frames_against_truth() -> None:
 
     Per detected tag, the best pose vs the truth T_CA = inv(T_WC) T_WA: for the XL and L tags
     (0.256 / 0.128 m) the median position error is below 0.3 % of the distance and the median
-    rotation error below 1 deg; the best solution is the right one for >= 95 % of them.
+    rotation error below 1 deg; the best solution is the right one for >= 95 % of them. Every
+    message validates against the schema (the service publishes without re-checking).
     """
     from tagvio.camera_model import load_camera
     from tagvio.geometry import invert
@@ -327,7 +328,9 @@ def test_poses_on_rendered_map_frames_against_truth() -> None:
     for x, y, h, yaw in [(1.2, 1.0, 1.0, 0.3), (2.5, 1.7, 1.2, 2.0), (3.6, 2.2, 1.4, -1.0)]:
         T_WC = transform(_rot(0.05, -0.08, yaw), [x, y, -h])
         T_CW = invert(T_WC)
-        for t in core.detect(r.render(T_WC), stamp_ns=1)["tags"]:
+        msg = core.detect(r.render(T_WC), stamp_ns=1)
+        wire.decode(wire.encode(msg), expect="tagvio.Detections/1")  # the service skips this check
+        for t in msg["tags"]:
             if seed_size_class(t["id"]) not in ("XL", "L"):
                 continue
             T_true = T_CW @ tag_map.get(t["id"]).T_WA
