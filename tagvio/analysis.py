@@ -339,7 +339,7 @@ _AXIS_SYMBOL = {"X": "e_x", "Y": "e_y", "Z": "e_z"}
 def _cell(w: Mapping[str, Any]) -> str:
     if w.get("mean_cm") is None:
         return "-"
-    return f"{w['mean_cm']:.1f} ± {w['std_cm']:.1f}"
+    return f"{w['mean_cm']:.2f} ± {w['std_cm']:.2f}"
 
 
 def thesis_table(rows: Sequence[Mapping[str, Any]], label: str = "Algorithm") -> str:
@@ -355,7 +355,7 @@ def thesis_table(rows: Sequence[Mapping[str, Any]], label: str = "Algorithm") ->
         lines.append(
             f"| {m.get('estimator')} | "
             + " | ".join(cells.get(n, "-") for n in names)
-            + f" | {'-' if sig is None else f'{sig:.1f}'} |"
+            + f" | {'-' if sig is None else f'{sig:.2f}'} |"
         )
     return "\n".join(lines)
 
@@ -395,7 +395,8 @@ def report_markdown(metrics: Mapping[str, Any], *, notes: Iterable[str] = ()) ->
         "",
         "## The thesis' metric (section 4.8)",
         "",
-        "EKF position minus setpoint in the stationary windows, mean ± standard deviation in cm; "
+        "EKF position minus setpoint in the stationary windows, mean ± standard deviation in cm "
+        "(two decimals: the simulated errors are below the thesis' 1 mm resolution); "
         "σ_e = standard deviation of the pooled error (tables 5-8).",
         "",
         thesis_table([m]),
@@ -456,11 +457,12 @@ def write_plots(data: FlightData, metrics: Mapping[str, Any], out_dir: Path) -> 
             ax.plot(ts, data.setpoint_p[:, k], "--", lw=1.0, color="tab:red", label="reference")
         ax.set_ylabel(f"{'xyz'[k]} [m]" + (" (down)" if k == 2 else ""))
         ax.grid(True, alpha=0.3)
-    if axes[0].get_legend_handles_labels()[0]:
-        axes[0].legend(loc="upper right", fontsize=8, ncol=4)
+    handles, labels = axes[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="lower center", fontsize=8, ncol=4, markerscale=6)
     axes[0].set_title(f"Position, {title}")
     axes[-1].set_xlabel("t [s] since the trajectory start")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     p = out_dir / "position.png"
     fig.savefig(p, dpi=110)
     plt.close(fig)
