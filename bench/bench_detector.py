@@ -4,7 +4,9 @@ Speed: frames of the seed 737-tag map rendered by tagvio.render.Renderer (qr01-p
 calibration, 2 DN noise) from 0.8-1.6 m; per configuration the bare
 ``pupil_apriltags.Detector.detect`` and ``DetectorCore.detect`` (detection + map filter +
 undistortion + both IPPE poses refined + the message dict) run interleaved on the same
-frames; ``ratio`` = core / bare medians (goal <= 1.10 at 720x480, decimate 2, 1 thread).
+frames; ``ratio`` = core / bare wall-time medians (goal <= 1.10 at 720x480, decimate 2, 1 thread);
+``ratio_cpu`` = the same with process CPU time, which waiting for a core on a shared,
+overloaded machine does not inflate.
 ``service_ms_p50`` is a real round trip: this process publishes a mono8 Frame through a
 Zenoh router to a ``tagvio run detector`` process and waits for its Detections, one frame
 at a time (encode + transport + decode + detect + encode + transport + decode);
@@ -109,20 +111,22 @@ def _time_pair(cfg: Config, camera: CameraModel, frames: list[np.ndarray], reps:
     tag_map = load_map(MAP)
     bare = _bare(cfg)
     core = DetectorCore(cfg, tag_map, camera)
-    tb, tc, ntags = [], [], []
+    tb, tc, cb, cc, ntags = [], [], [], [], []
     try:
         for img in frames:  # warm-up
             bare.detect(img)
             core.detect(img, stamp_ns=1)
         for _ in range(reps):
             for img in frames:
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 bare.detect(img)
-                t1 = time.perf_counter()
+                c1, t1 = time.process_time(), time.perf_counter()
                 msg = core.detect(img, stamp_ns=1)
-                t2 = time.perf_counter()
+                c2, t2 = time.process_time(), time.perf_counter()
                 tb.append((t1 - t0) * 1e3)
                 tc.append((t2 - t1) * 1e3)
+                cb.append((c1 - c0) * 1e3)
+                cc.append((c2 - c1) * 1e3)
                 ntags.append(len(msg["tags"]))
     finally:
         _dispose_pupil(bare)
@@ -135,6 +139,10 @@ def _time_pair(cfg: Config, camera: CameraModel, frames: list[np.ndarray], reps:
         "core_ms_p50": c,
         "ratio": c / b,
         "ratio_per_frame_p50": float(np.median(per)),
+        # CPU time of this process (all threads): immune to waiting for a core on a shared machine
+        "bare_cpu_ms_p50": float(np.median(cb)),
+        "core_cpu_ms_p50": float(np.median(cc)),
+        "ratio_cpu": float(np.median(cc) / np.median(cb)),
         "tags_per_frame": float(np.mean(ntags)),
         "n": len(tb),
     }
@@ -346,6 +354,9 @@ def run(quick: bool) -> dict[str, Any]:
         "core_ms_p50": head["core_ms_p50"],
         "ratio": head["ratio"],
         "ratio_per_frame_p50": head["ratio_per_frame_p50"],
+        "bare_cpu_ms_p50": head["bare_cpu_ms_p50"],
+        "core_cpu_ms_p50": head["core_cpu_ms_p50"],
+        "ratio_cpu": head["ratio_cpu"],
         "tags_per_frame": head["tags_per_frame"],
         **svc,
         "service_ratio": svc["service_ms_p50"] / head["bare_ms_p50"],
@@ -361,17 +372,20 @@ def table(res: dict[str, Any]) -> list[str]:
     lines = [
         f"720x480 decimate 2, 1 thread ({res['tags_per_frame']:.1f} tags/frame): bare pupil-apriltags "
         f"{res['bare_ms_p50']:.2f} ms, core {res['core_ms_p50']:.2f} ms, ratio {res['ratio']:.3f} "
-        f"(per-frame median {res['ratio_per_frame_p50']:.3f}; goal <= 1.10)",
+        f"(per-frame median {res['ratio_per_frame_p50']:.3f}; goal <= 1.10); CPU time: bare "
+        f"{res['bare_cpu_ms_p50']:.2f} ms, core {res['core_cpu_ms_p50']:.2f} ms, ratio {res['ratio_cpu']:.3f}",
         f"service round trip p50 {res['service_ms_p50']:.2f} ms (p99 {res['service_ms_p99']:.2f}), "
         f"in-service p50 {res['service_process_ms_p50']:.2f} ms (detect {res['service_detect_ms_p50']:.2f}), "
         f"round trip / bare {res['service_ratio']:.2f}, n={res['service_n']}",
         "",
-        f"{'size':>9} {'dec':>4} {'thr':>3} {'tags':>5} {'bare ms':>8} {'core ms':>8} {'ratio':>6}",
+        f"{'size':>9} {'dec':>4} {'thr':>3} {'tags':>5} {'bare ms':>8} {'core ms':>8} {'ratio':>6} "
+        f"{'bare cpu':>8} {'core cpu':>8} {'ratio':>6}",
     ]
     for g in res["grid"]:
         lines.append(
             f"{g['size']:>9} {g['decimate']:>4g} {g['threads']:>3} {g['tags_per_frame']:>5.1f} "
-            f"{g['bare_ms_p50']:>8.2f} {g['core_ms_p50']:>8.2f} {g['ratio']:>6.3f}"
+            f"{g['bare_ms_p50']:>8.2f} {g['core_ms_p50']:>8.2f} {g['ratio']:>6.3f} "
+            f"{g['bare_cpu_ms_p50']:>8.2f} {g['core_cpu_ms_p50']:>8.2f} {g['ratio_cpu']:>6.3f}"
         )
     pa = res["pose_accuracy"]
     lines += [
