@@ -323,6 +323,8 @@ def vision_pose(
     """A VisionPose/1 dict stamped with the detections' capture time (seq/source set by the caller)."""
     msg = header(VP, stamp_ns=int(det.get("stamp_ns", 0)), seq=int(det.get("seq", 0)), source=estimator)
     cov = np.asarray(out.cov, dtype=np.float64)
+    if out.valid and not (np.all(np.isfinite(out.p)) and np.all(np.isfinite(out.q))):
+        out.valid = False  # a diverged solve never leaves as a pose
     if out.valid:
         cov = 0.5 * (cov + cov.T)
         if not np.all(np.isfinite(cov)):

@@ -136,10 +136,16 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
         inbox: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=4)
 
         def on_det(msg: dict[str, Any], _key: str) -> None:
-            try:
-                inbox.put_nowait(msg)
-            except queue.Full:  # a slow estimator skips frames, never queues up latency
-                bus.stats.count("dropped")
+            while True:
+                try:
+                    inbox.put_nowait(msg)
+                    return
+                except queue.Full:  # a slow estimator skips the OLDEST frame, never queues latency
+                    try:
+                        inbox.get_nowait()
+                        bus.stats.count("dropped")
+                    except queue.Empty:
+                        pass
 
         info_key = keys.camera_info(vehicle, cfg.camera_name)
         bus.subscribe(info_key, svc.on_camera_info, expect="tagvio.CameraInfo/1")
