@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.sim.params import G, VehicleParams
-from services.sim.quat import F64, cross, norm3, qconj, qmul, qnorm, qrot, rot_to_q_fast
+from services.sim.quat import F64, clip, cross, norm3, qconj, qmul, qnorm, qrot, rot_to_q_fast
 
 _NAN3 = np.full(3, np.nan)
 
@@ -119,7 +119,7 @@ class PositionController:
             thr = min(max(thr, c.thr_min), c.thr_max)
         if not saturated:
             self.i_vel += Ki * e * dt
-            self.i_vel = np.clip(self.i_vel, -c.vel_i_limit, c.vel_i_limit)
+            self.i_vel = clip(self.i_vel, -c.vel_i_limit, c.vel_i_limit)
         yaw_sp = sp.yaw if math.isfinite(sp.yaw) else yaw
         return body_z_to_attitude(b3, yaw_sp), thr
 
@@ -166,7 +166,7 @@ class AttitudeController:
         rate = eq * self.gain
         if yaw_rate_ff:
             rate = rate + qrot(qconj(q))[:, 2] * yaw_rate_ff
-        return np.clip(rate, -self.rate_max, self.rate_max)
+        return clip(rate, -self.rate_max, self.rate_max)
 
 
 class RateController:
@@ -199,7 +199,7 @@ class RateController:
         self.prev_w = w.copy()
         e = rate_sp - w
         if integrate:
-            self.integ = np.clip(self.integ + self.I * e * dt, -self.i_lim, self.i_lim)
+            self.integ = clip(self.integ + self.I * e * dt, -self.i_lim, self.i_lim)
         alpha = self.P * e + self.integ - self.D * self.dw
         return self.J @ alpha + cross(w, self.J @ w)
 
@@ -242,4 +242,4 @@ class Mixer:
         if s < 1.0:
             self.saturated = True
         T = T + max(0.0, s) * yw
-        return np.clip(T / tm, 0.0, 1.0)
+        return clip(T / tm, 0.0, 1.0)

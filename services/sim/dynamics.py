@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.sim.params import G, VehicleParams
-from services.sim.quat import F64, qexp, qmul, qnorm
+from services.sim.quat import F64, clip, qexp, qmul, qnorm
 
 
 @dataclass
@@ -80,7 +80,7 @@ class Multirotor:
         """
         d = self.params.dynamics
         s = self.state
-        u = np.clip(motor_cmd, 0.0, 1.0)
+        u = clip(motor_cmd, 0.0, 1.0)
         alpha = 1.0 - math.exp(-dt / d.motor_time_constant_s)
         self.omega += alpha * (np.sqrt(u) * d.motor_omega_max_rad_s - self.omega)
         thrust, tx, ty, tz = (self.allocation @ (d.thrust_coeff * self.omega * self.omega)).tolist()

@@ -40,7 +40,7 @@ import numpy as np
 
 from services.sim.imu import ImuSample
 from services.sim.params import G
-from services.sim.quat import F64, qexp, qmul, qnorm, qrot, skew, wrap_pi, yaw_of
+from services.sim.quat import F64, clip, qexp, qmul, qnorm, qrot, skew, wrap_pi, yaw_of
 
 _E3G = np.array([0.0, 0.0, G])
 _I3 = np.eye(3)
@@ -409,8 +409,8 @@ class Ekf:
         x.p = x.p + dx[0:3]
         x.v = x.v + dx[3:6]
         x.q = qnorm(qmul(x.q, qexp(dx[6:9])))
-        x.ba = np.clip(x.ba + dx[9:12], -self.prm.acc_bias_lim, self.prm.acc_bias_lim)
-        x.bg = np.clip(x.bg + dx[12:15], -self.prm.gyro_bias_lim, self.prm.gyro_bias_lim)
+        x.ba = clip(x.ba + dx[9:12], -self.prm.acc_bias_lim, self.prm.acc_bias_lim)
+        x.bg = clip(x.bg + dx[12:15], -self.prm.gyro_bias_lim, self.prm.gyro_bias_lim)
         IKH = np.eye(15) - K @ H
         P = IKH @ P @ IKH.T + K @ Rm @ K.T
         return x, 0.5 * (P + P.T)

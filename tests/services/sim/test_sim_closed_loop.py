@@ -46,11 +46,11 @@ def test_hover_on_vo_then_vision_loss_failsafe(vehicle: str) -> None:
     Result: numbers as asserted; both commands ACCEPTED.
     """
     clock, ap, ep, peer = _takeoff(vehicle)
-    fly(clock, ap, ep, peer, 9.0, setpoint=HOVER)
+    fly(clock, ap, ep, peer, 8.0, setpoint=HOVER)
     assert acks(peer, mav.MAV_CMD_DO_SET_MODE) == [mav.MAV_RESULT_ACCEPTED]
     assert acks(peer, mav.MAV_CMD_COMPONENT_ARM_DISARM) == [mav.MAV_RESULT_ACCEPTED]
     assert ap.status()["mode"] == "OFFBOARD" and ap.armed
-    ekf_err, hover_err = _errors(ap, 5.0, 10.0)
+    ekf_err, hover_err = _errors(ap, 4.0, 9.0)
     rms = float(np.sqrt(np.mean(ekf_err**2)))
     print(f"{vehicle}: EKF error rms {rms * 100:.2f} cm, max {ekf_err.max() * 100:.2f} cm; "
           f"hover error rms {np.sqrt(np.mean(hover_err**2)) * 100:.1f} cm")  # fmt: skip
@@ -116,7 +116,7 @@ def test_yaw_rate_setpoint_then_nav_land() -> None:
     (4/6), the vehicle lands and disarms itself.
     """
     clock, ap, ep, peer = _takeoff("qr01")
-    fly(clock, ap, ep, peer, 4.0, setpoint=HOVER)
+    fly(clock, ap, ep, peer, 3.0, setpoint=HOVER)
     yaw0 = yaw_of(ap.truth()["q"])
     mask = 0b010111111000  # position + yaw rate; velocity, acceleration, yaw ignored
 
@@ -150,7 +150,7 @@ def test_hover_in_wind_leans_into_it() -> None:
     vector (body -z) leans towards -x, against the drag.
     """
     clock, ap, ep, peer = _takeoff("qr01", wind_mps=(2.0, 0.0, 0.0))
-    fly(clock, ap, ep, peer, 10.0, setpoint=HOVER)
+    fly(clock, ap, ep, peer, 8.0, setpoint=HOVER)
     tr = ap.truth()
     assert np.linalg.norm(tr["p"] - np.array(HOVER)) < 0.10
     thrust_dir = -qrot(tr["q"])[:, 2]  # thrust acts along body -z
