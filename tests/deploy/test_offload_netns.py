@@ -344,11 +344,16 @@ def test_simulated_flight_with_detection_offloaded(netns: Netns, tmp_path: Path)
     print("\nFLIGHT RESULTS " + json.dumps(res, indent=1))
     img, det, vo, truth = keys
     assert res[img]["encodings"] == ["jpeg"] and res[det]["n"] > 50 and res[vo]["valid"] > 50, res
-    lag_ms = res[truth]["lat_ms_p50"]
-    if lag_ms > 250:
+    if os.environ.get("TAGVIO_DEPLOY_RESULTS"):
+        Path(os.environ["TAGVIO_DEPLOY_RESULTS"]).with_suffix(".flight.json").write_text(
+            json.dumps(res, indent=1)
+        )
+    lag_ms, pose_ms = res[truth]["lat_ms_p50"], res[vo]["lat_ms_p50"]
+    if pose_ms > 200 and res[truth]["armed"] == 0:  # px4bridge drops poses older than max_age_s = 0.25 s
         pytest.skip(
             f"offload worked ({res[vo]['valid']} valid poses from {res[det]['n']} detections on the ground) but"
-            f" the simulator ran {lag_ms:.0f} ms behind real time, so the poses were stale at px4bridge and the"
-            f" vehicle could not arm (armed samples {res[truth]['armed']}, max height {res[truth]['max_height']} m)"
+            f" the simulator's stamps trailed real time by {lag_ms:.0f} ms (poses {pose_ms:.0f} ms old at p50), so"
+            " px4bridge dropped them as stale and the vehicle could not arm"
+            f" (armed samples {res[truth]['armed']}, max height {res[truth]['max_height']} m)"
         )
     assert res[truth]["armed"] > 0 and res[truth]["max_height"] > 0.5, res[truth]
