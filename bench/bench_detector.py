@@ -92,10 +92,12 @@ def _camera_poses(rng: np.random.Generator, n: int, h_lo: float, h_hi: float, ti
     return poses
 
 
-def _frames(camera: CameraModel, n: int, seed: int = 0) -> list[np.ndarray]:
+def _frames(
+    camera: CameraModel, n: int, seed: int = 0, h_lo: float = 0.8, h_hi: float = 1.6
+) -> list[np.ndarray]:
     tag_map = load_map(MAP)
     r = Renderer(tag_map, camera, Effects(noise_sigma=2.0), seed=seed)
-    return [r.render(T) for T in _camera_poses(np.random.default_rng(seed), n, 0.8, 1.6, 10.0)]
+    return [r.render(T) for T in _camera_poses(np.random.default_rng(seed), n, h_lo, h_hi, 10.0)]
 
 
 def _scaled(camera: CameraModel, width: int, height: int) -> CameraModel:
@@ -348,6 +350,14 @@ def run(quick: bool) -> dict[str, Any]:
                 grid.append(res)
                 if size == (720, 480) and dec == 2.0 and th == 1:
                     head = res
+    # fewer tags per frame (camera 0.35-0.5 m above the floor): the per-tag share of the overhead
+    near = _time_pair(Config(), cam720, _frames(cam720, nf, seed=1, h_lo=0.35, h_hi=0.5), reps)
+    near.update(size="720x480 near", decimate=2.0, threads=1)
+    grid.insert(1, near)
+    # the same frames without poses: what the detection + map filter + message alone cost
+    nopose = _time_pair(Config(poses=False), cam720, frames[(720, 480)], reps)
+    nopose.update(size="720x480 nopose", decimate=2.0, threads=1)
+    grid.insert(2, nopose)
     svc = _service_round_trip(frames[(720, 480)], cam720, 30 if quick else 100)
     out: dict[str, Any] = {
         "bare_ms_p50": head["bare_ms_p50"],
@@ -378,12 +388,12 @@ def table(res: dict[str, Any]) -> list[str]:
         f"in-service p50 {res['service_process_ms_p50']:.2f} ms (detect {res['service_detect_ms_p50']:.2f}), "
         f"round trip / bare {res['service_ratio']:.2f}, n={res['service_n']}",
         "",
-        f"{'size':>9} {'dec':>4} {'thr':>3} {'tags':>5} {'bare ms':>8} {'core ms':>8} {'ratio':>6} "
+        f"{'size':>14} {'dec':>4} {'thr':>3} {'tags':>5} {'bare ms':>8} {'core ms':>8} {'ratio':>6} "
         f"{'bare cpu':>8} {'core cpu':>8} {'ratio':>6}",
     ]
     for g in res["grid"]:
         lines.append(
-            f"{g['size']:>9} {g['decimate']:>4g} {g['threads']:>3} {g['tags_per_frame']:>5.1f} "
+            f"{g['size']:>14} {g['decimate']:>4g} {g['threads']:>3} {g['tags_per_frame']:>5.1f} "
             f"{g['bare_ms_p50']:>8.2f} {g['core_ms_p50']:>8.2f} {g['ratio']:>6.3f} "
             f"{g['bare_cpu_ms_p50']:>8.2f} {g['core_cpu_ms_p50']:>8.2f} {g['ratio_cpu']:>6.3f}"
         )
