@@ -160,6 +160,7 @@ class ObsSet:
     has_pose: NDArray[np.bool_]
     ambiguity: F64
     n_tags: int
+    q_WB: F64
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -168,7 +169,7 @@ class ObsSet:
         """Positions (N, 3) and quaternions (N, 4) of T_WB (rows without a pose are junk)."""
         if len(self) == 0:
             return np.zeros((0, 3)), np.zeros((0, 4))
-        return self.T_WB[:, :3, 3].copy(), rots_to_quats(self.T_WB[:, :3, :3])
+        return self.T_WB[:, :3, 3].copy(), self.q_WB
 
 
 class MapCache:
@@ -176,18 +177,71 @@ class MapCache:
 
     def __init__(self, tag_map: TagMap, frame_weight: tuple[float, ...]) -> None:
         self.tag_map = tag_map
-        self._entries: dict[int, tuple[float, float, F64, F64]] = {}
+        self._entries: dict[int, tuple[float, float, F64, F64, F64]] = {}
         for tag in tag_map:
+            T = np.asarray(tag.T_WA, dtype=np.float64)
             self._entries[tag.id] = (
                 tag.size,
                 size_weight(tag.size, frame_weight),
-                np.asarray(tag.T_WA, dtype=np.float64),
+                T,
                 tag.corners_world(),
+                rots_to_quats(T[None, :3, :3])[0],
             )
+        self._q_CB: tuple[bytes, F64] | None = None
 
-    def get(self, tag_id: int) -> tuple[float, float, F64, F64] | None:
-        """(size, weight, T_WA, corners_world) or None."""
+    def get(self, tag_id: int) -> tuple[float, float, F64, F64, F64] | None:
+        """(size, weight, T_WA, corners_world, q_WA) or None."""
         return self._entries.get(tag_id)
+
+    def q_CB(self, T_CB: F64) -> F64:
+        """Quaternion of T_CB (cached)."""
+        key = T_CB.tobytes()
+        if self._q_CB is None or self._q_CB[0] != key:
+            self._q_CB = (key, rots_to_quats(T_CB[None, :3, :3])[0])
+        return self._q_CB[1]
+
+
+def _hamilton_tensor() -> F64:
+    """G with (a ⊗ b)_i = sum_jk G_ijk a_j b_k for [w, x, y, z] quaternions."""
+    G = np.zeros((4, 4, 4))
+    e = np.eye(4)
+    for j in range(4):
+        for k in range(4):
+            G[:, j, k] = _qmul1(e[j], e[k])
+    return G
+
+
+def _qmul1(a: F64, b: F64) -> F64:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
+HAMILTON = _hamilton_tensor()
+_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def markley_mean(Q: F64, w: F64) -> F64:
+    """Markley's weighted quaternion mean (thesis eq. 16): top eigenvector of sum w q q^T, w >= 0.
+
+    Same result as tagvio.geometry.weighted_mean_quaternion (a test checks it), with one
+    symmetric 4x4 eigen-decomposition instead of scipy's Rotation machinery.
+    """
+    A = (Q * w[:, None]).T @ Q
+    _, V = np.linalg.eigh(A)
+    q = V[:, -1]
+    q = q / np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+_NONE = ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], float("inf"))
 
 
 def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
@@ -198,69 +252,66 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
     square's pose scales linearly with its size).
     """
     tags = det.get("tags") or []
-    rows = []
-    for t in tags:
-        e = cache.get(int(t["id"]))
-        if e is not None:
-            rows.append((int(t["id"]), e, t))
-    rows.sort(key=lambda r: r[0])
+    get = cache.get
+    rows = [(t, e) for t in tags if (e := get(int(t["id"]))) is not None]
+    if any(rows[i][0]["id"] > rows[i + 1][0]["id"] for i in range(len(rows) - 1)):
+        rows.sort(key=lambda r: r[0]["id"])
     n = len(rows)
-    ids = np.array([r[0] for r in rows], dtype=np.int64)
-    sizes = np.array([r[1][0] for r in rows], dtype=np.float64)
-    weights = np.array([r[1][1] for r in rows], dtype=np.float64)
-    T_WA = np.array([r[1][2] for r in rows]).reshape(n, 4, 4)
-    cw = np.array([r[1][3] for r in rows]).reshape(n, 4, 3)
-    und = np.full((n, 4, 2), np.nan)
-    ident = [1.0, 0.0, 0.0, 0.0]
-    zero3 = [0.0, 0.0, 0.0]
-    pl: list[list[float]] = []
-    ql: list[list[float]] = []
-    el: list[float] = []
-    scales: list[float] = []
-    amb = np.zeros(n)
-    missing: list[int] = []
-    und_l: list[Any] = []
-    for i, (_, _e, t) in enumerate(rows):
-        c = t.get("corners_undist_px")
-        if c is None:
-            missing.append(i)
-            c = _NAN4
-        und_l.append(c)
-    if n:
-        und = np.array(und_l, dtype=np.float64).reshape(n, 4, 2)
+    if n == 0:
+        z = np.zeros
+        return ObsSet(
+            z(0, np.int64), z(0), z(0), z((0, 4, 4)), z((0, 4, 3)), z((0, 4, 2)), z((0, 2, 4, 4)),
+            z((0, 2)), z((0, 4, 4)), z(0, bool), z(0), len(tags), z((0, 4)),
+        )  # fmt: skip
+    ids = np.array([t["id"] for t, _ in rows], dtype=np.int64)
+    sizes = np.array([e[0] for _, e in rows])
+    weights = np.array([e[1] for _, e in rows])
+    T_WA = np.array([e[2] for _, e in rows])
+    cw = np.array([e[3] for _, e in rows])
+    und_l = [t.get("corners_undist_px") for t, _ in rows]
+    missing = [i for i, c in enumerate(und_l) if c is None]
+    und = np.array([_NAN4 if c is None else c for c in und_l], dtype=np.float64).reshape(n, 4, 2)
+    if missing:
         und[missing] = np.nan
-    for i, (_, e, t) in enumerate(rows):
-        sd = t.get("size_m")
-        scales.append(e[0] / float(sd) if sd else 1.0)
-        poses = t.get("poses") or []
-        for k in range(2):
+    sols = []
+    for t, _ in rows:
+        poses = t.get("poses") or ()
+        for k in (0, 1):
             if k < len(poses):
-                pose = poses[k]
-                pl.append(pose["p"])
-                ql.append(pose["q"])
-                el.append(pose["reproj_err_px"])
+                pz = poses[k]
+                sols.append((pz["p"], pz["q"], pz["reproj_err_px"]))
             else:
-                pl.append(zero3)
-                ql.append(ident)
-                el.append(np.inf)
-        a = t.get("ambiguity_ratio")
-        if a is None:
-            e0, e1 = el[-2], el[-1]
-            a = e0 / e1 if np.isfinite(e1) and e1 > 0 else 0.0
-        amb[i] = a
-    ps = np.array(pl, dtype=np.float64).reshape(n, 2, 3) * np.array(scales).reshape(n, 1, 1)
-    qs = np.array(ql, dtype=np.float64).reshape(n, 2, 4)
-    errs = np.array(el, dtype=np.float64).reshape(n, 2)
+                sols.append(_NONE)
+    ps = np.array([s[0] for s in sols], dtype=np.float64).reshape(n, 2, 3)
+    qs = np.array([s[1] for s in sols], dtype=np.float64).reshape(n, 2, 4)
+    errs = np.array([s[2] for s in sols], dtype=np.float64).reshape(n, 2)
+    size_det = np.array([t.get("size_m") or 0.0 for t, _ in rows])
+    scale = np.where(size_det > 0, sizes / np.where(size_det > 0, size_det, 1.0), 1.0)
+    if np.any(scale != 1.0):
+        ps = ps * scale[:, None, None]
+    amb_l = [t.get("ambiguity_ratio") for t, _ in rows]
+    if any(a is None for a in amb_l):
+        fallback = np.where(
+            np.isfinite(errs[:, 1]) & (errs[:, 1] > 0),
+            errs[:, 0] / np.where(errs[:, 1] > 0, errs[:, 1], 1),
+            0.0,
+        )
+        amb = np.array([fallback[i] if a is None else a for i, a in enumerate(amb_l)], dtype=np.float64)
+    else:
+        amb = np.array(amb_l, dtype=np.float64)
+    qs = qs / np.linalg.norm(qs, axis=2, keepdims=True)
     T_CA = np.zeros((n, 2, 4, 4))
-    if n:
-        T_CA[:, :, :3, :3] = quats_to_rots(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
+    T_CA[:, :, :3, :3] = quats_to_rots(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
     T_CA[:, :, :3, 3] = ps
     T_CA[:, :, 3, 3] = 1.0
     has_pose = np.isfinite(errs[:, 0])
-    T_WB = np.zeros((n, 4, 4))
-    if n:
-        T_WB = T_WA @ invert_many(T_CA[:, 0]) @ T_CB
-    return ObsSet(ids, sizes, weights, T_WA, cw, und, T_CA, errs, T_WB, has_pose, amb, len(tags))
+    T_WB = T_WA @ invert_many(T_CA[:, 0]) @ T_CB
+    # body quaternions q_WB = q_WA ⊗ conj(q_CA) ⊗ q_CB without matrix -> quaternion conversions
+    q_WA = np.array([e[4] for _, e in rows])
+    q1 = np.einsum("ijk,nj,nk->ni", HAMILTON, q_WA, qs[:, 0] * _CONJ)
+    q_WB = np.einsum("ijk,nj,k->ni", HAMILTON, q1, cache.q_CB(T_CB))
+    q_WB *= np.where(q_WB[:, :1] < 0, -1.0, 1.0)
+    return ObsSet(ids, sizes, weights, T_WA, cw, und, T_CA, errs, T_WB, has_pose, amb, len(tags), q_WB)
 
 
 @dataclass

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from services.estimator.core import Estimator
-from tagvio.geometry import align_quaternion_signs, weighted_mean_position, weighted_mean_quaternion
+from services.estimator.core import Estimator, markley_mean
+from tagvio.geometry import align_quaternion_signs, weighted_mean_position
 
 F64 = NDArray[np.float64]
 
@@ -49,7 +49,7 @@ class Fir:
         w = self.weights[-k:]
         ps = np.array([b[1] for b in self.buf])
         qs = align_quaternion_signs(np.array([b[2] for b in self.buf]), self.buf[-1][2])
-        return weighted_mean_position(ps, w), weighted_mean_quaternion(qs, w)
+        return weighted_mean_position(ps, w), markley_mean(qs, w)
 
 
 class FirStage:

@@ -26,10 +26,11 @@ from services.estimator.core import (
     MapCache,
     PoseOut,
     candidates_of,
+    markley_mean,
     observations,
     vision_pose,
 )
-from tagvio.geometry import invert, weighted_mean_position, weighted_mean_quaternion
+from tagvio.geometry import invert, weighted_mean_position
 from tagvio.tagmap import TagMap
 
 F64 = NDArray[np.float64]
@@ -67,7 +68,15 @@ def small_angles(Q: F64, q: F64) -> F64:
     w1, v1 = Q[:, 0], Q[:, 1:]
     # (w1, v1) ⊗ (w0, -v0)
     w = w1 * w0 + v1 @ v0
-    v = -w1[:, None] * v0 + w0 * v1 - np.cross(v1, v0)
+    c = np.stack(
+        [
+            v1[:, 1] * v0[2] - v1[:, 2] * v0[1],
+            v1[:, 2] * v0[0] - v1[:, 0] * v0[2],
+            v1[:, 0] * v0[1] - v1[:, 1] * v0[0],
+        ],
+        axis=1,
+    )
+    v = -w1[:, None] * v0 + w0 * v1 - c
     return 2.0 * v * np.sign(np.where(w == 0, 1.0, w))[:, None]
 
 
@@ -104,7 +113,7 @@ class ThesisEstimator:
             P = np.array([c.p for c in keep])
             Q = np.array([c.q for c in keep])
             p = weighted_mean_position(P, w)
-            q = weighted_mean_quaternion(Q, w)
+            q = markley_mean(Q, w)
             out.valid, out.p, out.q, out.n_used = True, p, q, len(keep)
             out.cov = self._spread(P, Q, w, p, q)
             out.quality = int(np.clip(round(100 * (1 - np.exp(-len(keep) / 3.0))), 1, 100))
