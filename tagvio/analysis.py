@@ -331,6 +331,35 @@ def analyse(
     }
 
 
+def motion_split(data: FlightData, *, rest_mps: float = 0.05, moving_mps: float = 0.2) -> dict[str, Any]:
+    """VO position RMSE against truth at rest and in motion (extra.json, matrix tables; not metrics.json).
+
+    At rest: truth speed below ``rest_mps``; moving: above ``moving_mps``; both within the
+    flown span. Separates the estimator's noise (rest) from its lag (a FIR averages the last
+    frames: in motion it trails the truth by about half its length).
+    """
+    start, _end, land = flown_span(data)
+    v = (
+        data.vo_valid
+        & (data.vo_t >= data.t0_ns + int(start * 1e9))
+        & (data.vo_t <= data.t0_ns + int(land * 1e9))
+    )
+    if len(data.truth_t) < 2 or not v.any():
+        return {"rest_rmse_m": None, "moving_rmse_m": None, "rest_n": 0, "moving_n": 0}
+    tt = data.truth_t.astype(np.float64)
+    dt = np.diff(tt) / 1e9
+    speed = np.r_[0.0, np.linalg.norm(np.diff(data.truth_p, axis=0), axis=1) / np.where(dt > 0, dt, np.inf)]
+    sp = np.interp(data.vo_t[v].astype(np.float64), tt, speed)
+    e = np.linalg.norm(data.vo_p[v] - _interp_p(data.vo_t[v], data.truth_t, data.truth_p), axis=1)
+    rest, mov = e[sp < rest_mps], e[sp > moving_mps]
+    return {
+        "rest_rmse_m": _r(_rmse(rest)),
+        "moving_rmse_m": _r(_rmse(mov)),
+        "rest_n": len(rest),
+        "moving_n": len(mov),
+    }
+
+
 # --- report --------------------------------------------------------------------------------
 
 _AXIS_SYMBOL = {"X": "e_x", "Y": "e_y", "Z": "e_z"}
@@ -365,17 +394,22 @@ def _f(x: Any, fmt: str) -> str:
 
 
 def truth_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    """Markdown table of the errors against truth, availability and timings."""
+    """Markdown table of the errors against truth, availability and timings.
+
+    A row with an ``extra`` mapping (``vo_motion_split``) gets the VO RMSE at rest and moving.
+    """
+    split = any("extra" in m for m in rows)
     lines = [
         "| estimator | VO RMSE cm | VO max cm | VO rot RMSE deg | EKF RMSE cm | EKF max cm "
-        "| availability | latency p50/p99 ms | detector p50 ms | estimator p50 ms |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| availability | latency p50/p99 ms | detector p50 ms | estimator p50 ms |"
+        + (" VO RMSE at rest cm | VO RMSE moving cm |" if split else ""),
+        "|---|---|---|---|---|---|---|---|---|---|" + ("---|---|" if split else ""),
     ]
     for m in rows:
         vo, ekf, lat = m["vo"], m["ekf"], m["latency_ms"]
 
-        def cm(x: Any) -> str:
-            return "-" if x is None else f"{100 * x:.1f}"
+        def cm(x: Any, nd: int = 1) -> str:
+            return "-" if x is None else f"{100 * x:.{nd}f}"
 
         lines.append(
             f"| {m.get('estimator')} | {cm(vo['rmse_m'])} | {cm(vo['max_m'])} | {_f(vo['rot_rmse_deg'], '.2f')} "
@@ -383,6 +417,9 @@ def truth_table(rows: Sequence[Mapping[str, Any]]) -> str:
             f"| {_f(lat['p50'], '.1f')}/{_f(lat['p99'], '.1f')} | {_f(m['detector_ms']['p50'], '.2f')} "
             f"| {_f(m['estimator_ms']['p50'], '.2f')} |"
         )
+        if split:
+            ms = (m.get("extra") or {}).get("vo_motion_split") or {}
+            lines[-1] += f" {cm(ms.get('rest_rmse_m'), 2)} | {cm(ms.get('moving_rmse_m'), 2)} |"
     return "\n".join(lines)
 
 
@@ -548,7 +585,9 @@ def write_outputs(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
-    (out / "report.md").write_text(report_markdown(metrics, notes=notes))
+    extra = {"vo_motion_split": motion_split(data)}
+    (out / "extra.json").write_text(json.dumps(extra, indent=2) + "\n")
+    (out / "report.md").write_text(report_markdown({**metrics, "extra": extra}, notes=notes))
     write_plots(data, metrics, out / "plots")
 
 

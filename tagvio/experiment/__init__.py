@@ -61,6 +61,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         "--estimators", help=f"matrix estimators, comma-separated (default {','.join(MATRIX_ESTIMATORS)})"
     )
     ap.add_argument("--jobs", type=int, default=1, help="matrix runs in parallel (processes)")
+    ap.add_argument("--table", action="store_true", help="only rebuild DIR/matrix.md from the runs in DIR")
     ap.add_argument("--progress", action="store_true", help="log the simulated time every 10 s")
     ap.add_argument(
         "--replay",
@@ -110,18 +111,53 @@ def _matrix_job(args: tuple[str, str, int | None, str, bool]) -> dict[str, Any]:
         if cached.get("estimator") == est and cached.get("seed") == scn.seed:
             return cached
     try:
-        return run_one(scn, Path(out), live=live)
+        return with_extra(run_one(scn, Path(out), live=live), Path(out))
     except Exception as err:  # one failed flight must not lose the others
         log.exception("%s / %s failed", scn.name, est)
         return {**scn.info(), "error": f"{type(err).__name__}: {err}"}
+
+
+def with_extra(metrics: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """Metrics plus ``extra`` (extra.json, or computed from the run's recording) for the tables."""
+    from tagvio import analysis
+
+    f = run_dir / "extra.json"
+    if f.exists():
+        extra = json.loads(f.read_text())
+    else:
+        data = analysis.FlightData.from_messages(analysis.load_recording(run_dir / "recording.mcap"))
+        extra = {"vo_motion_split": analysis.motion_split(data)}
+        f.write_text(json.dumps(extra, indent=2) + "\n")
+    return {**metrics, "extra": extra}
+
+
+def write_matrix(out: Path, results: Sequence[dict[str, Any]]) -> str:
+    """matrix.json and matrix.md of some results; returns the markdown."""
+    from tagvio.analysis import matrix_table
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "matrix.json").write_text(json.dumps(list(results), indent=2) + "\n")
+    ok = [r for r in results if "error" not in r]
+    failed = [f"- {r['scenario']} / {r['estimator']}: {r['error']}" for r in results if "error" in r]
+    text = "# Estimator matrix\n\n" + matrix_table(ok) + "\n"
+    if failed:
+        text += "\n## Failed runs\n\n" + "\n".join(failed) + "\n"
+    (out / "matrix.md").write_text(text)
+    return text
+
+
+def table_from_runs(out: Path) -> str:
+    """Rebuild matrix.md from the run directories under ``out`` (``--table``)."""
+    results = []
+    for f in sorted(out.glob("*/*/metrics.json")):
+        results.append(with_extra(json.loads(f.read_text()), f.parent))
+    return write_matrix(out, results)
 
 
 def run_matrix(
     paths: Sequence[str], out: Path, estimators: Sequence[str], *, seed: int | None, jobs: int, live: bool
 ) -> list[dict[str, Any]]:
     """Every estimator on every scenario; writes matrix.md and matrix.json into ``out``."""
-    from tagvio.analysis import matrix_table
-
     jobs_args = []
     for path in paths:
         name = load_scenario(path).name
@@ -134,14 +170,7 @@ def run_matrix(
             results = pool.map(_matrix_job, jobs_args, chunksize=1)
     else:
         results = [_matrix_job(a) for a in jobs_args]
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "matrix.json").write_text(json.dumps(results, indent=2) + "\n")
-    ok = [r for r in results if "error" not in r]
-    failed = [f"- {r['scenario']} / {r['estimator']}: {r['error']}" for r in results if "error" in r]
-    text = "# Estimator matrix\n\n" + matrix_table(ok) + "\n"
-    if failed:
-        text += "\n## Failed runs\n\n" + "\n".join(failed) + "\n"
-    (out / "matrix.md").write_text(text)
+    write_matrix(out, results)
     return results
 
 
@@ -149,6 +178,9 @@ def main(argv: Sequence[str]) -> int:
     """Entry point of ``tagvio experiment``."""
     a = parse_args(argv)
     out = Path(a.out)
+    if a.table:
+        print(table_from_runs(out))
+        return 0
     if a.matrix:
         paths = a.scenarios or list(THESIS_SCENARIOS)
         ests = a.estimators.split(",") if a.estimators else list(MATRIX_ESTIMATORS)
