@@ -170,6 +170,7 @@ class Autopilot:
         self.failsafe: str | None = None
         self.history: list[dict[str, Any]] = []
         self.home = self.body.state.p.copy()
+        self.stored_params: dict[str, float] = {}  # PX4 parameters kept but not simulated
         self._rec_period_ns = round(1e9 / self.cfg.record_hz) if self.cfg.record_hz > 0 else 0
         self._next_rec_ns = 0
 

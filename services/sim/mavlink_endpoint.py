@@ -33,6 +33,8 @@ What it does, as PX4 (src/modules/mavlink/mavlink_receiver.cpp, src/lib/timesync
 - VISION_POSITION_ESTIMATE (#102): always NED, Euler angles, same stamping.
 - SET_POSITION_TARGET_LOCAL_NED: type_mask honoured (position, velocity, acceleration
   feed-forward, yaw, yaw rate), LOCAL_NED / LOCAL_FRD / BODY_NED frames.
+- PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET -> PARAM_VALUE for the PX4
+  parameters in px4params.py (EKF2_EV_*, COM_OF_LOSS_T, MAV_ODOM_LP, ...), INT32 bytewise.
 - COMMAND_LONG / COMMAND_INT -> COMMAND_ACK: DO_SET_MODE, COMPONENT_ARM_DISARM (21196 = force), NAV_LAND,
   NAV_TAKEOFF, SET_MESSAGE_INTERVAL, REQUEST_MESSAGE; anything else MAV_RESULT_UNSUPPORTED.
 - Streams ODOMETRY, ATTITUDE_QUATERNION, ATTITUDE, LOCAL_POSITION_NED, HIGHRES_IMU,
@@ -66,6 +68,7 @@ from services.sim.autopilot import (
 from services.sim.config import Config
 from services.sim.control import Setpoint
 from services.sim.ekf import VisionSample
+from services.sim.px4params import BY_NAME, PARAMS, decode_value, encode_value, param_id
 from services.sim.quat import euler_of, q_from_euler, qrot, yaw_of
 from services.sim.timesync import Timesync
 
@@ -123,6 +126,7 @@ class MavlinkEndpoint:
         self.peers: dict[tuple[int, int], dict[str, Any]] = {}
         self.mocap: list[VisionSample] = []
         self.last_vision: VisionSample | None = None
+        self._looped_back: VisionSample | None = None
 
     # -- bookkeeping ---------------------------------------------------------------------
 
@@ -204,6 +208,48 @@ class MavlinkEndpoint:
 
     def _on_heartbeat(self, m: Any, now: int, src: tuple[int, int]) -> bool:
         self.peers[src] = {"type": m.type, "autopilot": m.autopilot, "last_us": now}
+        return True
+
+    # -- parameters (px4params.py) --------------------------------------------------------
+
+    def _send_param(self, index: int) -> None:
+        p = PARAMS[index]
+        value = encode_value(p, p.get(self.ap))
+        self._send(self.mav.param_value_encode(p.name.encode(), value, p.type, len(PARAMS), index))
+
+    def _on_param_request_list(self, m: Any, now: int, src: tuple[int, int]) -> bool:
+        for i in range(len(PARAMS)):
+            self._send_param(i)
+        return True
+
+    def _on_param_request_read(self, m: Any, now: int, src: tuple[int, int]) -> bool:
+        name = param_id(m.param_id)
+        if m.param_index >= 0:
+            if m.param_index >= len(PARAMS):
+                self._count("param_unknown", f"index {m.param_index}")
+                return False
+            self._send_param(m.param_index)
+            return True
+        if name not in BY_NAME:
+            self._count("param_unknown", name)
+            return False
+        self._send_param(PARAMS.index(BY_NAME[name]))
+        return True
+
+    def _on_param_set(self, m: Any, now: int, src: tuple[int, int]) -> bool:
+        name = param_id(m.param_id)
+        p = BY_NAME.get(name)
+        if p is None:
+            self._count("param_unknown", name)
+            return False
+        value = decode_value(p, m.param_value, m.param_type)
+        if value is None:
+            self._count("param_bad_value", f"{name} type {m.param_type}")
+            self._send_param(PARAMS.index(p))  # PX4 answers with the unchanged value
+            return False
+        p.set(self.ap, value)
+        log.info("param %s = %s", name, value)
+        self._send_param(PARAMS.index(p))
         return True
 
     def _on_ping(self, m: Any, now: int, src: tuple[int, int]) -> bool:
@@ -486,6 +532,9 @@ class MavlinkEndpoint:
         )
 
     def _tx_odometry(self, now: int) -> None:
+        if self.ap.stored_params.get("MAV_ODOM_LP", 0) == 1:
+            self._tx_odometry_loopback()
+            return
         e = self.ap.ekf
         x = e.x
         if self.cfg.odometry_velocity_frame == "body_frd":
@@ -515,6 +564,22 @@ class MavlinkEndpoint:
                 100 if e.pos_valid() else 0,
             )
         )
+
+    def _tx_odometry_loopback(self) -> None:
+        """MAV_ODOM_LP = 1: PX4 streams the vision odometry it received (estimator VISION)."""
+        s = self.last_vision
+        if s is None or self._looped_back is s:
+            return
+        self._looped_back = s
+        nan = math.nan
+        q = [float(v) for v in s.q] if s.q is not None else [nan] * 4
+        self._send(
+            self.mav.odometry_encode(
+                s.t_us, mav.MAV_FRAME_LOCAL_FRD, mav.MAV_FRAME_BODY_FRD, *[float(v) for v in s.p], q,
+                nan, nan, nan, nan, nan, nan, [nan] * 21, [nan] * 21, s.reset_counter % 256,
+                mav.MAV_ESTIMATOR_TYPE_VISION, s.quality,
+            )
+        )  # fmt: skip
 
     def _tx_highres_imu(self, now: int) -> None:
         imu = self.ap.last_imu

@@ -114,7 +114,8 @@ def test_mavsdk_sees_px4_and_reads_position_and_attitude(live_sim: LiveSim) -> N
     """1. Close the vision loop (Truth -> ODOMETRY) for 4 s.
     2. MAVSDK (GROUND_STATION) on the GCS link: first_autopilot finds it, type PX4,
        flight mode HOLD, ON_GROUND; position and attitude telemetry arrive.
-    3. Send garbage over UDP to the onboard port.
+    3. MAVSDK's param plugin reads EKF2_EV_CTRL (15) and sets EKF2_EV_DELAY (50 ms).
+    4. Send garbage over UDP to the onboard port.
     Result: MAVSDK's position equals truth within 3 cm, attitude within 1 deg; the garbage
     is counted in the sim's Health and the sim keeps running.
     """
@@ -151,6 +152,18 @@ def test_mavsdk_sees_px4_and_reads_position_and_attitude(live_sim: LiveSim) -> N
         angle = 2 * math.degrees(math.acos(min(1.0, abs(float(q @ np.array(truth["q"]))))))
         assert angle < 1.0
         assert mode == "HOLD" and landed == "ON_GROUND"
+
+        # PX4 parameters through MAVSDK's param plugin (INT32 bytewise, as for PX4)
+        from mavsdk.plugins.param.param import Param
+
+        param = Param(system)
+        try:
+            assert param.get_param_int("EKF2_EV_CTRL") == 15
+            assert param.get_param_float("EKF2_EV_DELAY") == pytest.approx(0.0)
+            param.set_param_float("EKF2_EV_DELAY", 50.0)
+            assert param.get_param_float("EKF2_EV_DELAY") == pytest.approx(50.0)
+        finally:
+            param.destroy()
 
         health = live_sim.bus.subscribe_latest(keys.health(service="sim"), expect="tagvio.Health/1")
         live_sim.link.port.sendto(b"\x00garbage\xfd\x09", ("127.0.0.1", live_sim.onboard_local))

@@ -366,3 +366,52 @@ def test_hostile_field_values_never_crash() -> None:
         [mav.MAV_RESULT_DENIED],
         [mav.MAV_RESULT_ACCEPTED],
     )
+
+
+def _param_values(peer: Companion) -> dict[str, tuple[float, int]]:
+    return {m.param_id: (m.param_value, m.param_type) for m in peer.received if m.get_type() == "PARAM_VALUE"}
+
+
+def test_px4_parameters_read_and_set() -> None:
+    """PARAM_REQUEST_LIST lists the simulated PX4 parameters (INT32 bytewise, as PX4);
+    PARAM_SET changes the running autopilot (EKF2_EV_DELAY, EKF2_EV_CTRL, COM_OF_LOSS_T);
+    a wrong type is refused with the unchanged value; unknown names are counted;
+    MAV_ODOM_LP = 1 turns the ODOMETRY stream into the vision loopback (estimator VISION).
+    """
+    import struct
+
+    clock, ap, ep = make_sim()
+    peer = Companion(clock)
+    ep.receive(peer.pack(peer.mav.param_request_list_encode(1, 1)))
+    peer.take(ep.poll_outgoing())
+    values = _param_values(peer)
+    assert len(values) == 20 and values["EKF2_EV_DELAY"] == (0.0, 9)
+    ctrl_raw, ctrl_type = values["EKF2_EV_CTRL"]
+    assert ctrl_type == 6 and struct.unpack("<i", struct.pack("<f", ctrl_raw))[0] == 15
+
+    def int_bits(v: int) -> float:
+        return struct.unpack("<f", struct.pack("<i", v))[0]
+
+    peer.received.clear()
+    for msg in (
+        peer.mav.param_set_encode(1, 1, b"EKF2_EV_DELAY", 80.0, 9),
+        peer.mav.param_set_encode(1, 1, b"EKF2_EV_CTRL", int_bits(9), 6),
+        peer.mav.param_set_encode(1, 1, b"COM_OF_LOSS_T", 2.5, 9),
+        peer.mav.param_set_encode(1, 1, b"EKF2_EV_QMIN", 5.0, 9),  # wrong type: INT32 param
+        peer.mav.param_set_encode(1, 1, b"NO_SUCH_PARAM", 1.0, 9),
+        peer.mav.param_set_encode(1, 1, b"MAV_ODOM_LP", int_bits(1), 6),
+    ):
+        ep.receive(peer.pack(msg))
+    peer.take(ep.poll_outgoing())
+    assert ap.ekf.prm.ev_delay_ms == 80.0 and ap.ekf.prm.ev_ctrl == 9 and ap.cfg.com_of_loss_t == 2.5
+    assert (
+        ap.ekf.prm.ev_qmin == 0 and ep.counters["param_bad_value"] == 1 and ep.counters["param_unknown"] == 1
+    )
+    assert _param_values(peer)["EKF2_EV_DELAY"] == (80.0, 9)
+    tr = ap.truth()
+    peer.received.clear()
+    peer.send(peer.odometry(tr["p"] + 0.01, tr["q"], quality=77))
+    _run(clock, ap, ep, peer, 0.2)
+    odo = [m for m in peer.received if m.get_type() == "ODOMETRY"]
+    assert odo and all(m.estimator_type == mav.MAV_ESTIMATOR_TYPE_VISION for m in odo)
+    assert odo[0].quality == 77 and odo[0].x == pytest.approx(tr["p"][0] + 0.01, abs=1e-6)
