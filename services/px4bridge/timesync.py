@@ -22,12 +22,15 @@ backward trip seen in the window (taken from different round trips), and the hal
 their minimum (reported in Health as the uncertainty). This is the one-way minimum filter
 of network clock synchronisation (Paxson 1998; the convex-hull methods of Moon, Skelly and
 Towsley 1999 add a skew fit). A window of 10 s keeps clock drift small
-(20 ppm x 10 s = 0.2 ms); the skew itself is not estimated.
+(20 ppm x 10 s = 0.2 ms).
 
-If the bounds cross (max L > min U: a clock jump, or drift beyond the window's tolerance),
-the per-sample estimate of the lowest-RTT sample is used and counted (``crossed``); 5
-consecutive samples far (> jump_ns) from the estimate restart the window (autopilot reboot,
-NTP step), like PX4's MAX_CONSECUTIVE_HIGH_DEVIATION.
+If the bounds cross (max L > min U: the relative skew of the clocks moved the offset by more
+than the delay slack within the window, or a small step), the oldest samples are dropped until
+the rest agree (counted: ``crossed``), so the window adapts to the drift; 5 consecutive
+samples far (> jump_ns) from the estimate restart the window (autopilot reboot, NTP step),
+like PX4's MAX_CONSECUTIVE_HIGH_DEVIATION. Without a skew estimate the error grows by about
+skew x (age of the decisive samples) / 2: measured 0.1 ms at 20 ppm and 0.5 ms at 100 ppm
+with a 10 s window (tests/services/px4bridge, lockstep).
 """
 
 from __future__ import annotations
@@ -64,7 +67,7 @@ class TimesyncEstimator:
         self.max_rtt_ns = max_rtt_ns
         self.jump_ns = jump_ns
         self._samples: deque[TimesyncSample] = deque(maxlen=window)
-        self._offset_ns: float | None = None
+        self._offset_ns: int | None = None
         self._halfwidth_ns: float | None = None
         self._best_rtt_ns: int | None = None
         self._high_deviation = 0
@@ -86,7 +89,7 @@ class TimesyncEstimator:
         return len(self._samples) >= self.min_samples and self._offset_ns is not None
 
     @property
-    def offset_ns(self) -> float | None:
+    def offset_ns(self) -> int | None:
         """Current estimate of remote - local (ns), or None before the first sample."""
         return self._offset_ns
 
@@ -119,7 +122,7 @@ class TimesyncEstimator:
             return False
         sample = TimesyncSample(t3_local_ns, rtt, tc1_remote_ns - t3_local_ns, tc1_remote_ns - ts1_local_ns)
         if self.converged and self._offset_ns is not None:
-            mid = (sample.lo_ns + sample.hi_ns) / 2.0
+            mid = (sample.lo_ns + sample.hi_ns) // 2
             if abs(mid - self._offset_ns) > self.jump_ns + rtt / 2:
                 self._high_deviation += 1
                 if self._high_deviation < JUMP_CONSECUTIVE:
@@ -135,24 +138,27 @@ class TimesyncEstimator:
     def _update(self) -> None:
         lo = max(s.lo_ns for s in self._samples)
         hi = min(s.hi_ns for s in self._samples)
-        best = min(self._samples, key=lambda s: s.rtt_ns)
-        self._best_rtt_ns = best.rtt_ns
-        if lo <= hi:
-            self._offset_ns = (lo + hi) / 2.0
-            self._halfwidth_ns = (hi - lo) / 2.0
-        else:
+        if lo > hi:
+            # Inconsistent bounds: the clocks drifted apart by more than the delay slack over
+            # the window (relative skew), or one of them stepped. Drop the oldest samples until
+            # the rest agree: the window shortens to what the drift allows.
             self.crossed += 1
-            self._offset_ns = (best.lo_ns + best.hi_ns) / 2.0
-            self._halfwidth_ns = best.rtt_ns / 2.0
+            while lo > hi and len(self._samples) > 1:
+                self._samples.popleft()
+                lo = max(s.lo_ns for s in self._samples)
+                hi = min(s.hi_ns for s in self._samples)
+        self._best_rtt_ns = min(s.rtt_ns for s in self._samples)
+        self._offset_ns = (lo + hi) // 2  # integer ns: offsets reach 1.7e18 (UNIX vs boot time)
+        self._halfwidth_ns = (hi - lo) / 2.0
 
     def to_remote(self, local_ns: int) -> int | None:
         """A local time in the remote clock, or None before the first sample."""
         if self._offset_ns is None:
             return None
-        return round(local_ns + self._offset_ns)
+        return local_ns + round(self._offset_ns)  # int + int: no float rounding at 1e18 ns
 
     def to_local(self, remote_ns: int) -> int | None:
         """A remote time in the local clock, or None before the first sample."""
         if self._offset_ns is None:
             return None
-        return round(remote_ns - self._offset_ns)
+        return remote_ns - round(self._offset_ns)
