@@ -37,6 +37,7 @@ What it does, as PX4 (src/modules/mavlink/mavlink_receiver.cpp, src/lib/timesync
   parameters in px4params.py (EKF2_EV_*, COM_OF_LOSS_T, MAV_ODOM_LP, ...), INT32 bytewise.
 - COMMAND_LONG / COMMAND_INT -> COMMAND_ACK: DO_SET_MODE, COMPONENT_ARM_DISARM (21196 = force), NAV_LAND,
   NAV_TAKEOFF, SET_MESSAGE_INTERVAL, REQUEST_MESSAGE; anything else MAV_RESULT_UNSUPPORTED.
+- STATUSTEXT for commander events (armed, mode changes, failsafes, landed, disarmed).
 - Streams ODOMETRY, ATTITUDE_QUATERNION, ATTITUDE, LOCAL_POSITION_NED, HIGHRES_IMU,
   EXTENDED_SYS_STATE, SYS_STATUS at Config.stream_rates_hz. Outgoing ODOMETRY is PX4's:
   frame_id LOCAL_NED, time_usec = the estimate's IMU sample time, child_frame_id LOCAL_NED
@@ -127,6 +128,7 @@ class MavlinkEndpoint:
         self.mocap: list[VisionSample] = []
         self.last_vision: VisionSample | None = None
         self._looped_back: VisionSample | None = None
+        self._events_seen = len(ap.events.items)
 
     # -- bookkeeping ---------------------------------------------------------------------
 
@@ -471,8 +473,22 @@ class MavlinkEndpoint:
             if due is None or now >= due:
                 self._emit(name, now)
                 self._next_due[name] = now + period if due is None or now - due > period else due + period
+        self._tx_statustext()
         out, self._out = self._out, []
         return out
+
+    def _tx_statustext(self) -> None:
+        """Commander events (arming, mode changes, failsafes, landing) as STATUSTEXT, as PX4 does."""
+        items = self.ap.events.items
+        if self._events_seen > len(items):  # the bounded log was trimmed
+            self._events_seen = max(0, len(items) - 10)
+        for _, text in items[self._events_seen :]:
+            lowered = text.lower()
+            severity = mav.MAV_SEVERITY_INFO
+            if "lost" in lowered or "invalid" in lowered or "descend" in lowered:
+                severity = mav.MAV_SEVERITY_CRITICAL
+            self._send(self.mav.statustext_encode(severity, text[:50].encode()))
+        self._events_seen = len(items)
 
     def _emit(self, name: str, now: int) -> None:
         getattr(self, f"_tx_{name.lower()}")(now)

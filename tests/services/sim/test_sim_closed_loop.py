@@ -69,6 +69,9 @@ def test_hover_on_vo_then_vision_loss_failsafe(vehicle: str) -> None:
     cfg = ap.cfg
     assert cfg.ekf.noaid_tout_s <= t_fs - t_loss <= cfg.ekf.noaid_tout_s + cfg.com_pos_fs_delay + 0.2
     assert ap.truth()["on_ground"] and not ap.armed  # landed and disarmed itself
+    texts = [(m.severity, m.text) for m in peer.received if m.get_type() == "STATUSTEXT"]
+    assert (mav.MAV_SEVERITY_CRITICAL, "mode OFFBOARD -> DESCEND (local position invalid)") in texts
+    assert texts[-1][1] == "disarmed (landed)"
 
 
 @pytest.mark.slow
