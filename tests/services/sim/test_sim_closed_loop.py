@@ -43,7 +43,8 @@ def test_hover_on_vo_then_vision_loss_failsafe(vehicle: str) -> None:
     3. Stop VO (setpoints continue): the EKF dead-reckons and drifts away from truth,
        its position becomes invalid after EKF2_NOAID_TOUT, the commander switches to
        DESCEND (position-loss failsafe), the vehicle lands and disarms.
-    Result: numbers as asserted; both commands ACCEPTED.
+    4. VO resumes: the EKF restarts vision fusion with a reset and is back within 3 sigma.
+    Result: numbers as asserted; both commands ACCEPTED; STATUSTEXTs report the failsafe.
     """
     clock, ap, ep, peer = _takeoff(vehicle)
     fly(clock, ap, ep, peer, 8.0, setpoint=HOVER)
@@ -69,6 +70,10 @@ def test_hover_on_vo_then_vision_loss_failsafe(vehicle: str) -> None:
     cfg = ap.cfg
     assert cfg.ekf.noaid_tout_s <= t_fs - t_loss <= cfg.ekf.noaid_tout_s + cfg.com_pos_fs_delay + 0.2
     assert ap.truth()["on_ground"] and not ap.armed  # landed and disarmed itself
+    resets = ap.ekf.counters.ev_resets
+    fly(clock, ap, ep, peer, 1.0)  # vision is back: fusion restarts with a reset to vision
+    assert ap.ekf.counters.ev_resets == resets + 1
+    assert np.linalg.norm(ap.ekf_state()["p"] - ap.truth()["p"]) < 3 * SIGMA
     texts = [(m.severity, m.text) for m in peer.received if m.get_type() == "STATUSTEXT"]
     assert (mav.MAV_SEVERITY_CRITICAL, "mode OFFBOARD -> DESCEND (local position invalid)") in texts
     assert texts[-1][1] == "disarmed (landed)"
