@@ -24,6 +24,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -142,10 +143,13 @@ def solve_pose(
     with r the final residuals (M, 2).
     """
     big = 1e4 * scale
+    plain = loss == "none"
 
-    def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64, float]:
+    def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64 | None, float]:
         r, Xc = proj.residuals(R, t, X, U, W)
         front = Xc[:, 2] > 1e-6
+        if plain and front.all():  # the common case: no weights at all
+            return r, Xc, None, 0.5 * float(np.einsum("ij,ij->", r, r))
         s = np.sqrt((r * r).sum(axis=1))
         s = np.where(front, s, big)
         rho, w = _rho_w(s, loss, scale)
@@ -156,21 +160,23 @@ def solve_pose(
     lam = 1e-6
     for _ in range(max_iter):
         front = Xc[:, 2] > 1e-6
-        if front.sum() < 3:
+        if w is not None and (w > 0).sum() < 3:
             break
-        J = proj.jacobian(np.where(front[:, None], Xc, 1.0), W).reshape(-1, 6)
-        Jw = J * np.repeat(w, 2)[:, None]
+        J = proj.jacobian(Xc if w is None else np.where(front[:, None], Xc, 1.0), W).reshape(-1, 6)
+        Jw = J if w is None else J * np.repeat(w, 2)[:, None]
         H = Jw.T @ J
         g = Jw.T @ r.reshape(-1)
+        dH = np.diag(H) + 1e-12
         step_ok = False
         for _attempt in range(4):  # at the optimum no step helps: give up fast
-            A = H + lam * np.diag(np.diag(H) + 1e-12)
+            A = H.copy()
+            A.flat[::7] += lam * dH
             try:
                 d = -np.linalg.solve(A, g)
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            dR = exp_so3(d[3:])
+            dR = cv2.Rodrigues(d[3:])[0]
             R2 = dR @ R
             t2 = dR @ t + d[:3]
             r2, Xc2, w2, cost2 = evaluate(R2, t2)
@@ -377,7 +383,7 @@ class MultiTagEstimator:
             return finish(out)
         c2 = p.reject_px**2
 
-        def trunc_err2(hyp: F64, X: F64, U: F64, W: F64 | None) -> F64:
+        def trunc_err2(hyp: F64, X: F64, U: F64, W: F64 | None, cap: float = c2) -> F64:
             Xc = hyp[:, :3, :3] @ X.T + hyp[:, :3, 3:4]  # (H, 3, M)
             z = Xc[:, 2]
             zs = np.where(z > 1e-9, z, 1e-9)
@@ -385,7 +391,7 @@ class MultiTagEstimator:
             dv = proj.fy * Xc[:, 1] / zs + proj.cy - U[:, 1]
             if W is not None:
                 du, dv = W[:, 0, 0] * du + W[:, 0, 1] * dv, W[:, 1, 0] * du + W[:, 1, 1] * dv
-            return np.where(z > 1e-9, np.minimum(du * du + dv * dv, c2), c2)
+            return np.where(z > 1e-9, np.minimum(du * du + dv * dv, cap), cap)
 
         if n_u > p.max_score_tags:
             st = np.unique(np.linspace(0, n_u - 1, p.max_score_tags).round().astype(int))
@@ -400,12 +406,18 @@ class MultiTagEstimator:
             e2_best = e2[best]
         R0, t0v = hyp[best, :3, :3], hyp[best, :3, 3]
 
-        # 2. refinement on all usable corners. Fast path: when every corner is already
-        # within reject_px of the best hypothesis, plain least squares from it; if the
-        # result is still consistent there is nothing to reject and no robust stage runs.
+        # 2. refinement on all usable corners. Fast path: unless the best hypothesis already
+        # shows gross outliers, plain least squares from it; if every corner then fits within
+        # reject_px there is nothing to reject and no robust stage runs.
         r = None
         ls_done = False
-        if float(e2_best.max()) < c2:
+        gross2 = (10.0 * p.reject_px) ** 2
+        e2_full = (
+            e2_best
+            if float(e2_best.max()) < c2
+            else trunc_err2(hyp[best : best + 1], X, U, Wt, cap=gross2)[0]
+        )
+        if float(e2_full.max()) < gross2:
             R, t, r = solve_pose(proj, R0, t0v, X, U, loss="none", max_iter=p.max_iter, W=Wt)
             ls_done = float((r * r).sum(axis=1).max()) < c2
             if not ls_done:
