@@ -186,7 +186,7 @@ def solve_pose(
             lam *= 10
         if not step_ok:
             break
-        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-9
+        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7
         R, t, r, Xc, w, cost = R2, t2, r2, Xc2, w2, cost2
         lam = max(lam * 0.1, 1e-9)
         if done:
