@@ -43,7 +43,24 @@ def machine() -> dict[str, object]:
         "opencv": cv2.__version__,
         "platform": platform.platform(),
         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "loadavg_start": [round(x, 2) for x in os.getloadavg()],
     }
+
+
+def contract(results: dict[str, object]) -> None:
+    """Shape results.json to the issue's contract (in place), keeping each area's own figures.
+
+    ``detector.ratio`` is the service over bare pupil-apriltags (the area's own core over
+    bare ratio is kept as ``core_ratio``); ``pipeline`` has the 20 Hz run at its top level
+    (bench_pipeline does that itself); ``estimator`` is already ``{method: {"5", "30", "100"}}``.
+    """
+    det = results.get("detector")
+    if isinstance(det, dict) and "service_ms_p50" in det and "bare_ms_p50" in det and "core_ratio" not in det:
+        det["core_ratio"] = det.get("ratio")
+        det["ratio"] = det["service_ms_p50"] / det["bare_ms_p50"]
+    machine = results.get("machine")
+    if isinstance(machine, dict):
+        machine["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -70,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         results[area] = res
         lines += [f"## {area}", *mod.table(res), ""]
+    contract(results)
     Path(a.out).write_text(json.dumps(results, indent=2) + "\n")
     print("\n".join(lines))
     print(f"results: {a.out}")

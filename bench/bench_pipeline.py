@@ -186,6 +186,111 @@ def bare_ms(frames: list[np.ndarray], seconds: float) -> tuple[list[float], list
     return out, cpu
 
 
+def _med_us(fn: Any, n: int) -> dict[str, float]:
+    """Median wall and thread-CPU microseconds of ``fn()`` over ``n`` calls."""
+    w, c = [], []
+    for _ in range(n):
+        c0 = time.thread_time()
+        t0 = time.perf_counter()
+        fn()
+        w.append(time.perf_counter() - t0)
+        c.append(time.thread_time() - c0)
+    return {"wall_us": float(np.median(w) * 1e6), "cpu_us": float(np.median(c) * 1e6)}
+
+
+def hot_path(frames: list[np.ndarray], n: int) -> dict[str, Any]:
+    """In-process cost of each per-frame step outside the C detector, on the pipeline's frames.
+
+    Frame path (camera -> detector): FrameEncoder.encode (the pixel copy), wire.encode with
+    and without validation (msgpack copies the 345 kB into its buffer; validation unpacks it
+    again), Zenoh's ZBytes.to_bytes (the receive-side copy), wire.decode (msgpack copies the
+    bin again), frame_to_gray (a view), the detector's copy into its aligned image; then the
+    messages after it: the core's Python per frame (detect - bare), Detections and
+    VisionPose encode/decode, the estimator update (multitag), the bridge's ODOMETRY.
+    """
+    import zenoh
+
+    from bench.bench_detector import _bare, _dispose_pupil
+    from services.camera.core import FrameEncoder
+    from services.detector.config import Config
+    from services.detector.core import DetectorCore, frame_to_gray
+    from services.estimator.factory import make_estimator
+    from services.px4bridge.config import Config as BridgeConfig
+    from services.px4bridge.core import BridgeCore
+    from tagvio import wire
+    from tagvio.camera_model import load_camera
+    from tagvio.clock import WallClock
+    from tagvio.tagmap import load_map
+    from tagvio.vehicle import load_vehicle
+
+    cam = load_camera(CAM720)
+    tag_map = load_map(MAP)
+    img = frames[0]
+    enc = FrameEncoder("down", "mono8", False, 90)
+    fmsg = enc.encode(img, stamp_ns=time.time_ns(), seq=1, source="camera")
+    fbytes = wire.encode(fmsg)
+    z = zenoh.ZBytes(fbytes)
+    fdec = wire.decode(fbytes, "tagvio.Frame/1")
+    gray = frame_to_gray(fdec)
+    core = DetectorCore(Config(), tag_map, cam)
+    bare = _bare(Config())
+    est = make_estimator("multitag", tag_map, load_vehicle("qr01").T_BC, cam)
+    out: dict[str, Any] = {}
+    try:
+        out["frame_encode"] = _med_us(lambda: enc.encode(img, stamp_ns=1, seq=1, source="camera"), n)
+        out["frame_wire_encode_checked"] = _med_us(lambda: wire.encode(fmsg), n)
+        out["frame_wire_encode_unchecked"] = _med_us(lambda: wire.encode(fmsg, check=False), n)
+        out["zbytes_to_bytes"] = _med_us(z.to_bytes, n)
+        out["frame_wire_decode"] = _med_us(lambda: wire.decode(fbytes, "tagvio.Frame/1"), n)
+        out["frame_to_gray"] = _med_us(lambda: frame_to_gray(fdec), n)
+        buf = np.empty_like(gray)
+        out["image_copy"] = _med_us(lambda: np.copyto(buf, gray), n)
+        nd = max(5, n // 20)
+        out["bare_detect"] = _med_us(lambda: bare.detect(gray), nd)
+        out["core_detect"] = _med_us(lambda: core.detect(gray, stamp_ns=fmsg["stamp_ns"]), nd)
+        det = core.detect(gray, stamp_ns=fmsg["stamp_ns"], seq=1, frame_seq=1, camera_name="down")
+        raw = core.detect_raw(gray)
+        out["core_assemble"] = _med_us(
+            lambda: core.assemble(raw, width=gray.shape[1], height=gray.shape[0], stamp_ns=fmsg["stamp_ns"]),
+            nd,
+        )
+        dbytes = wire.encode(det)
+        out["detections_tags"] = len(det["tags"])
+        out["detections_bytes"] = len(dbytes)
+        out["detections_encode_checked"] = _med_us(lambda: wire.encode(det), n)
+        out["detections_encode_unchecked"] = _med_us(lambda: wire.encode(det, check=False), n)
+        out["detections_decode"] = _med_us(lambda: wire.decode(dbytes, "tagvio.Detections/1"), n)
+        ddec = wire.decode(dbytes, "tagvio.Detections/1")
+        out["estimate_multitag"] = _med_us(lambda: est.update(ddec, None), nd)
+        vo = est.update(ddec, None)
+        vo.update(seq=1, source="estimator-main")
+        vbytes = wire.encode(vo)
+        out["vision_pose_bytes"] = len(vbytes)
+        out["vision_pose_encode_checked"] = _med_us(lambda: wire.encode(vo), n)
+        out["vision_pose_encode_unchecked"] = _med_us(lambda: wire.encode(vo, check=False), n)
+        out["vision_pose_decode"] = _med_us(lambda: wire.decode(vbytes, "tagvio.VisionPose/1"), n)
+        bridge = BridgeCore(BridgeConfig(), WallClock())
+        vdec = wire.decode(vbytes, "tagvio.VisionPose/1")
+        from pymavlink.dialects.v20 import common as mavlink
+
+        ap = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        hb = ap.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_STANDBY
+        ).pack(ap)
+        bridge.receive(hb)  # bound and linked (timesync not converged: UNIX stamps, same encoding work)
+
+        def odometry() -> None:
+            vdec["stamp_ns"] = time.time_ns()  # each call a new pose
+            if not bridge.on_vision_pose(vdec):
+                raise RuntimeError("bridge dropped the pose")
+
+        out["bridge_vision_pose_to_odometry"] = _med_us(odometry, n)
+    finally:
+        core.close()
+        _dispose_pupil(bare)
+    return out
+
+
 class Stack:
     """The router and the services of one pipeline, as child processes."""
 
@@ -375,6 +480,7 @@ def run_pipeline(
     with tempfile.TemporaryDirectory(prefix="tagvio-bench-") as tmp:
         work = Path(tmp)
         frames = prepare_frames(work / "frames", n_frames)
+        hot = hot_path(frames, 50 if n_frames < 20 else 200)
         stack = Stack(work, profile_dir)
         old = os.environ.get("TAGVIO_ZENOH_CONNECT")
         os.environ["TAGVIO_ZENOH_CONNECT"] = stack.endpoint
@@ -475,7 +581,7 @@ def run_pipeline(
                 os.environ.pop("TAGVIO_ZENOH_CONNECT", None)
             else:
                 os.environ["TAGVIO_ZENOH_CONNECT"] = old
-    return {"runs": runs, "idle_cpu_pct": idle_cpu_pct}
+    return {"runs": runs, "idle_cpu_pct": idle_cpu_pct, "hot_path": hot}
 
 
 def run(quick: bool) -> dict[str, Any]:
@@ -536,6 +642,21 @@ def table(res: dict[str, Any]) -> list[str]:
             + f" | {r.get('detector_cpu_over_bare_cpu', float('nan')):.3f} |"
         )
     lines += cpu_lines
+    hp = res.get("hot_path")
+    if hp:
+        lines += [
+            "",
+            f"per-frame steps in one process ({hp['detections_tags']} tags; thread CPU us, wall us):",
+            "| step | CPU us | wall us |",
+            "|---|---:|---:|",
+        ]
+        for k, v in hp.items():
+            if isinstance(v, dict):
+                lines.append(f"| {k} | {v['cpu_us']:.0f} | {v['wall_us']:.0f} |")
+        lines.append(
+            f"Detections {hp['detections_bytes']} B, VisionPose {hp['vision_pose_bytes']} B; "
+            f"core/bare CPU {hp['core_detect']['cpu_us'] / hp['bare_detect']['cpu_us']:.3f}"
+        )
     if "idle_cpu_pct" in res:
         lines.append(
             "idle CPU % (no frames flowing): "

@@ -50,6 +50,11 @@ def make_map() -> Any:
     return build_map(tags, family=FAMILY, source=f"bench_scale {N_SIDE * N_SIDE} tags")
 
 
+def _clock() -> float:
+    """Thread CPU seconds: stage costs that a loaded, shared machine does not inflate."""
+    return time.thread_time()
+
+
 def _rss_mb() -> float:
     import psutil
 
@@ -59,9 +64,9 @@ def _rss_mb() -> float:
 def _median_us(fn: Any, n: int) -> float:
     t = []
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0 = _clock()
         fn()
-        t.append(time.perf_counter() - t0)
+        t.append(_clock() - t0)
     return float(np.median(t) * 1e6)
 
 
@@ -72,9 +77,9 @@ def load_figures(path: Path, reps: int) -> dict[str, Any]:
     times = []
     for _ in range(reps):
         gc.collect()
-        t0 = time.perf_counter()
+        t0 = _clock()
         m = load_map(path)
-        times.append(time.perf_counter() - t0)
+        times.append(_clock() - t0)
         del m
     gc.collect()
     rss0 = _rss_mb()
@@ -97,7 +102,7 @@ def load_figures(path: Path, reps: int) -> dict[str, Any]:
 def lookup_figures(tag_map: Any, n_ids: int, reps: int) -> dict[str, float]:
     """Per-frame map work for ``n_ids`` detected ids: get(), corners_world() for each."""
     rng = np.random.default_rng(1)
-    ids = rng.choice(tag_map.ids(), size=n_ids, replace=False).tolist() + [10**6, 10**6 + 1]  # 2 unknown
+    ids = [*rng.choice(tag_map.ids(), size=n_ids, replace=False).tolist(), 10**6, 10**6 + 1]  # 2 unknown
     return {
         "ids": n_ids,
         "get_us": _median_us(lambda: [tag_map.get(i) for i in ids], reps),
@@ -157,26 +162,26 @@ def view_figures(tag_map: Any, n_frames: int, n_tags: int) -> dict[str, Any]:
                     corners.mean(axis=1),
                     corners,
                 )
-                t0 = time.perf_counter()
+                t0 = _clock()
                 det = core.assemble(raw, width=cam.width, height=cam.height, stamp_ns=f.det["stamp_ns"])
-                t1 = time.perf_counter()
+                t1 = _clock()
                 data = wire.encode(det)
-                t2 = time.perf_counter()
+                t2 = _clock()
                 msg = wire.decode(data, "tagvio.Detections/1")
-                t3 = time.perf_counter()
+                t3 = _clock()
                 t["assemble"].append(t1 - t0)
                 t["det_encode"].append(t2 - t1)
                 t["det_decode"].append(t3 - t2)
                 for m, est in ests.items():
-                    t4 = time.perf_counter()
+                    t4 = _clock()
                     out = est.update(msg, None)
-                    t5 = time.perf_counter()
+                    t5 = _clock()
                     t[f"estimate:{m}"].append(t5 - t4)
                     if m == "multitag":
                         out["seq"], out["source"] = 1, "bench"
-                        t6 = time.perf_counter()
+                        t6 = _clock()
                         wire.encode(out)
-                        t["vo_encode"].append(time.perf_counter() - t6)
+                        t["vo_encode"].append(_clock() - t6)
                         n_out += int(out["valid"])
     finally:
         core.close()
@@ -201,17 +206,16 @@ def run(quick: bool) -> dict[str, Any]:
     out: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="tagvio-scale-") as tmp:
         path = Path(tmp) / "map10k.yaml"
-        t0 = time.perf_counter()
+        t0 = _clock()
         big = make_map()
-        t1 = time.perf_counter()
+        t1 = _clock()
         save_map(big, path)
-        t2 = time.perf_counter()
+        t2 = _clock()
         del big
         out["build_s"] = t1 - t0
         out["save_s"] = t2 - t1
-        reps = 1 if quick else 3
-        ten = load_figures(path, reps)
-        seed = load_figures(REPO / "configs" / "maps" / "seed-737.yaml", reps)
+        ten = load_figures(path, 1)
+        seed = load_figures(REPO / "configs" / "maps" / "seed-737.yaml", 1 if quick else 3)
     tag_map = ten.pop("map")
     seed_map = seed.pop("map")
     out["map10k"] = ten
