@@ -23,11 +23,25 @@ METHODS = ("jbo", "two-size", "iqr", "euc", "mean", "iqr+fir", "multitag")
 SIZES = (5, 30, 100)
 
 
+def _reference_op_us() -> float:
+    """CPU microseconds of one small numpy op (120x3 @ 3x3 + t): how loaded/slow the machine is.
+
+    About 1-2 us on an idle modern core; divide a method's CPU figure by it to compare runs.
+    """
+    X = np.random.default_rng(0).random((120, 3))
+    R, t = np.eye(3), np.ones(3)
+    c0 = time.process_time()
+    for _ in range(5000):
+        X @ R.T + t
+    return round((time.process_time() - c0) / 5000 * 1e6, 2)
+
+
 def run(quick: bool = False) -> dict[str, dict[str, float]]:
     """``{method: {"5": us, "30": us, "100": us}}`` medians per frame (wall, microseconds).
 
     ``cpu:<method>`` entries hold the same medians in process CPU time: on a shared,
     overloaded machine the wall figure includes time the process was not running.
+    ``reference_op`` is the CPU time of one small numpy op measured beside them.
     """
     from pathlib import Path
 
@@ -56,6 +70,7 @@ def run(quick: bool = False) -> dict[str, dict[str, float]]:
             if len(f.det["tags"]) == n:
                 frames.append(f)
         ekf = [{"stamp_ns": f.det["stamp_ns"], "p": f.T_WB[:3, 3].tolist()} for f in frames]
+        out.setdefault("reference_op", {})[str(n)] = _reference_op_us()
         for m in METHODS:
             est = make_estimator(m, tag_map, T_BC, cam)
             ms, cpu = [], []
@@ -73,9 +88,8 @@ def table(res: dict[str, dict[str, float]]) -> list[str]:
     """Markdown table: method x tags -> median microseconds per frame."""
     lines = ["| method | 5 tags (us) | 30 tags (us) | 100 tags (us) |", "|---|---:|---:|---:|"]
     for m, row in res.items():
-        lines.append(
-            f"| {m} | {row.get('5', float('nan')):.0f} | {row.get('30', float('nan')):.0f} | "
-            f"{row.get('100', float('nan')):.0f} |"
-        )
+        fmt = ".2f" if m == "reference_op" else ".0f"
+        cells = " | ".join(format(row.get(k, float("nan")), fmt) for k in ("5", "30", "100"))
+        lines.append(f"| {m} | {cells} |")
     lines.append(f"(goal: multitag <= 1000 us at 30 tags; {time.strftime('%H:%M UTC', time.gmtime())})")
     return lines
