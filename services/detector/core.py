@@ -87,6 +87,7 @@ _DET_DTYPE = np.dtype(
 
 # Unit tag corners (tag_corners_local(2)[:, :2]): the C library's det->p order.
 _UNIT = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
+_UNIT3 = np.concatenate([_UNIT, np.zeros((4, 1))], axis=1)  # tag_corners_local(2)
 
 
 class FrameError(TagvioError):
@@ -447,7 +448,7 @@ def refine_poses(R: F64, t: F64, obj: F64, obs: F64, K: F64, iters: int = 2) -> 
     Args:
         R: (M, 3, 3) rotations R_CA.
         t: (M, 3) translations, m.
-        obj: (M, 4, 3) object points in the tag frame, m.
+        obj: (M, 4, 3) or (4, 3) object points in the tag frame, m.
         obs: (M, 4, 2) observed undistorted pixels.
         K: (3, 3) intrinsics.
         iters: Gauss-Newton iterations (0 = none).
@@ -738,28 +739,26 @@ class DetectorCore:
     ) -> tuple[NDArray[np.bool_], dict[int, tuple[list[dict[str, Any]], float]]]:
         """Both IPPE poses (best first) of the sized tags; index -> (poses, ambiguity_ratio)."""
         idx = np.flatnonzero(sized)
-        R, t_unit, ok = ippe_square(xn[idx])
-        half = sizes[idx] / 2.0
-        t = t_unit * half[:, None, None]
+        every = len(idx) == len(sized)
+        R, t, ok = ippe_square(xn if every else xn[idx])
+        obs = undist if every else undist[idx]
         mm = len(idx)
-        half2 = np.repeat(half, 2)
-        obj = np.zeros((2 * mm, 4, 3))
-        obj[:, :, :2] = _UNIT[None] * half2[:, None, None]
         with np.errstate(all="ignore"):
             if not ok.all():  # degenerate quads: any finite start, dropped below
                 R = np.where(ok[:, None, None, None], R, np.eye(3))
                 t = np.where(ok[:, None, None], t, np.array([0.0, 0.0, 1.0]))
-            # both solutions of every tag as one batch of 2M poses
+            # both solutions of every tag as one batch of 2M poses, refined as tags of half-size 1
+            # (the projection of a tag of half-size h at t equals that of a unit tag at t / h)
             Rr, tr, err = refine_poses(
                 R.reshape(-1, 3, 3),
                 t.reshape(-1, 3),
-                obj,
-                np.repeat(undist[idx], 2, axis=0),
+                _UNIT3,
+                np.repeat(obs, 2, axis=0),
                 cam.K,
                 self.config.refine_iters,
             )
             q_l = rot_to_quat_batch(Rr).reshape(mm, 2, 4).tolist()
-        t = tr.reshape(mm, 2, 3)
+        t = tr.reshape(mm, 2, 3) * (sizes[idx] / 2.0)[:, None, None]
         err = err.reshape(mm, 2)
         ok &= (t[:, :, 2] > 0.0).all(axis=1) & np.isfinite(err).all(axis=1)
         t_l = t.tolist()
