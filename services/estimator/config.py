@@ -188,6 +188,8 @@ def translate_seed(values: dict[str, Any], source: str) -> dict[str, Any]:
       map to ``iqr``); ``fir`` true/1/2 -> ``+fir`` (2, the EKF FIR, becomes the standard FIR).
     - ``iqr_boundaries`` -> ``iqr_quantile``; the other seed names keep their meaning.
     - ``tag_ids``/``tags_locations_*`` present -> ``map`` = this file.
+    - a V0/V1 file (map and extrinsics only, no filter or averaging keys) -> ``jbo``, the
+      one-tag behaviour of those versions; with averaging keys but no filter -> ``mean``.
     Non-seed documents pass through unchanged.
     """
     seed_keys = {
@@ -254,7 +256,16 @@ def translate_seed(values: dict[str, Any], source: str) -> dict[str, Any]:
                 if values.get("euc_dist_filter"):
                     parts.append("euc")
             if not parts:
-                parts = ["mean"]
+                era_v2_plus = {
+                    "iqr_filter",
+                    "just_two_size",
+                    "euc_dist_filter",
+                    "frame_weight",
+                    "fir",
+                    "fir_weight",
+                }
+                # a V0/V1 file (no filtering or averaging keys at all) ran on one tag: jbo
+                parts = ["mean"] if era_v2_plus & set(values) else ["jbo"]
         fir = values.get("fir", False)
         if fir is True or (isinstance(fir, int) and not isinstance(fir, bool) and fir in (1, 2)):
             parts.append("fir")

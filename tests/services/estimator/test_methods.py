@@ -271,6 +271,10 @@ def test_seed_files_translate(tmp_path):
     )
     assert c1545.estimator == "iqr+fir"
     assert c1545.params["iqr_quantile"] == 0.125 and c1545.params["fir_weight"] == [1, 1, 1, 1, 1]
+    c513 = load_config(
+        Config, REPO / "configs/maps/seed-513.yaml", translate=translate_seed, ignore=SEED_IGNORED
+    )
+    assert c513.estimator == "jbo"  # a V0/V1-era file: one tag
     v4 = tmp_path / "v4.yaml"
     v4.write_text(
         "node:\n  ros__parameters:\n    limit_to_big_sizes: 2\n    outliers_filter_choice: 2\n    fir: 1\n"
