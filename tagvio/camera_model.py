@@ -87,7 +87,7 @@ class CameraModel:
             px, _ = cv2.fisheye.projectPoints(pts, zero, zero, self.K, self.D)
         else:
             px, _ = cv2.projectPoints(pts, zero, zero, self.K, self.D)
-        return px.reshape(-1, 2)
+        return np.asarray(px, dtype=np.float64).reshape(-1, 2)
 
     def distort_normalized(self, xy: ArrayLike) -> NDArray[np.float64]:
         """Distorted pixels (N, 2) of ideal normalized coordinates (N, 2) = (x/z, y/z)."""
@@ -107,7 +107,7 @@ class CameraModel:
         else:
             out = (px - self.K[:2, 2]) / np.array([self.fx, self.fy])
             return out.reshape(-1, 2)
-        return out.reshape(-1, 2)
+        return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
     def undistort_pixels(self, pixels: ArrayLike) -> NDArray[np.float64]:
         """Undistorted pixels (N, 2) in the same K: what an ideal pinhole would have seen."""
@@ -176,8 +176,8 @@ def parse_camera(doc: Any, source: str = "<memory>") -> CameraModel:
     if not isinstance(doc, dict):
         raise CameraError(f"{source}: a camera file must be a YAML mapping")
     try:
-        width = int(doc.get("image_width", doc.get("width", 0)))
-        height = int(doc.get("image_height", doc.get("height", 0)))
+        width = int(doc.get("image_width", doc.get("width")) or 0)
+        height = int(doc.get("image_height", doc.get("height")) or 0)
         K = _matrix(doc["camera_matrix"], 3, 3, "camera_matrix")
         model_name = str(doc.get("distortion_model", "plumb_bob"))
         model_name = _ALIASES.get(model_name, model_name)
@@ -191,9 +191,10 @@ def parse_camera(doc: Any, source: str = "<memory>") -> CameraModel:
         raise CameraError(
             f"{source}: distortion_model {model_name!r} not supported; use {' or '.join(MODELS)}"
         )
+    model: DistortionModel = "equidistant" if model_name == "equidistant" else "plumb_bob"
     return CameraModel(
-        width=width, height=height, K=K, D=D, model=model_name, name=str(doc.get("camera_name", "camera"))
-    )  # type: ignore[arg-type]
+        width=width, height=height, K=K, D=D, model=model, name=str(doc.get("camera_name", "camera"))
+    )
 
 
 def _read_opencv_storage(path: Path) -> dict[str, Any]:

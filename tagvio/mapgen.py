@@ -20,6 +20,7 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -106,7 +107,7 @@ def rasterize(tag_map: TagMap, width: float, height: float, dpm: float) -> NDArr
     return np.clip(canvas * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def write_outputs(tag_map: TagMap, out: Path, width: float, height: float, dpm: float) -> dict[str, object]:
+def write_outputs(tag_map: TagMap, out: Path, width: float, height: float, dpm: float) -> dict[str, Any]:
     """Write map.yaml, map.png (with its physical resolution) and map.pdf into ``out``."""
     from PIL import Image
 

@@ -10,6 +10,7 @@ import ctypes
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,7 +67,7 @@ def _lib() -> ctypes.CDLL:
 
 
 @cache
-def _family_ptr(name: str) -> ctypes.c_void_p:
+def _family_ptr(name: str) -> Any:
     from pupil_apriltags.bindings import _ApriltagFamily
 
     if name not in FAMILIES:

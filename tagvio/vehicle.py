@@ -72,7 +72,7 @@ def load_vehicle(name_or_path: str | Path) -> Vehicle:
             raise ValueError("offset_camera_body needs 3 numbers")
     except (TypeError, ValueError) as err:
         raise ConfigError(f"{where}: camera: {err}") from err
-    T_CB = transform_cam_body_seed(*angles, offset)
+    T_CB = transform_cam_body_seed(angles[0], angles[1], angles[2], offset)
     known = {"name", "mass_kg", "size_m", "camera"}
     return Vehicle(
         name=str(doc.get("name", path.stem)),
