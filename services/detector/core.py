@@ -749,14 +749,18 @@ class DetectorCore:
                 t = np.where(ok[:, None, None], t, np.array([0.0, 0.0, 1.0]))
             # both solutions of every tag as one batch of 2M poses, refined as tags of half-size 1
             # (the projection of a tag of half-size h at t equals that of a unit tag at t / h)
-            Rr, tr, err = refine_poses(
-                R.reshape(-1, 3, 3),
-                t.reshape(-1, 3),
-                _UNIT3,
-                np.repeat(obs, 2, axis=0),
-                cam.K,
-                self.config.refine_iters,
-            )
+            try:
+                Rr, tr, err = refine_poses(
+                    R.reshape(-1, 3, 3),
+                    t.reshape(-1, 3),
+                    _UNIT3,
+                    np.repeat(obs, 2, axis=0),
+                    cam.K,
+                    self.config.refine_iters,
+                )
+            except np.linalg.LinAlgError:  # a singular normal matrix: no poses this frame, corners still out
+                self.stats.pose_failed += mm
+                return np.zeros(len(sized), dtype=bool), {}
             q_l = rot_to_quat_batch(Rr).reshape(mm, 2, 4).tolist()
         t = tr.reshape(mm, 2, 3) * (sizes[idx] / 2.0)[:, None, None]
         err = err.reshape(mm, 2)

@@ -120,6 +120,7 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
 
         threading.Thread(target=query_info, name="detector-camera-info", daemon=True).start()
         seen: dict[str, int] = {}
+        size: tuple[int, int] | None = None
         log.info(
             "detector %s: %s on %s, map %s, camera %s",
             bus.source,
@@ -136,11 +137,12 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
                     have_info.set()
                 except TagvioError as err:
                     bus.bad_input(info_key, WireError(f"unusable CameraInfo: {err}", kind="camera_info"))
-            _state(bus, core)
+            _state(bus, core, size)
             frame = sub.recv(timeout=0.2)
             if frame is None:
                 continue
             t0 = time.perf_counter()
+            size = (frame["width"], frame["height"])
             try:
                 gray = frame_to_gray(frame)
             except FrameError as err:
@@ -176,9 +178,14 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
     return 0
 
 
-def _state(bus: Bus, core: DetectorCore) -> None:
-    if core.camera is None:
+def _state(bus: Bus, core: DetectorCore, size: tuple[int, int] | None) -> None:
+    cam = core.camera
+    if cam is None:
         bus.stats.set_state("degraded", "no CameraInfo yet: corners not undistorted, no poses")
+    elif size is not None and size != (cam.width, cam.height):
+        bus.stats.set_state(
+            "degraded", f"frames {size[0]}x{size[1]} but CameraInfo {cam.width}x{cam.height}: no poses"
+        )
     elif core.tag_map is None and core.config.tag_size <= 0.0:
         bus.stats.set_state("degraded", "no map and no tag_size: no poses")
     else:
