@@ -18,7 +18,8 @@ Zenoh router (if this machine hosts it) and an optional ``until`` condition. ``t
    ``timeout_s``, or on SIGINT/SIGTERM: the signal is forwarded to every service (router last),
    each gets ``stop_timeout_s`` to exit, then its process group is killed. A second Ctrl-C
    kills at once. Exit code 0 on a requested stop or a met ``until``, 1 if a service kept
-   failing (``max_restarts``) or the timeout passed first.
+   failing (``max_restarts``) or the timeout passed first. If ``tagvio up`` itself is killed
+   (SIGKILL, a crash), the kernel kills its children (Linux PR_SET_PDEATHSIG): no orphans.
 
 A service whose module does not exist yet (``services/<name>/service.py``) is skipped with
 a message (``optional: false`` entries make that an error).
@@ -353,10 +354,14 @@ except OSError:  # not Linux/glibc: children are still stopped by process group
     _LIBC = None
 
 
-def _child_setup() -> None:
-    # Runs in the child between fork and exec: die with the supervisor, even on SIGKILL.
-    if _LIBC is not None:
-        _LIBC.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+def _die_with_parent(sig: int) -> Callable[[], None]:
+    """A preexec_fn: the child gets ``sig`` when the supervisor dies, even by SIGKILL (Linux)."""
+
+    def setup() -> None:  # runs in the child between fork and exec: prctl only, no Python state
+        if _LIBC is not None:
+            _LIBC.prctl(_PR_SET_PDEATHSIG, sig)
+
+    return setup
 
 
 def _describe_exit(code: int) -> str:
@@ -477,7 +482,10 @@ class Supervisor:
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             process_group=0,
-            preexec_fn=_child_setup,  # prctl only: no Python state touched
+            # if tagvio up itself dies (SIGKILL, crash) nothing may survive it: SIGKILL, because a
+            # graceful exit could wait on a router that is going away at the same moment (seen in
+            # tests); the normal stop path (Ctrl-C, SIGTERM, until) is the graceful one
+            preexec_fn=_die_with_parent(signal.SIGKILL),
         )
         child.started_at = time.monotonic()
         child.next_start = None

@@ -209,3 +209,33 @@ def test_stack_errors_name_the_file_and_key(tmp_path: Path) -> None:
         load_stack(p, overrides=["viz.rate=3"])
     st = load_stack(p, overrides=["camera.rate_hz=5"], vehicle="uav3")
     assert st.services[0].args == ("--set", "rate_hz=5") and st.services[0].vehicle == "uav3"
+
+
+@pytest.mark.slow
+def test_children_die_with_a_killed_supervisor(tmp_path: Path) -> None:
+    """Steps: start router + toy a; kill -9 tagvio up itself (no chance to clean up).
+
+    Result: the kernel kills the children (PR_SET_PDEATHSIG): no orphans.
+    """
+    port = free_port()
+    stack = write_stack(
+        tmp_path, {"router": {"listen": f"tcp/127.0.0.1:{port}"}, "services": {"a": toy("a")}}
+    )
+    up = UpProcess("--stack", str(stack))
+    try:
+        up.expect(r"all 1 services report Health", timeout=40)
+        pids = [c.pid for c in psutil.Process(up.proc.pid).children(recursive=True)]
+        assert len(pids) >= 2
+        names = {
+            c.pid: " ".join(c.cmdline()[2:6]) for c in psutil.Process(up.proc.pid).children(recursive=True)
+        }
+        up.proc.kill()
+        up.proc.wait()
+        t_kill = time.monotonic()
+        deadline = time.monotonic() + 15
+        while any(pid_alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        print(f"children gone {time.monotonic() - t_kill:.1f} s after the supervisor was killed")
+        assert [names.get(p, p) for p in pids if pid_alive(p)] == []
+    finally:
+        up.stop()
