@@ -44,6 +44,9 @@ class Config:
         trajectory_rate_hz: how often the trajectory line strips are re-logged.
         trajectory_max_points: points kept per trajectory (halved by decimation when full).
         cov_sigma: covariance ellipsoid radius in standard deviations.
+        nice: added to the process's scheduling niceness at start (``os.nice``): the view
+            yields the CPU to the pose path (camera, detector, estimator, px4bridge) when they
+            share a machine. 0 leaves it unchanged.
         queue_max: messages buffered between the subscriber callbacks and the logging
             thread; beyond it the oldest are dropped (counted ``dropped_queue``).
     """
@@ -70,6 +73,7 @@ class Config:
     trajectory_max_points: int = 4000
     cov_sigma: float = 3.0
     queue_max: int = 2000
+    nice: int = 10
 
     def __post_init__(self) -> None:
         if self.image_rate_hz < 0 or self.trajectory_rate_hz <= 0:
@@ -78,6 +82,8 @@ class Config:
             raise ValueError("image_jpeg_quality must be in 0..100")
         if self.trajectory_max_points < 2 or self.queue_max < 1 or self.texture_px < 1:
             raise ValueError("trajectory_max_points >= 2, queue_max >= 1, texture_px >= 1")
+        if not 0 <= self.nice <= 19:
+            raise ValueError("nice must be in 0..19")
         if self.rrd_segment_s < 0:
             raise ValueError("rrd_segment_s must be >= 0")
         if self.cov_sigma <= 0:

@@ -331,6 +331,7 @@ class VizLogger:
         self._vo_names: list[str] = []
         self._body_estimator = self.config.body_estimator
         self._camera_logged = False
+        self._pending_overlays: dict[int, list[dict[str, Any]]] = {}
 
     # -- helpers ------------------------------------------------------------------------
 
@@ -511,7 +512,12 @@ class VizLogger:
         """The image, at most ``image_rate_hz`` by capture time; False if skipped."""
         cfg = self.config
         stamp = int(msg["stamp_ns"])
-        if not cfg.images or cfg.image_rate_hz <= 0 or stamp - self._last_image_ns < 1e9 / cfg.image_rate_hz:
+        # 10 % slack: a live poller at exactly the rate must not skip every other frame
+        if (
+            not cfg.images
+            or cfg.image_rate_hz <= 0
+            or stamp - self._last_image_ns < 0.9e9 / cfg.image_rate_hz
+        ):
             self._count("frames_skipped")
             return False
         w, h, enc, data = msg["width"], msg["height"], msg["encoding"], msg["data"]
@@ -532,19 +538,39 @@ class VizLogger:
                 image = rr.Image(arr, color_model="BGR" if ch == 3 else "L")
         self.rec.log("world/body/camera/image", image)
         self._last_image_ns = stamp
+        tags = self._pending_overlays.pop(stamp, None)
+        # the outlines of this very frame, or none (older ones would be shifted on this image)
+        if tags is not None:
+            self._log_overlay(tags)
+        else:
+            self.rec.log("world/body/camera/image/tags", rr.Clear(recursive=False))
         self._count("frames_logged")
         return True
 
-    def log_detections(self, msg: dict[str, Any]) -> None:
-        """Tag outlines and ids on the image; the detected tags outlined on the map."""
-        _stamp(self.rec, int(msg["stamp_ns"]))
-        tags = msg["tags"]
+    def _log_overlay(self, tags: list[dict[str, Any]]) -> None:
         # tagvio pixels are OpenCV's (centre of the top-left pixel = 0, 0); Rerun's are +0.5
         strips = [np.asarray(t["corners_px"] + t["corners_px"][:1], dtype=np.float32) + 0.5 for t in tags]
         self.rec.log(
             "world/body/camera/image/tags",
             rr.LineStrips2D(strips, labels=[str(t["id"]) for t in tags], colors=[(255, 230, 0)], radii=[1.5]),
         )
+
+    def log_detections(self, msg: dict[str, Any]) -> None:
+        """Tag outlines and ids on the image; the detected tags outlined on the map.
+
+        The 2-D outlines are drawn only on the image they were detected in: images are
+        rate-limited, so detections of a frame that was not logged would sit on an older
+        image, shifted. They are logged with the image (whichever of the two comes second).
+        """
+        stamp = int(msg["stamp_ns"])
+        _stamp(self.rec, stamp)
+        tags = msg["tags"]
+        if stamp == self._last_image_ns:
+            self._log_overlay(tags)
+        else:
+            self._pending_overlays[stamp] = tags
+            while len(self._pending_overlays) > 8:
+                self._pending_overlays.pop(next(iter(self._pending_overlays)))
         if self.tag_map is not None:
             seen = [self.tag_map.get(int(t["id"])) for t in tags]
             outlines = [
@@ -671,7 +697,10 @@ def write_rrd(
     """
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream(application_id)
+    # offline nothing waits for the data: big batches make few, large chunks (a file that
+    # loads fast in the viewer)
+    batcher = rr.ChunkBatcherConfig(flush_tick=30.0, flush_num_bytes=32 * 1024 * 1024)
+    rec = rr.RecordingStream(application_id, batcher_config=batcher)
     if camera is None:  # the camera view's bounds come from the first CameraInfo, if any
         messages = list(messages)
         infos = [m[1] for m in messages if m[1].get("schema") == "tagvio.CameraInfo/1"]

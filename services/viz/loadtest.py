@@ -16,6 +16,7 @@ import argparse
 import copy
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -151,6 +152,28 @@ def summarize_health(healths: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _sink(vehicle: str, duration_s: float, out: Path) -> int:
+    """A remote consumer of every key (as the recorder is) probing the VisionPose latency.
+
+    Writes ``{"n", "latency_ms": {p50, p99, max}}`` to ``out`` at the end.
+    """
+    lat: list[float] = []
+
+    def on_msg(msg: dict[str, Any], key: str) -> None:
+        if msg["schema"] == "tagvio.VisionPose/1":
+            lat.append((time.time_ns() - msg["stamp_ns"]) / 1e6)
+
+    with Bus("viz-loadtest-sink", vehicle=vehicle) as bus:
+        bus.subscribe(keys.all_keys(vehicle), on_msg)
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        stop.wait(duration_s)
+    a = np.asarray(lat) if lat else np.zeros(1)
+    pct = {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+    out.write_text(json.dumps({"n": len(lat), "latency_ms": pct}))
+    return 0
+
+
 def main(argv: Sequence[str]) -> int:
     """Run the load test and print its JSON summary."""
     ap = argparse.ArgumentParser(prog="python -m services.viz.loadtest", description=__doc__)
@@ -159,7 +182,35 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--vehicle", default=keys.DEFAULT_VEHICLE)
     ap.add_argument("--start-viz", action="store_true", help="start the viz service (mode=save) first")
     ap.add_argument("--out", type=Path, default=Path("viz-loadtest"))
+    ap.add_argument(
+        "--sink",
+        action="store_true",
+        help="also run a process subscribed to every key (like the recorder and the detector) that "
+        "probes the VisionPose latency remotely: the fair baseline, since Zenoh sends a key over "
+        "the wire only when someone remote subscribes to it",
+    )
+    ap.add_argument("--sink-only", type=Path, help=argparse.SUPPRESS)
     a = ap.parse_args(list(argv))
+    if a.sink_only:
+        return _sink(a.vehicle, a.duration, a.sink_only)
+    sink = None
+    a.out.mkdir(parents=True, exist_ok=True)
+    if a.sink:
+        sink = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "services.viz.loadtest",
+                "--sink-only",
+                str(a.out / "sink.json"),
+                "--duration",
+                str(a.duration + 2),
+                "--vehicle",
+                a.vehicle,
+            ],
+            cwd=REPO,
+        )
+        time.sleep(4.0)
     proc = None
     if a.start_viz:
         a.out.mkdir(parents=True, exist_ok=True)
@@ -173,7 +224,11 @@ def main(argv: Sequence[str]) -> int:
         if proc is not None:
             proc.terminate()
             proc.wait(timeout=20)
+        if sink is not None:
+            sink.wait(timeout=30)
     res["viz"] = summarize_health(res.pop("viz_health"))
+    if sink is not None:
+        res["sink_probe"] = json.loads((a.out / "sink.json").read_text())
     if proc is not None:
         res["viz_exit_code"] = proc.returncode
     print(json.dumps(res, indent=1))

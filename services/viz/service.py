@@ -1,14 +1,16 @@
 """``tagvio run viz``: subscribe to a vehicle's keys and feed the Rerun view (services/viz/core.py).
 
-A thin adapter. Zenoh callbacks only append to a bounded queue (or, for images, overwrite a
-one-slot "latest frame"), so the viz never slows a publisher and never builds a backlog of
-images; one logging thread owns the RecordingStream. See README.md for keys and config.
+A thin adapter. Zenoh callbacks only append to a bounded queue, so the viz never slows a
+publisher; images come through a latest-only subscriber (a Zenoh ring of one) that is read,
+and decoded, only when an image is due (``image_rate_hz``), so frames never queue and the
+ones not shown cost no decoding. One logging thread owns the RecordingStream. See README.md.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import threading
 import time
@@ -24,7 +26,7 @@ import yaml
 from services.viz.config import Config
 from services.viz.core import VizLogger, default_blueprint
 from tagvio import keys
-from tagvio.bus import Bus
+from tagvio.bus import Bus, LatestSubscriber
 from tagvio.camera_model import CameraModel
 from tagvio.config import load_config, parse_overrides
 from tagvio.errors import ConfigError, TagvioError
@@ -64,8 +66,7 @@ class VizService:
         self.rec = rec
         self.viz = viz
         self.queue: deque[tuple[str, dict[str, Any], int]] = deque()
-        self.frame: tuple[str, dict[str, Any], int] | None = None
-        self._frame_lock = threading.Lock()
+        self.frames: LatestSubscriber | None = None
         self.wake = threading.Event()
         self.stop = threading.Event()
         self.gauges = _Gauges(bus)
@@ -84,18 +85,11 @@ class VizService:
         self.queue.append((key, msg, time.time_ns()))
         self.wake.set()
 
-    def on_frame(self, msg: dict[str, Any], key: str) -> None:
-        """Keep only the newest image (a slot of one): an unlogged older one is skipped."""
-        with self._frame_lock:
-            if self.frame is not None:
-                self.bus.stats.count("frames_overwritten")
-            self.frame = (key, msg, time.time_ns())
-        self.wake.set()
-
     def subscribe(self, vehicle: str) -> None:
         """Declare every subscription of this vehicle."""
         b, cam = self.bus, self.cfg.camera
-        b.subscribe(keys.image(vehicle, cam), self.on_frame, expect="tagvio.Frame/1")
+        if self.cfg.images and self.cfg.image_rate_hz > 0:
+            self.frames = b.subscribe_latest(keys.image(vehicle, cam), expect="tagvio.Frame/1")
         b.subscribe(keys.camera_info(vehicle, cam), self.on_message, expect="tagvio.CameraInfo/1")
         b.subscribe(keys.detections(vehicle), self.on_message, expect="tagvio.Detections/1")
         if self.cfg.estimators:
@@ -123,21 +117,27 @@ class VizService:
             self.bus.stats.tick("logged")
 
     def step(self) -> int:
-        """Log everything queued, then the newest frame; returns the number of messages handled."""
+        """Log everything queued; returns the number of messages handled."""
         n = 0
         while self.queue and not self.stop.is_set():
             key, msg, recv_ns = self.queue.popleft()
             self._log_one(key, msg, recv_ns, msg.get("schema", "?"))
             n += 1
-        with self._frame_lock:
-            frame, self.frame = self.frame, None
-        if frame is not None:
-            before = self.viz.counts.get("frames_logged", 0)
-            self._log_one(*frame, "Frame")
-            if self.viz.counts.get("frames_logged", 0) == before:
-                self.bus.stats.count("frames_skipped")
-            n += 1
         return n
+
+    def take_frame(self) -> bool:
+        """Log the newest image, if any (older ones were overwritten in the ring: ``dropped``)."""
+        if self.frames is None:
+            return False
+        msg = self.frames.recv(timeout=0.0)
+        if msg is None:
+            return False
+        before = self.viz.counts.get("frames_logged", 0)
+        self._log_one(self.frames.key, msg, time.time_ns(), "Frame")
+        if self.viz.counts.get("frames_logged", 0) == before:
+            self.bus.stats.count("frames_skipped")
+            return False
+        return True
 
     def rotate(self) -> Path:
         """Close the current .rrd (its footer is written) and continue in the next segment."""
@@ -153,17 +153,19 @@ class VizService:
     def run(self, duration_s: float | None = None) -> None:
         """The logging loop until stop (or ``duration_s``); health gauges once a second."""
         t_end = None if duration_s is None else time.monotonic() + duration_s
-        next_gauge = 0.0
+        next_gauge = next_frame = 0.0
         seg_s = self.cfg.rrd_segment_s if self.cfg.mode == "save" else 0.0
         next_rotate = time.monotonic() + seg_s if seg_s > 0 else None
         self.bus.stats.set_state("ok")
         while not self.stop.is_set():
             if t_end is not None and time.monotonic() >= t_end:
                 break
-            self.wake.wait(0.05)
+            self.wake.wait(0.02)
             self.wake.clear()
             self.step()
             now = time.monotonic()
+            if now >= next_frame and self.take_frame():
+                next_frame = now + 1.0 / self.cfg.image_rate_hz
             if next_rotate is not None and now >= next_rotate:
                 next_rotate = now + seg_s
                 self.rotate()
@@ -245,6 +247,8 @@ def main(argv: Sequence[str]) -> int:
     if a.estimator:
         over["estimators"] = list(a.estimator)
     cfg = load_config(Config, a.config, overrides=over, env_prefix="TAGVIO_VIZ_")
+    if cfg.nice:
+        os.nice(cfg.nice)  # a viewer must never take the CPU from the pose path
     try:
         vehicle_model = load_vehicle(cfg.vehicle_model)
     except ConfigError as err:
