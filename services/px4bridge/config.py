@@ -64,6 +64,9 @@ class Config:
     """samples needed before the estimate counts as converged."""
     timesync_max_rtt_s: float = 0.2
     """samples with a longer round trip are discarded."""
+    timesync_tolerance_s: float = 0.005
+    """slack added to each round trip's offset bounds: absorbs a remote clock read in ticks
+    (a simulator) without moving the estimate (see timesync.py)."""
     timesync_jump_s: float = 0.05
     """5 consecutive low-RTT samples this far from the estimate = a clock jump: restart."""
 

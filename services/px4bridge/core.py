@@ -146,6 +146,7 @@ class BridgeCore:
             min_samples=config.timesync_min_samples,
             max_rtt_ns=round(config.timesync_max_rtt_s * 1e9),
             jump_ns=round(config.timesync_jump_s * 1e9),
+            tolerance_ns=round(config.timesync_tolerance_s * 1e9),
         )
         self._ts_pending: OrderedDict[int, None] = OrderedDict()
         self._outbox: list[bytes] = []

@@ -24,7 +24,11 @@ of network clock synchronisation (Paxson 1998; the convex-hull methods of Moon, 
 Towsley 1999 add a skew fit). A window of 10 s keeps clock drift small
 (20 ppm x 10 s = 0.2 ms).
 
-If the bounds cross (max L > min U: the relative skew of the clocks moved the offset by more
+Each bound is loosened by ``tolerance_ns`` (default 5 ms) before intersecting. That leaves the
+midpoint exactly where it was (both decisive bounds move by the same amount in opposite
+directions) but absorbs a remote clock that is not continuous: one stepped in ticks and read
+late, like a real-time simulator on a loaded machine, whose answers can be stamped a few ms
+before the instant they were sent. If the bounds still cross (max L > min U: the relative skew of the clocks moved the offset by more
 than the delay slack within the window, or a small step), the oldest samples are dropped until
 the rest agree (counted: ``crossed``), so the window adapts to the drift; 5 consecutive
 samples far (> jump_ns) from the estimate restart the window (autopilot reboot, NTP step),
@@ -61,8 +65,10 @@ class TimesyncEstimator:
         min_samples: int = 10,
         max_rtt_ns: int = 200_000_000,
         jump_ns: int = 50_000_000,
+        tolerance_ns: int = 5_000_000,
     ) -> None:
         self.window = window
+        self.tolerance_ns = tolerance_ns
         self.min_samples = min_samples
         self.max_rtt_ns = max_rtt_ns
         self.jump_ns = jump_ns
@@ -136,8 +142,9 @@ class TimesyncEstimator:
         return True
 
     def _update(self) -> None:
-        lo = max(s.lo_ns for s in self._samples)
-        hi = min(s.hi_ns for s in self._samples)
+        tol = self.tolerance_ns
+        lo = max(s.lo_ns for s in self._samples) - tol
+        hi = min(s.hi_ns for s in self._samples) + tol
         if lo > hi:
             # Inconsistent bounds: the clocks drifted apart by more than the delay slack over
             # the window (relative skew), or one of them stepped. Drop the oldest samples until
@@ -145,11 +152,11 @@ class TimesyncEstimator:
             self.crossed += 1
             while lo > hi and len(self._samples) > 1:
                 self._samples.popleft()
-                lo = max(s.lo_ns for s in self._samples)
-                hi = min(s.hi_ns for s in self._samples)
+                lo = max(s.lo_ns for s in self._samples) - tol
+                hi = min(s.hi_ns for s in self._samples) + tol
         self._best_rtt_ns = min(s.rtt_ns for s in self._samples)
         self._offset_ns = (lo + hi) // 2  # integer ns: offsets reach 1.7e18 (UNIX vs boot time)
-        self._halfwidth_ns = (hi - lo) / 2.0
+        self._halfwidth_ns = (hi - lo) / 2.0 - tol
 
     def to_remote(self, local_ns: int) -> int | None:
         """A local time in the remote clock, or None before the first sample."""

@@ -49,13 +49,35 @@ def test_jitter_error_far_below_half_the_rtt_asymmetry() -> None:
 
 
 def test_skew_shortens_the_window_instead_of_failing() -> None:
-    """200 ppm relative skew over a fast link: the bounds cross, old samples are dropped
-    (counted), and the estimate tracks the drifting offset within 0.2 ms."""
-    est = TimesyncEstimator()
+    """200 ppm relative skew over a fast link, no tolerance: the bounds cross, old samples are
+    dropped (counted), and the estimate tracks the drifting offset within 0.2 ms. With the
+    default 5 ms tolerance nothing crosses and the error stays within 1 ms (skew x window / 2)."""
+    est = TimesyncEstimator(tolerance_ns=0)
     t = _round_trips(est, n=300, offset_ns=1_000_000_000, skew=200e-6, base_ns=50_000, jitter_ns=100_000)
     true_now = 1_000_000_000 + 200e-6 * (t - 10**18)
     assert est.crossed > 0 and est.n_samples < 100
     assert abs(est.to_remote(t) - t - true_now) < 200_000
+    est = TimesyncEstimator()
+    t = _round_trips(est, n=300, offset_ns=1_000_000_000, skew=200e-6, base_ns=50_000, jitter_ns=100_000)
+    assert est.crossed == 0 and abs(est.to_remote(t) - t - true_now) < 1_000_000
+
+
+def test_a_clock_read_in_ticks_is_absorbed_by_the_tolerance() -> None:
+    """A remote that stamps its answers up to 4 ms early (a simulator stepping in 4 ms ticks):
+    with the default tolerance the window stays full and the error is below 2 ms; without it the
+    bounds keep crossing and the window collapses."""
+    for tol, full in ((5_000_000, True), (0, False)):
+        est = TimesyncEstimator(tolerance_ns=tol)
+        rng = random.Random(3)
+        t = 10**18
+        for _ in range(200):
+            up, down = 1_000_000 + rng.randint(0, 2_000_000), 1_000_000 + rng.randint(0, 2_000_000)
+            tick_lag = rng.randint(0, 4_000_000)
+            est.add(t, t + up + 7_000_000_000 - tick_lag, t + up + down)
+            t += 100_000_000
+        assert (est.n_samples == 100) is full, (tol, est.n_samples)
+        if full:
+            assert abs(est.offset_ns - 7_000_000_000) < 2_000_000
 
 
 def test_clock_jump_restarts_after_five_samples() -> None:
