@@ -332,6 +332,8 @@ def test_garbage_truncated_and_foreign_mavlink_are_counted_and_ignored() -> None
     assert core.stats.counter("mav_foreign") >= 5
     assert core.autopilot == (1, 1)
     assert core.status()["timesync_converged"]
+    names = ("mav_bad", "mav_truncated", "mav_foreign", "mav_unknown", "mav_rx")
+    print("garbage:", {n: core.stats.counter(n) for n in names})
 
 
 def test_stream_parser_keeps_packets_split_across_reads() -> None:
@@ -598,6 +600,8 @@ def test_fuzzed_autopilot_traffic_never_raises_or_emits_invalid_messages() -> No
     s = core.stats
     assert published > 0
     assert s.counter("mav_bad") > 0 and s.counter("mav_truncated") > 0 and s.counter("mav_unknown") > 0
+    names = ("mav_bad", "mav_truncated", "mav_unknown", "mav_foreign", "mav_rx")
+    print("fuzz:", published, "published,", {n: s.counter(n) for n in names})
 
 
 def test_after_landing_and_disarm_a_new_arm_request_starts_over() -> None:
