@@ -88,6 +88,8 @@ def test_viz_keeps_up_at_20hz_with_bounded_memory(procs: Any, tmp_path: Path) ->
     segments = sorted(tmp_path.glob("live*.rrd"))
     assert len(segments) >= 3, segments  # rrd_segment_s=6 over ~20 s
     subprocess.run([RERUN, "rrd", "verify", *segments], check=True, capture_output=True)
-    for seg in segments[1:]:  # each later segment carries the static map again, and the live data
+    for i, seg in enumerate(segments[1:], start=1):  # later segments carry the static map again
         out = subprocess.run([RERUN, "rrd", "print", seg], capture_output=True, text=True, check=True).stdout
-        assert "/world/map/tags" in out and "/world/vo/main/candidates" in out, seg
+        assert "/world/map/tags" in out, seg
+        if i < len(segments) - 1:  # the last one may have started after the publisher stopped
+            assert "/world/vo/main/candidates" in out, seg
