@@ -30,7 +30,7 @@ from services.estimator.core import (
     observations,
     vision_pose,
 )
-from tagvio.geometry import invert, weighted_mean_position
+from tagvio.geometry import invert, quat_angle, weighted_mean_position
 from tagvio.tagmap import TagMap
 
 F64 = NDArray[np.float64]
@@ -91,6 +91,8 @@ class ThesisEstimator:
         self.T_CB = invert(T_BC)
         self.previous: tuple[int, F64, F64] | None = None
         self.last_flags: list[str] = []
+        self.reset_counter = 0
+        self._had_pose = False
 
     def reset(self) -> None:
         """Forget the previous pose."""
@@ -117,9 +119,30 @@ class ThesisEstimator:
             out.valid, out.p, out.q, out.n_used = True, p, q, len(keep)
             out.cov = self._spread(P, Q, w, p, q)
             out.quality = int(np.clip(round(100 * (1 - np.exp(-len(keep) / 3.0))), 1, 100))
+            if self._jumped(stamp, p, q):
+                self.reset_counter += 1
+                ctx.flags.append("jump")
             self.previous = (stamp, p, q)
+            self._had_pose = True
         self.last_flags = ctx.flags
-        return vision_pose(det, self.name, out, reset_counter=0, compute_ms=(time.perf_counter() - t0) * 1e3)
+        return vision_pose(
+            det, self.name, out, reset_counter=self.reset_counter, compute_ms=(time.perf_counter() - t0) * 1e3
+        )
+
+    def _jumped(self, stamp: int, p: F64, q: F64) -> bool:
+        """Whether this pose must increment reset_counter (EKF2 resets its EV fusion), as multitag does.
+
+        A re-initialisation (the first pose after a reset or a gap > prior_max_age_s) or a jump
+        beyond jump_gate_m / jump_gate_rad.
+        """
+        prm = self.params
+        if self.previous is None or stamp - self.previous[0] > prm.prior_max_age_s * 1e9:
+            return self._had_pose
+        dp = float(np.linalg.norm(p - self.previous[1]))
+        dr = float(quat_angle(q, self.previous[2]))
+        return (prm.jump_gate_m > 0 and dp > prm.jump_gate_m) or (
+            prm.jump_gate_rad > 0 and dr > prm.jump_gate_rad
+        )
 
     def _spread(self, P: F64, Q: F64, w: F64, p: F64, q: F64) -> F64:
         W = w.sum()
