@@ -94,11 +94,16 @@ def urt_to_matrix(urt: Sequence[float]) -> F64:
     return M
 
 
+# MAVLink floats are float32: a finite double beyond its range does not pack (OverflowError);
+# 1e30 leaves room for the Euler-covariance Jacobian (< 1e3 up to 85 deg pitch).
+_MAX_ABS = 1e30
+
+
 def _finite_list(v: Any, n: int) -> bool:
     return (
         isinstance(v, list | tuple)
         and len(v) == n
-        and all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+        and all(isinstance(x, int | float) and not isinstance(x, bool) and abs(x) <= _MAX_ABS for x in v)
     )
 
 
