@@ -52,9 +52,19 @@ class HealthStats:
             q.append(now)
 
     def observe_ms(self, name: str, value_ms: float) -> None:
-        """Record one latency sample in milliseconds."""
+        """Record one latency sample in milliseconds.
+
+        A negative or non-finite sample (a stamp from the future: clocks of two hosts
+        disagree) is counted as ``<name>.invalid`` instead: it must not make the Health
+        message itself invalid, which every receiver would drop.
+        """
+        v = float(value_ms)
         with self._lock:
-            self._lat.setdefault(name, deque(maxlen=_RING)).append(float(value_ms))
+            if not (v >= 0.0 and v < float("inf")):
+                key = f"{name}.invalid"
+                self._counters[key] = self._counters.get(key, 0) + 1
+                return
+            self._lat.setdefault(name, deque(maxlen=_RING)).append(v)
 
     def set_state(self, state: str, message: str = "") -> None:
         """Set the reported state (starting, ok, degraded, failed, stopped) and a reason."""

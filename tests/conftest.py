@@ -15,9 +15,31 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import pupil_apriltags
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
+
+
+def _destroy_detector_first(self: pupil_apriltags.Detector) -> None:
+    """pupil-apriltags 1.0.4's __del__ frees the families before the detector that uses them.
+
+    That use-after-free segfaults a test process now and then. Tests that call the bare
+    library (as the independent reference) get this corrected teardown: detector first.
+    """
+    if self.tag_detector_ptr is None:
+        return
+    self.libc.apriltag_detector_destroy.restype = None
+    self.libc.apriltag_detector_destroy(self.tag_detector_ptr)
+    self.tag_detector_ptr = None
+    for family, ptr in self.tag_families.items():
+        destroy = getattr(self.libc, f"{family}_destroy")
+        destroy.restype = None
+        destroy(ptr)
+    self.tag_families = {}
+
+
+pupil_apriltags.Detector.__del__ = _destroy_detector_first  # type: ignore[method-assign]
 DATA = Path(__file__).resolve().parent / "data"
 
 

@@ -169,6 +169,9 @@ def run(
     next_stats = 1.0
     reported: dict[str, int] = {}
     t0 = time.monotonic()
+    # simulated time starts now: anchor the UNIX time of boot to this instant, so Truth
+    # stamps (boot + t_sim) sit on the wall clock and not behind it by the start-up time
+    ap.boot_unix_ns = time.time_ns() - ap.t_sim_ns
     log.info(
         "sim %s: MAVLink %s",
         cfg.vehicle,

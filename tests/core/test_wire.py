@@ -166,3 +166,17 @@ def test_encode_refuses_an_invalid_message() -> None:
     msg["yaw"] = float("nan")
     with pytest.raises(WireError, match="yaw"):
         wire.encode(msg)
+
+
+def test_health_snapshot_is_always_valid() -> None:
+    """A future stamp (negative latency) or NaN is counted, never put into the message."""
+    from tagvio.health import HealthStats
+
+    h = HealthStats("det")
+    h.observe_ms("age", -3.0)
+    h.observe_ms("age", float("nan"))
+    h.observe_ms("age", 2.0)
+    h.tick("in")
+    h.count("bad_input")
+    snap = wire.decode(wire.encode(h.snapshot()), expect="tagvio.Health/1")
+    assert snap["latency_ms"]["age"]["p50"] == 2.0 and snap["counters"]["age.invalid"] == 2
