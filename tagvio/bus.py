@@ -147,7 +147,11 @@ class LatestSubscriber:
         self.key = key
         self._bus = bus
         self._expect = expect
-        self._sub = bus.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        # a ring of one kept here: the Zenoh callback overwrites it and wakes recv() at once
+        # (polling a RingChannel with short sleeps cost ~2 % CPU idle and ~0.3 ms per frame)
+        self._cv = threading.Condition()
+        self._sample: zenoh.Sample | None = None
+        self._sub = bus.session.declare_subscriber(key, self._on_sample)
         self._last_seq: dict[str, int] = {}
         self.dropped = 0
 
@@ -172,18 +176,16 @@ class LatestSubscriber:
             if deadline is not None and time.monotonic() >= deadline:
                 return None
 
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        with self._cv:
+            self._sample = sample
+            self._cv.notify()
+
     def _recv_sample(self, timeout: float | None) -> zenoh.Sample | None:
-        if timeout is None:
-            return self._sub.recv()
-        # RingChannel has try_recv only; poll with a short sleep (sub-ms wake-up cost).
-        deadline = time.monotonic() + timeout
-        while True:
-            s = self._sub.try_recv()
-            if s is not None:
-                return s
-            if time.monotonic() >= deadline:
-                return None
-            time.sleep(0.0005)
+        with self._cv:
+            self._cv.wait_for(lambda: self._sample is not None, timeout)
+            sample, self._sample = self._sample, None
+        return sample
 
     def close(self) -> None:
         """Undeclare the subscriber."""
