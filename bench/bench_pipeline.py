@@ -435,7 +435,8 @@ def analyse(
     }
 
 
-def _health_summary(h: dict[str, dict[str, Any]]) -> dict[str, Any]:
+def _health_summary(h: dict[str, dict[str, Any]], before: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Each service's state, latency p50s (its own rings) and counters counted during the window."""
     keep = {
         "detector": ("detect", "process", "age"),
         "estimator-main": ("estimate", "age"),
@@ -448,10 +449,14 @@ def _health_summary(h: dict[str, dict[str, Any]]) -> dict[str, Any]:
         if m is None:
             continue
         lat = {n: round(m["latency_ms"][n]["p50"], 3) for n in names if n in m["latency_ms"]}
+        base = before.get(src, {}).get("counters", {})
         counters = {
-            k: v
+            k: v - base.get(k, 0)
             for k, v in m["counters"].items()
-            if k.startswith(("dropped", "vo_dropped", "late_frames", "bad_input", "vo_sent_unsynced"))
+            if k.startswith(
+                ("dropped", "vo_dropped", "late_frames", "bad_input", "vo_sent_unsynced", "skipped")
+            )
+            and v - base.get(k, 0)
         }
         out[src] = {"state": m["state"], "p50_ms": lat, "counters": counters}
     return out
@@ -493,7 +498,10 @@ def run_pipeline(
                 stack.start("detector", "detector", "--map", str(MAP))
                 method = rates[0][2]
                 stack.start("estimator", "estimator", "--map", str(MAP), "--estimator", method)
-                time.sleep(2.0)
+                # idle CPU only once every service is up (imports done, first Health out)
+                want = ("detector", "estimator-main", "px4bridge")
+                _wait(lambda: all(w in lis.health for w in want), 60.0)
+                time.sleep(1.5)
                 c0, w0 = stack.cpu_s(), time.monotonic()
                 time.sleep(3.0)
                 c1, w1 = stack.cpu_s(), time.monotonic()
@@ -526,6 +534,8 @@ def run_pipeline(
                     load = os.getloadavg()
                     lis.take()
                     px4.take()
+                    with lis.lock:
+                        health0 = dict(lis.health)
                     cpu0 = stack.cpu_s()
                     t0 = time.time_ns()
                     time.sleep(seconds)
@@ -550,7 +560,7 @@ def run_pipeline(
                         res["cpu_ms_per_frame"].get("detector", np.nan) / bare_cpu_p50
                     )
                     with lis.lock:
-                        health = _health_summary(lis.health)
+                        health = _health_summary(lis.health, health0)
                     stack.stop("camera")
                     res.update(
                         label=label,
