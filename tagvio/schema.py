@@ -293,6 +293,109 @@ class Obj(Node):
         return out
 
 
+# --- the fast path -----------------------------------------------------------------------
+#
+# ``check`` above is the reference: readable, and it names the first bad field. For the
+# per-frame path each message spec is also compiled once into a straight-line Python
+# function that only answers "valid or not" (no error strings, no method calls per
+# node); wire.validate runs it first and calls ``check`` only for a message it rejects,
+# to produce the error. tests/core/test_wire.py checks that both always agree.
+
+
+class _Emitter:
+    """Generates the body of a validity predicate for one spec tree."""
+
+    def __init__(self) -> None:
+        self.lines: list[str] = []
+        self.consts: dict[str, Any] = {}
+        self._n = 0
+
+    def var(self, stem: str) -> str:
+        self._n += 1
+        return f"{stem}{self._n}"
+
+    def const(self, value: Any) -> str:
+        name = self.var("c")
+        self.consts[name] = value
+        return name
+
+    def out(self, ind: int, line: str) -> None:
+        self.lines.append("    " * ind + line)
+
+    def num(self, v: str, ind: int, lo: float | None, hi: float | None, nan_ok: bool, integer: bool) -> None:
+        if integer:
+            self.out(ind, f"if type({v}) is not int: return False")
+        else:
+            self.out(ind, f"if type({v}) is not float and type({v}) is not int: return False")
+            finite = f"{v} - {v} != 0" + (f" and {v} == {v}" if nan_ok else "")
+            self.out(ind, f"if {finite}: return False")
+        if lo is not None:
+            self.out(ind, f"if {v} < {lo!r}: return False")
+        if hi is not None:
+            self.out(ind, f"if {v} > {hi!r}: return False")
+
+    def node(self, spec: Node, v: str, ind: int) -> None:
+        if isinstance(spec, Int):
+            self.num(v, ind, spec.lo, spec.hi, False, True)
+        elif isinstance(spec, Float):
+            self.num(v, ind, spec.lo, spec.hi, spec.nan_ok, False)
+        elif isinstance(spec, Str):
+            self.out(ind, f"if type({v}) is not str or len({v}) > {spec.max_len}: return False")
+        elif isinstance(spec, Bool):
+            self.out(ind, f"if type({v}) is not bool: return False")
+        elif isinstance(spec, Bytes):
+            self.out(ind, f"if not isinstance({v}, _BYTES) or len({v}) > {spec.max_len}: return False")
+        elif isinstance(spec, Enum):
+            self.out(
+                ind,
+                f"if type({v}) is not str or {v} not in {self.const(frozenset(spec.values))}: return False",
+            )
+        elif isinstance(spec, Vec):
+            self.out(ind, f"if type({v}) is not list or len({v}) != {spec.n}: return False")
+            x = self.var("x")
+            self.out(ind, f"for {x} in {v}:")
+            self.num(x, ind + 1, None, None, spec.nan_ok, False)
+        elif isinstance(spec, List):
+            self.out(
+                ind,
+                f"if type({v}) is not list or not {spec.min_len} <= len({v}) <= {spec.max_len}: return False",
+            )
+            x = self.var("x")
+            self.out(ind, f"for {x} in {v}:")
+            self.node(spec.item, x, ind + 1)
+        elif isinstance(spec, Dict):
+            self.out(ind, f"if type({v}) is not dict or len({v}) > {spec.max_len}: return False")
+            k, x = self.var("k"), self.var("x")
+            self.out(ind, f"for {k}, {x} in {v}.items():")
+            self.out(ind + 1, f"if type({k}) is not str: return False")
+            self.node(spec.value, x, ind + 1)
+        elif isinstance(spec, Obj):
+            self.out(ind, f"if type({v}) is not dict: return False")
+            for name, sub in spec.required.items():
+                x = self.var("f")
+                self.out(ind, f"{x} = {v}.get({name!r}, _MISSING)")
+                self.out(ind, f"if {x} is _MISSING: return False")
+                self.node(sub, x, ind)
+            for name, sub in spec.optional.items():
+                x = self.var("f")
+                self.out(ind, f"{x} = {v}.get({name!r})")
+                self.out(ind, f"if {x} is not None:")
+                self.node(sub, x, ind + 1)
+                self.lines.append("    " * (ind + 1) + "pass")
+        else:  # pragma: no cover - every node type is handled above
+            raise TypeError(f"no fast path for {type(spec).__name__}")
+
+
+def compile_predicate(spec: Node) -> Any:
+    """A function ``f(value) -> bool``: True exactly when ``spec.check(value)`` would pass."""
+    em = _Emitter()
+    em.node(spec, "v", 1)
+    src = "def _valid(v):\n" + "\n".join(em.lines) + "\n    return True\n"
+    scope: dict[str, Any] = {"_MISSING": object(), "_BYTES": (bytes, bytearray, memoryview), **em.consts}
+    exec(compile(src, "<tagvio.schema fast path>", "exec"), scope)
+    return scope["_valid"]
+
+
 # --- the messages -----------------------------------------------------------------------
 
 HEADER: dict[str, Node] = {
@@ -462,6 +565,10 @@ MESSAGES: dict[str, Obj] = {
         doc="Once per second from every service.",
     ),
 }
+
+
+FAST: dict[str, Any] = {name: compile_predicate(spec) for name, spec in MESSAGES.items()}
+"""Compiled validity predicates, one per message (see "the fast path")."""
 
 
 def schema_family(schema: str) -> str:

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagvio.errors import WireError
-from tagvio.schema import MESSAGES, schema_family
+from tagvio.schema import FAST, MESSAGES, schema_family
 
 __all__ = ["decode", "encode", "header", "now_ns", "pack_array", "unpack_array", "validate"]
 
@@ -99,7 +99,8 @@ def validate(msg: Any, expect: str | Iterable[str] | None = None) -> dict[str, A
         wanted = (expect,) if isinstance(expect, str) else tuple(expect)
         if name not in wanted:
             raise WireError(f"expected {' or '.join(wanted)}, got {name}", kind="schema")
-    spec.check(msg, name)
+    if not FAST[name](msg):
+        spec.check(msg, name)  # the reference check names the bad field
     if name == "tagvio.Frame/1" and msg["encoding"] in _CHANNELS:
         need = msg["width"] * msg["height"] * _CHANNELS[msg["encoding"]]
         if len(msg["data"]) != need:

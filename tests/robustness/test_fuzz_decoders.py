@@ -179,3 +179,18 @@ def test_config_loader_raises_config_error(tmp_path: Path, values: dict) -> None
         load_config(FuzzConfig, p)
     except ConfigError as err:
         assert str(p) in str(err)
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(NAMES), st.data())
+def test_fast_path_agrees_with_the_reference_check(name: str, data: st.DataObject) -> None:
+    """The compiled predicate says "valid" exactly when the reference check passes."""
+    msg = copy.deepcopy(sample_messages()[name])
+    for _ in range(data.draw(st.integers(0, 2))):
+        _set(msg, data.draw(st.sampled_from(_paths(msg))), copy.deepcopy(data.draw(hostile)))
+    try:
+        schema.MESSAGES[name].check(msg, name)
+        reference = True
+    except WireError:
+        reference = False
+    assert schema.FAST[name](msg) is reference
