@@ -141,10 +141,19 @@ def test_opencv_camera_looking_down_at_z_down_floor() -> None:
     assert p_C[2] == pytest.approx(1.5) and p_C[0] == pytest.approx(0.2) and p_C[1] == pytest.approx(0.0)
 
 
+small = st.lists(st.floats(-0.6, 0.6, allow_nan=False), min_size=3, max_size=3)
+
+
 @settings(max_examples=50)
-@given(st.lists(unit, min_size=1, max_size=8), st.data())
-def test_markley_mean_ignores_sign_flips_and_is_weight_scale_invariant(qs: list[list[float]], data) -> None:
-    Q = np.array([g.quat_canonical(q) for q in qs])
+@given(unit, st.lists(small, min_size=1, max_size=8), st.data())
+def test_markley_mean_ignores_sign_flips_and_is_weight_scale_invariant(
+    base: list[float], spread, data
+) -> None:
+    """Samples within ~1 rad of a base rotation (a well-defined mean): flips and scale do not matter."""
+    from scipy.spatial.transform import Rotation
+
+    q0 = g.quat_canonical(base)
+    Q = np.array([g.quat_multiply(q0, Rotation.from_rotvec(r).as_quat(scalar_first=True)) for r in spread])
     w = np.array(data.draw(st.lists(st.floats(0.1, 10), min_size=len(Q), max_size=len(Q))))
     flips = np.array(data.draw(st.lists(st.sampled_from([-1.0, 1.0]), min_size=len(Q), max_size=len(Q))))
     m1 = g.weighted_mean_quaternion(Q, w)
