@@ -38,14 +38,16 @@ REPO = Path(__file__).resolve().parent.parent.parent
 
 
 def frame_groups(
-    tag_map: TagMap, n: int = 40, rate_hz: float = 20.0
+    tag_map: TagMap, n: int = 40, rate_hz: float = 20.0, vehicle: str = keys.DEFAULT_VEHICLE
 ) -> list[list[tuple[str, dict[str, Any]]]]:
     """``n`` ticks of synthetic messages, each tick = the messages of one camera frame (+ 1 truth)."""
     cam = CameraModel.simple(720, 480, 600.0, name=keys.DEFAULT_CAMERA)
     veh = load_vehicle("qr01")
     groups: list[list[tuple[str, dict[str, Any]]]] = []
     truth: dict[str, Any] | None = None
-    for key, msg, _ in synthetic_flight(tag_map, cam, veh.T_BC, duration_s=n / rate_hz, rate_hz=rate_hz):
+    for key, msg, _ in synthetic_flight(
+        tag_map, cam, veh.T_BC, duration_s=n / rate_hz, rate_hz=rate_hz, vehicle=vehicle
+    ):
         schema = msg["schema"]
         if schema == "tagvio.CameraInfo/1":
             continue
@@ -55,7 +57,7 @@ def frame_groups(
         if schema == "tagvio.Frame/1":
             groups.append([])
             if truth is not None:
-                groups[-1].append((keys.truth(), truth))
+                groups[-1].append((keys.truth(vehicle), truth))
         groups[-1].append((key, msg))
     return groups
 
@@ -101,7 +103,7 @@ def run_load(
 ) -> dict[str, Any]:
     """Publish for ``duration_s``; return the probe latency and the viz Health snapshots."""
     tag_map = tag_map or load_map(REPO / "configs" / "maps" / "seed-737.yaml")
-    groups = frame_groups(tag_map, rate_hz=rate_hz)
+    groups = frame_groups(tag_map, rate_hz=rate_hz, vehicle=vehicle)
     lat_ms: list[float] = []
     healths: list[dict[str, Any]] = []
     stop = threading.Event()
