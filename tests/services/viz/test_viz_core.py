@@ -168,3 +168,16 @@ def test_tag_texture_is_laid_out_like_the_printed_tag() -> None:
                 continue
             texel = atlas[min(H - 1, int(vv * H)), min(W - 1, int(u * W)), 0]
             assert texel == bm[row, col], (tag.id, row, col)
+
+
+@pytest.mark.parametrize(
+    ("override", "match"),
+    [({"mode": "bogus"}, "mode"), ({"image_jpeg_quality": 101}, "jpeg"), ({"nice": 40}, "nice")],
+)
+def test_bad_config_is_refused_naming_the_key(override: dict[str, object], match: str) -> None:
+    """Steps: load the viz Config with one bad value. Result: ConfigError naming the key."""
+    from tagvio.config import load_config
+    from tagvio.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=match):
+        load_config(Config, overrides=override)
