@@ -181,3 +181,37 @@ def test_bad_config_is_refused_naming_the_key(override: dict[str, object], match
 
     with pytest.raises(ConfigError, match=match):
         load_config(Config, overrides=override)
+
+
+def _row_times(dump: str, entity: str) -> list[str]:
+    """First index column (capture_time) of every row of ``entity`` in a `rrd print -vvv` dump."""
+    times, current = [], None
+    for line in dump.splitlines():
+        m = re.match(r"Chunk\(\S+\) with \d+ rows \(.*\) - (/\S+) -", line)
+        if m:
+            current = m.group(1)
+        elif current == entity and line.startswith("│ │ row_"):
+            times.append(line.split("┆")[1].strip())
+    return times
+
+
+def test_tag_outlines_are_drawn_on_their_own_frame(tmp_path: Path) -> None:
+    """Steps: a 1 s flight at 20 Hz whose images are logged at 5 Hz; dump the .rrd rows.
+
+    Result: the 2-D outline rows (image/tags) sit exactly at the capture times of the 5 logged
+    images, never at the 15 frames whose images were not logged (they would be shifted).
+    """
+    tag_map = load_map(MAP)
+    cam = CameraModel.simple(720, 480, 600.0, name=keys.DEFAULT_CAMERA)
+    msgs = synthetic_flight(tag_map, cam, load_vehicle("qr01").T_BC, duration_s=1.0)
+    out = tmp_path / "sync.rrd"
+    write_rrd(out, tag_map, None, None, msgs, config=Config(image_rate_hz=5.0, textures=False))
+    dump = subprocess.run(
+        [RERUN, "rrd", "print", "-vvv", out], capture_output=True, text=True, check=True
+    ).stdout
+    images = _row_times(dump, "/world/body/camera/image")
+    outlines = _row_times(dump, "/world/body/camera/image/tags")
+    assert len(images) == 5
+    # one row per logged image (a Clear when the image comes first, then its outlines at the
+    # same time: the later row wins), none anywhere else
+    assert set(outlines) == set(images)
