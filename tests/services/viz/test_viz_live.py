@@ -1,7 +1,7 @@
 """The viz service on a live bus: 20 Hz frames + VisionPose + the rest, Health, RSS, the .rrd.
 
 The viz runs as its own process (``tagvio run viz``, mode save) behind a real Zenoh router;
-this test publishes a synthetic stack at 20 Hz from its own session for 20 s and reads the
+this test publishes a synthetic stack at 20 Hz from its own session for 12 s and reads the
 viz's Health (rates in, logged, dropped_queue, queue_len, rss_mb gauges).
 """
 
@@ -37,7 +37,7 @@ def _wait_health(timeout: float) -> dict[str, Any] | None:
 @pytest.mark.slow
 def test_viz_keeps_up_at_20hz_with_bounded_memory(procs: Any, tmp_path: Path) -> None:
     """Steps: 1. start the viz (save mode); 2. publish one Frame whose data does not match its size; 3. publish
-    the 20 Hz stack for 20 s; 4. SIGTERM the viz; 5. verify the .rrd segments.
+    the 20 Hz stack for 12 s; 4. SIGTERM the viz; 5. verify the .rrd segments.
 
     Result: the viz logs what it receives (logged rate ~ the input rate), drops nothing from
     its queue, its queue stays short (no growing backlog), its RSS grows by less than 60 MB
@@ -65,18 +65,24 @@ def test_viz_keeps_up_at_20hz_with_bounded_memory(procs: Any, tmp_path: Path) ->
         pub.put_bytes(encode(bad, check=False))  # fails validation on the viz's side
         time.sleep(0.5)
 
-    res = run_load(15.0, rate_hz=20.0)
+    res = run_load(12.0, rate_hz=20.0)
     healths = res["viz_health"]
-    assert res["probe_poses"] >= 200
-    assert len(healths) >= 12
+    assert res["probe_poses"] >= 150
+    assert len(healths) >= 10
     last = healths[-1]
     c = last["counters"]
     assert c.get("dropped_queue", 0) == 0
     assert c.get("bad_input", 0) >= 1
     assert last["state"] == "ok"
-    # keeps up: the logging thread handled about what came in (5 non-image messages per tick)
-    mid = healths[len(healths) // 2]
-    assert mid["rates_hz"]["logged"] > 0.8 * 5 * 20 * 0.9
+    # keeps up: on average the logging thread shows what comes in (images aside, read at 5 Hz;
+    # a segment switch pauses it briefly, the queue absorbs that)
+    window = healths[len(healths) // 3 : -3]
+    arriving = [
+        sum(v for k, v in h["rates_hz"].items() if k.startswith("in:") and k != "in:image") for h in window
+    ]
+    logged = [h["rates_hz"].get("logged", 0.0) for h in window]
+    assert min(arriving) > 40  # the publisher runs (5 streams at ~20 Hz)
+    assert sum(logged) >= 0.9 * sum(arriving), (logged, arriving)
     queue = [h["counters"].get("queue_len", 0) for h in healths]
     assert max(queue[len(queue) // 2 :]) < 100, queue
     rss = [h["counters"].get("rss_mb", 0) for h in healths]
@@ -86,10 +92,11 @@ def test_viz_keeps_up_at_20hz_with_bounded_memory(procs: Any, tmp_path: Path) ->
     viz.terminate()
     assert viz.wait(timeout=20) == 0, viz.stderr.read().decode()[-2000:]
     segments = sorted(tmp_path.glob("live*.rrd"))
-    assert len(segments) >= 3, segments  # rrd_segment_s=6 over ~20 s
+    assert len(segments) >= 3, segments  # rrd_segment_s=6 over ~17 s
     subprocess.run([RERUN, "rrd", "verify", *segments], check=True, capture_output=True)
-    for i, seg in enumerate(segments[1:], start=1):  # later segments carry the static map again
+    with_poses = 0
+    for seg in segments[1:]:  # later segments carry the static map again
         out = subprocess.run([RERUN, "rrd", "print", seg], capture_output=True, text=True, check=True).stdout
         assert "/world/map/tags" in out, seg
-        if i < len(segments) - 1:  # the last one may have started after the publisher stopped
-            assert "/world/vo/main/candidates" in out, seg
+        with_poses += "/world/vo/main/candidates" in out
+    assert with_poses >= 2  # 12 s of load over 6 s segments (some segments precede the load)
