@@ -129,6 +129,10 @@ def _build(cls: type[T], values: Mapping[str, Any], where: str) -> T:
     kwargs = {k: coerce(v, hints[k], f"{where}: {k}") for k, v in values.items()}
     try:
         return cls(**kwargs)
+    except ConfigError as err:  # a __post_init__ check: name the file too
+        if where in str(err):
+            raise
+        raise ConfigError(f"{where}: {err}") from err
     except (TypeError, ValueError) as err:
         raise ConfigError(f"{where}: {err}") from err
 
