@@ -74,16 +74,15 @@ def _sequence(seed: int = 0) -> list[tuple[str, dict[str, Any]]]:
     def emit(label: str, tags: list[tuple[int, np.ndarray]]) -> None:
         frames.append((label, detections_from_corners(t_ns, tags, CAM, MAP)))
 
-    for k in range(330):
+    for k in range(220):
         t_ns += round(dt * 1e9)
         t = k * dt
-        if 90 <= k < 120:
+        if 60 <= k < 90:
             continue  # 1 s gap, vehicle still (x, y frozen)
-        if 200 <= k < 260:
+        if 130 <= k < 190:
             x += 1.5 / 60  # 2 s gap while flying 1.5 m
             continue
-        if not (90 <= k < 120):
-            x += 0.2 * dt * (1 if k < 200 else -0.3)
+        x += 0.2 * dt * (1 if k < 130 else -0.3)
         yaw = 0.2 * math.sin(0.5 * t)
         T = _T_WC(x, y, 1.0 + 0.1 * math.sin(t), yaw)
         tags = [(i, px + rng.normal(0, 0.3, px.shape)) for i, px in _visible(T)]

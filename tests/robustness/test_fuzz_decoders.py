@@ -194,3 +194,61 @@ def test_fast_path_agrees_with_the_reference_check(name: str, data: st.DataObjec
     except WireError:
         reference = False
     assert schema.FAST[name](msg) is reference
+
+
+# -- every service's own config loader ---------------------------------------------------------
+
+
+def _service_loaders() -> dict[str, tuple[type, Any]]:
+    """service -> (Config class, load(path) as the service calls it)."""
+    from services.camera.config import Config as Camera
+    from services.detector.config import Config as Detector
+    from services.detector.config import load as load_detector
+    from services.estimator.config import Config as Estimator
+    from services.estimator.service import load as load_estimator
+    from services.offboard.config import Config as Offboard
+    from services.px4bridge.config import Config as Px4bridge
+    from services.recorder.config import Config as Recorder
+    from services.sim.config import Config as Sim
+    from services.viz.config import Config as Viz
+
+    def plain(cls: type, prefix: str) -> Any:
+        return lambda p: load_config(cls, p, env_prefix=prefix)
+
+    return {
+        "camera": (Camera, plain(Camera, "TAGVIO_CAMERA_")),
+        "detector": (Detector, load_detector),
+        "estimator": (Estimator, lambda p: load_estimator(str(p), {})),
+        "offboard": (Offboard, plain(Offboard, "TAGVIO_OFFBOARD_")),
+        "px4bridge": (Px4bridge, plain(Px4bridge, "TAGVIO_PX4BRIDGE_")),
+        "recorder": (Recorder, plain(Recorder, "TAGVIO_RECORDER_")),
+        "sim": (Sim, plain(Sim, "TAGVIO_SIM_")),
+        "viz": (Viz, plain(Viz, "TAGVIO_VIZ_")),
+    }
+
+
+SERVICE_LOADERS = _service_loaders()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.sampled_from(sorted(SERVICE_LOADERS)), st.data())
+def test_every_service_config_loader_raises_config_error(
+    tmp_path: Path, service: str, data: st.DataObject
+) -> None:
+    """A hostile YAML for each service's Config: ConfigError naming the file, or a Config."""
+    import dataclasses
+
+    cls, load = SERVICE_LOADERS[service]
+    names = [f.name for f in dataclasses.fields(cls)] + ["no_such_key"]
+    values = data.draw(st.dictionaries(st.sampled_from(names), hostile, min_size=1, max_size=3))
+    p = tmp_path / f"{service}.yaml"
+    try:
+        p.write_text(yaml.safe_dump(values))
+    except yaml.YAMLError:
+        return
+    try:
+        cfg = load(p)
+    except ConfigError as err:
+        assert str(p) in str(err) or p.name in str(err), (service, values, str(err))
+        return
+    assert isinstance(cfg, cls)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from services.px4bridge.config import Config
@@ -132,6 +133,7 @@ class Flight:
         return None if t_us is None else t_us - self.ls.ap_us_of(true_ns)
 
 
+@pytest.mark.slow
 def test_link_down_and_up() -> None:
     """Cut both directions for 5 s, then restore.
 
@@ -193,6 +195,7 @@ def test_link_down_and_up() -> None:
     )
 
 
+@pytest.mark.slow
 def test_twenty_percent_loss_each_way() -> None:
     """20 % of the packets lost in both directions for 20 s.
 
@@ -220,6 +223,7 @@ def test_twenty_percent_loss_each_way() -> None:
     )
 
 
+@pytest.mark.slow
 def test_reordering() -> None:
     """60 ms of uniform jitter per packet against 40 ms between poses: ODOMETRY arrives out of order.
 
@@ -279,6 +283,7 @@ def _jump(step_s: float) -> tuple[float, int, int, float]:
     return good_again, len(bad), len(after) - len(sent), rejected
 
 
+@pytest.mark.slow
 def test_clock_jump_forward_and_back() -> None:
     """The companion's wall clock steps by +2 s and (another run) -2 s; capture stamps step with it.
 
