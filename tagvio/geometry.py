@@ -17,13 +17,24 @@ module adds the frame vocabulary and the seed's conventions on top of it.
 
 from __future__ import annotations
 
-from typing import Final
+from functools import cache
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
 
 F64 = NDArray[np.float64]
+
+
+@cache
+def _rotation() -> type[Rotation]:
+    """Scipy's Rotation, imported on first use: scipy.spatial costs ~1 s at service start-up."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
 
 __all__ = [
     "R_ENU_NED",
@@ -72,12 +83,12 @@ def quat_canonical(q: ArrayLike) -> F64:
 def quat_to_rot(q: ArrayLike) -> F64:
     """Rotation matrix (3x3) of the quaternion ``q = [w, x, y, z]``."""
     qa = np.asarray(q, dtype=np.float64)
-    return Rotation.from_quat(qa, scalar_first=True).as_matrix()
+    return _rotation().from_quat(qa, scalar_first=True).as_matrix()
 
 
 def rot_to_quat(R: ArrayLike) -> F64:
     """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix."""
-    return quat_canonical(Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat(scalar_first=True))
+    return quat_canonical(_rotation().from_matrix(np.asarray(R, dtype=np.float64)).as_quat(scalar_first=True))
 
 
 def quat_multiply(a: ArrayLike, b: ArrayLike) -> F64:
@@ -189,7 +200,7 @@ def rot_cam_body_seed(roll_deg: float, pitch_deg: float, yaw_deg: float) -> F64:
     ``R_cam<-body = Rx(roll) · Ry(pitch) · Rz(yaw)`` with angles in degrees
     (ORIGINAL-CODE.md section 5.2). For QR01 (yaw +90) body x = camera +y.
     """
-    return Rotation.from_euler("XYZ", [roll_deg, pitch_deg, yaw_deg], degrees=True).as_matrix()
+    return _rotation().from_euler("XYZ", [roll_deg, pitch_deg, yaw_deg], degrees=True).as_matrix()
 
 
 def transform_cam_body_seed(
@@ -251,5 +262,5 @@ def weighted_mean_quaternion(q: ArrayLike, w: ArrayLike | None = None) -> F64:
     """
     qa = np.array(q, dtype=np.float64, ndmin=2)
     wa = np.ones(len(qa)) if w is None else _check_weights(w, len(qa))
-    rot = Rotation.from_quat(qa, scalar_first=True)
+    rot = _rotation().from_quat(qa, scalar_first=True)
     return quat_canonical(rot.mean(weights=wa).as_quat(scalar_first=True))

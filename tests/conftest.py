@@ -17,8 +17,12 @@ from pathlib import Path
 
 import pupil_apriltags
 import pytest
+from hypothesis import settings
 
 REPO = Path(__file__).resolve().parent.parent
+# no per-example deadline: the machine is shared (CI runs on 2 cores); speed lives in make bench
+settings.register_profile("tagvio", deadline=None)
+settings.load_profile("tagvio")
 
 
 def _destroy_detector_first(self: pupil_apriltags.Detector) -> None:
