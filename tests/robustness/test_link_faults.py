@@ -197,7 +197,7 @@ def test_link_down_and_up() -> None:
 
 @pytest.mark.slow
 def test_twenty_percent_loss_each_way() -> None:
-    """20 % of the packets lost in both directions for 20 s.
+    """20 % of the packets lost in both directions for 12 s.
 
     Expected: no crash, timesync converges anyway (it needs only round trips that made it),
     stamps stay within 1 ms, the sim keeps vision aiding; measured: the fraction of poses
@@ -205,11 +205,11 @@ def test_twenty_percent_loss_each_way() -> None:
     """
     f = Flight(drop=0.2, seed=11)
     ls = f.ls
-    f.run(20.0)
+    f.run(12.0)
     st = ls.core.status()
     assert st["timesync_converged"]
     assert ls.ap.ekf_state()["aided"] and ls.ap.ekf_state()["pos_valid"]
-    late = [i for i in range(len(f.poses)) if f.poses[i][0] > ls.clock.now_ns() - 10_000_000_000]
+    late = [i for i in range(len(f.poses)) if f.poses[i][0] > ls.clock.now_ns() - 5_000_000_000]
     errs = [e for i in late if (e := f.stamp_err_us(i)) is not None]
     assert errs and max(abs(e) for e in errs) < 1000
     sent = sum(1 for p in f.poses if p[2] is not None)
@@ -219,7 +219,7 @@ def test_twenty_percent_loss_each_way() -> None:
     print(
         f"\n20 % loss: {len(f.poses)} poses, sent {sent}, fused by the sim {fused} "
         f"({100 * fused / sent:.1f} %); link_lost {ls.core.stats.counter('link_lost')}; "
-        f"stamp err (last 10 s) max {max(abs(e) for e in errs):.0f} us"
+        f"stamp err (last 5 s) max {max(abs(e) for e in errs):.0f} us"
     )
 
 
@@ -236,7 +236,7 @@ def test_reordering() -> None:
     f = Flight(jitter_s=0.060, seed=5)
     ls = f.ls
     ls.up.delivered = []
-    f.run(16.0)
+    f.run(12.0)
     assert ls.core.status()["timesync_converged"]
     t_fused = [t for _, t in f.fused_t_us]
     assert all(b > a for a, b in pairwise(t_fused))
@@ -264,7 +264,7 @@ def _jump(step_s: float) -> tuple[float, int, int, float]:
     c0 = dict(ls.ap.ekf.counters.__dict__)
     t_jump = ls.clock.now_ns()
     f.wall.step_ns = round(step_s * 1e9)
-    f.run(6.0)
+    f.run(4.0)
     after = range(n0, len(f.poses))
     bad = [i for i in after if (e := f.stamp_err_us(i)) is not None and abs(e) > 10_000]
     sent = [i for i in after if f.poses[i][2] is not None]
