@@ -381,12 +381,19 @@ class BridgeCore:
             self.stats.count("timesync_not_ours")
             return
         del self._ts_pending[ts1]
+        resets = self.timesync.resets
         if self.timesync.add(ts1, tc1, self.clock.now_ns()):
             self.stats.count("timesync_samples")
             if self.timesync.best_rtt_ns is not None:
                 self.stats.observe_ms("timesync_rtt", (self.clock.now_ns() - ts1) / 1e6)
         else:
             self.stats.count("timesync_rejected")
+        if self.timesync.resets != resets:
+            # a clock stepped (NTP on our side, a reboot on the autopilot's): capture stamps from
+            # before the step say nothing about the order of those after it, so the duplicate
+            # check restarts (else a backward step drops every pose for the length of the step)
+            self.stats.count("timesync_jump")
+            self._last_vo_stamp = 0
         if self.timesync.converged and not self._was_converged:
             log.info(
                 "px4bridge: timesync converged, offset %.3f ms, best rtt %.3f ms",
