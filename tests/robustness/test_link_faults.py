@@ -285,13 +285,13 @@ def _jump(step_s: float) -> tuple[float, int, int, float]:
 
 @pytest.mark.slow
 def test_clock_jump_forward_and_back() -> None:
-    """The companion's wall clock steps by +2 s and (another run) -2 s; capture stamps step with it.
+    """The companion's wall clock steps by +2 s and (another run) -6 s; capture stamps step with it.
 
     Expected: the bridge's timesync sees 5 samples off by > 50 ms, restarts its window and
     re-converges; measured: how long ODOMETRY time_usec stays wrong and how many poses were
     sent mis-stamped (> 10 ms) or dropped; the sim keeps aiding.
     """
-    res = {s: _jump(s) for s in (2.0, -2.0)}
+    res = {s: _jump(s) for s in (2.0, -6.0)}
     for s, (good, bad, dropped, rejected) in res.items():
         print(
             f"\nclock step {s:+.0f} s: stamps right again {good * 1e3:.0f} ms after the step; "
