@@ -173,25 +173,30 @@ class ObsSet:
 
 
 class MapCache:
-    """Per-map arrays looked up by id (T_WA, corners, size) so each frame does no map math."""
+    """Per-map arrays looked up by id (T_WA, corners, size) so each frame does no map math.
+
+    The per-tag values are stacked in arrays (one row per map tag) so a frame gathers its
+    tags with one fancy index per array instead of stacking per-tag arrays.
+    """
 
     def __init__(self, tag_map: TagMap, frame_weight: tuple[float, ...]) -> None:
         self.tag_map = tag_map
-        self._entries: dict[int, tuple[float, float, F64, F64, F64]] = {}
-        for tag in tag_map:
-            T = np.asarray(tag.T_WA, dtype=np.float64)
-            self._entries[tag.id] = (
-                tag.size,
-                size_weight(tag.size, frame_weight),
-                T,
-                tag.corners_world(),
-                rots_to_quats(T[None, :3, :3])[0],
-            )
+        tags = list(tag_map)
+        self.row: dict[int, int] = {tag.id: i for i, tag in enumerate(tags)}
+        m = len(tags)
+        self.sizes = np.array([tag.size for tag in tags], dtype=np.float64).reshape(m)
+        self.weights = np.array([size_weight(tag.size, frame_weight) for tag in tags]).reshape(m)
+        self.T_WA = np.array([np.asarray(tag.T_WA, dtype=np.float64) for tag in tags]).reshape(m, 4, 4)
+        self.corners = np.array([tag.corners_world() for tag in tags], dtype=np.float64).reshape(m, 4, 3)
+        self.q_WA = rots_to_quats(self.T_WA[:, :3, :3]) if m else np.zeros((0, 4))
         self._q_CB: tuple[bytes, F64] | None = None
 
     def get(self, tag_id: int) -> tuple[float, float, F64, F64, F64] | None:
         """(size, weight, T_WA, corners_world, q_WA) or None."""
-        return self._entries.get(tag_id)
+        i = self.row.get(tag_id)
+        if i is None:
+            return None
+        return float(self.sizes[i]), float(self.weights[i]), self.T_WA[i], self.corners[i], self.q_WA[i]
 
     def q_CB(self, T_CB: F64) -> F64:
         """Quaternion of T_CB (cached)."""
@@ -244,58 +249,85 @@ def markley_mean(Q: F64, w: F64) -> F64:
 _NONE = ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], float("inf"))
 
 
+_EMPTY_POSE = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, float("inf")]  # p, q, reproj_err_px
+
+
 def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
     """The map tags of a Detections message as an ObsSet.
 
     Tags not in the map are skipped (they have no T_WA). A detection whose ``size_m``
     differs from the map's has its IPPE translations rescaled to the map size (a planar
     square's pose scales linearly with its size).
+
+    One Python pass over the tags gathers plain floats into flat lists (each converted to
+    an array once); the map values come from the cache's stacked arrays by one index.
     """
     tags = det.get("tags") or []
-    get = cache.get
-    rows = [(t, e) for t in tags if (e := get(int(t["id"]))) is not None]
-    if any(rows[i][0]["id"] > rows[i + 1][0]["id"] for i in range(len(rows) - 1)):
-        rows.sort(key=lambda r: r[0]["id"])
-    n = len(rows)
+    row = cache.row.get
+    sel: list[Any] = []
+    idx: list[int] = []
+    for t in tags:
+        i = row(int(t["id"]))
+        if i is not None:
+            sel.append(t)
+            idx.append(i)
+    n = len(sel)
     if n == 0:
         z = np.zeros
         return ObsSet(
             z(0, np.int64), z(0), z(0), z((0, 4, 4)), z((0, 4, 3)), z((0, 4, 2)), z((0, 2, 4, 4)),
             z((0, 2)), z((0, 4, 4)), z(0, bool), z(0), len(tags), z((0, 4)),
         )  # fmt: skip
-    ids = np.array([t["id"] for t, _ in rows], dtype=np.int64)
-    sizes = np.array([e[0] for _, e in rows])
-    weights = np.array([e[1] for _, e in rows])
-    T_WA = np.array([e[2] for _, e in rows])
-    cw = np.array([e[3] for _, e in rows])
-    und_l = [t.get("corners_undist_px") for t, _ in rows]
-    missing = [i for i, c in enumerate(und_l) if c is None]
-    und = np.array([_NAN4 if c is None else c for c in und_l], dtype=np.float64).reshape(n, 4, 2)
+    ids = np.fromiter((t["id"] for t in sel), dtype=np.int64, count=n)
+    if n > 1 and bool((ids[1:] < ids[:-1]).any()):
+        order = np.argsort(ids, kind="stable")
+        sel = [sel[k] for k in order]
+        idx = [idx[k] for k in order]
+        ids = ids[order]
+    rows = np.array(idx, dtype=np.intp)
+    sizes = cache.sizes[rows]
+    # one pass: poses (2 x [p, q, err]), size_m, ambiguity_ratio, undistorted corners
+    flat: list[float] = []
+    size_det: list[float] = []
+    amb_l: list[Any] = []
+    und_l: list[Any] = []
+    missing: list[int] = []
+    empty = _EMPTY_POSE
+    for k, t in enumerate(sel):
+        poses = t.get("poses") or ()
+        np_ = len(poses)
+        for j in (0, 1):
+            if j < np_:
+                pz = poses[j]
+                flat += pz["p"]
+                flat += pz["q"]
+                flat.append(pz["reproj_err_px"])
+            else:
+                flat += empty
+        size_det.append(t.get("size_m") or 0.0)
+        amb_l.append(t.get("ambiguity_ratio"))
+        c = t.get("corners_undist_px")
+        if c is None:
+            missing.append(k)
+            und_l.append(_NAN4)
+        else:
+            und_l.append(c)
+    sol = np.array(flat, dtype=np.float64).reshape(n, 2, 8)
+    ps = sol[:, :, :3]
+    qs = sol[:, :, 3:7]
+    errs = np.ascontiguousarray(sol[:, :, 7])
+    und = np.array(und_l, dtype=np.float64).reshape(n, 4, 2)
     if missing:
         und[missing] = np.nan
-    sols = []
-    for t, _ in rows:
-        poses = t.get("poses") or ()
-        for k in (0, 1):
-            if k < len(poses):
-                pz = poses[k]
-                sols.append((pz["p"], pz["q"], pz["reproj_err_px"]))
-            else:
-                sols.append(_NONE)
-    ps = np.array([s[0] for s in sols], dtype=np.float64).reshape(n, 2, 3)
-    qs = np.array([s[1] for s in sols], dtype=np.float64).reshape(n, 2, 4)
-    errs = np.array([s[2] for s in sols], dtype=np.float64).reshape(n, 2)
-    size_det = np.array([t.get("size_m") or 0.0 for t, _ in rows])
-    scale = np.where(size_det > 0, sizes / np.where(size_det > 0, size_det, 1.0), 1.0)
-    if np.any(scale != 1.0):
+    sd = np.array(size_det, dtype=np.float64)
+    if bool(((sd > 0) & (sd != sizes)).any()):
+        scale = np.where(sd > 0, sizes / np.where(sd > 0, sd, 1.0), 1.0)
         ps = ps * scale[:, None, None]
-    amb_l = [t.get("ambiguity_ratio") for t, _ in rows]
-    if any(a is None for a in amb_l):
-        fallback = np.where(
-            np.isfinite(errs[:, 1]) & (errs[:, 1] > 0),
-            errs[:, 0] / np.where(errs[:, 1] > 0, errs[:, 1], 1),
-            0.0,
-        )
+    if None in amb_l:
+        # err_best / err_alt where both solutions exist (a tag without poses has inf / inf)
+        e0, e1 = errs[:, 0], errs[:, 1]
+        ok = np.isfinite(e0) & np.isfinite(e1) & (e1 > 0)
+        fallback = np.divide(e0, e1, out=np.zeros(n), where=ok)
         amb = np.array([fallback[i] if a is None else a for i, a in enumerate(amb_l)], dtype=np.float64)
     else:
         amb = np.array(amb_l, dtype=np.float64)
@@ -305,13 +337,30 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
     T_CA[:, :, :3, 3] = ps
     T_CA[:, :, 3, 3] = 1.0
     has_pose = np.isfinite(errs[:, 0])
+    T_WA = cache.T_WA[rows]
     T_WB = T_WA @ invert_many(T_CA[:, 0]) @ T_CB
     # body quaternions q_WB = q_WA ⊗ conj(q_CA) ⊗ q_CB without matrix -> quaternion conversions
-    q_WA = np.array([e[4] for _, e in rows])
-    q1 = np.einsum("ijk,nj,nk->ni", HAMILTON, q_WA, qs[:, 0] * _CONJ)
-    q_WB = np.einsum("ijk,nj,k->ni", HAMILTON, q1, cache.q_CB(T_CB))
+    q_WB = qmul(qmul(cache.q_WA[rows], qs[:, 0] * _CONJ), cache.q_CB(T_CB))
     q_WB *= np.where(q_WB[:, :1] < 0, -1.0, 1.0)
-    return ObsSet(ids, sizes, weights, T_WA, cw, und, T_CA, errs, T_WB, has_pose, amb, len(tags), q_WB)
+    return ObsSet(
+        ids, sizes, cache.weights[rows], T_WA, cache.corners[rows], und, T_CA, errs, T_WB, has_pose, amb,
+        len(tags), q_WB,
+    )  # fmt: skip
+
+
+def qmul(a: F64, b: F64) -> F64:
+    """Hamilton products a ⊗ b of [w, x, y, z] quaternions (N, 4) (either may be one (4,))."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 @dataclass
@@ -325,13 +374,20 @@ class Candidate:
     q: F64
     inlier: bool = True
     reason: str = ""
+    # (p, q, p.tolist(), q.tolist()): the wire lists, valid while p and q are these objects
+    _wire: tuple[F64, F64, list[float], list[float]] | None = field(default=None, repr=False, compare=False)
 
     def to_msg(self) -> dict[str, Any]:
         """The wire form."""
+        w = self._wire
+        if w is not None and w[0] is self.p and w[1] is self.q:
+            p, q = w[2], w[3]  # plain lists made once per frame by candidates_of
+        else:
+            p, q = self.p.tolist(), self.q.tolist()
         return {
             "id": self.id,
-            "p": self.p.tolist(),
-            "q": self.q.tolist(),
+            "p": p,
+            "q": q,
             "inlier": bool(self.inlier),
             "reason": self.reason[:128],
             "size_m": float(self.size),
@@ -347,11 +403,18 @@ def body_pose(T_WA: F64, T_CA: F64, T_CB: F64) -> F64:
 def candidates_of(obs: ObsSet) -> list[Candidate]:
     """One Candidate (inlier, no reason yet) per observation with a pose."""
     p, q = obs.body_pq()
-    return [
-        Candidate(int(obs.ids[i]), float(obs.sizes[i]), float(obs.weights[i]), p[i], q[i])
-        for i in range(len(obs))
-        if obs.has_pose[i]
-    ]
+    keep = np.nonzero(obs.has_pose)[0]
+    if len(keep) < len(obs):
+        p, q = p[keep], q[keep]
+    ids = obs.ids[keep].tolist()
+    sizes = obs.sizes[keep].tolist()
+    weights = obs.weights[keep].tolist()
+    pl, ql = p.tolist(), q.tolist()
+    out = []
+    for k in range(len(keep)):
+        pk, qk = p[k], q[k]
+        out.append(Candidate(ids[k], sizes[k], weights[k], pk, qk, _wire=(pk, qk, pl[k], ql[k])))
+    return out
 
 
 @dataclass
@@ -385,9 +448,9 @@ def vision_pose(
     msg.update(
         estimator=estimator[:64],
         valid=bool(out.valid),
-        p=[float(v) for v in (out.p if out.valid else np.zeros(3))],
-        q=[float(v) for v in (out.q if out.valid else np.array([1.0, 0, 0, 0]))],
-        cov=[float(v) for v in cov.reshape(-1)],
+        p=np.asarray(out.p, dtype=np.float64).tolist() if out.valid else [0.0, 0.0, 0.0],
+        q=np.asarray(out.q, dtype=np.float64).tolist() if out.valid else [1.0, 0.0, 0.0, 0.0],
+        cov=cov.reshape(-1).tolist(),
         quality=int(out.quality if out.valid else -1),
         n_used=int(out.n_used),
         n_tags=int(out.n_tags),
