@@ -44,21 +44,38 @@ def size_weight(size: float, frame_weight: tuple[float, ...]) -> float:
     return float(frame_weight[c]) * (size / float(_SEED_SIZES[c])) ** 2
 
 
+def _quat_rot_tensor() -> tuple[F64, F64]:
+    """(C (16, 9), E (9,)) with R(q).flat = E + (q q^T).flat @ C for unit [w, x, y, z] q."""
+    C = np.zeros((4, 4, 3, 3))
+    w, x, y, z = 0, 1, 2, 3
+    for (i, j), terms in {
+        (0, 0): [(y, y, -2), (z, z, -2)],
+        (0, 1): [(x, y, 2), (w, z, -2)],
+        (0, 2): [(x, z, 2), (w, y, 2)],
+        (1, 0): [(x, y, 2), (w, z, 2)],
+        (1, 1): [(x, x, -2), (z, z, -2)],
+        (1, 2): [(y, z, 2), (w, x, -2)],
+        (2, 0): [(x, z, 2), (w, y, -2)],
+        (2, 1): [(y, z, 2), (w, x, 2)],
+        (2, 2): [(x, x, -2), (y, y, -2)],
+    }.items():
+        for a, b, c in terms:
+            C[a, b, i, j] = c
+    return C.reshape(16, 9), np.eye(3).reshape(9)
+
+
+_QR_C, _QR_E = _quat_rot_tensor()
+
+
 def quats_to_rots(q: F64) -> F64:
-    """Rotation matrices (N, 3, 3) of quaternions (N, 4) [w, x, y, z] (normalised here)."""
+    """Rotation matrices (N, 3, 3) of quaternions (N, 4) [w, x, y, z] (normalised here).
+
+    R_ij = delta_ij + 2 * (products of components), e.g. R_00 = 1 - 2 (y^2 + z^2): all nine
+    entries by one (N, 16) @ (16, 9) product of the outer products q q^T.
+    """
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    R = np.empty((len(q), 3, 3))
-    R[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    R[:, 0, 1] = 2 * (x * y - w * z)
-    R[:, 0, 2] = 2 * (x * z + w * y)
-    R[:, 1, 0] = 2 * (x * y + w * z)
-    R[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    R[:, 1, 2] = 2 * (y * z - w * x)
-    R[:, 2, 0] = 2 * (x * z - w * y)
-    R[:, 2, 1] = 2 * (y * z + w * x)
-    R[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return R
+    qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
+    return (np.dot(qq, _QR_C) + _QR_E).reshape(-1, 3, 3)
 
 
 def rots_to_quats(R: F64) -> F64:
@@ -123,6 +140,31 @@ def rots_to_quats(R: F64) -> F64:
     return q
 
 
+def rot_to_quat1(R: F64) -> F64:
+    """:func:`rots_to_quats` of one matrix (3, 3), in scalar arithmetic (same cases, same formulas)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+    tr = m00 + m11 + m22
+    c = (tr, m00, m11, m22)
+    k = c.index(max(c))  # first maximum, as np.argmax
+    if k == 0:
+        s = math.sqrt(1.0 + tr) * 2
+        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
+    elif k == 1:
+        s = math.sqrt(1.0 + 2 * m00 - tr) * 2
+        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
+    elif k == 2:
+        s = math.sqrt(1.0 + 2 * m11 - tr) * 2
+        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
+    else:
+        s = math.sqrt(1.0 + 2 * m22 - tr) * 2
+        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
+    out = np.array(q)
+    out /= math.sqrt(float(out @ out))
+    if out[0] < 0:
+        out *= -1.0
+    return out
+
+
 def invert_many(T: F64) -> F64:
     """Inverse of rigid transforms (N, 4, 4)."""
     Ri = np.transpose(T[:, :3, :3], (0, 2, 1))
@@ -161,6 +203,7 @@ class ObsSet:
     ambiguity: F64
     n_tags: int
     q_WB: F64
+    rows: NDArray[np.intp] = field(default_factory=lambda: np.zeros(0, np.intp))  # MapCache rows
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -189,7 +232,9 @@ class MapCache:
         self.T_WA = np.array([np.asarray(tag.T_WA, dtype=np.float64) for tag in tags]).reshape(m, 4, 4)
         self.corners = np.array([tag.corners_world() for tag in tags], dtype=np.float64).reshape(m, 4, 3)
         self.q_WA = rots_to_quats(self.T_WA[:, :3, :3]) if m else np.zeros((0, 4))
+        self.T_AW = invert_many(self.T_WA)
         self._q_CB: tuple[bytes, F64] | None = None
+        self._q_map: tuple[bytes, F64] | None = None
 
     def get(self, tag_id: int) -> tuple[float, float, F64, F64, F64] | None:
         """(size, weight, T_WA, corners_world, q_WA) or None."""
@@ -198,11 +243,21 @@ class MapCache:
             return None
         return float(self.sizes[i]), float(self.weights[i]), self.T_WA[i], self.corners[i], self.q_WA[i]
 
+    def q_map(self, T_CB: F64) -> F64:
+        """(M, 4, 4) per map tag: q_WB = q_map[i] @ q_CA = q_WA ⊗ conj(q_CA) ⊗ q_CB (cached per T_CB)."""
+        key = T_CB.tobytes()
+        if self._q_map is None or self._q_map[0] != key:
+            q_CB = self.q_CB(T_CB)
+            Rm = np.einsum("ijk,k->ij", HAMILTON, q_CB)  # v ⊗ q_CB = Rm @ v
+            L = np.einsum("ijk,nj->nik", HAMILTON, self.q_WA)  # q_WA ⊗ v = L @ v
+            self._q_map = (key, np.matmul(Rm, L) * _CONJ)
+        return self._q_map[1]
+
     def q_CB(self, T_CB: F64) -> F64:
         """Quaternion of T_CB (cached)."""
         key = T_CB.tobytes()
         if self._q_CB is None or self._q_CB[0] != key:
-            self._q_CB = (key, rots_to_quats(T_CB[None, :3, :3])[0])
+            self._q_CB = (key, rot_to_quat1(T_CB[:3, :3]))
         return self._q_CB[1]
 
 
@@ -250,6 +305,7 @@ _NONE = ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], float("inf"))
 
 
 _EMPTY_POSE = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, float("inf")]  # p, q, reproj_err_px
+_NAN8 = [float("nan")] * 8  # no undistorted corners
 
 
 def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
@@ -286,14 +342,12 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
         ids = ids[order]
     rows = np.array(idx, dtype=np.intp)
     sizes = cache.sizes[rows]
-    # one pass: poses (2 x [p, q, err]), size_m, ambiguity_ratio, undistorted corners
+    # one pass: poses (2 x [p, q, err]) and undistorted corners (4 x [u, v]) as 24 plain
+    # floats per tag in one flat list (one conversion; nested lists convert slowly)
     flat: list[float] = []
-    size_det: list[float] = []
-    amb_l: list[Any] = []
-    und_l: list[Any] = []
-    missing: list[int] = []
     empty = _EMPTY_POSE
-    for k, t in enumerate(sel):
+    nan8 = _NAN8
+    for t in sel:
         poses = t.get("poses") or ()
         np_ = len(poses)
         for j in (0, 1):
@@ -304,21 +358,20 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
                 flat.append(pz["reproj_err_px"])
             else:
                 flat += empty
-        size_det.append(t.get("size_m") or 0.0)
-        amb_l.append(t.get("ambiguity_ratio"))
         c = t.get("corners_undist_px")
         if c is None:
-            missing.append(k)
-            und_l.append(_NAN4)
+            flat += nan8
         else:
-            und_l.append(c)
-    sol = np.array(flat, dtype=np.float64).reshape(n, 2, 8)
+            for uv in c:
+                flat += uv
+    size_det = [t.get("size_m") or 0.0 for t in sel]
+    amb_l = [t.get("ambiguity_ratio") for t in sel]
+    arr = np.array(flat, dtype=np.float64).reshape(n, 24)
+    sol = arr[:, :16].reshape(n, 2, 8)
     ps = sol[:, :, :3]
     qs = sol[:, :, 3:7]
     errs = np.ascontiguousarray(sol[:, :, 7])
-    und = np.array(und_l, dtype=np.float64).reshape(n, 4, 2)
-    if missing:
-        und[missing] = np.nan
+    und = np.ascontiguousarray(arr[:, 16:]).reshape(n, 4, 2)
     sd = np.array(size_det, dtype=np.float64)
     if bool(((sd > 0) & (sd != sizes)).any()):
         scale = np.where(sd > 0, sizes / np.where(sd > 0, sd, 1.0), 1.0)
@@ -340,11 +393,11 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
     T_WA = cache.T_WA[rows]
     T_WB = T_WA @ invert_many(T_CA[:, 0]) @ T_CB
     # body quaternions q_WB = q_WA ⊗ conj(q_CA) ⊗ q_CB without matrix -> quaternion conversions
-    q_WB = qmul(qmul(cache.q_WA[rows], qs[:, 0] * _CONJ), cache.q_CB(T_CB))
+    q_WB = np.matmul(cache.q_map(T_CB)[rows], qs[:, 0, :, None])[:, :, 0]
     q_WB *= np.where(q_WB[:, :1] < 0, -1.0, 1.0)
     return ObsSet(
         ids, sizes, cache.weights[rows], T_WA, cache.corners[rows], und, T_CA, errs, T_WB, has_pose, amb,
-        len(tags), q_WB,
+        len(tags), q_WB, rows,
     )  # fmt: skip
 
 

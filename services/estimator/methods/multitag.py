@@ -33,9 +33,8 @@ from services.estimator.core import (
     MapCache,
     PoseOut,
     candidates_of,
-    invert_many,
     observations,
-    rots_to_quats,
+    rot_to_quat1,
     vision_pose,
 )
 from services.estimator.detections import ippe_square
@@ -105,6 +104,31 @@ class Projector:
             J = np.einsum("mij,mjk->mik", W, J)
         return J
 
+    def jacobian_into(self, Xc: F64, out: F64, W: F64 | None = None) -> None:
+        """:meth:`jacobian` written into ``out[:, :, :6]`` (``out`` (M, 2, >=6), reused by the caller)."""
+        x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+        iz = 1.0 / z
+        fx, fy = self.fx, self.fy
+        a0 = fx * iz
+        b1 = fy * iz
+        a2 = -a0 * x * iz
+        b2 = -b1 * y * iz
+        J = out[:, :, :6] if W is None else np.empty((len(Xc), 2, 6))
+        J[:, 0, 0] = a0
+        J[:, 0, 1] = 0.0
+        J[:, 0, 2] = a2
+        J[:, 1, 0] = 0.0
+        J[:, 1, 1] = b1
+        J[:, 1, 2] = b2
+        J[:, 0, 3] = a2 * y
+        J[:, 0, 4] = a0 * z - a2 * x
+        J[:, 0, 5] = -a0 * y
+        J[:, 1, 3] = -b1 * z + b2 * y
+        J[:, 1, 4] = -b2 * x
+        J[:, 1, 5] = b1 * x
+        if W is not None:
+            out[:, :, :6] = np.einsum("mij,mjk->mik", W, J)
+
 
 def _rho_w(s: F64, loss: str, k: float) -> tuple[F64, F64]:
     """Robust cost rho(s) and IRLS weight w(s) of corner residual norms s."""
@@ -142,12 +166,36 @@ def solve_pose(
     solution, and a step that moves more points behind costs more). Returns (R, t, r)
     with r the final residuals (M, 2).
     """
+    R, t, r, _ = _lm(proj, R, t, X, U, loss, scale, max_iter, W)
+    return R, t, r
+
+
+def _lm(
+    proj: Projector, R: F64, t: F64, X: F64, U: F64, loss: str, scale: float, max_iter: int, W: F64 | None
+) -> tuple[F64, F64, F64, F64]:
+    """:func:`solve_pose`, also returning X_C (M, 3) at the solution.
+
+    Per iteration: one evaluation (X_C, residuals, robust weights), the analytic Jacobian
+    written with the residuals into one (2M, 7) buffer reused across iterations, so one
+    matrix product gives both J^T J and J^T r; 6x6 solve by OpenCV's LU (no LAPACK
+    dispatch), exp map by cv2.Rodrigues.
+    """
     big = 1e4 * scale
     plain = loss == "none"
+    M = len(X)
+    fx, fy, cx, cy = proj.fx, proj.fy, proj.cx, proj.cy
+    u0, u1 = U[:, 0], U[:, 1]
 
     def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64 | None, float]:
-        r, Xc = proj.residuals(R, t, X, U, W)
-        front = Xc[:, 2] > 1e-6
+        Xc = np.dot(X, R.T) + t
+        z = Xc[:, 2]
+        zs = np.where(z > 1e-9, z, 1e-9)
+        r = np.empty((M, 2))
+        r[:, 0] = fx * Xc[:, 0] / zs + cx - u0
+        r[:, 1] = fy * Xc[:, 1] / zs + cy - u1
+        if W is not None:
+            r = np.einsum("mij,mj->mi", W, r)
+        front = z > 1e-6
         if plain and front.all():  # the common case: no weights at all
             return r, Xc, None, 0.5 * float(np.einsum("ij,ij->", r, r))
         s = np.sqrt((r * r).sum(axis=1))
@@ -156,29 +204,32 @@ def solve_pose(
         w = np.where(front, w, 0.0)
         return r, Xc, w, float(rho.sum())
 
+    buf = np.empty((M, 2, 7))
     r, Xc, w, cost = evaluate(R, t)
     lam = 1e-6
     for _ in range(max_iter):
-        front = Xc[:, 2] > 1e-6
         if w is not None and (w > 0).sum() < 3:
             break
-        J = proj.jacobian(Xc if w is None else np.where(front[:, None], Xc, 1.0), W).reshape(-1, 6)
-        Jw = J if w is None else J * np.repeat(w, 2)[:, None]
-        H = Jw.T @ J
-        g = Jw.T @ r.reshape(-1)
-        dH = np.diag(H) + 1e-12
+        Xj = Xc if w is None else np.where((Xc[:, 2] > 1e-6)[:, None], Xc, 1.0)
+        proj.jacobian_into(Xj, buf, W)
+        buf[:, :, 6] = r
+        Jr = buf.reshape(-1, 7)
+        HG = np.dot(Jr.T, Jr) if w is None else np.dot((Jr * np.repeat(w, 2)[:, None]).T, Jr)
+        H = HG[:6, :6]
+        g = HG[:6, 6:7]
+        dH = H.diagonal() + 1e-12
         step_ok = False
         for _attempt in range(4):  # at the optimum no step helps: give up fast
             A = H.copy()
             A.flat[::7] += lam * dH
-            try:
-                d = -np.linalg.solve(A, g)
-            except np.linalg.LinAlgError:
+            ok, d = cv2.solve(A, g)
+            if not ok:
                 lam *= 10
                 continue
+            d = -d.reshape(6)
             dR = cv2.Rodrigues(d[3:])[0]
-            R2 = dR @ R
-            t2 = dR @ t + d[:3]
+            R2 = np.dot(dR, R)
+            t2 = np.dot(dR, t) + d[:3]
             r2, Xc2, w2, cost2 = evaluate(R2, t2)
             if cost2 <= cost:
                 step_ok = True
@@ -191,7 +242,7 @@ def solve_pose(
         lam = max(lam * 0.1, 1e-9)
         if done:
             break
-    return R, t, r
+    return R, t, r, Xc
 
 
 def _orthonormal(R: F64) -> F64:
@@ -359,13 +410,14 @@ class MultiTagEstimator:
         X = obs.corners_world[usable].reshape(-1, 3)
         U = obs.corners_undist[usable].reshape(-1, 2)
         n_u = len(usable)
+        ids_u = obs.ids[usable].tolist()
         Wt = self._raw_metric(U)
 
         # 1. hypotheses: T_CW = T_CA · inv(T_WA) for both IPPE solutions of the tags that
         # look largest (their single-tag poses are the best determined), scored on the
         # corners of at most max_score_tags tags spread over the list: O(N), not O(N^2)
         has = np.isfinite(obs.errs[usable])  # (n, 2)
-        T_AW = invert_many(obs.T_WA[usable])
+        T_AW = self.cache.T_AW[obs.rows[usable]]
         if n_u > p.max_hypothesis_tags:
             c = obs.corners_undist[usable]
             d1, d2 = c[:, 2] - c[:, 0], c[:, 3] - c[:, 1]
@@ -418,27 +470,19 @@ class MultiTagEstimator:
             else trunc_err2(hyp[best : best + 1], X, U, Wt, cap=gross2)[0]
         )
         if float(e2_full.max()) < gross2:
-            R, t, r = solve_pose(proj, R0, t0v, X, U, loss="none", max_iter=p.max_iter, W=Wt)
+            R, t, r, Xc_fin = _lm(proj, R0, t0v, X, U, "none", 1.0, p.max_iter, Wt)
             ls_done = float((r * r).sum(axis=1).max()) < c2
             if not ls_done:
                 r = None
         if r is None:
-            R, t, r = solve_pose(
-                proj,
-                R0,
-                t0v,
-                X,
-                U,
-                loss=p.robust_loss,
-                scale=p.robust_scale_px,
-                max_iter=min(4, p.max_iter),
-                W=Wt,
+            R, t, r, Xc_fin = _lm(
+                proj, R0, t0v, X, U, p.robust_loss, p.robust_scale_px, min(4, p.max_iter), Wt
             )
 
         # 3. reject inconsistent tags, re-solve the inliers with plain least squares
         inl = np.ones(n_u, dtype=bool)
         reasons: dict[int, str] = {}
-        front = (proj.residuals(R, t, X, U)[1][:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
+        front = (Xc_fin[:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
         for _ in range(n_u):
             s = np.sqrt((r * r).sum(axis=1)).reshape(n_u, 4)
             worst = np.where(front, s.max(axis=1), np.inf)
@@ -472,7 +516,7 @@ class MultiTagEstimator:
             r, Xc_all = proj.residuals(R, t, X, U, Wt)
             front = (Xc_all[:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
         for i, why in reasons.items():
-            c = by_id.get(int(obs.ids[usable[i]]))
+            c = by_id.get(ids_u[i])
             if c is not None:
                 c.inlier, c.reason = False, why
         if not inl.any():
@@ -529,8 +573,8 @@ class MultiTagEstimator:
                         quality_cap = 30
                         flags.append("ambiguity_resolved_by_prior")
             if ambiguous and prev is None:
-                for i in np.nonzero(inl)[0]:
-                    c = by_id.get(int(obs.ids[usable[i]]))
+                for i in np.nonzero(inl)[0].tolist():
+                    c = by_id.get(ids_u[i])
                     if c is not None:
                         c.reason = "multitag: ambiguous (two poses fit), no previous pose"
                 flags.append("ambiguous_no_prior")
@@ -538,13 +582,11 @@ class MultiTagEstimator:
                 return finish(out)
 
         # 4. covariance of (dt, dθ) -> (p_WB, φ_W)
-        Xc_in = Xi @ R.T + t
+        Xc_in = np.dot(Xi, R.T) + t
         J = proj.jacobian(Xc_in, Wi).reshape(-1, 6)
-        H = J.T @ J
-        try:
-            cov_d = np.linalg.inv(H) * p.sigma_px**2
-        except np.linalg.LinAlgError:
-            cov_d = np.eye(6)
+        H = np.dot(J.T, J)
+        ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
+        cov_d = H_inv * p.sigma_px**2 if ok else np.eye(6)
         RT = R.T
         p_CB = self.T_CB[:3, 3]
         A = np.zeros((6, 6))
@@ -560,7 +602,7 @@ class MultiTagEstimator:
         T_WC[:3, :3], T_WC[:3, 3] = RT, -RT @ t
         T_WB = T_WC @ self.T_CB
         pos = T_WB[:3, 3].copy()
-        q = rots_to_quats(T_WB[None, :3, :3])[0]
+        q = rot_to_quat1(T_WB[:3, :3])
 
         # 6. re-initialisation / jump gate, temporal stage
         if prev is None:
@@ -595,9 +637,9 @@ class MultiTagEstimator:
         rms = float(np.sqrt(np.mean((r_in * r_in).sum(axis=1))))
         n_corners = 4 * n_in
         qual = 100.0 * min(1.0, n_corners / 12.0) * min(1.0, 2.0 * p.sigma_px / max(rms, 2.0 * p.sigma_px))
-        for i in range(n_u):
-            c = by_id.get(int(obs.ids[usable[i]]))
-            if c is not None and inl[i]:
+        for i in np.nonzero(inl)[0].tolist():
+            c = by_id.get(ids_u[i])
+            if c is not None:
                 c.inlier, c.reason = True, ""
         out.valid = True
         out.p, out.q, out.cov = pos, q, cov
