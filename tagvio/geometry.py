@@ -36,6 +36,7 @@ def _rotation() -> type[Rotation]:
 
     return Rotation
 
+
 __all__ = [
     "R_ENU_NED",
     "R_FLU_FRD",

@@ -300,7 +300,8 @@ def save_map(tag_map: TagMap, path: str | Path) -> None:
         "tags:",
     ]
     lines += [
-        "  - " + yaml.dump(t, Dumper=_YAML_DUMPER, default_flow_style=True, width=1000).strip() for t in doc["tags"]
+        "  - " + yaml.dump(t, Dumper=_YAML_DUMPER, default_flow_style=True, width=1000).strip()
+        for t in doc["tags"]
     ]
     Path(path).write_text("\n".join(lines) + "\n")
 
