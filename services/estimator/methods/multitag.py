@@ -105,27 +105,35 @@ class Projector:
         return J
 
     def jacobian_into(self, Xc: F64, out: F64, W: F64 | None = None) -> None:
-        """:meth:`jacobian` written into ``out[:, :, :6]`` (``out`` (M, 2, >=6), reused by the caller)."""
+        """:meth:`jacobian` written into ``out[:, :, :6]`` (``out`` (M, 2, >=6), reused by the caller).
+
+        Same entries in normalised coordinates (xn = x/z, yn = y/z), each written in place:
+        u row (fx/z, 0, -fx xn/z, -fx xn yn, fx (1 + xn^2), -fx yn), v row
+        (0, fy/z, -fy yn/z, -fy (1 + yn^2), fy xn yn, fy xn).
+        """
+        J = out if W is None else np.empty((len(Xc), 2, 6))
         x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
-        iz = 1.0 / z
         fx, fy = self.fx, self.fy
-        a0 = fx * iz
-        b1 = fy * iz
-        a2 = -a0 * x * iz
-        b2 = -b1 * y * iz
-        J = out[:, :, :6] if W is None else np.empty((len(Xc), 2, 6))
-        J[:, 0, 0] = a0
+        mul = np.multiply
+        iz = 1.0 / z
+        xn = x * iz
+        yn = y * iz
         J[:, 0, 1] = 0.0
-        J[:, 0, 2] = a2
         J[:, 1, 0] = 0.0
-        J[:, 1, 1] = b1
-        J[:, 1, 2] = b2
-        J[:, 0, 3] = a2 * y
-        J[:, 0, 4] = a0 * z - a2 * x
-        J[:, 0, 5] = -a0 * y
-        J[:, 1, 3] = -b1 * z + b2 * y
-        J[:, 1, 4] = -b2 * x
-        J[:, 1, 5] = b1 * x
+        mul(iz, fx, out=J[:, 0, 0])
+        mul(iz, fy, out=J[:, 1, 1])
+        u = xn * -fx
+        mul(u, iz, out=J[:, 0, 2])
+        mul(u, yn, out=J[:, 0, 3])
+        mul(u, xn, out=J[:, 0, 4])
+        np.subtract(fx, J[:, 0, 4], out=J[:, 0, 4])
+        mul(yn, -fx, out=J[:, 0, 5])
+        v = yn * -fy
+        mul(v, iz, out=J[:, 1, 2])
+        mul(v, yn, out=J[:, 1, 3])
+        np.subtract(J[:, 1, 3], fy, out=J[:, 1, 3])
+        mul(xn, fy, out=J[:, 1, 5])
+        mul(J[:, 1, 5], yn, out=J[:, 1, 4])
         if W is not None:
             out[:, :, :6] = np.einsum("mij,mjk->mik", W, J)
 
@@ -183,21 +191,23 @@ def _lm(
     big = 1e4 * scale
     plain = loss == "none"
     M = len(X)
-    fx, fy, cx, cy = proj.fx, proj.fy, proj.cx, proj.cy
-    u0, u1 = U[:, 0], U[:, 1]
+    f2 = np.array([proj.fx, proj.fy])
+    c2u = np.array([proj.cx, proj.cy]) - U  # r = f * (x, y) / z + c - u
 
     def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64 | None, float]:
         Xc = np.dot(X, R.T) + t
         z = Xc[:, 2]
-        zs = np.where(z > 1e-9, z, 1e-9)
-        r = np.empty((M, 2))
-        r[:, 0] = fx * Xc[:, 0] / zs + cx - u0
-        r[:, 1] = fy * Xc[:, 1] / zs + cy - u1
+        front = z > 1e-6
+        all_front = bool(front.all())
+        zs = z if all_front else np.where(z > 1e-9, z, 1e-9)
+        r = Xc[:, :2] / zs[:, None]
+        r *= f2
+        r += c2u
         if W is not None:
             r = np.einsum("mij,mj->mi", W, r)
-        front = z > 1e-6
-        if plain and front.all():  # the common case: no weights at all
-            return r, Xc, None, 0.5 * float(np.einsum("ij,ij->", r, r))
+        if plain and all_front:  # the common case: no weights at all
+            rf = r.reshape(-1)
+            return r, Xc, None, 0.5 * float(np.dot(rf, rf))
         s = np.sqrt((r * r).sum(axis=1))
         s = np.where(front, s, big)
         rho, w = _rho_w(s, loss, scale)
@@ -309,6 +319,8 @@ class MultiTagEstimator:
         self.fir = Fir(params.fir_weight, params.fir_reset_gap_s)
         self.cv = ConstantVelocity(params.cv_accel_sigma)
         self.last_flags: list[str] = []
+        self._metric_cam: tuple[CameraModel, bool] | None = None  # (camera, raw metric needed)
+        self._skew_pCB = skew(self.T_CB[:3, 3])
 
     def set_camera(self, camera: CameraModel) -> None:
         """Use this camera (e.g. once CameraInfo arrives)."""
@@ -349,11 +361,11 @@ class MultiTagEstimator:
         periphery).
         """
         cam = self.camera
-        if (
-            cam is None
-            or not (cam.has_distortion or cam.model == "equidistant")
-            or not self.params.raw_pixel_metric
-        ):
+        if cam is None or not self.params.raw_pixel_metric:
+            return None
+        if self._metric_cam is None or self._metric_cam[0] is not cam:
+            self._metric_cam = (cam, bool(cam.has_distortion or cam.model == "equidistant"))
+        if not self._metric_cam[1]:
             return None
         h = 0.05  # px
         xn = (U - cam.K[:2, 2]) / np.array([cam.fx, cam.fy])
@@ -407,9 +419,13 @@ class MultiTagEstimator:
             return finish(out)
         p = self.params
         proj = self.proj
-        X = obs.corners_world[usable].reshape(-1, 3)
-        U = obs.corners_undist[usable].reshape(-1, 2)
         n_u = len(usable)
+        if n_u == len(obs):  # the usual case: every map tag came with its corners
+            X = obs.corners_world.reshape(-1, 3)
+            U = obs.corners_undist.reshape(-1, 2)
+        else:
+            X = obs.corners_world[usable].reshape(-1, 3)
+            U = obs.corners_undist[usable].reshape(-1, 2)
         ids_u = obs.ids[usable].tolist()
         Wt = self._raw_metric(U)
 
@@ -522,9 +538,12 @@ class MultiTagEstimator:
         if not inl.any():
             flags.append("no_consistent_tags")
             return finish(out)
-        sel = np.repeat(inl, 4)
-        Xi, Ui = X[sel], U[sel]
-        Wi = None if Wt is None else Wt[sel]
+        if inl.all():
+            Xi, Ui, Wi = X, U, Wt
+        else:
+            sel = np.repeat(inl, 4)
+            Xi, Ui = X[sel], U[sel]
+            Wi = None if Wt is None else Wt[sel]
         if ls_done and inl.all():
             r_in = r  # the fast path's least squares is already the final solution
         else:
@@ -588,10 +607,9 @@ class MultiTagEstimator:
         ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
         cov_d = H_inv * p.sigma_px**2 if ok else np.eye(6)
         RT = R.T
-        p_CB = self.T_CB[:3, 3]
         A = np.zeros((6, 6))
         A[:3, :3] = -RT
-        A[:3, 3:] = RT @ skew(p_CB)
+        A[:3, 3:] = np.dot(RT, self._skew_pCB)
         A[3:, 3:] = -RT
         cov = A @ cov_d @ A.T
         if n_in == 1:
