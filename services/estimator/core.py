@@ -29,9 +29,18 @@ _NAN4 = [[0.0, 0.0]] * 4
 _SEED_SIZES = np.array([size for _, _, size in reversed(SEED_CLASSES)])  # S, M, L, XL
 
 
+_LOG_SEED_SIZES = np.log(_SEED_SIZES)
+_SIZE_CLASS: dict[float, int] = {}  # memo: a map has a handful of distinct sizes
+
+
 def size_class_index(size: float) -> int:
     """Index 0..3 (S, M, L, XL) of the seed size class nearest in log-size to ``size``."""
-    return int(np.argmin(np.abs(np.log(_SEED_SIZES) - math.log(size))))
+    c = _SIZE_CLASS.get(size)
+    if c is None:
+        c = int(np.argmin(np.abs(_LOG_SEED_SIZES - math.log(size))))
+        if len(_SIZE_CLASS) < 4096:
+            _SIZE_CLASS[size] = c
+    return c
 
 
 def size_weight(size: float, frame_weight: tuple[float, ...]) -> float:

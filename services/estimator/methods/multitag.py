@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -451,27 +452,40 @@ class MultiTagEstimator:
             return finish(out)
         c2 = p.reject_px**2
 
-        def trunc_err2(hyp: F64, X: F64, U: F64, W: F64 | None, cap: float = c2) -> F64:
-            Xc = hyp[:, :3, :3] @ X.T + hyp[:, :3, 3:4]  # (H, 3, M)
-            z = Xc[:, 2]
-            zs = np.where(z > 1e-9, z, 1e-9)
-            du = proj.fx * Xc[:, 0] / zs + proj.cx - U[:, 0]
-            dv = proj.fy * Xc[:, 1] / zs + proj.cy - U[:, 1]
-            if W is not None:
-                du, dv = W[:, 0, 0] * du + W[:, 0, 1] * dv, W[:, 1, 0] * du + W[:, 1, 1] * dv
-            return np.where(z > 1e-9, np.minimum(du * du + dv * dv, cap), cap)
+        f2c = np.array([[proj.fx], [proj.fy]])
+        c2c = np.array([[proj.cx], [proj.cy]])
 
+        def sq_err(hyp: F64, X: F64, U: F64, W: F64 | None) -> F64:
+            """Squared reprojection errors (H, M) of each hypothesis, inf behind the camera."""
+            Xc = np.matmul(hyp[:, :3, :3], X.T) + hyp[:, :3, 3:4]  # (H, 3, M)
+            z = Xc[:, 2]
+            ok = z > 1e-9
+            all_ok = bool(ok.all())
+            zs = z if all_ok else np.where(ok, z, 1e-9)
+            P = Xc[:, :2] / zs[:, None]
+            P *= f2c
+            P += c2c - U.T
+            if W is not None:
+                du, dv = P[:, 0], P[:, 1]
+                P = np.stack([W[:, 0, 0] * du + W[:, 0, 1] * dv, W[:, 1, 0] * du + W[:, 1, 1] * dv], axis=1)
+            P *= P
+            d = P[:, 0] + P[:, 1]
+            return d if all_ok else np.where(ok, d, np.inf)
+
+        # truncated scores min(e^2, reject_px^2); the best hypothesis' raw errors kept
         if n_u > p.max_score_tags:
             st = np.unique(np.linspace(0, n_u - 1, p.max_score_tags).round().astype(int))
             cols = (st[:, None] * 4 + np.arange(4)).reshape(-1)
-            score = trunc_err2(hyp, X[cols], U[cols], None if Wt is None else Wt[cols]).sum(axis=1)
+            d_sub = sq_err(hyp, X[cols], U[cols], None if Wt is None else Wt[cols])
+            score = np.minimum(d_sub, c2).sum(axis=1)
             best = int(np.argmin(score))
-            e2_best = trunc_err2(hyp[best : best + 1], X, U, Wt)[0]
+            d_best = sq_err(hyp[best : best + 1], X, U, Wt)[0]
         else:
-            e2 = trunc_err2(hyp, X, U, Wt)
-            score = e2.sum(axis=1)
+            d_all = sq_err(hyp, X, U, Wt)
+            score = np.minimum(d_all, c2).sum(axis=1)
             best = int(np.argmin(score))
-            e2_best = e2[best]
+            d_best = d_all[best]
+        e2_best = np.minimum(d_best, c2)
         R0, t0v = hyp[best, :3, :3], hyp[best, :3, 3]
 
         # 2. refinement on all usable corners. Fast path: unless the best hypothesis already
@@ -480,11 +494,7 @@ class MultiTagEstimator:
         r = None
         ls_done = False
         gross2 = (10.0 * p.reject_px) ** 2
-        e2_full = (
-            e2_best
-            if float(e2_best.max()) < c2
-            else trunc_err2(hyp[best : best + 1], X, U, Wt, cap=gross2)[0]
-        )
+        e2_full = e2_best if float(e2_best.max()) < c2 else np.minimum(d_best, gross2)
         if float(e2_full.max()) < gross2:
             R, t, r, Xc_fin = _lm(proj, R0, t0v, X, U, "none", 1.0, p.max_iter, Wt)
             ls_done = float((r * r).sum(axis=1).max()) < c2
@@ -652,19 +662,21 @@ class MultiTagEstimator:
             cov[:3, 3:] = 0.0
             cov[3:, :3] = 0.0
 
-        rms = float(np.sqrt(np.mean((r_in * r_in).sum(axis=1))))
+        rf = r_in.reshape(-1)
+        rms = math.sqrt(float(np.dot(rf, rf)) / len(r_in))
         n_corners = 4 * n_in
         qual = 100.0 * min(1.0, n_corners / 12.0) * min(1.0, 2.0 * p.sigma_px / max(rms, 2.0 * p.sigma_px))
-        for i in np.nonzero(inl)[0].tolist():
-            c = by_id.get(ids_u[i])
-            if c is not None:
-                c.inlier, c.reason = True, ""
+        if reasons:  # (otherwise no candidate was touched; with duplicate ids one may have been)
+            for i in np.nonzero(inl)[0].tolist():
+                c = by_id.get(ids_u[i])
+                if c is not None:
+                    c.inlier, c.reason = True, ""
         out.valid = True
         out.p, out.q, out.cov = pos, q, cov
         out.n_used = n_in
         if n_in == 1:
             quality_cap = min(quality_cap, 30)
-        out.quality = int(np.clip(round(min(qual, quality_cap)), 1, 100))
+        out.quality = max(1, min(100, round(min(qual, quality_cap))))
         return finish(out)
 
     @staticmethod
