@@ -184,55 +184,89 @@ def _lm(
 ) -> tuple[F64, F64, F64, F64]:
     """:func:`solve_pose`, also returning X_C (M, 3) at the solution.
 
-    Per iteration: one evaluation (X_C, residuals, robust weights), the analytic Jacobian
-    written with the residuals into one (2M, 7) buffer reused across iterations, so one
-    matrix product gives both J^T J and J^T r; 6x6 solve by OpenCV's LU (no LAPACK
-    dispatch), exp map by cv2.Rodrigues.
+    Component-major layout inside (X_C as (3, M), residuals (2, M), the Jacobian with the
+    residuals as one (7, 2M) buffer reused across iterations): every elementwise op runs on
+    contiguous rows, one matrix product gives both J^T J and J^T r, the normalised
+    coordinates of the evaluation are reused by the Jacobian. 6x6 solve by OpenCV's LU (no
+    LAPACK dispatch), exp map by cv2.Rodrigues. Returned r (M, 2) and X_C (M, 3) are views.
     """
     big = 1e4 * scale
     plain = loss == "none"
     M = len(X)
-    f2 = np.array([proj.fx, proj.fy])
-    c2u = np.array([proj.cx, proj.cy]) - U  # r = f * (x, y) / z + c - u
+    fx, fy = proj.fx, proj.fy
+    XT = np.ascontiguousarray(X.T)
+    f2c = np.array([[fx], [fy]])
+    c2u = np.array([[proj.cx], [proj.cy]]) - U.T  # r = f * (x, y) / z + c - u
+    WT = None if W is None else np.ascontiguousarray(W.transpose(1, 2, 0))  # (2, 2, M)
 
-    def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64 | None, float]:
-        Xc = np.dot(X, R.T) + t
-        z = Xc[:, 2]
+    def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64, F64 | None, float]:
+        Xc = np.dot(R, XT)
+        Xc += t[:, None]
+        z = Xc[2]
         front = z > 1e-6
         all_front = bool(front.all())
-        zs = z if all_front else np.where(z > 1e-9, z, 1e-9)
-        r = Xc[:, :2] / zs[:, None]
-        r *= f2
+        nrm = Xc[:2] / (z if all_front else np.where(z > 1e-9, z, 1e-9))
+        r = nrm * f2c
         r += c2u
-        if W is not None:
-            r = np.einsum("mij,mj->mi", W, r)
+        if WT is not None:
+            r = np.stack([WT[0, 0] * r[0] + WT[0, 1] * r[1], WT[1, 0] * r[0] + WT[1, 1] * r[1]])
         if plain and all_front:  # the common case: no weights at all
             rf = r.reshape(-1)
-            return r, Xc, None, 0.5 * float(np.dot(rf, rf))
-        s = np.sqrt((r * r).sum(axis=1))
+            return r, Xc, nrm, None, 0.5 * float(np.dot(rf, rf))
+        s = np.sqrt(r[0] * r[0] + r[1] * r[1])
         s = np.where(front, s, big)
         rho, w = _rho_w(s, loss, scale)
         w = np.where(front, w, 0.0)
-        return r, Xc, w, float(rho.sum())
+        return r, Xc, nrm, w, float(rho.sum())
 
-    buf = np.empty((M, 2, 7))
-    r, Xc, w, cost = evaluate(R, t)
+    buf = np.empty((7, 2, M))  # J^T rows (dt, dθ) x (u, v) x corners, then r
+    buf[1, 0] = 0.0
+    buf[0, 1] = 0.0
+    Jw = None if W is None else np.empty((6, 2, M))
+    if Jw is not None:
+        Jw[1, 0] = 0.0
+        Jw[0, 1] = 0.0
+    mul = np.multiply
+    r, Xc, nrm, w, cost = evaluate(R, t)
     lam = 1e-6
     for _ in range(max_iter):
         if w is not None and (w > 0).sum() < 3:
             break
-        Xj = Xc if w is None else np.where((Xc[:, 2] > 1e-6)[:, None], Xc, 1.0)
-        proj.jacobian_into(Xj, buf, W)
-        buf[:, :, 6] = r
-        Jr = buf.reshape(-1, 7)
-        HG = np.dot(Jr.T, Jr) if w is None else np.dot((Jr * np.repeat(w, 2)[:, None]).T, Jr)
+        # Jacobian of (u, v) w.r.t. (dt, dθ) in normalised coordinates (see Projector.jacobian)
+        z = Xc[2]
+        if w is None:
+            xn, yn = nrm[0], nrm[1]
+        else:
+            z = np.where(z > 1e-6, z, 1.0)  # points behind: weight 0, any finite row will do
+            xn, yn = Xc[0] / z, Xc[1] / z
+        iz = 1.0 / z
+        J = buf if Jw is None else Jw
+        mul(iz, fx, out=J[0, 0])
+        mul(iz, fy, out=J[1, 1])
+        u = xn * -fx
+        mul(u, iz, out=J[2, 0])
+        mul(u, yn, out=J[3, 0])
+        mul(u, xn, out=J[4, 0])
+        np.subtract(fx, J[4, 0], out=J[4, 0])
+        mul(yn, -fx, out=J[5, 0])
+        v = yn * -fy
+        mul(v, iz, out=J[2, 1])
+        mul(v, yn, out=J[3, 1])
+        np.subtract(J[3, 1], fy, out=J[3, 1])
+        mul(xn, fy, out=J[5, 1])
+        mul(J[5, 1], yn, out=J[4, 1])
+        if Jw is not None:  # whitened: W (2x2 per corner) @ J
+            buf[:6, 0] = WT[0, 0] * Jw[:, 0] + WT[0, 1] * Jw[:, 1]
+            buf[:6, 1] = WT[1, 0] * Jw[:, 0] + WT[1, 1] * Jw[:, 1]
+        buf[6] = r
+        Jr = buf.reshape(7, -1)
+        HG = np.dot(Jr, Jr.T) if w is None else np.dot(Jr * np.concatenate([w, w]), Jr.T)
         H = HG[:6, :6]
         g = HG[:6, 6:7]
         dH = H.diagonal() + 1e-12
         step_ok = False
         for _attempt in range(4):  # at the optimum no step helps: give up fast
-            A = H.copy()
-            A.flat[::7] += lam * dH
+            A = H + np.diag(lam * dH)
             ok, d = cv2.solve(A, g)
             if not ok:
                 lam *= 10
@@ -241,19 +275,25 @@ def _lm(
             dR = cv2.Rodrigues(d[3:])[0]
             R2 = np.dot(dR, R)
             t2 = np.dot(dR, t) + d[:3]
-            r2, Xc2, w2, cost2 = evaluate(R2, t2)
+            r2, Xc2, nrm2, w2, cost2 = evaluate(R2, t2)
             if cost2 <= cost:
                 step_ok = True
+                break
+            # at the optimum (the model promises less than the convergence tolerance, or the
+            # step is below the step tolerance) rounding makes every step "fail": stop now
+            # instead of retrying with larger damping (those retries cannot move the pose)
+            pred = -(float(np.dot(g[:, 0], d)) + 0.5 * float(d @ H @ d))
+            if pred <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7:
                 break
             lam *= 10
         if not step_ok:
             break
         done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7
-        R, t, r, Xc, w, cost = R2, t2, r2, Xc2, w2, cost2
+        R, t, r, Xc, nrm, w, cost = R2, t2, r2, Xc2, nrm2, w2, cost2
         lam = max(lam * 0.1, 1e-9)
         if done:
             break
-    return R, t, r, Xc
+    return R, t, r.T, Xc.T
 
 
 def _orthonormal(R: F64) -> F64:
