@@ -82,7 +82,11 @@ def quats_to_rots(q: F64) -> F64:
     R_ij = delta_ij + 2 * (products of components), e.g. R_00 = 1 - 2 (y^2 + z^2): all nine
     entries by one (N, 16) @ (16, 9) product of the outer products q q^T.
     """
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return unit_quats_to_rots(q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
+def unit_quats_to_rots(q: F64) -> F64:
+    """:func:`quats_to_rots` of quaternions already of unit norm (not normalised again)."""
     qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
     return (np.dot(qq, _QR_C) + _QR_E).reshape(-1, 3, 3)
 
@@ -395,7 +399,7 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
         amb = np.array(amb_l, dtype=np.float64)
     qs = qs / np.linalg.norm(qs, axis=2, keepdims=True)
     T_CA = np.zeros((n, 2, 4, 4))
-    T_CA[:, :, :3, :3] = quats_to_rots(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
+    T_CA[:, :, :3, :3] = unit_quats_to_rots(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
     T_CA[:, :, :3, 3] = ps
     T_CA[:, :, 3, 3] = 1.0
     has_pose = np.isfinite(errs[:, 0])

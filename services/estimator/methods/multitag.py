@@ -226,7 +226,6 @@ def _lm(
     if Jw is not None:
         Jw[1, 0] = 0.0
         Jw[0, 1] = 0.0
-    mul = np.multiply
     r, Xc, nrm, w, cost = evaluate(R, t)
     lam = 1e-6
     for _ in range(max_iter):
@@ -239,22 +238,7 @@ def _lm(
         else:
             z = np.where(z > 1e-6, z, 1.0)  # points behind: weight 0, any finite row will do
             xn, yn = Xc[0] / z, Xc[1] / z
-        iz = 1.0 / z
-        J = buf if Jw is None else Jw
-        mul(iz, fx, out=J[0, 0])
-        mul(iz, fy, out=J[1, 1])
-        u = xn * -fx
-        mul(u, iz, out=J[2, 0])
-        mul(u, yn, out=J[3, 0])
-        mul(u, xn, out=J[4, 0])
-        np.subtract(fx, J[4, 0], out=J[4, 0])
-        mul(yn, -fx, out=J[5, 0])
-        v = yn * -fy
-        mul(v, iz, out=J[2, 1])
-        mul(v, yn, out=J[3, 1])
-        np.subtract(J[3, 1], fy, out=J[3, 1])
-        mul(xn, fy, out=J[5, 1])
-        mul(J[5, 1], yn, out=J[4, 1])
+        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, fx, fy)
         if Jw is not None:  # whitened: W (2x2 per corner) @ J
             buf[:6, 0] = WT[0, 0] * Jw[:, 0] + WT[0, 1] * Jw[:, 1]
             buf[:6, 1] = WT[1, 0] * Jw[:, 0] + WT[1, 1] * Jw[:, 1]
@@ -294,6 +278,43 @@ def _lm(
         if done:
             break
     return R, t, r.T, Xc.T
+
+
+def _fill_jt(J: F64, xn: F64, yn: F64, iz: F64, fx: float, fy: float) -> None:
+    """Rows J[k, 0 | 1] (k = dt, dθ) of the pinhole Jacobian, written in place (J[1, 0] = J[0, 1] = 0 preset)."""
+    mul = np.multiply
+    mul(iz, fx, out=J[0, 0])
+    mul(iz, fy, out=J[1, 1])
+    u = xn * -fx
+    mul(u, iz, out=J[2, 0])
+    mul(u, yn, out=J[3, 0])
+    mul(u, xn, out=J[4, 0])
+    np.subtract(fx, J[4, 0], out=J[4, 0])
+    mul(yn, -fx, out=J[5, 0])
+    v = yn * -fy
+    mul(v, iz, out=J[2, 1])
+    mul(v, yn, out=J[3, 1])
+    np.subtract(J[3, 1], fy, out=J[3, 1])
+    mul(xn, fy, out=J[5, 1])
+    mul(J[5, 1], yn, out=J[4, 1])
+
+
+def normal_matrix(proj: Projector, Xc: F64, W: F64 | None = None) -> F64:
+    """J^T J (6, 6) of the residuals at camera-frame points Xc (M, 3) (J as :meth:`Projector.jacobian`)."""
+    XcT = np.ascontiguousarray(Xc.T)
+    M = len(Xc)
+    iz = 1.0 / XcT[2]
+    J = np.empty((6, 2, M))
+    J[1, 0] = 0.0
+    J[0, 1] = 0.0
+    _fill_jt(J, XcT[0] * iz, XcT[1] * iz, iz, proj.fx, proj.fy)
+    if W is not None:
+        WT = W.transpose(1, 2, 0)
+        J = np.stack(
+            [WT[0, 0] * J[:, 0] + WT[0, 1] * J[:, 1], WT[1, 0] * J[:, 0] + WT[1, 1] * J[:, 1]], axis=1
+        )
+    Jf = J.reshape(6, -1)
+    return np.dot(Jf, Jf.T)
 
 
 def _orthonormal(R: F64) -> F64:
@@ -651,9 +672,7 @@ class MultiTagEstimator:
                 return finish(out)
 
         # 4. covariance of (dt, dθ) -> (p_WB, φ_W)
-        Xc_in = np.dot(Xi, R.T) + t
-        J = proj.jacobian(Xc_in, Wi).reshape(-1, 6)
-        H = np.dot(J.T, J)
+        H = normal_matrix(proj, np.dot(Xi, R.T) + t, Wi)
         ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
         cov_d = H_inv * p.sigma_px**2 if ok else np.eye(6)
         RT = R.T
