@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -307,9 +308,9 @@ def markley_mean(Q: F64, w: F64) -> F64:
     Same result as tagvio.geometry.weighted_mean_quaternion (a test checks it), with one
     symmetric 4x4 eigen-decomposition instead of scipy's Rotation machinery.
     """
-    A = (Q * w[:, None]).T @ Q
-    _, V = np.linalg.eigh(A)
-    q = V[:, -1]
+    A = np.dot((Q * w[:, None]).T, Q)
+    ok, _, V = cv2.eigen(A)  # symmetric: eigenvalues descending, eigenvectors as rows
+    q = V[0] if ok else np.linalg.eigh(A)[1][:, -1]  # (cv2 fails only on non-finite input)
     q = q / np.linalg.norm(q)
     return -q if q[0] < 0 else q
 

@@ -13,6 +13,7 @@ an empirical figure, not a propagated one (multitag gives the propagated one).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -22,6 +23,8 @@ from numpy.typing import NDArray
 
 from services.estimator.config import Params
 from services.estimator.core import (
+    _CONJ,
+    HAMILTON,
     Candidate,
     MapCache,
     PoseOut,
@@ -63,21 +66,14 @@ def active(cands: list[Candidate]) -> list[Candidate]:
 
 
 def small_angles(Q: F64, q: F64) -> F64:
-    """Small-angle vectors (N, 3), map axes, of R(Q_i) R(q)^T: 2 * vec(Q_i ⊗ q*) sign-aligned."""
-    w0, v0 = q[0], q[1:]
-    w1, v1 = Q[:, 0], Q[:, 1:]
-    # (w1, v1) ⊗ (w0, -v0)
-    w = w1 * w0 + v1 @ v0
-    c = np.stack(
-        [
-            v1[:, 1] * v0[2] - v1[:, 2] * v0[1],
-            v1[:, 2] * v0[0] - v1[:, 0] * v0[2],
-            v1[:, 0] * v0[1] - v1[:, 1] * v0[0],
-        ],
-        axis=1,
-    )
-    v = -w1[:, None] * v0 + w0 * v1 - c
-    return 2.0 * v * np.sign(np.where(w == 0, 1.0, w))[:, None]
+    """Small-angle vectors (N, 3), map axes, of R(Q_i) R(q)^T: 2 * vec(Q_i ⊗ q*) sign-aligned.
+
+    Q_i ⊗ q* is linear in Q_i: one (N, 4) @ (4, 4) product with the right-multiplication
+    matrix of q* (HAMILTON contracted with q*).
+    """
+    prod = np.dot(Q, np.dot(HAMILTON, q * _CONJ).T)
+    w = prod[:, 0]
+    return 2.0 * prod[:, 1:] * np.sign(np.where(w == 0, 1.0, w))[:, None]
 
 
 class ThesisEstimator:
@@ -118,7 +114,7 @@ class ThesisEstimator:
             q = markley_mean(Q, w)
             out.valid, out.p, out.q, out.n_used = True, p, q, len(keep)
             out.cov = self._spread(P, Q, w, p, q)
-            out.quality = int(np.clip(round(100 * (1 - np.exp(-len(keep) / 3.0))), 1, 100))
+            out.quality = max(1, min(100, round(100 * (1 - math.exp(-len(keep) / 3.0)))))
             if self._jumped(stamp, p, q):
                 self.reset_counter += 1
                 ctx.flags.append("jump")
@@ -147,11 +143,14 @@ class ThesisEstimator:
     def _spread(self, P: F64, Q: F64, w: F64, p: F64, q: F64) -> F64:
         W = w.sum()
         n_eff = W * W / float((w * w).sum())
-        dp = P - p
-        Sp = (w[:, None, None] * dp[:, :, None] * dp[:, None, :]).sum(axis=0) / W
-        dr = small_angles(Q, q)
-        Sr = (w[:, None, None] * dr[:, :, None] * dr[:, None, :]).sum(axis=0) / W
+        # weighted second moments of (dp, dr) in one product: (6, N) @ (N, 6)
+        D = np.empty((len(P), 6))
+        D[:, :3] = P - p
+        D[:, 3:] = small_angles(Q, q)
+        S = np.dot((D * w[:, None]).T, D) / (W * n_eff)
         cov = np.zeros((6, 6))
-        cov[:3, :3] = Sp / n_eff + np.eye(3) * self.params.pos_sigma_floor_m**2
-        cov[3:, 3:] = Sr / n_eff + np.eye(3) * self.params.rot_sigma_floor_rad**2
+        cov[:3, :3] = S[:3, :3]
+        cov[3:, 3:] = S[3:, 3:]
+        cov.flat[0:21:7] += self.params.pos_sigma_floor_m**2
+        cov.flat[21::7] += self.params.rot_sigma_floor_rad**2
         return cov
