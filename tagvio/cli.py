@@ -12,6 +12,7 @@ import logging
 import os
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 
 from tagvio import __version__
 from tagvio.errors import TagvioError
@@ -41,6 +42,19 @@ SERVICES: tuple[str, ...] = (
     "offboard",
     "recorder",
 )
+
+
+def import_built(module_name: str) -> ModuleType | None:
+    """Import a command or service module; None when that module itself is not built yet.
+
+    A missing dependency *inside* a built module still raises: it is a bug, not a plan.
+    """
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if err.name and module_name.startswith(err.name):
+            return None
+        raise
 
 
 def _usage() -> str:
@@ -79,13 +93,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"tagvio: unknown command {name!r}; run 'tagvio --help' for the list", file=sys.stderr)
         return 2
     module_name = COMMANDS[name][0]
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        if err.name and module_name.startswith(err.name):
-            print(f"tagvio {name}: not built yet in this version ({module_name} is missing)", file=sys.stderr)
-            return 2
-        raise
+    module = import_built(module_name)
+    if module is None:
+        print(f"tagvio {name}: not built yet in this version ({module_name} is missing)", file=sys.stderr)
+        return 2
     setup_logging()
     try:
         return int(module.main(rest) or 0)

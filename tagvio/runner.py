@@ -7,11 +7,10 @@ Each service is a package ``services/<name>/`` whose ``service.py`` has ``main(a
 from __future__ import annotations
 
 import argparse
-import importlib
 import sys
 from collections.abc import Sequence
 
-from tagvio.cli import SERVICES
+from tagvio.cli import SERVICES, import_built
 
 
 def _router(argv: Sequence[str]) -> int:
@@ -36,12 +35,8 @@ def main(argv: Sequence[str]) -> int:
         return 2
     if name == "router":
         return _router(rest)
-    module_name = f"services.{name}.service"
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        if err.name and module_name.startswith(err.name):
-            print(f"tagvio run {name}: service not built yet in this version", file=sys.stderr)
-            return 2
-        raise
+    module = import_built(f"services.{name}.service")
+    if module is None:
+        print(f"tagvio run {name}: service not built yet in this version", file=sys.stderr)
+        return 2
     return int(module.main(rest) or 0)
