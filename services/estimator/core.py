@@ -336,11 +336,14 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
     row = cache.row.get
     sel: list[Any] = []
     idx: list[int] = []
+    id_l: list[int] = []
     for t in tags:
-        i = row(int(t["id"]))
+        tid = int(t["id"])
+        i = row(tid)
         if i is not None:
             sel.append(t)
             idx.append(i)
+            id_l.append(tid)
     n = len(sel)
     if n == 0:
         z = np.zeros
@@ -348,7 +351,7 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
             z(0, np.int64), z(0), z(0), z((0, 4, 4)), z((0, 4, 3)), z((0, 4, 2)), z((0, 2, 4, 4)),
             z((0, 2)), z((0, 4, 4)), z(0, bool), z(0), len(tags), z((0, 4)),
         )  # fmt: skip
-    ids = np.fromiter((t["id"] for t in sel), dtype=np.int64, count=n)
+    ids = np.array(id_l, dtype=np.int64)
     if n > 1 and bool((ids[1:] < ids[:-1]).any()):
         order = np.argsort(ids, kind="stable")
         sel = [sel[k] for k in order]
