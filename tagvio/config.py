@@ -29,19 +29,22 @@ T = TypeVar("T")
 __all__ = ["coerce", "load_config", "parse_overrides", "read_yaml"]
 
 
-def read_yaml(path: str | Path) -> dict[str, Any]:
-    """A YAML mapping from a file (its ``ros__parameters`` if it is a ROS 2 parameter file)."""
+def read_yaml(path: str | Path, what: str = "config") -> dict[str, Any]:
+    """A YAML mapping from a file (its ``ros__parameters`` if it is a ROS 2 parameter file).
+
+    ``what`` names the kind of file in errors ("scenario", "stack file", ...).
+    """
     p = Path(path)
     try:
         doc = yaml.safe_load(p.read_text())
     except OSError as err:
-        raise ConfigError(f"{p}: cannot read config: {err.strerror}") from err
+        raise ConfigError(f"{p}: cannot read {what}: {err.strerror}") from err
     except yaml.YAMLError as err:
         raise ConfigError(f"{p}: not valid YAML: {err}") from err
     if doc is None:
         return {}
     if not isinstance(doc, dict):
-        raise ConfigError(f"{p}: a config file must be a YAML mapping")
+        raise ConfigError(f"{p}: a {what} must be a YAML mapping")
     ros = find_ros_parameters(doc)
     return dict(ros) if ros is not None else doc
 

@@ -29,23 +29,11 @@ from typing import Any
 import numpy as np
 import yaml
 
-from tagvio.errors import ConfigError
+from tagvio.config import read_yaml
 from tagvio.up import REPO, STACK_DIR, ServiceSpec, Stack, Supervisor, load_stack, service_exists
 
 DEFAULT_SCENARIO = REPO / "configs" / "scenarios" / "qr01-square.yaml"
 _INTRINSICS = frozenset({"width", "height", "fx", "fy", "cx", "cy", "dist", "model", "name"})
-
-
-def _read_scenario(path: Path) -> dict[str, Any]:
-    try:
-        doc = yaml.safe_load(path.read_text()) or {}
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read scenario: {err.strerror}") from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from err
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{path}: a scenario is a YAML mapping (DESIGN.md section 5)")
-    return doc
 
 
 def _with_args(spec: ServiceSpec, extra: Sequence[str]) -> ServiceSpec:
@@ -233,7 +221,7 @@ def main(argv: Sequence[str]) -> int:
     missing: list[str] = []
     scenario: dict[str, Any] = {}
     if scen_path is not None and scen_path.exists():
-        scenario = _read_scenario(scen_path)
+        scenario = read_yaml(scen_path, "scenario")
     else:
         missing.append(f"scenario {a.scenario} not found: flying the stack's default trajectory")
         scen_path = None

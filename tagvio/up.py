@@ -64,8 +64,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any, Literal
 
-import yaml
-
+from tagvio.config import read_yaml
 from tagvio.errors import ConfigError
 
 __all__ = ["ServiceSpec", "Stack", "Supervisor", "build_argv", "load_stack", "main"]
@@ -161,13 +160,8 @@ def load_stack(
         ConfigError: naming the file and key of anything wrong.
     """
     p = Path(path)
-    try:
-        doc = yaml.safe_load(p.read_text())
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot read stack file: {err.strerror}") from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{p}: not valid YAML: {err}") from err
-    if not isinstance(doc, dict) or not isinstance(doc.get("services"), dict):
+    doc = read_yaml(p, "stack file")
+    if not isinstance(doc.get("services"), dict):
         raise ConfigError(f"{p}: a stack file is a mapping with a 'services' mapping")
     unknown = set(doc) - {
         "tagvio_stack",

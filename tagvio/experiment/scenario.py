@@ -38,6 +38,7 @@ from typing import Any
 
 import yaml
 
+from tagvio.config import read_yaml
 from tagvio.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -214,15 +215,7 @@ def load_scenario(path: str | Path) -> Scenario:
         ConfigError: naming the file and key of anything missing or wrong.
     """
     p = Path(path)
-    try:
-        doc = yaml.safe_load(p.read_text())
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot read scenario: {err.strerror}") from err
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{p}: not valid YAML: {err}") from err
-    if not isinstance(doc, dict):
-        raise ConfigError(f"{p}: a scenario must be a YAML mapping")
-    return scenario_from_dict(doc, p)
+    return scenario_from_dict(read_yaml(p, "scenario"), p)
 
 
 def scenario_from_dict(doc: dict[str, Any], path: Path | None = None) -> Scenario:
