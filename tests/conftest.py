@@ -11,9 +11,11 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pupil_apriltags
 import pytest
@@ -111,6 +113,31 @@ class Procs:
             for stream in (p.stdin, p.stdout, p.stderr):
                 if stream is not None:
                     stream.close()
+
+
+class Inbox:
+    """Messages from a subscription (``bus.subscribe(key, inbox.put)``), waited on with a deadline."""
+
+    def __init__(self) -> None:
+        self.items: list[dict[str, Any]] = []
+        self._cv = threading.Condition()
+
+    def put(self, msg: dict[str, Any], _key: str) -> None:
+        with self._cv:
+            self.items.append(msg)
+            self._cv.notify_all()
+
+    def wait_for(self, pred: Any, timeout: float) -> dict[str, Any] | None:
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                for m in self.items:
+                    if pred(m):
+                        return m
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cv.wait(left)
 
 
 @pytest.fixture

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -10,6 +9,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from conftest import Inbox
 
 from services.detector.synthetic import PlacedTag, render
 from tagvio import keys, wire
@@ -20,31 +20,6 @@ from tagvio.tagmap import Tag, build_map, save_map
 
 FAM = "tagStandard41h12"
 K = np.array([[600.0, 0.0, 360.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
-
-
-class Inbox:
-    """Messages from a subscription, waited on with a deadline."""
-
-    def __init__(self) -> None:
-        self.items: list[dict[str, Any]] = []
-        self._cv = threading.Condition()
-
-    def put(self, msg: dict[str, Any], _key: str) -> None:
-        with self._cv:
-            self.items.append(msg)
-            self._cv.notify_all()
-
-    def wait_for(self, pred: Any, timeout: float) -> dict[str, Any] | None:
-        deadline = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                for m in self.items:
-                    if pred(m):
-                        return m
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cv.wait(left)
 
 
 def _frame(img: np.ndarray, seq: int, stamp_ns: int, encoding: str = "mono8") -> dict[str, Any]:

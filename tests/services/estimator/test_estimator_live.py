@@ -3,43 +3,18 @@ Detections in, VisionPose out on vo/main (multitag) and vo/thesis (iqr+fir) side
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from conftest import Inbox
 
 from tagvio import keys, wire
 from tagvio.bus import Bus
 from tagvio.tagmap import save_map
 from tests.services.estimator.helpers import CAM, det_from_pose, floor_map, looking_down
-
-
-class Inbox:
-    """Messages from a subscription, waited on with a deadline."""
-
-    def __init__(self) -> None:
-        self.items: list[dict[str, Any]] = []
-        self._cv = threading.Condition()
-
-    def put(self, msg: dict[str, Any], _key: str) -> None:
-        with self._cv:
-            self.items.append(msg)
-            self._cv.notify_all()
-
-    def wait_for(self, pred: Any, timeout: float) -> dict[str, Any] | None:
-        deadline = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                for m in self.items:
-                    if pred(m):
-                        return m
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                self._cv.wait(left)
 
 
 @pytest.mark.slow
