@@ -92,13 +92,18 @@ def test_frames_to_detections_and_bad_input_counted(procs: Any, tmp_path: Path) 
         jp = dets.wait_for(lambda m: m["stamp_ns"] == jpeg_stamp, 10.0)
         assert jp is not None and [t["id"] for t in jp["tags"]] == [5, 120]
 
-        # latest-only: a burst far faster than detection is skipped, not queued; the newest is served
+        # latest-only: a burst far faster than detection is skipped, not queued; the newest is served.
+        # The image publisher drops under congestion (heavy=True), so the burst's own tail may be
+        # lost in transport: the frame that must be served is one sent after the burst.
         burst = {}
         for _ in range(25):
             seq = pub.next_seq()
             burst[seq] = 1_900_000_000_000_000_000 + seq
             pub.put(_frame(img, seq, burst[seq]))
-        last = max(burst.values())
+        time.sleep(0.2)
+        seq = pub.next_seq()
+        last = 1_900_000_000_000_000_000 + seq
+        pub.put(_frame(img, seq, last))
         assert dets.wait_for(lambda m: m["stamp_ns"] == last, 10.0) is not None
         time.sleep(0.3)
         served = {m["stamp_ns"] for m in dets.items} & set(burst.values())
