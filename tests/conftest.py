@@ -21,6 +21,9 @@ import pupil_apriltags
 import pytest
 from hypothesis import settings
 
+from tagvio.ports import free_tcp_port as free_port
+from tagvio.ports import free_udp_port  # noqa: F401 (re-exported for tests)
+
 REPO = Path(__file__).resolve().parent.parent
 # no per-example deadline: the machine is shared (CI runs on 2 cores); speed lives in make bench
 settings.register_profile("tagvio", deadline=None)
@@ -47,20 +50,6 @@ def _destroy_detector_first(self: pupil_apriltags.Detector) -> None:
 
 pupil_apriltags.Detector.__del__ = _destroy_detector_first  # type: ignore[method-assign]
 DATA = Path(__file__).resolve().parent / "data"
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def free_udp_port() -> int:
-    """A UDP port free on 127.0.0.1 right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait_port(port: int, timeout: float) -> None:

@@ -158,6 +158,17 @@ class Config:
 
 
 # Seed parameters that have no meaning here (visualisation, ROS frames, V4 options we do not copy).
+SEED_PARAMS: tuple[str, ...] = (
+    "frame_weight",
+    "euc_dist_max",
+    "euc_dist_to_increase",
+    "euc_outlier_ratio",
+    "euc_dist_iteration",
+    "euc_use_ekf",
+    "fir_weight",
+)
+"""Seed parameters passed through to the methods' params under the same names."""
+
 SEED_IGNORED = frozenset(
     {
         "debug",
@@ -217,15 +228,7 @@ def translate_seed(values: dict[str, Any], source: str) -> dict[str, Any]:
             out[k] = values[k]
     if "offset_camera_body" in values:
         out["offset_camera_body"] = values["offset_camera_body"]
-    for k in (
-        "frame_weight",
-        "euc_dist_max",
-        "euc_dist_to_increase",
-        "euc_outlier_ratio",
-        "euc_dist_iteration",
-        "euc_use_ekf",
-        "fir_weight",
-    ):
+    for k in SEED_PARAMS:
         if k in values:
             params[k] = values[k]
     if "euc_dist_to_sum" in values:  # the thesis' name for euc_dist_to_increase
@@ -270,23 +273,7 @@ def translate_seed(values: dict[str, Any], source: str) -> dict[str, Any]:
         if fir is True or (isinstance(fir, int) and not isinstance(fir, bool) and fir in (1, 2)):
             parts.append("fir")
         out["estimator"] = "+".join(parts)
-    unknown = (
-        set(values)
-        - seed_keys
-        - SEED_IGNORED
-        - set(out)
-        - {
-            "frame_weight",
-            "euc_dist_max",
-            "euc_dist_to_increase",
-            "euc_outlier_ratio",
-            "euc_dist_iteration",
-            "euc_use_ekf",
-            "fir_weight",
-            "euc_dist_to_sum",
-            "params",
-        }
-    )
+    unknown = set(values) - seed_keys - SEED_IGNORED - set(out) - {*SEED_PARAMS, "euc_dist_to_sum", "params"}
     for k in sorted(unknown):
         out[k] = values[k]  # let load_config name it as an unknown key
     if params:

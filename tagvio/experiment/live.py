@@ -34,23 +34,12 @@ from typing import IO, Any
 import yaml
 
 from tagvio.experiment.scenario import REPO, Scenario
+from tagvio.ports import free_tcp_port, free_udp_port
 
 log = logging.getLogger("tagvio.experiment.live")
 
 TAIL_S = 6.0
 SERVICES_BEFORE_OFFBOARD = ("sim", "camera", "detector", "estimator-main", "px4bridge", "recorder")
-
-
-def _free_tcp() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _free_udp() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _flow(v: Any) -> str:
@@ -151,9 +140,9 @@ def run_live(
     duration = Trajectory(traj).duration
     vehicle_file = scn.vehicle_file(out)
     start = scn.launch or (float(traj.StartingPoint[0]), float(traj.StartingPoint[1]))
-    port = _free_tcp()
+    port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    udp_sim, udp_bridge = _free_udp(), _free_udp()
+    udp_sim, udp_bridge = free_udp_port(), free_udp_port()
     env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint, "PYTHONUNBUFFERED": "1"}
     procs = _Procs(env, out / "logs")
     c = scn.camera
@@ -312,7 +301,7 @@ def run_replay(
     out = Path(out_dir).resolve()
     (out / "logs").mkdir(parents=True, exist_ok=True)
     vehicle_file = scn.vehicle_file(out)
-    port = _free_tcp()
+    port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint, "PYTHONUNBUFFERED": "1"}
     procs = _Procs(env, out / "logs")
