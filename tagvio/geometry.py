@@ -11,30 +11,21 @@ Conventions (DESIGN.md section 2):
   optical (x right, y down, z forward). Tag A: x right, y down (towards the tag's bottom
   row), z into the tag.
 
-scipy's ``Rotation`` does the numerical work (including Markley's quaternion mean); this
-module adds the frame vocabulary and the seed's conventions on top of it.
+The conversions are closed forms in numpy, not scipy's ``Rotation``: importing
+scipy.spatial costs ~0.3 s, paid at every service (re)start by whichever call came first
+(the map load converts every tag's quaternion), and a single scipy conversion costs tens of
+microseconds where the closed form costs a few. The tests check them against scipy.
 """
 
 from __future__ import annotations
 
-from functools import cache
-from typing import TYPE_CHECKING, Final
+import math
+from typing import Final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-if TYPE_CHECKING:
-    from scipy.spatial.transform import Rotation
-
 F64 = NDArray[np.float64]
-
-
-@cache
-def _rotation() -> type[Rotation]:
-    """Scipy's Rotation, imported on first use: scipy.spatial costs ~1 s at service start-up."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation
 
 
 __all__ = [
@@ -82,14 +73,40 @@ def quat_canonical(q: ArrayLike) -> F64:
 
 
 def quat_to_rot(q: ArrayLike) -> F64:
-    """Rotation matrix (3x3) of the quaternion ``q = [w, x, y, z]``."""
-    qa = np.asarray(q, dtype=np.float64)
-    return _rotation().from_quat(qa, scalar_first=True).as_matrix()
+    """Rotation matrix (3x3) of the quaternion ``q = [w, x, y, z]`` (normalised first).
+
+    Raises ValueError for a zero or non-finite quaternion.
+    """
+    w, x, y, z = quat_canonical(q)
+    return np.array(
+        [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)],
+        ]
+    )
 
 
 def rot_to_quat(R: ArrayLike) -> F64:
-    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix."""
-    return quat_canonical(_rotation().from_matrix(np.asarray(R, dtype=np.float64)).as_quat(scalar_first=True))
+    """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix.
+
+    Shepperd's method: of the four ways to recover q from R, use the one whose divisor
+    (4w, 4x, 4y or 4z) is largest, so no branch divides by a number near zero. A matrix a
+    little off orthonormal gives the quaternion of a nearby rotation (normalised).
+    """
+    m = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    i = int(np.argmax([m[0, 0], m[1, 1], m[2, 2], tr]))
+    if i == 3:
+        q = [1.0 + tr, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]
+    else:
+        j, k = (i + 1) % 3, (i + 2) % 3
+        q = [0.0] * 4
+        q[0] = m[k, j] - m[j, k]
+        q[1 + i] = 1.0 - tr + 2.0 * m[i, i]
+        q[1 + j] = m[j, i] + m[i, j]
+        q[1 + k] = m[k, i] + m[i, k]
+    return quat_canonical(q)
 
 
 def quat_multiply(a: ArrayLike, b: ArrayLike) -> F64:
@@ -201,7 +218,11 @@ def rot_cam_body_seed(roll_deg: float, pitch_deg: float, yaw_deg: float) -> F64:
     ``R_cam<-body = Rx(roll) · Ry(pitch) · Rz(yaw)`` with angles in degrees
     (ORIGINAL-CODE.md section 5.2). For QR01 (yaw +90) body x = camera +y.
     """
-    return _rotation().from_euler("XYZ", [roll_deg, pitch_deg, yaw_deg], degrees=True).as_matrix()
+    r, p, y = (math.radians(a) for a in (roll_deg, pitch_deg, yaw_deg))
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(r), -math.sin(r)], [0.0, math.sin(r), math.cos(r)]])
+    Ry = np.array([[math.cos(p), 0.0, math.sin(p)], [0.0, 1.0, 0.0], [-math.sin(p), 0.0, math.cos(p)]])
+    Rz = np.array([[math.cos(y), -math.sin(y), 0.0], [math.sin(y), math.cos(y), 0.0], [0.0, 0.0, 1.0]])
+    return Rx @ Ry @ Rz
 
 
 def transform_cam_body_seed(
@@ -262,6 +283,12 @@ def weighted_mean_quaternion(q: ArrayLike, w: ArrayLike | None = None) -> F64:
     same outer product, so input signs do not matter. Returned with w >= 0.
     """
     qa = np.array(q, dtype=np.float64, ndmin=2)
+    if qa.ndim != 2 or qa.shape[1] != 4 or len(qa) == 0:
+        raise ValueError(f"expected N x 4 quaternions, got shape {qa.shape}")
     wa = np.ones(len(qa)) if w is None else _check_weights(w, len(qa))
-    rot = _rotation().from_quat(qa, scalar_first=True)
-    return quat_canonical(rot.mean(weights=wa).as_quat(scalar_first=True))
+    norms = np.linalg.norm(qa, axis=1)
+    if not np.all(np.isfinite(norms)) or np.any(norms < 1e-12):
+        raise ValueError("quaternions must be finite and non-zero")
+    qa = qa / norms[:, None]
+    _, vecs = np.linalg.eigh((qa * wa[:, None]).T @ qa)  # eigenvalues ascending
+    return quat_canonical(vecs[:, -1])

@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from tagvio.geometry import invert, pq_from_transform, quat_to_rot
+from tagvio.geometry import invert, pq_from_transform
 from tagvio.tagmap import SEED_CLASSES, TagMap
 from tagvio.wire import header
 
@@ -548,14 +548,6 @@ class Estimator(Protocol):
 def pose_of(msg: dict[str, Any]) -> tuple[F64, F64]:
     """(p, q) of a VisionPose or Odometry dict."""
     return np.asarray(msg["p"], dtype=np.float64), np.asarray(msg["q"], dtype=np.float64)
-
-
-def rotvec_between(q_ref: F64, q: F64) -> F64:
-    """Small-angle vector (map axes) of R(q) · R(q_ref)^T."""
-    from scipy.spatial.transform import Rotation
-
-    R = quat_to_rot(q) @ quat_to_rot(q_ref).T
-    return Rotation.from_matrix(R).as_rotvec()
 
 
 def T_pq(T: F64) -> tuple[F64, F64]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,22 +33,35 @@ def Rz(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def hand_quat_to_rot(q: np.ndarray) -> np.ndarray:
-    """Textbook Hamilton [w, x, y, z] -> R (independent of scipy)."""
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+def scipy_rotation() -> Any:
+    """scipy's Rotation: the independent implementation the closed forms are checked against."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
 
 
 @given(unit)
-def test_quat_to_rot_matches_textbook_formula(q: list[float]) -> None:
+def test_quat_to_rot_matches_scipy(q: list[float]) -> None:
+    """Any (unnormalised) quaternion: the same matrix as scipy's, and a proper rotation."""
     qa = np.array(q)
-    assert np.allclose(g.quat_to_rot(qa / np.linalg.norm(qa)), hand_quat_to_rot(qa), atol=1e-9)
+    R = g.quat_to_rot(qa)
+    assert np.allclose(R, scipy_rotation().from_quat(qa, scalar_first=True).as_matrix(), atol=1e-12)
+    assert g.is_rotation(R)
+
+
+half_turns = st.sampled_from([[0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1], [0, 1, 1, 0], [0, 1, -1, 1]])
+
+
+@given(st.one_of(unit, half_turns.map(lambda v: [float(x) for x in v])), st.floats(0, 1e-7))
+def test_rot_to_quat_matches_scipy_in_every_branch(q: list[float], eps: float) -> None:
+    """Rotations near 180 deg (w ~ 0) take the x/y/z branches of Shepperd's method."""
+    qa = np.array(q) + [eps, 0, 0, 0]
+    R = scipy_rotation().from_quat(qa, scalar_first=True).as_matrix()
+    got = g.rot_to_quat(R)
+    ref = scipy_rotation().from_matrix(R).as_quat(scalar_first=True)
+    assert got[0] >= 0
+    assert g.quat_angle(got, ref) < 1e-7
+    assert np.allclose(g.quat_to_rot(got), R, atol=1e-12)
 
 
 @given(unit)
@@ -89,6 +103,8 @@ def test_seed_camera_angles_are_rx_ry_rz_in_degrees(r: float, p: float, y: float
     """R_CB = Rx(roll)·Ry(pitch)·Rz(yaw) composed from elementary matrices (ORIGINAL-CODE 5.2)."""
     R = g.rot_cam_body_seed(math.degrees(r), math.degrees(p), math.degrees(y))
     assert np.allclose(R, Rx(r) @ Ry(p) @ Rz(y), atol=1e-9)
+    ref = scipy_rotation().from_euler("XYZ", [r, p, y]).as_matrix()  # intrinsic x-y'-z''
+    assert np.allclose(R, ref, atol=1e-12)
 
 
 def test_seed_qr01_and_hr01_axes() -> None:
@@ -170,6 +186,19 @@ def test_markley_mean_of_symmetric_pair_is_the_middle(q: list[float], a: float) 
     assert g.quat_angle(g.weighted_mean_quaternion(pair, [1, 1]), q0) < 1e-6
 
 
+@settings(max_examples=50)
+@given(st.lists(unit, min_size=1, max_size=8), st.data())
+def test_markley_mean_matches_scipy(qs: list[list[float]], data) -> None:
+    """Any samples and weights (unnormalised, mixed signs): the same mean as scipy's Rotation.mean."""
+    Q = np.array(qs)
+    w = np.array(data.draw(st.lists(st.floats(0.1, 10), min_size=len(Q), max_size=len(Q))))
+    ref = scipy_rotation().from_quat(Q, scalar_first=True).mean(weights=w).as_quat(scalar_first=True)
+    M = (Q / np.linalg.norm(Q, axis=1)[:, None] * w[:, None]).T @ (Q / np.linalg.norm(Q, axis=1)[:, None])
+    gap = np.diff(np.linalg.eigvalsh(M))[-1]  # the mean is defined when the top eigenvalue is simple
+    if gap > 1e-6 * w.sum():
+        assert g.quat_angle(g.weighted_mean_quaternion(Q, w), ref) < 1e-6
+
+
 def test_markley_weights_pull_towards_heavier() -> None:
     a, b = np.array([1.0, 0, 0, 0]), g.rot_to_quat(Rz(0.4))
     m = g.weighted_mean_quaternion([a, b], [1, 3])
@@ -196,3 +225,9 @@ def test_invalid_quaternion_raises() -> None:
         g.quat_canonical([0, 0, 0, 0])
     with pytest.raises(ValueError, match="not a valid quaternion"):
         g.quat_canonical([float("nan"), 0, 0, 1])
+    with pytest.raises(ValueError, match="not a valid quaternion"):
+        g.quat_to_rot([0, 0, 0, 0])
+    with pytest.raises(ValueError, match="finite and non-zero"):
+        g.weighted_mean_quaternion([[1, 0, 0, 0], [0, 0, 0, 0]])
+    with pytest.raises(ValueError, match="N x 4"):
+        g.weighted_mean_quaternion(np.zeros((0, 4)))
