@@ -51,10 +51,15 @@ class Params:
             local undistortion Jacobian (the ML weighting for a distorting lens).
         ambiguity_ratio_max: a lone tag with err_best/err_alt above this is ambiguous.
         prior_max_age_s: a previous pose younger than this may resolve a lone tag.
-        jump_gate_m / jump_gate_rad: a pose this far from the previous one (within
-            prior_max_age_s) counts as a jump: reset_counter += 1 (0 disables).
         temporal: ``none`` | ``fir`` (after the solve, uses fir_weight) | ``cv``
             (constant-velocity Kalman filter on position, cv_accel_sigma m/s^2).
+
+    Every method (the jump gate, jumpgate.py):
+        jump_gate_m / jump_gate_rad: a pose this far from the previous one (within
+            prior_max_age_s) counts as a jump (0 disables).
+        jump_confirm_frames: a jump is published, with reset_counter + 1, only once this
+            many consecutive frames agree on it; until then the frames give no pose. The
+            first pose after prior_max_age_s without one also increments reset_counter.
     """
 
     frame_weight: tuple[float, float, float, float] = (1.0, 4.0, 16.0, 64.0)
@@ -84,6 +89,7 @@ class Params:
     prior_max_age_s: float = 0.5
     jump_gate_m: float = 0.3
     jump_gate_rad: float = 0.5
+    jump_confirm_frames: int = 2
     temporal: str = "none"
     cv_accel_sigma: float = 2.0
 
@@ -96,6 +102,8 @@ class Params:
             raise ValueError("frame_weight must hold 4 positive weights (S, M, L, XL)")
         if self.robust_loss not in ("huber", "cauchy", "none"):
             raise ValueError(f"robust_loss must be huber, cauchy or none, got {self.robust_loss!r}")
+        if self.jump_confirm_frames < 1:
+            raise ValueError(f"jump_confirm_frames must be >= 1, got {self.jump_confirm_frames}")
         if self.temporal not in ("none", "fir", "cv"):
             raise ValueError(f"temporal must be none, fir or cv, got {self.temporal!r}")
         if self.sigma_px <= 0 or self.reject_px <= 0 or self.robust_scale_px <= 0:

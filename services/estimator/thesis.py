@@ -33,7 +33,8 @@ from services.estimator.core import (
     observations,
     vision_pose,
 )
-from tagvio.geometry import invert, quat_angle, weighted_mean_position
+from services.estimator.jumpgate import jump_gate
+from tagvio.geometry import invert, weighted_mean_position
 from tagvio.tagmap import TagMap
 
 F64 = NDArray[np.float64]
@@ -87,12 +88,12 @@ class ThesisEstimator:
         self.T_CB = invert(T_BC)
         self.previous: tuple[int, F64, F64] | None = None
         self.last_flags: list[str] = []
-        self.reset_counter = 0
-        self._had_pose = False
+        self.gate = jump_gate(params)
 
     def reset(self) -> None:
         """Forget the previous pose."""
         self.previous = None
+        self.gate.forget()
 
     def update(self, det: dict[str, Any], ekf: dict[str, Any] | None) -> dict[str, Any]:
         """One VisionPose from one Detections message."""
@@ -112,32 +113,23 @@ class ThesisEstimator:
             Q = np.array([c.q for c in keep])
             p = weighted_mean_position(P, w)
             q = markley_mean(Q, w)
-            out.valid, out.p, out.q, out.n_used = True, p, q, len(keep)
-            out.cov = self._spread(P, Q, w, p, q)
-            out.quality = max(1, min(100, round(100 * (1 - math.exp(-len(keep) / 3.0)))))
-            if self._jumped(stamp, p, q):
-                self.reset_counter += 1
-                ctx.flags.append("jump")
-            self.previous = (stamp, p, q)
-            self._had_pose = True
+            verdict = self.gate.check(stamp, p, q)
+            if verdict == "held":
+                ctx.flags.append("jump_held")
+            else:
+                out.valid, out.p, out.q, out.n_used = True, p, q, len(keep)
+                out.cov = self._spread(P, Q, w, p, q)
+                out.quality = max(1, min(100, round(100 * (1 - math.exp(-len(keep) / 3.0)))))
+                if verdict == "reset":
+                    ctx.flags.append("reset")
+                self.previous = (stamp, p, q)
         self.last_flags = ctx.flags
         return vision_pose(
-            det, self.name, out, reset_counter=self.reset_counter, compute_ms=(time.perf_counter() - t0) * 1e3
-        )
-
-    def _jumped(self, stamp: int, p: F64, q: F64) -> bool:
-        """Whether this pose must increment reset_counter (EKF2 resets its EV fusion), as multitag does.
-
-        A re-initialisation (the first pose after a reset or a gap > prior_max_age_s) or a jump
-        beyond jump_gate_m / jump_gate_rad.
-        """
-        prm = self.params
-        if self.previous is None or stamp - self.previous[0] > prm.prior_max_age_s * 1e9:
-            return self._had_pose
-        dp = float(np.linalg.norm(p - self.previous[1]))
-        dr = float(quat_angle(q, self.previous[2]))
-        return (prm.jump_gate_m > 0 and dp > prm.jump_gate_m) or (
-            prm.jump_gate_rad > 0 and dr > prm.jump_gate_rad
+            det,
+            self.name,
+            out,
+            reset_counter=self.gate.reset_counter,
+            compute_ms=(time.perf_counter() - t0) * 1e3,
         )
 
     def _spread(self, P: F64, Q: F64, w: F64, p: F64, q: F64) -> F64:

@@ -5,7 +5,9 @@
    gaps (1 s while still; 2 s during which the vehicle moved 1.5 m), misdecoded ids (a tag's
    corners reported under another map id, alone and among good tags), single-tag frames.
    Contract: between consecutive valid VisionPoses the pose never jumps (> 0.3 m or > 0.5 rad,
-   the multitag jump gate) unless reset_counter changed; no pose field is ever non-finite.
+   the jump gate) unless reset_counter changed; no pose field is ever non-finite; a lone
+   misdecoded tag within prior_max_age_s of a good pose gives no pose at all (the jump gate
+   holds it, and the next good frame drops it).
 2. Hostile VisionPose fields go into the px4bridge core (linked to a FakePX4 peer); every
    byte it produces is parsed as MAVLink: no ODOMETRY carries a NaN/inf position, attitude or
    covariance entry (NaN is allowed only where MAVLink means "unknown": velocity, rates,
@@ -154,6 +156,7 @@ def test_no_jump_without_reset_counter(spec: Any) -> None:
     )
     assert valid > len(SEQ) // 2
     assert not jumps, jumps[:5]
+    assert not lone_bad, f"{len(lone_bad)} poses from a lone misdecoded tag were published"
 
 
 # -- NaN never reaches MAVLink ------------------------------------------------------------------

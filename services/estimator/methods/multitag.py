@@ -15,8 +15,9 @@
 5. Ambiguity: with one or two inlier tags the best alternative hypothesis is refined too;
    if its error is comparable (ratio above ambiguity_ratio_max) the previous pose decides
    (quality capped at 30) or, without one, no pose is published.
-6. Optional temporal stage (``temporal: fir | cv``) and a jump gate; reset_counter counts
-   re-initialisations (first pose after a gap > prior_max_age_s) and jumps.
+6. The jump gate (jumpgate.py: a jump is held until confirmed; reset_counter counts
+   re-initialisations and confirmed jumps), then the optional temporal stage
+   (``temporal: fir | cv``).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from services.estimator.core import (
 )
 from services.estimator.detections import ippe_square
 from services.estimator.fir import Fir
+from services.estimator.jumpgate import jump_gate
 from tagvio.camera_model import CameraModel
 from tagvio.geometry import invert
 from tagvio.tagmap import TagMap
@@ -375,9 +377,8 @@ class MultiTagEstimator:
         self.T_CB = invert(self.T_BC)
         self.camera = camera
         self.proj = None if camera is None else Projector(camera.K)
-        self.reset_counter = 0
+        self.gate = jump_gate(params)
         self.prev: tuple[int, F64, F64] | None = None  # (stamp, R_CW, t_CW)
-        self.had_pose = False
         self.fir = Fir(params.fir_weight, params.fir_reset_gap_s)
         self.cv = ConstantVelocity(params.cv_accel_sigma)
         self.last_flags: list[str] = []
@@ -392,6 +393,7 @@ class MultiTagEstimator:
     def reset(self) -> None:
         """Forget the previous pose and the temporal state."""
         self.prev = None
+        self.gate.forget()
         self.fir.reset()
         self.cv.reset()
 
@@ -465,7 +467,7 @@ class MultiTagEstimator:
                 det,
                 self.name,
                 out,
-                reset_counter=self.reset_counter,
+                reset_counter=self.gate.reset_counter,
                 compute_ms=(time.perf_counter() - t0) * 1e3,
             )
 
@@ -692,27 +694,17 @@ class MultiTagEstimator:
         q = rot_to_quat1(T_WB[:3, :3])
 
         # 6. re-initialisation / jump gate, temporal stage
-        if prev is None:
-            if self.had_pose:
-                self.reset_counter += 1
-                self.fir.reset()
-                self.cv.reset()
-        elif p.jump_gate_m > 0 or p.jump_gate_rad > 0:
-            T_WCp = np.eye(4)
-            T_WCp[:3, :3], T_WCp[:3, 3] = prev[1].T, -prev[1].T @ prev[2]
-            T_WBp = T_WCp @ self.T_CB
-            jump_p = float(np.linalg.norm(T_WBp[:3, 3] - pos))
-            c = (np.trace(T_WBp[:3, :3].T @ T_WB[:3, :3]) - 1.0) / 2.0
-            jump_r = float(np.arccos(min(1.0, max(-1.0, c))))
-            if (p.jump_gate_m > 0 and jump_p > p.jump_gate_m) or (
-                p.jump_gate_rad > 0 and jump_r > p.jump_gate_rad
-            ):
-                self.reset_counter += 1
-                self.fir.reset()
-                self.cv.reset()
-                flags.append("jump")
+        verdict = self.gate.check(stamp, pos, q)
+        if verdict == "held":
+            for c in cands:
+                c.inlier, c.reason = False, "multitag: jump held until the next frames confirm it"
+            flags.append("jump_held")
+            return finish(out)
+        if verdict == "reset":
+            self.fir.reset()
+            self.cv.reset()
+            flags.append("reset")
         self.prev = (stamp, R.copy(), t.copy())
-        self.had_pose = True
         if p.temporal == "fir":
             pos, q = self.fir.push(stamp, pos, q)
         elif p.temporal == "cv":

@@ -111,7 +111,12 @@ def test_lone_ambiguous_tag_without_prior_gives_no_pose():
 
 
 def test_reset_counter_counts_reinitialisation_and_jumps():
-    """A gap longer than prior_max_age_s and a jump over jump_gate_m each add one."""
+    """A gap longer than prior_max_age_s adds one; a jump over jump_gate_m is held for a frame.
+
+    The jump (0.5 m up in 50 ms) first gives no pose; a frame back on the old track is
+    accepted without a reset (the jump was an outlier); two consecutive frames at the new
+    height confirm it: the second is published with reset_counter + 1.
+    """
     tm = floor_map([(400 + k, 0.064, 0.2 * k, 0.2) for k in range(6)])
     est = make_estimator("multitag", tm, None, CAM)
     ids = [400 + k for k in range(6)]
@@ -124,10 +129,17 @@ def test_reset_counter_counts_reinitialisation_and_jumps():
     assert out["reset_counter"] == 0
     out = est.update(det_from_pose(tm, looking_down(0.5, 0.2, 0.8), ids, stamp_ns=t + 2 * 10**9), None)
     assert out["reset_counter"] == 1
-    out = est.update(
-        det_from_pose(tm, looking_down(0.5, 0.2, 1.3), ids, stamp_ns=t + 2 * 10**9 + 50_000_000), None
-    )
-    assert out["reset_counter"] == 2
+    t += 2 * 10**9
+    heights = [1.3, 0.8, 1.3, 1.3]
+    outs, flags = [], []
+    for k, h in enumerate(heights):
+        det = det_from_pose(tm, looking_down(0.5, 0.2, h), ids, stamp_ns=t + (k + 1) * 50_000_000)
+        outs.append(est.update(det, None))
+        flags.append(list(getattr(est, "inner", est).last_flags))
+    assert [o["valid"] for o in outs] == [False, True, False, True]
+    assert [o["reset_counter"] for o in outs] == [1, 1, 1, 2]
+    assert "jump_held" in flags[0] and "reset" in flags[3]
+    assert abs(outs[3]["p"][2] - looking_down(0.5, 0.2, 1.3)[2, 3]) < 0.05
 
 
 def test_covariance_is_in_the_body_frame_convention():
