@@ -127,6 +127,10 @@ class EkfCounters:
     vel_rejected_gate: int = 0
     last_innov: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
+    def totals(self) -> dict[str, int]:
+        """The counts as Health counter names (``ekf.ev_fused``, ...)."""
+        return {f"ekf.{k}": v for k, v in vars(self).items() if isinstance(v, int)}
+
 
 class Ekf:
     """The estimator; feed ``predict(imu)`` every IMU sample and ``push_vision`` on arrival."""

@@ -205,12 +205,12 @@ def run(
             pub.put(truth_message(ap, pub.next_seq(), bus.source))
         if bus is not None and ap.time_s() >= next_stats:
             next_stats = ap.time_s() + 1.0
-            for lk in links:
-                for k, v in lk.endpoint.counters.items():
-                    key = f"{lk.name}.{k}"
-                    if v > reported.get(key, 0):
-                        bus.stats.count(key, v - reported.get(key, 0))
-                        reported[key] = v
+            totals = {f"{lk.name}.{k}": v for lk in links for k, v in lk.endpoint.counters.items()}
+            totals.update(ap.ekf.counters.totals())
+            for key, v in totals.items():
+                if v > reported.get(key, 0):
+                    bus.stats.count(key, v - reported.get(key, 0))
+                    reported[key] = v
             bus.stats.set_state("degraded" if ap.failsafe else "ok", ap.failsafe or "")
         wait = max(0.0, (ap.time_s() + tick) - (time.monotonic() - t0))
         select.select([lk.sock for lk in links], [], [], min(wait, tick))

@@ -173,6 +173,7 @@ def test_mavsdk_sees_px4_and_reads_position_and_attitude(live_sim: LiveSim) -> N
             h = health.recv(timeout=2.0)
             counters = h["counters"] if h else counters
         assert counters.get("mavlink.bad_prefix", 0) >= 1 and counters.get("mavlink.truncated", 0) >= 1
+        assert counters.get("ekf.ev_fused", 0) >= 10, counters  # the 4 s of vision above, fused
         assert live_sim.proc.poll() is None
     finally:
         telemetry.destroy()
