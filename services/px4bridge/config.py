@@ -57,6 +57,15 @@ class Config:
 
     # -- timesync ----------------------------------------------------------------------
     timesync_hz: float = 10.0
+    """TIMESYNC request rate once the estimate is converged and trusted."""
+    timesync_burst_hz: float = 100.0
+    """request rate while it is not (start, link loss, a clock jump suspected or detected), like
+    NTP's iburst: 10 samples take 0.1 s instead of 1 s, and a jump is confirmed in 50 ms. A
+    burst lasts ~0.1 s: 100 TIMESYNC of 29 bytes/s, harmless even on a 57600 baud radio."""
+    timesync_wait_s: float = 0.5
+    """time_domain autopilot: hold (drop) VisionPose for at most this long while timesync is not
+    converged or a jump is suspected, instead of sending it mis-stamped; after that, send it
+    with UNIX stamps (an autopilot that never answers TIMESYNC stamps it by arrival)."""
     timesync_window: int = 100
     """round trips kept (10 s at 10 Hz); the offset is the midpoint of the intersection of their
     bounds (one-way minimum filter, see timesync.py)."""
@@ -102,6 +111,10 @@ class Config:
         for name in ("heartbeat_hz", "timesync_hz", "setpoint_hz"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be > 0")
+        if not self.timesync_hz <= self.timesync_burst_hz <= 1000.0:  # not: NaN fails too
+            raise ValueError("timesync_burst_hz must be >= timesync_hz and <= 1000")
+        if not self.timesync_wait_s >= 0:
+            raise ValueError("timesync_wait_s must be >= 0")
         if self.setpoint_hz < 10.0 and self.forward_setpoints:
             raise ValueError("setpoint_hz must be >= 10 (PX4 offboard needs a steady stream)")
         if self.timesync_window < 1:

@@ -24,6 +24,30 @@ State is per MAVLink component, keyed by (sysid, compid). The core binds to one 
 autopilot's, compid 197 (MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY), and ignores (counts) traffic
 of every other system. Counters, rates and latencies go to a ``tagvio.health.HealthStats``.
 
+Fast start (a bridge restarted mid-flight must feed EKF2 again within a fraction of a second):
+- Bind: PX4 sends HEARTBEAT at only 1 Hz but streams telemetry at 10-100 Hz, so the core also
+  binds on the first autopilot-only message (``AUTOPILOT_TELEMETRY``: attitude, position,
+  ODOMETRY, IMU, SYS_STATUS, ...) from ``target_component`` (and ``target_system``, any when 0)
+  of a component it has never seen (``telemetry_bind`` counted). A component seen before, e.g.
+  one whose link timed out, re-binds only on a HEARTBEAT, so a dying link cannot flap. A later
+  HEARTBEAT of that component saying MAV_AUTOPILOT_INVALID unbinds it (``link_unbound``). The
+  watchdog counts ``link_timeout_s`` from the last HEARTBEAT or from the binding, if later.
+- Timesync: while the estimate is not trusted (not converged: start, link loss, a detected
+  clock jump; or a jump suspected: high-deviation samples pending) TIMESYNC requests go out at
+  ``timesync_burst_hz`` (100 Hz: converged in ~0.1 s, a jump confirmed in ~50 ms) instead of
+  ``timesync_hz`` (NTP's "iburst").
+- No mis-stamped poses: with ``time_domain`` autopilot, PX4 still holds the offset it learnt
+  from the previous bridge instance (which answered its TIMESYNC in the autopilot clock), so a
+  UNIX-stamped pose is off by the whole offset and rejected (or, for a small clock step, fused
+  at the wrong time). While the estimate is not trusted, VisionPose is dropped
+  (``vo_dropped.unsynced`` / ``vo_dropped.jump_suspected``) for at most ``timesync_wait_s``
+  from when it stopped being trusted (link up, first suspicious sample); after that poses go
+  out UNIX-stamped (``vo_sent_unsynced``), for an autopilot that never answers TIMESYNC and
+  stamps by arrival. PX4's TIMESYNC requests are not answered meanwhile either.
+- A step of our own wall clock (an NTP/chrony step) is seen at once, as a change of
+  wall - monotonic time (``clock_step``): timesync restarts right away instead of ~0.1 s
+  later on the first answer that disagrees, so no pose goes out stamped in the stepped clock.
+
 pymavlink is used only as a codec here (``MAVLink(file=None)``: ``pack`` / ``parse_buffer``);
 no I/O, no time read except through ``clock``.
 """
@@ -66,6 +90,18 @@ _LOOPBACK_TYPES = (
     mavlink.MAV_ESTIMATOR_TYPE_VIO,
     mavlink.MAV_ESTIMATOR_TYPE_MOCAP,
 )
+AUTOPILOT_TELEMETRY = frozenset(
+    {
+        "ATTITUDE_QUATERNION",
+        "ATTITUDE",
+        "LOCAL_POSITION_NED",
+        "ODOMETRY",
+        "HIGHRES_IMU",
+        "SYS_STATUS",
+        "EXTENDED_SYS_STATE",
+    }
+)
+"""Messages only an autopilot streams (PX4: 10-100 Hz on the onboard link): enough to bind."""
 _TERMINAL_REFUSALS = (
     mavlink.MAV_RESULT_DENIED,
     mavlink.MAV_RESULT_UNSUPPORTED,
@@ -151,7 +187,7 @@ class BridgeCore:
         self._ts_pending: OrderedDict[int, None] = OrderedDict()
         self._outbox: list[bytes] = []
         self._next_heartbeat = -math.inf
-        self._next_timesync = -math.inf
+        self._timesync_due = -math.inf
         self._next_setpoint = -math.inf
         self._last_vo_stamp = 0
         self._vo_last_at = -math.inf
@@ -164,6 +200,9 @@ class BridgeCore:
         self._odom_seq = 0
         self._logged: set[str] = set()
         self._was_converged = False
+        self._link_since = -math.inf
+        self._untrusted_since: float | None = None  # monotonic s; None while timesync is trusted
+        self._wall_minus_mono: int | None = None
 
     # -- small helpers ----------------------------------------------------------------
 
@@ -194,18 +233,52 @@ class BridgeCore:
         """A local (UNIX) time in the autopilot's clock, None before timesync converged."""
         return self.timesync.to_remote(unix_ns) if self.timesync.converged else None
 
+    @property
+    def timesync_trusted(self) -> bool:
+        """Converged and no clock jump suspected: stamps mapped into the autopilot clock are right."""
+        return self.timesync.converged and not self.timesync.jump_suspected
+
     def _presented_now_ns(self) -> int | None:
         """The clock we answer TIMESYNC with (see Config.time_domain)."""
         now = self.clock.now_ns()
         if self.config.time_domain == "companion":
             return now
-        return self.to_autopilot_ns(now)
+        return self.to_autopilot_ns(now) if self.timesync_trusted else None
+
+    def _check_wall_clock(self) -> None:
+        """Restart timesync when our wall clock stepped (wall - monotonic moved by > jump_ns)."""
+        m0 = self.clock.monotonic()
+        wall = self.clock.now_ns()
+        m1 = self.clock.monotonic()
+        if m1 - m0 > 0.001:  # preempted between the reads: this pair says nothing
+            return
+        diff = wall - round((m0 + m1) / 2 * 1e9)
+        prev, self._wall_minus_mono = self._wall_minus_mono, diff
+        if prev is None or abs(diff - prev) <= self.timesync.jump_ns:
+            return
+        self.stats.count("clock_step")
+        log.warning("px4bridge: our wall clock stepped by %.3f s: timesync restarts", (diff - prev) / 1e9)
+        self.timesync.reset()
+        self._ts_pending.clear()  # their ts1 are in the old clock: their answers would mislead
+        self._last_vo_stamp = 0  # as for a jump found by timesync (see _on_timesync)
+        self._was_converged = False
+        self._gauge("timesync_converged", 0)
+        self._untrusted_since = m1
+
+    def _hold_reason(self, mono: float) -> str | None:
+        """Why a pose must wait for timesync now (time_domain autopilot), None to send it."""
+        if self.config.time_domain != "autopilot" or self._untrusted_since is None:
+            return None
+        if mono - self._untrusted_since >= self.config.timesync_wait_s:
+            return None  # waited long enough: send UNIX-stamped (the autopilot stamps by arrival)
+        return "jump_suspected" if self.timesync.jump_suspected else "unsynced"
 
     # -- Zenoh side ----------------------------------------------------------------------
 
     def on_vision_pose(self, msg: dict[str, Any]) -> list[bytes]:
         """One VisionPose -> one ODOMETRY packet, or [] when it is dropped (counted, logged once)."""
         self.stats.tick("vo_in")
+        self._check_wall_clock()
         try:
             p, q, cov = check_vision_pose(msg)
             stamp = int(msg["stamp_ns"])
@@ -221,6 +294,11 @@ class BridgeCore:
                 raise PoseRejectedError("duplicate", "not newer than the last forwarded pose")
             if self.autopilot is None or not self.link_up:
                 raise PoseRejectedError("no_autopilot", "no autopilot link")
+            hold = self._hold_reason(self.clock.monotonic())
+            if hold is not None:
+                raise PoseRejectedError(
+                    hold, f"timesync not trusted yet (held for at most {self.config.timesync_wait_s} s)"
+                )
         except PoseRejectedError as rej:
             self.stats.count("vo_dropped")
             self.stats.count(f"vo_dropped.{rej.reason}")
@@ -325,6 +403,8 @@ class BridgeCore:
         now = self.clock.monotonic()
         if mtype == "HEARTBEAT":
             self._on_heartbeat(m, sysid, compid, now)
+        elif self.autopilot is None and mtype in AUTOPILOT_TELEMETRY:
+            self._on_unbound_telemetry(sysid, compid, now)
         if self.autopilot is None:
             self.stats.count("mav_unbound")
             return []
@@ -354,18 +434,44 @@ class BridgeCore:
         comp.mav_type, comp.autopilot = int(m.type), int(m.autopilot)
         comp.base_mode, comp.custom_mode = int(m.base_mode), int(m.custom_mode)
         is_autopilot = comp.autopilot != mavlink.MAV_AUTOPILOT_INVALID
-        if self.autopilot is None:
-            wanted = self.config.target_system in (0, sysid) and compid == self.config.target_component
-            if is_autopilot and wanted:
-                self.autopilot = (sysid, compid)
-                if not self.config.source_system:
-                    self._sysid = sysid
-                    self._mav.srcSystem = sysid
-                log.info("px4bridge: bound to autopilot sysid %d compid %d", sysid, compid)
+        if self.autopilot == (sysid, compid) and not is_autopilot:
+            # bound on telemetry, but the HEARTBEAT says this is no autopilot
+            self.stats.count("link_unbound")
+            log.warning("px4bridge: %d/%d says MAV_AUTOPILOT_INVALID: unbound", sysid, compid)
+            self._drop_link()
+            self.autopilot = None
+            return
+        if self.autopilot is None and is_autopilot and self._wanted(sysid, compid):
+            self._bind(sysid, compid, "HEARTBEAT")
         if self.autopilot == (sysid, compid) and not self.link_up:
-            self.link_up = True
-            self.stats.count("link_up")
-            log.info("px4bridge: autopilot link up (sysid %d)", sysid)
+            self._set_link_up(now)
+
+    def _wanted(self, sysid: int, compid: int) -> bool:
+        return self.config.target_system in (0, sysid) and compid == self.config.target_component
+
+    def _on_unbound_telemetry(self, sysid: int, compid: int, now: float) -> None:
+        """Bind on autopilot-only telemetry, once per component (a timed-out one needs a HEARTBEAT)."""
+        if (sysid, compid) in self.components or not self._wanted(sysid, compid):
+            return
+        self.components[(sysid, compid)] = Component(sysid, compid)
+        self.stats.count("telemetry_bind")
+        self._bind(sysid, compid, "telemetry")
+        self._set_link_up(now)
+
+    def _bind(self, sysid: int, compid: int, via: str) -> None:
+        self.autopilot = (sysid, compid)
+        if not self.config.source_system:
+            self._sysid = sysid
+            self._mav.srcSystem = sysid
+        log.info("px4bridge: bound to autopilot sysid %d compid %d (on its %s)", sysid, compid, via)
+
+    def _set_link_up(self, now: float) -> None:
+        self.link_up = True
+        self._link_since = now
+        if not self.timesync_trusted:
+            self._untrusted_since = now
+        self.stats.count("link_up")
+        log.info("px4bridge: autopilot link up (sysid %d)", self._sysid)
 
     def _on_timesync(self, m: Any) -> None:
         tc1, ts1 = int(m.tc1), int(m.ts1)
@@ -382,6 +488,7 @@ class BridgeCore:
             return
         del self._ts_pending[ts1]
         resets = self.timesync.resets
+        trusted = self.timesync_trusted
         if self.timesync.add(ts1, tc1, self.clock.now_ns()):
             self.stats.count("timesync_samples")
             if self.timesync.best_rtt_ns is not None:
@@ -402,6 +509,10 @@ class BridgeCore:
             )
         self._was_converged = self.timesync.converged
         self._gauge("timesync_converged", int(self.timesync.converged))
+        if self.timesync_trusted:
+            self._untrusted_since = None
+        elif trusted:  # the first suspicious sample: the wait for a verdict starts now
+            self._untrusted_since = self.clock.monotonic()
 
     def _on_command_ack(self, m: Any) -> None:
         tgt_sys = getattr(m, "target_system", 0)
@@ -488,6 +599,7 @@ class BridgeCore:
         """Periodic work; returns the packets to send now (call it at >= 50 Hz)."""
         now = self.clock.monotonic()
         out = self.take_outgoing()
+        self._check_wall_clock()
         self._watchdog(now)
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + 1.0 / self.config.heartbeat_hz
@@ -504,8 +616,11 @@ class BridgeCore:
             )
         if self.autopilot is None or not self.link_up:
             return out
-        if now >= self._next_timesync:
-            self._next_timesync = now + 1.0 / self.config.timesync_hz
+        period = 1.0 / (self.config.timesync_hz if self.timesync_trusted else self.config.timesync_burst_hz)
+        due = self._timesync_due + period
+        if now >= due:
+            # keep the average rate whatever the tick granularity; a late tick does not catch up
+            self._timesync_due = due if now - due < period else now
             ts1 = self.clock.now_ns()
             self._ts_pending[ts1] = None
             while len(self._ts_pending) > 64:
@@ -521,18 +636,22 @@ class BridgeCore:
     def _watchdog(self, now: float) -> None:
         if self.autopilot is None:
             return
-        comp = self.components[self.autopilot]
-        if self.link_up and now - comp.last_heartbeat > self.config.link_timeout_s:
-            self.link_up = False
+        quiet = now - max(self.components[self.autopilot].last_heartbeat, self._link_since)
+        if self.link_up and quiet > self.config.link_timeout_s:
             self.stats.count("link_lost")
-            log.warning("px4bridge: autopilot link lost (no HEARTBEAT for %.1f s)", now - comp.last_heartbeat)
-            self.timesync.reset()
-            self._ts_pending.clear()
-            self._was_converged = False
-            self._gauge("timesync_converged", 0)
-            self._offboard = Offboard()
+            log.warning("px4bridge: autopilot link lost (no HEARTBEAT for %.1f s)", quiet)
+            self._drop_link()
             if self.config.target_system == 0:
                 self.autopilot = None  # re-bind to whichever autopilot shows up next
+
+    def _drop_link(self) -> None:
+        """Link down: forget the timesync and the handshake (a new link starts from scratch)."""
+        self.link_up = False
+        self.timesync.reset()
+        self._ts_pending.clear()
+        self._was_converged = False
+        self._gauge("timesync_converged", 0)
+        self._offboard = Offboard()
 
     # -- setpoints and the offboard handshake ------------------------------------------------
 

@@ -95,6 +95,15 @@ class TimesyncEstimator:
         return len(self._samples) >= self.min_samples and self._offset_ns is not None
 
     @property
+    def jump_suspected(self) -> bool:
+        """True while high-deviation samples are pending: the offset may have just stepped.
+
+        Between the first such sample and the JUMP_CONSECUTIVE-th (which restarts the window)
+        or the next normal one (an outlier after all), the estimate cannot be trusted.
+        """
+        return self._high_deviation > 0
+
+    @property
     def offset_ns(self) -> int | None:
         """Current estimate of remote - local (ns), or None before the first sample."""
         return self._offset_ns

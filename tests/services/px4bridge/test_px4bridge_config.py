@@ -56,6 +56,12 @@ def test_config_from_file_env_and_overrides(tmp_path: Path) -> None:
         load_config(Config, None, overrides={"ofboard": True})
     with pytest.raises(ConfigError, match="link_timeout_s"):
         load_config(Config, None, overrides={"link_timeout_s": 0.5})
+    with pytest.raises(ConfigError, match="timesync_burst_hz"):
+        load_config(Config, None, overrides={"timesync_burst_hz": 5.0})  # below timesync_hz
+    with pytest.raises(ConfigError, match="timesync_burst_hz"):
+        load_config(Config, None, overrides={"timesync_burst_hz": float("nan")})
+    with pytest.raises(ConfigError, match="timesync_wait_s"):
+        load_config(Config, None, overrides={"timesync_wait_s": -0.1})
 
 
 def test_offboard_is_off_by_default() -> None:

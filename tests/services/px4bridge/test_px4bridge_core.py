@@ -103,26 +103,39 @@ def test_timesync_37s_offset_20ms_jitter_within_1ms() -> None:
 
 
 def test_unsynced_pose_is_sent_with_unix_stamp_and_counted() -> None:
-    """Before convergence the pose still goes out (PX4 replaces the stamp by arrival time).
+    """Before convergence poses are held for timesync_wait_s, then go out UNIX-stamped.
 
     1. Autopilot heartbeat arrives, but it never answers TIMESYNC (peer drops our requests).
-    Result: ODOMETRY sent with time_usec = UNIX capture us; vo_sent_unsynced counted; Health
-    state degraded with 'not converged'.
+    2. A pose right away, and one every 0.1 s.
+    Result: for timesync_wait_s (0.5 s) after the link came up poses are dropped
+    (vo_dropped.unsynced: a UNIX stamp would be off by the offset PX4 still holds from a previous
+    bridge); after that ODOMETRY is sent with time_usec = UNIX capture us (PX4 stamps it by
+    arrival), counted in vo_sent_unsynced; TIMESYNC requests went out at the burst rate;
+    Health state degraded with 'not converged'.
     """
     clock = SimClock()
     core = BridgeCore(Config(), clock)
     peer = FakePX4(clock)
     for pkt in peer.tick():  # heartbeat + its own TIMESYNC request; our requests are never answered
         core.receive(pkt)
-    clock.advance(0.01)
-    core.tick()
-    stamp = clock.now_ns() - 10_000_000
-    out = core.on_vision_pose(vision_pose(stamp))
-    assert len(out) == 1
-    peer.receive(out[0])
-    odo = peer.of_type("ODOMETRY")[0].msg
-    assert odo.time_usec == stamp // 1000
-    assert core.stats.counter("vo_sent_unsynced") == 1
+    t_up = clock.monotonic()
+    sent: list[tuple[float, int, bytes]] = []
+    requests = 0
+    for k in range(100):  # 1 s, tick every 10 ms, a pose every 100 ms
+        clock.advance(0.01)
+        requests += len([p for p in core.tick() if p[7] == mavlink.MAVLINK_MSG_ID_TIMESYNC])
+        if k % 10 == 0:
+            stamp = clock.now_ns() - 10_000_000
+            for pkt in core.on_vision_pose(vision_pose(stamp, seq=k)):
+                sent.append((clock.monotonic() - t_up, stamp, pkt))
+    held = core.stats.counter("vo_dropped.unsynced")
+    assert held == 5  # at 0.01, 0.11, ..., 0.41 s
+    assert sent and all(t >= Config().timesync_wait_s for t, _, _ in sent) and len(sent) == 5
+    for _, _, pkt in sent:
+        peer.receive(pkt)
+    assert [r.msg.time_usec for r in peer.of_type("ODOMETRY")] == [st // 1000 for _, st, _ in sent]
+    assert core.stats.counter("vo_sent_unsynced") == 5
+    assert requests >= 95  # 100 Hz while not converged
     state, message = core.health_state()
     assert state == "degraded" and "not converged" in message
 
@@ -539,6 +552,98 @@ def test_link_loss_detected_and_reconnected() -> None:
     assert ls.core.link_up and ls.core.stats.counter("link_up") == 2
     assert ls.core.status()["timesync_converged"]
     assert len(ls.core.on_vision_pose(vision_pose(ls.clock.now_ns()))) == 1
+
+
+def test_telemetry_only_peer_binds_once_and_does_not_flap() -> None:
+    """Bind on autopilot telemetry (PX4 streams it at 10-100 Hz, HEARTBEAT only at 1 Hz), once.
+
+    1. A peer that never sends HEARTBEAT, telemetry at 20 Hz from 1/1; 37 s clock offset.
+    Result: bound and link up on the first telemetry (within a period), timesync converged
+    at the burst rate within 0.15 s, a pose goes out stamped in the autopilot clock.
+    2. No HEARTBEAT for link_timeout_s after the binding: link lost; the same telemetry then
+    does not bind again for 5 s (no flapping: a known component needs a HEARTBEAT).
+    3. HEARTBEAT back: link up again.
+    """
+    ls = make_lockstep(heartbeats=False, telemetry_hz=20.0)
+    bound = conv = None
+    for _ in range(100):
+        ls.step(0.005)
+        t = ls.clock.monotonic()
+        if bound is None and ls.core.link_up:
+            bound = t
+        if conv is None and ls.core.status()["timesync_converged"]:
+            conv = t
+    assert bound is not None and bound <= 0.05 and ls.core.autopilot == (1, 1)
+    assert conv is not None and conv - bound <= 0.15
+    assert ls.core.stats.counter("telemetry_bind") == 1
+    stamp = ls.clock.now_ns() - 1_000_000
+    out = ls.core.on_vision_pose(vision_pose(stamp))
+    ls.send_to_autopilot(out)
+    ls.run(0.02, dt_s=0.005)
+    odo = ls.peer.of_type("ODOMETRY")[-1].msg
+    assert abs(odo.time_usec - ls.peer.autopilot_time_of(stamp) / 1000) < 1000
+    ls.run(3.5, dt_s=0.005)
+    assert not ls.core.link_up and ls.core.stats.counter("link_lost") == 1
+    unbound = ls.core.stats.counter("mav_unbound")
+    ls.run(5.0, dt_s=0.005)
+    assert not ls.core.link_up and ls.core.stats.counter("link_up") == 1
+    assert ls.core.stats.counter("telemetry_bind") == 1
+    assert ls.core.stats.counter("mav_unbound") > unbound + 100
+    ls.peer.heartbeats = True
+    ls.run(0.5, dt_s=0.005)
+    assert ls.core.link_up and ls.core.stats.counter("link_up") == 2
+
+
+def test_telemetry_bind_only_the_target_component_and_unbind_on_a_non_autopilot_heartbeat() -> None:
+    """Telemetry from another component does not bind; a HEARTBEAT saying MAV_AUTOPILOT_INVALID
+    from a component bound on its telemetry unbinds it, and its telemetry never binds it again."""
+    clock = SimClock()
+    core = BridgeCore(Config(), clock)
+    gimbal = mavlink.MAVLink(None, srcSystem=1, srcComponent=154)
+    core.receive(bytes(gimbal.attitude_encode(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(gimbal)))
+    assert core.autopilot is None and not core.link_up
+    other = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    core.receive(bytes(other.attitude_encode(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(other)))
+    assert core.autopilot == (1, 1) and core.link_up
+    hb = other.heartbeat_encode(mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+    core.receive(bytes(hb.pack(other)))
+    assert core.autopilot is None and not core.link_up
+    assert core.stats.counter("link_unbound") == 1
+    clock.advance(0.1)
+    core.receive(bytes(other.attitude_encode(100, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(other)))
+    assert core.autopilot is None and core.stats.counter("telemetry_bind") == 1
+
+
+def test_autopilot_clock_step_is_confirmed_at_the_burst_rate_and_poses_held() -> None:
+    """The autopilot's clock steps by +1 s (a reboot, or its own time source): a remote jump.
+
+    Result: after the first high-deviation TIMESYNC answer the bridge polls at the burst rate,
+    so the jump is confirmed (5 samples) within ~60 ms and timesync re-converges within
+    ~0.2 s of the suspicion; poses meanwhile are dropped (jump_suspected, then unsynced), and
+    every pose sent after the first suspicious answer carries the right (new) autopilot time.
+    """
+    ls = linked()
+    ls.peer.offset_ns += 1_000_000_000
+    sent: list[tuple[float, int, int]] = []  # (t, stamp, time_usec)
+    suspected_at = converged_at = None
+    for k in range(100):  # 0.5 s, a pose every 20 ms
+        ls.step(0.005)
+        t = ls.clock.monotonic()
+        if suspected_at is None and not ls.core.timesync_trusted:
+            suspected_at = t
+        if suspected_at is not None and converged_at is None and ls.core.timesync_trusted:
+            converged_at = t
+        if k % 4 == 0:
+            stamp = ls.clock.now_ns() - 5_000_000
+            for pkt in ls.core.on_vision_pose(vision_pose(stamp, seq=k)):
+                ls.peer.receive(pkt)
+                sent.append((t, stamp, ls.peer.of_type("ODOMETRY")[-1].msg.time_usec))
+    assert suspected_at is not None and converged_at is not None
+    assert ls.core.stats.counter("timesync_jump") == 1
+    assert converged_at - suspected_at <= 0.2
+    assert ls.core.stats.counter("vo_dropped.jump_suspected") >= 1
+    late = [(st, us) for t, st, us in sent if t >= suspected_at]
+    assert late and all(abs(us - ls.peer.autopilot_time_of(st) / 1000) < 1000 for st, us in late)
 
 
 def test_heartbeat_identity() -> None:

@@ -110,14 +110,18 @@ def test_mavsdk_decodes_bridge_odometry(procs: Any) -> None:
             pub.put(_pose(seq))
             time.sleep(0.05)
             with lock:
-                if sum(1 for x in got if x["time_usec"] < 10**9) >= 10:
+                if len(got) >= 20 and sum(1 for x in got if x["time_usec"] < 10**9) >= 10:
                     break
         assert bridge.poll() is None
         with lock:
             msgs = list(got)
         for close in closers:
             close()
-        time.sleep(1.2)  # one more sim Health with its MAVLink counters
+        deadline = time.monotonic() + 5.0  # the sim's Health (1 Hz) catches up with its counters
+        while time.monotonic() < deadline and (
+            not sim_health or sim_health[-1]["counters"].get("mavlink.rx.ODOMETRY", 0) < 20
+        ):
+            time.sleep(0.1)
         sim_counters = sim_health[-1]["counters"] if sim_health else {}
     assert len(msgs) >= 20, (len(msgs), healths[-1:] if healths else None)
     m = msgs[-1]
