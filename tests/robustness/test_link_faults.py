@@ -2,9 +2,10 @@
 
 BridgeCore (services/px4bridge) and the sim's MavlinkEndpoint + Autopilot (services/sim)
 exchange their real MAVLink bytes over two faulty one-way links on one SimClock
-(deterministic, seeded). Faults: the link cut for 5 s and restored, 20 % loss each way,
-reordering (60 ms of jitter against 40 ms between poses), and a step of the companion's wall
-clock (+2 s, -2 s, an NTP step). Each test prints its measured numbers (README table).
+(deterministic, seeded). Faults: the link cut for 6 s and restored, 20 % loss each way,
+reordering (60 ms of jitter against 40 ms between poses), a step of the companion's wall
+clock (+2 s, -6 s, an NTP step), and the bridge restarted (a new BridgeCore) against the
+running, timesync-converged autopilot. Each test prints its measured numbers (README table).
 """
 
 from __future__ import annotations
@@ -123,6 +124,11 @@ class Flight:
         if lv is not None and (not self.fused_t_us or self.fused_t_us[-1][1] != lv.t_us):
             self.fused_t_us.append((ls.clock.now_ns(), lv.t_us))
 
+    def fused(self) -> int:
+        """Vision samples the sim's EKF took (fused, or reset to at the start of fusion)."""
+        c = self.ls.ap.ekf.counters
+        return c.ev_fused + c.ev_resets
+
     def run(self, seconds: float) -> None:
         """Advance the lockstep."""
         self.ls.run(seconds, every=self.every)
@@ -167,11 +173,12 @@ def test_link_down_and_up() -> None:
     n_up = len(f.poses)
     ls.up.cut = ls.down.cut = False
     first_odo = first_fused = conv_at = None
+    fused0 = f.fused()
     for _ in range(round(3.0 / 0.02)):
         f.run(0.02)
         if first_odo is None and any(p[2] is not None for p in f.poses[n_up:]):
             first_odo = ls.clock.now_ns()
-        if first_fused is None and f.fused_t_us[-1][0] > t_up:
+        if first_fused is None and f.fused() > fused0:
             first_fused = ls.clock.now_ns()
         if conv_at is None and ls.core.status()["timesync_converged"]:
             conv_at = ls.clock.now_ns()
@@ -185,13 +192,20 @@ def test_link_down_and_up() -> None:
         e for i in range(len(f.poses)) if (e := f.stamp_err_us(i)) is not None and f.poses[i][0] > conv_at
     ]
     assert max(abs(e) for e in errs) < 1000
+    # not one pose went out mis-stamped after the restore: the bridge held them until timesync
+    # had converged again (a UNIX stamp is off by the offset the sim still holds)
+    errs_up = [e for i in range(n_up, len(f.poses)) if (e := f.stamp_err_us(i)) is not None]
+    mis = sum(1 for e in errs_up if abs(e) > 1000)
+    assert errs_up and mis == 0
+    held = ls.core.stats.counter("vo_dropped.unsynced")
     ms = lambda t: (t - t_cut) / 1e6  # noqa: E731
     print(
         f"\nlink down: link_lost after {ms(lost_at):.0f} ms; poses sent into the dead link before that "
         f"{len(sent_while_down)} (of {len(f.poses[n_cut:n_up])}); sim EKF unaided after {ms(aided_lost_at):.0f} ms; "
         f"after restore: first ODOMETRY {(first_odo - t_up) / 1e6:.0f} ms, first fused "
         f"{(first_fused - t_up) / 1e6:.0f} ms, timesync converged {(conv_at - t_up) / 1e6:.0f} ms; "
-        f"stamp err after reconvergence max {max(abs(e) for e in errs):.0f} us; dropped no_autopilot {dropped}"
+        f"stamp err after reconvergence max {max(abs(e) for e in errs):.0f} us; dropped no_autopilot {dropped}, "
+        f"held until timesync converged {held}, sent mis-stamped after the restore {mis}"
     )
 
 
@@ -287,9 +301,10 @@ def _jump(step_s: float) -> tuple[float, int, int, float]:
 def test_clock_jump_forward_and_back() -> None:
     """The companion's wall clock steps by +2 s and (another run) -6 s; capture stamps step with it.
 
-    Expected: the bridge's timesync sees 5 samples off by > 50 ms, restarts its window and
-    re-converges; measured: how long ODOMETRY time_usec stays wrong and how many poses were
-    sent mis-stamped (> 10 ms) or dropped; the sim keeps aiding.
+    Expected: the bridge sees its wall clock step at once (wall - monotonic moved), restarts
+    timesync, holds poses while it re-converges at the burst rate, so none is sent
+    mis-stamped; measured: how long until ODOMETRY flows with right stamps, how many poses
+    were sent mis-stamped (> 10 ms) or dropped; the sim keeps aiding.
     """
     res = {s: _jump(s) for s in (2.0, -6.0)}
     for s, (good, bad, dropped, rejected) in res.items():
@@ -297,4 +312,55 @@ def test_clock_jump_forward_and_back() -> None:
             f"\nclock step {s:+.0f} s: stamps right again {good * 1e3:.0f} ms after the step; "
             f"mis-stamped poses sent {bad}, poses dropped {dropped}, sim rejected {rejected}"
         )
-        assert good < 3.0
+        assert good < 0.3 and bad == 0 and rejected == 0
+
+
+@pytest.mark.slow
+def test_bridge_restart_against_a_converged_autopilot() -> None:
+    """kill -9 + restart of the bridge, in memory: a new BridgeCore after 0.3 s of silence.
+
+    The sim's own timesync is converged on the old bridge's answers, which presented the
+    autopilot clock (time_domain autopilot), so it maps whatever the new bridge stamps with an
+    offset of ~0: a UNIX-stamped pose is 1.7e9 s off. Expected: the new bridge binds on the
+    first autopilot telemetry (no wait for the 1 Hz HEARTBEAT), converges at the burst rate,
+    sends no pose before that (held, vo_dropped.unsynced) and none mis-stamped, and the sim
+    fuses its first pose shortly after; measured: those times from the restart.
+    """
+    f = Flight(seed=9)
+    ls = f.ls
+    f.run(8.0)
+    assert ls.core.status()["timesync_converged"] and ls.ep.timesync.converged()
+    assert ls.ap.ekf_state()["aided"]
+    ls.up.cut = ls.down.cut = True  # the old process is dead: nothing in, nothing out
+    f.run(0.3)
+    n0 = len(f.poses)
+    ls.core = BridgeCore(Config(), ls.clock)  # the restarted process: it starts knowing nothing
+    ls.up.cut = ls.down.cut = False
+    fused0 = f.fused()
+    t0 = ls.clock.now_ns()
+    bound_at = conv_at = first_odo = first_fused = None
+    for _ in range(round(2.5 / 0.004)):
+        f.run(0.004)
+        t = (ls.clock.now_ns() - t0) / 1e9
+        if bound_at is None and ls.core.link_up:
+            bound_at = t
+        if conv_at is None and ls.core.status()["timesync_converged"]:
+            conv_at = t
+        if first_odo is None and any(p[2] is not None for p in f.poses[n0:]):
+            first_odo = t
+        if first_fused is None and f.fused() > fused0:
+            first_fused = t
+    assert bound_at is not None and conv_at is not None and first_odo is not None and first_fused is not None
+    assert ls.core.stats.counter("telemetry_bind") == 1
+    errs = [e for i in range(n0, len(f.poses)) if (e := f.stamp_err_us(i)) is not None]
+    mis = sum(1 for e in errs if abs(e) > 1000)
+    assert bound_at <= 0.03  # a 50 Hz stream (ATTITUDE_QUATERNION, HIGHRES_IMU) + 1 ms link
+    assert conv_at <= 0.15  # 10 samples at 100 Hz
+    assert mis == 0 and ls.core.stats.counter("vo_sent_unsynced") == 0
+    assert first_fused <= 0.25
+    assert ls.ap.ekf_state()["aided"] and ls.ap.ekf_state()["pos_valid"]
+    print(
+        f"\nbridge restart: bound {bound_at * 1e3:.0f} ms, timesync converged {conv_at * 1e3:.0f} ms, "
+        f"first ODOMETRY {first_odo * 1e3:.0f} ms, first fused by the sim {first_fused * 1e3:.0f} ms after the "
+        f"restart; held {ls.core.stats.counter('vo_dropped.unsynced')}, sent {len(errs)}, mis-stamped {mis}"
+    )
