@@ -2,7 +2,8 @@
 
 Cases measured side by side in one process: a clean frame at 1.0 and 1.7 m with each
 distortion model, then each effect on its own (noise, vignetting + gain + shot noise,
-rolling shutter, motion blur) and everything together; plus the one-off renderer build.
+rolling shutter, motion blur) and everything together; plus the renderer build (the first one
+in a process, as a restarted camera service pays it, and the median of 5 more).
 """
 
 from __future__ import annotations
@@ -42,9 +43,15 @@ def run(quick: bool) -> dict[str, Any]:
     """Median ms per frame for each case."""
     n = 10 if quick else 40
     tag_map = load_map(REPO / "configs" / "maps" / "seed-737.yaml")
+    cam = load_camera(REPO / "configs" / "cameras" / "qr01-picam.yaml")
     t0 = time.perf_counter()
-    base = Renderer(tag_map, load_camera(REPO / "configs" / "cameras" / "qr01-picam.yaml"))
-    build_s = time.perf_counter() - t0
+    base = Renderer(tag_map, cam)
+    first_s = time.perf_counter() - t0  # what a freshly started camera service pays
+    builds = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        Renderer(tag_map, cam)
+        builds.append(time.perf_counter() - t0)
     fisheye = Renderer(
         tag_map,
         CameraModel.simple(720, 480, 420.0, dist=[0.05, -0.02, 0.01, -0.003], model="equidistant"),
@@ -72,7 +79,8 @@ def run(quick: bool) -> dict[str, Any]:
         ),
     }
     out: dict[str, Any] = {
-        "build_s": round(build_s, 3),
+        "build_s": round(float(np.median(builds)), 4),
+        "build_first_s": round(first_s, 4),
         "frame_ms": {},
         "frame_cpu_ms": {},
         "size": [720, 480],
@@ -92,7 +100,8 @@ def run(quick: bool) -> dict[str, Any]:
 def table(result: dict[str, Any]) -> list[str]:
     """Lines of the printed table."""
     lines = [
-        f"renderer build (737 tags, 1 mm texels): {result['build_s']:.2f} s",
+        f"renderer build (737 tags, 1 mm texels): {result['build_s'] * 1e3:.0f} ms median of 5"
+        f" ({result.get('build_first_s', result['build_s']) * 1e3:.0f} ms the first in a process)",
         "case | wall ms/frame (720x480) | CPU ms (all threads)",
     ]
     for name, ms in result["frame_ms"].items():

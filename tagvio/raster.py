@@ -77,6 +77,42 @@ def texture_to_tag(family: str, texels: int) -> NDArray[np.float64]:
     return np.array([[scale, 0.0, -half], [0.0, scale, -half], [0.0, 0.0, 1.0]])
 
 
+def _footprint(
+    family: str, H_px_tag: NDArray[np.float64], shape: tuple[int, ...]
+) -> tuple[tuple[int, int, int, int], int, NDArray[np.float64]] | None:
+    """What ``draw_tag`` covers and samples, shared by the warp and the separable path.
+
+    Returns its pixel box (x0, y0, x1, y1) clipped to ``shape``, the texels per cell k of
+    the texture level it samples, and M: texel (OpenCV centres) -> box pixel. None when
+    the tag is behind the view or off the canvas.
+    """
+    info = family_info(family)
+    half = info.total_width / (2.0 * info.width_at_border)
+    outline = np.array(
+        [[-half, -half, 1], [half, -half, 1], [half, half, 1], [-half, half, 1]], dtype=np.float64
+    )
+    px = outline @ H_px_tag.T
+    if np.any(px[:, 2] <= 1e-9):
+        return None
+    px = px[:, :2] / px[:, 2:]
+    h, w = shape[:2]
+    x0 = int(np.floor(px[:, 0].min())) - 1
+    y0 = int(np.floor(px[:, 1].min())) - 1
+    x1 = int(np.ceil(px[:, 0].max())) + 1
+    y1 = int(np.ceil(px[:, 1].max())) + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 <= x0 or y1 <= y0:
+        return None
+    edge_px = float(np.max(np.linalg.norm(np.roll(px, -1, axis=0) - px, axis=1)))
+    k = texels_per_cell(edge_px / info.total_width)
+    A = texture_to_tag(family, info.total_width * k)
+    # warpPerspective puts texel and pixel centres at integers; texture_to_tag has texel
+    # centres at +0.5, hence shift_src. The destination is already OpenCV-convention.
+    shift_src = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
+    shift_dst = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    return (x0, y0, x1, y1), k, shift_dst @ H_px_tag @ A @ shift_src
+
+
 def draw_tag(
     canvas: NDArray[np.float32],
     family: str,
@@ -90,33 +126,11 @@ def draw_tag(
     (The AprilTag C library reports coordinates 0.5 px larger: its pixel centres are at
     +0.5; the detector core converts.)
     """
-    info = family_info(family)
-    half = info.total_width / (2.0 * info.width_at_border)
-    outline = np.array(
-        [[-half, -half, 1], [half, -half, 1], [half, half, 1], [-half, half, 1]], dtype=np.float64
-    )
-    px = outline @ H_px_tag.T
-    if np.any(px[:, 2] <= 1e-9):
+    fp = _footprint(family, H_px_tag, canvas.shape)
+    if fp is None:
         return
-    px = px[:, :2] / px[:, 2:]
-    h, w = canvas.shape[:2]
-    x0 = int(np.floor(px[:, 0].min())) - 1
-    y0 = int(np.floor(px[:, 1].min())) - 1
-    x1 = int(np.ceil(px[:, 0].max())) + 1
-    y1 = int(np.ceil(px[:, 1].max())) + 1
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-    if x1 <= x0 or y1 <= y0:
-        return
-    edge_px = float(np.max(np.linalg.norm(np.roll(px, -1, axis=0) - px, axis=1)))
-    cell_px = edge_px / info.total_width
-    k = texels_per_cell(cell_px)
+    (x0, y0, x1, y1), k, M = fp
     tex = _magnified_texture(family, tag_id, k) if k > _UPSCALE else tag_texture(family, tag_id, _LEVEL[k])
-    A = texture_to_tag(family, tex.shape[0])
-    # warpPerspective puts texel and pixel centres at integers; texture_to_tag has texel
-    # centres at +0.5, hence shift_src. The destination is already OpenCV-convention.
-    shift_src = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
-    shift_dst = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-    M = shift_dst @ H_px_tag @ A @ shift_src
     size = (x1 - x0, y1 - y0)
     # premultiplied alpha: the warped texture (border 0) already carries its coverage
     lin, const = cv2.INTER_LINEAR, cv2.BORDER_CONSTANT
@@ -125,3 +139,66 @@ def draw_tag(
     region = canvas[y0:y1, x0:x1]
     region *= 1.0 - cover
     region += patch
+
+
+def is_axis_aligned(H_px_tag: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Whether each homography (..., 3, 3) is a positive scale per axis and a shift.
+
+    Such a tag can be drawn by ``separable_weights``. Off-diagonal terms below 1e-12 of
+    the scale count as zero: they move a pixel by less than 1e-9 px, but appear when a
+    plane's frame is the inverse of one of its tags' poses.
+    """
+    H = np.asarray(H_px_tag, dtype=np.float64)
+    tol = 1e-12 * np.maximum(np.abs(H[..., 0, 0]), np.abs(H[..., 1, 1]))
+    return np.asarray(
+        (H[..., 0, 0] > 0)
+        & (H[..., 1, 1] > 0)
+        & (np.abs(H[..., 0, 1]) <= tol)
+        & (np.abs(H[..., 1, 0]) <= tol)
+        & (np.abs(H[..., 2, :2]).max(axis=-1) <= 1e-15)
+        & (np.abs(H[..., 2, 2] - 1.0) <= 1e-15)
+    )
+
+
+def separable_weights(
+    family: str, H_px_tag: NDArray[np.float64], shape: tuple[int, int]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+    """``draw_tag`` of an axis-aligned tag (``is_axis_aligned``) as two 1-D weight matrices.
+
+    Why: for a scale-and-shift homography the bilinear warp is separable, and the texture
+    is constant over each bitmap cell, so the warp reduces to weights of the n x n cells
+    (n = total_width): with Wy (h, n), Wx (w, n) returned here, the bitmap B (n x n, 0..1)
+    and the coverage C = (Wy 1)(Wx 1)^T,
+
+        draw_tag(canvas, family, id, H)  ==  canvas * (1 - C) + Wy B Wx^T
+
+    to float rounding: the same texture level, sample positions, zero border and pixel
+    box as the warp. A pixel whose two bilinear texels lie in one cell gets weight
+    exactly 1 on it (not (1 - f) + f), so the rows (columns) inside a cell are equal and
+    a caller can compute each distinct row once. None when off the canvas.
+    """
+    fp = _footprint(family, H_px_tag, shape)
+    if fp is None:
+        return None
+    (x0, y0, x1, y1), k, M = fp
+    n = family_info(family).total_width
+    Wx = _axis_weights(M[0, 0], M[0, 2] + x0, x0, x1, shape[1], n, k)
+    Wy = _axis_weights(M[1, 1], M[1, 2] + y0, y0, y1, shape[0], n, k)
+    return Wy, Wx
+
+
+def _axis_weights(
+    scale: float, shift: float, lo: int, hi: int, size: int, n: int, k: int
+) -> NDArray[np.float64]:
+    """(size, n) cell weights of output pixels lo..hi-1 (others 0) for pixel = scale·texel + shift."""
+    p = np.arange(lo, hi)
+    u = (p - shift) / scale  # texel coordinate, OpenCV centres
+    i0 = np.floor(u).astype(np.intp)
+    f = u - i0
+    W = np.zeros((size, n))
+    for idx, wt in ((i0, 1.0 - f), (i0 + 1, f)):
+        ok = (idx >= 0) & (idx < n * k)
+        np.add.at(W, (p[ok], idx[ok] // k), wt[ok])
+    one = (i0 >= 0) & (i0 + 1 < n * k) & (i0 // k == (i0 + 1) // k)
+    W[p[one], i0[one] // k] = 1.0
+    return W

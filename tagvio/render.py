@@ -17,10 +17,13 @@ How a frame is made (each output pixel is traced, distortion is exact):
 1. Tags are grouped by plane (same normal and offset: all the floor tags of a seed map
    are one plane). Each plane gets a texture once, at construction: the tags drawn by
    :func:`tagvio.raster.draw_tag` through their own homography onto white paper at
-   ``texel_m`` per texel (1 mm), plus box-filtered mip levels (2, 4, 8, ... mm).
+   ``texel_m`` per texel (1 mm), plus box-filtered mip levels (2, 4, 8, ... mm). Tags
+   axis-aligned in their plane (every tag of a seed map) skip the warp: the same texels
+   from :func:`tagvio.raster.separable_weights`, computed once per size and phase.
 2. Once per camera, every output pixel centre (OpenCV convention: pixel (row i, column
-   j) is at (j, i)) is turned into its ideal ray with ``CameraModel.normalize``, the very
-   function the detector uses to undo distortion (plumb_bob or equidistant).
+   j) is at (j, i)) is turned into its ideal ray by :func:`pixel_rays`: the rays of
+   ``CameraModel.normalize``, the function the detector uses to undo distortion
+   (plumb_bob or equidistant), by a faster solve for radial lenses.
 3. Per frame and plane, the ray -> plane intersection is a homography of the normalized
    coordinates, so the texture coordinates of all pixels are one ``cv2.perspectiveTransform``
    and the image one ``cv2.remap`` (bilinear) from the mip level whose texel is closest
@@ -40,7 +43,9 @@ Determinism: the noise and gain of frame ``index`` come from a generator seeded 
 ``(seed, index)``; ``index`` counts ``render`` calls unless given. Gaussian fields are
 cut at random offsets from a bank drawn once per renderer (cheap, and deterministic).
 
-Speed (``make bench``, bench/bench_render.py): a clean 720x480 frame costs a few ms here.
+Speed (``make bench``, bench/bench_render.py): a clean 720x480 frame costs a few ms here;
+building a renderer for the seed map (textures and ray table) some 50-100 ms, which a
+restarted camera service pays before its first frame.
 """
 
 from __future__ import annotations
@@ -58,15 +63,15 @@ from numpy.typing import NDArray
 
 from tagvio.camera_model import CameraModel
 from tagvio.geometry import invert
-from tagvio.raster import draw_tag
-from tagvio.tagfamily import family_info
+from tagvio.raster import draw_tag, is_axis_aligned, separable_weights
+from tagvio.tagfamily import family_info, tag_bitmap
 from tagvio.tagmap import Tag, TagMap
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 
-__all__ = ["Effects", "Photometry", "Renderer", "pose_at"]
+__all__ = ["Effects", "Photometry", "Renderer", "pixel_rays", "pose_at"]
 
 log = logging.getLogger("tagvio.render")
 
@@ -75,6 +80,9 @@ _EPS_W = 1e-9
 _MAX_TEXELS = 1 << 26
 """Largest finest-level texture of one plane (64 MB); a larger map gets coarser texels."""
 _BLUR_STEP_PX = 1.0
+_NEWTON_ITERATIONS = 12
+"""Enough for the ray table of any lens within its monotonic range (quadratic convergence
+from the undistorted ray; 4-5 steps for the shipped calibrations)."""
 _PER_PIXEL_SPREAD = 1.5
 """Footprint spread (in mip levels, log2) over a view above which each pixel picks its own
 level; below it one level per frame (no seams, no flicker at a level boundary)."""
@@ -187,16 +195,17 @@ class _Plane:
         )
 
 
-def _plane_key(tag: Tag) -> tuple[tuple[float, ...], float]:
-    n = tag.T_WA[:3, 2]
-    d = float(n @ tag.T_WA[:3, 3])
-    return tuple(np.round(n, 6) + 0.0), round(d, 6) + 0.0
-
-
 def _group_planes(tags: Iterable[Tag]) -> list[list[Tag]]:
-    groups: dict[tuple[tuple[float, ...], float], list[Tag]] = {}
-    for t in tags:
-        groups.setdefault(_plane_key(t), []).append(t)
+    """Coplanar tags together (same normal and offset to 1e-6), the largest group first."""
+    tags = list(tags)
+    if not tags:
+        return []
+    T = np.stack([t.T_WA for t in tags])
+    n = np.round(T[:, :3, 2], 6) + 0.0
+    d = np.round(np.einsum("ij,ij->i", T[:, :3, 2], T[:, :3, 3]), 6) + 0.0
+    groups: dict[tuple[float, ...], list[Tag]] = {}
+    for t, key in zip(tags, np.c_[n, d].tolist(), strict=True):
+        groups.setdefault(tuple(key), []).append(t)
     return sorted(groups.values(), key=len, reverse=True)
 
 
@@ -208,16 +217,16 @@ def _build_plane(tags: list[Tag], family: str, texel_m: float, look: Photometry,
     T_PW = invert(T_WP)
     info = family_info(family)
     half = info.total_width / (2.0 * info.width_at_border)  # printed half-width in tag sizes
-    outline = np.array([[-half, -half], [half, -half], [half, half], [-half, half]])
-    tag_2d = []
-    pts = []
-    for t in tags:
-        T_PA = T_PW @ t.T_WA
-        A = np.array([[*(t.size * T_PA[:2, 0]), 0.0], [*(t.size * T_PA[:2, 1]), 0.0], [0.0, 0.0, 1.0]]).T
-        A[:2, 2] = T_PA[:2, 3]
-        tag_2d.append((t, A))
-        pts.append((np.c_[outline, np.ones(4)] @ A.T)[:, :2])
-    allp = np.concatenate(pts)
+    outline = np.array([[-half, -half, 1.0], [half, -half, 1.0], [half, half, 1.0], [-half, half, 1.0]])
+    T_PA = T_PW @ np.stack([t.T_WA for t in tags])
+    size = np.array([t.size for t in tags])[:, None]
+    A = np.zeros((len(tags), 3, 3))  # tag plane (units of the tag size) -> plane metric
+    A[:, :2, 0] = size * T_PA[:, :2, 0]
+    A[:, :2, 1] = size * T_PA[:, :2, 1]
+    A[:, :2, 2] = T_PA[:, :2, 3]
+    A[:, 2, 2] = 1.0
+    pts = (outline @ A.transpose(0, 2, 1))[:, :, :2]  # (n, 4, 2) printed corners, m
+    allp = pts.reshape(-1, 2)
     m = look.paper_margin_m
     step = 1 << (_MAX_LEVELS - 1)
     while True:
@@ -243,20 +252,29 @@ def _build_plane(tags: list[Tag], family: str, texel_m: float, look: Photometry,
             [0.0, 0.0, 1.0],
         ]
     )
-    contrast = look.paper_dn - look.ink_dn
-    for (t, A), p in zip(tag_2d, pts, strict=True):
-        H = S @ A
-        px = np.c_[p, np.ones(4)] @ S.T
-        x0, y0 = np.floor(px[:, :2].min(axis=0)).astype(int) - 2
-        x1, y1 = np.ceil(px[:, :2].max(axis=0)).astype(int) + 3
-        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    H = S @ A  # (n, 3, 3) tag plane -> texel (OpenCV centres)
+    px = pts @ S[:2, :2].T + S[:2, 2]
+    box = np.concatenate([np.floor(px.min(axis=1)) - 2, np.ceil(px.max(axis=1)) + 3], axis=1).astype(int)
+    box = np.clip(box, 0, [w, h, w, h])  # (n, 4) patch x0, y0, x1, y1 around each tag
+    boxes: list[list[int]] = box.tolist()
+    aligned = is_axis_aligned(H)
+    # tags of one size and sub-texel phase share their weights (their patches differ in
+    # position only); the key is rounded far below any visible offset (1e-9 texel)
+    local = np.round(np.c_[H[:, 0, 0], H[:, 1, 1], H[:, 0, 2] - box[:, 0], H[:, 1, 2] - box[:, 1]], 9)
+    keys: list[list[float]] = np.asarray(local).tolist()
+    groups: dict[tuple[float, ...], list[int]] = {}
+    for i, (x0, y0, x1, y1), key in zip(range(len(tags)), boxes, keys, strict=True):
+        if aligned[i]:
+            groups.setdefault((y1 - y0, x1 - x0, *key), []).append(i)
+            continue
         patch = np.ones((y1 - y0, x1 - x0), dtype=np.float32)
         shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-        draw_tag(patch, family, t.id, shift @ H)
+        draw_tag(patch, family, tags[i].id, shift @ H[i])
         region = canvas[y0:y1, x0:x1]
-        drawn = np.rint(look.ink_dn + contrast * np.clip(patch, 0.0, 1.0))
         # tags never overlap in a valid map; min() keeps the darker ink if they touch
-        np.minimum(region, drawn.astype(np.uint8), out=region)
+        np.minimum(region, _ink(patch, look), out=region)
+    for members in groups.values():
+        _draw_aligned(canvas, [tags[i].id for i in members], family, H[members], box[members], look)
     levels = [canvas]
     for _ in range(_MAX_LEVELS - 1):
         prev = levels[-1]
@@ -279,6 +297,124 @@ def _build_plane(tags: list[Tag], family: str, texel_m: float, look: Photometry,
         tag_ids=tuple(t.id for t in tags),
         alpha=alpha,
     )
+
+
+def _ink(patch: F32, look: Photometry) -> U8:
+    """Paper and ink DN of a drawn patch (float32 reflectance 0..1, 1 = paper)."""
+    contrast = look.paper_dn - look.ink_dn
+    return np.asarray(np.rint(look.ink_dn + contrast * np.clip(patch, 0.0, 1.0)), dtype=np.uint8)
+
+
+def _draw_aligned(
+    canvas: U8, tag_ids: list[int], family: str, H: F64, box: NDArray[np.int_], look: Photometry
+) -> None:
+    """Tags of one size and sub-texel phase, axis-aligned on the plane, drawn without a warp.
+
+    Why: this is most of a seed map, and one warpPerspective pair per tag dominated the
+    renderer's start-up. raster.separable_weights gives draw_tag's result as
+    ``(1 - C) + Wy B Wx^T``; the distinct rows of Wy (and of Wx) are few (one per cell
+    plus the pixels on cell edges), so every tag's patch is computed at that small size,
+    turned into DN exactly as the warped patch would be, and then expanded by index.
+    ``H`` (m, 3, 3) and ``box`` (m, 4) are the tags' homographies and patch boxes; all
+    patches have the same shape and the same weights (those of the first tag).
+    """
+    x0, y0, x1, y1 = box[0]
+    shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+    weights = separable_weights(family, shift @ H[0], (int(y1 - y0), int(x1 - x0)))
+    if weights is None:
+        return
+    Wy, Wx = weights
+    Wy_u, iy = _runs(Wy)
+    Wx_u, ix = _runs(Wx)
+    bitmaps = np.stack([tag_bitmap(family, i) for i in tag_ids]) / 255.0
+    value = (Wy_u @ bitmaps @ Wx_u.T).astype(np.float32)
+    cover = np.outer(Wy_u.sum(axis=1), Wx_u.sum(axis=1)).astype(np.float32)
+    # the float32 steps of draw_tag on a patch of ones: (1 * (1 - cover)) + value
+    drawn = _ink((np.float32(1.0) - cover) + value, look)
+    patches = drawn.take(ix.ravel(), axis=2).take(
+        iy.ravel(), axis=1
+    )  # C order: one tag's patch is contiguous
+    for (x0, y0, x1, y1), patch in zip(box.tolist(), patches, strict=True):
+        region = canvas[y0:y1, x0:x1]
+        np.minimum(region, patch, out=region)
+
+
+def _runs(W: F64) -> tuple[F64, NDArray[np.intp]]:
+    """The rows of ``W`` with each run of equal consecutive rows once, and every row's run."""
+    new = np.r_[True, np.any(W[1:] != W[:-1], axis=1)]
+    return W[new], np.cumsum(new) - 1
+
+
+def pixel_rays(camera: CameraModel) -> tuple[F64, F64]:
+    """Ideal normalized coordinates (x, y), each (height, width), of every pixel centre.
+
+    The same rays as ``camera.normalize`` of all pixels (to ~1e-12), faster: undistorting
+    the 345,600 pixels of a 720x480 camera with OpenCV took ~0.1 s of every renderer start.
+    A radial model (plumb_bob without tangential terms, equidistant) is inverted by Newton
+    on the distorted radius, in which the ray is a scale of the distorted point; pixels
+    mirrored about the principal point share one solve. Other models, and pixels outside
+    the model's monotonic range (beyond its fold, where the inverse is not unique), take
+    ``camera.normalize`` itself.
+    """
+    h, w = camera.height, camera.width
+    xd = (np.arange(w, dtype=np.float64) - camera.cx) / camera.fx
+    yd = (np.arange(h, dtype=np.float64) - camera.cy) / camera.fy
+    D = camera.D
+    fisheye = camera.model == "equidistant"
+    if fisheye:
+        coeffs = D[:4]
+    elif camera.has_distortion and not np.any(D[2:4]):
+        coeffs = D[[0, 1, 4]]
+    else:
+        norm = camera.normalize(np.stack(np.meshgrid(np.arange(w), np.arange(h)), axis=2).reshape(-1, 2))
+        return norm[:, 0].reshape(h, w), norm[:, 1].reshape(h, w)
+    xu, ix = np.unique(xd * xd, return_inverse=True)
+    yu, iy = np.unique(yd * yd, return_inverse=True)
+    q = yu[:, None] + xu[None, :]  # squared distorted radius
+    s, ok = _solve_radial(coeffs, q, limit=(math.pi / 2) ** 2 if fisheye else math.inf)
+    if fisheye:  # s scales the distorted radius to the angle theta; the ray is tan(theta)
+        rd = np.sqrt(q)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(rd > 0, np.tan(s * rd) / rd, s)
+    s = s.take(iy.ravel(), axis=0).take(ix.ravel(), axis=1)
+    nx = xd[None, :] * s
+    ny = yd[:, None] * s
+    bad = ~ok.take(iy.ravel(), axis=0).take(ix.ravel(), axis=1)
+    if np.any(bad):
+        rows, cols = np.nonzero(bad)
+        norm = camera.normalize(np.stack([cols, rows], axis=1).astype(np.float64))
+        nx[rows, cols], ny[rows, cols] = norm[:, 0], norm[:, 1]
+    return nx, ny
+
+
+def _solve_radial(coeffs: F64, q: F64, limit: float) -> tuple[F64, NDArray[np.bool_]]:
+    """Scale s solving t (1 + k1 t^2 + k2 t^4 + ...) = rd for t = s rd (rd^2 = q), and its validity.
+
+    ``coeffs`` = (k1, k2, ...). Newton from s = 1 (no distortion). A solution counts
+    (``ok``) where Newton converged and t^2 is below the first fold of the model (where
+    d rd / dt = 0) and below ``limit``: there rd(t) is increasing from 0, so the root is
+    the one OpenCV's iteration finds.
+    """
+    powers = np.arange(1, len(coeffs) + 1)
+    roots = np.roots(np.r_[1.0, (2 * powers + 1) * coeffs][::-1])  # of d rd / dt, in t^2
+    folds = roots.real[(np.abs(roots.imag) < 1e-12) & (roots.real > 0)]
+    t2_max = min(limit, float(folds.min())) if folds.size else limit
+    s = np.ones_like(q)
+    step = np.zeros_like(q)
+    with np.errstate(all="ignore"):
+        for _ in range(_NEWTON_ITERATIONS):
+            t2 = s * s * q
+            g = np.zeros_like(q)
+            dg = np.zeros_like(q)
+            for p, c in zip(powers[::-1], coeffs[::-1], strict=True):  # Horner in t^2
+                g = t2 * (g + c)
+                dg = t2 * (dg + (2 * p + 1) * c)
+            step = (s * (1.0 + g) - 1.0) / (1.0 + dg)
+            s -= step
+            if np.max(np.abs(step)) < 1e-15:
+                break
+        ok = (np.abs(step) < 1e-12) & (s * s * q < t2_max) & (s > 0)
+    return s, ok
 
 
 def _interp_weights(nodes: NDArray[np.int_], size: int) -> F64:
@@ -329,15 +465,11 @@ class Renderer:
         ]
         self._texel_m = texel_m
         h, w = camera.height, camera.width
-        jj, ii = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        pix = np.stack([jj.ravel(), ii.ravel()], axis=1)
-        norm = camera.normalize(pix)
-        self._norm = norm.astype(np.float32).reshape(h * w, 1, 2)
-        self._nx = norm[:, 0].reshape(h, w).astype(np.float32)
-        self._ny = norm[:, 1].reshape(h, w).astype(np.float32)
-        self._nbox = np.array(
-            [[norm[:, 0].min(), norm[:, 1].min()], [norm[:, 0].max(), norm[:, 1].max()]], dtype=np.float64
-        )
+        nx, ny = pixel_rays(camera)
+        self._nx = nx.astype(np.float32)
+        self._ny = ny.astype(np.float32)
+        self._norm = np.stack([self._nx, self._ny], axis=2).reshape(h * w, 1, 2)
+        self._nbox = np.array([[nx.min(), ny.min()], [nx.max(), ny.max()]], dtype=np.float64)
         self._row_t = (
             (np.arange(h) - (h - 1) / 2.0) / max(h - 1, 1) if h > 1 else np.zeros(1)
         )  # rolling-shutter row offsets in units of the readout time

@@ -18,7 +18,7 @@ from conftest import REPO
 
 from tagvio.camera_model import CameraModel, load_camera
 from tagvio.geometry import invert, rotation_angle
-from tagvio.render import Effects, Renderer, pose_at
+from tagvio.render import Effects, Renderer, pixel_rays, pose_at
 from tagvio.tagmap import Tag, TagMap, load_map
 
 SEED_MAP = REPO / "configs" / "maps" / "seed-737.yaml"
@@ -345,3 +345,76 @@ def test_oblique_view_takes_a_mip_level_per_pixel(sweep_base, seed_map) -> None:
         assert tag is not None
         c = T_CW[:3, :3] @ tag.position + T_CW[:3, 3]
         assert c[2] > 0 and np.linalg.norm(d.center - 0.5 - cam.project(c[None])[0]) < 3.0
+
+
+def test_paper_without_warps_equals_the_warped_paper(seed_map, monkeypatch) -> None:
+    """The fast paper (axis-aligned tags drawn from separable cell weights, no warp) against
+    the reference construction (every tag through raster.draw_tag's warpPerspective).
+
+    The map: the seed floor (737 axis-aligned tags in 4 sizes and 2 half-mm phases), a
+    floor tag turned 30 deg (always warped), and a tilted plane of two tags (the second one
+    axis-aligned in that plane up to rounding). Every mip level of every plane is within
+    1 DN of the reference (measured: identical).
+    """
+    import tagvio.render as render
+
+    tags = dict(seed_map.tags)
+    for tid, dx in ((2000, 0.0), (2001, 0.2)):
+        T = np.eye(4)
+        T[:3, :3] = _rx(np.radians(40.0))
+        T[:3, 3] = np.array([2.2, 1.45, -0.3]) + dx * T[:3, 0]
+        tags[tid] = Tag(tid, 0.15, T)
+    c, s_ = np.cos(np.radians(30)), np.sin(np.radians(30))
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
+    T[:3, 3] = [2.811, 1.716, 0.0]
+    tags[2002] = Tag(2002, 0.09, T)
+    del tags[150]
+    m = TagMap(seed_map.family, seed_map.frame, tags)
+    cam = CameraModel.simple(64, 48, 60.0)
+    fast = Renderer(m, cam)
+    monkeypatch.setattr(render, "is_axis_aligned", lambda H: np.zeros(len(H), dtype=bool))
+    ref = Renderer(m, cam)
+    assert fast.planes == ref.planes == 2
+    for p_fast, p_ref in zip(fast._planes, ref._planes, strict=True):
+        assert (p_fast.a0, p_fast.b0, p_fast.texel_m) == (p_ref.a0, p_ref.b0, p_ref.texel_m)
+        for a, b in zip(p_fast.levels, p_ref.levels, strict=True):
+            diff = np.abs(a.astype(int) - b.astype(int))
+            assert diff.max() <= 1, f"{np.count_nonzero(diff)} texels differ, by up to {diff.max()} DN"
+
+
+@pytest.mark.parametrize(
+    ("cam", "folds"),
+    [
+        (load_camera(REPO / "configs" / "cameras" / "qr01-picam.yaml"), False),
+        (
+            CameraModel.simple(
+                720, 480, 420.0, 421.0, 361.2, 238.4, dist=[0.05, -0.02, 0.01, -0.003], model="equidistant"
+            ),
+            False,
+        ),
+        (CameraModel.simple(720, 480, 500.0, dist=[0.1, -0.2, 0.001, 0.002, 0.0]), False),  # tangential
+        (CameraModel.simple(720, 480, 300.0, dist=[-0.3, 0.1, 0.0, 0.0, -0.02]), True),
+    ],
+    ids=["qr01-picam", "equidistant", "tangential", "folding"],
+)
+def test_pixel_rays_are_camera_normalize(cam, folds) -> None:
+    """The renderer's ray table (Newton on the distorted radius) against CameraModel.normalize.
+
+    Where OpenCV's iteration converges (every pixel of the shipped calibrations) the rays
+    agree to 1e-9 (measured ~2e-13); everywhere else each ray projects back onto its pixel
+    centre within 1e-6 px, or, beyond the fold of a strongly distorted lens (the corners
+    of the last case, where distortion is not invertible), is normalize's own answer.
+    """
+    nx, ny = pixel_rays(cam)
+    jj, ii = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
+    pix = np.stack([jj.ravel(), ii.ravel()], axis=1).astype(np.float64)
+    rays = np.stack([nx.ravel(), ny.ravel()], axis=1)
+    ref = cam.normalize(pix)
+    err = np.linalg.norm(cam.distort_normalized(rays) - pix, axis=1)
+    err_ref = np.linalg.norm(cam.distort_normalized(ref) - pix, axis=1)
+    same = np.linalg.norm(rays - ref, axis=1) < 1e-9
+    assert np.all(same[err_ref < 1e-9])
+    fallback = np.all(rays == ref, axis=1) & (err > 1e-6)
+    assert np.all(same | (err < 1e-6) | fallback)
+    assert np.any(fallback) == folds
