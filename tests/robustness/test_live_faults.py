@@ -16,8 +16,11 @@ ODOMETRY, and the difference (how fast the stack picks up once the service is up
 from __future__ import annotations
 
 import contextlib
+import heapq
+import itertools
 import math
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -44,9 +47,13 @@ VEHICLE = str(Path(__file__).resolve().parent / "qr01-mast.yaml")  # camera 0.6 
 
 
 class Relay:
-    """UDP relay sim <-> bridge recording (wall time, message) for both directions."""
+    """UDP relay sim <-> bridge recording (wall time, message) for both directions.
 
-    def __init__(self, sim_port: int, bridge_port: int) -> None:
+    ``loss`` (probability per datagram, each way) and ``jitter_s`` (each datagram delayed by
+    U(0, jitter_s), so datagrams overtake each other) make it a faulty link; seeded.
+    """
+
+    def __init__(self, sim_port: int, bridge_port: int, seed: int = 0) -> None:
         self.a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # faces the sim
         self.a.bind(("127.0.0.1", 0))
         self.b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # faces the bridge
@@ -55,6 +62,13 @@ class Relay:
         self.bridge = ("127.0.0.1", bridge_port)
         self.to_sim: list[tuple[float, Any]] = []
         self.from_sim: list[tuple[float, Any]] = []
+        self.loss = 0.0
+        self.jitter_s = 0.0
+        self.odometry_delivered: list[float] = []  # when each bridge ODOMETRY reached the sim
+        self.odometry_lost = 0
+        self._rng = random.Random(seed)
+        self._queue: list[tuple[float, int, socket.socket, bytes, tuple[str, int], bool]] = []
+        self._n = 0
         self._pa, self._pb = mavlink.MAVLink(None), mavlink.MAVLink(None)
         self._pa.robust_parsing = self._pb.robust_parsing = True
         self._stop = threading.Event()
@@ -65,11 +79,31 @@ class Relay:
         """Where the sim must send."""
         return int(self.a.getsockname()[1])
 
+    def _forward(
+        self, sock: socket.socket, data: bytes, dst: tuple[str, int], odometry: bool, now: float
+    ) -> None:
+        if self.loss and self._rng.random() < self.loss:
+            self.odometry_lost += odometry
+            return
+        self._n += 1
+        heapq.heappush(
+            self._queue, (now + self._rng.uniform(0.0, self.jitter_s), self._n, sock, data, dst, odometry)
+        )
+
+    def _release(self, now: float) -> None:
+        while self._queue and self._queue[0][0] <= now:
+            _, _, sock, data, dst, odometry = heapq.heappop(self._queue)
+            with contextlib.suppress(OSError):  # the peer is down (killed): ICMP unreachable
+                sock.sendto(data, dst)
+                if odometry:
+                    self.odometry_delivered.append(now)
+
     def _run(self) -> None:
         import select
 
         while not self._stop.is_set():
-            ready, _, _ = select.select([self.a, self.b], [], [], 0.05)
+            wait = 0.05 if not self._queue else max(0.0, min(0.05, self._queue[0][0] - time.monotonic()))
+            ready, _, _ = select.select([self.a, self.b], [], [], wait)
             for s in ready:
                 try:
                     data, _ = s.recvfrom(65535)
@@ -79,12 +113,12 @@ class Relay:
                 if s is self.a:
                     with_sim = self._pa.parse_buffer(data) or []
                     self.from_sim += [(now, m) for m in with_sim if m.get_type() == "ODOMETRY"]
-                    with contextlib.suppress(OSError):  # bridge down (killed): ICMP unreachable
-                        self.b.sendto(data, self.bridge)
+                    self._forward(self.b, data, self.bridge, False, now)
                 else:
-                    msgs = self._pb.parse_buffer(data) or []
-                    self.to_sim += [(now, m) for m in msgs if m.get_type() == "ODOMETRY"]
-                    self.a.sendto(data, self.sim)
+                    msgs = [m for m in self._pb.parse_buffer(data) or [] if m.get_type() == "ODOMETRY"]
+                    self.to_sim += [(now, m) for m in msgs]
+                    self._forward(self.a, data, self.sim, bool(msgs), now)
+            self._release(time.monotonic())
 
     def __enter__(self) -> Relay:
         self._t.start()
@@ -99,6 +133,23 @@ class Relay:
     def odometry_since(self, t: float) -> list[tuple[float, Any]]:
         """Bridge ODOMETRY that reached the relay after monotonic time t."""
         return [x for x in list(self.to_sim) if x[0] > t]
+
+    def wait_fused(self, after: float, timeout: float) -> float | None:
+        """Arrival of the first sim ODOMETRY after ``after`` whose x variance dropped.
+
+        Only a measurement shrinks the EKF's horizontal variance, and the one horizontal
+        measurement of a vehicle standing still is vision (its fake-position fusion starts only
+        after EKF2_NOAID_TOUT = 5 s without aiding, longer than any outage here), so the first
+        drop is the first vision sample the autopilot fused after the restart.
+        """
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            got = [(t, m.pose_covariance[0]) for t, m in list(self.from_sim) if t > after]
+            for (_, v0), (t1, v1) in itertools.pairwise(got):
+                if v1 < 0.9 * v0:
+                    return t1
+            time.sleep(0.02)
+        return None
 
     def wait_odometry(self, after: float, timeout: float) -> float | None:
         """Arrival time of the first bridge ODOMETRY after ``after``."""
@@ -199,6 +250,7 @@ class Observer:
         self.bus = Bus("robustness-observer")
         self.first: dict[str, list[float]] = {k: [] for k in OUTPUT_KEY}
         self.health: dict[str, dict[str, Any]] = {}
+        self.health_at: dict[str, float] = {}
         for name, key in OUTPUT_KEY.items():
             self.bus.session.declare_subscriber(
                 key, lambda _s, n=name: self.first[n].append(time.monotonic())
@@ -207,6 +259,16 @@ class Observer:
 
     def _on_health(self, msg: dict[str, Any], key: str) -> None:
         self.health[key.rsplit("/", 1)[-1]] = msg
+        self.health_at[key.rsplit("/", 1)[-1]] = time.monotonic()
+
+    def fresh_health(self, service: str, timeout: float = 3.0) -> tuple[float, dict[str, int]]:
+        """(arrival, counters) of the next Health of ``service``."""
+        t = time.monotonic()
+        deadline = t + timeout
+        while self.health_at.get(service, 0.0) <= t and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert self.health_at.get(service, 0.0) > t, f"no Health of {service}"
+        return self.health_at[service], dict(self.health[service].get("counters", {}))
 
     def output_after(self, name: str, t: float, timeout: float) -> float | None:
         """Arrival of the first output of ``name`` after t."""
@@ -238,6 +300,7 @@ def _fault(stack: Stack, obs: Observer, name: str, outage_s: float = 1.0) -> dic
     t_first = r.wait_odometry(t_start, 25.0)
     assert t_first is not None, f"no ODOMETRY within 25 s of restarting {name}"
     t_out = obs.output_after(name, t_start, 0.1) if name in OUTPUT_KEY else t_first
+    t_fused = r.wait_fused(t_first - 0.05, 10.0)
     last_before = max((t for t, _ in list(r.to_sim) if t <= t_kill + 0.3), default=t_kill)
     res = {
         "fault": f"kill -9 {name}",
@@ -246,6 +309,7 @@ def _fault(stack: Stack, obs: Observer, name: str, outage_s: float = 1.0) -> dic
         "restart_to_service_output_s": round((t_out or math.nan) - t_start, 2),
         "restart_to_first_odometry_s": round(t_first - t_start, 2),
         "service_output_to_odometry_s": round(t_first - (t_out or math.nan), 3),
+        "restart_to_fused_s": round((t_fused or math.nan) - t_start, 2),
         "sim_x_sigma_m_at_kill_and_restart": (
             round(math.sqrt(var_kill[-1]), 4) if var_kill else None,
             round(math.sqrt(sim_var[-1]), 4) if sim_var else None,
@@ -405,3 +469,56 @@ def test_kill_router_then_recorder(procs: Procs, zenoh_router: str, tmp_path: Pa
             new_router.wait(5)
     finally:
         _down(st, obs)
+
+
+def _counter(obs: Observer, service: str, name: str) -> int:
+    return int(obs.health.get(service, {}).get("counters", {}).get(name, 0))
+
+
+@pytest.mark.slow
+def test_live_udp_loss_and_reordering(procs: Procs, tmp_path: Path) -> None:
+    """The real UDP link between px4bridge and the sim loses 20 % of datagrams each way and
+    delays each by U(0, 60 ms) (poses are 67 ms apart, TIMESYNC 10 ms apart: they overtake
+    each other), for 8 s; then the link is clean again.
+
+    Expected: nothing crashes; the bridge never declares the link lost (HEARTBEAT 1 Hz with 20 %
+    loss: 3 in a row are lost with probability 0.8 %); the sim keeps fusing vision, so its
+    position stays aided (x sigma stays small); measured: ODOMETRY sent, delivered, fused,
+    rejected as too old or out of order.
+    """
+    st, obs = _up(procs, tmp_path)
+    try:
+        time.sleep(1.0)  # timesync converged
+        r = st.relay
+        keys_ = ("ev_fused", "ev_too_old", "ev_out_of_order", "ev_rejected_gate")
+        t_a, c_a = obs.fresh_health("sim")
+        link_lost_a = _counter(obs, "px4bridge", "link_lost")
+        n_sent, n_lost = len(r.to_sim), r.odometry_lost
+        t0 = time.monotonic()
+        r.loss, r.jitter_s = 0.2, 0.06
+        time.sleep(8.0)
+        r.loss, r.jitter_s = 0.0, 0.0
+        t1 = time.monotonic()
+        sent, lost = len(r.to_sim) - n_sent, r.odometry_lost - n_lost
+        delivered = len([t for t in list(r.odometry_delivered) if t0 < t <= t1 + 0.1])
+        sigma = [math.sqrt(m.pose_covariance[0]) for t, m in list(r.from_sim) if t0 + 0.5 < t <= t1]
+        t_b, c_b = obs.fresh_health("sim")
+        time.sleep(1.2)
+        link_lost = _counter(obs, "px4bridge", "link_lost") - link_lost_a
+        ekf = {k: int(c_b.get(f"ekf.{k}", 0)) - int(c_a.get(f"ekf.{k}", 0)) for k in keys_}
+        window = len([t for t in list(r.odometry_delivered) if t_a < t <= t_b])
+        assert sorted(st.alive()) == sorted(st.p), "a service died on the lossy link"
+        after_ok = st.relay.wait_odometry(time.monotonic(), 5.0)
+    finally:
+        _down(st, obs)
+    print(
+        f"\nlossy link 8 s (20 % loss each way, U(0, 60 ms) delay): ODOMETRY sent {sent}, delivered "
+        f"{delivered}, lost {lost}; between two sim Healths {t_b - t_a:.1f} s apart (the 8 s inside): "
+        f"{window} delivered, sim EKF {ekf}; bridge link_lost {link_lost}; sim x sigma during the "
+        f"loss max {max(sigma):.3f} m, median {sorted(sigma)[len(sigma) // 2]:.3f} m"
+    )
+    assert sent > 60 and lost > 0 and delivered > 0.6 * sent
+    assert link_lost == 0
+    assert ekf["ev_fused"] > 0.8 * window
+    assert max(sigma) < 0.1
+    assert after_ok is not None
