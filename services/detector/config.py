@@ -9,10 +9,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tagvio.config import load_config
-from tagvio.tagfamily import FAMILIES
+from tagvio.tagfamily import DEFAULT_FAMILY, FAMILIES
+
+if TYPE_CHECKING:
+    from tagvio.tagmap import TagMap
 
 ENV_PREFIX = "TAGVIO_DETECTOR_"
 
@@ -64,7 +67,8 @@ class Config:
     here, 10x the encoding). Off: the core's messages are valid by construction (its tests
     validate them) and every receiver validates anyway (bad ones counted, never used)."""
     camera_info_timeout_s: float = 2.0
-    """Timeout of each query for the latched CameraInfo (repeated every second until one arrives)."""
+    """Timeout of each query for the latched CameraInfo (repeated until one arrives: after 50 ms,
+    doubling to once a second)."""
     map_timeout_s: float = 1.0
     """How long the service waits for a map served on the bus when ``map`` is empty."""
 
@@ -89,6 +93,10 @@ class Config:
             raise ValueError(f"ambiguity_floor_px must be >= 0, got {self.ambiguity_floor_px}")
         if not math.isfinite(self.min_decision_margin):
             raise ValueError("min_decision_margin must be finite")
+
+    def family_for(self, tag_map: TagMap | None) -> str:
+        """The family detected with ``tag_map``: this config's, else the map's, else tagStandard41h12."""
+        return self.family or (tag_map.family if tag_map is not None else DEFAULT_FAMILY)
 
 
 _SEED_NAMES = {

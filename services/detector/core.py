@@ -39,17 +39,14 @@ import contextlib
 import ctypes
 import time
 from dataclasses import dataclass, field
-from functools import cache
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import cv2
 import numpy as np
-import pupil_apriltags
 from numpy.typing import NDArray
-from pupil_apriltags.bindings import _ApriltagDetector, _ImageU8, _ZArray
 
 from services.detector.config import Config
+from services.detector.libapriltag import CDetector, DetectorKnobs, ImageU8, ZArray
 from tagvio.camera_model import CameraModel
 from tagvio.errors import TagvioError
 from tagvio.tagfamily import DEFAULT_FAMILY, FAMILIES
@@ -139,17 +136,6 @@ def _empty_raw() -> RawDetections:
     )
 
 
-@cache
-def _library_path() -> str:
-    """The libapriltag shared library bundled with pupil-apriltags."""
-    base = Path(pupil_apriltags.__file__).resolve().parent
-    for sub in ("lib64", "lib"):
-        hits = sorted((base / sub).glob("libapriltag*.so*")) + sorted((base / sub).glob("libapriltag*.dylib"))
-        if hits:
-            return str(hits[0])
-    raise TagvioError(f"libapriltag not found beside {base} (is pupil-apriltags installed?)")
-
-
 class LibDetector:
     """One AprilTag 3 detector from the libapriltag that pupil-apriltags bundles, lean ctypes loop.
 
@@ -160,6 +146,10 @@ class LibDetector:
     before the detector in ``__del__`` (a use-after-free that segfaults now and then), and
     (d) builds one Python object per detection. Here the knobs are set as the C library
     declares them, and all detections are read in one pass.
+
+    ``built`` is a :class:`~services.detector.libapriltag.CDetector` already built for this family
+    and ``max_hamming`` (the service builds it in a thread during start-up), taken over by
+    this instance; None builds one here (~0.24 s for tagStandard41h12, max_hamming 2).
 
     Not thread-safe: one instance per thread. ``close()`` (or garbage collection) frees it.
     """
@@ -174,23 +164,22 @@ class LibDetector:
         refine_edges: bool = True,
         decode_sharpening: float = 0.25,
         max_hamming: int = 2,
+        built: CDetector | None = None,
     ) -> None:
         if family not in FAMILIES:
             raise ValueError(f"unknown tag family {family!r}; expected one of {', '.join(FAMILIES)}")
+        c = CDetector(family, max_hamming) if built is None else built
+        if (c.family, c.max_hamming) != (family, int(max_hamming)):
+            raise ValueError(
+                f"C detector built for {c.family} max_hamming {c.max_hamming}, wanted {family} {max_hamming}"
+            )
+        if c.detector is None:
+            raise ValueError("C detector already closed")
         self.family = family
-        lib = ctypes.CDLL(_library_path())
+        self._c = c
+        lib = c.lib
         self._lib = lib
-        lib.apriltag_detector_create.restype = ctypes.POINTER(_ApriltagDetector)
-        lib.apriltag_detector_destroy.restype = None
-        lib.apriltag_detector_add_family_bits.restype = None
-        create = getattr(lib, f"{family}_create")
-        create.restype = ctypes.c_void_p
-        self._family_destroy = getattr(lib, f"{family}_destroy")
-        self._family_destroy.restype = None
-        self._family_destroy.argtypes = [ctypes.c_void_p]
-        self._ptr: Any = lib.apriltag_detector_create()
-        self._fam = ctypes.c_void_p(create())
-        lib.apriltag_detector_add_family_bits(self._ptr, self._fam, int(max_hamming))
+        self._ptr: Any = ctypes.cast(c.detector, ctypes.POINTER(DetectorKnobs))
         d = self._ptr.contents
         d.nthreads = int(nthreads)
         d.quad_decimate = float(quad_decimate)
@@ -199,10 +188,10 @@ class LibDetector:
         d.decode_sharpening = float(decode_sharpening)
         d.debug = 0
         self._detect = lib.apriltag_detector_detect
-        self._detect.restype = ctypes.POINTER(_ZArray)
+        self._detect.restype = ctypes.POINTER(ZArray)
         self._destroy = lib.apriltag_detections_destroy
         self._destroy.restype = None
-        lib.image_u8_create.restype = ctypes.POINTER(_ImageU8)
+        lib.image_u8_create.restype = ctypes.POINTER(ImageU8)
         lib.image_u8_destroy.restype = None
         self._img: Any = None
         self._buf: NDArray[np.uint8] | None = None
@@ -243,11 +232,8 @@ class LibDetector:
     def close(self) -> None:
         """Free the image buffer, then the detector, then the family (idempotent)."""
         self._free_image()
-        if self._ptr is None:
-            return
-        self._lib.apriltag_detector_destroy(self._ptr)
         self._ptr = None
-        self._family_destroy(self._fam)
+        self._c.close()
 
     def __del__(self) -> None:
         with contextlib.suppress(Exception):  # interpreter shutdown: the library may be gone
@@ -280,8 +266,8 @@ class LibDetector:
         )
 
 
-def make_detector(config: Config, family: str) -> LibDetector:
-    """A LibDetector with the knobs of ``config``."""
+def make_detector(config: Config, family: str, built: CDetector | None = None) -> LibDetector:
+    """A LibDetector with the knobs of ``config`` (on ``built``, a C detector made beforehand, if given)."""
     return LibDetector(
         family,
         nthreads=config.nthreads,
@@ -290,6 +276,7 @@ def make_detector(config: Config, family: str) -> LibDetector:
         refine_edges=config.refine_edges,
         decode_sharpening=config.decode_sharpening,
         max_hamming=config.max_hamming,
+        built=built,
     )
 
 
@@ -523,7 +510,7 @@ class DetectorCore:
 
     Stable API (the lockstep experiment calls it directly):
 
-    - ``DetectorCore(config, tag_map=None, camera=None, *, source="detector")``
+    - ``DetectorCore(config, tag_map=None, camera=None, *, source="detector", built=None)``
     - ``detect(image, *, stamp_ns, seq=0, frame_seq=None, camera_name=None) -> dict``
     - ``set_camera(camera)`` / ``set_map(tag_map)`` between frames
     - ``family``, ``stats`` (:class:`DetectorStats`)
@@ -531,6 +518,8 @@ class DetectorCore:
     Without a map every id is kept and sized ``config.tag_size`` (0 = no poses); without a
     camera (or when the image size differs from the camera's) the undistorted corners equal
     the raw ones and no poses are computed: a pose is never made from a wrong calibration.
+    ``built``: the C detector of ``config.family_for(tag_map)`` made beforehand (the service
+    builds it in a thread while it starts); None builds it here.
     """
 
     def __init__(
@@ -540,12 +529,13 @@ class DetectorCore:
         camera: CameraModel | None = None,
         *,
         source: str = "detector",
+        built: CDetector | None = None,
     ) -> None:
         self.config = config or Config()
-        self.family = self.config.family or (tag_map.family if tag_map is not None else DEFAULT_FAMILY)
+        self.family = self.config.family_for(tag_map)
         self.source = source
         self.stats = DetectorStats()
-        self._lib = make_detector(self.config, self.family)
+        self._lib = make_detector(self.config, self.family, built)
         self.tag_map: TagMap | None = None
         self._sizes: dict[int, float] = {}
         self.set_map(tag_map)

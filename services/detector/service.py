@@ -13,18 +13,20 @@ import signal
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from services.detector.config import Config, load
-from services.detector.core import DetectorCore, DetectorStats, FrameError, frame_to_gray
-from tagvio import keys, wire
-from tagvio.bus import Bus
-from tagvio.camera_model import CameraModel, load_camera
+from services.detector.libapriltag import Building
+from tagvio import keys
 from tagvio.config import parse_overrides
 from tagvio.errors import TagvioError, WireError
 from tagvio.tagmap import TagMap, load_map, parse_map
+
+if TYPE_CHECKING:
+    from services.detector.core import DetectorCore, DetectorStats
+    from tagvio.bus import Bus
 
 log = logging.getLogger("tagvio.detector")
 
@@ -60,9 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _initial_map(cfg: Config, bus: Bus, vehicle: str) -> TagMap | None:
-    if cfg.map:
-        return load_map(cfg.map)
+def _served_map(cfg: Config, bus: Bus, vehicle: str) -> TagMap | None:
     raw = bus.get_bytes(keys.map_key(vehicle), timeout=cfg.map_timeout_s)
     if raw is None:
         log.warning("no map file and none served on %s: every id kept", keys.map_key(vehicle))
@@ -92,33 +92,56 @@ def _mirror(stats: DetectorStats, seen: dict[str, int], bus: Bus) -> None:
 
 
 def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) -> int:
-    """The service loop until ``stop`` is set."""
+    """The service loop until ``stop`` is set.
+
+    Start-up is ordered for a fast restart (README, "Start-up"): the family's decode table
+    (~0.24 s of C that releases the GIL) is built in a thread from the moment family and
+    max_hamming are known (a map file or ``family``), while this thread imports cv2 and zenoh,
+    opens the session, subscribes and asks for the CameraInfo; so the first frame after the
+    table is ready is detected, with poses. (A served map is known only once the session is
+    open: the table is built after it then.)
+    """
+    tag_map = load_map(cfg.map) if cfg.map else None
+    building = Building(cfg.family_for(tag_map), cfg.max_hamming) if cfg.map or cfg.family else None
+    # imported here, not at the top, so that the table builds meanwhile (~0.1 s of imports)
+    from services.detector.core import DetectorCore, FrameError, frame_to_gray
+    from tagvio import wire
+    from tagvio.bus import Bus
+    from tagvio.camera_model import CameraModel, load_camera
+
+    camera = load_camera(cfg.camera_file) if cfg.camera_file else None
+    have_info = threading.Event()
+    if camera is not None:
+        have_info.set()
     with Bus("detector", vehicle=vehicle, instance=instance) as bus:
         info_key = keys.camera_info(vehicle, cfg.camera)
         image_key = keys.image(vehicle, cfg.camera)
-        tag_map = _initial_map(cfg, bus, vehicle)
-        camera = load_camera(cfg.camera_file) if cfg.camera_file else None
         infos = _Latest()
         bus.subscribe(info_key, lambda msg, _key: infos.put(msg), expect=CAMERA_INFO)
-        sub = bus.subscribe_latest(image_key, expect=FRAME)
-        pub = bus.publisher(keys.detections(vehicle))
-        core = DetectorCore(cfg, tag_map, camera, source=bus.source)
-        bus.start_health()
-        have_info = threading.Event()
-        if camera is not None:
-            have_info.set()
 
         def query_info() -> None:
-            # the latched CameraInfo: asked at start, then once per period until one arrives
-            # (the camera may start after the detector); updates come by the subscription
-            while not stop.is_set() and not have_info.is_set():
+            # the latched CameraInfo: asked at once, then again until one arrives (the camera may
+            # start after the detector); updates come by the subscription. A query sent right after
+            # the session opens can find no route yet (peer mode: the router's declarations are
+            # still on their way) and comes back empty within a millisecond: hence retries from
+            # 50 ms on, doubling to once a second. (The bus closes under it if start-up fails.)
+            pause = 0.05
+            while not (stop.is_set() or have_info.is_set() or bus.closed):
                 got = bus.get(info_key, expect=CAMERA_INFO, timeout=cfg.camera_info_timeout_s)
                 if got is not None:
                     infos.put(got)
                     return
-                stop.wait(1.0)
+                stop.wait(pause)
+                pause = min(1.0, 2.0 * pause)
 
         threading.Thread(target=query_info, name="detector-camera-info", daemon=True).start()
+        sub = bus.subscribe_latest(image_key, expect=FRAME)
+        pub = bus.publisher(keys.detections(vehicle))
+        if not cfg.map:
+            tag_map = _served_map(cfg, bus, vehicle)
+        built = building.result() if building is not None else None
+        core = DetectorCore(cfg, tag_map, camera, source=bus.source, built=built)
+        bus.start_health()
         seen: dict[str, int] = {}
         size: tuple[int, int] | None = None
         log.info(
