@@ -55,6 +55,7 @@ import logging
 import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
+from functools import lru_cache
 from typing import Any
 
 import cv2
@@ -71,7 +72,7 @@ F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
 U8 = NDArray[np.uint8]
 
-__all__ = ["Effects", "Photometry", "Renderer", "pixel_rays", "pose_at"]
+__all__ = ["Effects", "Photometry", "Renderer", "noise_bank", "pixel_rays", "pose_at"]
 
 log = logging.getLogger("tagvio.render")
 
@@ -417,6 +418,28 @@ def _solve_radial(coeffs: F64, q: F64, limit: float) -> tuple[F64, NDArray[np.bo
     return s, ok
 
 
+def _median(x: F64) -> float:
+    """np.median of a 1-D array, without the numpy.ma import np.median costs on first use."""
+    v = np.sort(x)
+    n = len(v)
+    return float((v[(n - 1) // 2] + v[n // 2]) / 2.0)
+
+
+@lru_cache(maxsize=8)
+def noise_bank(seed: int, height: int, width: int) -> F32:
+    """The standard-normal field that a renderer's noise frames are cut from (read-only).
+
+    One per seed and image size, shared by every renderer of that seed (``with_effects``
+    copies included). Module-level so that a caller can draw it ahead, on another thread
+    while the textures are built: numpy draws it without holding the GIL.
+    """
+    bank = np.random.default_rng([seed, 0x5EED]).standard_normal(
+        (2 * height + 61, 2 * width + 67), dtype=np.float32
+    )
+    bank.setflags(write=False)
+    return bank
+
+
 def _interp_weights(nodes: NDArray[np.int_], size: int) -> F64:
     """(size, len(nodes)) linear-interpolation weights from samples at ``nodes`` to 0..size-1."""
     x = np.arange(size, dtype=np.float64)
@@ -474,7 +497,6 @@ class Renderer:
             (np.arange(h) - (h - 1) / 2.0) / max(h - 1, 1) if h > 1 else np.zeros(1)
         )  # rolling-shutter row offsets in units of the readout time
         self._vignette: F32 | None = None
-        self._bank: F32 | None = None
 
     # -- public ---------------------------------------------------------------------------
 
@@ -485,9 +507,27 @@ class Renderer:
         r.seed = self.seed if seed is None else int(seed)
         r.index = 0
         r._vignette = None
-        if r.seed != self.seed:
-            r._bank = None
         return r
+
+    def warm_up(self) -> None:
+        """Do now the one-off work the first frame would do: it then costs what any frame does.
+
+        A restarted camera service calls this before its first Truth arrives: the noise
+        bank and vignette map are made, and one frame is traced from 1 m above the middle
+        of the map (first use of the remap path), without counting as a frame.
+        """
+        fx = self.effects
+        if fx.vignetting:
+            self._vignette_map()
+        if fx.noise_sigma or fx.shot_noise:
+            noise_bank(self.seed, self.camera.height, self.camera.width)
+        T = np.eye(4)
+        if self._planes:
+            floor = self._planes[0]
+            T[:3, 3] = (
+                floor.T_WP[:3, :2] @ floor.extent_P.mean(axis=0) + floor.T_WP[:3, 3] - floor.T_WP[:3, 2]
+            )
+        self._geometry(T, 0.0, 0.0, None, None)
 
     @property
     def planes(self) -> int:
@@ -672,7 +712,7 @@ class Renderer:
             pa = a[ok, :2] / a[ok, 2:]
             pb = b[ok, :2] / b[ok, 2:]
             foot.append(np.linalg.norm(pb - pa, axis=1))
-        f = float(np.median(np.maximum(foot[0], foot[1]))) / plane.texel_m
+        f = _median(np.maximum(foot[0], foot[1])) / plane.texel_m
         if not math.isfinite(f) or f < 2.0:
             return 0
         return int(min(len(plane.levels) - 1, math.floor(math.log2(f))))
@@ -832,8 +872,9 @@ class Renderer:
     def _vignette_map(self) -> F32:
         if self._vignette is None:
             cam = self.camera
-            jj, ii = np.meshgrid(np.arange(cam.width), np.arange(cam.height))
-            r2 = (jj - cam.cx) ** 2 + (ii - cam.cy) ** 2
+            dx2 = (np.arange(cam.width) - cam.cx) ** 2
+            dy2 = (np.arange(cam.height) - cam.cy) ** 2
+            r2 = dx2[None, :] + dy2[:, None]
             corners = [(0, 0), (cam.width - 1, 0), (0, cam.height - 1), (cam.width - 1, cam.height - 1)]
             r2max = max((x - cam.cx) ** 2 + (y - cam.cy) ** 2 for x, y in corners)
             self._vignette = (1.0 - self.effects.vignetting * r2 / r2max).astype(np.float32)
@@ -842,12 +883,10 @@ class Renderer:
     def _noise(self, rng: np.random.Generator) -> F32:
         """A standard-normal field cut at a random offset from the renderer's noise bank."""
         h, w = self.camera.height, self.camera.width
-        if self._bank is None:
-            bank_rng = np.random.default_rng([self.seed, 0x5EED])
-            self._bank = bank_rng.standard_normal((2 * h + 61, 2 * w + 67), dtype=np.float32)
-        oy = int(rng.integers(0, self._bank.shape[0] - h))
-        ox = int(rng.integers(0, self._bank.shape[1] - w))
-        field_ = self._bank[oy : oy + h, ox : ox + w]
+        bank = noise_bank(self.seed, h, w)
+        oy = int(rng.integers(0, bank.shape[0] - h))
+        ox = int(rng.integers(0, bank.shape[1] - w))
+        field_ = bank[oy : oy + h, ox : ox + w]
         return field_[::-1] if rng.integers(0, 2) else field_
 
     def _photometric(self, img: F32, index: int) -> U8:

@@ -347,6 +347,18 @@ def test_oblique_view_takes_a_mip_level_per_pixel(sweep_base, seed_map) -> None:
         assert c[2] > 0 and np.linalg.norm(d.center - 0.5 - cam.project(c[None])[0]) < 3.0
 
 
+def test_warm_up_changes_no_frame(seed_map) -> None:
+    """warm_up (a restarted camera service's first-frame work, done ahead) is invisible:
+    the frames that follow, noise included, are those of a renderer that never warmed up."""
+    cam = CameraModel.simple(360, 240, 300.0, dist=[0.1, -0.05, 0.0, 0.0, 0.0])
+    fx = Effects(noise_sigma=2.0, vignetting=0.2, shot_noise=0.1)
+    cold, warm = Renderer(seed_map, cam, fx, seed=3), Renderer(seed_map, cam, fx, seed=3)
+    warm.warm_up()
+    assert warm.index == 0
+    for h in (1.0, 1.5):
+        assert np.array_equal(cold.render(_pose(h, 5.0)), warm.render(_pose(h, 5.0)))
+
+
 def test_paper_without_warps_equals_the_warped_paper(seed_map, monkeypatch) -> None:
     """The fast paper (axis-aligned tags drawn from separable cell weights, no warp) against
     the reference construction (every tag through raster.draw_tag's warpPerspective).
