@@ -7,6 +7,7 @@ directly) with a SimClock-driven Truth stream.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -135,6 +136,9 @@ class FrameSchedule:
     Frames fall on the grid of multiples of the period; a truth whose stamp reaches the
     next grid point triggers a frame stamped with that truth's own stamp (its pose is the
     mid-exposure pose). A jump over several periods skips frames (counted), never bursts.
+    The very first truth makes a frame at once, wherever it falls (a restarted camera
+    must not wait for the grid); the grid then resumes at the first grid point at least
+    half a period later.
     """
 
     def __init__(self, rate_hz: float) -> None:
@@ -147,13 +151,65 @@ class FrameSchedule:
     def due(self, stamp_ns: int) -> bool:
         """True when a frame should be rendered for a truth stamped ``stamp_ns``."""
         if self.next_ns is None:
-            self.next_ns = -(-stamp_ns // self.period_ns) * self.period_ns
+            self.next_ns = -(-(stamp_ns + self.period_ns // 2) // self.period_ns) * self.period_ns
+            return True
         if stamp_ns < self.next_ns:
             return False
         behind = (stamp_ns - self.next_ns) // self.period_ns
         self.skipped += int(behind)
         self.next_ns += (behind + 1) * self.period_ns
         return True
+
+
+class DueTruth:
+    """The Truth the sim camera renders next: the newest due one (thread-safe).
+
+    Truths arrive on the bus's thread at the simulator's rate (e.g. 100 Hz); the render
+    loop takes one whenever it is free. Due-ness is decided here, as each truth arrives,
+    so a due truth is never replaced by a later one that is not due: frames stay on the
+    schedule's grid even when rendering lags (a due truth replaced by the next due one is
+    counted in ``skipped``, as are frames the truth stream itself jumped over). Before
+    ``start`` (the renderer is not built yet) the newest truth is kept, whatever its stamp;
+    ``start`` makes it the first frame.
+    """
+
+    def __init__(self, schedule: FrameSchedule) -> None:
+        self.schedule = schedule
+        self._lock = threading.Lock()
+        self._truth: dict[str, Any] | None = None
+        self._started = False
+        self._replaced = 0
+
+    def put(self, truth: dict[str, Any]) -> bool:
+        """Offer an arriving truth; True when a frame is now waiting to be rendered."""
+        with self._lock:
+            if self._started:
+                if not self.schedule.due(int(truth["stamp_ns"])):
+                    return False
+                if self._truth is not None:
+                    self._replaced += 1
+            self._truth = truth
+            return self._started
+
+    def start(self) -> bool:
+        """From now on only due truths are kept; True when a truth (the first frame) is waiting."""
+        with self._lock:
+            self._started = True
+            if self._truth is None:
+                return False
+            return self.schedule.due(int(self._truth["stamp_ns"]))
+
+    def take(self) -> dict[str, Any] | None:
+        """The truth to render now (None if there is none), removed."""
+        with self._lock:
+            truth, self._truth = self._truth, None
+            return truth if self._started else None
+
+    @property
+    def skipped(self) -> int:
+        """Frames not rendered: due truths replaced before rendering, plus gaps in the stream."""
+        with self._lock:
+            return self._replaced + self.schedule.skipped
 
 
 class SimCamera:
@@ -166,8 +222,11 @@ class SimCamera:
 
     def on_truth(self, truth: dict[str, Any]) -> tuple[NDArray[np.uint8], int] | None:
         """Render if this truth is due; returns (image, stamp_ns) or None."""
-        stamp = int(truth["stamp_ns"])
-        if not self.schedule.due(stamp):
+        if not self.schedule.due(int(truth["stamp_ns"])):
             return None
+        return self.frame(truth)
+
+    def frame(self, truth: dict[str, Any]) -> tuple[NDArray[np.uint8], int]:
+        """Render this truth whatever its stamp (the caller keeps the schedule): (image, stamp_ns)."""
         m = camera_motion(truth, self.T_BC)
-        return self.renderer.render(m.T_WC, v_W=m.v_W, w_C=m.w_C), stamp
+        return self.renderer.render(m.T_WC, v_W=m.v_W, w_C=m.w_C), int(truth["stamp_ns"])

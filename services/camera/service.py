@@ -13,13 +13,22 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as wait_for
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from services.camera.config import Config
-from services.camera.core import FrameEncoder, SimCamera, camera_info_message, scaled_camera
+from services.camera.core import (
+    DueTruth,
+    FrameEncoder,
+    FrameSchedule,
+    SimCamera,
+    camera_info_message,
+    scaled_camera,
+)
 from services.camera.sources import CaptureSource, ImageSource, SourceError
 from tagvio import keys, wire
 from tagvio.camera_model import CameraModel, load_camera
@@ -27,6 +36,9 @@ from tagvio.clock import WallClock
 from tagvio.config import load_config, parse_overrides
 from tagvio.errors import TagvioError
 from tagvio.vehicle import load_vehicle
+
+if TYPE_CHECKING:
+    from tagvio.render import Renderer
 
 log = logging.getLogger("tagvio.camera")
 REPO = Path(__file__).resolve().parent.parent.parent
@@ -62,6 +74,34 @@ def resolve_calibration(cfg: Config, vehicle_calibration: str | None) -> CameraM
     if vehicle_calibration:
         return load_camera(_repo_path(vehicle_calibration))
     return load_camera(DEFAULT_CAMERA_INFO)
+
+
+def build_sim_renderer(cfg: Config, camera: CameraModel) -> Renderer:
+    """The sim source's renderer, warmed up so that its first frame costs what any frame does.
+
+    ``main`` runs this on a worker thread from the start, while the Zenoh session opens
+    and the truth subscription is declared; the noise bank is drawn on one more thread
+    meanwhile (numpy does that without the GIL). A restarted service thus has its
+    renderer ready about when the first Truth arrives (README: start-up and recovery).
+    """
+    from tagvio.render import Effects, Renderer, noise_bank
+    from tagvio.tagmap import load_map
+
+    effects = Effects(
+        noise_sigma=cfg.noise_sigma,
+        shot_noise=cfg.shot_noise,
+        exposure_s=cfg.exposure_s,
+        motion_blur=cfg.motion_blur,
+        vignetting=cfg.vignetting,
+        gain_jitter=cfg.gain_jitter,
+        rolling_shutter_s=cfg.rolling_shutter_s,
+    )
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="noise-bank") as pool:
+        if effects.noise_sigma or effects.shot_noise:
+            pool.submit(noise_bank, cfg.seed, camera.height, camera.width)
+        renderer = Renderer(load_map(_repo_path(cfg.map)), camera, effects, seed=cfg.seed)
+    renderer.warm_up()
+    return renderer
 
 
 class CameraService:
@@ -169,58 +209,51 @@ class CameraService:
 
     # -- source loops ---------------------------------------------------------------------
 
-    def run_sim(self) -> int:
-        """Render a frame for each due Truth until stopped."""
-        from tagvio.render import Effects, Renderer
-        from tagvio.tagmap import load_map
+    def run_sim(self, build: Future[Renderer]) -> int:
+        """Render a frame for each due Truth until stopped.
 
+        ``build`` (from ``build_sim_renderer``) may still be running: the subscription is
+        declared first, and the newest Truth that arrived meanwhile makes the first frame
+        as soon as the renderer is ready (core.DueTruth).
+        """
         cfg = self.cfg
-        effects = Effects(
-            noise_sigma=cfg.noise_sigma,
-            shot_noise=cfg.shot_noise,
-            exposure_s=cfg.exposure_s,
-            motion_blur=cfg.motion_blur,
-            vignetting=cfg.vignetting,
-            gain_jitter=cfg.gain_jitter,
-            rolling_shutter_s=cfg.rolling_shutter_s,
-        )
-        renderer = Renderer(load_map(_repo_path(cfg.map)), self.camera, effects, seed=cfg.seed)
-        T_BC = self.T_BC if self.T_BC is not None else np.eye(4)
-        sim = SimCamera(renderer, T_BC, cfg.rate_hz)
-        latest: list[dict[str, Any]] = []
-        lock = threading.Lock()
+        slot = DueTruth(FrameSchedule(cfg.rate_hz))
         arrived = threading.Event()
+        last_truth = [time.monotonic()]
 
         def on_truth(msg: dict[str, Any], _key: str) -> None:
-            with lock:
-                latest[:] = [msg]
-            arrived.set()
+            last_truth[0] = time.monotonic()
+            if slot.put(msg):
+                arrived.set()
 
         self.bus.subscribe(keys.truth(self.bus.vehicle), on_truth, expect="tagvio.Truth/1")
-        self.health_now("starting", "waiting for sim/truth")
-        last_truth = time.monotonic()
+        self.health_now("starting", "building the renderer; waiting for sim/truth")
+        while not wait_for([build], timeout=0.2).done:  # a stop request does not wait for the build
+            self.tick_info()
+            if self.stop.is_set():
+                return 0
+        T_BC = self.T_BC if self.T_BC is not None else np.eye(4)
+        sim = SimCamera(build.result(), T_BC, cfg.rate_hz)
+        if slot.start():
+            arrived.set()
+        skipped = 0
         while not self.stop.is_set():
             self.tick_info()
             if not arrived.wait(0.2):
-                if time.monotonic() - last_truth > 2.0 and self.bus.stats.state == "ok":
+                if time.monotonic() - last_truth[0] > 2.0 and self.bus.stats.state == "ok":
                     self.health_now("degraded", "no sim/truth for 2 s")
                 continue
             arrived.clear()
-            with lock:
-                truth = latest.pop() if latest else None
+            truth = slot.take()
             if truth is None:
                 continue
-            last_truth = time.monotonic()
             t0 = time.perf_counter()
-            skipped = sim.schedule.skipped
-            out = sim.on_truth(truth)
-            if sim.schedule.skipped > skipped:  # rendering fell behind the truth stream
-                self.bus.stats.count("skipped_frames", sim.schedule.skipped - skipped)
-            if out is None:
-                continue
+            img, stamp = sim.frame(truth)
             self.bus.stats.observe_ms("render", (time.perf_counter() - t0) * 1e3)
-            img, stamp = out
             self.publish(img, stamp, cfg.exposure_s)
+            if slot.skipped > skipped:  # rendering fell behind, or the truth stream jumped
+                self.bus.stats.count("skipped_frames", slot.skipped - skipped)
+                skipped = slot.skipped
             if self.bus.stats.state != "ok":
                 self.health_now("ok")
         return 0
@@ -337,6 +370,11 @@ def main(argv: Sequence[str]) -> int:
     except TagvioError as err:
         print(f"tagvio run camera: {err}", file=sys.stderr)
         return 2
+    build: Future[Renderer] | None = None
+    if cfg.source == "sim":  # the textures are drawn while the session opens
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-renderer")
+        build = pool.submit(build_sim_renderer, cfg, camera)
+        pool.shutdown(wait=False)
     stop_handlers: list[Callable[[], None]] = []
 
     def on_signal(*_: object) -> None:
@@ -359,4 +397,4 @@ def main(argv: Sequence[str]) -> int:
             " (jpeg)" if cfg.jpeg else "",
             svc.image_key,
         )
-        return svc.run_sim() if cfg.source == "sim" else svc.run_capture()
+        return svc.run_sim(build) if build is not None else svc.run_capture()

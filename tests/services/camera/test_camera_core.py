@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from services.camera.config import Config
 from services.camera.core import (
+    DueTruth,
     FrameEncoder,
     FrameSchedule,
     SimCamera,
@@ -110,6 +111,44 @@ def test_schedule_one_frame_per_period() -> None:
     assert s.skipped == 6
     assert not s.due(1_340_000_000)
     assert s.due(1_350_000_000)
+
+
+def test_schedule_first_truth_makes_a_frame_at_once() -> None:
+    """A (re)started camera renders the first truth it gets, off the grid; then the grid
+    resumes at the first grid point at least half a period later (no frame pair 9 ms apart)."""
+    s = FrameSchedule(20.0)
+    assert s.due(1_041_000_000)
+    assert [t for t in range(1_051_000_000, 1_200_000_000, 10_000_000) if s.due(t)] == [
+        1_101_000_000,
+        1_151_000_000,
+    ]
+    s = FrameSchedule(20.0)
+    assert s.due(1_010_000_000)
+    assert not s.due(1_040_000_000)
+    assert s.due(1_050_000_000)
+    assert s.skipped == 0
+
+
+def test_due_truth_keeps_the_frames_on_the_grid() -> None:
+    """While the renderer builds, the newest truth waits (the first frame once started);
+    then only due truths are kept: a late render loop never turns a frame off the grid."""
+    slot = DueTruth(FrameSchedule(10.0))
+    assert not slot.put(_truth(1_010_000_000)) and not slot.put(_truth(1_020_000_000))
+    assert slot.take() is None  # not started: nothing to render yet
+    slot.put(_truth(1_030_000_000))
+    assert slot.start()
+    assert slot.take()["stamp_ns"] == 1_030_000_000
+    assert slot.take() is None
+    # the loop is busy: 1.1 s is due, 1.11 s is not and must not replace it
+    assert not slot.put(_truth(1_090_000_000))
+    assert slot.put(_truth(1_100_000_000))
+    assert not slot.put(_truth(1_110_000_000))
+    assert slot.take()["stamp_ns"] == 1_100_000_000
+    # still busy when the next due truth comes: the older one is replaced and counted
+    assert slot.put(_truth(1_200_000_000)) and slot.put(_truth(1_300_000_000))
+    assert slot.take()["stamp_ns"] == 1_300_000_000
+    assert slot.skipped == 1
+    assert not DueTruth(FrameSchedule(10.0)).start()  # no truth yet: nothing to render
 
 
 def test_sim_camera_renders_the_body_pose() -> None:

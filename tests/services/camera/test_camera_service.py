@@ -5,6 +5,7 @@ Photos: AprilRobotics/apriltag test/data (NASA Kennedy, CC BY-SA 2.0; tests/data
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -104,7 +105,8 @@ def test_sim_source_renders_truth_at_the_frame_rate(procs) -> None:
     """Sim source: Truth at 100 Hz in, Frames at 10 Hz out, each the render of T_WB T_BC.
 
     Effects off (noise, vignetting), so the frame can be compared exactly with a local
-    Renderer at the same pose. Stamps are the truth stamps on the 100 ms grid.
+    Renderer at the same pose. Stamps are truth stamps: the first one the service got
+    (a frame at once), then the ones on the 100 ms grid.
     """
     frames = Inbox()
     cam = load_camera(REPO / "configs" / "cameras" / "qr01-picam.yaml")
@@ -147,7 +149,9 @@ def test_sim_source_renders_truth_at_the_frame_rate(procs) -> None:
         assert _wait_exit(p, 10.0) == 0
     assert len(got) >= 5
     stamps = [m["stamp_ns"] for m in got]
-    assert all((s - t0) % 100_000_000 == 0 for s in stamps)
+    assert all((s - t0) % 10_000_000 == 0 for s in stamps)
+    assert all((s - t0) % 100_000_000 == 0 for s in stamps[1:])
+    assert all(b - a >= 50_000_000 for a, b in itertools.pairwise(stamps))
     assert all(m["exposure_s"] == pytest.approx(0.008) for m in got)
     assert np.allclose(info["K"], cam.K.reshape(-1))
     T_BC = load_vehicle("qr01").T_BC
