@@ -76,10 +76,14 @@ class BusProfile:
                 return zenoh.Config.from_file(self.config_file)
             except Exception as err:  # zenoh raises ZError with the parser's message
                 raise ConfigError(f"{self.config_file}: invalid Zenoh config: {err}") from err
-        doc: dict[str, Any] = {
-            "mode": self.mode,
-            "scouting": {"multicast": {"enabled": self.multicast}},
-        }
+        scouting: dict[str, Any] = {"multicast": {"enabled": self.multicast}}
+        if self.mode == "peer":
+            # Zenoh's default makes open() wait up to 500 ms for peers to scout; with multicast off
+            # there are none to wait for, but about 1 open in 3 paid the 500 ms anyway (measured:
+            # 40 opens against a local router), a restarted service's whole start-up budget.
+            # Peers learnt later by gossip are connected in the background all the same.
+            scouting["delay"] = 0
+        doc: dict[str, Any] = {"mode": self.mode, "scouting": scouting}
         if self.connect and self.mode != "router":
             doc["connect"] = {"endpoints": list(self.connect)}
         if self.listen or self.mode == "router":
@@ -360,20 +364,38 @@ class Bus:
         self, key: str, *, expect: str | Iterable[str] | None = None, timeout: float = 2.0
     ) -> Message | None:
         """Query ``key`` and return the first valid reply, or None after ``timeout`` s."""
-        for reply in self.session.get(key, timeout=timeout):
-            if reply.ok is None:
-                continue
-            msg = self.decode_sample(reply.ok, expect)
+        for sample in self._query(key, timeout):
+            msg = self.decode_sample(sample, expect)
             if msg is not None:
                 return msg
         return None
 
     def get_bytes(self, key: str, *, timeout: float = 2.0) -> bytes | None:
         """Query ``key`` for raw bytes (the map's YAML text)."""
-        for reply in self.session.get(key, timeout=timeout):
-            if reply.ok is not None:
-                return reply.ok.payload.to_bytes()
+        for sample in self._query(key, timeout):
+            return sample.payload.to_bytes()
         return None
+
+    def _query(self, key: str, timeout: float) -> Iterable[zenoh.Sample]:
+        """The replies to the first query of ``key`` that has any, asking again until ``timeout``.
+
+        A query sent just after the session opened (or just after a restart of the queryable's
+        process) finds no route yet and comes back empty at once, not after the timeout: the
+        router's declarations are still on their way (a few ms on loopback). So an empty answer
+        is retried, 5 ms later and then less and less often, until the timeout is spent.
+        """
+        deadline = time.monotonic() + timeout
+        pause = 0.005
+        while True:
+            left = deadline - time.monotonic()
+            replies = [r.ok for r in self.session.get(key, timeout=max(0.01, left)) if r.ok is not None]
+            if replies:
+                return replies
+            left = deadline - time.monotonic()
+            if left <= 0 or self.closed:
+                return []
+            time.sleep(min(pause, left))
+            pause = min(0.5, 2 * pause)
 
 
 def run_router(listen: Iterable[str] = (DEFAULT_ROUTER,), config_file: str | None = None) -> None:

@@ -120,19 +120,16 @@ def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) 
         bus.subscribe(info_key, lambda msg, _key: infos.put(msg), expect=CAMERA_INFO)
 
         def query_info() -> None:
-            # the latched CameraInfo: asked at once, then again until one arrives (the camera may
-            # start after the detector); updates come by the subscription. A query sent right after
-            # the session opens can find no route yet (peer mode: the router's declarations are
-            # still on their way) and comes back empty within a millisecond: hence retries from
-            # 50 ms on, doubling to once a second. (The bus closes under it if start-up fails.)
-            pause = 0.05
+            # the latched CameraInfo: asked at once (Bus.get retries the empty answers of a
+            # session that just opened), then once a second until one arrives (the camera may
+            # start after the detector); updates come by the subscription. (The bus closes
+            # under it if start-up fails.)
             while not (stop.is_set() or have_info.is_set() or bus.closed):
                 got = bus.get(info_key, expect=CAMERA_INFO, timeout=cfg.camera_info_timeout_s)
                 if got is not None:
                     infos.put(got)
                     return
-                stop.wait(pause)
-                pause = min(1.0, 2.0 * pause)
+                stop.wait(1.0)
 
         threading.Thread(target=query_info, name="detector-camera-info", daemon=True).start()
         sub = bus.subscribe_latest(image_key, expect=FRAME)
