@@ -9,12 +9,12 @@ from __future__ import annotations
 import ctypes
 from dataclasses import dataclass
 from functools import cache
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from tagvio.apriltag_c import ApriltagFamily, ImageU8, library_path
 from tagvio.errors import TagvioError
 
 FAMILIES: tuple[str, ...] = (
@@ -46,34 +46,20 @@ class FamilyInfo:
         return self.width_at_border / self.total_width
 
 
-class _ImageU8(ctypes.Structure):
-    _fields_ = [
-        ("width", ctypes.c_int32),
-        ("height", ctypes.c_int32),
-        ("stride", ctypes.c_int32),
-        ("buf", ctypes.POINTER(ctypes.c_uint8)),
-    ]
-
-
 @cache
 def _lib() -> ctypes.CDLL:
-    import pupil_apriltags
-
-    path = Path(pupil_apriltags.__file__).parent / "lib64" / "libapriltag.so"
-    lib = ctypes.CDLL(str(path))
-    lib.apriltag_to_image.restype = ctypes.POINTER(_ImageU8)
-    lib.image_u8_destroy.argtypes = [ctypes.POINTER(_ImageU8)]
+    lib = ctypes.CDLL(library_path())
+    lib.apriltag_to_image.restype = ctypes.POINTER(ImageU8)
+    lib.image_u8_destroy.argtypes = [ctypes.POINTER(ImageU8)]
     return lib
 
 
 @cache
 def _family_ptr(name: str) -> Any:
-    from pupil_apriltags.bindings import _ApriltagFamily
-
     if name not in FAMILIES:
         raise TagvioError(f"unknown tag family {name!r}; known: {', '.join(FAMILIES)}")
     create = getattr(_lib(), f"{name}_create")
-    create.restype = ctypes.POINTER(_ApriltagFamily)
+    create.restype = ctypes.POINTER(ApriltagFamily)
     return create()
 
 
@@ -95,9 +81,16 @@ def tag_bitmap(name: str, tag_id: int) -> NDArray[np.uint8]:
 
     Row 0 is the top of the tag and column 0 its left: the image is laid out in the tag
     frame (x right = columns, y down = rows), so a camera looking along the tag's +z sees
-    it unmirrored. Cached and read-only.
+    it unmirrored. Cached and read-only. Detecting the classic families works; drawing them
+    is refused (TagvioError), see below.
     """
     info = family_info(name)
+    if not info.reversed_border:
+        raise TagvioError(
+            f"{name}: no bitmap for the classic families (tag16h5, tag25h9, tag36h11): the bundled "
+            "libapriltag draws them wrongly (the reference detector decodes none of them); maps to "
+            "render or print use the AprilTag 3 families (tagStandard41h12, ...)"
+        )
     if not 0 <= tag_id < info.ncodes:
         raise TagvioError(f"tag id {tag_id} outside family {name} (0..{info.ncodes - 1})")
     lib = _lib()

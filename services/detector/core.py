@@ -46,7 +46,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from services.detector.config import Config
-from services.detector.libapriltag import CDetector, DetectorKnobs, ImageU8, ZArray
+from services.detector.libapriltag import CDetector, DetectorKnobs, ZArray
+from tagvio.apriltag_c import ImageU8
 from tagvio.camera_model import CameraModel
 from tagvio.errors import TagvioError
 from tagvio.tagfamily import DEFAULT_FAMILY, FAMILIES

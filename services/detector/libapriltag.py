@@ -6,23 +6,18 @@ a quiet machine; max_hamming 3 takes hundreds of MB). A ctypes call releases the
 the service starts that build in a thread (:class:`Building`) as soon as it knows the
 family and max_hamming, and imports cv2 / pupil-apriltags / zenoh, opens the bus and asks
 for the CameraInfo meanwhile. That is why this module imports neither of those: it finds
-the library file without importing pupil_apriltags, and declares the three C structs it
-needs itself (pupil's ctypes classes are private, and importing the package costs ~30 ms,
-most of it ``importlib.metadata`` for its version string).
+the library through :mod:`tagvio.apriltag_c`, which does not import pupil_apriltags either.
 :class:`services.detector.core.LibDetector` wraps the handles.
 """
 
 from __future__ import annotations
 
 import ctypes
-import importlib.util
 import threading
-from functools import cache
-from pathlib import Path
 
-from tagvio.errors import TagvioError
+from tagvio.apriltag_c import library_path
 
-__all__ = ["Building", "CDetector", "DetectorKnobs", "ImageU8", "ZArray", "library_path"]
+__all__ = ["Building", "CDetector", "DetectorKnobs", "ZArray"]
 
 
 class DetectorKnobs(ctypes.Structure):
@@ -38,17 +33,6 @@ class DetectorKnobs(ctypes.Structure):
     ]
 
 
-class ImageU8(ctypes.Structure):
-    """``image_u8_t`` (common/image_u8.h)."""
-
-    _fields_ = [
-        ("width", ctypes.c_int32),
-        ("height", ctypes.c_int32),
-        ("stride", ctypes.c_int32),
-        ("buf", ctypes.POINTER(ctypes.c_uint8)),
-    ]
-
-
 class ZArray(ctypes.Structure):
     """``zarray_t`` (common/zarray.h): the list of detections."""
 
@@ -58,20 +42,6 @@ class ZArray(ctypes.Structure):
         ("alloc", ctypes.c_int),
         ("data", ctypes.c_void_p),
     ]
-
-
-@cache
-def library_path() -> str:
-    """The libapriltag shared library bundled with pupil-apriltags (the package is not imported)."""
-    spec = importlib.util.find_spec("pupil_apriltags")
-    if spec is None or spec.origin is None:
-        raise TagvioError("pupil-apriltags is not installed: no libapriltag")
-    base = Path(spec.origin).resolve().parent
-    for sub in ("lib64", "lib"):
-        hits = sorted((base / sub).glob("libapriltag*.so*")) + sorted((base / sub).glob("libapriltag*.dylib"))
-        if hits:
-            return str(hits[0])
-    raise TagvioError(f"libapriltag not found beside {base} (is pupil-apriltags installed?)")
 
 
 class CDetector:

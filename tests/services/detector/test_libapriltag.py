@@ -83,7 +83,7 @@ def test_service_module_defers_the_heavy_imports() -> None:
     code = (
         "import sys\n"
         "import services.detector.service\n"
-        "from services.detector.libapriltag import library_path\n"
+        "from tagvio.apriltag_c import library_path\n"
         "library_path()\n"
         "print(sorted(m for m in ('cv2', 'pupil_apriltags', 'zenoh') if m in sys.modules))\n"
     )
