@@ -23,7 +23,9 @@ COPY tagvio/ tagvio/
 COPY services/ services/
 COPY configs/ configs/
 COPY schemas/ schemas/
-RUN pip install --no-deps -e . && tagvio --version
+# bytecode compiled at build time: /app is root's and the services run as tagvio, so Python
+# could not write it and would compile every module again at each (re)start (~0.1-0.2 s)
+RUN pip install --no-deps -e . && python -m compileall -q tagvio services && tagvio --version
 
 # run as an unprivileged user; /app/runs is where recordings and .rrd files go (a volume)
 RUN useradd --create-home --uid 1000 tagvio && mkdir -p /app/runs && chown tagvio /app/runs
