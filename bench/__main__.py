@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="make bench")
     ap.add_argument("--only", action="append", help="area to run (default: all)")
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
-    ap.add_argument("--out", default=str(HERE / "results.json"))
+    ap.add_argument("--out", default=str(HERE / "results.json"), help="with --only: updated, not replaced")
     a = ap.parse_args(argv)
     areas = sorted(p.stem.removeprefix("bench_") for p in HERE.glob("bench_*.py"))
     if a.only:
@@ -88,7 +88,14 @@ def main(argv: list[str] | None = None) -> int:
         results[area] = res
         lines += [f"## {area}", *mod.table(res), ""]
     contract(results)
-    Path(a.out).write_text(json.dumps(results, indent=2) + "\n")
+    out = Path(a.out)
+    if a.only and out.exists():
+        # some areas re-run: keep the other areas' figures, each with the machine facts of its run
+        merged = json.loads(out.read_text())
+        for area in results.keys() - {"machine"}:
+            merged[area] = {**results[area], "machine": results["machine"]}
+        results = merged
+    out.write_text(json.dumps(results, indent=2) + "\n")
     print("\n".join(lines))
     print(f"results: {a.out}")
     if failed:

@@ -7,6 +7,7 @@ other's traffic; processes get ``TAGVIO_ZENOH_CONNECT`` pointing at it. Nothing 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -129,22 +130,20 @@ class Inbox:
                 self._cv.wait(left)
 
 
-@pytest.fixture
-def zenoh_router(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
-    """A Zenoh router process on a free port; yields its endpoint and sets TAGVIO_ZENOH_CONNECT."""
+@contextlib.contextmanager
+def private_router() -> Iterator[str]:
+    """A Zenoh router process on a free loopback port for the duration; yields its endpoint."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint}
     p = subprocess.Popen(
         [sys.executable, "-m", "tagvio.cli", "run", "router", "--listen", endpoint],
-        env=env,
+        env={**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint},
         cwd=REPO,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
     try:
         _wait_port(port, 15.0)
-        monkeypatch.setenv("TAGVIO_ZENOH_CONNECT", endpoint)
         yield endpoint
     finally:
         p.terminate()
@@ -153,6 +152,14 @@ def zenoh_router(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait()
+
+
+@pytest.fixture
+def zenoh_router(monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
+    """A private router (see private_router); sets TAGVIO_ZENOH_CONNECT for this test."""
+    with private_router() as endpoint:
+        monkeypatch.setenv("TAGVIO_ZENOH_CONNECT", endpoint)
+        yield endpoint
 
 
 @pytest.fixture

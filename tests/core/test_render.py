@@ -140,6 +140,17 @@ def test_ray_grid_reprojects_to_pixel_centres(model, renderers) -> None:
     assert np.abs(px - np.c_[cols, rows]).max() < 1e-3
 
 
+def _add_turned_floor_tag(tags: dict[int, Tag]) -> None:
+    """Tag 2002 on the floor turned 30 deg about z (drawn into the floor texture through its own
+    homography), replacing the L tag 150 that was there (its 0.23 m print would cover it)."""
+    c, s_ = np.cos(np.radians(30)), np.sin(np.radians(30))
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
+    T[:3, 3] = [2.811, 1.716, 0.0]
+    tags[2002] = Tag(2002, 0.09, T)
+    del tags[150]
+
+
 def test_tags_in_general_pose(seed_map, detector) -> None:
     """Tags off the floor plane (tilted 40 and -35 deg, raised 0.3 m) are drawn where they project.
 
@@ -153,13 +164,7 @@ def test_tags_in_general_pose(seed_map, detector) -> None:
         T[:3, :3] = _rx(np.radians(ang))
         T[:3, 3] = [2.2 + 0.4 * i, 1.45, -0.3]
         tags[tid] = Tag(tid, 0.15, T)
-    # a floor tag turned 30 deg about z: drawn into the floor texture through its own homography
-    c, s_ = np.cos(np.radians(30)), np.sin(np.radians(30))
-    T = np.eye(4)
-    T[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
-    T[:3, 3] = [2.811, 1.716, 0.0]
-    tags[2002] = Tag(2002, 0.09, T)
-    del tags[150]  # the L tag that was there (its 0.23 m print covers the turned one)
+    _add_turned_floor_tag(tags)
     m = TagMap(seed_map.family, seed_map.frame, tags)
     cam = CameraModel.simple(720, 480, 600.0, dist=[-0.1, 0.02, 0.0, 0.0, 0.0])
     r = Renderer(m, cam)
@@ -376,12 +381,7 @@ def test_paper_without_warps_equals_the_warped_paper(seed_map, monkeypatch) -> N
         T[:3, :3] = _rx(np.radians(40.0))
         T[:3, 3] = np.array([2.2, 1.45, -0.3]) + dx * T[:3, 0]
         tags[tid] = Tag(tid, 0.15, T)
-    c, s_ = np.cos(np.radians(30)), np.sin(np.radians(30))
-    T = np.eye(4)
-    T[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
-    T[:3, 3] = [2.811, 1.716, 0.0]
-    tags[2002] = Tag(2002, 0.09, T)
-    del tags[150]
+    _add_turned_floor_tag(tags)
     m = TagMap(seed_map.family, seed_map.frame, tags)
     cam = CameraModel.simple(64, 48, 60.0)
     fast = Renderer(m, cam)
