@@ -46,6 +46,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from tagvio.geometry import transform
+
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "configs" / "maps" / "seed-737.yaml"
 CAM720 = REPO / "configs" / "cameras" / "qr01-picam.yaml"
@@ -150,12 +152,28 @@ class MiniPX4:
         self.sock.close()
 
 
-def prepare_frames(folder: Path, n: int) -> list[np.ndarray]:
-    """Render ``n`` 720x480 frames of the seed map (the detector bench's poses) as PGM files."""
-    from bench.bench_detector import _frames
-    from tagvio.camera_model import load_camera
+def loop_poses(n: int) -> list[np.ndarray]:
+    """T_WC of ``n`` views along a closed loop over the seed map (1.2 m up, 0.35 m radius, 10 deg
+    tilt, yaw swinging): consecutive views, the last one included, are ~10 cm apart, as a
+    camera moving at 2 m/s at 20 Hz sees them. The estimators' jump gate holds a pose that
+    jumps further than 0.3 m, so a stream of unrelated views would publish almost nothing."""
+    poses = []
+    for k in range(n):
+        a = 2.0 * np.pi * k / n
+        yaw = 0.4 * np.sin(a)
+        R = cv2.Rodrigues(np.array([0.0, 0.0, yaw]))[0] @ cv2.Rodrigues(np.radians([10.0, 0.0, 0.0]))[0]
+        poses.append(transform(R, [2.45 + 0.35 * np.cos(a), 1.7 + 0.35 * np.sin(a), -1.2]))
+    return poses
 
-    frames = _frames(load_camera(CAM720), n, seed=5)
+
+def prepare_frames(folder: Path, n: int) -> list[np.ndarray]:
+    """Render ``n`` 720x480 frames of the seed map along :func:`loop_poses` as PGM files."""
+    from tagvio.camera_model import load_camera
+    from tagvio.render import Effects, Renderer
+    from tagvio.tagmap import load_map
+
+    r = Renderer(load_map(MAP), load_camera(CAM720), Effects(noise_sigma=2.0), seed=5)
+    frames = [r.render(T) for T in loop_poses(n)]
     folder.mkdir(parents=True, exist_ok=True)
     for i, img in enumerate(frames):
         cv2.imwrite(str(folder / f"f{i:03d}.pgm"), img)
@@ -269,7 +287,8 @@ def hot_path(frames: list[np.ndarray], n: int) -> dict[str, Any]:
         out["vision_pose_encode_checked"] = _med_us(lambda: wire.encode(vo), n)
         out["vision_pose_encode_unchecked"] = _med_us(lambda: wire.encode(vo, check=False), n)
         out["vision_pose_decode"] = _med_us(lambda: wire.decode(vbytes, "tagvio.VisionPose/1"), n)
-        bridge = BridgeCore(BridgeConfig(), WallClock())
+        # timesync_wait_s 0: send at once, unsynced (UNIX stamps: the same encoding work as mapped)
+        bridge = BridgeCore(BridgeConfig(timesync_wait_s=0.0), WallClock())
         vdec = wire.decode(vbytes, "tagvio.VisionPose/1")
         from pymavlink.dialects.v20 import common as mavlink
 
@@ -277,7 +296,7 @@ def hot_path(frames: list[np.ndarray], n: int) -> dict[str, Any]:
         hb = ap.heartbeat_encode(
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_STANDBY
         ).pack(ap)
-        bridge.receive(hb)  # bound and linked (timesync not converged: UNIX stamps, same encoding work)
+        bridge.receive(hb)  # bound and linked
 
         def odometry() -> None:
             vdec["stamp_ns"] = time.time_ns()  # each call a new pose

@@ -151,10 +151,10 @@ class CaptureSource:
                     raise SourceError(f"video {self.target!r}: cannot rewind")
             else:
                 return None
-        img = np.asarray(img, dtype=np.uint8)
-        if self.encoding == "mono8" and img.ndim == 3:
-            img = np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
-        return Captured(img, stamp, "")
+        frame: NDArray[np.uint8] = np.asarray(img, dtype=np.uint8)
+        if self.encoding == "mono8" and frame.ndim == 3:
+            frame = np.asarray(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), dtype=np.uint8)
+        return Captured(frame, stamp, "")
 
     def close(self) -> None:
         """Release the capture."""
