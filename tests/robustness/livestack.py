@@ -167,6 +167,7 @@ def service_args(name: str, bridge_port: int, sim_port: int, relay_port: int, ou
         "estimator": ["run", "estimator", "--set", f"map={MAP}", "--set", f"vehicle_model={VEHICLE}"],
         "px4bridge": ["run", "px4bridge", "--set", f"connection=udpin:127.0.0.1:{bridge_port}"],
         "recorder": ["run", "recorder", "--out", str(out / "rec.mcap"), "--exclude", "**/image"],
+        "viz": ["run", "viz", "--rrd", str(out / "viz.rrd"), "--map", MAP, "--set", "rrd_segment_s=2"],
     }[name]
 
 

@@ -238,3 +238,44 @@ def test_live_udp_loss_and_reordering(procs: Procs, tmp_path: Path) -> None:
     assert ekf["ev_fused"] > 0.8 * window
     assert max(sigma) < 0.1
     assert after_ok is not None
+
+
+@pytest.mark.slow
+def test_kill_viz(procs: Procs, tmp_path: Path) -> None:
+    """kill -9 the Rerun viz service (saving .rrd segments of 2 s) in the running stack.
+
+    Expected: nothing else notices (ODOMETRY keeps flowing, no other process dies); the
+    segments it had finished are complete Rerun recordings (``rerun rrd verify``); the one
+    it was writing is torn, and ``rerun rrd print`` still reads what it holds.
+    """
+    import shutil
+
+    rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
+    st, obs = up(procs, tmp_path)
+    try:
+        st.start("viz")
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and len(sorted(tmp_path.glob("viz*.rrd"))) < 3:
+            time.sleep(0.2)  # two finished segments and the open one
+        t_kill = st.kill9("viz")
+        time.sleep(1.0)
+        st.p.pop("viz")
+        assert sorted(st.alive()) == sorted(st.p), "a service died with viz"
+        after = len(st.relay.odometry_since(t_kill))
+    finally:
+        down(st, obs)
+    segments = sorted(tmp_path.glob("viz*.rrd"), key=lambda p: p.stat().st_mtime)
+    assert len(segments) >= 3, segments
+    verified = [
+        subprocess.run([rerun, "rrd", "verify", str(p)], capture_output=True, text=True).returncode == 0
+        for p in segments
+    ]
+    torn = subprocess.run([rerun, "rrd", "print", str(segments[-1])], capture_output=True, text=True)
+    chunks = torn.stdout.count("data columns")
+    print(
+        f"\nkill -9 viz: ODOMETRY in the 1 s after the kill {after}; segments {[p.name for p in segments]}, "
+        f"verified {verified}; the torn one: rrd print exit {torn.returncode}, {chunks} chunks listed"
+    )
+    assert after > 5
+    assert all(verified[:-1])
+    assert torn.returncode == 0 and chunks > 0
