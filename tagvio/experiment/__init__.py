@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from tagvio.errors import ConfigError
 from tagvio.experiment.scenario import REPO, Scenario, load_scenario
 
 __all__ = ["MATRIX_ESTIMATORS", "THESIS_SCENARIOS", "main", "run_one"]
@@ -86,6 +87,8 @@ def run_one(
         from tagvio.experiment.live import run_live
 
         return run_live(scn, out, rrd=rrd, record_images=record_images)
+    if scn.faults:
+        raise ConfigError(f"{scn.path}: faults kill processes: run it with --live (lockstep has none)")
     from tagvio.experiment.lockstep import run_lockstep
 
     res = run_lockstep(scn, out, rrd=rrd, record_images=record_images, progress=progress)

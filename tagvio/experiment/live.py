@@ -8,7 +8,8 @@ output in ``DIR/logs/<service>.log``:
 2. recorder (every key but the frames, into ``DIR/recording.mcap``);
 3. sim (the autopilot on a free UDP port pair), camera (source ``sim``), detector,
    estimator (``vo/main``), px4bridge (offboard enabled);
-4. once each of them reports Health, offboard (the trajectory, ``arm`` true, exits when done).
+4. once each of them reports Health, offboard (the trajectory, ``arm`` true, exits when done),
+   and the scenario's ``faults`` (faults.py: kill -9 a service mid-flight, restart it) from then on.
 
 After the offboard service exits (and a few seconds for the landing and disarm) every
 process gets SIGTERM (the recorder last, so the file is complete) and the recording is
@@ -33,6 +34,7 @@ from typing import IO, Any
 
 import yaml
 
+from tagvio.experiment.faults import Injector, describe, outcomes
 from tagvio.experiment.scenario import REPO, Scenario
 from tagvio.ports import free_tcp_port, free_udp_port
 
@@ -56,15 +58,16 @@ def _sets(values: dict[str, Any]) -> list[str]:
 
 
 class _Procs:
-    """Child processes with log files; stopped in reverse start order."""
+    """Child processes with log files; stopped in reverse start order; killable and restartable."""
 
     def __init__(self, env: dict[str, str], log_dir: Path) -> None:
         self.env = env
         self.log_dir = log_dir
         self.procs: list[tuple[str, subprocess.Popen[bytes], IO[bytes]]] = []
+        self.args: dict[str, tuple[str, ...]] = {}
 
     def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
-        f = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 - closed in stop_all
+        f = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop_all
         p = subprocess.Popen(
             [sys.executable, "-m", "tagvio.cli", *args],
             env=self.env,
@@ -73,7 +76,19 @@ class _Procs:
             stderr=subprocess.STDOUT,
         )
         self.procs.append((name, p, f))
+        self.args[name] = args
         return p
+
+    def kill9(self, name: str) -> None:
+        """SIGKILL the running process ``name`` (a fault)."""
+        for n, p, _ in self.procs:
+            if n == name and p.poll() is None:
+                p.send_signal(signal.SIGKILL)
+                p.wait()
+
+    def restart(self, name: str) -> None:
+        """Start ``name`` again with its arguments (its log continues)."""
+        self.start(name, *self.args[name])
 
     def dead(self) -> list[str]:
         return [n for n, p, _ in self.procs if p.poll() is not None]
@@ -91,7 +106,7 @@ class _Procs:
     def stop_all(self) -> dict[str, int | None]:
         for n, _, _ in reversed(self.procs):
             self.stop(n)
-        codes = {n: p.returncode for n, p, _ in self.procs}
+        codes = {n: p.returncode for n, p, _ in self.procs}  # a restarted service: its last process
         for _, _, f in self.procs:
             f.close()
         return codes
@@ -129,7 +144,7 @@ def run_live(
 ) -> dict[str, Any]:
     """Fly the scenario with the real processes; analyse the recording; return the metrics."""
     from tagvio import keys
-    from tagvio.analysis import report_from_recording
+    from tagvio.analysis import load_recording, report_from_recording
     from tagvio.bus import Bus, BusProfile
 
     out = Path(out_dir).resolve()
@@ -153,6 +168,8 @@ def run_live(
     }
     wall0 = time.monotonic()
     codes: dict[str, int | None] = {}
+    stop_faults = threading.Event()
+    injector = Injector(scn.faults, procs.kill9, procs.restart, stop_faults)
     try:
         procs.start("router", "run", "router", "--listen", endpoint)
         _wait_port(port, 20.0)
@@ -234,9 +251,11 @@ def run_live(
                 str(_trajectory_file(scn, out)),
                 *_sets({"arm": True, "exit_when_done": True, "done_hold_s": 1.0}),
             )
+            injector.start()
             off.wait(timeout=duration + 120.0)
             time.sleep(TAIL_S)
     finally:
+        stop_faults.set()
         codes = procs.stop_all()
     wall = time.monotonic() - wall0
     notes = [
@@ -244,9 +263,14 @@ def run_live(
         f"{wall:.0f} s of wall time; exit codes {codes}. Latencies are measured (arrival at the "
         "recorder minus the capture stamp).",
     ]
+    fault_results = outcomes(load_recording(out / "recording.mcap"), injector.events) if scn.faults else []
+    notes += [describe(r) for r in fault_results]
     metrics = report_from_recording(
         out / "recording.mcap", out, {**scn.info(), "name": scn.name}, notes=notes
     )
+    if fault_results:
+        (out / "faults.json").write_text(json.dumps(fault_results, indent=2) + "\n")
+        metrics["faults"] = fault_results
     (out / "timing.json").write_text(
         json.dumps({"mode": "live", "wall_s": round(wall, 1), "exit_codes": codes}, indent=2)
     )

@@ -16,6 +16,7 @@ px4bridge: {}                           # services/px4bridge Config overrides
 lockstep: {camera_ms: 10, detector_ms: 4, estimator_ms: 1, transport_ms: 1}
 vehicle_overrides: {dynamics: {ground_clearance_m: 0.2}}   # merged into the vehicle file
 launch: [2.45, 1.675]                   # where the vehicle stands before take-off (default: below A)
+faults: [{at_s: 9.0, kill: detector, restart_after_s: 0.5}]  # live runs only (faults.py)
 ```
 
 ``vehicle_overrides`` is deep-merged into the vehicle file (configs/vehicles/<name>.yaml);
@@ -40,6 +41,7 @@ import yaml
 
 from tagvio.config import read_yaml
 from tagvio.errors import ConfigError
+from tagvio.experiment.faults import Fault, parse_faults
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -59,6 +61,7 @@ _KNOWN = {
     "description",
     "vehicle_overrides",
     "launch",
+    "faults",
 }
 
 
@@ -102,6 +105,7 @@ class Scenario:
     lockstep: LockstepTiming = field(default_factory=LockstepTiming)
     vehicle_overrides: dict[str, Any] = field(default_factory=dict)
     launch: tuple[float, float] | None = None
+    faults: tuple[Fault, ...] = ()
 
     @property
     def estimator_name(self) -> str:
@@ -262,6 +266,7 @@ def scenario_from_dict(doc: dict[str, Any], path: Path | None = None) -> Scenari
         lockstep=timing,
         vehicle_overrides=dict(doc.get("vehicle_overrides") or {}),
         launch=_launch(doc.get("launch"), where),
+        faults=parse_faults(doc.get("faults"), where),
     )
 
 

@@ -26,7 +26,9 @@ def _short_scenario(tmp_path: Path) -> Path:
     return p
 
 
-@pytest.mark.parametrize("name", ["qr01-square", "qr01-step", "hr01-square", "hr01-step", "qr01-hover"])
+@pytest.mark.parametrize(
+    "name", ["qr01-square", "qr01-step", "hr01-square", "hr01-step", "qr01-hover", "qr01-hover-faults"]
+)
 def test_shipped_scenarios_parse(name: str) -> None:
     scn = load_scenario(REPO / "configs" / "scenarios" / f"{name}.yaml")
     assert scn.rate_hz == 20 and scn.map_path.exists()
@@ -47,6 +49,33 @@ def test_bad_scenario_names_the_key(tmp_path: Path) -> None:
                  "trajectory: x\nspeed: 3\n")  # fmt: skip
     with pytest.raises(ConfigError, match="speed"):
         load_scenario(p)
+
+
+def test_faults_are_checked_and_need_a_live_run(tmp_path: Path) -> None:
+    """A bad fault entry names the entry; a lockstep run of a scenario with faults is refused."""
+    scn = load_scenario(REPO / "configs" / "scenarios" / "qr01-hover-faults.yaml")
+    assert [(f.at_s, f.kill, f.restart_after_s) for f in scn.faults] == [
+        (7.5, "detector", 0.5),
+        (11.0, "px4bridge", 0.5),
+    ]
+    doc = yaml.safe_load((REPO / "configs" / "scenarios" / "qr01-hover-faults.yaml").read_text())
+    p = tmp_path / "f.yaml"
+    for faults, match in [
+        ([{"at_s": 1.0, "kill": "recorder"}], r"faults\[0\].kill: 'recorder' is not one of"),
+        ([{"at_s": -1.0, "kill": "detector"}], r"faults\[0\].at_s"),
+        ([{"at_s": 1.0, "kill": "camera", "restart_after_s": "soon"}], r"faults\[0\].restart_after_s"),
+        ([{"kill": "camera"}], r"faults\[0\]: expected"),
+        ({"at_s": 1.0}, "faults must be a list"),
+    ]:
+        p.write_text(yaml.safe_dump({**doc, "faults": faults}))
+        with pytest.raises(ConfigError, match=match):
+            load_scenario(p)
+    p.write_text(
+        yaml.safe_dump({**doc, "faults": [{"at_s": 1.0, "kill": "camera", "restart_after_s": None}]})
+    )
+    assert load_scenario(p).faults[0].restart_after_s is None
+    with pytest.raises(ConfigError, match="--live"):
+        experiment.run_one(load_scenario(p), tmp_path / "out")
 
 
 @pytest.fixture(scope="module")

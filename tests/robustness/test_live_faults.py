@@ -12,6 +12,7 @@ ODOMETRY, and the difference (how fast the stack picks up once the service is up
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -279,3 +280,30 @@ def test_kill_viz(procs: Procs, tmp_path: Path) -> None:
     assert after > 5
     assert all(verified[:-1])
     assert torn.returncode == 0 and chunks > 0
+
+
+@pytest.mark.slow
+def test_kills_mid_flight(tmp_path: Path) -> None:
+    """A live flight (configs/scenarios/qr01-hover-faults.yaml): while the vehicle hovers at
+    1.1 m, kill -9 the detector, then px4bridge, each restarted 0.5 s later.
+
+    Expected: the flight completes (take-off, step, hover, landing; the offboard service exits
+    0); each restarted service produces output again; no failsafe of the autopilot; its
+    position error against truth stays small through both faults (the EKF dead-reckons for
+    about a second), and vision was really gone for the detector kill.
+    """
+    from tagvio import experiment
+
+    out = tmp_path / "flight"
+    scenario = str(REPO / "configs" / "scenarios" / "qr01-hover-faults.yaml")
+    assert experiment.main([scenario, "--out", str(out), "--live"]) == 0
+    faults = json.loads((out / "faults.json").read_text())
+    codes = json.loads((out / "timing.json").read_text())["exit_codes"]
+    print("", *faults, f"exit codes {codes}", sep="\n")
+    assert [f["service"] for f in faults] == ["detector", "px4bridge"]
+    assert codes["offboard"] == 0
+    for f in faults:
+        assert f["restarted"] and f["first_output_s"] is not None, f
+        assert f["failsafes"] == [], f
+        assert f["ekf_err_max_m"] < 0.10, f
+    assert faults[0]["vo_gap_s"] > 0.5  # the detector was down: no pose for the outage
