@@ -7,6 +7,7 @@ other's traffic; processes get ``TAGVIO_ZENOH_CONNECT`` pointing at it. Nothing 
 
 from __future__ import annotations
 
+import ast
 import contextlib
 import os
 import socket
@@ -14,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -103,6 +104,16 @@ class Procs:
             for stream in (p.stdin, p.stdout, p.stderr):
                 if stream is not None:
                     stream.close()
+
+
+def modules_imported(code: str, names: Sequence[str]) -> list[str]:
+    """Which of ``names`` a fresh interpreter has imported once it ran ``code``.
+
+    For start-up budgets: a module that must not pull a heavy package in at import time.
+    """
+    probe = f"{code}\nimport sys\nprint(sorted(m for m in {list(names)!r} if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", probe], cwd=REPO, capture_output=True, text=True, check=True)
+    return list(ast.literal_eval(out.stdout.strip().splitlines()[-1]))
 
 
 class Inbox:

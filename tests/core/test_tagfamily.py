@@ -2,19 +2,14 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pupil_apriltags
 import pytest
+from conftest import modules_imported
 
 from tagvio.errors import TagvioError
 from tagvio.tagfamily import family_info, tag_bitmap
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 def test_family_facts_of_tagstandard41h12() -> None:
@@ -51,11 +46,5 @@ def test_unknown_family_and_id_out_of_range_are_refused() -> None:
 
 def test_bitmaps_do_not_import_pupil_apriltags() -> None:
     """The library is found and called without importing the package (~30-50 ms at each start)."""
-    code = (
-        "import sys\n"
-        "from tagvio.tagfamily import tag_bitmap\n"
-        "tag_bitmap('tagStandard41h12', 3)\n"
-        "print('pupil_apriltags' in sys.modules)\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    code = "from tagvio.tagfamily import tag_bitmap\ntag_bitmap('tagStandard41h12', 3)"
+    assert modules_imported(code, ["pupil_apriltags"]) == []

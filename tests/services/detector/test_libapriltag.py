@@ -2,12 +2,9 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from conftest import modules_imported
 
 from services.detector.config import Config
 from services.detector.core import DetectorCore
@@ -18,7 +15,6 @@ from tagvio.geometry import transform
 from tagvio.tagfamily import DEFAULT_FAMILY
 from tagvio.tagmap import Tag, build_map
 
-REPO = Path(__file__).resolve().parents[3]
 K = np.array([[600.0, 0.0, 360.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 
 
@@ -80,12 +76,5 @@ def test_service_module_defers_the_heavy_imports() -> None:
     """Importing the service (and finding the C library) loads neither cv2, pupil_apriltags nor
     zenoh: they are imported while the decode table builds (start-up order, README).
     """
-    code = (
-        "import sys\n"
-        "import services.detector.service\n"
-        "from tagvio.apriltag_c import library_path\n"
-        "library_path()\n"
-        "print(sorted(m for m in ('cv2', 'pupil_apriltags', 'zenoh') if m in sys.modules))\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    code = "import services.detector.service\nfrom tagvio.apriltag_c import library_path\nlibrary_path()"
+    assert modules_imported(code, ["cv2", "pupil_apriltags", "zenoh"]) == []
