@@ -258,6 +258,7 @@ def test_kill_viz(procs: Procs, tmp_path: Path) -> None:
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and len(sorted(tmp_path.glob("viz*.rrd"))) < 3:
             time.sleep(0.2)  # two finished segments and the open one
+        time.sleep(1.0)  # mid-segment: the previous one is closed (its footer written) by now
         t_kill = st.kill9("viz")
         time.sleep(1.0)
         st.p.pop("viz")
@@ -265,7 +266,8 @@ def test_kill_viz(procs: Procs, tmp_path: Path) -> None:
         after = len(st.relay.odometry_since(t_kill))
     finally:
         down(st, obs)
-    segments = sorted(tmp_path.glob("viz*.rrd"), key=lambda p: p.stat().st_mtime)
+    # viz.rrd, viz-001.rrd, viz-002.rrd, ...: the one open at the kill last
+    segments = sorted(tmp_path.glob("viz*.rrd"), key=lambda p: int(p.stem.partition("-")[2] or 0))
     assert len(segments) >= 3, segments
     verified = [
         subprocess.run([rerun, "rrd", "verify", str(p)], capture_output=True, text=True).returncode == 0
