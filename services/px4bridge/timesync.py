@@ -77,6 +77,7 @@ class TimesyncEstimator:
         self._halfwidth_ns: float | None = None
         self._best_rtt_ns: int | None = None
         self._high_deviation = 0
+        self._converged = False
         self.rejected_rtt = 0
         self.crossed = 0
         self.resets = 0
@@ -88,11 +89,18 @@ class TimesyncEstimator:
         self._halfwidth_ns = None
         self._best_rtt_ns = None
         self._high_deviation = 0
+        self._converged = False
 
     @property
     def converged(self) -> bool:
-        """True once ``min_samples`` good samples are in the window."""
-        return len(self._samples) >= self.min_samples and self._offset_ns is not None
+        """True once ``min_samples`` good samples have been in the window since the last reset.
+
+        Dropping the oldest samples because their bounds crossed newer ones (drift, a remote
+        clock read late) does not undo it: the samples left still pin the offset. Measured in
+        the live demo (a real-time sim on 2 cores): the window shrank below min_samples a dozen
+        times a minute, and each time the bridge held poses as unsynced (57 of 1511).
+        """
+        return self._converged and self._offset_ns is not None
 
     @property
     def jump_suspected(self) -> bool:
@@ -148,6 +156,7 @@ class TimesyncEstimator:
                 self._high_deviation = 0
         self._samples.append(sample)
         self._update()
+        self._converged = self._converged or len(self._samples) >= self.min_samples
         return True
 
     def _update(self) -> None:

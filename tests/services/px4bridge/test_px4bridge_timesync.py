@@ -98,3 +98,19 @@ def test_long_round_trips_are_rejected() -> None:
     est = TimesyncEstimator(max_rtt_ns=100_000_000)
     assert not est.add(0, 5, 150_000_000) and est.rejected_rtt == 1 and est.offset_ns is None
     assert not est.add(10, 5, 5)  # negative RTT (answer before request): rejected
+
+
+def test_converged_stays_when_crossing_bounds_shorten_the_window() -> None:
+    """A remote clock that drifts faster than the delay slack (2000 ppm over a 50 us link)
+    keeps dropping old samples, below min_samples; the samples left still pin the offset, so
+    converged stays True (it used to flap, and the bridge held poses each time); reset clears it."""
+    est = TimesyncEstimator(tolerance_ns=0)
+    t = _round_trips(est, n=12, offset_ns=5_000_000_000, base_ns=50_000)
+    assert est.converged
+    t_end = _round_trips(est, n=40, offset_ns=5_000_000_000, skew=2e-3, base_ns=50_000, t0_ns=t)
+    assert est.crossed > 0 and est.n_samples < est.min_samples
+    assert est.converged
+    drifted = 5_000_000_000 + 2e-3 * (t_end - t)
+    assert abs(est.offset_ns - drifted) < 1_000_000  # follows the drift
+    est.reset()
+    assert not est.converged
