@@ -10,7 +10,6 @@ from __future__ import annotations
 import ast
 import contextlib
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -24,7 +23,10 @@ import pytest
 from hypothesis import settings
 
 from tagvio.ports import free_tcp_port as free_port
-from tagvio.ports import free_udp_port  # noqa: F401 (re-exported for tests)
+from tagvio.ports import (
+    free_udp_port,  # noqa: F401 (re-exported for tests)
+    wait_tcp_port,
+)
 
 REPO = Path(__file__).resolve().parent.parent
 # no per-example deadline: the machine is shared (CI runs on 2 cores); speed lives in make bench
@@ -52,16 +54,6 @@ def _destroy_detector_first(self: pupil_apriltags.Detector) -> None:
 
 pupil_apriltags.Detector.__del__ = _destroy_detector_first  # type: ignore[method-assign]
 DATA = Path(__file__).resolve().parent / "data"
-
-
-def _wait_port(port: int, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise TimeoutError(f"nothing listening on 127.0.0.1:{port} after {timeout} s")
 
 
 class Procs:
@@ -154,7 +146,7 @@ def private_router() -> Iterator[str]:
         stderr=subprocess.DEVNULL,
     )
     try:
-        _wait_port(port, 15.0)
+        wait_tcp_port(port, 15.0)
         yield endpoint
     finally:
         p.terminate()

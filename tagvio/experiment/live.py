@@ -24,7 +24,6 @@ import logging
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -36,7 +35,7 @@ import yaml
 
 from tagvio.experiment.faults import Injector, describe, outcomes
 from tagvio.experiment.scenario import REPO, Scenario
-from tagvio.ports import free_tcp_port, free_udp_port
+from tagvio.ports import free_tcp_port, free_udp_port, wait_tcp_port
 
 log = logging.getLogger("tagvio.experiment.live")
 
@@ -172,7 +171,7 @@ def run_live(
     injector = Injector(scn.faults, procs.kill9, procs.restart, stop_faults)
     try:
         procs.start("router", "run", "router", "--listen", endpoint)
-        _wait_port(port, 20.0)
+        wait_tcp_port(port, 20.0)
         health_seen: dict[str, str] = {}
         lock = threading.Lock()
         with Bus("experiment", profile=BusProfile.from_env(env)) as bus:
@@ -296,16 +295,6 @@ def _rrd_from_recording(scn: Scenario, out: Path, vehicle_file: str) -> None:
     )
 
 
-def _wait_port(port: int, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError(f"the Zenoh router did not listen on 127.0.0.1:{port} within {timeout} s")
-
-
 def run_replay(
     scn: Scenario, recording: str | Path, out_dir: str | Path, *, rate: float = 1.0
 ) -> dict[str, Any]:
@@ -332,7 +321,7 @@ def run_replay(
     wall0 = time.monotonic()
     try:
         procs.start("router", "run", "router", "--listen", endpoint)
-        _wait_port(port, 20.0)
+        wait_tcp_port(port, 20.0)
         seen: set[str] = set()
         with Bus("experiment", profile=BusProfile.from_env(env)) as bus:
             bus.subscribe(

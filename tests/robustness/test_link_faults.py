@@ -16,14 +16,12 @@ from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from services.px4bridge.config import Config
 from services.px4bridge.core import BridgeCore
 from services.sim.config import Config as SimConfig
-from tagvio import wire
 from tagvio.clock import SimClock
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "services" / "px4bridge"))
@@ -73,25 +71,6 @@ def _odometry(packets: list[bytes]) -> list[Any]:
     return [m for p in packets for m in parser.parse_buffer(p) or [] if m.get_type() == "ODOMETRY"]
 
 
-def _pose(ls: SimLockstep, seq: int, stamp_ns: int) -> dict[str, Any]:
-    tr = ls.ap.truth()
-    msg = wire.header("tagvio.VisionPose/1", stamp_ns=stamp_ns, seq=seq, source="truth")
-    msg.update(
-        estimator="truth",
-        valid=True,
-        p=[float(x) for x in tr["p"]],
-        q=[float(x) for x in tr["q"]],
-        cov=list(np.diag([1e-4] * 6).ravel()),
-        quality=90,
-        n_used=5,
-        n_tags=5,
-        reset_counter=0,
-        compute_ms=1.0,
-        candidates=[],
-    )
-    return msg
-
-
 class Flight:
     """SimLockstep with fault links, vision from truth at 25 Hz, per-pose bookkeeping."""
 
@@ -116,7 +95,7 @@ class Flight:
         if self.k % POSE_EVERY == 0:
             true_ns = ls.clock.now_ns() - 20_000_000  # captured 20 ms ago
             stamp = true_ns + self.wall.step_ns
-            out = ls.core.on_vision_pose(_pose(ls, self.k, stamp))
+            out = ls.core.on_vision_pose(ls.truth_pose(self.k, stamp))
             odo = _odometry(out)
             self.poses.append((true_ns, stamp, odo[0].time_usec if odo else None))
             ls.to_autopilot(out)

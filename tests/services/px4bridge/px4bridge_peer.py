@@ -412,6 +412,27 @@ class SimLockstep:
             if every is not None:
                 every(self)
 
+    def truth_pose(self, seq: int, stamp_ns: int) -> dict[str, Any]:
+        """A VisionPose of the simulated vehicle's true pose now (1 cm, ~0.6 deg sigma), stamped ``stamp_ns``."""
+        from tagvio import wire
+
+        tr = self.ap.truth()
+        msg = wire.header("tagvio.VisionPose/1", stamp_ns=stamp_ns, seq=seq, source="truth")
+        msg.update(
+            estimator="truth",
+            valid=True,
+            p=[float(x) for x in tr["p"]],
+            q=[float(x) for x in tr["q"]],
+            cov=[1e-4 if i % 7 == 0 else 0.0 for i in range(36)],
+            quality=90,
+            n_used=5,
+            n_tags=5,
+            reset_counter=0,
+            compute_ms=1.0,
+            candidates=[],
+        )
+        return msg
+
 
 class Tap:
     """A tiny MAVLink router (like mavlink-router on a companion computer), in a thread.

@@ -28,25 +28,6 @@ def _decode(packets: list[bytes], name: str) -> list[Any]:
     return out
 
 
-def _truth_pose(ls: SimLockstep, seq: int, stamp_ns: int) -> dict[str, Any]:
-    tr = ls.ap.truth()
-    msg = wire.header("tagvio.VisionPose/1", stamp_ns=stamp_ns, seq=seq, source="truth")
-    msg.update(
-        estimator="truth",
-        valid=True,
-        p=[float(x) for x in tr["p"]],
-        q=[float(x) for x in tr["q"]],
-        cov=list(np.diag([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4]).ravel()),
-        quality=90,
-        n_used=5,
-        n_tags=5,
-        reset_counter=0,
-        compute_ms=1.0,
-        candidates=[],
-    )
-    return msg
-
-
 def test_stamps_reach_the_sim_ekf_at_capture_time() -> None:
     """Both ends converge and the EKF gets the vision sample at its capture instant.
 
@@ -71,7 +52,7 @@ def test_stamps_reach_the_sim_ekf_at_capture_time() -> None:
         if k[0] % 12 == 0:
             stamp = lk.clock.now_ns() - 30_000_000
             n = len(lk.sent)
-            lk.to_autopilot(lk.core.on_vision_pose(_truth_pose(lk, k[0], stamp)))
+            lk.to_autopilot(lk.core.on_vision_pose(lk.truth_pose(k[0], stamp)))
             (odo,) = _decode(lk.sent[n:], "ODOMETRY")
             errs_bridge.append(odo.time_usec - lk.ap_us_of(stamp))
             sent_us.append(odo.time_usec)
@@ -108,7 +89,7 @@ def test_twenty_ms_jitter_against_the_sim() -> None:
     for i in range(40):
         stamp = ls.clock.now_ns() - 25_000_000
         n = len(ls.sent)
-        ls.to_autopilot(ls.core.on_vision_pose(_truth_pose(ls, i + 1, stamp)))
+        ls.to_autopilot(ls.core.on_vision_pose(ls.truth_pose(i + 1, stamp)))
         (odo,) = _decode(ls.sent[n:], "ODOMETRY")
         errs.append(odo.time_usec - ls.ap_us_of(stamp))
         ls.run(0.05)
@@ -136,7 +117,7 @@ def test_closed_loop_offboard_takeoff_hover_land_with_the_sim() -> None:
     def every(lk: SimLockstep) -> None:
         k[0] += 1
         if k[0] % 10 == 0:
-            lk.to_autopilot(lk.core.on_vision_pose(_truth_pose(lk, k[0], lk.clock.now_ns())))
+            lk.to_autopilot(lk.core.on_vision_pose(lk.truth_pose(k[0], lk.clock.now_ns())))
         if k[0] % 25 == 0:
             sp = wire.header("tagvio.Setpoint/1", stamp_ns=lk.clock.now_ns(), seq=k[0], source="test")
             sp.update(p=target, v=[0.0] * 3, a=[0.0] * 3, yaw=0.0, yaw_rate=0.0, phase=phase[0], arm=True)
