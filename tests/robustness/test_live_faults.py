@@ -26,12 +26,13 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path[:0] = [str(REPO / "tests"), str(REPO / "tests" / "robustness")]
-from conftest import Procs, _wait_port  # noqa: E402
+from conftest import Procs  # noqa: E402
 from livestack import Observer, down, fault, up  # noqa: E402
 from samples import sample_messages  # noqa: E402
 
 from tagvio import keys  # noqa: E402
 from tagvio.bus import Bus  # noqa: E402
+from tagvio.ports import wait_tcp_port  # noqa: E402
 
 GARBAGE_KEYS = {
     "camera": [keys.truth()],
@@ -165,7 +166,7 @@ def test_kill_router_then_recorder(procs: Procs, zenoh_router: str, tmp_path: Pa
         t_start = time.monotonic()
         new_router = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
-            _wait_port(port, 10)
+            wait_tcp_port(port, 10)
             t_up = time.monotonic()
             n_det = len(obs.first["detector"])
             t_first = st.relay.wait_odometry(t_up + 0.5, 20.0)  # + 0.5: not a pose of the old links
@@ -224,6 +225,10 @@ def test_live_udp_loss_and_reordering(procs: Procs, tmp_path: Path) -> None:
         link_lost = _counter(obs, "px4bridge", "link_lost") - link_lost_a
         ekf = {k: int(c_b.get(f"ekf.{k}", 0)) - int(c_a.get(f"ekf.{k}", 0)) for k in keys_}
         window = len([t for t in list(r.odometry_delivered) if t_a < t <= t_b])
+        # the sim folds its counters into Health once a second and publishes it on its own 1 s
+        # timer: the counts may lag the arrival by up to 2 s, so a lower bound is what the sim
+        # must have fused of the poses delivered up to 2 s before the second Health
+        surely_counted = len([t for t in list(r.odometry_delivered) if t_a < t <= t_b - 2.0])
         assert sorted(st.alive()) == sorted(st.p), "a service died on the lossy link"
         after_ok = st.relay.wait_odometry(time.monotonic(), 5.0)
     finally:
@@ -236,7 +241,7 @@ def test_live_udp_loss_and_reordering(procs: Procs, tmp_path: Path) -> None:
     )
     assert sent > 60 and lost > 0 and delivered > 0.6 * sent
     assert link_lost == 0
-    assert ekf["ev_fused"] > 0.8 * window
+    assert ekf["ev_fused"] > 0.8 * surely_counted, (ekf, surely_counted)
     assert max(sigma) < 0.1
     assert after_ok is not None
 
