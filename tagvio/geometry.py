@@ -46,6 +46,7 @@ __all__ = [
     "quat_to_rot",
     "rot_cam_body_seed",
     "rot_to_quat",
+    "rot_to_quat_batch",
     "rotation_angle",
     "transform",
     "transform_cam_body_seed",
@@ -292,3 +293,32 @@ def weighted_mean_quaternion(q: ArrayLike, w: ArrayLike | None = None) -> F64:
     qa = qa / norms[:, None]
     _, vecs = np.linalg.eigh((qa * wa[:, None]).T @ qa)  # eigenvalues ascending
     return quat_canonical(vecs[:, -1])
+
+
+def rot_to_quat_batch(R: F64) -> F64:
+    """Quaternions [w, x, y, z] (w >= 0) of rotation matrices (..., 3, 3), Shepperd's method.
+
+    Picks, per matrix, the largest of 4w², 4x², 4y², 4z² to divide by (S. W. Shepperd,
+    "Quaternion from rotation matrix", J. Guidance and Control 1(3), 1978), so it stays
+    accurate near 180° (where the trace method loses the signs). Vectorised; equals
+    :func:`rot_to_quat` per matrix.
+    """
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    C = np.empty((*R.shape[:-2], 4, 4))  # row k = 4 q_k q
+    C[..., 0, 0] = 1.0 + m00 + m11 + m22
+    C[..., 1, 1] = 1.0 + m00 - m11 - m22
+    C[..., 2, 2] = 1.0 - m00 + m11 - m22
+    C[..., 3, 3] = 1.0 - m00 - m11 + m22
+    C[..., 0, 1] = C[..., 1, 0] = R[..., 2, 1] - R[..., 1, 2]
+    C[..., 0, 2] = C[..., 2, 0] = R[..., 0, 2] - R[..., 2, 0]
+    C[..., 0, 3] = C[..., 3, 0] = R[..., 1, 0] - R[..., 0, 1]
+    C[..., 1, 2] = C[..., 2, 1] = R[..., 1, 0] + R[..., 0, 1]
+    C[..., 1, 3] = C[..., 3, 1] = R[..., 0, 2] + R[..., 2, 0]
+    C[..., 2, 3] = C[..., 3, 2] = R[..., 2, 1] + R[..., 1, 2]
+    shape = R.shape[:-2]
+    Cf = C.reshape(-1, 4, 4)
+    rows = np.arange(Cf.shape[0])
+    k = np.argmax(np.diagonal(Cf, axis1=1, axis2=2), axis=1)
+    q = Cf[rows, k] * (0.5 / np.sqrt(Cf[rows, k, k]))[:, None]
+    q = q.reshape(*shape, 4)
+    return q * np.where(q[..., :1] < 0.0, -1.0, 1.0)

@@ -18,19 +18,9 @@ Pipeline per frame (one C call, then a handful of numpy calls for ALL tags at on
    centre of the top-left pixel is (0, 0); 0.5 is subtracted here, once.
 3. Ids absent from the map are dropped and listed in ``unknown_ids``; detections with
    ``decision_margin < min_decision_margin`` are dropped (counted, not listed).
-4. Corners undistorted with the camera model (plumb_bob or equidistant) into the same K;
-   the raw corners are kept.
-5. Per tag, both solutions T_CA of the planar ambiguity by IPPE [1] (the square special case
-   OpenCV calls SOLVEPNP_IPPE_SQUARE), vectorised over tags (:func:`ippe_square`), their RMS
-   corner reprojection errors in undistorted pixels, best first, and
-   ``ambiguity_ratio = err_best / err_alt`` (near 0: clear; near 1: ambiguous).
-
-Object points are :func:`tagvio.tagmap.tag_corners_local` (the C library's det->p order:
-(-s/2, s/2), (s/2, s/2), (s/2, -s/2), (-s/2, -s/2) in the tag frame x right, y down, z into
-the tag). That is exactly the order SOLVEPNP_IPPE_SQUARE requires, so no reordering is
-needed; the tests check :func:`ippe_square` against ``cv2.solvePnPGeneric`` on these points.
-
-[1] T. Collins, A. Bartoli, "Infinitesimal Plane-Based Pose Estimation", IJCV 109(3), 2014.
+4. Corners undistorted with the camera model (plumb_bob or equidistant) into the same K
+   (the raw corners are kept), then both IPPE poses per tag, refined, best first, with their
+   ambiguity ratio: :mod:`tagvio.tagpose`, the one tag-pose module every path shares.
 """
 
 from __future__ import annotations
@@ -52,6 +42,7 @@ from tagvio.camera_model import CameraModel
 from tagvio.errors import TagvioError
 from tagvio.tagfamily import DEFAULT_FAMILY, FAMILIES
 from tagvio.tagmap import TagMap
+from tagvio.tagpose import tag_poses, undistort_corners
 
 __all__ = [
     "PIXEL_OFFSET",
@@ -61,10 +52,7 @@ __all__ = [
     "LibDetector",
     "RawDetections",
     "frame_to_gray",
-    "ippe_square",
     "make_detector",
-    "refine_poses",
-    "rot_to_quat_batch",
 ]
 
 PIXEL_OFFSET = 0.5
@@ -82,10 +70,6 @@ _DET_DTYPE = np.dtype(
         "itemsize": 112,
     }
 )
-
-# Unit tag corners (tag_corners_local(2)[:, :2]): the C library's det->p order.
-_UNIT = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
-_UNIT3 = np.concatenate([_UNIT, np.zeros((4, 1))], axis=1)  # tag_corners_local(2)
 
 
 class FrameError(TagvioError):
@@ -281,217 +265,6 @@ def make_detector(config: Config, family: str, built: CDetector | None = None) -
     )
 
 
-def _homographies(xn: F64) -> tuple[F64, ...]:
-    """Entries h00..h21 (h22 = 1) of the homographies mapping the unit tag corners to ``xn``.
-
-    Closed form of the square-to-quad map (Heckbert 1989, "Fundamentals of texture mapping",
-    section 2.2.3) composed with the affine map from the unit tag corners _UNIT to the unit
-    square; each entry is an (N,) array.
-    """
-    x0, x1, x2, x3 = xn[:, 0, 0], xn[:, 1, 0], xn[:, 2, 0], xn[:, 3, 0]
-    y0, y1, y2, y3 = xn[:, 0, 1], xn[:, 1, 1], xn[:, 2, 1], xn[:, 3, 1]
-    dx1, dx2, dx3 = x1 - x2, x3 - x2, x0 - x1 + x2 - x3
-    dy1, dy2, dy3 = y1 - y2, y3 - y2, y0 - y1 + y2 - y3
-    den = dx1 * dy2 - dx2 * dy1
-    g = (dx3 * dy2 - dx2 * dy3) / den
-    h = (dx1 * dy3 - dx3 * dy1) / den
-    a, b, c = x1 - x0 + g * x1, x3 - x0 + h * x3, x0
-    d, e, f = y1 - y0 + g * y1, y3 - y0 + h * y3, y0
-    # unit square (u, v) = ((X + 1) / 2, (1 - Y) / 2): H_unit = H_sq @ [[.5, 0, .5], [0, -.5, .5], [0, 0, 1]]
-    w = 0.5 * (g + h) + 1.0
-    return (
-        0.5 * a / w,
-        -0.5 * b / w,
-        (0.5 * (a + b) + c) / w,
-        0.5 * d / w,
-        -0.5 * e / w,
-        (0.5 * (d + e) + f) / w,
-        0.5 * g / w,
-        -0.5 * h / w,
-    )
-
-
-_FLIP = np.array([1.0, 1.0, -1.0])
-
-
-def ippe_square(xn: F64) -> tuple[F64, F64, NDArray[np.bool_]]:
-    """Both IPPE poses of unit squares (corners _UNIT, half-size 1) from normalized image corners.
-
-    IPPE [1]: the homography H from the tag plane to the normalized image gives, at the tag
-    centre, the image point v and the 2x2 Jacobian J; the two rotations consistent with J
-    differ by a reflection about the viewing ray (the planar ambiguity). Each translation
-    is the linear least-squares fit of the corners given its rotation. Same algebra as
-    OpenCV's ``IPPE::PoseSolver::solveCanonicalForm`` / ``computeRotations`` (the tests
-    compare with ``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)``), vectorised over tags.
-
-    Args:
-        xn: (N, 4, 2) ideal normalized image coordinates (distortion removed) of the
-            corners in det->p order.
-
-    Returns:
-        R: (N, 2, 3, 3) rotations R_CA of the two solutions (not sorted).
-        t: (N, 2, 3) translations for a tag of half-size 1 (scale by size/2 for metres).
-        ok: (N,) False where the quad is degenerate (results there are meaningless).
-    """
-    n = xn.shape[0]
-    with np.errstate(all="ignore"):
-        h00, h01, p, h10, h11, q, h20, h21 = _homographies(xn)
-        # Jacobian of the homography at the tag centre
-        j00, j01 = h00 - h20 * p, h01 - h21 * p
-        j10, j11 = h10 - h20 * q, h11 - h21 * q
-        # Rv: rotation taking the z axis onto the ray (p, q, 1) (OpenCV rotateVec2ZAxis, transposed)
-        nrm = np.sqrt(p * p + q * q + 1.0)
-        ax, ay, az = p / nrm, q / nrm, 1.0 / nrm
-        d = 1.0 / (1.0 + az)
-        Rv = np.empty((n, 3, 3))
-        Rv[:, 0, 0] = rv00 = 1.0 - ax * ax * d
-        Rv[:, 0, 1] = rv01 = -ax * ay * d
-        Rv[:, 0, 2] = ax
-        Rv[:, 1, 0] = rv10 = rv01
-        Rv[:, 1, 1] = rv11 = 1.0 - ay * ay * d
-        Rv[:, 1, 2] = ay
-        Rv[:, 2, 0] = rv20 = -ax
-        Rv[:, 2, 1] = rv21 = -ay
-        Rv[:, 2, 2] = 1.0 - (ax * ax + ay * ay) * d
-        # B = [I | -v] Rv[:, :2]; A = B^-1 J
-        b00, b01 = rv00 - p * rv20, rv01 - p * rv21
-        b10, b11 = rv10 - q * rv20, rv11 - q * rv21
-        dt = 1.0 / (b00 * b11 - b01 * b10)
-        a00 = dt * (b11 * j00 - b01 * j10)
-        a01 = dt * (b11 * j01 - b01 * j11)
-        a10 = dt * (b00 * j10 - b10 * j00)
-        a11 = dt * (b00 * j11 - b10 * j01)
-        ata00 = a00 * a00 + a01 * a01
-        ata01 = a00 * a10 + a01 * a11
-        ata11 = a10 * a10 + a11 * a11
-        gamma = np.sqrt(0.5 * (ata00 + ata11 + np.sqrt((ata00 - ata11) ** 2 + 4.0 * ata01 * ata01)))
-        r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
-        b0 = np.sqrt(np.maximum(0.0, 1.0 - r00 * r00 - r10 * r10))
-        b1 = np.sqrt(np.maximum(0.0, 1.0 - r01 * r01 - r11 * r11))
-        b1 = np.where(r00 * r01 + r10 * r11 > 0.0, -b1, b1)
-        M = np.empty((n, 3, 3))
-        M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = r00, r01, r10 * b1 - b0 * r11
-        M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = r10, r11, b0 * r01 - r00 * b1
-        M[:, 2, 0], M[:, 2, 1], M[:, 2, 2] = b0, b1, r00 * r11 - r01 * r10
-        # second solution: Rv diag(1, 1, -1) M diag(1, 1, -1) (b0, b1 negated)
-        R = np.empty((n, 2, 3, 3))
-        R[:, 0] = Rv @ M
-        R[:, 1] = ((Rv * _FLIP) @ M) * _FLIP
-        # translation: least squares of u (Pz + tz) = Px + tx, v (Pz + tz) = Py + ty over the corners
-        P = R[:, :, :, :2] @ _UNIT.T  # (N, 2, 3, 4) rotated corners
-        uu = xn[:, None, :, 0]
-        vv = xn[:, None, :, 1]
-        bx = (uu * P[:, :, 2] - P[:, :, 0]).sum(axis=2)
-        by = (vv * P[:, :, 2] - P[:, :, 1]).sum(axis=2)
-        bz = -(uu * (uu * P[:, :, 2] - P[:, :, 0]) + vv * (vv * P[:, :, 2] - P[:, :, 1])).sum(axis=2)
-        su = xn[:, :, 0].sum(axis=1)[:, None]
-        sv = xn[:, :, 1].sum(axis=1)[:, None]
-        suv = (xn * xn).sum(axis=(1, 2))[:, None]
-        # normal equations [[4, 0, -su], [0, 4, -sv], [-su, -sv, suv]] t = (bx, by, bz), by elimination
-        tz = (bz + (su * bx + sv * by) / 4.0) / (suv - (su * su + sv * sv) / 4.0)
-        t = np.stack([(bx + su * tz) / 4.0, (by + sv * tz) / 4.0, tz], axis=2)
-        ok = np.isfinite(R).all(axis=(1, 2, 3)) & np.isfinite(t).all(axis=(1, 2)) & (gamma > 1e-12)
-        ok &= (t[:, :, 2] > 0.0).all(axis=1)
-    return R, t, ok
-
-
-def rot_to_quat_batch(R: F64) -> F64:
-    """Quaternions [w, x, y, z] (w >= 0) of rotation matrices (..., 3, 3), Shepperd's method.
-
-    Picks, per matrix, the largest of 4w², 4x², 4y², 4z² to divide by (S. W. Shepperd,
-    "Quaternion from rotation matrix", J. Guidance and Control 1(3), 1978), so it stays
-    accurate near 180° (where the trace method loses the signs). Vectorised; equals
-    tagvio.geometry.rot_to_quat per matrix.
-    """
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    C = np.empty((*R.shape[:-2], 4, 4))  # row k = 4 q_k q
-    C[..., 0, 0] = 1.0 + m00 + m11 + m22
-    C[..., 1, 1] = 1.0 + m00 - m11 - m22
-    C[..., 2, 2] = 1.0 - m00 + m11 - m22
-    C[..., 3, 3] = 1.0 - m00 - m11 + m22
-    C[..., 0, 1] = C[..., 1, 0] = R[..., 2, 1] - R[..., 1, 2]
-    C[..., 0, 2] = C[..., 2, 0] = R[..., 0, 2] - R[..., 2, 0]
-    C[..., 0, 3] = C[..., 3, 0] = R[..., 1, 0] - R[..., 0, 1]
-    C[..., 1, 2] = C[..., 2, 1] = R[..., 1, 0] + R[..., 0, 1]
-    C[..., 1, 3] = C[..., 3, 1] = R[..., 0, 2] + R[..., 2, 0]
-    C[..., 2, 3] = C[..., 3, 2] = R[..., 2, 1] + R[..., 1, 2]
-    shape = R.shape[:-2]
-    Cf = C.reshape(-1, 4, 4)
-    rows = np.arange(Cf.shape[0])
-    k = np.argmax(np.diagonal(Cf, axis1=1, axis2=2), axis=1)
-    q = Cf[rows, k] * (0.5 / np.sqrt(Cf[rows, k, k]))[:, None]
-    q = q.reshape(*shape, 4)
-    return q * np.where(q[..., :1] < 0.0, -1.0, 1.0)
-
-
-def refine_poses(R: F64, t: F64, obj: F64, obs: F64, K: F64, iters: int = 2) -> tuple[F64, F64, F64]:
-    """Gauss-Newton refinement of poses on the pixel reprojection error, vectorised over poses.
-
-    IPPE's rotation comes from the homography's Jacobian at the tag centre; it is close to,
-    not at, the reprojection-error minimum (near a frontal view its tilt can be several
-    degrees short). A few Gauss-Newton steps (left perturbation R <- exp([w]x) R,
-    t <- t + dt; Levenberg damping 1e-9 relative) bring each solution to its local
-    minimum, as the library's orthogonal iteration or cv2.SOLVEPNP_ITERATIVE would.
-
-    Args:
-        R: (M, 3, 3) rotations R_CA.
-        t: (M, 3) translations, m.
-        obj: (M, 4, 3) or (4, 3) object points in the tag frame, m.
-        obs: (M, 4, 2) observed undistorted pixels.
-        K: (3, 3) intrinsics.
-        iters: Gauss-Newton iterations (0 = none).
-
-    Returns:
-        R, t refined, and (M,) RMS corner distance in px after refinement.
-    """
-    fx, s, cx, fy, cy = K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2]
-    m = R.shape[0]
-    ou, ov = obs[:, :, 0], obs[:, :, 1]
-    for it in range(iters + 1):
-        a = obj @ R.transpose(0, 2, 1)  # (M, 4, 3) rotated corners R X
-        P = a + t[:, None, :]
-        iz = 1.0 / P[:, :, 2]
-        x = P[:, :, 0] * iz
-        y = P[:, :, 1] * iz
-        ru = fx * x + s * y + cx - ou
-        rv = fy * y + cy - ov
-        if it == iters:
-            return R, t, np.sqrt((ru * ru + rv * rv).mean(axis=1))
-        # gradients of u and v w.r.t. P; w.r.t. the rotation (left perturbation) a x g
-        gu0, gu1, gu2 = fx * iz, s * iz, -(fx * x + s * y) * iz
-        gv1, gv2 = fy * iz, -fy * y * iz
-        a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
-        J = np.empty((m, 4, 2, 6))
-        J[:, :, 0, 0] = a1 * gu2 - a2 * gu1
-        J[:, :, 0, 1] = a2 * gu0 - a0 * gu2
-        J[:, :, 0, 2] = a0 * gu1 - a1 * gu0
-        J[:, :, 0, 3] = gu0
-        J[:, :, 0, 4] = gu1
-        J[:, :, 0, 5] = gu2
-        J[:, :, 1, 0] = a1 * gv2 - a2 * gv1
-        J[:, :, 1, 1] = -a0 * gv2
-        J[:, :, 1, 2] = a0 * gv1
-        J[:, :, 1, 3] = 0.0
-        J[:, :, 1, 4] = gv1
-        J[:, :, 1, 5] = gv2
-        J = J.reshape(m, 8, 6)
-        r = np.stack([ru, rv], axis=2).reshape(m, 8, 1)
-        Jt = J.transpose(0, 2, 1)
-        JtJ = Jt @ J
-        JtJ += np.eye(6) * (1e-9 * np.trace(JtJ, axis1=1, axis2=2))[:, None, None]
-        delta = -np.linalg.solve(JtJ, Jt @ r)[:, :, 0]
-        w = delta[:, :3]
-        th = np.sqrt((w * w).sum(axis=1))
-        k = w / np.where(th > 0.0, th, 1.0)[:, None]
-        Kx = np.zeros((m, 3, 3))
-        Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-        Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-        dR = np.eye(3) + np.sin(th)[:, None, None] * Kx + (1.0 - np.cos(th))[:, None, None] * (Kx @ Kx)
-        R = dR @ R
-        t = t + delta[:, 3:]
-    raise AssertionError("unreachable")
-
-
 @dataclass
 class DetectorStats:
     """Running counters of one core (the service mirrors them into Health)."""
@@ -650,28 +423,23 @@ class DetectorCore:
             cam = None
         corners = raw.corners
         undist = corners
-        poses_ok = np.zeros(n, dtype=bool)
-        pose_out: dict[int, tuple[list[dict[str, Any]], float]] = {}
+        poses: list[tuple[list[dict[str, Any]], float] | None] = [None] * n
         if n and cam is not None:
-            flat = corners.reshape(-1, 2)
-            if cam.has_distortion or cam.model == "equidistant":
-                xn = cam.normalize(flat)
-            else:
-                xn = (flat - cam.K[:2, 2]) / np.array([cam.fx, cam.fy])
-                if cam.K[0, 1] != 0.0:
-                    xn[:, 0] -= cam.K[0, 1] * xn[:, 1] / cam.fx
-            undist_flat = np.empty_like(xn)
-            undist_flat[:, 0] = xn[:, 0] * cam.fx + xn[:, 1] * cam.K[0, 1] + cam.cx
-            undist_flat[:, 1] = xn[:, 1] * cam.fy + cam.cy
-            undist = undist_flat.reshape(n, 4, 2)
-            bad = ~np.isfinite(undist).all(axis=(1, 2))  # outside the model's valid field
-            if bad.any():
-                undist = np.where(bad[:, None, None], corners, undist)
-                self.stats.undistort_failed += int(bad.sum())
+            xn, undist, bad = undistort_corners(cam, corners)
+            self.stats.undistort_failed += int(bad.sum())
             if cfg.poses:
                 sized = (sizes > 0.0) & ~bad
-                if sized.any():
-                    poses_ok, pose_out = self._poses(xn.reshape(n, 4, 2), undist, sizes, sized, cam)
+                res = tag_poses(
+                    xn,
+                    undist,
+                    sizes,
+                    sized,
+                    cam.K,
+                    refine_iters=cfg.refine_iters,
+                    ambiguity_floor_px=cfg.ambiguity_floor_px,
+                )
+                poses = res.poses
+                self.stats.pose_failed += res.failed
         # --- the message ---------------------------------------------------------------
         ids_l = raw.ids.tolist()
         ham_l = raw.hamming.tolist()
@@ -694,8 +462,9 @@ class DetectorCore:
             }
             if size_l[i] > 0.0:
                 tag["size_m"] = size_l[i]
-            if poses_ok[i]:
-                tag["poses"], tag["ambiguity_ratio"] = pose_out[i]
+            entry = poses[i]
+            if entry is not None:
+                tag["poses"], tag["ambiguity_ratio"] = entry
             tags.append(tag)
         self.stats.frames += 1
         self.stats.tags += n
@@ -719,63 +488,3 @@ class DetectorCore:
             msg["frame_seq"] = int(frame_seq)
         msg["detector_ms"] = (time.perf_counter() - t0) * 1e3
         return msg
-
-    def _poses(
-        self,
-        xn: F64,
-        undist: F64,
-        sizes: F64,
-        sized: NDArray[np.bool_],
-        cam: CameraModel,
-    ) -> tuple[NDArray[np.bool_], dict[int, tuple[list[dict[str, Any]], float]]]:
-        """Both IPPE poses (best first) of the sized tags; index -> (poses, ambiguity_ratio)."""
-        idx = np.flatnonzero(sized)
-        every = len(idx) == len(sized)
-        R, t, ok = ippe_square(xn if every else xn[idx])
-        obs = undist if every else undist[idx]
-        mm = len(idx)
-        with np.errstate(all="ignore"):
-            if not ok.all():  # degenerate quads: any finite start, dropped below
-                R = np.where(ok[:, None, None, None], R, np.eye(3))
-                t = np.where(ok[:, None, None], t, np.array([0.0, 0.0, 1.0]))
-            # both solutions of every tag as one batch of 2M poses, refined as tags of half-size 1
-            # (the projection of a tag of half-size h at t equals that of a unit tag at t / h)
-            try:
-                Rr, tr, err = refine_poses(
-                    R.reshape(-1, 3, 3),
-                    t.reshape(-1, 3),
-                    _UNIT3,
-                    np.repeat(obs, 2, axis=0),
-                    cam.K,
-                    self.config.refine_iters,
-                )
-            except np.linalg.LinAlgError:  # a singular normal matrix: no poses this frame, corners still out
-                self.stats.pose_failed += mm
-                return np.zeros(len(sized), dtype=bool), {}
-            q_l = rot_to_quat_batch(Rr).reshape(mm, 2, 4).tolist()
-        t = tr.reshape(mm, 2, 3) * (sizes[idx] / 2.0)[:, None, None]
-        err = err.reshape(mm, 2)
-        ok &= (t[:, :, 2] > 0.0).all(axis=1) & np.isfinite(err).all(axis=1)
-        t_l = t.tolist()
-        e_l = err.tolist()
-        floor = self.config.ambiguity_floor_px
-        out_ok = np.zeros(len(sized), dtype=bool)
-        out: dict[int, tuple[list[dict[str, Any]], float]] = {}
-        ok_l = ok.tolist()
-        for j, i in enumerate(idx.tolist()):
-            if not ok_l[j]:
-                self.stats.pose_failed += 1
-                continue
-            e0, e1 = e_l[j]
-            b, a = (1, 0) if e1 < e0 else (0, 1)  # best first
-            eb, ea = e_l[j][b], e_l[j][a]
-            fb, fa = max(eb, floor), max(ea, floor)
-            out[i] = (
-                [
-                    {"p": t_l[j][b], "q": q_l[j][b], "reproj_err_px": eb},
-                    {"p": t_l[j][a], "q": q_l[j][a], "reproj_err_px": ea},
-                ],
-                fb / fa if fa > 0.0 else 1.0,
-            )
-            out_ok[i] = True
-        return out_ok, out

@@ -39,12 +39,12 @@ from services.estimator.core import (
     rot_to_quat1,
     vision_pose,
 )
-from services.estimator.detections import ippe_square
 from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
 from tagvio.camera_model import CameraModel
 from tagvio.geometry import invert
 from tagvio.tagmap import TagMap
+from tagvio.tagpose import corner_poses
 
 F64 = NDArray[np.float64]
 NAME = "multitag"
@@ -410,7 +410,7 @@ class MultiTagEstimator:
             if not t.get("poses") and e is not None and t.get("corners_undist_px") is not None:
                 t = {
                     **t,
-                    "poses": ippe_square(np.asarray(t["corners_undist_px"]), e[0], self.camera.K),
+                    "poses": corner_poses(self.camera, np.asarray(t["corners_undist_px"]), e[0]),
                     "size_m": e[0],
                 }
             new_tags.append(t)

@@ -15,15 +15,14 @@ from services.detector.core import (
     DetectorStats,
     FrameError,
     frame_to_gray,
-    ippe_square,
-    rot_to_quat_batch,
 )
 from services.detector.synthetic import PlacedTag, distort, render
 from tagvio import wire
 from tagvio.camera_model import CameraModel
 from tagvio.errors import ConfigError
-from tagvio.geometry import quat_to_rot, rot_to_quat, rotation_angle, transform
+from tagvio.geometry import quat_to_rot, rot_to_quat, rot_to_quat_batch, rotation_angle, transform
 from tagvio.tagmap import Tag, build_map, tag_corners_local
+from tagvio.tagpose import ippe_square
 
 FAM = "tagStandard41h12"
 K = np.array([[600.0, 0.0, 360.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
