@@ -15,17 +15,18 @@ ENV PYTHONUNBUFFERED=1 \
 WORKDIR /app
 # dependencies first (cached layer), then the code
 COPY pyproject.toml README.md ./
-RUN mkdir -p tagvio services \
-    && touch tagvio/__init__.py services/__init__.py \
+RUN mkdir -p tagvio services apps \
+    && touch tagvio/__init__.py services/__init__.py apps/__init__.py \
     && pip install . \
     && pip uninstall -y tagvio
 COPY tagvio/ tagvio/
 COPY services/ services/
+COPY apps/ apps/
 COPY configs/ configs/
 COPY schemas/ schemas/
 # bytecode compiled at build time: /app is root's and the services run as tagvio, so Python
 # could not write it and would compile every module again at each (re)start (~0.1-0.2 s)
-RUN pip install --no-deps -e . && python -m compileall -q tagvio services && tagvio --version
+RUN pip install --no-deps -e . && python -m compileall -q tagvio services apps && tagvio --version
 
 # run as an unprivileged user; /app/runs is where recordings and .rrd files go (a volume)
 RUN useradd --create-home --uid 1000 tagvio && mkdir -p /app/runs && chown tagvio /app/runs

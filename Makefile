@@ -17,8 +17,8 @@ $(STAMP): pyproject.toml
 	@touch $(STAMP)
 
 lint: $(STAMP)
-	$(BIN)/ruff check tagvio services tests bench
-	$(BIN)/ruff format --check tagvio services tests bench
+	$(BIN)/ruff check tagvio services apps tests bench
+	$(BIN)/ruff format --check tagvio services apps tests bench
 
 typecheck: $(STAMP)
 	$(BIN)/mypy

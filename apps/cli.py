@@ -7,54 +7,27 @@ command whose module is not built yet says so and exits 2. Errors from the core
 
 from __future__ import annotations
 
-import importlib
-import logging
-import os
 import sys
 from collections.abc import Sequence
-from types import ModuleType
 
+from apps.runner import import_built
 from tagvio import __version__
 from tagvio.errors import TagvioError
+from tagvio.logs import setup_logging
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("tagvio.runner", "run one service: tagvio run SERVICE [--config F] [options]"),
-    "up": ("tagvio.up", "start a stack of services as processes (tagvio up --profile sim)"),
-    "demo": ("tagvio.demo", "fly the simulated square through the live stack and print the report"),
+    "run": ("apps.runner", "run one service: tagvio run SERVICE [--config F] [options]"),
+    "up": ("apps.up", "start a stack of services as processes (tagvio up --profile sim)"),
+    "demo": ("apps.demo", "fly the simulated square through the live stack and print the report"),
     "mapgen": ("tagvio.mapgen", "generate a seed-layout tag map: map.yaml + printable map.png/.pdf"),
-    "map": ("tagvio.mapcli", "inspect or convert maps: tagvio map info|convert"),
-    "render": ("tagvio.render_cli", "render what a camera at a pose sees of a map"),
+    "map": ("apps.mapcli", "inspect or convert maps: tagvio map info|convert"),
+    "render": ("apps.render_cli", "render what a camera at a pose sees of a map"),
     "detect": ("services.detector.cli", "detect AprilTags in images, print JSON"),
     "estimate": ("services.estimator.cli", "re-estimate poses from recorded detections (CSV/MCAP)"),
-    "experiment": ("tagvio.experiment", "run a closed-loop simulated flight and analyse it"),
+    "experiment": ("apps.experiment", "run a closed-loop simulated flight and analyse it"),
     "replay": ("services.recorder.replay", "republish an MCAP recording"),
-    "certs": ("tagvio.certs", "create TLS certificates for the Zenoh profiles"),
+    "certs": ("apps.certs", "create TLS certificates for the Zenoh profiles"),
 }
-
-SERVICES: tuple[str, ...] = (
-    "router",
-    "camera",
-    "detector",
-    "estimator",
-    "px4bridge",
-    "viz",
-    "sim",
-    "offboard",
-    "recorder",
-)
-
-
-def import_built(module_name: str) -> ModuleType | None:
-    """Import a command or service module; None when that module itself is not built yet.
-
-    A missing dependency *inside* a built module still raises: it is a bug, not a plan.
-    """
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as err:
-        if err.name and module_name.startswith(err.name):
-            return None
-        raise
 
 
 def _usage() -> str:
@@ -68,15 +41,6 @@ def _usage() -> str:
     lines += [f"  {name:<{width}}  {desc}" for name, (_, desc) in COMMANDS.items()]
     lines += ["", "tagvio COMMAND --help for the options of one command."]
     return "\n".join(lines)
-
-
-def setup_logging() -> None:
-    """Log lines as '<time> <level> <logger>: message' on stderr (TAGVIO_LOG sets the level)."""
-    logging.basicConfig(
-        level=os.environ.get("TAGVIO_LOG", "INFO").upper(),
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

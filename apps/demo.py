@@ -4,7 +4,7 @@
    autopilot, synthetic camera, detector, estimator, px4bridge, offboard flying the
    scenario's trajectory, the recorder writing ``recording.mcap`` and viz saving ``viz.rrd``,
    all into ``runs/demo-<time>/``; it ends by itself when offboard has finished (exit 0).
-2. ``tagvio.analysis.report_from_recording(recording, out, scenario)`` writes metrics.json,
+2. ``apps.analysis.report_from_recording(recording, out, scenario)`` writes metrics.json,
    report.md and plots/ next to the recording.
 3. It prints where the report and the .rrd are.
 
@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from apps.up import REPO, STACK_DIR, ServiceSpec, Stack, Supervisor, load_stack, service_exists
 from tagvio.config import read_yaml
-from tagvio.up import REPO, STACK_DIR, ServiceSpec, Stack, Supervisor, load_stack, service_exists
 
 DEFAULT_SCENARIO = REPO / "configs" / "scenarios" / "qr01-square.yaml"
 _INTRINSICS = frozenset({"width", "height", "fx", "fy", "cx", "cy", "dist", "model", "name"})
@@ -77,17 +77,17 @@ def _write_camera_info(model: Any, path: Path) -> None:
 def scenario_overrides(scenario_path: Path, out: Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """Per-service config overrides that make the live stack fly the scenario.
 
-    Uses the experiment's scenario loader (tagvio.experiment.scenario) so that the live
+    Uses the experiment's scenario loader (apps.experiment.scenario) so that the live
     demo and ``tagvio experiment`` read a scenario the same way: vehicle (with its
     overrides), seed, launch spot and heading, map, camera intrinsics and image effects,
     estimator, trajectory and the scenario's per-service sections. Keys a service's Config
     does not have are left out and listed in the second return value.
     """
-    from tagvio.experiment.scenario import load_scenario, resolve_path
+    from apps.experiment.scenario import load_scenario, resolve_path
 
     scn = load_scenario(scenario_path)
     params = scn.trajectory_params()
-    traj = importlib.import_module("services.offboard.trajectory").Trajectory(params)
+    traj = importlib.import_module("tagvio.trajectory").Trajectory(params)
     start = scn.launch or (float(traj.waypoints[0][0]), float(traj.waypoints[0][1]))
     vehicle = scn.vehicle_file(out)
     cam_info = out / "camera_info.yaml"
@@ -148,10 +148,10 @@ def report(out_dir: Path, scenario: Path | None) -> tuple[Path | None, list[str]
         missing.append(f"no recording at {rec} (recorder not built or recorded nothing)")
         return None, missing
     try:
-        analysis: Any = importlib.import_module("tagvio.analysis")
+        analysis: Any = importlib.import_module("apps.analysis")
         fn = analysis.report_from_recording
     except (ModuleNotFoundError, AttributeError):
-        missing.append("tagvio.analysis.report_from_recording is not built yet: no report")
+        missing.append("apps.analysis.report_from_recording is not built yet: no report")
         return None, missing
     metrics = fn(rec, out_dir, scenario)
     rep = out_dir / "report.md"

@@ -7,10 +7,35 @@ Each service is a package ``services/<name>/`` whose ``service.py`` has ``main(a
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 
-from tagvio.cli import SERVICES, import_built
+SERVICES: tuple[str, ...] = (
+    "router",
+    "camera",
+    "detector",
+    "estimator",
+    "px4bridge",
+    "viz",
+    "sim",
+    "offboard",
+    "recorder",
+)
+
+
+def import_built(module_name: str) -> ModuleType | None:
+    """Import a command or service module; None when that module itself is not built yet.
+
+    A missing dependency *inside* a built module still raises: it is a bug, not a plan.
+    """
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as err:
+        if err.name and module_name.startswith(err.name):
+            return None
+        raise
 
 
 def _router(argv: Sequence[str]) -> int:

@@ -5,7 +5,7 @@ Zenoh router (if this machine hosts it) and an optional ``until`` condition. ``t
 
 1. starts the router (``tagvio run router --listen EP [--config F]``) and waits for its port,
    or uses the one already listening there;
-2. starts every service as ``python -m tagvio.cli run SERVICE ARGS... [--vehicle V]`` in its
+2. starts every service as ``python -m apps.cli run SERVICE ARGS... [--vehicle V]`` in its
    own process group, with ``PYTHONUNBUFFERED=1``, ``TAGVIO_ZENOH_CONNECT`` set to the router
    and ``TAGVIO_ZENOH_CONFIG`` set to the entry's Zenoh profile if it has one;
 3. prefixes each child's output lines with its name (``camera   | ...``);
@@ -291,10 +291,10 @@ def load_stack(
 
 
 def build_argv(spec: ServiceSpec, python: str = sys.executable) -> list[str]:
-    """The command line of one service: ``python -m tagvio.cli run SERVICE ARGS [--vehicle V]``."""
+    """The command line of one service: ``python -m apps.cli run SERVICE ARGS [--vehicle V]``."""
     if spec.command:
         return list(spec.command)
-    argv = [python, "-m", "tagvio.cli", "run", spec.service, *spec.args]
+    argv = [python, "-m", "apps.cli", "run", spec.service, *spec.args]
     if spec.vehicle is not None and spec.service != "router":
         argv += ["--vehicle", spec.vehicle]
     return argv

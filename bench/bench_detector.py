@@ -160,7 +160,7 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
         port = int(sk.getsockname()[1])
     ep = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "TAGVIO_ZENOH_CONNECT": ep, "PYTHONUNBUFFERED": "1", "TAGVIO_LOG": "WARNING"}
-    py = [sys.executable, "-m", "tagvio.cli", "run"]
+    py = [sys.executable, "-m", "apps.cli", "run"]
     router = subprocess.Popen([*py, "router", "--listen", ep], env=env, cwd=REPO, stderr=subprocess.DEVNULL)
     procs = [router]
     old = os.environ.get("TAGVIO_ZENOH_CONNECT")

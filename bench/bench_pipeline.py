@@ -333,7 +333,7 @@ class Stack:
             py += ["-m", "cProfile", "-o", str(self.profile_dir / f"{name}.prof")]
         log = open(self.workdir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
         self.procs[name] = subprocess.Popen(
-            [*py, "-m", "tagvio.cli", "run", *args], env=self.env, cwd=REPO, stdout=log, stderr=log
+            [*py, "-m", "apps.cli", "run", *args], env=self.env, cwd=REPO, stdout=log, stderr=log
         )
         log.close()
 

@@ -64,11 +64,9 @@ class Procs:
         self.procs: list[subprocess.Popen[bytes]] = []
 
     def start(self, *args: str, env: dict[str, str] | None = None, **kw: object) -> subprocess.Popen[bytes]:
-        """Start ``python -m tagvio.cli ARGS...`` (or a full argv if args[0] ends in .py)."""
+        """Start ``python -m apps.cli ARGS...`` (or a full argv if args[0] ends in .py)."""
         argv = (
-            [sys.executable, *args]
-            if args[0].endswith(".py")
-            else [sys.executable, "-m", "tagvio.cli", *args]
+            [sys.executable, *args] if args[0].endswith(".py") else [sys.executable, "-m", "apps.cli", *args]
         )
         p = subprocess.Popen(
             argv,
@@ -139,7 +137,7 @@ def private_router() -> Iterator[str]:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     p = subprocess.Popen(
-        [sys.executable, "-m", "tagvio.cli", "run", "router", "--listen", endpoint],
+        [sys.executable, "-m", "apps.cli", "run", "router", "--listen", endpoint],
         env={**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint},
         cwd=REPO,
         stdout=subprocess.DEVNULL,

@@ -28,12 +28,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from apps.experiment.scenario import REPO, Scenario, load_scenario
 from tagvio.errors import ConfigError
-from tagvio.experiment.scenario import REPO, Scenario, load_scenario
 
 __all__ = ["MATRIX_ESTIMATORS", "THESIS_SCENARIOS", "main", "run_one"]
 
-log = logging.getLogger("tagvio.experiment")
+log = logging.getLogger("apps.experiment")
 
 MATRIX_ESTIMATORS = ("jbo", "jbo+fir", "euc", "euc+fir", "iqr", "iqr+fir", "multitag")
 THESIS_SCENARIOS = tuple(
@@ -84,12 +84,12 @@ def run_one(
 ) -> dict[str, Any]:
     """Fly one scenario (lockstep or live) into ``out``; return its metrics."""
     if live:
-        from tagvio.experiment.live import run_live
+        from apps.experiment.live import run_live
 
         return run_live(scn, out, rrd=rrd, record_images=record_images)
     if scn.faults:
         raise ConfigError(f"{scn.path}: faults kill processes: run it with --live (lockstep has none)")
-    from tagvio.experiment.lockstep import run_lockstep
+    from apps.experiment.lockstep import run_lockstep
 
     res = run_lockstep(scn, out, rrd=rrd, record_images=record_images, progress=progress)
     log.info(
@@ -122,7 +122,7 @@ def _matrix_job(args: tuple[str, str, int | None, str, bool]) -> dict[str, Any]:
 
 def with_extra(metrics: dict[str, Any], run_dir: Path) -> dict[str, Any]:
     """Metrics plus ``extra`` (extra.json, or computed from the run's recording) for the tables."""
-    from tagvio import analysis
+    from apps import analysis
 
     f = run_dir / "extra.json"
     if f.exists():
@@ -136,7 +136,7 @@ def with_extra(metrics: dict[str, Any], run_dir: Path) -> dict[str, Any]:
 
 def write_matrix(out: Path, results: Sequence[dict[str, Any]]) -> str:
     """matrix.json and matrix.md of some results; returns the markdown."""
-    from tagvio.analysis import matrix_table
+    from apps.analysis import matrix_table
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "matrix.json").write_text(json.dumps(list(results), indent=2) + "\n")
@@ -199,7 +199,7 @@ def main(argv: Sequence[str]) -> int:
     if a.seed is not None:
         scn = scn.with_(seed=a.seed)
     if a.replay:
-        from tagvio.experiment.live import run_replay
+        from apps.experiment.live import run_replay
 
         metrics = run_replay(scn, a.replay, out, rate=a.rate)
         print(json.dumps({"vo": metrics["vo"], "availability": metrics["availability"]}))

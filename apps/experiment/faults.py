@@ -126,7 +126,7 @@ def _err_max(
 def outcomes(
     rec: Mapping[str, list[tuple[int, dict[str, Any]]]], events: Sequence[Mapping[str, Any]]
 ) -> list[dict[str, Any]]:
-    """What each fault did, from a flight's recording (``tagvio.analysis.load_recording``).
+    """What each fault did, from a flight's recording (``apps.analysis.load_recording``).
 
     Per event: ``vo_gap_s`` (last valid VisionPose captured before the kill to the first one
     captured after it; about 0 when px4bridge is killed: the estimator goes on, the poses

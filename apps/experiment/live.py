@@ -1,6 +1,6 @@
 """Live flights: the real services as processes over Zenoh and MAVLink, in real time.
 
-``run_live`` starts, in this order, each as ``python -m tagvio.cli run SERVICE ...`` with its
+``run_live`` starts, in this order, each as ``python -m apps.cli run SERVICE ...`` with its
 output in ``DIR/logs/<service>.log``:
 
 1. a private Zenoh router on a free loopback port (``TAGVIO_ZENOH_CONNECT`` points every
@@ -13,7 +13,7 @@ output in ``DIR/logs/<service>.log``:
 
 After the offboard service exits (and a few seconds for the landing and disarm) every
 process gets SIGTERM (the recorder last, so the file is complete) and the recording is
-analysed with ``tagvio.analysis.report_from_recording`` into the same files a lockstep run
+analysed with ``apps.analysis.report_from_recording`` into the same files a lockstep run
 writes. Real time here means the flight takes the trajectory's duration plus ~15 s.
 """
 
@@ -33,11 +33,11 @@ from typing import IO, Any
 
 import yaml
 
-from tagvio.experiment.faults import Injector, describe, outcomes
-from tagvio.experiment.scenario import REPO, Scenario
+from apps.experiment.faults import Injector, describe, outcomes
+from apps.experiment.scenario import REPO, Scenario
 from tagvio.ports import free_tcp_port, free_udp_port, wait_tcp_port
 
-log = logging.getLogger("tagvio.experiment.live")
+log = logging.getLogger("apps.experiment.live")
 
 TAIL_S = 6.0
 SERVICES_BEFORE_OFFBOARD = ("sim", "camera", "detector", "estimator-main", "px4bridge", "recorder")
@@ -68,7 +68,7 @@ class _Procs:
     def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
         f = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop_all
         p = subprocess.Popen(
-            [sys.executable, "-m", "tagvio.cli", *args],
+            [sys.executable, "-m", "apps.cli", *args],
             env=self.env,
             cwd=REPO,
             stdout=f,
@@ -129,7 +129,7 @@ def _camera_info_file(scn: Scenario, out: Path) -> Path:
 
 
 def _trajectory_file(scn: Scenario, out: Path) -> Path:
-    from tagvio.experiment.scenario import resolve_path
+    from apps.experiment.scenario import resolve_path
 
     if isinstance(scn.trajectory, str):
         return resolve_path(scn.trajectory, scn.path).resolve()
@@ -142,14 +142,14 @@ def run_live(
     scn: Scenario, out_dir: str | Path, *, rrd: bool = False, record_images: bool = False
 ) -> dict[str, Any]:
     """Fly the scenario with the real processes; analyse the recording; return the metrics."""
+    from apps.analysis import load_recording, report_from_recording
     from tagvio import keys
-    from tagvio.analysis import load_recording, report_from_recording
     from tagvio.bus import Bus, BusProfile
 
     out = Path(out_dir).resolve()
     (out / "logs").mkdir(parents=True, exist_ok=True)
     traj = scn.trajectory_params()
-    from services.offboard.trajectory import Trajectory
+    from tagvio.trajectory import Trajectory
 
     duration = Trajectory(traj).duration
     vehicle_file = scn.vehicle_file(out)
@@ -279,8 +279,8 @@ def run_live(
 
 
 def _rrd_from_recording(scn: Scenario, out: Path, vehicle_file: str) -> None:
+    from apps.analysis import load_recording
     from services.viz.core import write_rrd
-    from tagvio.analysis import load_recording
     from tagvio.tagmap import load_map
     from tagvio.vehicle import load_vehicle
 
@@ -307,8 +307,8 @@ def run_replay(
     the second estimator's on identical detections (the EKF and thesis metrics are those of
     the original flight, whose EKF fused the first estimator's poses).
     """
+    from apps.analysis import report_from_recording
     from tagvio import keys
-    from tagvio.analysis import report_from_recording
     from tagvio.bus import Bus, BusProfile
 
     out = Path(out_dir).resolve()

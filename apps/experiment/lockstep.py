@@ -29,11 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from apps.experiment.scenario import Scenario
 from tagvio import keys, wire
 from tagvio.clock import SimClock
-from tagvio.experiment.scenario import Scenario
 
-log = logging.getLogger("tagvio.experiment")
+log = logging.getLogger("apps.experiment")
 
 START_NS = 1_767_225_600_000_000_000  # 2026-01-01T00:00:00Z: a fixed epoch keeps runs identical
 TAIL_S = 4.0  # simulated seconds after the trajectory's end (landing, disarm)
@@ -107,22 +107,22 @@ def run_lockstep(
     progress: bool = False,
 ) -> LockstepResult:
     """Fly the scenario in lockstep; write metrics.json, report.md, plots/, recording.mcap (+ viz.rrd)."""
+    from apps import analysis
     from services.detector.config import Config as DetectorConfig
     from services.detector.core import DetectorCore
     from services.estimator.factory import make_estimator
     from services.offboard.core import OffboardCore
-    from services.offboard.trajectory import Trajectory
     from services.px4bridge.config import Config as BridgeConfig
     from services.px4bridge.core import BridgeCore
     from services.recorder.mcapio import McapRecorder
     from services.sim.autopilot import Autopilot
     from services.sim.config import Config as SimConfig
     from services.sim.mavlink_endpoint import MavlinkEndpoint
-    from tagvio import analysis
     from tagvio.config import load_config
     from tagvio.geometry import quat_to_rot, transform_from_pq
     from tagvio.render import Renderer
     from tagvio.tagmap import load_map
+    from tagvio.trajectory import Trajectory
     from tagvio.vehicle import load_vehicle
 
     out = Path(out_dir)

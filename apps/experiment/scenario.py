@@ -39,9 +39,12 @@ from typing import Any
 
 import yaml
 
-from tagvio.config import read_yaml
+from apps.experiment.faults import Fault, parse_faults
+from tagvio.camera_model import CameraModel
+from tagvio.config import load_config, read_yaml
 from tagvio.errors import ConfigError
-from tagvio.experiment.faults import Fault, parse_faults
+from tagvio.render import Effects
+from tagvio.trajectory import TrajectoryParams, load_trajectory
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -156,10 +159,8 @@ class Scenario:
         """A copy with some fields replaced (estimator, seed)."""
         return dataclasses.replace(self, **changes)
 
-    def camera_model(self) -> Any:
-        """The tagvio.camera_model.CameraModel of the camera block."""
-        from tagvio.camera_model import CameraModel
-
+    def camera_model(self) -> CameraModel:
+        """The camera model of the camera block."""
         c = self.camera
         return CameraModel.simple(
             int(c["width"]),
@@ -173,10 +174,8 @@ class Scenario:
             name=str(c.get("name", "down")),
         )
 
-    def effects(self) -> Any:
+    def effects(self) -> Effects:
         """The renderer's Effects of the camera block."""
-        from tagvio.render import Effects
-
         names = {f.name for f in dataclasses.fields(Effects)}
         kw = {k: v for k, v in self.camera.items() if k not in _CAMERA_INTRINSICS}
         unknown = sorted(set(kw) - names)
@@ -184,11 +183,8 @@ class Scenario:
             raise ConfigError(f"{self.path}: camera: unknown key(s) {unknown}; effects are {sorted(names)}")
         return Effects(**kw)
 
-    def trajectory_params(self) -> Any:
-        """services.offboard.trajectory.TrajectoryParams of the trajectory entry."""
-        from services.offboard.trajectory import TrajectoryParams, load_trajectory
-        from tagvio.config import load_config
-
+    def trajectory_params(self) -> TrajectoryParams:
+        """The trajectory entry's parameters (a file in the seed format, or inline keys)."""
         if isinstance(self.trajectory, str):
             return load_trajectory(resolve_path(self.trajectory, self.path))
         return load_config(TrajectoryParams, None, overrides=self.trajectory, ignore=frozenset({"debug"}))

@@ -1,6 +1,6 @@
 # qr01-hover with faults (live runs only: `tagvio experiment ... --live`): while the vehicle
 # hovers at 1.1 m, kill -9 the detector and, later, px4bridge; each restarted 0.5 s later.
-# The report and faults.json say what each did (tagvio/experiment/faults.py): its first output
+# The report and faults.json say what each did (apps/experiment/faults.py): its first output
 # after the restart, how long poses were gone, the autopilot's error against truth around it.
 # Hover at 1.1 m from 6.6 s to 15.3 s after the offboard start (Trest 8 s), so both faults
 # and the 3 s after each restart fall in the hover, before the landing.

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from services.offboard.trajectory import Sample, Trajectory
 from tagvio.clock import Clock
+from tagvio.trajectory import Sample, Trajectory
 from tagvio.wire import header
 
 SCHEMA = "tagvio.Setpoint/1"

@@ -11,10 +11,10 @@ from collections.abc import Sequence
 
 from services.offboard.config import Config
 from services.offboard.core import OffboardCore
-from services.offboard.trajectory import Trajectory, load_trajectory
 from tagvio import keys
 from tagvio.clock import WallClock
 from tagvio.config import load_config, parse_overrides
+from tagvio.trajectory import Trajectory, load_trajectory
 
 log = logging.getLogger("tagvio.offboard")
 

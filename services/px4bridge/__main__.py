@@ -3,7 +3,7 @@
 import sys
 
 from services.px4bridge.service import main
-from tagvio.cli import setup_logging
+from tagvio.logs import setup_logging
 
 setup_logging()
 sys.exit(main(sys.argv[1:]))

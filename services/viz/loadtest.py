@@ -216,7 +216,7 @@ def main(argv: Sequence[str]) -> int:
     proc = None
     if a.start_viz:
         a.out.mkdir(parents=True, exist_ok=True)
-        argv_viz = [sys.executable, "-m", "tagvio.cli", "run", "viz", "--vehicle", a.vehicle, "--rrd"]
+        argv_viz = [sys.executable, "-m", "apps.cli", "run", "viz", "--vehicle", a.vehicle, "--rrd"]
         argv_viz += [str(a.out / "viz.rrd"), "--map", str(REPO / "configs/maps/seed-737.yaml")]
         proc = subprocess.Popen(argv_viz, cwd=REPO, env=dict(os.environ), stderr=open(a.out / "viz.log", "w"))  # noqa: SIM115
         time.sleep(4.0)

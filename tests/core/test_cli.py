@@ -7,12 +7,13 @@ import sys
 
 import pytest
 
-from tagvio import __version__, cli
+from apps import cli
+from tagvio import __version__
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "tagvio.cli", *args], capture_output=True, text=True, check=False
+        [sys.executable, "-m", "apps.cli", *args], capture_output=True, text=True, check=False
     )
 
 

@@ -33,7 +33,7 @@ def test_mapgen_png_detects_every_tag_within_1mm(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "tagvio.cli",
+            "apps.cli",
             "mapgen",
             "--width",
             "2.92",
@@ -69,7 +69,7 @@ def test_mapgen_bad_size_is_one_line_error(tmp_path: Path) -> None:
         [
             sys.executable,
             "-m",
-            "tagvio.cli",
+            "apps.cli",
             "mapgen",
             "--width",
             "0.01",

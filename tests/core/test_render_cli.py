@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 from conftest import REPO
 
+from apps.render_cli import main
 from tagvio.camera_model import load_camera
 from tagvio.geometry import transform_from_pq
 from tagvio.render import Effects, Renderer
-from tagvio.render_cli import main
 from tagvio.tagmap import load_map
 
 MAP = str(REPO / "configs" / "maps" / "seed-737.yaml")

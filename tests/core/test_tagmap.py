@@ -172,7 +172,7 @@ def test_unreadable_files(tmp_path: Path) -> None:
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "tagvio.cli", *args], capture_output=True, text=True, check=False
+        [sys.executable, "-m", "apps.cli", *args], capture_output=True, text=True, check=False
     )
 
 

@@ -85,10 +85,10 @@ class LineProcess:
 
 
 class UpProcess(LineProcess):
-    """``python -m tagvio.cli up ARGS``."""
+    """``python -m apps.cli up ARGS``."""
 
     def __init__(self, *args: str, env: dict[str, str] | None = None, prefix: tuple[str, ...] = ()) -> None:
-        super().__init__([*prefix, sys.executable, "-m", "tagvio.cli", "up", *args], env=env)
+        super().__init__([*prefix, sys.executable, "-m", "apps.cli", "up", *args], env=env)
 
 
 def pid_alive(pid: int) -> bool:

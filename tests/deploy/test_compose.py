@@ -23,8 +23,8 @@ import pytest
 import yaml
 from conftest import DATA, REPO, free_udp_port
 
-from tagvio.cli import SERVICES
-from tagvio.up import load_stack, service_exists
+from apps.runner import SERVICES
+from apps.up import load_stack, service_exists
 
 COMPOSE = REPO / "compose.yaml"
 
@@ -91,7 +91,7 @@ def test_dockerfile_copies_what_exists_and_runs_tagvio() -> None:
 
 def _local_argv(cmd: list[str], out: Path, udp: dict[str, int]) -> list[str]:
     """A container command as a local process: hosts -> 127.0.0.1, ports -> free ones, runs/ -> out."""
-    argv = [sys.executable, "-m", "tagvio.cli", *cmd[1:]]
+    argv = [sys.executable, "-m", "apps.cli", *cmd[1:]]
     res = []
     for a in argv:
         a = a.replace("runs/compose", str(out))

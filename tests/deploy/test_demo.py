@@ -12,10 +12,10 @@ import pytest
 import yaml
 from conftest import REPO
 
+from apps.demo import apply_overrides, scenario_overrides
+from apps.up import load_stack
 from tagvio.camera_model import load_camera
 from tagvio.config import load_config
-from tagvio.demo import apply_overrides, scenario_overrides
-from tagvio.up import load_stack
 
 SCENARIOS = sorted((REPO / "configs" / "scenarios").glob("*.yaml"))
 
@@ -51,7 +51,7 @@ def test_demo_says_what_is_missing_instead_of_faking(tmp_path: Path) -> None:
     Result: exit 1, and it names the missing recording and .rrd; no report file appears.
     """
     r = subprocess.run(
-        [sys.executable, "-m", "tagvio.cli", "demo", "--report-only", str(tmp_path)],
+        [sys.executable, "-m", "apps.cli", "demo", "--report-only", str(tmp_path)],
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert r.returncode == 1, r.stdout + r.stderr
@@ -65,7 +65,7 @@ def _truth(t_ns: int, z: float, armed: bool, lag_ns: int = 0) -> tuple[int, dict
 
 def test_flight_check_tells_a_flight_from_a_vehicle_that_stayed_down() -> None:
     """Result: armed + 0.8 m up is a flight; never armed with a lagging sim names both facts."""
-    from tagvio.demo import flight_check
+    from apps.demo import flight_check
 
     flew = {"tagvio/uav0/sim/truth": [_truth(i * 10**8, -0.8 * min(1, i / 20), True) for i in range(50)]}
     assert flight_check(flew) == []

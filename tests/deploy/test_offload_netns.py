@@ -30,7 +30,7 @@ import yaml
 from conftest import REPO
 from deploy_helpers import UpProcess
 
-from tagvio.certs import make_bundle
+from apps.certs import make_bundle
 
 pytestmark = [pytest.mark.slow, pytest.mark.netns]
 MAP = "configs/maps/seed-737.yaml"
@@ -155,13 +155,13 @@ def test_detection_offloaded_to_ground_raw_vs_jpeg(netns: Netns, tmp_path: Path)
     frame_dir = tmp_path / "frames"
     frame_dir.mkdir()
     r = subprocess.run(
-        [sys.executable, "-m", "tagvio.cli", "render", "--map", MAP, "--camera", "configs/cameras/default.yaml"]
+        [sys.executable, "-m", "apps.cli", "render", "--map", MAP, "--camera", "configs/cameras/default.yaml"]
         + ["--pose", "2.45,1.725,-0.8,1,0,0,0", "--out", str(frame_dir / "view.png")],
         cwd=REPO, capture_output=True, text=True,
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     expected = subprocess.run(
-        [sys.executable, "-m", "tagvio.cli", "detect", str(frame_dir / "view.png"), "--json"],
+        [sys.executable, "-m", "apps.cli", "detect", str(frame_dir / "view.png"), "--json"],
         cwd=REPO, capture_output=True, text=True, check=True,
     )  # fmt: skip
     expected_ids = sorted(d["id"] for d in json.loads(expected.stdout)[0]["detections"])
@@ -248,7 +248,7 @@ def test_detection_offloaded_to_ground_raw_vs_jpeg(netns: Netns, tmp_path: Path)
 
 
 def _stack_args(sets: dict[str, dict], svc: str) -> list[str]:
-    from tagvio.demo import _value
+    from apps.demo import _value
 
     return [x for k, v in sets.get(svc, {}).items() for x in ("--set", f"{k}={_value(v)}")]
 
@@ -264,7 +264,7 @@ def test_simulated_flight_with_detection_offloaded(netns: Netns, tmp_path: Path)
     lag is printed; on an overloaded machine the poses are stale at px4bridge and the
     vehicle cannot arm, which is then reported as a skip with the numbers).
     """
-    from tagvio.demo import scenario_overrides
+    from apps.demo import scenario_overrides
 
     ns = netns
     router_ep = f"tls/{ns.ground_ip}:7447"

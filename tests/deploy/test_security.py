@@ -18,7 +18,7 @@ import pytest
 from conftest import free_port
 from deploy_helpers import REPO
 
-from tagvio.certs import USERS, make_bundle
+from apps.certs import USERS, make_bundle
 
 CLIENT = REPO / "tests" / "deploy" / "zclient.py"
 V = "tagvio/uav0"
@@ -46,7 +46,7 @@ def secured(tmp_path: Path):
         tmp_path / "certs", router_endpoint=f"tls/localhost:{port}", listen=f"tls/127.0.0.1:{port}"
     )
     router = subprocess.Popen(
-        [sys.executable, "-m", "tagvio.cli", "run", "router", "--config", str(b.profiles["router"])],
+        [sys.executable, "-m", "apps.cli", "run", "router", "--config", str(b.profiles["router"])],
         cwd=REPO,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,

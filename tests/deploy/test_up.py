@@ -19,8 +19,8 @@ import yaml
 from conftest import free_port
 from deploy_helpers import REPO, TOY, UpProcess, pid_alive
 
+from apps.up import build_argv, load_stack, router_spec
 from tagvio.errors import ConfigError
-from tagvio.up import build_argv, load_stack, router_spec
 
 
 def toy(name: str, *extra: str) -> dict:
@@ -178,7 +178,7 @@ def test_up_until_setpoint_phase_with_real_offboard(tmp_path: Path) -> None:
 
 def test_shipped_stacks_load_and_build_tagvio_run_commands() -> None:
     """Result: every configs/stack/*.yaml loads and each entry is a ``tagvio run SERVICE`` line."""
-    from tagvio.cli import SERVICES
+    from apps.runner import SERVICES
 
     files = sorted((REPO / "configs" / "stack").glob("*.yaml"))
     assert {f.stem for f in files} >= {"sim", "onboard", "ground"}
@@ -186,7 +186,7 @@ def test_shipped_stacks_load_and_build_tagvio_run_commands() -> None:
         st = load_stack(f, vehicle="uav7")
         for spec in st.services:
             argv = build_argv(spec, "python")
-            assert argv[1:4] == ["-m", "tagvio.cli", "run"] and argv[4] in SERVICES, (f, argv)
+            assert argv[1:4] == ["-m", "apps.cli", "run"] and argv[4] in SERVICES, (f, argv)
             if spec.vehicle is not None:
                 assert argv[-2:] == ["--vehicle", "uav7"]
         r = router_spec(st)

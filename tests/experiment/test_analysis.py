@@ -8,11 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from apps import analysis
 from services.offboard.core import OffboardCore
-from services.offboard.trajectory import Trajectory, load_trajectory
-from tagvio import analysis, keys, wire
+from tagvio import keys, wire
 from tagvio.clock import SimClock
 from tagvio.geometry import quat_multiply
+from tagvio.trajectory import Trajectory, load_trajectory
 
 REPO = Path(__file__).resolve().parents[2]
 EXPECTED_KEYS = {

@@ -8,10 +8,11 @@ from pathlib import Path
 import pytest
 import yaml
 
+from apps import experiment
+from apps.experiment.scenario import load_scenario
 from services.recorder.mcapio import iter_recording
-from tagvio import experiment, keys
+from tagvio import keys
 from tagvio.errors import ConfigError
-from tagvio.experiment.scenario import load_scenario
 
 REPO = Path(__file__).resolve().parents[2]
 SHORT = {"test": 2, "MotionStart": 3.0, "Tmotion": 1.0, "Trest": 1.5, "StartingPoint": [2.45, 1.725, -0.8]}
@@ -138,7 +139,7 @@ def test_replay_into_another_estimator(short_flight: tuple[Path, Path], tmp_path
     assert m["frames"] == base["frames"]
     assert m["availability"] >= 0.8
     assert abs(m["vo"]["rmse_m"] - base["vo"]["rmse_m"]) < 0.02
-    from tagvio.analysis import load_recording
+    from apps.analysis import load_recording
 
     vo = load_recording(out / "recording.mcap")[keys.vo(name="main")]
     assert {msg["estimator"] for _, msg in vo} == {"multitag"}

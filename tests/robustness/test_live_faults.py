@@ -302,7 +302,7 @@ def test_kills_mid_flight(tmp_path: Path) -> None:
     position error against truth stays small through both faults (the EKF dead-reckons for
     about a second), and vision was really gone for the detector kill.
     """
-    from tagvio import experiment
+    from apps import experiment
 
     out = tmp_path / "flight"
     scenario = str(REPO / "configs" / "scenarios" / "qr01-hover-faults.yaml")

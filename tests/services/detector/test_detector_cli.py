@@ -103,7 +103,7 @@ def test_tagvio_detect_console_entry() -> None:
     """Through the tagvio command registry in a real process: strand-braid frame1 (BSD-2) -> id 123."""
     img = DATA / "strand-braid" / "frame1-tagStandard41h12.jpg"
     p = subprocess.run(
-        [sys.executable, "-m", "tagvio.cli", "detect", str(img), "--json"],
+        [sys.executable, "-m", "apps.cli", "detect", str(img), "--json"],
         cwd=REPO,
         capture_output=True,
         text=True,

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from services.offboard.core import OffboardCore
-from services.offboard.trajectory import Trajectory, TrajectoryParams, load_trajectory, quintic
 from tagvio import wire
 from tagvio.clock import SimClock
 from tagvio.errors import ConfigError
 from tagvio.tagmap import load_map
+from tagvio.trajectory import Trajectory, TrajectoryParams, load_trajectory, quintic
 
 REPO = Path(__file__).resolve().parents[3]
 TRAJ = REPO / "configs" / "trajectories"
