@@ -17,9 +17,7 @@ analyses an existing ``DIR/recording.mcap`` (e.g. after ``docker compose up``).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib
-import json
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -27,116 +25,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
-from apps.up import REPO, STACK_DIR, ServiceSpec, Stack, Supervisor, load_stack, service_exists
+from apps.experiment.scenario import load_scenario
+from apps.experiment.stackset import scenario_sets, set_args
+from apps.up import REPO, STACK_DIR, Stack, Supervisor, load_stack, service_exists
 from tagvio.config import read_yaml
 
 DEFAULT_SCENARIO = REPO / "configs" / "scenarios" / "qr01-square.yaml"
-_INTRINSICS = frozenset({"width", "height", "fx", "fy", "cx", "cy", "dist", "model", "name"})
-
-
-def _with_args(spec: ServiceSpec, extra: Sequence[str]) -> ServiceSpec:
-    return replace(spec, args=(*spec.args, *extra))
-
-
-def _value(v: Any) -> str:
-    """A --set value as YAML text (the services parse --set values as YAML)."""
-    if isinstance(v, str):
-        return v
-    return json.dumps(list(v) if isinstance(v, tuple) else v)
-
-
-def _config_fields(service: str) -> set[str] | None:
-    """Field names of ``services/<service>/config.py``'s Config (None when it cannot be read)."""
-    try:
-        mod = importlib.import_module(f"services.{service}.config")
-        return {f.name for f in dataclasses.fields(mod.Config)}
-    except (ImportError, AttributeError, TypeError):
-        return None
-
-
-def _write_camera_info(model: Any, path: Path) -> None:
-    """A ROS camera_info YAML of a CameraModel (what the camera service reads)."""
-    K = [float(x) for x in np.asarray(model.K, dtype=np.float64).reshape(-1)]
-    D = [float(x) for x in np.asarray(model.D, dtype=np.float64).reshape(-1)]
-    P = [K[0], K[1], K[2], 0.0, K[3], K[4], K[5], 0.0, K[6], K[7], K[8], 0.0]
-    doc = {
-        "image_width": int(model.width),
-        "image_height": int(model.height),
-        "camera_name": str(model.name),
-        "camera_matrix": {"rows": 3, "cols": 3, "data": K},
-        "distortion_model": str(model.model),
-        "distortion_coefficients": {"rows": 1, "cols": len(D), "data": D},
-        "rectification_matrix": {"rows": 3, "cols": 3, "data": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]},
-        "projection_matrix": {"rows": 3, "cols": 4, "data": P},
-    }
-    path.write_text("# written by tagvio demo from the scenario's camera block\n" + yaml.safe_dump(doc))
-
-
-def scenario_overrides(scenario_path: Path, out: Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
-    """Per-service config overrides that make the live stack fly the scenario.
-
-    Uses the experiment's scenario loader (apps.experiment.scenario) so that the live
-    demo and ``tagvio experiment`` read a scenario the same way: vehicle (with its
-    overrides), seed, launch spot and heading, map, camera intrinsics and image effects,
-    estimator, trajectory and the scenario's per-service sections. Keys a service's Config
-    does not have are left out and listed in the second return value.
-    """
-    from apps.experiment.scenario import load_scenario, resolve_path
-
-    scn = load_scenario(scenario_path)
-    params = scn.trajectory_params()
-    traj = importlib.import_module("tagvio.trajectory").Trajectory(params)
-    start = scn.launch or (float(traj.waypoints[0][0]), float(traj.waypoints[0][1]))
-    vehicle = scn.vehicle_file(out)
-    cam_info = out / "camera_info.yaml"
-    _write_camera_info(scn.camera_model(), cam_info)
-    if isinstance(scn.trajectory, str):
-        trajectory = str(resolve_path(scn.trajectory, scn.path))
-    else:
-        trajectory = str(out / "trajectory.yaml")
-        Path(trajectory).write_text(yaml.safe_dump(dict(scn.trajectory)))
-    m = str(scn.map_path)
-    want: dict[str, dict[str, Any]] = {
-        "sim": {
-            "vehicle": vehicle,
-            "seed": scn.seed,
-            "start_position": [float(start[0]), float(start[1]), 0.0],
-            "start_yaw_deg": float(np.degrees(params.yaw)),
-            **scn.sim,
-        },
-        "camera": {
-            # intrinsics travel in the camera_info file; the rest are image effects and the rate
-            **{k: v for k, v in scn.camera.items() if k not in _INTRINSICS},
-            "camera_info": str(cam_info),
-            "camera": str(scn.camera.get("name", "down")),
-            "map": m,
-            "vehicle": vehicle,
-            "seed": scn.seed,
-        },
-        "detector": {"map": m, **scn.detector},
-        "estimator": {"map": m, **({"estimator": scn.estimator} if isinstance(scn.estimator, str) else {})},
-        "px4bridge": dict(scn.px4bridge),
-        "offboard": {"trajectory": trajectory},
-        "viz": {"map_path": m},
-    }
-    dropped: list[str] = []
-    out_sets: dict[str, dict[str, Any]] = {}
-    for svc, kv in want.items():
-        fields = _config_fields(svc)
-        keep = {k: v for k, v in kv.items() if fields is None or k in fields}
-        dropped += [f"{svc}.{k}" for k in kv if k not in keep]
-        out_sets[svc] = keep
-    return out_sets, dropped
 
 
 def apply_overrides(stack: Stack, sets: dict[str, dict[str, Any]]) -> Stack:
     """The stack with ``--set key=value`` appended to each named service."""
-    out = []
-    for s in stack.services:
-        kv = sets.get(s.service, {})
-        out.append(_with_args(s, [x for k, v in kv.items() for x in ("--set", f"{k}={_value(v)}")]))
+    out = [replace(s, args=(*s.args, *set_args(sets.get(s.service, {})))) for s in stack.services]
     return replace(stack, services=tuple(out))
 
 
@@ -232,7 +132,7 @@ def main(argv: Sequence[str]) -> int:
         out.mkdir(parents=True, exist_ok=True)
         stack = load_stack(Path(a.stack).resolve(), out=str(out), router=a.router)
         if scen_path is not None:
-            sets, dropped = scenario_overrides(scen_path, out)
+            sets, dropped = scenario_sets(load_scenario(scen_path), out)
             stack = apply_overrides(stack, sets)
             if dropped:
                 print(

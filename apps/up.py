@@ -97,6 +97,7 @@ class ServiceSpec:
     stop_timeout_s: float = 5.0
     max_restarts: int = 20
     command: tuple[str, ...] = ()  # a raw argv instead of ``tagvio run`` (tests, tools)
+    after: tuple[str, ...] = ()  # start only once each of these services reports Health
 
 
 @dataclass(frozen=True)
@@ -113,6 +114,7 @@ class Stack:
     until_exit: str | None = None
     until_phase: str | None = None
     until_hold_s: float = 1.0
+    until_linger_s: float = 0.0  # keep running this long after the until condition (landing)
     timeout_s: float | None = None
 
 
@@ -224,6 +226,7 @@ def load_stack(
             "stop_timeout_s",
             "max_restarts",
             "enabled",
+            "after",
         }
         if bad:
             raise ConfigError(f"{w}: unknown keys {sorted(bad)}")
@@ -261,16 +264,24 @@ def load_stack(
                 stop_timeout_s=_num(merged, "stop_timeout_s", 5.0, w),
                 max_restarts=int(_num(merged, "max_restarts", 20, w)),
                 command=tuple(_expand(str(c), variables, f"{w}.command") for c in command),
+                after=tuple(str(a) for a in sdoc.get("after") or ()),
             )
         )
+    names = {s.name for s in specs}
+    for spec in specs:
+        if set(spec.after) - names:
+            raise ConfigError(
+                f"{where}: services.{spec.name}.after: no service named {sorted(set(spec.after) - names)}"
+            )
     if sets:
         raise ConfigError(
             f"--set: no service named {sorted(sets)} in {p}; services: {[s.name for s in specs]}"
         )
     udoc = doc.get("until") or {}
-    if not isinstance(udoc, dict) or set(udoc) - {"exit", "setpoint_phase", "hold_s"}:
+    if not isinstance(udoc, dict) or set(udoc) - {"exit", "setpoint_phase", "hold_s", "linger_s"}:
         raise ConfigError(
             f"{where}: until: expected {{exit: SERVICE}} or {{setpoint_phase: PHASE, hold_s: S}}"
+            " (and optionally linger_s: S)"
         )
     if udoc.get("exit") and udoc["exit"] not in [s.name for s in specs]:
         raise ConfigError(f"{where}: until.exit: no service named {udoc['exit']!r}")
@@ -286,6 +297,7 @@ def load_stack(
         until_exit=udoc.get("exit"),
         until_phase=udoc.get("setpoint_phase"),
         until_hold_s=_num(udoc, "hold_s", 1.0, f"{where}: until"),
+        until_linger_s=_num(udoc, "linger_s", 0.0, f"{where}: until"),
         timeout_s=_num(doc, "timeout_s", 0, where) if timeout is not None else None,
     )
 
@@ -380,6 +392,7 @@ class _Child:
     first_health: float | None = None
     health_state: str | None = None
     reader: threading.Thread | None = None
+    held: bool = False  # killed on purpose (a fault): not restarted until restart()
 
 
 class Supervisor:
@@ -394,8 +407,17 @@ class Supervisor:
         python: str = sys.executable,
         health: bool = True,
         color: bool | None = None,
+        log_dir: Path | None = None,
+        on_start: Callable[[str], None] | None = None,
     ) -> None:
+        """Supervise ``stack``.
+
+        ``log_dir`` puts each child's output in ``<name>.log`` there instead of the prefixed
+        stream; ``on_start(name)`` is called after each (re)start of a service.
+        """
         self.stack = stack
+        self.log_dir = log_dir
+        self.on_start = on_start
         self.out = out or sys.stdout
         self.python = python
         self.health_enabled = health
@@ -432,6 +454,7 @@ class Supervisor:
         self._color = self.out.isatty() if color is None else color
         self._phase_since: float | None = None
         self.until_met = False
+        self._stop_at: float | None = None
         self.health_seen: dict[str, float] = {}
 
     def _connect_endpoint(self) -> str | None:
@@ -456,8 +479,14 @@ class Supervisor:
             self.out.flush()
 
     def _pump(self, child: _Child, stream: IO[bytes]) -> None:
-        for raw in iter(stream.readline, b""):
-            self.say(raw.decode("utf-8", "replace").rstrip("\r\n"), child.spec.name)
+        if self.log_dir is not None:
+            with open(self.log_dir / f"{child.spec.name}.log", "ab") as f:
+                for raw in iter(stream.readline, b""):
+                    f.write(raw)
+                    f.flush()
+        else:
+            for raw in iter(stream.readline, b""):
+                self.say(raw.decode("utf-8", "replace").rstrip("\r\n"), child.spec.name)
         stream.close()
 
     # -- processes ----------------------------------------------------------------------------
@@ -488,17 +517,52 @@ class Supervisor:
         child.reader.start()
         what = "started" if child.restarts == 0 else f"restarted (#{child.restarts})"
         self.say(f"{spec.name} {what}: pid {child.proc.pid}")
+        if self.on_start is not None:
+            self.on_start(spec.name)
+
+    def _child(self, name: str) -> _Child:
+        for c in self.children:
+            if c.spec.name == name:
+                return c
+        raise KeyError(f"no service named {name!r} in this stack")
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Signal service ``name`` (a fault: SIGKILL by default); it stays down until :meth:`restart`."""
+        c = self._child(name)
+        c.held = True
+        proc = c.proc
+        if proc is not None and proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, sig)
+            proc.wait()
+
+    def restart(self, name: str) -> None:
+        """Start a service that :meth:`kill` stopped again, at the main loop's next turn."""
+        c = self._child(name)
+        c.held, c.done = False, False
+        c.restarts += 1
+        c.next_start = time.monotonic()
+
+    def _waiting_for(self, child: _Child) -> bool:
+        """True while a service of ``child.spec.after`` has not reported Health yet."""
+        if not child.spec.after or child.restarts or child.started_at or not self.health_enabled:
+            return False
+        healthy = {c.spec.name for c in self.children if c.first_health is not None}
+        return not set(child.spec.after) <= healthy
 
     def _on_exit(self, child: _Child, code: int, now: float) -> None:
         spec = child.spec
         child.last_exit = code
         self.exit_codes[spec.name] = code
         child.proc = None
+        if child.held:
+            self.say(f"{spec.name} {_describe_exit(code)} (on purpose); held until restarted")
+            child.next_start = None
+            return
         if self.stack.until_exit == spec.name and code == 0:
             self.say(f"{spec.name} finished (exit code 0): until condition met")
             child.done = True
-            self.until_met = True
-            self.request_stop("until condition met")
+            self._until_reached()
             return
         failed = code != 0
         if spec.restart == "never" or (spec.restart == "on-failure" and not failed):
@@ -547,6 +611,16 @@ class Supervisor:
             c.proc = None
 
     # -- stop requests ---------------------------------------------------------------------------
+
+    def _until_reached(self) -> None:
+        """Stop now, or after ``until.linger_s`` (the vehicle lands and disarms meanwhile)."""
+        self.until_met = True
+        linger = self.stack.until_linger_s
+        if linger > 0.0:
+            self.say(f"stopping in {linger:.1f} s (until.linger_s)")
+            self._stop_at = time.monotonic() + linger
+        else:
+            self.request_stop("until condition met")
 
     def request_stop(self, reason: str, *, failure: bool = False) -> None:
         """Ask the main loop to stop everything."""
@@ -611,9 +685,8 @@ class Supervisor:
             if self._phase_since is None:
                 self._phase_since = time.monotonic()
             elif time.monotonic() - self._phase_since >= self.stack.until_hold_s and not self.until_met:
-                self.until_met = True
                 self.say(f"setpoint phase {self.stack.until_phase!r}: until condition met")
-                self.request_stop("until condition met")
+                self._until_reached()
         else:
             self._phase_since = None
 
@@ -652,7 +725,8 @@ class Supervisor:
             for c in self.children:
                 if self._stop.is_set():
                     break
-                self._start(c)
+                if not c.spec.after:
+                    self._start(c)
             while not self._stop.wait(0.05):
                 now = time.monotonic()
                 for c in [*([self.router] if self.router else []), *self.children]:
@@ -664,9 +738,11 @@ class Supervisor:
                             self._on_exit(c, code, now)
                     elif (
                         not c.done
+                        and not c.held
                         and c.next_start is not None
                         and now >= c.next_start
                         and not self._stop.is_set()
+                        and not self._waiting_for(c)
                     ):
                         self._start(c)
                 if (
@@ -679,6 +755,8 @@ class Supervisor:
                     self.say(f"all {len(self.children)} services report Health ({now - self._t0:.1f} s)")
                 if self.children and all(c.done for c in self.children) and not self._stop.is_set():
                     self.request_stop("every service ended")
+                if self._stop_at is not None and now >= self._stop_at:
+                    self.request_stop("until condition met")
                 if self.stack.timeout_s and now - self._t0 > self.stack.timeout_s:
                     until = bool(self.stack.until_exit or self.stack.until_phase)
                     self.request_stop(f"timeout of {self.stack.timeout_s:.0f} s reached", failure=until)

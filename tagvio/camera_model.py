@@ -231,3 +231,32 @@ def load_camera(path: str | Path) -> CameraModel:
     except yaml.YAMLError as err:
         raise CameraError(f"{p}: not valid YAML: {err}") from err
     return parse_camera(doc, str(p))
+
+
+def camera_info_doc(camera: CameraModel) -> dict[str, Any]:
+    """The ROS camera_info YAML mapping of a camera (what :func:`load_camera` reads back).
+
+    ``projection_matrix`` is K with a zero fourth column and ``rectification_matrix`` the
+    identity: a monocular camera, as ROS ``camera_calibration`` writes it.
+    """
+    K = [float(x) for x in camera.K.reshape(-1)]
+    D = [float(x) for x in camera.D.reshape(-1)]
+    P = [K[0], K[1], K[2], 0.0, K[3], K[4], K[5], 0.0, K[6], K[7], K[8], 0.0]
+    return {
+        "image_width": int(camera.width),
+        "image_height": int(camera.height),
+        "camera_name": str(camera.name),
+        "camera_matrix": {"rows": 3, "cols": 3, "data": K},
+        "distortion_model": str(camera.model),
+        "distortion_coefficients": {"rows": 1, "cols": len(D), "data": D},
+        "rectification_matrix": {"rows": 3, "cols": 3, "data": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]},
+        "projection_matrix": {"rows": 3, "cols": 4, "data": P},
+    }
+
+
+def save_camera(camera: CameraModel, path: str | Path, comment: str = "") -> Path:
+    """Write the camera as a ROS camera_info YAML (a ``# comment`` line first when given)."""
+    p = Path(path)
+    head = f"# {comment}\n" if comment else ""
+    p.write_text(head + yaml.safe_dump(camera_info_doc(camera), sort_keys=False))
+    return p

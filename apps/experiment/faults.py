@@ -90,19 +90,19 @@ class Injector(threading.Thread):
     ) -> None:
         super().__init__(name="fault-injector", daemon=True)
         self.faults = list(faults)
-        self._kill, self._restart, self._stop = kill, restart, stop
+        self._kill, self._restart, self._halt = kill, restart, stop
         self.events: list[dict[str, Any]] = []
 
     def run(self) -> None:
         """Sleep to each fault, SIGKILL, sleep, restart (unless stopped meanwhile)."""
         t0 = time.monotonic()
         for f in self.faults:
-            if self._stop.wait(max(0.0, t0 + f.at_s - time.monotonic())):
+            if self._halt.wait(max(0.0, t0 + f.at_s - time.monotonic())):
                 return
             ev: dict[str, Any] = {"service": f.kill, "at_s": f.at_s, "kill_ns": time.time_ns()}
             self._kill(f.kill)
             self.events.append(ev)
-            if f.restart_after_s is None or self._stop.wait(f.restart_after_s):
+            if f.restart_after_s is None or self._halt.wait(f.restart_after_s):
                 continue
             ev["restart_ns"] = time.time_ns()
             self._restart(f.kill)

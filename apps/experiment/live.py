@@ -1,141 +1,108 @@
 """Live flights: the real services as processes over Zenoh and MAVLink, in real time.
 
-``run_live`` starts, in this order, each as ``python -m apps.cli run SERVICE ...`` with its
-output in ``DIR/logs/<service>.log``:
+``run_live`` builds a stack (apps.up: the same Supervisor as ``tagvio up``) with each
+service's output in ``DIR/logs/<service>.log`` and the supervisor's own lines in
+``DIR/logs/up.log``:
 
 1. a private Zenoh router on a free loopback port (``TAGVIO_ZENOH_CONNECT`` points every
    other process at it, so nothing else on the machine sees the flight);
-2. recorder (every key but the frames, into ``DIR/recording.mcap``);
-3. sim (the autopilot on a free UDP port pair), camera (source ``sim``), detector,
-   estimator (``vo/main``), px4bridge (offboard enabled);
-4. once each of them reports Health, offboard (the trajectory, ``arm`` true, exits when done),
-   and the scenario's ``faults`` (faults.py: kill -9 a service mid-flight, restart it) from then on.
+2. recorder (every key but the frames, into ``DIR/recording.mcap``), sim (the autopilot on
+   a free UDP port pair), camera (source ``sim``), detector, estimator (``vo/main``),
+   px4bridge (offboard enabled), each set from the scenario by
+   :func:`apps.experiment.stackset.scenario_sets` (the demo uses the same function);
+3. once each of them reports Health, offboard (``after:``; the trajectory, ``arm`` true,
+   exits when done), and the scenario's ``faults`` (faults.py: kill -9 a service
+   mid-flight, restart it) from then on.
 
-After the offboard service exits (and a few seconds for the landing and disarm) every
-process gets SIGTERM (the recorder last, so the file is complete) and the recording is
-analysed with ``apps.analysis.report_from_recording`` into the same files a lockstep run
-writes. Real time here means the flight takes the trajectory's duration plus ~15 s.
+When offboard exits, the stack lingers ``TAIL_S`` (landing and disarm), then every process
+gets SIGINT/SIGTERM and the recording is analysed with ``apps.analysis.report_from_recording``
+into the same files a lockstep run writes. Real time here means the flight takes the
+trajectory's duration plus ~15 s.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import math
-import os
-import signal
-import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-import yaml
-
 from apps.experiment.faults import Injector, describe, outcomes
-from apps.experiment.scenario import REPO, Scenario
-from tagvio.ports import free_tcp_port, free_udp_port, wait_tcp_port
+from apps.experiment.scenario import Scenario
+from apps.experiment.stackset import scenario_sets, set_args
+from apps.up import ServiceSpec, Stack, Supervisor
+from tagvio.ports import free_tcp_port, free_udp_port
 
 log = logging.getLogger("apps.experiment.live")
 
 TAIL_S = 6.0
-SERVICES_BEFORE_OFFBOARD = ("sim", "camera", "detector", "estimator-main", "px4bridge", "recorder")
+BEFORE_OFFBOARD = ("recorder", "sim", "camera", "detector", "estimator", "px4bridge")
 
 
-def _flow(v: Any) -> str:
-    """A value as one line of YAML (for --set key=value)."""
-    text: str = yaml.safe_dump(v, default_flow_style=True, width=10_000).strip()
-    return text.removesuffix("...").strip()
+def _spec(name: str, *args: str, after: tuple[str, ...] = (), service: str | None = None) -> ServiceSpec:
+    """A service of a live run: never restarted by the supervisor (faults restart on purpose)."""
+    return ServiceSpec(
+        name=name, service=service or name, args=args, vehicle=None, restart="never", after=after
+    )
 
 
-def _sets(values: dict[str, Any]) -> list[str]:
-    out: list[str] = []
-    for k, v in values.items():
-        out += ["--set", f"{k}={_flow(v)}"]
-    return out
+def _supervisor(
+    stack: Stack, out: Path, up_log: IO[str], on_start: Callable[[str], None] | None = None
+) -> Supervisor:
+    """The supervisor of a run: each service's output in ``out/logs/<name>.log``, its own in ``up_log``."""
+    return Supervisor(stack, out=up_log, log_dir=out / "logs", on_start=on_start, color=False)
 
 
-class _Procs:
-    """Child processes with log files; stopped in reverse start order; killable and restartable."""
-
-    def __init__(self, env: dict[str, str], log_dir: Path) -> None:
-        self.env = env
-        self.log_dir = log_dir
-        self.procs: list[tuple[str, subprocess.Popen[bytes], IO[bytes]]] = []
-        self.args: dict[str, tuple[str, ...]] = {}
-
-    def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
-        f = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop_all
-        p = subprocess.Popen(
-            [sys.executable, "-m", "apps.cli", *args],
-            env=self.env,
-            cwd=REPO,
-            stdout=f,
-            stderr=subprocess.STDOUT,
-        )
-        self.procs.append((name, p, f))
-        self.args[name] = args
-        return p
-
-    def kill9(self, name: str) -> None:
-        """SIGKILL the running process ``name`` (a fault)."""
-        for n, p, _ in self.procs:
-            if n == name and p.poll() is None:
-                p.send_signal(signal.SIGKILL)
-                p.wait()
-
-    def restart(self, name: str) -> None:
-        """Start ``name`` again with its arguments (its log continues)."""
-        self.start(name, *self.args[name])
-
-    def dead(self) -> list[str]:
-        return [n for n, p, _ in self.procs if p.poll() is not None]
-
-    def stop(self, name: str, timeout: float = 5.0) -> None:
-        for n, p, _ in self.procs:
-            if n == name and p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(timeout=timeout)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
-
-    def stop_all(self) -> dict[str, int | None]:
-        for n, _, _ in reversed(self.procs):
-            self.stop(n)
-        codes = {n: p.returncode for n, p, _ in self.procs}  # a restarted service: its last process
-        for _, _, f in self.procs:
-            f.close()
-        return codes
+def _run(sup: Supervisor) -> None:
+    """Run to the end (Ctrl-C stops the stack cleanly when this is the main thread)."""
+    sup.run(install_signals=threading.current_thread() is threading.main_thread())
 
 
-def _camera_info_file(scn: Scenario, out: Path) -> Path:
-    cam = scn.camera_model()
-    K = [float(x) for x in cam.K.reshape(-1)]
-    D = [float(x) for x in cam.D.reshape(-1)]
-    doc = {
-        "image_width": cam.width,
-        "image_height": cam.height,
-        "camera_name": cam.name,
-        "camera_matrix": {"rows": 3, "cols": 3, "data": K},
-        "distortion_model": cam.model,
-        "distortion_coefficients": {"rows": 1, "cols": len(D), "data": D},
-    }
-    p = out / "camera_info.yaml"
-    p.write_text(f"# camera of scenario {scn.name}\n" + yaml.safe_dump(doc, sort_keys=False))
-    return p
+def _not_started(sup: Supervisor, name: str, out: Path) -> RuntimeError:
+    """The error of a run whose ``name`` never started: who did not report Health."""
+    silent = [c.spec.name for c in sup.children if c.first_health is None and c.spec.name != name]
+    return RuntimeError(f"live run: {name} never started; no Health from {silent}; see {out / 'logs'}")
 
 
-def _trajectory_file(scn: Scenario, out: Path) -> Path:
-    from apps.experiment.scenario import resolve_path
+def flight_stack(scn: Scenario, out: Path, *, record_images: bool = False) -> tuple[Stack, str]:
+    """The stack of a live flight of ``scn`` (private router and UDP ports); and its endpoint."""
+    sets, dropped = scenario_sets(scn, out)
+    if dropped:
+        log.warning("scenario keys no service takes (ignored): %s", ", ".join(dropped))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    udp_sim, udp_bridge = free_udp_port(), free_udp_port()
+    sets["sim"].update(mavlink_bind=f"127.0.0.1:{udp_sim}", mavlink_remote=f"127.0.0.1:{udp_bridge}")
+    sets["px4bridge"]["connection"] = f"udpin:127.0.0.1:{udp_bridge}"
+    exclude = () if record_images else ("--exclude", "**/image")
+    services = (
+        _spec("recorder", "--out", str(out / "recording.mcap"), *exclude),
+        *(_spec(n, *set_args(sets[n])) for n in BEFORE_OFFBOARD[1:]),
+        _spec("offboard", *set_args(sets["offboard"]), after=BEFORE_OFFBOARD),
+    )
+    duration = _duration(scn)
+    stack = Stack(
+        path=None,
+        description=f"live flight of {scn.name}",
+        vehicle="uav0",
+        router_listen=endpoint,
+        router_config=None,
+        monitor_zenoh=None,
+        services=services,
+        until_exit="offboard",
+        until_linger_s=TAIL_S,
+        timeout_s=duration + 210.0,
+    )
+    return stack, endpoint
 
-    if isinstance(scn.trajectory, str):
-        return resolve_path(scn.trajectory, scn.path).resolve()
-    p = out / "trajectory.yaml"
-    p.write_text(yaml.safe_dump({"offboard_control": {"ros__parameters": scn.trajectory}}, sort_keys=False))
-    return p
+
+def _duration(scn: Scenario) -> float:
+    from tagvio.trajectory import Trajectory
+
+    return float(Trajectory(scn.trajectory_params()).duration)
 
 
 def run_live(
@@ -143,122 +110,33 @@ def run_live(
 ) -> dict[str, Any]:
     """Fly the scenario with the real processes; analyse the recording; return the metrics."""
     from apps.analysis import load_recording, report_from_recording
-    from tagvio import keys
-    from tagvio.bus import Bus, BusProfile
 
     out = Path(out_dir).resolve()
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    traj = scn.trajectory_params()
-    from tagvio.trajectory import Trajectory
-
-    duration = Trajectory(traj).duration
-    vehicle_file = scn.vehicle_file(out)
-    start = scn.launch or (float(traj.StartingPoint[0]), float(traj.StartingPoint[1]))
-    port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    udp_sim, udp_bridge = free_udp_port(), free_udp_port()
-    env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint, "PYTHONUNBUFFERED": "1"}
-    procs = _Procs(env, out / "logs")
-    c = scn.camera
-    effects: dict[str, Any] = {
-        k: c[k]
-        for k in ("exposure_s", "noise_sigma", "shot_noise", "vignetting", "gain_jitter", "rolling_shutter_s")
-        if k in c
-    }
+    stack, endpoint = flight_stack(scn, out, record_images=record_images)
     wall0 = time.monotonic()
-    codes: dict[str, int | None] = {}
     stop_faults = threading.Event()
-    injector = Injector(scn.faults, procs.kill9, procs.restart, stop_faults)
-    try:
-        procs.start("router", "run", "router", "--listen", endpoint)
-        wait_tcp_port(port, 20.0)
-        health_seen: dict[str, str] = {}
-        lock = threading.Lock()
-        with Bus("experiment", profile=BusProfile.from_env(env)) as bus:
+    started = threading.Event()
 
-            def on_health(msg: dict[str, Any], key: str) -> None:
-                with lock:
-                    health_seen[key.rsplit("/", 1)[-1]] = msg["state"]
-
-            bus.subscribe(keys.health("uav0", "*"), on_health, expect="tagvio.Health/1")
-            exclude = [] if record_images else ["--exclude", "**/image"]
-            procs.start("recorder", "run", "recorder", "--out", str(out / "recording.mcap"), *exclude)
-            sim_set: dict[str, Any] = {
-                "seed": scn.seed,
-                "start_position": [start[0], start[1], 0.0],
-                "start_yaw_deg": math.degrees(traj.yaw),
-                "mavlink_bind": f"127.0.0.1:{udp_sim}",
-                "mavlink_remote": f"127.0.0.1:{udp_bridge}",
-                **scn.sim,
-            }
-            procs.start("sim", "run", "sim", "--airframe", vehicle_file, *_sets(sim_set))
-            cam_set: dict[str, Any] = {
-                "source": "sim",
-                "camera": str(c.get("name", "down")),
-                "camera_info": str(_camera_info_file(scn, out)),
-                "vehicle": vehicle_file,
-                "map": str(scn.map_path.resolve()),
-                "rate_hz": scn.rate_hz,
-                "seed": scn.seed,
-                **effects,
-            }
-            procs.start("camera", "run", "camera", *_sets(cam_set))
-            det_set: dict[str, Any] = {"quad_decimate": 2.0, **scn.detector}
-            procs.start("detector", "run", "detector", "--map", str(scn.map_path.resolve()), *_sets(det_set))
-            est_set: dict[str, Any] = {
-                "estimator": scn.estimator,
-                "name": "main",
-                "vehicle_model": vehicle_file,
-            }
-            procs.start(
-                "estimator", "run", "estimator", "--map", str(scn.map_path.resolve()), *_sets(est_set)
-            )
-            br_set: dict[str, Any] = {"offboard": True, **scn.px4bridge}
-            procs.start(
-                "px4bridge",
-                "run",
-                "px4bridge",
-                "--connection",
-                f"udpin:127.0.0.1:{udp_bridge}",
-                *_sets(br_set),
-            )
-            deadline = time.monotonic() + 90.0
-            while time.monotonic() < deadline:
-                with lock:
-                    ready = all(s in health_seen for s in SERVICES_BEFORE_OFFBOARD)
-                if ready:
-                    break
-                dead = procs.dead()
-                if dead:
-                    raise RuntimeError(f"live run: {dead} exited before the flight; see {out / 'logs'}")
-                time.sleep(0.2)
-            else:
-                with lock:
-                    missing = [s for s in SERVICES_BEFORE_OFFBOARD if s not in health_seen]
-                raise RuntimeError(f"live run: no Health from {missing} after 90 s; see {out / 'logs'}")
-            log.info(
-                "all services up after %.1f s; flying %s (%.0f s)",
-                time.monotonic() - wall0,
-                traj.name,
-                duration,
-            )
-            off = procs.start(
-                "offboard",
-                "run",
-                "offboard",
-                "--trajectory",
-                str(_trajectory_file(scn, out)),
-                *_sets({"arm": True, "exit_when_done": True, "done_hold_s": 1.0}),
-            )
+    def on_start(name: str) -> None:
+        if name == "offboard" and not started.is_set():
+            started.set()
+            log.info("all services up after %.1f s; flying %s", time.monotonic() - wall0, scn.name)
             injector.start()
-            off.wait(timeout=duration + 120.0)
-            time.sleep(TAIL_S)
-    finally:
-        stop_faults.set()
-        codes = procs.stop_all()
+
+    with open(out / "logs" / "up.log", "a") as up_log:
+        sup = _supervisor(stack, out, up_log, on_start)
+        injector = Injector(scn.faults, sup.kill, sup.restart, stop_faults)
+        try:
+            _run(sup)
+        finally:
+            stop_faults.set()
+    if "offboard" not in sup.exit_codes:
+        raise _not_started(sup, "offboard", out)
+    codes = dict(sup.exit_codes)
     wall = time.monotonic() - wall0
     notes = [
-        f"Live run: real processes over Zenoh ({endpoint}) and MAVLink (UDP {udp_sim}/{udp_bridge}); "
+        f"Live run: real processes over Zenoh ({endpoint}) and MAVLink (UDP); "
         f"{wall:.0f} s of wall time; exit codes {codes}. Latencies are measured (arrival at the "
         "recorder minus the capture stamp).",
     ]
@@ -274,7 +152,7 @@ def run_live(
         json.dumps({"mode": "live", "wall_s": round(wall, 1), "exit_codes": codes}, indent=2)
     )
     if rrd:
-        _rrd_from_recording(scn, out, vehicle_file)
+        _rrd_from_recording(scn, out, scn.vehicle_file(out))
     return metrics
 
 
@@ -302,66 +180,57 @@ def run_replay(
 
     Processes: a private router, the recorder (``DIR/recording.mcap``), an estimator
     (``scn.estimator``, ``vo/main``), then ``tagvio replay RECORDING --exclude
-    'tagvio/*/vo/**' --exclude 'tagvio/*/health/**' --rate R``. The new recording holds the
-    original detections, truth, setpoints and EKF, plus the new poses: its VO metrics are
-    the second estimator's on identical detections (the EKF and thesis metrics are those of
-    the original flight, whose EKF fused the first estimator's poses).
+    'tagvio/*/vo/**' --exclude 'tagvio/*/health/**' --rate R`` once both report Health. The
+    new recording holds the original detections, truth, setpoints and EKF, plus the new
+    poses: its VO metrics are the second estimator's on identical detections (the EKF and
+    thesis metrics are those of the original flight, whose EKF fused the first estimator's
+    poses).
     """
     from apps.analysis import report_from_recording
-    from tagvio import keys
-    from tagvio.bus import Bus, BusProfile
 
     out = Path(out_dir).resolve()
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    vehicle_file = scn.vehicle_file(out)
-    port = free_tcp_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint, "PYTHONUNBUFFERED": "1"}
-    procs = _Procs(env, out / "logs")
+    sets, _ = scenario_sets(scn, out)
+    replay_argv: tuple[str, ...] = (
+        sys.executable,
+        "-m",
+        "apps.cli",
+        "replay",
+        str(Path(recording).resolve()),
+    )
+    replay_argv += ("--exclude", "tagvio/*/vo/**", "--exclude", "tagvio/*/health/**", "--rate", str(rate))
+    stack = Stack(
+        path=None,
+        description=f"replay of {recording}",
+        vehicle="uav0",
+        router_listen=f"tcp/127.0.0.1:{free_tcp_port()}",
+        router_config=None,
+        monitor_zenoh=None,
+        services=(
+            _spec("recorder", "--out", str(out / "recording.mcap")),
+            _spec("estimator", *set_args(sets["estimator"])),
+            ServiceSpec(
+                name="replay",
+                service="replay",
+                command=replay_argv,
+                restart="never",
+                after=("recorder", "estimator"),
+            ),
+        ),
+        until_exit="replay",
+        until_linger_s=1.5,
+        timeout_s=3600.0,
+    )
     wall0 = time.monotonic()
-    try:
-        procs.start("router", "run", "router", "--listen", endpoint)
-        wait_tcp_port(port, 20.0)
-        seen: set[str] = set()
-        with Bus("experiment", profile=BusProfile.from_env(env)) as bus:
-            bus.subscribe(
-                keys.health("uav0", "*"),
-                lambda m, k: seen.add(k.rsplit("/", 1)[-1]),
-                expect="tagvio.Health/1",
-            )
-            procs.start("recorder", "run", "recorder", "--out", str(out / "recording.mcap"))
-            est_set: dict[str, Any] = {
-                "estimator": scn.estimator,
-                "name": "main",
-                "vehicle_model": vehicle_file,
-            }
-            procs.start(
-                "estimator", "run", "estimator", "--map", str(scn.map_path.resolve()), *_sets(est_set)
-            )
-            deadline = time.monotonic() + 60.0
-            while not {"recorder", "estimator-main"} <= seen:
-                if time.monotonic() > deadline or procs.dead():
-                    raise RuntimeError(f"replay: recorder/estimator did not come up; see {out / 'logs'}")
-                time.sleep(0.2)
-            rp = procs.start(
-                "replay",
-                "replay",
-                str(Path(recording).resolve()),
-                "--exclude",
-                "tagvio/*/vo/**",
-                "--exclude",
-                "tagvio/*/health/**",
-                "--rate",
-                str(rate),
-            )
-            rp.wait()
-            time.sleep(1.5)
-    finally:
-        codes = procs.stop_all()
+    with open(out / "logs" / "up.log", "a") as up_log:
+        sup = _supervisor(stack, out, up_log)
+        _run(sup)
+    if "replay" not in sup.exit_codes:
+        raise _not_started(sup, "replay", out)
     wall = time.monotonic() - wall0
     notes = [
         f"Replay of {recording} into a fresh {scn.estimator_name} estimator at rate {rate} "
-        f"({wall:.0f} s wall, exit codes {codes}). VO metrics: this estimator on the recorded "
+        f"({wall:.0f} s wall, exit codes {sup.exit_codes}). VO metrics: this estimator on the recorded "
         "detections; EKF and thesis metrics: the original flight. Latency is not meaningful "
         "for a replay (the stamps are the original capture times) and is left out.",
     ]

@@ -34,6 +34,7 @@ class Config:
     gain_jitter: float = 0.0
     rolling_shutter_s: float = 0.0
     motion_blur: bool = True
+    max_blur_samples: int = 16  # most sub-frames averaged per blurred frame (the renderer's Effects)
     seed: int = 0
     # device / video / images sources
     device: str = "0"  # VideoCapture index or device path
@@ -58,5 +59,7 @@ class Config:
             raise ValueError("the sim source needs rate_hz > 0")
         if self.source in ("video", "images") and not self.path:
             raise ValueError(f"source {self.source} needs path (a file, folder or glob)")
+        if self.max_blur_samples < 1:
+            raise ValueError(f"max_blur_samples must be >= 1, got {self.max_blur_samples}")
         if self.retry_delay_s < 0 or self.max_retries < 0:
             raise ValueError("retry_delay_s and max_retries must be >= 0")

@@ -92,6 +92,7 @@ def build_sim_renderer(cfg: Config, camera: CameraModel) -> Renderer:
         shot_noise=cfg.shot_noise,
         exposure_s=cfg.exposure_s,
         motion_blur=cfg.motion_blur,
+        max_blur_samples=cfg.max_blur_samples,
         vignetting=cfg.vignetting,
         gain_jitter=cfg.gain_jitter,
         rolling_shutter_s=cfg.rolling_shutter_s,

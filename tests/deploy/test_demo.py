@@ -12,7 +12,9 @@ import pytest
 import yaml
 from conftest import REPO
 
-from apps.demo import apply_overrides, scenario_overrides
+from apps.demo import apply_overrides
+from apps.experiment.scenario import load_scenario
+from apps.experiment.stackset import scenario_sets
 from apps.up import load_stack
 from tagvio.camera_model import load_camera
 from tagvio.config import load_config
@@ -25,7 +27,8 @@ def test_scenario_overrides_are_valid_service_configs(scenario: Path, tmp_path: 
     """Result: every override loads in its service's own Config (so no service refuses to start),
     the sim starts at the scenario's launch spot (or the trajectory's first point), and the
     camera_info written for the camera has the scenario's intrinsics."""
-    sets, _dropped = scenario_overrides(scenario, tmp_path)
+    sets, dropped = scenario_sets(load_scenario(scenario), tmp_path)
+    assert dropped == []  # every scenario key reaches a service
     for svc, kv in sets.items():
         cfg_cls = importlib.import_module(f"services.{svc}.config").Config
         cfg = load_config(cfg_cls, None, overrides=yaml.safe_load(yaml.safe_dump(kv)))

@@ -248,9 +248,9 @@ def test_detection_offloaded_to_ground_raw_vs_jpeg(netns: Netns, tmp_path: Path)
 
 
 def _stack_args(sets: dict[str, dict], svc: str) -> list[str]:
-    from apps.demo import _value
+    from apps.experiment.stackset import set_args
 
-    return [x for k, v in sets.get(svc, {}).items() for x in ("--set", f"{k}={_value(v)}")]
+    return set_args(sets.get(svc, {}))
 
 
 def test_simulated_flight_with_detection_offloaded(netns: Netns, tmp_path: Path) -> None:
@@ -264,12 +264,13 @@ def test_simulated_flight_with_detection_offloaded(netns: Netns, tmp_path: Path)
     lag is printed; on an overloaded machine the poses are stale at px4bridge and the
     vehicle cannot arm, which is then reported as a skip with the numbers).
     """
-    from apps.demo import scenario_overrides
+    from apps.experiment.scenario import load_scenario
+    from apps.experiment.stackset import scenario_sets
 
     ns = netns
     router_ep = f"tls/{ns.ground_ip}:7447"
     b = make_bundle(tmp_path / "certs", ips=[ns.ground_ip], router_endpoint=router_ep, listen=router_ep)
-    sets, _ = scenario_overrides(REPO / "configs" / "scenarios" / "qr01-hover.yaml", tmp_path)
+    sets, _ = scenario_sets(load_scenario(REPO / "configs" / "scenarios" / "qr01-hover.yaml"), tmp_path)
     sets["offboard"] = {**sets["offboard"], "arm": True, "exit_when_done": True}
     sets["camera"] = {**sets["camera"], "jpeg": True}
     z = "${certs}/zenoh/"

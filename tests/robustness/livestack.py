@@ -17,7 +17,6 @@ import math
 import random
 import signal
 import socket
-import subprocess
 import threading
 import time
 from pathlib import Path
@@ -26,6 +25,8 @@ from typing import Any
 from conftest import Procs
 from pymavlink.dialects.v20 import common as mavlink
 
+from apps.up import ServiceSpec, Supervisor
+from apps.up import Stack as UpStack
 from tagvio import keys
 from tagvio.bus import Bus
 from tagvio.ports import free_udp_port
@@ -153,8 +154,6 @@ class Relay:
 def service_args(name: str, bridge_port: int, sim_port: int, relay_port: int, out: Path) -> list[str]:
     return {
         "sim": [
-            "run",
-            "sim",
             "--airframe",
             VEHICLE,
             "--set",
@@ -162,46 +161,88 @@ def service_args(name: str, bridge_port: int, sim_port: int, relay_port: int, ou
             "--set",
             f"mavlink_remote=127.0.0.1:{relay_port}",
         ],
-        "camera": ["run", "camera", "--source", "sim", "--set", "rate_hz=15", "--set", f"vehicle={VEHICLE}"],
-        "detector": ["run", "detector", "--set", f"map={MAP}"],
-        "estimator": ["run", "estimator", "--set", f"map={MAP}", "--set", f"vehicle_model={VEHICLE}"],
-        "px4bridge": ["run", "px4bridge", "--set", f"connection=udpin:127.0.0.1:{bridge_port}"],
-        "recorder": ["run", "recorder", "--out", str(out / "rec.mcap"), "--exclude", "**/image"],
-        "viz": ["run", "viz", "--rrd", str(out / "viz.rrd"), "--map", MAP, "--set", "rrd_segment_s=2"],
+        "camera": ["--source", "sim", "--set", "rate_hz=15", "--set", f"vehicle={VEHICLE}"],
+        "detector": ["--set", f"map={MAP}"],
+        "estimator": ["--set", f"map={MAP}", "--set", f"vehicle_model={VEHICLE}"],
+        "px4bridge": ["--set", f"connection=udpin:127.0.0.1:{bridge_port}"],
+        "recorder": ["--out", str(out / "rec.mcap"), "--exclude", "**/image"],
+        "viz": ["--rrd", str(out / "viz.rrd"), "--map", MAP, "--set", "rrd_segment_s=2"],
     }[name]
 
 
-class Stack:
-    """The processes of one test, restartable by name."""
+SERVICES = ("sim", "px4bridge", "recorder", "camera", "detector", "estimator")
 
-    def __init__(self, procs: Procs, out: Path) -> None:
-        self.procs = procs
+
+class Stack:
+    """The services of one test under apps.up's Supervisor (as ``tagvio up`` runs them), by name.
+
+    Nothing restarts by itself (restart: never): a test kills and restarts on purpose.
+    """
+
+    def __init__(self, procs: Procs, out: Path, names: tuple[str, ...] = SERVICES) -> None:
         self.out = out
         self.bridge_port, self.sim_port = free_udp_port(), free_udp_port()
         self.relay = Relay(self.sim_port, self.bridge_port)
-        self.p: dict[str, subprocess.Popen[bytes]] = {}
-        self.logs: list[Any] = []
+        (out / "logs").mkdir(exist_ok=True)
+        specs = tuple(
+            ServiceSpec(
+                name=n,
+                service=n,
+                args=tuple(service_args(n, self.bridge_port, self.sim_port, self.relay.port, out)),
+                vehicle=None,
+                restart="never",
+            )
+            for n in names
+        )
+        stack = UpStack(
+            path=None,
+            description="robustness live stack",
+            vehicle="uav0",
+            router_listen=None,
+            router_config=None,
+            monitor_zenoh=None,
+            services=specs,
+        )
+        self._started: dict[str, float] = {}
+        self._up_log = open(out / "logs" / "up.log", "a")  # noqa: SIM115 - closed in stop()
+        self.sup = Supervisor(
+            stack, out=self._up_log, env=procs.env, log_dir=out / "logs", on_start=self._on_start, color=False
+        )
+        self.names = list(names)
+        self._thread = threading.Thread(target=self.sup.run, kwargs={"install_signals": False}, daemon=True)
+
+    def _on_start(self, name: str) -> None:
+        self._started[name] = time.monotonic()
+
+    def run(self) -> None:
+        """Start the supervisor (every service at once)."""
+        self._thread.start()
 
     def start(self, name: str) -> float:
-        """Start (or restart) a service; returns the monotonic time of the Popen."""
-        t = time.monotonic()
-        args = service_args(name, self.bridge_port, self.sim_port, self.relay.port, self.out)
-        (self.out / "logs").mkdir(exist_ok=True)
-        log = open(self.out / "logs" / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
-        self.logs.append(log)
-        self.p[name] = self.procs.start(*args, stdout=log, stderr=subprocess.STDOUT)
-        return t
+        """Restart a killed service; returns the monotonic time of its Popen."""
+        before = self._started.get(name, 0.0)
+        self.sup.restart(name)
+        deadline = time.monotonic() + 10.0
+        while self._started.get(name, 0.0) == before and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert self._started.get(name, 0.0) != before, f"{name} was not restarted"
+        return self._started[name]
 
     def kill9(self, name: str) -> float:
         """SIGKILL; returns the time of the kill."""
         t = time.monotonic()
-        self.p[name].send_signal(signal.SIGKILL)
-        self.p[name].wait(5)
+        self.sup.kill(name, signal.SIGKILL)
         return t
 
     def alive(self) -> list[str]:
-        """Names of the processes still running."""
-        return [n for n, p in self.p.items() if p.poll() is None]
+        """Names of the services still running."""
+        return [c.spec.name for c in self.sup.children if c.proc is not None and c.proc.poll() is None]
+
+    def stop(self) -> None:
+        """Stop every service (SIGINT, then SIGKILL after their stop timeout)."""
+        self.sup.request_stop("test over")
+        self._thread.join(30.0)
+        self._up_log.close()
 
 
 OUTPUT_KEY = {
@@ -258,7 +299,7 @@ def fault(stack: Stack, obs: Observer, name: str, outage_s: float = 1.0) -> dict
     r = stack.relay
     t_kill = stack.kill9(name)
     time.sleep(outage_s)
-    others = [n for n in stack.p if n != name]
+    others = [n for n in stack.names if n != name]
     still = stack.alive()
     assert all(n in still for n in others), f"{set(others) - set(still)} died when {name} was killed"
     during = r.odometry_since(t_kill + 0.3)  # poses in flight at the kill are < max_age_s 0.25 s old
@@ -286,11 +327,10 @@ def fault(stack: Stack, obs: Observer, name: str, outage_s: float = 1.0) -> dict
     return res
 
 
-def up(procs: Procs, tmp_path: Path) -> tuple[Stack, Observer]:
-    st = Stack(procs, tmp_path)
+def up(procs: Procs, tmp_path: Path, extra: tuple[str, ...] = ()) -> tuple[Stack, Observer]:
+    st = Stack(procs, tmp_path, (*SERVICES, *extra))
     st.relay.__enter__()
-    for n in ("sim", "px4bridge", "recorder", "camera", "detector", "estimator"):
-        st.start(n)
+    st.run()
     obs = Observer()
     assert st.relay.wait_odometry(0.0, 30.0) is not None, (
         f"the stack never produced ODOMETRY (logs: {tmp_path})"
@@ -302,6 +342,4 @@ def up(procs: Procs, tmp_path: Path) -> tuple[Stack, Observer]:
 def down(st: Stack, obs: Observer) -> None:
     obs.bus.close()
     st.relay.__exit__()
-    st.procs.stop_all()
-    for f in st.logs:
-        f.close()
+    st.stop()

@@ -103,7 +103,7 @@ def test_garbage_on_every_input_then_kill_detector_and_estimator(procs: Procs, t
         after = {s: obs.bad_input(s) for s in GARBAGE_KEYS}
         n = len(_garbage())
         print(f"\nbad_input before {before} after {after} ({n} payloads per key)")
-        assert sorted(st.alive()) == sorted(st.p), "a service died of garbage"
+        assert sorted(st.alive()) == sorted(st.names), "a service died of garbage"
         for s, ks in GARBAGE_KEYS.items():
             # a garbage image may still be overwritten by a real frame before the detector reads it
             # (latest-only ring, counted as dropped): then it is never decoded, which is fine
@@ -162,7 +162,7 @@ def test_kill_router_then_recorder(procs: Procs, zenoh_router: str, tmp_path: Pa
         router.wait(5)
         time.sleep(1.5)
         during = st.relay.odometry_since(t_kill + 0.3)
-        assert sorted(st.alive()) == sorted(st.p), "a service died with the router"
+        assert sorted(st.alive()) == sorted(st.names), "a service died with the router"
         t_start = time.monotonic()
         new_router = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
@@ -177,7 +177,7 @@ def test_kill_router_then_recorder(procs: Procs, zenoh_router: str, tmp_path: Pa
                 f"seen by a router-connected observer since: {len(obs.first['detector']) - n_det}"
             )
             time.sleep(1.0)
-            assert sorted(st.alive()) == sorted(st.p)
+            assert sorted(st.alive()) == sorted(st.names)
             st.kill9("recorder")
             n, chunks, end = _check_recording(tmp_path / "rec.mcap")
             print(f"recorder kill -9: {n} messages in {chunks} chunks readable, then {end}")
@@ -229,7 +229,7 @@ def test_live_udp_loss_and_reordering(procs: Procs, tmp_path: Path) -> None:
         # timer: the counts may lag the arrival by up to 2 s, so a lower bound is what the sim
         # must have fused of the poses delivered up to 2 s before the second Health
         surely_counted = len([t for t in list(r.odometry_delivered) if t_a < t <= t_b - 2.0])
-        assert sorted(st.alive()) == sorted(st.p), "a service died on the lossy link"
+        assert sorted(st.alive()) == sorted(st.names), "a service died on the lossy link"
         after_ok = st.relay.wait_odometry(time.monotonic(), 5.0)
     finally:
         down(st, obs)
@@ -260,17 +260,16 @@ def test_kill_viz(procs: Procs, tmp_path: Path) -> None:
     import shutil
 
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
-    st, obs = up(procs, tmp_path)
+    st, obs = up(procs, tmp_path, extra=("viz",))
     try:
-        st.start("viz")
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline and len(sorted(tmp_path.glob("viz*.rrd"))) < 3:
             time.sleep(0.2)  # two finished segments and the open one
         time.sleep(1.0)  # mid-segment: the previous one is closed (its footer written) by now
         t_kill = st.kill9("viz")
         time.sleep(1.0)
-        st.p.pop("viz")
-        assert sorted(st.alive()) == sorted(st.p), "a service died with viz"
+        st.names.remove("viz")
+        assert sorted(st.alive()) == sorted(st.names), "a service died with viz"
         after = len(st.relay.odometry_since(t_kill))
     finally:
         down(st, obs)
