@@ -98,6 +98,222 @@ class LockstepResult:
     events: list[str]
 
 
+class _Flight:
+    """One lockstep flight: the cores, the simulated clock, the event queue and what they publish."""
+
+    def __init__(self, scn: Scenario, out: Path, *, record_images: bool) -> None:
+        from services.detector.config import Config as DetectorConfig
+        from services.detector.core import DetectorCore
+        from services.estimator.factory import make_estimator
+        from services.offboard.core import OffboardCore
+        from services.px4bridge.config import Config as BridgeConfig
+        from services.px4bridge.core import BridgeCore
+        from services.recorder.mcapio import McapRecorder
+        from services.sim.autopilot import Autopilot
+        from services.sim.config import Config as SimConfig
+        from services.sim.mavlink_endpoint import MavlinkEndpoint
+        from tagvio.config import load_config
+        from tagvio.render import Renderer
+        from tagvio.tagmap import load_map
+        from tagvio.trajectory import Trajectory
+        from tagvio.vehicle import load_vehicle
+
+        self.scn = scn
+        self.timing = scn.lockstep
+        self.record_images = record_images
+        self.tag_map = load_map(scn.map_path)
+        vehicle_file = scn.vehicle_file(out)
+        self.T_BC = np.asarray(load_vehicle(vehicle_file).T_BC, dtype=np.float64)
+        self.camera = scn.camera_model()
+        self.traj = Trajectory(scn.trajectory_params())
+        start = scn.launch or (float(self.traj.waypoints[0][0]), float(self.traj.waypoints[0][1]))
+        self.clock = SimClock(START_NS)
+        sim_over = {
+            "vehicle": vehicle_file,
+            "seed": scn.seed,
+            "start_position": (float(start[0]), float(start[1]), 0.0),
+            "start_yaw_deg": float(np.degrees(self.traj.params.yaw)),
+            **scn.sim,
+        }
+        self.ap = Autopilot(load_config(SimConfig, None, overrides=sim_over), clock=self.clock)
+        self.ep = MavlinkEndpoint(self.ap)
+        bridge_cfg = load_config(BridgeConfig, None, overrides={"offboard": True, **scn.px4bridge})
+        self.bridge = BridgeCore(bridge_cfg, self.clock, source="px4bridge")
+        self.renderer = Renderer(self.tag_map, self.camera, scn.effects(), seed=scn.seed)
+        det_cfg = load_config(DetectorConfig, None, overrides={"quad_decimate": 2.0, **scn.detector})
+        self.detector = DetectorCore(det_cfg, self.tag_map, self.camera, source="detector")
+        self.estimator = make_estimator(scn.estimator, self.tag_map, self.T_BC, self.camera)
+        self.offboard = OffboardCore(self.traj, self.clock, source="offboard", arm=True)
+        self.flog = FlightLog()
+        self.rec = McapRecorder(
+            out / "recording.mcap", clock=self.clock, flush_s=5.0, metadata={"mode": "lockstep", **scn.info()}
+        )
+        self.events = _Events()
+        self.latest_ekf: dict[str, Any] | None = None
+        self.to_ap: list[bytes] = []
+        self.wall: dict[str, list[float]] = {"render": [], "detector": [], "estimator": []}
+        self.seqs = {"frame": 0, "det": 0, "truth": 0}
+
+    def publish(self, key: str, msg: dict[str, Any], t_ns: int | None = None) -> None:
+        """Keep a message (flight log and MCAP) as arriving at ``t_ns`` (default now)."""
+        t = self.clock.now_ns() if t_ns is None else t_ns
+        self.flog.add(key, t, msg)
+        self.rec.write(
+            key, wire.encode(msg, check=False), log_time_ns=t, schema=msg["schema"], stamp_ns=msg["stamp_ns"]
+        )
+
+    def publish_camera_info(self) -> None:
+        """The camera's CameraInfo (with T_BC), once at the start."""
+        info_msg = {
+            **wire.header("tagvio.CameraInfo/1", stamp_ns=self.clock.now_ns(), seq=1, source="camera"),
+            **self.camera.to_message_fields(),
+            "T_BC": [float(x) for x in self.T_BC.reshape(-1)],
+        }
+        self.publish(keys.camera_info(c=self.camera.name), wire.validate(info_msg))
+
+    def bridge_in(self, datagrams: list[bytes]) -> None:
+        """The autopilot's datagrams into the bridge; its EKF odometry published."""
+        for d in datagrams:
+            for m in self.bridge.receive(d):
+                if m.get("schema") == "tagvio.Odometry/1":
+                    self.latest_ekf = m
+                    self.publish(keys.ekf_odometry(), m)
+        self.to_ap.extend(self.bridge.take_outgoing())
+
+    def _render(self) -> tuple[int, Any]:
+        """(capture stamp, image) of the camera at the truth pose, blurred by the truth velocities."""
+        from tagvio.geometry import quat_to_rot, transform_from_pq
+
+        tr = self.ap.truth()
+        T_BC = self.T_BC
+        T_WB = transform_from_pq(tr["p"], tr["q"])
+        R_WB = quat_to_rot(tr["q"])
+        w_B = np.asarray(tr["w"], dtype=np.float64)
+        v_W = np.asarray(tr["v"], dtype=np.float64) + R_WB @ np.cross(w_B, T_BC[:3, 3])
+        t0 = time.perf_counter()
+        img = self.renderer.render(T_WB @ T_BC, v_W=v_W, w_C=T_BC[:3, :3].T @ w_B, index=self.seqs["frame"])
+        self.wall["render"].append(time.perf_counter() - t0)
+        self.seqs["frame"] += 1
+        return int(tr["stamp_ns"]), img
+
+    def _publish_frame(self, stamp: int, img: Any) -> None:
+        cam = self.camera
+        frame = {
+            **wire.header("tagvio.Frame/1", stamp_ns=stamp, seq=self.seqs["frame"], source="camera"),
+            "camera": cam.name,
+            "width": cam.width,
+            "height": cam.height,
+            "encoding": "mono8",
+            "data": img.tobytes(),
+            "exposure_s": float(self.scn.camera.get("exposure_s", 0.0)),
+        }
+        self.publish(keys.image(c=cam.name), frame)
+
+    def camera_frame(self) -> None:
+        """Render a frame now; detection, estimation and delivery follow after the modelled delays."""
+        stamp, img = self._render()
+        if self.record_images:
+            self._publish_frame(stamp, img)
+        ready = stamp + round(self.timing.camera_ms * 1e6)
+        frame_seq = self.seqs["frame"]
+        self.events.at(ready, lambda: self._detect(img, stamp, frame_seq, ready))
+
+    def _detect(self, img: Any, stamp: int, frame_seq: int, ready: int) -> None:
+        self.seqs["det"] += 1
+        det = self.detector.detect(
+            img, stamp_ns=stamp, seq=self.seqs["det"], frame_seq=frame_seq, camera_name=self.camera.name
+        )
+        self.wall["detector"].append(float(det["detector_ms"]))
+        t_det = ready + round(self.timing.detector_ms * 1e6)
+        self.publish(keys.detections(), det, t_det)
+        ekf_now = self.latest_ekf
+        self.events.at(t_det, lambda: self._estimate(det, ekf_now, t_det))
+
+    def _estimate(self, det: dict[str, Any], ekf_now: dict[str, Any] | None, t_det: int) -> None:
+        vp = self.estimator.update(det, ekf_now)
+        self.wall["estimator"].append(float(vp.get("compute_ms", 0.0)))
+        t_vp = t_det + round(self.timing.estimator_ms * 1e6)
+        self.events.at(t_vp + round(self.timing.transport_ms * 1e6), lambda: self._deliver(vp))
+
+    def _deliver(self, vp: dict[str, Any]) -> None:
+        self.publish(keys.vo(name="main"), vp)
+        self.to_ap.extend(self.bridge.on_vision_pose(vp))
+
+    def fly(self, progress: bool, wall0: float) -> float:
+        """Run the loop to the landing (or the trajectory's end + TAIL_S); simulated seconds flown."""
+        clock, ap = self.clock, self.ap
+        step_ns = round(self.timing.step_ms * 1e6)
+        periods = {"cam": round(1e9 / self.scn.rate_hz), "sp": round(1e9 / 20.0), "truth": round(1e9 / 50.0)}
+        t_end_ns = clock.now_ns() + round((self.traj.duration + TAIL_S) * 1e9)
+        due = {"cam": clock.now_ns() + periods["cam"], "sp": clock.now_ns(), "truth": clock.now_ns()}
+        sim_t0 = clock.now_ns()
+        next_report = 10.0
+        self.offboard.start()
+        traj_end_ns = clock.now_ns() + round(self.traj.duration * 1e9)
+        while clock.now_ns() < t_end_ns:
+            now = clock.now_ns()
+            if now >= traj_end_ns and not ap.armed:
+                break  # landed and disarmed: the flight is over
+            self._tick(now, due, periods)
+            clock.advance(step_ns / 1e9)
+            ap.step(step_ns / 1e9)
+            self.bridge_in(self.ep.poll_outgoing())
+            if progress and (clock.now_ns() - sim_t0) / 1e9 >= next_report:
+                log.info(
+                    "t = %.0f s sim, %.1f s wall, %s",
+                    next_report,
+                    time.perf_counter() - wall0,
+                    ap.status().get("mode"),
+                )
+                next_report += 10.0
+        self.rec.close()
+        return (clock.now_ns() - sim_t0) / 1e9
+
+    def _tick(self, now: int, due: dict[str, int], periods: dict[str, int]) -> None:
+        """One step's work before the clock advances: setpoint, truth, frame, due events, MAVLink out."""
+        if now >= due["sp"]:
+            due["sp"] += periods["sp"]
+            sp = self.offboard.tick()
+            self.publish(keys.setpoint(), sp)
+            self.to_ap.extend(self.bridge.on_setpoint(sp))
+        if now >= due["truth"]:
+            due["truth"] += periods["truth"]
+            self.seqs["truth"] += 1
+            self.publish(keys.truth(), _truth_msg(self.ap.truth(), self.seqs["truth"]))
+        if now >= due["cam"]:
+            due["cam"] += periods["cam"]
+            self.camera_frame()
+        self.events.run_due(now)
+        self.to_ap.extend(self.bridge.tick())
+        for d in self.to_ap:
+            self.ep.receive(d)
+        self.to_ap.clear()
+
+    def timing_report(self, wall_s: float, sim_s: float) -> dict[str, Any]:
+        """timing.json: wall and simulated time, measured compute times, the modelled delays."""
+
+        def p50(x: list[float], scale: float = 1.0) -> float | None:
+            return round(float(np.median(x)) * scale, 3) if x else None
+
+        t = self.timing
+        return {
+            "mode": "lockstep",
+            "wall_s": round(wall_s, 2),
+            "sim_s": round(sim_s, 2),
+            "realtime_factor": round(sim_s / wall_s, 2) if wall_s else None,
+            "measured_ms": {
+                "render_p50": p50(self.wall["render"], 1e3),
+                "detector_p50": p50(self.wall["detector"]),
+                "estimator_p50": p50(self.wall["estimator"]),
+            },
+            "modelled_ms": {
+                "latency_ms": {"p50": t.latency_ms, "p99": t.latency_ms},
+                "detector_ms": {"p50": t.detector_ms},
+                "estimator_ms": {"p50": t.estimator_ms},
+            },
+        }
+
+
 def run_lockstep(
     scn: Scenario,
     out_dir: str | Path,
@@ -108,223 +324,20 @@ def run_lockstep(
 ) -> LockstepResult:
     """Fly the scenario in lockstep; write metrics.json, report.md, plots/, recording.mcap (+ viz.rrd)."""
     from apps import analysis
-    from services.detector.config import Config as DetectorConfig
-    from services.detector.core import DetectorCore
-    from services.estimator.factory import make_estimator
-    from services.offboard.core import OffboardCore
-    from services.px4bridge.config import Config as BridgeConfig
-    from services.px4bridge.core import BridgeCore
-    from services.recorder.mcapio import McapRecorder
-    from services.sim.autopilot import Autopilot
-    from services.sim.config import Config as SimConfig
-    from services.sim.mavlink_endpoint import MavlinkEndpoint
-    from tagvio.config import load_config
-    from tagvio.geometry import quat_to_rot, transform_from_pq
-    from tagvio.render import Renderer
-    from tagvio.tagmap import load_map
-    from tagvio.trajectory import Trajectory
-    from tagvio.vehicle import load_vehicle
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
-    timing_cfg = scn.lockstep
-    tag_map = load_map(scn.map_path)
-    vehicle_file = scn.vehicle_file(out)
-    vehicle = load_vehicle(vehicle_file)
-    T_BC = np.asarray(vehicle.T_BC, dtype=np.float64)
-    R_BC = T_BC[:3, :3]
-    camera = scn.camera_model()
-    cam_name = camera.name
-    traj = Trajectory(scn.trajectory_params())
-    start = scn.launch or (float(traj.waypoints[0][0]), float(traj.waypoints[0][1]))
-
-    clock = SimClock(START_NS)
-    sim_over = {
-        "vehicle": vehicle_file,
-        "seed": scn.seed,
-        "start_position": (float(start[0]), float(start[1]), 0.0),
-        "start_yaw_deg": float(np.degrees(traj.params.yaw)),
-        **scn.sim,
-    }
-    ap = Autopilot(load_config(SimConfig, None, overrides=sim_over), clock=clock)
-    ep = MavlinkEndpoint(ap)
-    bridge = BridgeCore(
-        load_config(BridgeConfig, None, overrides={"offboard": True, **scn.px4bridge}),
-        clock,
-        source="px4bridge",
-    )
-    renderer = Renderer(tag_map, camera, scn.effects(), seed=scn.seed)
-    detector = DetectorCore(
-        load_config(DetectorConfig, None, overrides={"quad_decimate": 2.0, **scn.detector}),
-        tag_map,
-        camera,
-        source="detector",
-    )
-    estimator = make_estimator(scn.estimator, tag_map, T_BC, camera)
-    offboard = OffboardCore(traj, clock, source="offboard", arm=True)
-
-    flog = FlightLog()
-    rec = McapRecorder(
-        out / "recording.mcap", clock=clock, flush_s=5.0, metadata={"mode": "lockstep", **scn.info()}
-    )
-    vo_key = keys.vo(name="main")
-
-    def publish(key: str, msg: dict[str, Any], t_ns: int | None = None) -> None:
-        t = clock.now_ns() if t_ns is None else t_ns
-        flog.add(key, t, msg)
-        rec.write(
-            key, wire.encode(msg, check=False), log_time_ns=t, schema=msg["schema"], stamp_ns=msg["stamp_ns"]
-        )
-
-    info_msg = {
-        **wire.header("tagvio.CameraInfo/1", stamp_ns=clock.now_ns(), seq=1, source="camera"),
-        **camera.to_message_fields(),
-        "T_BC": [float(x) for x in T_BC.reshape(-1)],
-    }
-    publish(keys.camera_info(c=cam_name), wire.validate(info_msg))
-
-    events = _Events()
-    latest_ekf: dict[str, Any] | None = None
-    to_ap: list[bytes] = []
-    det_wall: list[float] = []
-    est_wall: list[float] = []
-    render_wall: list[float] = []
-    seqs = {"frame": 0, "det": 0, "truth": 0}
-
-    def bridge_in(datagrams: list[bytes]) -> None:
-        nonlocal latest_ekf
-        for d in datagrams:
-            for m in bridge.receive(d):
-                if m.get("schema") == "tagvio.Odometry/1":
-                    latest_ekf = m
-                    publish(keys.ekf_odometry(), m)
-        to_ap.extend(bridge.take_outgoing())
-
-    def deliver_pose(vp: dict[str, Any]) -> None:
-        publish(vo_key, vp)
-        to_ap.extend(bridge.on_vision_pose(vp))
-
-    def camera_frame() -> None:
-        tr = ap.truth()
-        stamp = int(tr["stamp_ns"])
-        T_WB = transform_from_pq(tr["p"], tr["q"])
-        T_WC = T_WB @ T_BC
-        R_WB = quat_to_rot(tr["q"])
-        w_B = np.asarray(tr["w"], dtype=np.float64)
-        v_W = np.asarray(tr["v"], dtype=np.float64) + R_WB @ np.cross(w_B, T_BC[:3, 3])
-        w_C = R_BC.T @ w_B
-        t0 = time.perf_counter()
-        img = renderer.render(T_WC, v_W=v_W, w_C=w_C, index=seqs["frame"])
-        render_wall.append(time.perf_counter() - t0)
-        seqs["frame"] += 1
-        if record_images:
-            frame = {
-                **wire.header("tagvio.Frame/1", stamp_ns=stamp, seq=seqs["frame"], source="camera"),
-                "camera": cam_name,
-                "width": camera.width,
-                "height": camera.height,
-                "encoding": "mono8",
-                "data": img.tobytes(),
-                "exposure_s": float(scn.camera.get("exposure_s", 0.0)),
-            }
-            publish(keys.image(c=cam_name), frame)
-        ready = stamp + round(timing_cfg.camera_ms * 1e6)
-        frame_seq = seqs["frame"]
-
-        def detect() -> None:
-            seqs["det"] += 1
-            det = detector.detect(
-                img, stamp_ns=stamp, seq=seqs["det"], frame_seq=frame_seq, camera_name=cam_name
-            )
-            det_wall.append(float(det["detector_ms"]))
-            t_det = ready + round(timing_cfg.detector_ms * 1e6)
-            publish(keys.detections(), det, t_det)
-            ekf_now = latest_ekf
-
-            def estimate() -> None:
-                vp = estimator.update(det, ekf_now)
-                est_wall.append(float(vp.get("compute_ms", 0.0)))
-                t_vp = t_det + round(timing_cfg.estimator_ms * 1e6)
-                flog_t = t_vp + round(timing_cfg.transport_ms * 1e6)
-                events.at(flog_t, lambda: deliver_pose(vp))
-
-            events.at(t_det, estimate)
-
-        events.at(ready, detect)
-
-    step_ns = round(timing_cfg.step_ms * 1e6)
-    cam_period = round(1e9 / scn.rate_hz)
-    sp_period = round(1e9 / 20.0)
-    truth_period = round(1e9 / 50.0)
-    t_end_ns = clock.now_ns() + round((traj.duration + TAIL_S) * 1e9)
-    next_cam = clock.now_ns() + cam_period
-    next_sp = clock.now_ns()
-    next_truth = clock.now_ns()
-    sim_t0 = clock.now_ns()
-    next_report = 10.0
-    offboard.start()
-    traj_end_ns = clock.now_ns() + round(traj.duration * 1e9)
-    while clock.now_ns() < t_end_ns:
-        now = clock.now_ns()
-        if now >= traj_end_ns and not ap.armed:
-            break  # landed and disarmed: the flight is over
-        if now >= next_sp:
-            next_sp += sp_period
-            sp = offboard.tick()
-            publish(keys.setpoint(), sp)
-            to_ap.extend(bridge.on_setpoint(sp))
-        if now >= next_truth:
-            next_truth += truth_period
-            seqs["truth"] += 1
-            publish(keys.truth(), _truth_msg(ap.truth(), seqs["truth"]))
-        if now >= next_cam:
-            next_cam += cam_period
-            camera_frame()
-        events.run_due(now)
-        to_ap.extend(bridge.tick())
-        for d in to_ap:
-            ep.receive(d)
-        to_ap.clear()
-        clock.advance(step_ns / 1e9)
-        ap.step(step_ns / 1e9)
-        bridge_in(ep.poll_outgoing())
-        if progress and (clock.now_ns() - sim_t0) / 1e9 >= next_report:
-            log.info(
-                "t = %.0f s sim, %.1f s wall, %s",
-                next_report,
-                time.perf_counter() - wall0,
-                ap.status().get("mode"),
-            )
-            next_report += 10.0
-    rec.close()
-    sim_s = (clock.now_ns() - sim_t0) / 1e9
+    flight = _Flight(scn, out, record_images=record_images)
+    flight.publish_camera_info()
+    sim_s = flight.fly(progress, wall0)
     wall_s = time.perf_counter() - wall0
-
-    modelled = {
-        "latency_ms": {"p50": timing_cfg.latency_ms, "p99": timing_cfg.latency_ms},
-        "detector_ms": {"p50": timing_cfg.detector_ms},
-        "estimator_ms": {"p50": timing_cfg.estimator_ms},
-    }
-    data = analysis.FlightData.from_messages(flog.per_key, vo_name="main")
+    timing = flight.timing_report(wall_s, sim_s)
+    modelled = timing["modelled_ms"]
+    data = analysis.FlightData.from_messages(flight.flog.per_key, vo_name="main")
     metrics = analysis.analyse(data, info=scn.info(), timing=modelled)
-
-    def p50(x: list[float], scale: float = 1.0) -> float | None:
-        return round(float(np.median(x)) * scale, 3) if x else None
-
-    timing = {
-        "mode": "lockstep",
-        "wall_s": round(wall_s, 2),
-        "sim_s": round(sim_s, 2),
-        "realtime_factor": round(sim_s / wall_s, 2) if wall_s else None,
-        "measured_ms": {
-            "render_p50": p50(render_wall, 1e3),
-            "detector_p50": p50(det_wall),
-            "estimator_p50": p50(est_wall),
-        },
-        "modelled_ms": modelled,
-    }
     (out / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
+    ap = flight.ap
     ev = [f"{e}" for e in getattr(ap.events, "items", [])] if hasattr(ap, "events") else []
     notes = [
         "Lockstep run: latency_ms, detector_ms and estimator_ms in metrics.json are the modelled "
@@ -336,5 +349,5 @@ def run_lockstep(
     if rrd:
         from services.viz.core import write_rrd
 
-        write_rrd(str(out / "viz.rrd"), tag_map, camera, T_BC, flog.in_order())
-    return LockstepResult(flog, metrics, wall_s, sim_s, timing, ev)
+        write_rrd(str(out / "viz.rrd"), flight.tag_map, flight.camera, flight.T_BC, flight.flog.in_order())
+    return LockstepResult(flight.flog, metrics, wall_s, sim_s, timing, ev)
