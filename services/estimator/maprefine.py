@@ -1,34 +1,38 @@
 """Refine a tag map from a recorded flight: tag poses and camera poses jointly (bundle adjustment).
 
-Unknowns: T_CW per frame (camera), T_WA per tag and, when the map records printed sheets,
-T_WS per sheet. Cost (all terms whitened, one robust loss over all of them):
+Unknowns (GTSAM Pose3): T_WC per frame, T_WA per tag and, when the map records printed
+sheets, T_WS per sheet. Factors:
 
-1. corner reprojection: r = W (proj(T_CW T_WA x_k) - u_k) / sigma_px per corner k, in the
-   undistorted K (multitag's Projector) whitened by W = d(raw px)/d(undistorted px) so that
-   the noise is measured in raw pixels (multitag's raw-pixel metric, a fisheye needs it);
-2. prior: a free tag's (dt, phi) from its nominal pose over (sigma_position, sigma_rotation);
-   a sheet's (dt, phi) from its nominal pose over the same sigmas (the sheet is what a person
-   lays by hand);
-3. sheet tie: a tag on a sheet stays where the print puts it on its sheet,
-   (t_A - (R_S o_A + t_S)) / sigma_tie_position and (phi_A - phi_S) / sigma_tie_rotation.
-   A small per-tag term rather than a pure rigid sheet: a printer scales (0.5 % is 0.7 mm
-   at 15 cm from a sheet's centre), which a rigid sheet cannot absorb; the tie sigma is
-   the print's accuracy and still carries a tag seen in few frames with its sheet.
+1. corner reprojection, one factor per (frame, tag): the 4 corners' residuals
+   W (proj(T_CW T_WA x_k) - u_k) / sigma_px in the undistorted K (multitag's Projector and
+   its Jacobian), whitened by W = d(raw px)/d(undistorted px) so that the noise is measured
+   in raw pixels (multitag's raw-pixel metric; a fisheye needs it), under a Huber loss on
+   the tag's residual norm (a misdecoded or displaced tag is bounded, not averaged in);
+2. prior: a free tag's nominal pose with (sigma_position, sigma_rotation) per axis (the
+   map's ``prior`` block; an anchor tag may carry tight sigmas); a sheet's nominal pose with
+   the same default sigmas (the sheet is what a person lays by hand);
+3. sheet tie: tag on a sheet = sheet pose . nominal offset, with the print's accuracy as
+   sigma (default 0.5 mm / 0.1 deg). A small per-tag term rather than a pure rigid sheet:
+   a printer scales (0.5 % is 0.7 mm at 15 cm from a sheet's centre), which a rigid sheet
+   cannot absorb, while a tag seen in few frames still follows its sheet.
 
-The prior fixes the gauge (the map frame is where the nominal map says the tags, or
-sheets, are; a per-tag sigma in the map's ``prior`` block can pin an anchor). Rotations are
-parametrised as R = exp(phi) R_0 about the nominal (tags, sheets) or initial (cameras)
-orientation, with the exact SO(3) left Jacobian, positions additively.
+The priors fix the gauge: the map frame stays where the nominal map (or its anchor) puts it.
 
-Moved tags: after a first solve, a tag whose refined pose lies more than ``moved_sigmas``
-prior sigmas from its nominal pose is named moved, its prior (or sheet tie) is released
-and the problem solved again, so that a re-stuck tag neither pulls the gauge nor its sheet.
-A tag whose corner residuals stay large is named inconsistent (it moved during the flight,
-or a misdecoded id).
+Rounds: solve; estimate the corner noise sigma_px from the residuals (so that the data
+and the priors are weighted as they deserve); name as moved every tag whose refined pose
+lies more than ``moved_sigmas`` sigmas from its prior (or off its sheet) and release that
+prior (a re-stuck tag must pull neither the gauge nor its sheet); solve again until
+nothing changes. A tag whose residuals stay large is named inconsistent (moved during the
+flight, or a misdecoded id).
 
-Solver: scipy.optimize.least_squares (trf, LSMR, analytic sparse Jacobian built from
-multitag's Projector). Posterior covariance per tag: the tag blocks of (J^T J)^-1 after
-eliminating the cameras (Schur complement), times the unit-weight variance of the fit.
+Solver: GTSAM Levenberg-Marquardt (exact sparse elimination); posterior covariances from
+gtsam.Marginals. scipy.optimize.least_squares (trf, LSMR, the same analytic sparse Jacobian)
+was measured on the same data and discarded: on TagSLAM test_16 it needed 100 evaluations
+(23.6 s, still short of tolerance) where GTSAM converged in 5 iterations (3.8 s) to the
+same tag poses within 1 um (bench/README.md has the figures).
+
+Large recordings: frames are subsampled evenly to ``max_frames`` (consecutive frames at
+20 Hz see nearly the same view; TagSLAM and MarkerMapper work on keyframes too).
 """
 
 from __future__ import annotations
@@ -39,10 +43,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import gtsam
 import numpy as np
-import scipy.sparse as sp
+from gtsam.symbol_shorthand import A, S, X
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 
 from services.estimator.factory import make_estimator
 from services.estimator.methods.multitag import MultiTagEstimator, Projector
@@ -88,20 +92,22 @@ class MapPrior:
 class RefineOptions:
     """Solver settings.
 
-    sigma_px: corner noise (px) the reprojection residuals are divided by.
-    loss / loss_scale: robust loss of scipy's least_squares over every whitened residual
-        (scale in sigmas: 1.5 keeps inlier corners quadratic and bounds a bad one).
-    moved_sigmas: a tag this many prior sigmas from its nominal pose is named moved.
-    inconsistent_px: a tag whose RMS corner residual stays above this is named inconsistent.
+    sigma_px: corner noise (px, per axis) of the first round; later rounds estimate it.
+    loss / loss_px: robust loss on a tag observation's residual, with its threshold as the
+        RMS corner residual (px) beyond which the observation is down-weighted.
+    moved_sigmas: a tag this many sigmas from its prior (or off its sheet) is named moved.
+    inconsistent_px: a tag whose median RMS corner residual stays above this is inconsistent.
+    max_frames: frames used at most (evenly subsampled in time); 0 = all.
     """
 
     sigma_px: float = 0.5
-    loss: Literal["huber", "cauchy", "linear"] = "huber"
-    loss_scale: float = 1.5
-    moved_sigmas: float = 4.0
+    loss: Literal["huber", "cauchy"] = "huber"
+    loss_px: float = 1.5
+    moved_sigmas: float = 5.0
     inconsistent_px: float = 2.0
-    max_nfev: int = 50
-    rounds: int = 3
+    max_frames: int = 600
+    max_iterations: int = 50
+    rounds: int = 4
 
 
 @dataclass
@@ -161,11 +167,11 @@ class RefineResult:
     rms_px: float
     frames: int
     observations: int
-    residuals: int
-    parameters: int
-    seconds: float
+    unknowns: int
     dropped_frames: int
-    rounds: int
+    rounds: int = 0
+    sigma_px: float = 0.0
+    seconds: float = 0.0
 
     @property
     def moved(self) -> list[int]:
@@ -188,7 +194,7 @@ def initial_cameras(
     tag_map: TagMap, camera: CameraModel, detections: Sequence[dict[str, Any]]
 ) -> tuple[dict[int, F64], MultiTagEstimator]:
     """T_CW per frame stamp from the multitag solve on the nominal map (frames without one skipped)."""
-    est = make_estimator("multitag", tag_map, None, camera)
+    est = make_estimator("multitag", tag_map, None, camera, {"jump_gate_m": 0.0, "jump_gate_rad": 0.0})
     assert isinstance(est, MultiTagEstimator)
     out: dict[int, F64] = {}
     for det in detections:
@@ -239,246 +245,164 @@ def build_problem(
     )
 
 
-class _Model:
-    """The least-squares problem: parameter layout, residuals and their sparse Jacobian.
+def _reprojection_factor(
+    proj: Projector, U: F64, W: F64 | None, local: F64, inv_sigma: float, noise: Any, keys: list[int]
+) -> gtsam.CustomFactor:
+    """The 8 whitened corner residuals of one tag in one frame, keys (T_WC, T_WA).
 
-    x = [cameras (F, 6): (t, theta), tags (N, 6): (dt, phi), sheets (S, 6): (dt, phi)];
-    camera R_CW = exp(theta) R_0, t_CW = t_0 + t; tag R_WA = exp(phi) R_0, t_WA = t_0 + dt
-    (nominal R_0, t_0), sheets likewise. Residual blocks: reprojection (8 per observation),
-    tag priors (6 per tag), sheet ties (6 per tag), sheet priors (6 per sheet); a released
-    or inapplicable row has weight 0.
+    GTSAM's right perturbations: T_WC exp(xi) moves X_C by [X_C]x w - v, T_WA exp(xi) by
+    R_CA (v - [x]x w) (xi = (w, v)); both chained through multitag's d r / d X_C.
     """
 
-    def __init__(self, pb: Problem, tag_map: TagMap, camera: CameraModel, prior: MapPrior, sigma_px: float):
-        self.pb = pb
-        self.proj = Projector(camera.K)
-        self.sigma_px = sigma_px
-        self.F, self.N = len(pb.stamps), len(pb.tag_ids)
-        tags = [tag_map.tags[t] for t in pb.tag_ids]
-        self.R0 = np.array([t.T_WA[:3, :3] for t in tags])
-        self.t0 = np.array([t.T_WA[:3, 3] for t in tags])
-        index = {t: i for i, t in enumerate(pb.tag_ids)}
-        self.sheets = [s for s in prior.sheets if any(t in index for t in s.tags)]
-        self.S = len(self.sheets)
-        self.sheet_of = np.full(self.N, -1)
-        for k, s in enumerate(self.sheets):
-            for t in s.tags:
-                if t in index:
-                    self.sheet_of[index[t]] = k
-        self.RS0 = np.array([self.R0[self.sheet_of == k][0] for k in range(self.S)]).reshape(-1, 3, 3)
-        self.tS0 = np.array([self.t0[self.sheet_of == k].mean(axis=0) for k in range(self.S)]).reshape(-1, 3)
-        on = self.sheet_of >= 0
-        self.offset = np.zeros((self.N, 3))  # o_A: nominal tag centre in its sheet's frame
-        if on.any():
-            k = self.sheet_of[on]
-            self.offset[on] = np.einsum("nji,nj->ni", self.RS0[k], self.t0[on] - self.tS0[k])
-        sig = [prior.of(t) for t in pb.tag_ids]
-        self.inv_prior = np.array([[1 / s.position_m] * 3 + [1 / s.rotation_rad] * 3 for s in sig])
-        d = prior.default
-        self.inv_sheet = np.array([1 / d.position_m] * 3 + [1 / d.rotation_rad] * 3)
-        self.inv_tie = np.array([1 / prior.tie.position_m] * 3 + [1 / prior.tie.rotation_rad] * 3)
-        self.released = np.zeros(self.N, dtype=bool)
-        self.n = 6 * (self.F + self.N + self.S)
-        self.m_reproj = 8 * len(pb.frame_of)
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[F64] | None) -> F64:
+        k = this.keys()
+        P = values.atPose3(k[0]).matrix()
+        T = values.atPose3(k[1]).matrix()
+        R_CA = P[:3, :3].T @ T[:3, :3]
+        t_CA = P[:3, :3].T @ (T[:3, 3] - P[:3, 3])
+        r, Xc = proj.residuals(R_CA, t_CA, local, U, W)
+        if H is not None:
+            J = proj.jacobian(Xc, W)[:, :, :3] * inv_sigma  # d r / d X_C (4, 2, 3)
+            JR = J @ R_CA
+            H[0] = np.concatenate([np.cross(J, Xc[:, None, :]), -J], axis=2).reshape(8, 6)
+            H[1] = np.concatenate([np.cross(local[:, None, :], JR), JR], axis=2).reshape(8, 6)
+        return np.asarray(r.reshape(-1) * inv_sigma)
 
-    # -- state ------------------------------------------------------------------------
+    return gtsam.CustomFactor(noise, keys, error)
 
-    def split(self, x: F64) -> tuple[F64, F64, F64]:
-        """(cameras (F, 6), tags (N, 6), sheets (S, 6)) views of x."""
-        c = x[: 6 * self.F].reshape(-1, 6)
-        t = x[6 * self.F : 6 * (self.F + self.N)].reshape(-1, 6)
-        return c, t, x[6 * (self.F + self.N) :].reshape(-1, 6)
 
-    def poses(self, x: F64) -> tuple[F64, F64, F64, F64, F64, F64]:
-        """R_CW, t_CW (cameras), R_WA, t_WA (tags), R_WS, t_WS (sheets) at x."""
-        c, t, s = self.split(x)
-        T0 = self.pb.T_CW0
-        R_CW = np.einsum("fij,fjk->fik", _exp_many(c[:, 3:]), T0[:, :3, :3])
-        R_WA = np.einsum("nij,njk->nik", _exp_many(t[:, 3:]), self.R0)
-        R_WS = np.einsum("nij,njk->nik", _exp_many(s[:, 3:]), self.RS0)
-        return R_CW, T0[:, :3, 3] + c[:, :3], R_WA, self.t0 + t[:, :3], R_WS, self.tS0 + s[:, :3]
+@dataclass
+class _Layout:
+    """Problem structure beyond the observations: nominal tag and sheet poses, who is on which sheet."""
 
-    def weights(self) -> tuple[F64, F64]:
-        """Per-tag weights of the prior rows and of the tie rows (0 or 1)."""
-        free = (self.sheet_of < 0) & ~self.released
-        tied = (self.sheet_of >= 0) & ~self.released
-        return free.astype(float), tied.astype(float)
+    T_WA0: F64  # (N, 4, 4) nominal tags
+    sheets: list[Sheet]
+    sheet_of: NDArray[np.int64]  # (N,) sheet index or -1
+    T_WS0: F64  # (S, 4, 4) nominal sheets: centroid of their tags, the first tag's rotation
+    sigmas: list[Sigma]  # (N,) prior per tag
 
-    # -- residuals --------------------------------------------------------------------
 
-    def _reproj(self, x: F64) -> tuple[F64, F64, F64, F64, F64]:
-        """(whitened residuals (M, 2), X_C (M, 3), rotated corner offsets V (M, 3), R_CW, t_CW)."""
-        pb = self.pb
-        R_CW, t_CW, R_WA, t_WA, _, _ = self.poses(x)
-        V = np.einsum("kij,kcj->kci", R_WA[pb.tag_of], pb.local)
-        Xw = V + t_WA[pb.tag_of][:, None, :]
-        Xc = np.einsum("kij,kcj->kci", R_CW[pb.frame_of], Xw) + t_CW[pb.frame_of][:, None, :]
-        W = None if pb.W is None else pb.W.reshape(-1, 2, 2)
-        r, _ = self.proj.residuals(np.eye(3), np.zeros(3), Xc.reshape(-1, 3), pb.U.reshape(-1, 2), W)
-        return r / self.sigma_px, Xc.reshape(-1, 3), V.reshape(-1, 3), R_CW, t_CW
+def _layout(pb: Problem, tag_map: TagMap, prior: MapPrior) -> _Layout:
+    index = {t: i for i, t in enumerate(pb.tag_ids)}
+    T_WA0 = np.array([tag_map.tags[t].T_WA for t in pb.tag_ids])
+    sheets = [s for s in prior.sheets if any(t in index for t in s.tags)]
+    sheet_of = np.full(len(pb.tag_ids), -1)
+    T_WS0 = np.zeros((len(sheets), 4, 4))
+    for k, s in enumerate(sheets):
+        members = [index[t] for t in s.tags if t in index]
+        sheet_of[members] = k
+        T_WS0[k] = transform(T_WA0[members[0], :3, :3], T_WA0[members, :3, 3].mean(axis=0))
+    return _Layout(T_WA0, sheets, sheet_of, T_WS0, [prior.of(t) for t in pb.tag_ids])
 
-    def _ties(self, x: F64) -> F64:
-        """Sheet-tie residuals (N, 6) (unweighted, whitened)."""
-        _, t, s = self.split(x)
-        if not self.S:
-            return np.zeros((self.N, 6))
-        _, _, _, t_WA, R_WS, t_WS = self.poses(x)
-        k = np.maximum(self.sheet_of, 0)
-        pos = t_WA - (np.einsum("nij,nj->ni", R_WS[k], self.offset) + t_WS[k])
-        rot = t[:, 3:] - s[k, 3:]
-        return np.concatenate([pos, rot], axis=1) * self.inv_tie
 
-    def residuals(self, x: F64) -> F64:
-        """All residuals (reprojection, tag priors, ties, sheet priors), whitened."""
-        r = self._reproj(x)[0]
-        _, t, s = self.split(x)
-        w_free, w_tie = self.weights()
-        return np.concatenate(
-            [
-                r.reshape(-1),
-                (t * self.inv_prior * w_free[:, None]).reshape(-1),
-                (self._ties(x) * w_tie[:, None]).reshape(-1),
-                (s * self.inv_sheet).reshape(-1),
-            ]
+def _pose_noise(s: Sigma) -> Any:
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([s.rotation_rad] * 3 + [s.position_m] * 3))
+
+
+def _graph(
+    pb: Problem,
+    lay: _Layout,
+    prior: MapPrior,
+    proj: Projector,
+    sigma_px: float,
+    opts: RefineOptions,
+    released: F64,
+) -> gtsam.NonlinearFactorGraph:
+    """All factors of one round (see the module docstring)."""
+    g = gtsam.NonlinearFactorGraph()
+    k_loss = 2.0 * opts.loss_px / sigma_px  # a tag's residual norm at an RMS corner error of loss_px
+    est = gtsam.noiseModel.mEstimator
+    m = est.Huber.Create(k_loss) if opts.loss == "huber" else est.Cauchy.Create(k_loss)
+    noise = gtsam.noiseModel.Robust.Create(m, gtsam.noiseModel.Unit.Create(8))
+    W = pb.W
+    for k in range(len(pb.frame_of)):
+        f, i = int(pb.frame_of[k]), int(pb.tag_of[k])
+        g.add(
+            _reprojection_factor(
+                proj, pb.U[k], None if W is None else W[k], pb.local[k], 1.0 / sigma_px, noise, [X(f), A(i)]
+            )
         )
-
-    def reproj_rms_px(self, x: F64) -> F64:
-        """RMS corner residual (px, raw-pixel metric) per observation (K,)."""
-        r = self._reproj(x)[0].reshape(-1, 8) * self.sigma_px
-        return np.sqrt((r * r).mean(axis=1) * 2.0)
-
-    # -- Jacobian ---------------------------------------------------------------------
-
-    def _reproj_jac(self, x: F64) -> sp.csr_matrix:
-        """d reprojection / d (camera, tag): 12 non-zeros per row, CSR built directly."""
-        pb = self.pb
-        c, t, _ = self.split(x)
-        _, Xc, V, R_CW, t_CW = self._reproj(x)
-        W = None if pb.W is None else pb.W.reshape(-1, 2, 2)
-        A = self.proj.jacobian(Xc, W)[:, :, :3] / self.sigma_px  # d r / d X_C (M, 2, 3)
-        f = np.repeat(pb.frame_of, 4)
-        k = np.repeat(pb.tag_of, 4)
-        Jl_c = _left_jac_many(c[:, 3:])[f]
-        Jl_t = _left_jac_many(t[:, 3:])[k]
-        a = Xc - t_CW[f]  # R_CW X_W
-        # g (-[a]x) = a x g for a row g: d/d theta = (a x g) J_l(theta)
-        d_theta = np.einsum("mri,mij->mrj", np.cross(a[:, None, :], A), Jl_c)
-        AR = np.einsum("mri,mij->mrj", A, R_CW[f])  # d / d t_WA
-        d_phi = np.einsum("mri,mij->mrj", np.cross(V[:, None, :], AR), Jl_t)
-        data = np.concatenate([A, d_theta, AR, d_phi], axis=2).reshape(-1)
-        cam_cols = 6 * f[:, None] + np.arange(6)
-        tag_cols = 6 * (self.F + k[:, None]) + np.arange(6)
-        cols = np.repeat(np.concatenate([cam_cols, tag_cols], axis=1), 2, axis=0).reshape(-1)
-        rows = len(Xc) * 2
-        indptr = np.arange(rows + 1) * 12
-        return sp.csr_matrix((data, cols, indptr), shape=(rows, self.n))
-
-    def _map_jac(self, x: F64) -> sp.csr_matrix:
-        """d (tag priors, ties, sheet priors) / d x."""
-        N, S, F = self.N, self.S, self.F
-        _, t, s = self.split(x)
-        w_free, w_tie = self.weights()
-        tag0 = 6 * F
-        sh0 = 6 * (F + N)
-        rows: list[F64] = []
-        cols: list[F64] = []
-        vals: list[F64] = []
-        # tag priors: diag(inv_prior) on the tag block
-        i6 = np.arange(6 * N)
-        rows.append(i6)
-        cols.append(tag0 + i6)
-        vals.append((self.inv_prior * w_free[:, None]).reshape(-1))
-        base = 6 * N
-        if S:
-            k = np.maximum(self.sheet_of, 0)
-            wt = (w_tie[:, None] * self.inv_tie).reshape(-1)
-            rows += [base + i6, base + i6]
-            cols += [tag0 + i6, (sh0 + 6 * k[:, None] + np.arange(6)).reshape(-1)]
-            vals += [wt, -wt]
-            # position tie vs sheet rotation: +[exp(phi_S) R_S0 o]x J_l(phi_S)
-            R_WS = _exp_many(s[:, 3:]) @ self.RS0
-            v = np.einsum("nij,nj->ni", R_WS[k], self.offset)
-            B = np.einsum("nij,njk->nik", _skew_many(v), _left_jac_many(s[:, 3:])[k])
-            B *= (w_tie * self.inv_tie[0])[:, None, None]
-            r_idx = base + 6 * np.arange(N)[:, None, None] + np.arange(3)[None, :, None]
-            c_idx = sh0 + 6 * k[:, None, None] + 3 + np.arange(3)[None, None, :]
-            rows.append(np.broadcast_to(r_idx, B.shape).reshape(-1))
-            cols.append(np.broadcast_to(c_idx, B.shape).reshape(-1))
-            vals.append(B.reshape(-1))
-        base += 6 * N
-        i6s = np.arange(6 * S)
-        rows.append(base + i6s)
-        cols.append(sh0 + i6s)
-        vals.append(np.tile(self.inv_sheet, S))
-        m = 12 * N + 6 * S
-        J = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(m, self.n))
-        return J.tocsr()
-
-    def jacobian(self, x: F64) -> sp.csr_matrix:
-        """The full sparse Jacobian of :meth:`residuals`."""
-        return sp.vstack([self._reproj_jac(x), self._map_jac(x)], format="csr")
+    tie = _pose_noise(prior.tie)
+    for i, T0 in enumerate(lay.T_WA0):
+        if released[i]:
+            continue
+        s = int(lay.sheet_of[i])
+        if s < 0:
+            g.add(gtsam.PriorFactorPose3(A(i), gtsam.Pose3(T0), _pose_noise(lay.sigmas[i])))
+        else:
+            g.add(gtsam.BetweenFactorPose3(S(s), A(i), gtsam.Pose3(invert(lay.T_WS0[s]) @ T0), tie))
+    for s, T0 in enumerate(lay.T_WS0):
+        g.add(gtsam.PriorFactorPose3(S(s), gtsam.Pose3(T0), _pose_noise(prior.default)))
+    return g
 
 
-def _exp_many(w: F64) -> F64:
-    """exp_so3 of each row of w (n, 3) -> (n, 3, 3)."""
-    from scipy.spatial.transform import Rotation
-
-    if not len(w):
-        return np.zeros((0, 3, 3))
-    return np.asarray(Rotation.from_rotvec(w).as_matrix()).reshape(-1, 3, 3)
-
-
-def _skew_many(v: F64) -> F64:
-    """[v]x of each row (n, 3) -> (n, 3, 3)."""
-    S = np.zeros((len(v), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
-    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
-    return S
+def _initial_values(pb: Problem, lay: _Layout) -> gtsam.Values:
+    v = gtsam.Values()
+    for f, T in enumerate(pb.T_CW0):
+        v.insert(X(f), gtsam.Pose3(invert(T)))
+    for i, T in enumerate(lay.T_WA0):
+        v.insert(A(i), gtsam.Pose3(T))
+    for s, T in enumerate(lay.T_WS0):
+        v.insert(S(s), gtsam.Pose3(T))
+    return v
 
 
-def _left_jac_many(phi: F64) -> F64:
-    """left_jacobian of each row (n, 3) -> (n, 3, 3)."""
-    th = np.sqrt((phi * phi).sum(axis=1))
-    K = _skew_many(phi)
-    small = th < 1e-8
-    ts = np.where(small, 1.0, th)
-    a = np.where(small, 0.5, (1 - np.cos(ts)) / ts**2)
-    b = np.where(small, 1.0 / 6.0, (ts - np.sin(ts)) / ts**3)
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
+def _poses(values: gtsam.Values, key: Callable[[int], int], n: int) -> F64:
+    return np.array([values.atPose3(key(i)).matrix() for i in range(n)]).reshape(-1, 4, 4)
 
 
-def _solve(model: _Model, x0: F64, opts: RefineOptions, say: Progress) -> tuple[F64, Any]:
-    """One least_squares run from x0."""
-    t0 = time.perf_counter()
-    res = least_squares(
-        model.residuals,
-        x0,
-        jac=model.jacobian,
-        method="trf",
-        tr_solver="lsmr",
-        x_scale="jac",
-        loss=opts.loss,
-        f_scale=opts.loss_scale,
-        max_nfev=opts.max_nfev,
-        xtol=1e-10,
-        ftol=1e-10,
-        gtol=1e-10,
-    )
-    rms = float(np.sqrt(np.mean(model.reproj_rms_px(res.x) ** 2)))
-    say(f"  {res.nfev} evaluations, {time.perf_counter() - t0:.1f} s, corner RMS {rms:.3f} px ({res.message})")
-    return res.x, res
+def _obs_residuals(pb: Problem, proj: Projector, T_WC: F64, T_WA: F64) -> F64:
+    """Raw-pixel corner residuals (K, 4, 2) of every observation at these poses."""
+    T_CW = np.array([invert(T) for T in T_WC])
+    T_CA = T_CW[pb.frame_of] @ T_WA[pb.tag_of]
+    Xc = np.einsum("kij,kcj->kci", T_CA[:, :3, :3], pb.local) + T_CA[:, None, :3, 3]
+    W = None if pb.W is None else pb.W.reshape(-1, 2, 2)
+    r, _ = proj.residuals(np.eye(3), np.zeros(3), Xc.reshape(-1, 3), pb.U.reshape(-1, 2), W)
+    return r.reshape(-1, 4, 2)
 
 
-def _excess(model: _Model, x: F64) -> F64:
-    """Per tag: how many sigmas its refined pose lies from its prior (free) or sheet (tied)."""
-    _, t, _ = model.split(x)
-    prior = np.maximum(
-        np.linalg.norm(t[:, :3] * model.inv_prior[:, :3], axis=1),
-        np.linalg.norm(t[:, 3:] * model.inv_prior[:, 3:], axis=1),
-    )
-    tie = model._ties(x)
-    tied = np.maximum(np.linalg.norm(tie[:, :3], axis=1), np.linalg.norm(tie[:, 3:], axis=1))
-    return np.where(model.sheet_of >= 0, tied, prior)
+def _excess(lay: _Layout, prior: MapPrior, T_WA: F64, T_WS: F64) -> F64:
+    """Per tag: sigmas between its refined pose and its prior (free tag) or its sheet's (tied)."""
+    out = np.zeros(len(T_WA))
+    for i, T in enumerate(T_WA):
+        s = int(lay.sheet_of[i])
+        ref, sig = (
+            (lay.T_WA0[i], lay.sigmas[i])
+            if s < 0
+            else (T_WS[s] @ invert(lay.T_WS0[s]) @ lay.T_WA0[i], prior.tie)
+        )
+        d = invert(ref) @ T
+        out[i] = max(
+            float(np.linalg.norm(d[:3, 3])) / sig.position_m,
+            float(np.linalg.norm(_rotvec(d[:3, :3]))) / sig.rotation_rad,
+        )
+    return out
+
+
+def _estimate_sigma(r: F64) -> float:
+    """Corner noise (px per axis) from residuals (K, 4, 2): RMS over observations within 3x the median."""
+    rms = np.sqrt((r * r).sum(axis=2).mean(axis=1))
+    inl = rms <= 3.0 * float(np.median(rms))
+    return max(0.02, float(np.sqrt(np.mean(r[inl] ** 2))))
+
+
+def _solve(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, opts: RefineOptions
+) -> tuple[gtsam.Values, int]:
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-9)
+    params.setAbsoluteErrorTol(1e-9)
+    params.setMaxIterations(opts.max_iterations)
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    return opt.optimize(), int(opt.iterations())
+
+
+def subsample(frames: Frames, max_frames: int) -> list[int]:
+    """Indices of at most ``max_frames`` frames evenly spread in order (all when 0)."""
+    n = len(frames)
+    if max_frames <= 0 or n <= max_frames:
+        return list(range(n))
+    return sorted({int(v) for v in np.linspace(0, n - 1, max_frames).round()})
 
 
 def refine(
@@ -508,52 +432,51 @@ def refine(
     opts = opts or RefineOptions()
     say = progress or (lambda _s: None)
     wall = time.perf_counter()
-    say(f"initialising {len(detections)} frames with multitag on the nominal map")
-    T_CW, est = initial_cameras(tag_map, camera, detections)
+    keep = subsample(frames, opts.max_frames)
+    frames = [frames[i] for i in keep]
+    say(f"initialising {len(keep)} of {len(detections)} frames with multitag on the nominal map")
+    T_CW, est = initial_cameras(tag_map, camera, [detections[i] for i in keep])
     if not T_CW:
         raise RefineError("multitag found no pose in any frame: wrong camera, map or recording?")
     pb = build_problem(tag_map, camera, frames, T_CW, est)
-    model = _Model(pb, tag_map, camera, prior, opts.sigma_px)
+    lay = _layout(pb, tag_map, prior)
+    proj = Projector(camera.K)
+    F, N, Sn = len(pb.stamps), len(pb.tag_ids), len(lay.sheets)
     say(
-        f"{model.F} frames ({pb.dropped_frames} without an initial pose), {len(pb.frame_of)} tag observations, "
-        f"{model.N} tags, {model.S} sheets: {model.m_reproj + 12 * model.N + 6 * model.S} residuals, "
-        f"{model.n} unknowns"
+        f"{F} frames ({pb.dropped_frames} without an initial pose), {len(pb.frame_of)} tag observations, "
+        f"{N} tags, {Sn} sheets: {6 * (F + N + Sn)} unknowns"
     )
-    x = np.zeros(model.n)
-    res = None
-    rounds = 0
-    for rounds in range(1, opts.rounds + 1):
-        say(f"round {rounds}: {int(model.released.sum())} tag(s) released")
-        x, res = _solve(model, x, opts, say)
-        new = (_excess(model, x) > opts.moved_sigmas) & ~model.released
-        if not new.any() or rounds == opts.rounds:
+    values = _initial_values(pb, lay)
+    released = np.zeros(N, dtype=bool)
+    sigma = opts.sigma_px
+    for rnd in range(1, opts.rounds + 1):
+        t0 = time.perf_counter()
+        graph = _graph(pb, lay, prior, proj, sigma, opts, released)
+        values, iters = _solve(graph, values, opts)
+        T_WA, T_WS = _poses(values, A, N), _poses(values, S, Sn)
+        r = _obs_residuals(pb, proj, _poses(values, X, F), T_WA)
+        new_sigma = _estimate_sigma(r)
+        new = (_excess(lay, prior, T_WA, T_WS) > opts.moved_sigmas) & ~released
+        say(
+            f"round {rnd}: sigma {sigma:.3f} px, {iters} iterations, {time.perf_counter() - t0:.1f} s, "
+            f"corner RMS {float(np.sqrt((r * r).sum(axis=2).mean())):.3f} px"
+            + (f"; moved: {', '.join(str(pb.tag_ids[i]) for i in np.nonzero(new)[0])}" if new.any() else "")
+        )
+        if (not new.any() and abs(new_sigma / sigma - 1.0) < 0.2) or rnd == opts.rounds:
             break
-        say("  moved: " + ", ".join(str(pb.tag_ids[i]) for i in np.nonzero(new)[0]))
-        model.released |= new
-    assert res is not None
-    return _result(model, x, res, tag_map, opts, rounds, time.perf_counter() - wall)
+        released |= new
+        sigma = new_sigma
+    res = _result(pb, lay, proj, graph, values, tag_map, opts, released | new)
+    res.rounds, res.sigma_px, res.seconds = rnd, sigma, time.perf_counter() - wall
+    return res
 
 
-def map_covariance(model: _Model, J: sp.spmatrix, s0: float) -> F64:
-    """Posterior covariance blocks (N + S, 6, 6) of the tags and sheets (cameras eliminated).
-
-    H = J^T J; Schur complement on the block-diagonal camera part; the reduced system is
-    inverted densely (6 (N + S) unknowns) and scaled by the unit-weight variance s0^2.
-    """
-    H = (J.T @ J).tocsr()
-    nc = 6 * model.F
-    Hcc = sp.bsr_matrix(H[:nc, :nc], blocksize=(6, 6))  # block diagonal: cameras share no term
-    blocks = np.zeros((model.F, 6, 6))
-    rows = np.repeat(np.arange(model.F), np.diff(Hcc.indptr))
-    diag = Hcc.indices == rows
-    blocks[rows[diag]] = Hcc.data[diag]
-    inv = np.linalg.inv(blocks + 1e-12 * np.eye(6))
-    Hcc_inv = sp.block_diag(list(inv), format="csr")
-    Hmc = H[nc:, :nc]
-    Smat = (H[nc:, nc:] - Hmc @ Hcc_inv @ Hmc.T).toarray()
-    C = np.linalg.inv(Smat) * s0 * s0
-    k = np.arange(len(C) // 6)
-    return C.reshape(len(k), 6, len(k), 6)[k, :, k, :]
+def _world_cov(C_local: F64, R: F64) -> F64:
+    """GTSAM's Pose3 marginal (rot, trans in the tag frame) as (position, rotation) in map axes."""
+    P = np.zeros((6, 6))
+    P[:3, 3:] = R  # world position <- local translation
+    P[3:, :3] = R  # world rotation <- local rotation
+    return P @ C_local @ P.T
 
 
 def _angle_deg(R: F64) -> float:
@@ -574,82 +497,82 @@ def _similarity_scale(a: F64, b: F64) -> float:
 
 
 def _result(
-    model: _Model, x: F64, res: Any, tag_map: TagMap, opts: RefineOptions, rounds: int, seconds: float
+    pb: Problem,
+    lay: _Layout,
+    proj: Projector,
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    tag_map: TagMap,
+    opts: RefineOptions,
+    moved: NDArray[np.bool_],
 ) -> RefineResult:
-    pb = model.pb
-    R_CW, t_CW, R_WA, t_WA, R_WS, t_WS = model.poses(x)
-    rms_obs = model.reproj_rms_px(x)
-    dof = max(1, model.m_reproj - model.n)
-    r = model._reproj(x)[0]
-    s0 = float(np.sqrt((r * r).sum() / dof))
-    cov = map_covariance(model, res.jac, s0)
-    frames_per_tag = np.bincount(pb.tag_of, minlength=model.N)
-    tags: dict[int, TagResult] = {}
+    F, N, Sn = len(pb.stamps), len(pb.tag_ids), len(lay.sheets)
+    T_WC, T_WA, T_WS = _poses(values, X, F), _poses(values, A, N), _poses(values, S, Sn)
+    r = _obs_residuals(pb, proj, T_WC, T_WA)
+    rms_obs = np.sqrt((r * r).sum(axis=2).mean(axis=1))
+    marg = gtsam.Marginals(graph, values)
+    cov = np.array([_world_cov(marg.marginalCovariance(A(i)), T_WA[i, :3, :3]) for i in range(N)])
+    n_obs = np.bincount(pb.tag_of, minlength=N)
     new_tags: dict[int, Tag] = {t.id: t for t in tag_map}
+    tags: dict[int, TagResult] = {}
     for i, tid in enumerate(pb.tag_ids):
-        T = transform(R_WA[i], t_WA[i])
-        new_tags[tid] = Tag(id=tid, size=tag_map.tags[tid].size, T_WA=T)
+        new_tags[tid] = Tag(id=tid, size=tag_map.tags[tid].size, T_WA=T_WA[i])
         obs = rms_obs[pb.tag_of == i]
-        k = int(model.sheet_of[i])
+        s = int(lay.sheet_of[i])
         tags[tid] = TagResult(
             id=tid,
-            frames=int(frames_per_tag[i]),
-            shift_m=t_WA[i] - model.t0[i],
-            rotation_deg=_angle_deg(R_WA[i] @ model.R0[i].T),
+            frames=int(n_obs[i]),
+            shift_m=T_WA[i, :3, 3] - lay.T_WA0[i, :3, 3],
+            rotation_deg=_angle_deg(T_WA[i, :3, :3] @ lay.T_WA0[i, :3, :3].T),
             sigma_position_m=np.sqrt(np.diag(cov[i])[:3]),
             sigma_rotation_deg=np.degrees(np.sqrt(np.diag(cov[i])[3:])),
             cov=cov[i],
             rms_px=float(np.sqrt(np.mean(obs**2))) if len(obs) else float("nan"),
-            sheet=model.sheets[k].name if k >= 0 else None,
-            moved=bool(model.released[i]),
+            sheet=lay.sheets[s].name if s >= 0 else None,
+            moved=bool(moved[i]),
             inconsistent=bool(len(obs) and np.median(obs) > opts.inconsistent_px),
         )
-    sheets = _sheet_results(model, R_WS, t_WS, t_WA, frames_per_tag, cov, new_tags, tag_map)
-    refined = build_map(new_tags.values(), family=tag_map.family, frame=tag_map.frame, source="refined")
+    sheets = _sheet_results(lay, pb, T_WA, T_WS, n_obs, marg, new_tags, tag_map)
     return RefineResult(
-        tag_map=refined,
+        tag_map=build_map(new_tags.values(), family=tag_map.family, frame=tag_map.frame, source="refined"),
         tags=tags,
         sheets=sheets,
-        T_WC={s: invert(transform(R_CW[f], t_CW[f])) for f, s in enumerate(pb.stamps)},
+        T_WC={s: T_WC[f] for f, s in enumerate(pb.stamps)},
         rms_px=float(np.sqrt(np.mean(rms_obs**2))),
-        frames=model.F,
+        frames=F,
         observations=len(pb.frame_of),
-        residuals=int(len(res.fun)),
-        parameters=model.n,
-        seconds=seconds,
+        unknowns=6 * (F + N + Sn),
         dropped_frames=pb.dropped_frames,
-        rounds=rounds,
     )
 
 
 def _sheet_results(
-    model: _Model,
-    R_WS: F64,
-    t_WS: F64,
-    t_WA: F64,
-    frames_per_tag: NDArray[np.int64],
-    cov: F64,
+    lay: _Layout,
+    pb: Problem,
+    T_WA: F64,
+    T_WS: F64,
+    n_obs: NDArray[np.int64],
+    marg: gtsam.Marginals,
     new_tags: dict[int, Tag],
     tag_map: TagMap,
 ) -> dict[str, SheetResult]:
-    """Per sheet: its rigid correction, a fitted print scale; unobserved tags follow their sheet."""
+    """Per sheet: its rigid correction and a fitted print scale; its unobserved tags follow it."""
     out: dict[str, SheetResult] = {}
-    index = {t: i for i, t in enumerate(model.pb.tag_ids)}
-    for k, sh in enumerate(model.sheets):
-        D = R_WS[k] @ model.RS0[k].T  # nominal -> refined, about the sheet's nominal centre
+    index = {t: i for i, t in enumerate(pb.tag_ids)}
+    for k, sh in enumerate(lay.sheets):
+        D = T_WS[k] @ invert(lay.T_WS0[k])  # nominal -> refined
         for tid in sh.tags:
             if tid in tag_map.tags and tid not in index:
-                T0 = tag_map.tags[tid].T_WA
-                p = D @ (T0[:3, 3] - model.tS0[k]) + t_WS[k]
-                new_tags[tid] = Tag(id=tid, size=tag_map.tags[tid].size, T_WA=transform(D @ T0[:3, :3], p))
-        members = model.sheet_of == k
+                new_tags[tid] = Tag(id=tid, size=tag_map.tags[tid].size, T_WA=D @ tag_map.tags[tid].T_WA)
+        members = lay.sheet_of == k
+        C = _world_cov(marg.marginalCovariance(S(k)), T_WS[k, :3, :3])
         out[sh.name] = SheetResult(
             name=sh.name,
             tags=int(members.sum()),
-            observations=int(frames_per_tag[members].sum()),
-            shift_m=t_WS[k] - model.tS0[k],
-            rotation_deg=_angle_deg(D),
-            scale=_similarity_scale(model.t0[members], t_WA[members]),
-            sigma_position_m=np.sqrt(np.diag(cov[model.N + k])[:3]),
+            observations=int(n_obs[members].sum()),
+            shift_m=T_WS[k, :3, 3] - lay.T_WS0[k, :3, 3],
+            rotation_deg=_angle_deg(D[:3, :3]),
+            scale=_similarity_scale(lay.T_WA0[members, :3, 3], T_WA[members, :3, 3]),
+            sigma_position_m=np.sqrt(np.diag(C)[:3]),
         )
     return out
