@@ -1,17 +1,27 @@
-"""``tagvio map info FILE [--json]`` and ``tagvio map convert IN OUT``."""
+"""``tagvio map info|convert|refine|diff``.
+
+tagvio map info FILE [--json]
+tagvio map convert IN OUT
+tagvio map refine RECORDING --map NOMINAL --out REFINED [--camera C] [--max-frames N]
+tagvio map diff A B [--png OUT] [--json]
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Sequence
+from pathlib import Path
 
-from tagvio.tagmap import load_map, map_info, save_map
+from tagvio.errors import TagvioError
+from tagvio.tagmap import load_map, load_map_doc, map_info, save_map
 
 
-def main(argv: Sequence[str]) -> int:
-    """Parse and run a map subcommand."""
-    ap = argparse.ArgumentParser(prog="tagvio map", description="inspect or convert tag maps")
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="tagvio map", description="inspect, convert, refine or compare tag maps"
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     info = sub.add_parser("info", help="count, sizes and extent of a map")
     info.add_argument("file")
@@ -19,7 +29,43 @@ def main(argv: Sequence[str]) -> int:
     conv = sub.add_parser("convert", help="write any readable map (seed or native) as a native map")
     conv.add_argument("src")
     conv.add_argument("dst")
-    a = ap.parse_args(list(argv))
+    ref = sub.add_parser(
+        "refine", help="refine a map's tag poses from a recorded flight (MCAP or corner CSV)"
+    )
+    ref.add_argument("recording", type=Path)
+    ref.add_argument(
+        "--map", type=Path, required=True, help="the nominal map (its prior and sheets blocks are used)"
+    )
+    ref.add_argument(
+        "--out", type=Path, required=True, help="the refined map (reports and PNG written beside it)"
+    )
+    ref.add_argument(
+        "--camera", type=Path, help="camera file (required for a CSV; default: the MCAP's CameraInfo)"
+    )
+    ref.add_argument("--max-frames", type=int, default=600, help="frames used, evenly subsampled (0 = all)")
+    ref.add_argument("--loss", choices=("huber", "cauchy"), default="huber")
+    ref.add_argument(
+        "--moved-sigmas", type=float, default=5.0, help="a tag this many prior sigmas off is moved"
+    )
+    diff = sub.add_parser("diff", help="per-tag differences B - A as a table and a picture")
+    diff.add_argument("a", type=Path)
+    diff.add_argument("b", type=Path)
+    diff.add_argument("--png", type=Path, help="write the picture here")
+    diff.add_argument("--json", action="store_true", help="print JSON rows and summary")
+    return ap
+
+
+def main(argv: Sequence[str]) -> int:
+    """Parse and run a map subcommand; bad input -> a message and exit 1."""
+    a = _parser().parse_args(list(argv))
+    try:
+        return _run(a)
+    except (TagvioError, OSError) as err:
+        print(f"tagvio map {a.cmd}: {err}", file=sys.stderr)
+        return 1
+
+
+def _run(a: argparse.Namespace) -> int:
     if a.cmd == "info":
         summary = map_info(load_map(a.file))
         if a.json:
@@ -31,7 +77,39 @@ def main(argv: Sequence[str]) -> int:
             lo, hi = summary["extent"]
             print(f"  centres x {lo[0]}..{hi[0]}  y {lo[1]}..{hi[1]}  z {lo[2]}..{hi[2]} m")
         return 0
-    tag_map = load_map(a.src)
-    save_map(tag_map, a.dst)
-    print(f"wrote {a.dst}: {len(tag_map)} tags")
+    if a.cmd == "convert":
+        tag_map, extra = load_map_doc(a.src)
+        save_map(tag_map, a.dst, extra)
+        print(f"wrote {a.dst}: {len(tag_map)} tags")
+        return 0
+    if a.cmd == "refine":
+        from apps.maprefine import run
+        from services.estimator.maprefine import RefineOptions
+
+        opts = RefineOptions(max_frames=a.max_frames, loss=a.loss, moved_sigmas=a.moved_sigmas)
+        run(a.recording, a.map, a.out, a.camera, opts)
+        return 0
+    return _diff(a)
+
+
+def _diff(a: argparse.Namespace) -> int:
+    from apps.mapdiff import diff_rows, format_table, plot_diff, summary
+    from tagvio.mapsheets import sheets_from_doc
+
+    A, extra = load_map_doc(a.a)
+    B = load_map(a.b)
+    rows = diff_rows(A, B)
+    summ = summary(rows, A, B)
+    if a.png:
+        sheets = sheets_from_doc(extra.get("sheets"), str(a.a), A.ids())
+        plot_diff(A, B, a.png, title=f"{a.b.name} - {a.a.name}", sheets=sheets)
+    if a.json:
+        print(json.dumps({"summary": summ, "tags": rows}))
+        return 0
+    print(format_table(rows))
+    print(
+        f"{summ['common']} common tags ({summ['only_a']} only in A, {summ['only_b']} only in B): "
+        f"shift RMS {summ['rms_mm']:.3f} mm, max {summ['max_mm']:.3f} mm; rotation RMS {summ['rms_deg']:.4f} deg, "
+        f"max {summ['max_deg']:.4f} deg" + (f"; picture {a.png}" if a.png else "")
+    )
     return 0

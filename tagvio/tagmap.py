@@ -34,6 +34,8 @@ MapFrame = Literal["local_frd", "ned"]
 _YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 _YAML_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 MAP_FRAMES: Final[tuple[str, ...]] = ("local_frd", "ned")
+MAP_EXTRA_KEYS: Final[tuple[str, ...]] = ("prior", "sheets", "provenance")
+"""Optional native-map blocks besides the tags: how the map is laid, printed and was refined."""
 
 SEED_CLASSES: Final[tuple[tuple[str, int, float], ...]] = (
     ("XL", 0, 0.256),
@@ -263,6 +265,15 @@ def parse_map(doc: Any, source: str = "<memory>") -> TagMap:
 
 def load_map(path: str | Path) -> TagMap:
     """Load a map file; MapError names the file and the offending entry."""
+    return load_map_doc(path)[0]
+
+
+def load_map_doc(path: str | Path) -> tuple[TagMap, dict[str, Any]]:
+    """A map file's TagMap and its blocks besides the tags (``prior``, ``sheets``, ``provenance``).
+
+    Those blocks describe how the map was printed, laid or refined; no service needs them
+    to use the map, which is why load_map ignores them.
+    """
     p = Path(path)
     try:
         doc = yaml.load(p.read_text(), Loader=_YAML_LOADER)
@@ -270,7 +281,8 @@ def load_map(path: str | Path) -> TagMap:
         raise MapError(f"{p}: cannot read map file: {err.strerror}") from err
     except yaml.YAMLError as err:
         raise MapError(f"{p}: not valid YAML: {err}") from err
-    return parse_map(doc, str(p))
+    tag_map = parse_map(doc, str(p))
+    return tag_map, {k: doc[k] for k in MAP_EXTRA_KEYS if k in doc}
 
 
 def map_to_doc(tag_map: TagMap) -> dict[str, Any]:
@@ -290,8 +302,14 @@ def map_to_doc(tag_map: TagMap) -> dict[str, Any]:
     return {"tagvio_map": 1, "family": tag_map.family, "frame": tag_map.frame, "tags": tags}
 
 
-def save_map(tag_map: TagMap, path: str | Path) -> None:
-    """Write a map in the native format, one tag per line (flow style per entry)."""
+def save_map(tag_map: TagMap, path: str | Path, extra: Mapping[str, Any] | None = None) -> None:
+    """Write a map in the native format, one tag per line (flow style per entry).
+
+    ``extra``: blocks of MAP_EXTRA_KEYS written after the tags (block style, leaves in flow).
+    """
+    unknown = set(extra or {}) - set(MAP_EXTRA_KEYS)
+    if unknown:
+        raise MapError(f"unknown map block(s) {sorted(unknown)}; expected {', '.join(MAP_EXTRA_KEYS)}")
     doc = map_to_doc(tag_map)
     lines = [
         "tagvio_map: 1",
@@ -303,6 +321,14 @@ def save_map(tag_map: TagMap, path: str | Path) -> None:
         "  - " + yaml.dump(t, Dumper=_YAML_DUMPER, default_flow_style=True, width=1000).strip()
         for t in doc["tags"]
     ]
+    for key in MAP_EXTRA_KEYS:
+        if extra and key in extra:
+            block = {key: extra[key]}
+            lines.append(
+                yaml.dump(
+                    block, Dumper=_YAML_DUMPER, default_flow_style=None, sort_keys=False, width=120
+                ).rstrip()
+            )
     Path(path).write_text("\n".join(lines) + "\n")
 
 

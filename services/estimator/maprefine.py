@@ -51,9 +51,9 @@ from numpy.typing import NDArray
 from services.estimator.factory import make_estimator
 from services.estimator.methods.multitag import MultiTagEstimator, Projector
 from tagvio.camera_model import CameraModel
-from tagvio.errors import TagvioError
+from tagvio.errors import MapError, TagvioError
 from tagvio.geometry import invert, quat_to_rot, transform
-from tagvio.mapsheets import Sheet
+from tagvio.mapsheets import Sheet, sheets_from_doc
 from tagvio.tagmap import Tag, TagMap, build_map, tag_corners_local
 
 F64 = NDArray[np.float64]
@@ -576,3 +576,57 @@ def _sheet_results(
             sigma_position_m=np.sqrt(np.diag(C)[:3]),
         )
     return out
+
+
+def _positive(doc: dict[str, Any], key: str, default: float, where: str) -> float:
+    v = doc.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+        raise MapError(f"{where}: {key} must be a positive number, got {v!r}")
+    return float(v)
+
+
+def _sigma(doc: dict[str, Any], base: Sigma, where: str, keys: tuple[str, str]) -> Sigma:
+    return Sigma(
+        _positive(doc, keys[0], base.position_m, where),
+        math.radians(_positive(doc, keys[1], math.degrees(base.rotation_rad), where)),
+    )
+
+
+def prior_from_doc(extra: dict[str, Any], tag_map: TagMap, source: str = "<map>") -> MapPrior:
+    """A MapPrior from a map file's ``prior`` and ``sheets`` blocks (defaults when absent).
+
+    ``prior: {sigma_position_m: 0.005, sigma_rotation_deg: 1.0, tie_position_m: 0.0005,
+    tie_rotation_deg: 0.1, tags: {ID: {sigma_position_m: ..., sigma_rotation_deg: ...}}}``
+    """
+    doc = extra.get("prior") or {}
+    where = f"{source}: prior"
+    if not isinstance(doc, dict):
+        raise MapError(f"{where}: expected a mapping")
+    base = MapPrior()
+    keys = ("sigma_position_m", "sigma_rotation_deg")
+    default = _sigma(doc, base.default, where, keys)
+    tie = _sigma(doc, base.tie, where, ("tie_position_m", "tie_rotation_deg"))
+    tags: dict[int, Sigma] = {}
+    for tid, entry in (doc.get("tags") or {}).items():
+        if not isinstance(tid, int) or tid not in tag_map or not isinstance(entry, dict):
+            raise MapError(f"{where}: tags: {tid!r} is not a tag of the map with a mapping of sigmas")
+        tags[tid] = _sigma(entry, default, f"{where}: tags: {tid}", keys)
+    sheets = sheets_from_doc(extra.get("sheets"), source, tag_map.ids())
+    return MapPrior(default=default, tags=tags, sheets=sheets, tie=tie)
+
+
+def prior_to_doc(prior: MapPrior) -> dict[str, Any]:
+    """The ``prior`` block of a MapPrior (inverse of prior_from_doc, sheets aside)."""
+
+    def sig(s: Sigma) -> dict[str, float]:
+        return {
+            "sigma_position_m": s.position_m,
+            "sigma_rotation_deg": round(math.degrees(s.rotation_rad), 9),
+        }
+
+    return {
+        **sig(prior.default),
+        "tie_position_m": prior.tie.position_m,
+        "tie_rotation_deg": round(math.degrees(prior.tie.rotation_rad), 9),
+        "tags": {t: sig(s) for t, s in sorted(prior.tags.items())},
+    }

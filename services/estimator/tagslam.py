@@ -155,8 +155,31 @@ def load_reference(folder: Path) -> dict[int, F64]:
     return out
 
 
+def anchor_priors(folder: Path) -> dict[int, dict[str, float]]:
+    """The tags tagslam.yaml pins with a pose prior, as a map ``prior: tags:`` block.
+
+    TagSLAM defines its map frame by these priors (position_noise m, rotation_noise rad per
+    axis); ``tagvio map refine`` keeps the same gauge when the imported map carries them.
+    """
+    import math
+
+    doc = yaml.safe_load((folder / "tagslam.yaml").read_text())
+    out: dict[int, dict[str, float]] = {}
+    for entry in doc.get("bodies", []):
+        for body in entry.values():
+            for tag in (body.get("tags") or []) if isinstance(body, dict) else []:
+                pose = tag.get("pose") or {}
+                pn, rn = pose.get("position_noise"), pose.get("rotation_noise")
+                if isinstance(pn, dict) and isinstance(rn, dict):
+                    out[int(tag["id"])] = {
+                        "sigma_position_m": max(float(v) for v in pn.values()),
+                        "sigma_rotation_deg": math.degrees(max(float(v) for v in rn.values())),
+                    }
+    return out
+
+
 def import_folder(folder: Path, out: Path) -> dict[str, Path]:
-    """Write map.yaml, camera.yaml, detections.csv (tagvio layout) and reference.csv into ``out``."""
+    """Write map.yaml (with TagSLAM's anchor priors), camera.yaml, detections.csv and reference.csv into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     paths = {
         k: out / n
@@ -167,7 +190,7 @@ def import_folder(folder: Path, out: Path) -> dict[str, Path]:
             ("reference", "reference.csv"),
         )
     }
-    save_map(load_map(folder), paths["map"])
+    save_map(load_map(folder), paths["map"], {"prior": {"tags": anchor_priors(folder)}})
     save_camera(load_camera(folder), paths["camera"])
     with paths["detections"].open("w", newline="") as f:
         w = csv.writer(f)

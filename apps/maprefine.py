@@ -1,0 +1,193 @@
+"""``tagvio map refine RECORDING --map NOMINAL --out REFINED [--camera C]``: the program.
+
+It wraps services/estimator/maprefine.py (the solver).
+
+RECORDING is our MCAP (its Detections and, without --camera, its CameraInfo) or a corner CSV
+as ``tagvio estimate`` reads it (``stamp_ns,tag_id,c0x,...,c3y``, raw pixels; --camera
+required). Writes REFINED (a native map: the refined tags, the nominal map's prior and
+sheets, a ``provenance`` block), and beside it ``<stem>.report.json``, ``<stem>.report.md``
+and ``<stem>.png`` (the map coloured by correction). Progress and the report's summary go
+to the terminal.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from apps.mapdiff import diff_rows, format_table, plot_diff
+from services.estimator.cli import InputError, read_corner_csv, read_mcap
+from services.estimator.detections import make_assembler
+from services.estimator.maprefine import (
+    Frames,
+    MapPrior,
+    RefineOptions,
+    RefineResult,
+    prior_from_doc,
+    prior_to_doc,
+    refine,
+)
+from tagvio.camera_model import CameraModel, load_camera
+from tagvio.tagmap import TagMap, load_map_doc, save_map
+
+
+def read_recording(
+    path: Path, tag_map: TagMap, camera: CameraModel | None
+) -> tuple[Frames, list[dict[str, Any]], CameraModel]:
+    """(raw corners per frame, the frames as Detections, the camera) of an MCAP or corner CSV."""
+    if path.suffix.lower() == ".mcap":
+        events, cam_rec = read_mcap(path)
+        camera = camera or cam_rec
+        if camera is None:
+            raise InputError(f"{path}: no CameraInfo in the recording; give --camera")
+        dets = [m for k, m in events if k == "det"]
+        frames = [
+            (
+                int(d["stamp_ns"]),
+                [(int(t["id"]), np.asarray(t["corners_px"], dtype=np.float64)) for t in d["tags"]],
+            )
+            for d in dets
+        ]
+        return frames, dets, camera
+    if camera is None:
+        raise InputError("a CSV of raw corners needs --camera")
+    frames = list(read_corner_csv(path))
+    assemble = make_assembler(tag_map, camera)
+    return frames, [assemble(s, tags, i) for i, (s, tags) in enumerate(frames)], camera
+
+
+def _r(v: float, n: int = 6) -> float:
+    return round(float(v), n)
+
+
+def provenance(res: RefineResult, recording: Path) -> dict[str, Any]:
+    """The refined map's ``provenance`` block: source, fit, per-tag and per-sheet corrections."""
+    tags = {}
+    for tid, t in sorted(res.tags.items()):
+        tags[tid] = {
+            "frames": t.frames,
+            "rms_px": _r(t.rms_px, 4),
+            "shift_mm": [_r(v * 1e3, 4) for v in t.shift_m],
+            "rotation_deg": _r(t.rotation_deg, 5),
+            "sheet": t.sheet,
+            "moved": t.moved,
+            "inconsistent": t.inconsistent,
+            # 6x6 covariance of (x, y, z [m], rx, ry, rz [rad], map axes), upper triangle row-major
+            "cov": [float(f"{t.cov[i, j]:.4g}") for i in range(6) for j in range(i, 6)],
+        }
+    sheets = {
+        n: {
+            "tags": s.tags,
+            "observations": s.observations,
+            "shift_mm": [_r(v * 1e3, 4) for v in s.shift_m],
+            "rotation_deg": _r(s.rotation_deg, 5),
+            "scale": None if math.isnan(s.scale) else _r(s.scale, 7),
+        }
+        for n, s in res.sheets.items()
+    }
+    return {
+        "tool": "tagvio map refine",
+        "source": str(recording),
+        "refined_utc": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "frames": res.frames,
+        "observations": res.observations,
+        "corner_rms_px": _r(res.rms_px, 4),
+        "sigma_px": _r(res.sigma_px, 4),
+        "rounds": res.rounds,
+        "moved": res.moved,
+        "inconsistent": res.inconsistent,
+        "tags": tags,
+        "sheets": sheets,
+    }
+
+
+def report_md(res: RefineResult, nominal: TagMap, recording: Path) -> str:
+    """A Markdown report: the fit, then every tag and sheet sorted by correction."""
+    named = {t: "moved" for t in res.moved} | {t: "inconsistent" for t in res.inconsistent}
+    rows = sorted(diff_rows(nominal, res.tag_map), key=lambda r: -r["d_mm"])
+    obs = {r["id"]: res.tags[r["id"]] for r in rows if r["id"] in res.tags}
+    lines = [
+        f"# Map refinement of {nominal.source}",
+        "",
+        f"Recording {recording}: {res.frames} frames ({res.dropped_frames} without a first pose), "
+        f"{res.observations} tag observations, {res.unknowns} unknowns; {res.rounds} rounds, {res.seconds:.1f} s; "
+        f"corner RMS {res.rms_px:.3f} px, corner noise {res.sigma_px:.3f} px per axis.",
+        f"Moved (prior released): {res.moved or 'none'}; inconsistent (residuals stay large): "
+        f"{res.inconsistent or 'none'}.",
+        "",
+        "| tag | sheet | frames | shift x, y, z (mm) | shift (mm) | rotation (deg) | sigma pos (mm) | "
+        "sigma rot (deg) | RMS (px) | note |",
+        "|---:|---|---:|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        t = obs.get(r["id"])
+        if t is None:
+            continue
+        lines.append(
+            f"| {t.id} | {t.sheet or ''} | {t.frames} | {r['dx_mm']:.2f}, {r['dy_mm']:.2f}, {r['dz_mm']:.2f} | "
+            f"{r['d_mm']:.3f} | {r['rot_deg']:.4f} | {float(np.linalg.norm(t.sigma_position_m)) * 1e3:.3f} | "
+            f"{float(np.linalg.norm(t.sigma_rotation_deg)):.4f} | {t.rms_px:.3f} | {named.get(t.id, '')} |"
+        )
+    if res.sheets:
+        lines += [
+            "",
+            "| sheet | tags | observations | shift x, y, z (mm) | rotation (deg) | scale - 1 (%) | sigma pos (mm) |",
+            "|---|---:|---:|---|---:|---:|---:|",
+        ]
+        for s in sorted(res.sheets.values(), key=lambda s: -float(np.linalg.norm(s.shift_m))):
+            sc = "" if math.isnan(s.scale) else f"{(s.scale - 1) * 100:.3f}"
+            sh = ", ".join(f"{v * 1e3:.2f}" for v in s.shift_m)
+            sig = float(np.linalg.norm(s.sigma_position_m)) * 1e3
+            lines.append(
+                f"| {s.name} | {s.tags} | {s.observations} | {sh} | {s.rotation_deg:.4f} | {sc} | {sig:.3f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def run(
+    recording: Path,
+    map_path: Path,
+    out: Path,
+    camera_path: Path | None,
+    opts: RefineOptions,
+    say: Any = print,
+) -> RefineResult:
+    """Refine, write the map, the reports and the picture; return the result."""
+    nominal, extra = load_map_doc(map_path)
+    prior: MapPrior = prior_from_doc(extra, nominal, str(map_path))
+    camera = load_camera(camera_path) if camera_path else None
+    say(f"reading {recording}")
+    frames, dets, camera = read_recording(recording, nominal, camera)
+    res = refine(nominal, camera, frames, dets, prior, opts, say)
+    blocks: dict[str, Any] = {"prior": prior_to_doc(prior), "provenance": provenance(res, recording)}
+    if "sheets" in extra:
+        blocks["sheets"] = extra["sheets"]
+    save_map(res.tag_map, out, blocks)
+    stem = out.with_suffix("")
+    rep = {k: v for k, v in blocks["provenance"].items()}
+    Path(f"{stem}.report.json").write_text(json.dumps(rep, indent=1) + "\n")
+    Path(f"{stem}.report.md").write_text(report_md(res, nominal, recording))
+    named = {t: "moved" for t in res.moved} | {t: "inconsistent" for t in res.inconsistent}
+    plot_diff(
+        nominal,
+        res.tag_map,
+        Path(f"{stem}.png"),
+        title=f"refinement of {map_path.name} from {recording.name}: correction per tag",
+        sheets=prior.sheets,
+        named=named,
+    )
+    rows = sorted(diff_rows(nominal, res.tag_map), key=lambda r: -r["d_mm"])
+    say(format_table(rows[:15], named))
+    if len(rows) > 15:
+        say(f"... {len(rows) - 15} more in {stem}.report.md")
+    say(
+        f"moved: {res.moved or 'none'}; inconsistent: {res.inconsistent or 'none'}; corner RMS {res.rms_px:.3f} px; "
+        f"{res.seconds:.1f} s"
+    )
+    say(f"wrote {out}, {stem}.report.md, {stem}.report.json, {stem}.png")
+    return res
