@@ -11,6 +11,13 @@ The picture is drawn from the AprilTag library's own bitmaps (tagvio.raster), at
 resolution in dots per metre; map pixel (u, v) is map point (u / dpm, v / dpm), the image
 top-left corner being the map origin, x to the right and y down (the map frame seen from
 above, z into the floor).
+
+``--sheet A4|A3|WxH`` tiles the picture onto pages (map-pages.pdf): a grid of the pages'
+printed areas (page minus ``--margin`` per side) from the map origin, row-major, each page
+with crop marks at its area's corners (trim along them and butt the sheets) and a label
+naming it (r<row>c<col>), its floor coordinates and its neighbours. map.yaml then records
+the sheets and the tags wholly on each (``tagvio map refine`` moves a sheet's tags
+together); a tag cut by a page edge is on no sheet.
 """
 
 from __future__ import annotations
@@ -27,6 +34,7 @@ from numpy.typing import NDArray
 
 from tagvio.errors import TagvioError
 from tagvio.geometry import transform_from_pq
+from tagvio.mapsheets import Sheet, best_offset, page_size, tile
 from tagvio.raster import draw_tag
 from tagvio.tagfamily import DEFAULT_FAMILY, family_info
 from tagvio.tagmap import SEED_CLASSES, Tag, TagMap, build_map, save_map
@@ -130,6 +138,78 @@ def write_outputs(tag_map: TagMap, out: Path, width: float, height: float, dpm: 
     return info
 
 
+def sheets_for(
+    tag_map: TagMap, width: float, height: float, page: tuple[float, float], margin: float
+) -> tuple[Sheet, ...]:
+    """The pages' printed areas over the floor (page minus ``margin`` on each side) and their tags."""
+    info = family_info(tag_map.family)
+    half = info.total_width / (2.0 * info.width_at_border)
+    centres = {t.id: (float(t.position[0]), float(t.position[1]), half * t.size) for t in tag_map}
+    cell = (page[0] - 2 * margin, page[1] - 2 * margin)
+    return tile(centres, width, height, cell, best_offset(centres, cell))
+
+
+def _page_image(
+    full: NDArray[np.uint8],
+    sheet: Sheet,
+    grid: tuple[int, int],
+    page: tuple[float, float],
+    margin: float,
+    dpm: float,
+) -> Any:
+    """One page: its cell of the map, crop marks at the cell's corners, a label in the margin."""
+    from PIL import Image, ImageDraw
+
+    W, H = round(page[0] * dpm), round(page[1] * dpm)
+    img = Image.new("L", (W, H), 255)
+    x0, y0 = round(sheet.origin[0] * dpm), round(sheet.origin[1] * dpm)
+    w, h = round(sheet.size[0] * dpm), round(sheet.size[1] * dpm)
+    m = round(margin * dpm)
+    # the cell may reach past the floor (the grid is shifted so that its lines miss the tags)
+    ax, ay = max(0, x0), max(0, y0)
+    bx, by = min(full.shape[1], x0 + w), min(full.shape[0], y0 + h)
+    if bx > ax and by > ay:
+        img.paste(Image.fromarray(full[ay:by, ax:bx]), (m + ax - x0, m + ay - y0))
+    d = ImageDraw.Draw(img)
+    tick = max(2, m * 3 // 4)
+    for cx, cy in ((m, m), (m + w, m), (m, m + h), (m + w, m + h)):  # crop marks: trim, then butt
+        sx = -1 if cx == m else 1
+        sy = -1 if cy == m else 1
+        d.line([(cx, cy + sy), (cx, cy + sy * tick)], fill=0)
+        d.line([(cx + sx, cy), (cx + sx * tick, cy)], fill=0)
+    r, c = (int(v) for v in sheet.name[1:].split("c"))
+    nbr = {"up": (r - 1, c), "left": (r, c - 1), "right": (r, c + 1), "down": (r + 1, c)}
+    near = ", ".join(f"{k} r{a}c{b}" for k, (a, b) in nbr.items() if 1 <= a <= grid[0] and 1 <= b <= grid[1])
+    label = (
+        f"{sheet.name} (row {r}/{grid[0]}, col {c}/{grid[1]}) x {sheet.origin[0]:.3f}..{sheet.origin[0] + sheet.size[0]:.3f}"
+        f" y {sheet.origin[1]:.3f}..{sheet.origin[1] + sheet.size[1]:.3f} m, {len(sheet.tags)} tags"
+    )
+    d.text((m + tick, max(0, m + h + 2)), label, fill=0)  # below the printed area
+    d.text((m + tick, 1), f"{sheet.name}: {near}", fill=0)  # above it: the neighbours
+    return img
+
+
+def write_pages(
+    tag_map: TagMap,
+    out: Path,
+    width: float,
+    height: float,
+    dpm: float,
+    page: tuple[float, float],
+    margin: float,
+) -> tuple[Sheet, ...]:
+    """map-pages.pdf (one page per sheet, row-major) and the sheets they hold."""
+    sheets = sheets_for(tag_map, width, height, page, margin)
+    full = rasterize(tag_map, width, height, dpm)
+    grid = (
+        max(int(s.name[1:].split("c")[0]) for s in sheets),
+        max(int(s.name.split("c")[1]) for s in sheets),
+    )
+    pages = [_page_image(full, s, grid, page, margin, dpm) for s in sheets]
+    pages[0].save(out / "map-pages.pdf", save_all=True, append_images=pages[1:], resolution=dpm * 0.0254)
+    return sheets
+
+
 def main(argv: Sequence[str]) -> int:
     """CLI: tagvio mapgen --width W --height H --out DIR [--dpm N]."""
     ap = argparse.ArgumentParser(prog="tagvio mapgen", description=__doc__.split("\n\n")[0])
@@ -140,15 +220,31 @@ def main(argv: Sequence[str]) -> int:
         "--dpm", type=float, default=2000.0, help="dots per metre of map.png/pdf (default 2000 = 50.8 dpi)"
     )
     ap.add_argument("--family", default=DEFAULT_FAMILY)
+    ap.add_argument(
+        "--sheet",
+        help="also tile the map onto pages: A4, A3 or WxH (m); writes map-pages.pdf, sheets in map.yaml",
+    )
+    ap.add_argument(
+        "--margin", type=float, default=0.01, help="unprinted page margin per side, m (default 0.01)"
+    )
     a = ap.parse_args(list(argv))
     if a.dpm <= 0:
         raise TagvioError("--dpm must be positive")
+    page = page_size(a.sheet) if a.sheet else None
     tag_map = seed_layout(a.width, a.height, a.family)
     if not len(tag_map):
         raise TagvioError(
             f"no tag fits on {a.width} x {a.height} m; the smallest printed tag is 0.0576 m wide"
         )
     info = write_outputs(tag_map, Path(a.out), a.width, a.height, a.dpm)
+    if page is not None:
+        sheets = write_pages(tag_map, Path(a.out), a.width, a.height, a.dpm, page, a.margin)
+        save_map(tag_map, Path(a.out) / "map.yaml", {"sheets": [s.to_doc() for s in sheets]})
+        cut = len(tag_map) - sum(len(s.tags) for s in sheets)
+        print(
+            f"wrote {a.out}/map-pages.pdf: {len(sheets)} pages of {page[0]:g} x {page[1]:g} m; "
+            f"{cut} tags cut by a page edge lie on no sheet"
+        )
     print(
         f"wrote {a.out}/map.yaml ({info['tags']} tags), map.png and map.pdf "
         f"({info['pixels'][0]} x {info['pixels'][1]} px at {a.dpm:g} dots/m = {info['dpi']} dpi)"

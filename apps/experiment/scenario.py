@@ -3,6 +3,7 @@
 ```yaml
 name: qr01-square                       # optional (default: the file's stem)
 map: configs/maps/seed-737.yaml
+render_map: runs/misprint/true.yaml      # optional: the map the camera renders (default: map)
 vehicle: qr01
 camera: {width: 720, height: 480, fx: 600, fy: 600, cx: 360, cy: 240, dist: [0, 0, 0, 0, 0],
          rate_hz: 20, exposure_s: 0.008, noise_sigma: 2.0, vignetting: 0.2, rolling_shutter_s: 0.0}
@@ -18,6 +19,10 @@ vehicle_overrides: {dynamics: {ground_clearance_m: 0.2}}   # merged into the veh
 launch: [2.45, 1.675]                   # where the vehicle stands before take-off (default: below A)
 faults: [{at_s: 9.0, kill: detector, restart_after_s: 0.5}]  # live runs only (faults.py)
 ```
+
+``render_map`` separates the floor from the file: the synthetic camera renders the tags as
+``render_map`` lays them (e.g. a map printed with sheet errors) while the detector and the
+estimator use ``map`` (the nominal layout they believe in). Both modes honour it.
 
 ``vehicle_overrides`` is deep-merged into the vehicle file (configs/vehicles/<name>.yaml);
 the merged file is written into the output directory (``vehicle.yaml``) and used by every
@@ -52,6 +57,7 @@ _CAMERA_INTRINSICS = ("width", "height", "fx", "fy", "cx", "cy", "dist", "model"
 _KNOWN = {
     "name",
     "map",
+    "render_map",
     "vehicle",
     "camera",
     "trajectory",
@@ -109,6 +115,12 @@ class Scenario:
     vehicle_overrides: dict[str, Any] = field(default_factory=dict)
     launch: tuple[float, float] | None = None
     faults: tuple[Fault, ...] = ()
+    render_map_path: Path | None = None
+
+    @property
+    def camera_map_path(self) -> Path:
+        """The map the synthetic camera renders (``render_map``, else ``map``)."""
+        return self.render_map_path or self.map_path
 
     @property
     def estimator_name(self) -> str:
@@ -263,6 +275,7 @@ def scenario_from_dict(doc: dict[str, Any], path: Path | None = None) -> Scenari
         vehicle_overrides=dict(doc.get("vehicle_overrides") or {}),
         launch=_launch(doc.get("launch"), where),
         faults=parse_faults(doc.get("faults"), where),
+        render_map_path=resolve_path(doc["render_map"], path) if doc.get("render_map") else None,
     )
 
 

@@ -218,10 +218,12 @@ def build_problem(
     for s, tags in frames:
         if s not in fidx:
             continue
+        seen: set[int] = set()
         for tid, c in tags:
-            if int(tid) not in tidx:
+            if int(tid) not in tidx or int(tid) in seen:  # an id twice in a frame: the first is kept
                 unknown += 1
                 continue
+            seen.add(int(tid))
             f_of.append(fidx[s])
             t_of.append(tidx[int(tid)])
             raw.append(np.asarray(c, dtype=np.float64).reshape(4, 2))
@@ -245,30 +247,70 @@ def build_problem(
     )
 
 
-def _reprojection_factor(
-    proj: Projector, U: F64, W: F64 | None, local: F64, inv_sigma: float, noise: Any, keys: list[int]
-) -> gtsam.CustomFactor:
-    """The 8 whitened corner residuals of one tag in one frame, keys (T_WC, T_WA).
+def _robust(r: F64, k: float, loss: str) -> tuple[F64, F64]:
+    """Per tag observation (rows of r, (n, 8)): residuals e with 0.5 |e|^2 = rho(|r|) and M = de/dr (n, 8, 8).
 
-    GTSAM's right perturbations: T_WC exp(xi) moves X_C by [X_C]x w - v, T_WA exp(xi) by
-    R_CA (v - [x]x w) (xi = (w, v)); both chained through multitag's d r / d X_C.
+    e = g(s) r / s with g = sqrt(2 rho(s)), s = |r|; exactly r (and M = I) below the threshold
+    k, so inliers are plain least squares and an outlying tag pulls with a bounded force.
     """
+    s = np.sqrt((r * r).sum(axis=1))
+    ss = np.maximum(s, 1e-12)
+    if loss == "huber":
+        rho = np.where(s <= k, 0.5 * s * s, k * s - 0.5 * k * k)
+        drho = np.where(s <= k, s, k)
+    else:  # cauchy
+        rho = 0.5 * k * k * np.log1p((s / k) ** 2)
+        drho = s / (1.0 + (s / k) ** 2)
+    g = np.sqrt(2.0 * rho)
+    a = np.where(ss > 1e-9, g / ss, 1.0)
+    dg = np.where(g > 1e-12, drho / np.maximum(g, 1e-12), 1.0)
+    u = r / ss[:, None]
+    M = a[:, None, None] * np.eye(r.shape[1]) + (dg - a)[:, None, None] * (u[:, :, None] * u[:, None, :])
+    return a[:, None] * r, M
+
+
+def _frame_factor(
+    proj: Projector,
+    U: F64,
+    W: F64 | None,
+    local: F64,
+    inv_sigma: float,
+    loss: tuple[float, str],
+    keys: list[int],
+) -> gtsam.CustomFactor:
+    """The whitened corner residuals of all tags of one frame, keys (T_WC, T_WA of each tag).
+
+    One factor per frame keeps the Python callbacks few; each tag observation (8 residuals)
+    carries its own robust loss. GTSAM's right perturbations xi = (w, v): T_WC exp(xi) moves
+    X_C by [X_C]x w - v, T_WA exp(xi) by R_CA (v - [x]x w); both are chained through
+    multitag's d r / d X_C.
+    """
+    n = len(keys) - 1
+    Uf, Wf, Lf = U.reshape(-1, 2), None if W is None else W.reshape(-1, 2, 2), local.reshape(-1, 3)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[F64] | None) -> F64:
         k = this.keys()
         P = values.atPose3(k[0]).matrix()
-        T = values.atPose3(k[1]).matrix()
-        R_CA = P[:3, :3].T @ T[:3, :3]
-        t_CA = P[:3, :3].T @ (T[:3, 3] - P[:3, 3])
-        r, Xc = proj.residuals(R_CA, t_CA, local, U, W)
+        T = np.array([values.atPose3(key).matrix() for key in k[1:]])
+        R_CA = np.einsum("ji,njk->nik", P[:3, :3], T[:, :3, :3])
+        t_CA = (T[:, :3, 3] - P[:3, 3]) @ P[:3, :3]
+        Xc = (np.einsum("nij,ncj->nci", R_CA, local) + t_CA[:, None, :]).reshape(-1, 3)
+        r, _ = proj.residuals(np.eye(3), np.zeros(3), Xc, Uf, Wf)
+        e, M = _robust(r.reshape(n, 8) * inv_sigma, *loss)
         if H is not None:
-            J = proj.jacobian(Xc, W)[:, :, :3] * inv_sigma  # d r / d X_C (4, 2, 3)
-            JR = J @ R_CA
-            H[0] = np.concatenate([np.cross(J, Xc[:, None, :]), -J], axis=2).reshape(8, 6)
-            H[1] = np.concatenate([np.cross(local[:, None, :], JR), JR], axis=2).reshape(8, 6)
-        return np.asarray(r.reshape(-1) * inv_sigma)
+            J = proj.jacobian(Xc, Wf)[:, :, :3] * inv_sigma  # d r / d X_C (4n, 2, 3)
+            JR = np.einsum("mri,mij->mrj", J, np.repeat(R_CA, 4, axis=0))
+            HP = np.concatenate([np.cross(J, Xc[:, None, :]), -J], axis=2).reshape(n, 8, 6)
+            HA = np.concatenate([np.cross(Lf[:, None, :], JR), JR], axis=2).reshape(n, 8, 6)
+            H[0] = np.einsum("nij,njk->nik", M, HP).reshape(8 * n, 6)
+            MA = np.einsum("nij,njk->nik", M, HA)
+            for j in range(n):
+                Hj = np.zeros((8 * n, 6))
+                Hj[8 * j : 8 * j + 8] = MA[j]
+                H[j + 1] = Hj
+        return np.asarray(e.reshape(-1))
 
-    return gtsam.CustomFactor(noise, keys, error)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(8 * n), keys, error)
 
 
 @dataclass
@@ -310,18 +352,20 @@ def _graph(
 ) -> gtsam.NonlinearFactorGraph:
     """All factors of one round (see the module docstring)."""
     g = gtsam.NonlinearFactorGraph()
-    k_loss = 2.0 * opts.loss_px / sigma_px  # a tag's residual norm at an RMS corner error of loss_px
-    est = gtsam.noiseModel.mEstimator
-    m = est.Huber.Create(k_loss) if opts.loss == "huber" else est.Cauchy.Create(k_loss)
-    noise = gtsam.noiseModel.Robust.Create(m, gtsam.noiseModel.Unit.Create(8))
+    loss = (
+        2.0 * opts.loss_px / sigma_px,
+        opts.loss,
+    )  # a tag's residual norm at an RMS corner error of loss_px
     W = pb.W
-    for k in range(len(pb.frame_of)):
-        f, i = int(pb.frame_of[k]), int(pb.tag_of[k])
-        g.add(
-            _reprojection_factor(
-                proj, pb.U[k], None if W is None else W[k], pb.local[k], 1.0 / sigma_px, noise, [X(f), A(i)]
-            )
-        )
+    order = np.argsort(pb.frame_of, kind="stable")
+    bounds = np.searchsorted(pb.frame_of[order], np.arange(len(pb.stamps) + 1))
+    for f in range(len(pb.stamps)):
+        rows = order[bounds[f] : bounds[f + 1]]
+        if not len(rows):
+            continue
+        keys = [X(f)] + [A(int(i)) for i in pb.tag_of[rows]]
+        Wr = None if W is None else W[rows]
+        g.add(_frame_factor(proj, pb.U[rows], Wr, pb.local[rows], 1.0 / sigma_px, loss, keys))
     tie = _pose_noise(prior.tie)
     for i, T0 in enumerate(lay.T_WA0):
         if released[i]:
