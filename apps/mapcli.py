@@ -15,7 +15,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from tagvio.errors import TagvioError
-from tagvio.tagmap import load_map, load_map_doc, map_info, save_map
+from tagvio.tagmap import Tag, build_map, load_map, load_map_doc, map_info, save_map
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -47,11 +47,26 @@ def _parser() -> argparse.ArgumentParser:
     ref.add_argument(
         "--moved-sigmas", type=float, default=5.0, help="a tag this many prior sigmas off is moved"
     )
+    mis = sub.add_parser("misprint", help="simulate laying a sheeted map: shift/rotate each sheet, scale one")
+    mis.add_argument("src", type=Path, help="a map with a sheets block (tagvio mapgen --sheet)")
+    mis.add_argument("dst", type=Path)
+    mis.add_argument("--seed", type=int, default=1)
+    mis.add_argument("--shift-mm", default="2,10", help="sheet shift range, mm (default 2,10)")
+    mis.add_argument(
+        "--rotation-deg", type=float, default=0.5, help="sheet rotation up to +-this (default 0.5)"
+    )
+    mis.add_argument("--scaled-sheet", help="this sheet is also printed --scale times too large")
+    mis.add_argument("--scale", type=float, default=1.005)
     diff = sub.add_parser("diff", help="per-tag differences B - A as a table and a picture")
     diff.add_argument("a", type=Path)
     diff.add_argument("b", type=Path)
     diff.add_argument("--png", type=Path, help="write the picture here")
     diff.add_argument("--json", action="store_true", help="print JSON rows and summary")
+    diff.add_argument(
+        "--align",
+        action="store_true",
+        help="first move B rigidly onto A (best fit: compares shapes, not frames)",
+    )
     return ap
 
 
@@ -89,20 +104,67 @@ def _run(a: argparse.Namespace) -> int:
         opts = RefineOptions(max_frames=a.max_frames, loss=a.loss, moved_sigmas=a.moved_sigmas)
         run(a.recording, a.map, a.out, a.camera, opts)
         return 0
+    if a.cmd == "misprint":
+        return _misprint(a)
     return _diff(a)
 
 
+def _misprint(a: argparse.Namespace) -> int:
+    import numpy as np
+
+    from tagvio.mapsheets import misprint, sheets_from_doc
+
+    m, extra = load_map_doc(a.src)
+    sheets = sheets_from_doc(extra.get("sheets"), str(a.src), m.ids())
+    if not sheets:
+        raise TagvioError(f"{a.src}: no sheets block (make the map with tagvio mapgen --sheet)")
+    lo, hi = (float(v) * 1e-3 for v in a.shift_mm.split(","))
+    laid, applied = misprint(
+        m,
+        sheets,
+        np.random.default_rng(a.seed),
+        shift_m=(lo, hi),
+        rotation_deg=a.rotation_deg,
+        scaled=a.scaled_sheet,
+        scale=a.scale,
+    )
+    save_map(laid, a.dst, {"sheets": extra["sheets"]})
+    a.dst.with_suffix(".sheets.json").write_text(json.dumps(applied, indent=1) + "\n")
+    print(
+        f"wrote {a.dst} ({len(sheets)} sheets moved; the errors applied in {a.dst.with_suffix('.sheets.json')})"
+    )
+    return 0
+
+
 def _diff(a: argparse.Namespace) -> int:
-    from apps.mapdiff import diff_rows, format_table, plot_diff, summary
+    import math
+
+    import numpy as np
+
+    from apps.mapdiff import diff_rows, format_table, gauge, plot_diff, summary
+    from tagvio.geometry import rotation_angle
     from tagvio.mapsheets import sheets_from_doc
 
     A, extra = load_map_doc(a.a)
     B = load_map(a.b)
+    T = gauge(A, B) if a.align else None
+    if T is not None:
+        B = build_map(
+            [Tag(t.id, t.size, T @ t.T_WA) for t in B],
+            family=B.family,
+            frame=B.frame,
+            source=f"{a.b} aligned",
+        )
     rows = diff_rows(A, B)
     summ = summary(rows, A, B)
     if a.png:
         sheets = sheets_from_doc(extra.get("sheets"), str(a.a), A.ids())
         plot_diff(A, B, a.png, title=f"{a.b.name} - {a.a.name}", sheets=sheets)
+    if T is not None:
+        summ["aligned"] = {
+            "shift_mm": [round(float(v) * 1e3, 4) for v in T[:3, 3]],
+            "rotation_deg": round(math.degrees(rotation_angle(np.eye(3), T[:3, :3])), 5),
+        }
     if a.json:
         print(json.dumps({"summary": summ, "tags": rows}))
         return 0

@@ -19,12 +19,36 @@ from tagvio.mapsheets import Sheet
 from tagvio.tagmap import TagMap
 
 
-def diff_rows(a: TagMap, b: TagMap) -> list[dict[str, Any]]:
-    """One row per tag in both maps: id, dx/dy/dz/d (mm, B - A in map axes), rot_deg."""
+def gauge(a: TagMap, b: TagMap, ids: Iterable[int] | None = None) -> np.ndarray:
+    """The rigid T (4, 4) that best maps B's tag centres onto A's (Kabsch, over ``ids`` or all common).
+
+    Images fix a map only up to such a transform (the gauge); a refined map's frame comes
+    from its prior, so comparing it with another map's frame is a separate question.
+    """
+    common = sorted(set(a.tags) & set(b.tags) if ids is None else set(ids) & set(a.tags) & set(b.tags))
+    T = np.eye(4)
+    if len(common) < 3:
+        return T
+    P = np.array([b.tags[t].position for t in common])
+    Q = np.array([a.tags[t].position for t in common])
+    pc, qc = P.mean(axis=0), Q.mean(axis=0)
+    U, _, Vt = np.linalg.svd((Q - qc).T @ (P - pc))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    T[:3, :3] = U @ D @ Vt
+    T[:3, 3] = qc - T[:3, :3] @ pc
+    return T
+
+
+def diff_rows(a: TagMap, b: TagMap, T_ab: np.ndarray | None = None) -> list[dict[str, Any]]:
+    """One row per tag in both maps: id, dx/dy/dz/d (mm, B - A in map axes), rot_deg.
+
+    ``T_ab``: apply this to B first (e.g. :func:`gauge`).
+    """
     rows = []
+    T = np.eye(4) if T_ab is None else T_ab
     for tid in sorted(set(a.tags) & set(b.tags)):
-        ta, tb = a.tags[tid], b.tags[tid]
-        d = (tb.position - ta.position) * 1e3
+        ta, tb_pose = a.tags[tid], T @ b.tags[tid].T_WA
+        d = (tb_pose[:3, 3] - ta.position) * 1e3
         rows.append(
             {
                 "id": tid,
@@ -32,7 +56,7 @@ def diff_rows(a: TagMap, b: TagMap) -> list[dict[str, Any]]:
                 "dy_mm": float(d[1]),
                 "dz_mm": float(d[2]),
                 "d_mm": float(np.linalg.norm(d)),
-                "rot_deg": math.degrees(rotation_angle(ta.T_WA[:3, :3], tb.T_WA[:3, :3])),
+                "rot_deg": math.degrees(rotation_angle(ta.T_WA[:3, :3], tb_pose[:3, :3])),
             }
         )
     return rows

@@ -86,7 +86,7 @@ def provenance(res: RefineResult, recording: Path) -> dict[str, Any]:
             "observations": s.observations,
             "shift_mm": [_r(v * 1e3, 4) for v in s.shift_m],
             "rotation_deg": _r(s.rotation_deg, 5),
-            "scale": None if math.isnan(s.scale) else _r(s.scale, 7),
+            "scale": _r(s.scale, 7),
         }
         for n, s in res.sheets.items()
     }
@@ -140,7 +140,7 @@ def report_md(res: RefineResult, nominal: TagMap, recording: Path) -> str:
             "|---|---:|---:|---|---:|---:|---:|",
         ]
         for s in sorted(res.sheets.values(), key=lambda s: -float(np.linalg.norm(s.shift_m))):
-            sc = "" if math.isnan(s.scale) else f"{(s.scale - 1) * 100:.3f}"
+            sc = f"{(s.scale - 1) * 100:.3f}"
             sh = ", ".join(f"{v * 1e3:.2f}" for v in s.shift_m)
             sig = float(np.linalg.norm(s.sigma_position_m)) * 1e3
             lines.append(

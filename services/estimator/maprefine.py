@@ -45,11 +45,11 @@ from typing import Any, Literal
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import A, S, X
+from gtsam.symbol_shorthand import A, K, S, X
 from numpy.typing import NDArray
 
 from services.estimator.factory import make_estimator
-from services.estimator.methods.multitag import MultiTagEstimator, Projector
+from services.estimator.methods.multitag import MultiTagEstimator, Projector, skew
 from tagvio.camera_model import CameraModel
 from tagvio.errors import MapError, TagvioError
 from tagvio.geometry import invert, quat_to_rot, transform
@@ -82,6 +82,8 @@ class MapPrior:
     tags: dict[int, Sigma] = field(default_factory=dict)
     sheets: tuple[Sheet, ...] = ()
     tie: Sigma = Sigma(0.0005, math.radians(0.1))
+    scale_sigma: float = 0.01
+    """prior sigma of a sheet's print scale - 1 (a printer is off by well under 1 %)."""
 
     def of(self, tag_id: int) -> Sigma:
         """The prior sigma of one tag."""
@@ -277,40 +279,88 @@ def _frame_factor(
     inv_sigma: float,
     loss: tuple[float, str],
     keys: list[int],
+    sheet_col: NDArray[np.int64],
 ) -> gtsam.CustomFactor:
-    """The whitened corner residuals of all tags of one frame, keys (T_WC, T_WA of each tag).
+    """The whitened corner residuals of all n tags of one frame.
 
-    One factor per frame keeps the Python callbacks few; each tag observation (8 residuals)
+    Keys: T_WC, T_WA of each tag, then the print scale (1 + kappa) of each sheet among them;
+    ``sheet_col[j]``: the index (among those scale keys) of tag j's sheet, -1 for none. One
+    factor per frame keeps the Python callbacks few; each tag observation (8 residuals)
     carries its own robust loss. GTSAM's right perturbations xi = (w, v): T_WC exp(xi) moves
-    X_C by [X_C]x w - v, T_WA exp(xi) by R_CA (v - [x]x w); both are chained through
-    multitag's d r / d X_C.
+    X_C by [X_C]x w - v, T_WA exp(xi) by R_CA (v - [x]x w), kappa by R_CA x; all chained
+    through multitag's d r / d X_C.
     """
-    n = len(keys) - 1
-    Uf, Wf, Lf = U.reshape(-1, 2), None if W is None else W.reshape(-1, 2, 2), local.reshape(-1, 3)
+    n = len(sheet_col)
+    Uf, Wf = U.reshape(-1, 2), None if W is None else W.reshape(-1, 2, 2)
+    on = sheet_col >= 0
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[F64] | None) -> F64:
         k = this.keys()
         P = values.atPose3(k[0]).matrix()
-        T = np.array([values.atPose3(key).matrix() for key in k[1:]])
+        T = np.array([values.atPose3(key).matrix() for key in k[1 : n + 1]])
+        kap = np.array([float(values.atVector(key)[0]) for key in k[n + 1 :]] + [0.0])
+        x = local * (1.0 + np.where(on, kap[sheet_col], 0.0))[:, None, None]
         R_CA = np.einsum("ji,njk->nik", P[:3, :3], T[:, :3, :3])
         t_CA = (T[:, :3, 3] - P[:3, 3]) @ P[:3, :3]
-        Xc = (np.einsum("nij,ncj->nci", R_CA, local) + t_CA[:, None, :]).reshape(-1, 3)
+        Xc = (np.einsum("nij,ncj->nci", R_CA, x) + t_CA[:, None, :]).reshape(-1, 3)
         r, _ = proj.residuals(np.eye(3), np.zeros(3), Xc, Uf, Wf)
         e, M = _robust(r.reshape(n, 8) * inv_sigma, *loss)
         if H is not None:
             J = proj.jacobian(Xc, Wf)[:, :, :3] * inv_sigma  # d r / d X_C (4n, 2, 3)
             JR = np.einsum("mri,mij->mrj", J, np.repeat(R_CA, 4, axis=0))
             HP = np.concatenate([np.cross(J, Xc[:, None, :]), -J], axis=2).reshape(n, 8, 6)
-            HA = np.concatenate([np.cross(Lf[:, None, :], JR), JR], axis=2).reshape(n, 8, 6)
+            HA = np.concatenate([np.cross(x.reshape(-1, 3)[:, None, :], JR), JR], axis=2).reshape(n, 8, 6)
+            HK = np.einsum("nij,nj->ni", M, np.einsum("mri,mi->mr", JR, local.reshape(-1, 3)).reshape(n, 8))
             H[0] = np.einsum("nij,njk->nik", M, HP).reshape(8 * n, 6)
             MA = np.einsum("nij,njk->nik", M, HA)
             for j in range(n):
                 Hj = np.zeros((8 * n, 6))
                 Hj[8 * j : 8 * j + 8] = MA[j]
                 H[j + 1] = Hj
+            for c in range(len(k) - n - 1):
+                Hc = np.zeros((n, 8))
+                Hc[sheet_col == c] = HK[sheet_col == c]
+                H[n + 1 + c] = Hc.reshape(8 * n, 1)
         return np.asarray(e.reshape(-1))
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(8 * n), keys, error)
+
+
+def _right_jacobian_inv(e: F64) -> F64:
+    """Inverse right Jacobian of SO(3) at rotation vector e: d Log(E exp(d)) / d d."""
+    th = float(np.linalg.norm(e))
+    Kx = skew(e)
+    if th < 1e-6:
+        return np.eye(3) + 0.5 * Kx
+    return np.eye(3) + 0.5 * Kx + (1.0 / th**2 - (1 + math.cos(th)) / (2 * th * math.sin(th))) * (Kx @ Kx)
+
+
+def _tie_factor(T_SA0: F64, noise: Any, keys: list[int]) -> gtsam.CustomFactor:
+    """Tag on its sheet, keys (T_WS, T_WA, kappa): (Log(R_off^T R_S^T R_A), R_S^T (t_A - t_S) - (1 + kappa) o).
+
+    The print puts the tag at T_SA0 = (R_off, o) in the sheet's frame, scaled by 1 + kappa.
+    """
+    R_off, o = T_SA0[:3, :3], T_SA0[:3, 3]
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[F64] | None) -> F64:
+        k = this.keys()
+        Sm, Am = values.atPose3(k[0]).matrix(), values.atPose3(k[1]).matrix()
+        kap = float(values.atVector(k[2])[0])
+        E = R_off.T @ Sm[:3, :3].T @ Am[:3, :3]
+        q = Sm[:3, :3].T @ (Am[:3, 3] - Sm[:3, 3])
+        e = np.concatenate([_rotvec(E), q - (1.0 + kap) * o])
+        if H is not None:
+            Jinv = _right_jacobian_inv(e[:3])
+            HS, HA = np.zeros((6, 6)), np.zeros((6, 6))
+            HS[:3, :3] = -Jinv @ Am[:3, :3].T @ Sm[:3, :3]
+            HS[3:, :3] = skew(q)
+            HS[3:, 3:] = -np.eye(3)
+            HA[:3, :3] = Jinv
+            HA[3:, 3:] = Sm[:3, :3].T @ Am[:3, :3]
+            H[0], H[1], H[2] = HS, HA, np.concatenate([np.zeros(3), -o]).reshape(6, 1)
+        return e
+
+    return gtsam.CustomFactor(noise, keys, error)
 
 
 @dataclass
@@ -363,9 +413,23 @@ def _graph(
         rows = order[bounds[f] : bounds[f + 1]]
         if not len(rows):
             continue
-        keys = [X(f)] + [A(int(i)) for i in pb.tag_of[rows]]
+            keys = [X(f)] + [A(int(i)) for i in pb.tag_of[rows]]
+        sh = lay.sheet_of[pb.tag_of[rows]]
+        distinct = sorted({int(v) for v in sh if v >= 0})
+        col = np.array([distinct.index(int(v)) if v >= 0 else -1 for v in sh], dtype=np.int64)
         Wr = None if W is None else W[rows]
-        g.add(_frame_factor(proj, pb.U[rows], Wr, pb.local[rows], 1.0 / sigma_px, loss, keys))
+        g.add(
+            _frame_factor(
+                proj,
+                pb.U[rows],
+                Wr,
+                pb.local[rows],
+                1.0 / sigma_px,
+                loss,
+                keys + [K(v) for v in distinct],
+                col,
+            )
+        )
     tie = _pose_noise(prior.tie)
     for i, T0 in enumerate(lay.T_WA0):
         if released[i]:
@@ -374,9 +438,11 @@ def _graph(
         if s < 0:
             g.add(gtsam.PriorFactorPose3(A(i), gtsam.Pose3(T0), _pose_noise(lay.sigmas[i])))
         else:
-            g.add(gtsam.BetweenFactorPose3(S(s), A(i), gtsam.Pose3(invert(lay.T_WS0[s]) @ T0), tie))
+            g.add(_tie_factor(invert(lay.T_WS0[s]) @ T0, tie, [S(s), A(i), K(s)]))
+    scale = gtsam.noiseModel.Isotropic.Sigma(1, prior.scale_sigma)
     for s, T0 in enumerate(lay.T_WS0):
         g.add(gtsam.PriorFactorPose3(S(s), gtsam.Pose3(T0), _pose_noise(prior.default)))
+        g.add(gtsam.PriorFactorVector(K(s), np.zeros(1), scale))
     return g
 
 
@@ -388,6 +454,7 @@ def _initial_values(pb: Problem, lay: _Layout) -> gtsam.Values:
         v.insert(A(i), gtsam.Pose3(T))
     for s, T in enumerate(lay.T_WS0):
         v.insert(S(s), gtsam.Pose3(T))
+        v.insert(K(s), np.zeros(1))
     return v
 
 
@@ -395,32 +462,48 @@ def _poses(values: gtsam.Values, key: Callable[[int], int], n: int) -> F64:
     return np.array([values.atPose3(key(i)).matrix() for i in range(n)]).reshape(-1, 4, 4)
 
 
-def _obs_residuals(pb: Problem, proj: Projector, T_WC: F64, T_WA: F64) -> F64:
-    """Raw-pixel corner residuals (K, 4, 2) of every observation at these poses."""
+def _obs_residuals(
+    pb: Problem, proj: Projector, T_WC: F64, T_WA: F64, lay: _Layout | None = None, kappa: F64 | None = None
+) -> F64:
+    """Raw-pixel corner residuals (K, 4, 2) of every observation at these poses (and sheet scales)."""
     T_CW = np.array([invert(T) for T in T_WC])
     T_CA = T_CW[pb.frame_of] @ T_WA[pb.tag_of]
-    Xc = np.einsum("kij,kcj->kci", T_CA[:, :3, :3], pb.local) + T_CA[:, None, :3, 3]
+    local = pb.local
+    if lay is not None and kappa is not None and len(kappa):
+        s = lay.sheet_of[pb.tag_of]
+        local = local * (1.0 + np.where(s >= 0, kappa[np.maximum(s, 0)], 0.0))[:, None, None]
+    Xc = np.einsum("kij,kcj->kci", T_CA[:, :3, :3], local) + T_CA[:, None, :3, 3]
     W = None if pb.W is None else pb.W.reshape(-1, 2, 2)
     r, _ = proj.residuals(np.eye(3), np.zeros(3), Xc.reshape(-1, 3), pb.U.reshape(-1, 2), W)
     return r.reshape(-1, 4, 2)
 
 
-def _excess(lay: _Layout, prior: MapPrior, T_WA: F64, T_WS: F64) -> F64:
+def _on_sheet(T_WS: F64, kappa: float, T_WS0: F64, T_WA0: F64) -> F64:
+    """Where the print puts a tag (nominal pose T_WA0) on its sheet laid at T_WS, scaled by 1 + kappa."""
+    T_SA = invert(T_WS0) @ T_WA0
+    T_SA[:3, 3] *= 1.0 + kappa
+    return T_WS @ T_SA
+
+
+def _excess(lay: _Layout, prior: MapPrior, T_WA: F64, T_WS: F64, kappa: F64) -> F64:
     """Per tag: sigmas between its refined pose and its prior (free tag) or its sheet's (tied)."""
     out = np.zeros(len(T_WA))
     for i, T in enumerate(T_WA):
         s = int(lay.sheet_of[i])
-        ref, sig = (
-            (lay.T_WA0[i], lay.sigmas[i])
-            if s < 0
-            else (T_WS[s] @ invert(lay.T_WS0[s]) @ lay.T_WA0[i], prior.tie)
-        )
+        if s < 0:
+            ref, sig = lay.T_WA0[i], lay.sigmas[i]
+        else:
+            ref, sig = _on_sheet(T_WS[s], float(kappa[s]), lay.T_WS0[s], lay.T_WA0[i]), prior.tie
         d = invert(ref) @ T
         out[i] = max(
             float(np.linalg.norm(d[:3, 3])) / sig.position_m,
             float(np.linalg.norm(_rotvec(d[:3, :3]))) / sig.rotation_rad,
         )
     return out
+
+
+def _kappas(values: gtsam.Values, n: int) -> F64:
+    return np.array([float(values.atVector(K(s))[0]) for s in range(n)])
 
 
 def _estimate_sigma(r: F64) -> float:
@@ -497,10 +580,10 @@ def refine(
         t0 = time.perf_counter()
         graph = _graph(pb, lay, prior, proj, sigma, opts, released)
         values, iters = _solve(graph, values, opts)
-        T_WA, T_WS = _poses(values, A, N), _poses(values, S, Sn)
-        r = _obs_residuals(pb, proj, _poses(values, X, F), T_WA)
+        T_WA, T_WS, kap = _poses(values, A, N), _poses(values, S, Sn), _kappas(values, Sn)
+        r = _obs_residuals(pb, proj, _poses(values, X, F), T_WA, lay, kap)
         new_sigma = _estimate_sigma(r)
-        new = (_excess(lay, prior, T_WA, T_WS) > opts.moved_sigmas) & ~released
+        new = (_excess(lay, prior, T_WA, T_WS, kap) > opts.moved_sigmas) & ~released
         say(
             f"round {rnd}: sigma {sigma:.3f} px, {iters} iterations, {time.perf_counter() - t0:.1f} s, "
             f"corner RMS {float(np.sqrt((r * r).sum(axis=2).mean())):.3f} px"
@@ -527,19 +610,6 @@ def _angle_deg(R: F64) -> float:
     return math.degrees(float(np.linalg.norm(_rotvec(R))))
 
 
-def _similarity_scale(a: F64, b: F64) -> float:
-    """Scale of the best similarity mapping points a (n, 3) onto b (Umeyama); nan below 3 points."""
-    if len(a) < 3:
-        return float("nan")
-    ac, bc = a - a.mean(axis=0), b - b.mean(axis=0)
-    var = float((ac * ac).sum())
-    if var <= 0:
-        return float("nan")
-    U, D, Vt = np.linalg.svd(bc.T @ ac)
-    d = np.sign(np.linalg.det(U @ Vt))
-    return float((D[0] + D[1] + d * D[2]) / var)
-
-
 def _result(
     pb: Problem,
     lay: _Layout,
@@ -552,7 +622,8 @@ def _result(
 ) -> RefineResult:
     F, N, Sn = len(pb.stamps), len(pb.tag_ids), len(lay.sheets)
     T_WC, T_WA, T_WS = _poses(values, X, F), _poses(values, A, N), _poses(values, S, Sn)
-    r = _obs_residuals(pb, proj, T_WC, T_WA)
+    kap = _kappas(values, Sn)
+    r = _obs_residuals(pb, proj, T_WC, T_WA, lay, kap)
     rms_obs = np.sqrt((r * r).sum(axis=2).mean(axis=1))
     marg = gtsam.Marginals(graph, values)
     cov = np.array([_world_cov(marg.marginalCovariance(A(i)), T_WA[i, :3, :3]) for i in range(N)])
@@ -560,9 +631,10 @@ def _result(
     new_tags: dict[int, Tag] = {t.id: t for t in tag_map}
     tags: dict[int, TagResult] = {}
     for i, tid in enumerate(pb.tag_ids):
-        new_tags[tid] = Tag(id=tid, size=tag_map.tags[tid].size, T_WA=T_WA[i])
-        obs = rms_obs[pb.tag_of == i]
         s = int(lay.sheet_of[i])
+        size = tag_map.tags[tid].size * (1.0 + (kap[s] if s >= 0 else 0.0))  # the print scale, measured
+        new_tags[tid] = Tag(id=tid, size=float(size), T_WA=T_WA[i])
+        obs = rms_obs[pb.tag_of == i]
         tags[tid] = TagResult(
             id=tid,
             frames=int(n_obs[i]),
@@ -576,7 +648,7 @@ def _result(
             moved=bool(moved[i]),
             inconsistent=bool(len(obs) and np.median(obs) > opts.inconsistent_px),
         )
-    sheets = _sheet_results(lay, pb, T_WA, T_WS, n_obs, marg, new_tags, tag_map)
+    sheets = _sheet_results(lay, pb, (T_WS, kap), n_obs, marg, new_tags, tag_map)
     return RefineResult(
         tag_map=build_map(new_tags.values(), family=tag_map.family, frame=tag_map.frame, source="refined"),
         tags=tags,
@@ -593,21 +665,22 @@ def _result(
 def _sheet_results(
     lay: _Layout,
     pb: Problem,
-    T_WA: F64,
-    T_WS: F64,
+    sheet_state: tuple[F64, F64],
     n_obs: NDArray[np.int64],
     marg: gtsam.Marginals,
     new_tags: dict[int, Tag],
     tag_map: TagMap,
 ) -> dict[str, SheetResult]:
-    """Per sheet: its rigid correction and a fitted print scale; its unobserved tags follow it."""
+    """Per sheet: its rigid correction and print scale; its unobserved tags follow it."""
+    T_WS, kap = sheet_state
     out: dict[str, SheetResult] = {}
     index = {t: i for i, t in enumerate(pb.tag_ids)}
     for k, sh in enumerate(lay.sheets):
-        D = T_WS[k] @ invert(lay.T_WS0[k])  # nominal -> refined
         for tid in sh.tags:
             if tid in tag_map.tags and tid not in index:
-                new_tags[tid] = Tag(id=tid, size=tag_map.tags[tid].size, T_WA=D @ tag_map.tags[tid].T_WA)
+                t0 = tag_map.tags[tid]
+                T = _on_sheet(T_WS[k], float(kap[k]), lay.T_WS0[k], t0.T_WA)
+                new_tags[tid] = Tag(id=tid, size=t0.size * (1.0 + float(kap[k])), T_WA=T)
         members = lay.sheet_of == k
         C = _world_cov(marg.marginalCovariance(S(k)), T_WS[k, :3, :3])
         out[sh.name] = SheetResult(
@@ -615,8 +688,8 @@ def _sheet_results(
             tags=int(members.sum()),
             observations=int(n_obs[members].sum()),
             shift_m=T_WS[k, :3, 3] - lay.T_WS0[k, :3, 3],
-            rotation_deg=_angle_deg(D[:3, :3]),
-            scale=_similarity_scale(lay.T_WA0[members, :3, 3], T_WA[members, :3, 3]),
+            rotation_deg=_angle_deg(T_WS[k, :3, :3] @ lay.T_WS0[k, :3, :3].T),
+            scale=1.0 + float(kap[k]),
             sigma_position_m=np.sqrt(np.diag(C)[:3]),
         )
     return out

@@ -1,0 +1,89 @@
+"""A flight over a misprinted map: render from the laid map, estimate with the nominal one, refine.
+
+Steps: the seed 737-tag layout tiled on A3 sheets (mapgen's tiling); the map as laid: every
+sheet shifted 2-10 mm and rotated up to 0.5 deg, one sheet under the flight printed 0.5 %
+too large (tagvio map misprint); a 13 s lockstep flight (a 0.4 m square at 0.8 m) whose
+camera renders the laid map (scenario ``render_map``) while detector and estimator use
+the nominal one; ``tagvio map refine`` on its recording. Result: the shape of the refined
+map (after the rigid best fit that images cannot fix, the gauge) matches the laid map
+within 1 mm RMS over the tags seen in >= 20 frames, where the nominal map is off by
+several mm; the frame itself is within a few mm (the sheets' prior fixes it).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from apps import experiment
+from apps.mapcli import main as map_main
+from apps.mapdiff import diff_rows, gauge
+from tagvio.mapgen import seed_layout, sheets_for
+from tagvio.mapsheets import page_size
+from tagvio.tagmap import load_map, load_map_doc, save_map
+
+REPO = Path(__file__).resolve().parents[2]
+SQUARE = {
+    "test": 0,
+    "MotionStart": 3.0,
+    "Tmotion": 1.5,
+    "Trest": 0.5,
+    "StartingPoint": [2.65, 1.925, -0.8],
+    "deltaX": 0.4,
+    "deltaY": 0.4,
+    "square_order": "humble",
+}
+
+
+def _rms_mm(a, b, ids, T=None):
+    rows = {r["id"]: r["d_mm"] for r in diff_rows(a, b, T)}
+    return float(np.sqrt(np.mean([rows[t] ** 2 for t in ids])))
+
+
+@pytest.mark.slow
+def test_refine_from_a_flight_over_a_laid_map(tmp_path: Path) -> None:
+    """Nominal vs laid map several mm apart; refined vs laid within 1 mm RMS (shape) after one flight."""
+    m = seed_layout(4.9, 3.45)
+    sheets = sheets_for(m, 4.9, 3.45, page_size("A3"), 0.01)
+    nominal = tmp_path / "nominal.yaml"
+    save_map(m, nominal, {"sheets": [s.to_doc() for s in sheets]})
+    # the sheet under the square's first corner is the one printed too large
+    under = next(s for s in sheets if s.tags and s.origin[0] <= 2.65 < s.origin[0] + s.size[0]
+                 and s.origin[1] <= 1.925 < s.origin[1] + s.size[1])  # fmt: skip
+    laid = tmp_path / "laid.yaml"
+    assert map_main(["misprint", str(nominal), str(laid), "--seed", "3", "--scaled-sheet", under.name]) == 0
+    applied = json.loads(laid.with_suffix(".sheets.json").read_text())
+    assert applied[under.name]["scale"] == 1.005
+
+    doc = yaml.safe_load((REPO / "configs" / "scenarios" / "qr01-hover.yaml").read_text())
+    doc.update(name="laid", map=str(nominal), render_map=str(laid), trajectory=SQUARE, estimator="multitag")
+    doc["launch"] = [2.65, 1.875]
+    scn = tmp_path / "laid-scn.yaml"
+    scn.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "flight"
+    assert experiment.main([str(scn), "--out", str(out), "--seed", "3"]) == 0
+
+    refined = tmp_path / "refined.yaml"
+    assert (
+        map_main(["refine", str(out / "recording.mcap"), "--map", str(nominal), "--out", str(refined)]) == 0
+    )
+    prov = load_map_doc(refined)[1]["provenance"]
+    seen = [t for t, v in prov["tags"].items() if v["frames"] >= 20]
+    assert len(seen) >= 30
+    truth, nom, ref = load_map(laid), load_map(nominal), load_map(refined)
+    before = _rms_mm(truth, nom, seen, gauge(truth, nom, seen))
+    after = _rms_mm(truth, ref, seen, gauge(truth, ref, seen))
+    assert before > 3.0, before
+    assert after <= 1.0, (after, before)
+    assert _rms_mm(truth, ref, seen) < _rms_mm(truth, nom, seen)  # the frame too, without the best fit
+    assert prov["moved"] == []
+    # a tag the refinement never saw on a seen sheet moved with its sheet
+    sheet_of = {t: s["name"] for s in load_map_doc(refined)[1]["sheets"] for t in s["tags"]}
+    unseen = [t for t in nom.ids() if t not in prov["tags"] and sheet_of.get(t) in prov["sheets"]]
+    assert unseen
+    for t in unseen:
+        assert np.linalg.norm(ref.tags[t].position - nom.tags[t].position) > 1e-4
