@@ -413,7 +413,7 @@ def _graph(
         rows = order[bounds[f] : bounds[f + 1]]
         if not len(rows):
             continue
-            keys = [X(f)] + [A(int(i)) for i in pb.tag_of[rows]]
+        keys = [X(f)] + [A(int(i)) for i in pb.tag_of[rows]]
         sh = lay.sheet_of[pb.tag_of[rows]]
         distinct = sorted({int(v) for v in sh if v >= 0})
         col = np.array([distinct.index(int(v)) if v >= 0 else -1 for v in sh], dtype=np.int64)
