@@ -157,3 +157,20 @@ def _aspect(P: np.ndarray) -> float:
         return 1.0
     w, h = np.ptp(P, axis=0)
     return float(h / w) if w > 0 else 1.0
+
+
+def vo_rmse_in_frame(recording: Path, T: np.ndarray) -> dict[str, float | None]:
+    """VO position RMSE (m) of a recorded flight with the truth first moved by T (4, 4).
+
+    A map refined from images lives in the frame its prior gives it; ``T = gauge(refined,
+    true)`` moves the simulator's truth into that frame, so the remaining error is what the
+    map's shape costs the estimate (``analysis.analyse`` on the moved truth).
+    """
+    import dataclasses
+
+    from apps import analysis
+
+    data = analysis.FlightData.from_messages(analysis.load_recording(recording))
+    moved = dataclasses.replace(data, truth_p=data.truth_p @ T[:3, :3].T + T[:3, 3])
+    m = analysis.analyse(moved)
+    return {"rmse_m": m["vo"]["rmse_m"], "max_m": m["vo"]["max_m"]}

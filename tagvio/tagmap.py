@@ -8,6 +8,10 @@ Native format (DESIGN.md section 6)::
     tags:
       - {id: 0, size: 0.256, position: [0.256, 0.256, 0.0], rotation: [1, 0, 0, 0]}
 
+Optional blocks after the tags (MAP_EXTRA_KEYS: ``prior``, ``sheets``, ``provenance``; see
+configs/maps/README.md) say how the map is laid, printed and was refined; load_map ignores
+them, load_map_doc returns them and save_map writes them.
+
 The seed's ``apriltag_virtual_map.yaml`` (a ROS 2 parameter file with ``tag_ids`` and
 ``tags_locations_XL/L/M/S``) is detected by its ``ros__parameters`` key. Its tags lie on
 z = 0 with identity rotation and their sizes follow from the id ranges.

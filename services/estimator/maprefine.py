@@ -19,7 +19,7 @@ sheets, T_WS per sheet. Factors:
 The priors fix the gauge: the map frame stays where the nominal map (or its anchor) puts it.
 
 Rounds: solve; estimate the corner noise sigma_px from the residuals (so that the data
-and the priors are weighted as they deserve); name as moved every tag whose refined pose
+and the priors are weighted as they deserve); name as moved every tag whose refined position
 lies more than ``moved_sigmas`` sigmas from its prior (or off its sheet) and release that
 prior (a re-stuck tag must pull neither the gauge nor its sheet); solve again until
 nothing changes. A tag whose residuals stay large is named inconsistent (moved during the
@@ -68,10 +68,19 @@ class RefineError(TagvioError):
 
 @dataclass(frozen=True)
 class Sigma:
-    """A pose sigma: position (m) and rotation (rad), per axis."""
+    """A pose sigma per axis: position (m), rotation (rad) and tilt (rad).
+
+    Tilt: about the tag's own x and y axes (out of its plane); the rotation's when None.
+    """
 
     position_m: float
     rotation_rad: float
+    tilt_rad: float | None = None
+
+    @property
+    def tilt(self) -> float:
+        """The tilt sigma (rad)."""
+        return self.rotation_rad if self.tilt_rad is None else self.tilt_rad
 
 
 @dataclass(frozen=True)
@@ -81,7 +90,8 @@ class MapPrior:
     default: Sigma = Sigma(0.005, math.radians(1.0))
     tags: dict[int, Sigma] = field(default_factory=dict)
     sheets: tuple[Sheet, ...] = ()
-    tie: Sigma = Sigma(0.0005, math.radians(0.1))
+    tie: Sigma = Sigma(0.0005, math.radians(0.1), math.radians(0.02))
+    """a tag on its sheet: the print's accuracy; paper lies flat on its sheet (tilt)"""
     scale_sigma: float = 0.01
     """prior sigma of a sheet's print scale - 1 (a printer is off by well under 1 %)."""
 
@@ -94,7 +104,8 @@ class MapPrior:
 class RefineOptions:
     """Solver settings.
 
-    sigma_px: corner noise (px, per axis) of the first round; later rounds estimate it.
+    sigma_px: corner noise (px, per axis) of the first round at most (it starts from the
+        initial residuals' estimate when that is lower); later rounds estimate it.
     loss / loss_px: robust loss on a tag observation's residual, with its threshold as the
         RMS corner residual (px) beyond which the observation is down-weighted.
     moved_sigmas: a tag this many sigmas from its prior (or off its sheet) is named moved.
@@ -388,7 +399,8 @@ def _layout(pb: Problem, tag_map: TagMap, prior: MapPrior) -> _Layout:
 
 
 def _pose_noise(s: Sigma) -> Any:
-    return gtsam.noiseModel.Diagonal.Sigmas(np.array([s.rotation_rad] * 3 + [s.position_m] * 3))
+    """GTSAM Pose3 sigmas (rotation about the tag's x, y, z, then position): tilt, tilt, rotation."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([s.tilt, s.tilt, s.rotation_rad] + [s.position_m] * 3))
 
 
 def _graph(
@@ -486,7 +498,12 @@ def _on_sheet(T_WS: F64, kappa: float, T_WS0: F64, T_WA0: F64) -> F64:
 
 
 def _excess(lay: _Layout, prior: MapPrior, T_WA: F64, T_WS: F64, kappa: F64) -> F64:
-    """Per tag: sigmas between its refined pose and its prior (free tag) or its sheet's (tied)."""
+    """Per tag: sigmas between its refined position and its prior (free tag) or its sheet's (tied).
+
+    Position only: a re-stuck tag moves; a small tag's tilt, on the other hand, is pulled
+    by fractions of a degree by corner biases (seen on rendered frames: S tags 0.5-0.9 deg
+    off their sheet at 0.1 deg tie sigma, with their positions within 1.5 mm).
+    """
     out = np.zeros(len(T_WA))
     for i, T in enumerate(T_WA):
         s = int(lay.sheet_of[i])
@@ -494,11 +511,7 @@ def _excess(lay: _Layout, prior: MapPrior, T_WA: F64, T_WS: F64, kappa: F64) -> 
             ref, sig = lay.T_WA0[i], lay.sigmas[i]
         else:
             ref, sig = _on_sheet(T_WS[s], float(kappa[s]), lay.T_WS0[s], lay.T_WA0[i]), prior.tie
-        d = invert(ref) @ T
-        out[i] = max(
-            float(np.linalg.norm(d[:3, 3])) / sig.position_m,
-            float(np.linalg.norm(_rotvec(d[:3, :3]))) / sig.rotation_rad,
-        )
+        out[i] = float(np.linalg.norm(T[:3, 3] - ref[:3, 3])) / sig.position_m
     return out
 
 
@@ -517,7 +530,7 @@ def _solve(
     graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, opts: RefineOptions
 ) -> tuple[gtsam.Values, int]:
     params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-9)
+    params.setRelativeErrorTol(1e-7)  # the cost's relative change: 1e-7 moves no tag by 1 um here
     params.setAbsoluteErrorTol(1e-9)
     params.setMaxIterations(opts.max_iterations)
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
@@ -575,7 +588,9 @@ def refine(
     )
     values = _initial_values(pb, lay)
     released = np.zeros(N, dtype=bool)
-    sigma = opts.sigma_px
+    # first guess of the corner noise: the initial residuals (map errors inflate it; round 2 corrects)
+    r0 = _obs_residuals(pb, proj, np.array([invert(T) for T in pb.T_CW0]), lay.T_WA0)
+    sigma = min(opts.sigma_px, _estimate_sigma(r0))
     for rnd in range(1, opts.rounds + 1):
         t0 = time.perf_counter()
         graph = _graph(pb, lay, prior, proj, sigma, opts, released)
@@ -702,10 +717,12 @@ def _positive(doc: dict[str, Any], key: str, default: float, where: str) -> floa
     return float(v)
 
 
-def _sigma(doc: dict[str, Any], base: Sigma, where: str, keys: tuple[str, str]) -> Sigma:
+def _sigma(doc: dict[str, Any], base: Sigma, where: str, keys: tuple[str, str, str]) -> Sigma:
+    tilt = doc.get(keys[2], None if base.tilt_rad is None else math.degrees(base.tilt_rad))
     return Sigma(
         _positive(doc, keys[0], base.position_m, where),
         math.radians(_positive(doc, keys[1], math.degrees(base.rotation_rad), where)),
+        None if tilt is None else math.radians(_positive({keys[2]: tilt}, keys[2], 1.0, where)),
     )
 
 
@@ -720,9 +737,9 @@ def prior_from_doc(extra: dict[str, Any], tag_map: TagMap, source: str = "<map>"
     if not isinstance(doc, dict):
         raise MapError(f"{where}: expected a mapping")
     base = MapPrior()
-    keys = ("sigma_position_m", "sigma_rotation_deg")
+    keys = ("sigma_position_m", "sigma_rotation_deg", "sigma_tilt_deg")
     default = _sigma(doc, base.default, where, keys)
-    tie = _sigma(doc, base.tie, where, ("tie_position_m", "tie_rotation_deg"))
+    tie = _sigma(doc, base.tie, where, ("tie_position_m", "tie_rotation_deg", "tie_tilt_deg"))
     tags: dict[int, Sigma] = {}
     for tid, entry in (doc.get("tags") or {}).items():
         if not isinstance(tid, int) or tid not in tag_map or not isinstance(entry, dict):
@@ -735,15 +752,14 @@ def prior_from_doc(extra: dict[str, Any], tag_map: TagMap, source: str = "<map>"
 def prior_to_doc(prior: MapPrior) -> dict[str, Any]:
     """The ``prior`` block of a MapPrior (inverse of prior_from_doc, sheets aside)."""
 
-    def sig(s: Sigma) -> dict[str, float]:
-        return {
-            "sigma_position_m": s.position_m,
-            "sigma_rotation_deg": round(math.degrees(s.rotation_rad), 9),
-        }
+    def sig(s: Sigma, p: str = "sigma_") -> dict[str, float]:
+        out = {f"{p}position_m": s.position_m, f"{p}rotation_deg": round(math.degrees(s.rotation_rad), 9)}
+        if s.tilt_rad is not None:
+            out[f"{p}tilt_deg"] = round(math.degrees(s.tilt_rad), 9)
+        return out
 
     return {
         **sig(prior.default),
-        "tie_position_m": prior.tie.position_m,
-        "tie_rotation_deg": round(math.degrees(prior.tie.rotation_rad), 9),
+        **sig(prior.tie, "tie_"),
         "tags": {t: sig(s) for t, s in sorted(prior.tags.items())},
     }
