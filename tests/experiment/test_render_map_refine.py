@@ -50,7 +50,8 @@ def test_refine_from_a_flight_over_a_laid_map(tmp_path: Path) -> None:
     m = seed_layout(4.9, 3.45)
     sheets = sheets_for(m, 4.9, 3.45, page_size("A3"), 0.01)
     nominal = tmp_path / "nominal.yaml"
-    save_map(m, nominal, {"sheets": [s.to_doc() for s in sheets]})
+    prior = {"sigma_position_m": 0.005, "sigma_rotation_deg": 1.0, "sigma_tilt_deg": 0.1}  # as mapgen --sheet
+    save_map(m, nominal, {"prior": prior, "sheets": [s.to_doc() for s in sheets]})
     # the sheet under the square's first corner is the one printed too large
     under = next(s for s in sheets if s.tags and s.origin[0] <= 2.65 < s.origin[0] + s.size[0]
                  and s.origin[1] <= 1.925 < s.origin[1] + s.size[1])  # fmt: skip

@@ -46,6 +46,12 @@ def _disturbed(path, out, anchor, moved, seed=1):
     save_map(build_map(tags, family=m.family), out, extra)
 
 
+def _refine(imp, nominal, out):
+    """``tagvio map refine`` on an imported TagSLAM test's corner CSV."""
+    det, cam = str(imp / "detections.csv"), str(imp / "camera.yaml")
+    return map_main(["refine", det, "--map", str(nominal), "--camera", cam, "--out", str(out)])
+
+
 @pytest.mark.parametrize(
     ("test", "anchor", "moved"), [("test_16", 2, 4), ("test_17", 2, 0), ("test_1", 0, 3)]
 )
@@ -56,19 +62,7 @@ def test_refine_recovers_tagslam_map(tmp_path, test, anchor, moved):
     nominal = tmp_path / "nominal.yaml"
     _disturbed(imp / "map.yaml", nominal, anchor, moved)
     out = tmp_path / "refined.yaml"
-    rc = map_main(
-        [
-            "refine",
-            str(imp / "detections.csv"),
-            "--map",
-            str(nominal),
-            "--camera",
-            str(imp / "camera.yaml"),
-            "--out",
-            str(out),
-        ]
-    )
-    assert rc == 0
+    assert _refine(imp, nominal, out) == 0
     truth = load_map(imp / "map.yaml")
     refined = load_map(out)  # the plain loader every service uses
     prov = load_map_doc(out)[1]["provenance"]
@@ -94,15 +88,7 @@ def test_refined_map_is_a_normal_map(tmp_path):
     nominal = tmp_path / "nominal.yaml"
     _disturbed(imp / "map.yaml", nominal, anchor=2, moved=-1, seed=3)
     out = tmp_path / "refined.yaml"
-    args = [
-        "refine",
-        str(imp / "detections.csv"),
-        "--map",
-        str(nominal),
-        "--camera",
-        str(imp / "camera.yaml"),
-    ]
-    assert map_main([*args, "--out", str(out)]) == 0
+    assert _refine(imp, nominal, out) == 0
     doc = yaml.safe_load(out.read_text())
     assert set(doc) == {"tagvio_map", "family", "frame", "tags", "prior", "provenance"}
     assert len(doc["provenance"]["tags"][0]["cov"]) == 21
