@@ -42,7 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     ref.add_argument(
         "--camera", type=Path, help="camera file (required for a CSV; default: the MCAP's CameraInfo)"
     )
-    ref.add_argument("--max-frames", type=int, default=600, help="frames used, evenly subsampled (0 = all)")
+    ref.add_argument("--max-frames", type=int, default=300, help="frames used, evenly subsampled (0 = all)")
     ref.add_argument("--loss", choices=("huber", "cauchy"), default="huber")
     ref.add_argument(
         "--moved-sigmas", type=float, default=5.0, help="a tag this many prior sigmas off is moved"

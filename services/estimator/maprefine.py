@@ -118,7 +118,7 @@ class RefineOptions:
     loss_px: float = 1.5
     moved_sigmas: float = 5.0
     inconsistent_px: float = 2.0
-    max_frames: int = 600
+    max_frames: int = 300
     max_iterations: int = 50
     rounds: int = 4
 
