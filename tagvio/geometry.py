@@ -20,6 +20,7 @@ microseconds where the closed form costs a few. The tests check them against sci
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Final
 
 import numpy as np
@@ -29,6 +30,8 @@ F64 = NDArray[np.float64]
 
 
 __all__ = [
+    "HAMILTON",
+    "QUAT_CONJUGATE_SIGNS",
     "R_ENU_NED",
     "R_FLU_FRD",
     "R_NED_ENU",
@@ -36,21 +39,32 @@ __all__ = [
     "apply",
     "attitude_enu_flu_to_ned_frd",
     "attitude_ned_frd_to_enu_flu",
+    "exp_so3",
+    "exp_so3_batch",
     "invert",
     "is_rotation",
     "pq_from_transform",
     "quat_angle",
+    "quat_angle_batch",
     "quat_canonical",
     "quat_conjugate",
+    "quat_exp",
     "quat_multiply",
+    "quat_multiply_batch",
     "quat_to_rot",
+    "quat_to_rot_batch",
     "rot_cam_body_seed",
     "rot_to_quat",
     "rot_to_quat_batch",
     "rotation_angle",
+    "rotation_angle_batch",
+    "skew",
+    "skew_batch",
     "transform",
     "transform_cam_body_seed",
     "transform_from_pq",
+    "unit_quat_to_rot",
+    "unit_quat_to_rot_batch",
     "weighted_mean_position",
     "weighted_mean_quaternion",
 ]
@@ -63,22 +77,29 @@ def quat_canonical(q: ArrayLike) -> F64:
     """Return the unit quaternion [w, x, y, z] equal to ``q`` with ``w >= 0``.
 
     q and -q are the same rotation; one canonical sign makes results comparable.
-    Raises ValueError for a zero or non-finite quaternion.
+    Raises ValueError for a zero or non-finite quaternion. Cheap enough for the
+    simulator's inner loops (plain-float norm, no array validation beyond it).
     """
-    qa = np.asarray(q, dtype=np.float64).reshape(4)
-    n = float(np.linalg.norm(qa))
-    if not np.isfinite(n) or n < 1e-12:
+    qa = (
+        q
+        if type(q) is np.ndarray and q.shape == (4,) and q.dtype == np.float64
+        else np.asarray(q, np.float64)
+    )
+    qa = qa.reshape(4)
+    n = math.sqrt(float(qa @ qa))
+    if not math.isfinite(n) or n < 1e-12:
         raise ValueError(f"not a valid quaternion: {qa.tolist()}")
     qa = qa / n
     return -qa if qa[0] < 0 else qa
 
 
-def quat_to_rot(q: ArrayLike) -> F64:
-    """Rotation matrix (3x3) of the quaternion ``q = [w, x, y, z]`` (normalised first).
+def unit_quat_to_rot(q: ArrayLike) -> F64:
+    """Rotation matrix (3x3) of a quaternion ``q = [w, x, y, z]`` taken to be of unit norm.
 
-    Raises ValueError for a zero or non-finite quaternion.
+    The closed form, not normalised first: for the inner loops (simulator, bridge) whose
+    quaternions are unit by construction. :func:`quat_to_rot` is the checked entry point.
     """
-    w, x, y, z = quat_canonical(q)
+    w, x, y, z = np.asarray(q, dtype=np.float64)
     return np.array(
         [
             [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
@@ -88,32 +109,83 @@ def quat_to_rot(q: ArrayLike) -> F64:
     )
 
 
+def quat_to_rot(q: ArrayLike) -> F64:
+    """Rotation matrix (3x3) of the quaternion ``q = [w, x, y, z]`` (normalised first).
+
+    Raises ValueError for a zero or non-finite quaternion.
+    """
+    return unit_quat_to_rot(quat_canonical(q))
+
+
+def _quat_rot_tensor() -> tuple[F64, F64]:
+    """(C (16, 9), E (9,)) with R(q).flat = E + (q q^T).flat @ C for unit [w, x, y, z] q."""
+    C = np.zeros((4, 4, 3, 3))
+    w, x, y, z = 0, 1, 2, 3
+    for (i, j), terms in {
+        (0, 0): [(y, y, -2), (z, z, -2)],
+        (0, 1): [(x, y, 2), (w, z, -2)],
+        (0, 2): [(x, z, 2), (w, y, 2)],
+        (1, 0): [(x, y, 2), (w, z, 2)],
+        (1, 1): [(x, x, -2), (z, z, -2)],
+        (1, 2): [(y, z, 2), (w, x, -2)],
+        (2, 0): [(x, z, 2), (w, y, -2)],
+        (2, 1): [(y, z, 2), (w, x, 2)],
+        (2, 2): [(x, x, -2), (y, y, -2)],
+    }.items():
+        for a, b, c in terms:
+            C[a, b, i, j] = c
+    return C.reshape(16, 9), np.eye(3).reshape(9)
+
+
+_QR_C, _QR_E = _quat_rot_tensor()
+
+
+def unit_quat_to_rot_batch(q: F64) -> F64:
+    """Rotation matrices (N, 3, 3) of unit quaternions (N, 4) [w, x, y, z] (not normalised).
+
+    R_ij = delta_ij + 2 * (products of components), e.g. R_00 = 1 - 2 (y^2 + z^2): all nine
+    entries by one (N, 16) @ (16, 9) product of the outer products q q^T.
+    """
+    qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
+    return (np.dot(qq, _QR_C) + _QR_E).reshape(-1, 3, 3)
+
+
+def quat_to_rot_batch(q: F64) -> F64:
+    """:func:`unit_quat_to_rot_batch` of quaternions (N, 4) normalised first."""
+    return unit_quat_to_rot_batch(q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
 def rot_to_quat(R: ArrayLike) -> F64:
     """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix.
 
     Shepperd's method: of the four ways to recover q from R, use the one whose divisor
     (4w, 4x, 4y or 4z) is largest, so no branch divides by a number near zero. A matrix a
     little off orthonormal gives the quaternion of a nearby rotation (normalised).
+    :func:`rot_to_quat_batch` is the vectorised form.
     """
-    m = np.asarray(R, dtype=np.float64).reshape(3, 3)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    i = int(np.argmax([m[0, 0], m[1, 1], m[2, 2], tr]))
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(R, dtype=np.float64).reshape(3, 3).tolist()
+    tr = m00 + m11 + m22
+    c = [m00, m11, m22, tr]
+    i = c.index(max(c))  # the first maximum, as np.argmax (plain floats: 2x faster than numpy scalars)
     if i == 3:
-        q = [1.0 + tr, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]
+        q = [1.0 + tr, m21 - m12, m02 - m20, m10 - m01]
+    elif i == 0:
+        q = [m21 - m12, 1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02]
+    elif i == 1:
+        q = [m02 - m20, m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12]
     else:
-        j, k = (i + 1) % 3, (i + 2) % 3
-        q = [0.0] * 4
-        q[0] = m[k, j] - m[j, k]
-        q[1 + i] = 1.0 - tr + 2.0 * m[i, i]
-        q[1 + j] = m[j, i] + m[i, j]
-        q[1 + k] = m[k, i] + m[i, k]
+        q = [m10 - m01, m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22]
     return quat_canonical(q)
 
 
-def quat_multiply(a: ArrayLike, b: ArrayLike) -> F64:
-    """Hamilton product ``a ⊗ b`` of two [w, x, y, z] quaternions (rotation a after b)."""
-    aw, ax, ay, az = np.asarray(a, dtype=np.float64)
-    bw, bx, by, bz = np.asarray(b, dtype=np.float64)
+def quat_multiply(a: Sequence[float] | F64, b: Sequence[float] | F64) -> F64:
+    """Hamilton product ``a ⊗ b`` of two [w, x, y, z] quaternions (rotation a after b).
+
+    The components are unpacked as given (no array conversion: the simulator calls this
+    thousands of times per simulated second); :func:`quat_multiply_batch` for many.
+    """
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
     return np.array(
         [
             aw * bw - ax * bx - ay * by - az * bz,
@@ -124,10 +196,48 @@ def quat_multiply(a: ArrayLike, b: ArrayLike) -> F64:
     )
 
 
+def quat_multiply_batch(a: F64, b: F64) -> F64:
+    """Hamilton products ``a ⊗ b`` of quaternions (..., 4), broadcast (either may be one (4,))."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def _hamilton_tensor() -> F64:
+    """G with (a ⊗ b)_i = sum_jk G_ijk a_j b_k for [w, x, y, z] quaternions."""
+    e = np.eye(4)
+    return quat_multiply_batch(e[:, None, :], e[None, :, :]).transpose(2, 0, 1).copy()
+
+
+HAMILTON: Final[F64] = _hamilton_tensor()
+"""The product as a (4, 4, 4) tensor: ``a ⊗ b = einsum("ijk,j,k->i", HAMILTON, a, b)``; for
+products with a fixed factor as matrices (``q ⊗ v = (HAMILTON @ ... )``), many at once."""
+QUAT_CONJUGATE_SIGNS: Final[F64] = np.array([1.0, -1.0, -1.0, -1.0])
+"""``q * QUAT_CONJUGATE_SIGNS`` is the conjugate of q (any leading shape)."""
+
+
 def quat_conjugate(q: ArrayLike) -> F64:
     """Conjugate (the inverse of a unit quaternion) of ``[w, x, y, z]``."""
     qa = np.asarray(q, dtype=np.float64)
     return np.array([qa[0], -qa[1], -qa[2], -qa[3]])
+
+
+def quat_exp(rotvec: ArrayLike) -> F64:
+    """Quaternion [w, x, y, z] of a rotation vector (axis * angle, rad); first order below 1e-12."""
+    v = np.asarray(rotvec, dtype=np.float64)
+    a = math.sqrt(float(v @ v))
+    if a < 1e-12:
+        return np.array([1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2]])
+    s = math.sin(0.5 * a) / a
+    return np.array([math.cos(0.5 * a), s * v[0], s * v[1], s * v[2]])
 
 
 def quat_angle(a: ArrayLike, b: ArrayLike) -> float:
@@ -138,12 +248,63 @@ def quat_angle(a: ArrayLike, b: ArrayLike) -> float:
     return 2.0 * float(np.arccos(min(1.0, d)))
 
 
+def quat_angle_batch(a: F64, b: F64) -> F64:
+    """:func:`quat_angle` of quaternion pairs (N, 4), (N, 4): angles (N,) in radians."""
+    an = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    bn = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    d = np.clip(np.abs(np.sum(an * bn, axis=-1)), 0.0, 1.0)
+    return 2.0 * np.arccos(d)
+
+
 def rotation_angle(R_a: ArrayLike, R_b: ArrayLike) -> float:
     """Angle in radians of ``R_a^T R_b`` (geodesic distance on SO(3))."""
     Ra = np.asarray(R_a, dtype=np.float64)
     Rb = np.asarray(R_b, dtype=np.float64)
     c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def rotation_angle_batch(R_a: F64, R_b: F64) -> F64:
+    """:func:`rotation_angle` of rotation pairs (..., 3, 3), broadcast: angles (...,) in radians."""
+    c = (np.einsum("...ji,...ji->...", R_a, R_b) - 1.0) / 2.0  # trace(R_a^T R_b)
+    return np.arccos(np.clip(c, -1.0, 1.0))
+
+
+def skew(v: Sequence[float] | F64) -> F64:
+    """The 3x3 cross-product matrix [v]x of a 3-vector: ``skew(v) @ b = v x b``."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def skew_batch(v: F64) -> F64:
+    """:func:`skew` of vectors (N, 3): matrices (N, 3, 3)."""
+    K = np.zeros((len(v), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return K
+
+
+def exp_so3(w: ArrayLike) -> F64:
+    """Rotation matrix exp([w]x) of a rotation vector w (rad), by OpenCV's Rodrigues.
+
+    cv2.Rodrigues costs about a microsecond a call, several times less than the closed form
+    in numpy, and the least-squares solvers call it in their inner loop. OpenCV is imported
+    here, not at the top: the simulator and the bridge import this module and never need it
+    (importing cv2 costs ~0.25 s at each start).
+    """
+    import cv2
+
+    R = np.asarray(cv2.Rodrigues(np.asarray(w, dtype=np.float64))[0], dtype=np.float64)
+    return R
+
+
+def exp_so3_batch(w: F64) -> F64:
+    """exp([w]x) of rotation vectors (N, 3): matrices (N, 3, 3) (Rodrigues' formula).
+
+    R = I + sin(th) [k]x + (1 - cos(th)) [k]x^2 with th = |w|, k = w / th (w = 0 gives I).
+    """
+    th: F64 = np.sqrt((w * w).sum(axis=1))
+    Kx = skew_batch(w / np.where(th > 0.0, th, 1.0)[:, None])
+    return np.eye(3) + np.sin(th)[:, None, None] * Kx + (1.0 - np.cos(th))[:, None, None] * (Kx @ Kx)
 
 
 def is_rotation(R: ArrayLike, tol: float = 1e-6) -> bool:

@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import rot_to_quat_batch
+from tagvio.geometry import exp_so3_batch, rot_to_quat_batch
 
 __all__ = [
     "TagPoses",
@@ -217,14 +217,7 @@ def refine_poses(R: F64, t: F64, obj: F64, obs: F64, K: F64, iters: int = 2) -> 
         JtJ = Jt @ J
         JtJ += np.eye(6) * (1e-9 * np.trace(JtJ, axis1=1, axis2=2))[:, None, None]
         delta = -np.linalg.solve(JtJ, Jt @ r)[:, :, 0]
-        w = delta[:, :3]
-        th = np.sqrt((w * w).sum(axis=1))
-        k = w / np.where(th > 0.0, th, 1.0)[:, None]
-        Kx = np.zeros((m, 3, 3))
-        Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-        Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-        dR = np.eye(3) + np.sin(th)[:, None, None] * Kx + (1.0 - np.cos(th))[:, None, None] * (Kx @ Kx)
-        R = dR @ R
+        R = exp_so3_batch(delta[:, :3]) @ R
         t = t + delta[:, 3:]
     raise AssertionError("unreachable")
 

@@ -19,7 +19,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from tagvio.geometry import invert, pq_from_transform
+from tagvio.geometry import (
+    HAMILTON,
+    QUAT_CONJUGATE_SIGNS,
+    invert,
+    pq_from_transform,
+    rot_to_quat,
+    rot_to_quat_batch,
+    unit_quat_to_rot_batch,
+)
 from tagvio.tagmap import SEED_CLASSES, TagMap
 from tagvio.wire import header
 
@@ -52,131 +60,6 @@ def size_weight(size: float, frame_weight: tuple[float, ...]) -> float:
     """
     c = size_class_index(size)
     return float(frame_weight[c]) * (size / float(_SEED_SIZES[c])) ** 2
-
-
-def _quat_rot_tensor() -> tuple[F64, F64]:
-    """(C (16, 9), E (9,)) with R(q).flat = E + (q q^T).flat @ C for unit [w, x, y, z] q."""
-    C = np.zeros((4, 4, 3, 3))
-    w, x, y, z = 0, 1, 2, 3
-    for (i, j), terms in {
-        (0, 0): [(y, y, -2), (z, z, -2)],
-        (0, 1): [(x, y, 2), (w, z, -2)],
-        (0, 2): [(x, z, 2), (w, y, 2)],
-        (1, 0): [(x, y, 2), (w, z, 2)],
-        (1, 1): [(x, x, -2), (z, z, -2)],
-        (1, 2): [(y, z, 2), (w, x, -2)],
-        (2, 0): [(x, z, 2), (w, y, -2)],
-        (2, 1): [(y, z, 2), (w, x, 2)],
-        (2, 2): [(x, x, -2), (y, y, -2)],
-    }.items():
-        for a, b, c in terms:
-            C[a, b, i, j] = c
-    return C.reshape(16, 9), np.eye(3).reshape(9)
-
-
-_QR_C, _QR_E = _quat_rot_tensor()
-
-
-def quats_to_rots(q: F64) -> F64:
-    """Rotation matrices (N, 3, 3) of quaternions (N, 4) [w, x, y, z] (normalised here).
-
-    R_ij = delta_ij + 2 * (products of components), e.g. R_00 = 1 - 2 (y^2 + z^2): all nine
-    entries by one (N, 16) @ (16, 9) product of the outer products q q^T.
-    """
-    return unit_quats_to_rots(q / np.linalg.norm(q, axis=1, keepdims=True))
-
-
-def unit_quats_to_rots(q: F64) -> F64:
-    """:func:`quats_to_rots` of quaternions already of unit norm (not normalised again)."""
-    qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
-    return (np.dot(qq, _QR_C) + _QR_E).reshape(-1, 3, 3)
-
-
-def rots_to_quats(R: F64) -> F64:
-    """Quaternions (N, 4) [w, x, y, z], w >= 0, of rotation matrices (N, 3, 3) (Shepperd)."""
-    n = len(R)
-    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
-    tr = m00 + m11 + m22
-    cands = np.stack([tr, m00, m11, m22], axis=1)
-    k = np.argmax(cands, axis=1)
-    q = np.empty((n, 4))
-    for case in range(4):
-        sel = k == case
-        if not sel.any():
-            continue
-        r = R[sel]
-        if case == 0:
-            s = np.sqrt(1.0 + tr[sel]) * 2
-            q[sel] = np.stack(
-                [
-                    0.25 * s,
-                    (r[:, 2, 1] - r[:, 1, 2]) / s,
-                    (r[:, 0, 2] - r[:, 2, 0]) / s,
-                    (r[:, 1, 0] - r[:, 0, 1]) / s,
-                ],
-                1,
-            )
-        elif case == 1:
-            s = np.sqrt(1.0 + 2 * r[:, 0, 0] - tr[sel]) * 2
-            q[sel] = np.stack(
-                [
-                    (r[:, 2, 1] - r[:, 1, 2]) / s,
-                    0.25 * s,
-                    (r[:, 0, 1] + r[:, 1, 0]) / s,
-                    (r[:, 0, 2] + r[:, 2, 0]) / s,
-                ],
-                1,
-            )
-        elif case == 2:
-            s = np.sqrt(1.0 + 2 * r[:, 1, 1] - tr[sel]) * 2
-            q[sel] = np.stack(
-                [
-                    (r[:, 0, 2] - r[:, 2, 0]) / s,
-                    (r[:, 0, 1] + r[:, 1, 0]) / s,
-                    0.25 * s,
-                    (r[:, 1, 2] + r[:, 2, 1]) / s,
-                ],
-                1,
-            )
-        else:
-            s = np.sqrt(1.0 + 2 * r[:, 2, 2] - tr[sel]) * 2
-            q[sel] = np.stack(
-                [
-                    (r[:, 1, 0] - r[:, 0, 1]) / s,
-                    (r[:, 0, 2] + r[:, 2, 0]) / s,
-                    (r[:, 1, 2] + r[:, 2, 1]) / s,
-                    0.25 * s,
-                ],
-                1,
-            )
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 0] < 0] *= -1.0
-    return q
-
-
-def rot_to_quat1(R: F64) -> F64:
-    """:func:`rots_to_quats` of one matrix (3, 3), in scalar arithmetic (same cases, same formulas)."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
-    tr = m00 + m11 + m22
-    c = (tr, m00, m11, m22)
-    k = c.index(max(c))  # first maximum, as np.argmax
-    if k == 0:
-        s = math.sqrt(1.0 + tr) * 2
-        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
-    elif k == 1:
-        s = math.sqrt(1.0 + 2 * m00 - tr) * 2
-        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
-    elif k == 2:
-        s = math.sqrt(1.0 + 2 * m11 - tr) * 2
-        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
-    else:
-        s = math.sqrt(1.0 + 2 * m22 - tr) * 2
-        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
-    out = np.array(q)
-    out /= math.sqrt(float(out @ out))
-    if out[0] < 0:
-        out *= -1.0
-    return out
 
 
 def invert_many(T: F64) -> F64:
@@ -245,7 +128,7 @@ class MapCache:
         self.weights = np.array([size_weight(tag.size, frame_weight) for tag in tags]).reshape(m)
         self.T_WA = np.array([np.asarray(tag.T_WA, dtype=np.float64) for tag in tags]).reshape(m, 4, 4)
         self.corners = np.array([tag.corners_world() for tag in tags], dtype=np.float64).reshape(m, 4, 3)
-        self.q_WA = rots_to_quats(self.T_WA[:, :3, :3]) if m else np.zeros((0, 4))
+        self.q_WA = rot_to_quat_batch(self.T_WA[:, :3, :3]) if m else np.zeros((0, 4))
         self.T_AW = invert_many(self.T_WA)
         self._q_CB: tuple[bytes, F64] | None = None
         self._q_map: tuple[bytes, F64] | None = None
@@ -264,42 +147,15 @@ class MapCache:
             q_CB = self.q_CB(T_CB)
             Rm = np.einsum("ijk,k->ij", HAMILTON, q_CB)  # v ⊗ q_CB = Rm @ v
             L = np.einsum("ijk,nj->nik", HAMILTON, self.q_WA)  # q_WA ⊗ v = L @ v
-            self._q_map = (key, np.matmul(Rm, L) * _CONJ)
+            self._q_map = (key, np.matmul(Rm, L) * QUAT_CONJUGATE_SIGNS)
         return self._q_map[1]
 
     def q_CB(self, T_CB: F64) -> F64:
         """Quaternion of T_CB (cached)."""
         key = T_CB.tobytes()
         if self._q_CB is None or self._q_CB[0] != key:
-            self._q_CB = (key, rot_to_quat1(T_CB[:3, :3]))
+            self._q_CB = (key, rot_to_quat(T_CB[:3, :3]))
         return self._q_CB[1]
-
-
-def _hamilton_tensor() -> F64:
-    """G with (a ⊗ b)_i = sum_jk G_ijk a_j b_k for [w, x, y, z] quaternions."""
-    G = np.zeros((4, 4, 4))
-    e = np.eye(4)
-    for j in range(4):
-        for k in range(4):
-            G[:, j, k] = _qmul1(e[j], e[k])
-    return G
-
-
-def _qmul1(a: F64, b: F64) -> F64:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
-HAMILTON = _hamilton_tensor()
-_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
 
 
 def markley_mean(Q: F64, w: F64) -> F64:
@@ -403,7 +259,7 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
         amb = np.array(amb_l, dtype=np.float64)
     qs = qs / np.linalg.norm(qs, axis=2, keepdims=True)
     T_CA = np.zeros((n, 2, 4, 4))
-    T_CA[:, :, :3, :3] = unit_quats_to_rots(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
+    T_CA[:, :, :3, :3] = unit_quat_to_rot_batch(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
     T_CA[:, :, :3, 3] = ps
     T_CA[:, :, 3, 3] = 1.0
     has_pose = np.isfinite(errs[:, 0])
@@ -416,21 +272,6 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
         ids, sizes, cache.weights[rows], T_WA, cache.corners[rows], und, T_CA, errs, T_WB, has_pose, amb,
         len(tags), q_WB, rows,
     )  # fmt: skip
-
-
-def qmul(a: F64, b: F64) -> F64:
-    """Hamilton products a ⊗ b of [w, x, y, z] quaternions (N, 4) (either may be one (4,))."""
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
 
 
 @dataclass

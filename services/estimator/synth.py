@@ -137,7 +137,8 @@ def crb_body_position(
     works in undistorted pixels; the undistortion's noise scaling is neglected) about the
     6 pose parameters, inverted and propagated to p_WB.
     """
-    from services.estimator.methods.multitag import Projector, skew
+    from services.estimator.methods.multitag import Projector
+    from tagvio.geometry import skew
 
     T_CW = invert(T_WC)
     X = np.concatenate([tag_map.tags[i].corners_world() for i in ids])

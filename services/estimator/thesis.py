@@ -23,8 +23,6 @@ from numpy.typing import NDArray
 
 from services.estimator.config import Params
 from services.estimator.core import (
-    _CONJ,
-    HAMILTON,
     Candidate,
     MapCache,
     PoseOut,
@@ -34,7 +32,7 @@ from services.estimator.core import (
     vision_pose,
 )
 from services.estimator.jumpgate import jump_gate
-from tagvio.geometry import invert, weighted_mean_position
+from tagvio.geometry import HAMILTON, QUAT_CONJUGATE_SIGNS, invert, weighted_mean_position
 from tagvio.tagmap import TagMap
 
 F64 = NDArray[np.float64]
@@ -72,7 +70,7 @@ def small_angles(Q: F64, q: F64) -> F64:
     Q_i ⊗ q* is linear in Q_i: one (N, 4) @ (4, 4) product with the right-multiplication
     matrix of q* (HAMILTON contracted with q*).
     """
-    prod = np.dot(Q, np.dot(HAMILTON, q * _CONJ).T)
+    prod = np.dot(Q, np.dot(HAMILTON, q * QUAT_CONJUGATE_SIGNS).T)
     w = prod[:, 0]
     return 2.0 * prod[:, 1:] * np.sign(np.where(w == 0, 1.0, w))[:, None]
 

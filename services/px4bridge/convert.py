@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from tagvio.geometry import unit_quat_to_rot
+
 F64 = NDArray[np.float64]
 
 UPPER_TRIANGLE = tuple((i, j) for i in range(6) for j in range(i, 6))
@@ -40,21 +42,6 @@ class PoseRejectedError(ValueError):
     def __init__(self, reason: str, detail: str) -> None:
         super().__init__(f"{reason}: {detail}")
         self.reason = reason
-
-
-def quat_to_rot(q: Sequence[float] | F64) -> F64:
-    """Rotation matrix of a unit quaternion [w, x, y, z].
-
-    The closed form: scipy's is 50x slower per call, and this runs per message.
-    """
-    w, x, y, z = (float(c) for c in q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def euler_zyx(R: F64) -> tuple[float, float, float]:
@@ -79,7 +66,7 @@ def euler_rate_jacobian(roll: float, pitch: float, yaw: float) -> F64:
 def pose_covariance_urt(cov36: Sequence[float], q_wxyz: Sequence[float]) -> list[float]:
     """MAVLink pose_covariance (21 floats) from VisionPose.cov (36 floats, map-axis rotations)."""
     C = np.asarray(cov36, dtype=np.float64).reshape(6, 6)
-    roll, pitch, yaw = euler_zyx(quat_to_rot(q_wxyz))
+    roll, pitch, yaw = euler_zyx(unit_quat_to_rot(q_wxyz))
     T = np.eye(6)
     T[3:, 3:] = euler_rate_jacobian(roll, pitch, yaw)
     Ce = T @ C @ T.T
@@ -142,7 +129,7 @@ def check_vision_pose(msg: Any) -> tuple[list[float], list[float], list[float]]:
     qa = qa / norm
     if qa[0] < 0:
         qa = -qa
-    if abs(euler_zyx(quat_to_rot(qa))[1]) > _MAX_PITCH:
+    if abs(euler_zyx(unit_quat_to_rot(qa))[1]) > _MAX_PITCH:
         raise PoseRejectedError("malformed", "pitch beyond 85 deg: Euler covariance undefined")
     if not _finite_list(cov, 36):
         raise PoseRejectedError("bad_cov", "cov is not 36 finite numbers (NaN covariance is refused)")
@@ -160,7 +147,7 @@ def body_velocity(v_map: Any, q_wxyz: Sequence[float]) -> list[float] | None:
     """VisionPose.v (map frame) rotated into the body FRD frame, or None if absent/not finite."""
     if not _finite_list(v_map, 3):
         return None
-    R_WB = quat_to_rot(q_wxyz)
+    R_WB = unit_quat_to_rot(q_wxyz)
     return [float(x) for x in R_WB.T @ np.asarray(v_map, dtype=np.float64)]
 
 
@@ -169,4 +156,4 @@ def map_velocity(v_body: Sequence[float], q_wxyz: Sequence[float]) -> list[float
     v = np.asarray(v_body, dtype=np.float64)
     if not np.all(np.isfinite(v)):
         return [math.nan] * 3
-    return [float(x) for x in quat_to_rot(q_wxyz) @ v]
+    return [float(x) for x in unit_quat_to_rot(q_wxyz) @ v]

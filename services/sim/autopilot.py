@@ -40,8 +40,9 @@ from services.sim.dynamics import Multirotor
 from services.sim.ekf import Ekf, VisionSample
 from services.sim.imu import Imu, ImuSample
 from services.sim.params import VehicleParams, vehicle_params
-from services.sim.quat import F64, q_from_yaw, qexp, qmul, qnorm, qrot, yaw_of
+from services.sim.quat import F64, q_from_yaw, yaw_of
 from tagvio.clock import Clock, WallClock
+from tagvio.geometry import quat_canonical, quat_exp, quat_multiply, unit_quat_to_rot
 from tagvio.vehicle import load_vehicle
 
 
@@ -408,7 +409,7 @@ class Autopilot:
         self._acc_w[:] = 0.0
         self._acc_a[:] = 0.0
         s = self.body.state
-        imu = self.imu.sample(self.time_us(), dt_imu, mean_w, mean_a, qrot(s.q))
+        imu = self.imu.sample(self.time_us(), dt_imu, mean_w, mean_a, unit_quat_to_rot(s.q))
         self.last_imu = imu
         # EKF2 runs its filter on IMU samples downsampled to ~100 Hz (EKF2_PREDICT_US);
         # between filter updates an output predictor integrates the gyro for attitude control.
@@ -426,7 +427,9 @@ class Autopilot:
             self._land_detector()
             self._commander()
         else:
-            self._q_out = qnorm(qmul(self._q_out, qexp((imu.gyro - self.ekf.x.bg) * dt_imu)))
+            self._q_out = quat_canonical(
+                quat_multiply(self._q_out, quat_exp((imu.gyro - self.ekf.x.bg) * dt_imu))
+            )
         self._control(dt_imu, imu.gyro, outer, dt_imu * self.ekf_every)
 
     def step(self, dt: float) -> None:

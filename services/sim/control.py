@@ -26,7 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.sim.params import G, VehicleParams
-from services.sim.quat import F64, clip, cross, norm3, qconj, qmul, qnorm, qrot, rot_to_q_fast
+from services.sim.quat import F64, clip, cross, norm3
+from tagvio.geometry import quat_canonical, quat_conjugate, quat_multiply, rot_to_quat, unit_quat_to_rot
 
 _NAN3 = np.full(3, np.nan)
 
@@ -134,7 +135,7 @@ def body_z_to_attitude(b3: F64, yaw: float) -> F64:
     else:
         b1 /= n
     b2 = cross(b3, b1)
-    return rot_to_q_fast(np.column_stack([b1, b2, b3]))
+    return rot_to_quat(np.column_stack([b1, b2, b3]))
 
 
 class AttitudeController:
@@ -149,23 +150,23 @@ class AttitudeController:
 
     def update(self, q: F64, qd: F64, yaw_rate_ff: float = 0.0) -> F64:
         """Body-rate setpoint (rad/s) from the attitude q and its setpoint qd."""
-        e_z = qrot(q)[:, 2]
-        e_z_d = qrot(qd)[:, 2]
+        e_z = unit_quat_to_rot(q)[:, 2]
+        e_z_d = unit_quat_to_rot(qd)[:, 2]
         qd_red = _vec_rot(e_z, e_z_d)
         singular = abs(qd_red[1]) > 1 - 1e-5 or abs(qd_red[2]) > 1 - 1e-5
-        qd_red = qd if singular else qmul(qd_red, q)
-        q_mix = qnorm(qmul(qconj(qd_red), qd))
+        qd_red = qd if singular else quat_multiply(qd_red, q)
+        q_mix = quat_canonical(quat_multiply(quat_conjugate(qd_red), qd))
         w = min(1.0, max(-1.0, q_mix[0]))
         z = min(1.0, max(-1.0, q_mix[3]))
-        qd_eff = qmul(
+        qd_eff = quat_multiply(
             qd_red,
             np.array([math.cos(self.yaw_w * math.acos(w)), 0.0, 0.0, math.sin(self.yaw_w * math.asin(z))]),
         )
-        qe = qmul(qconj(q), qd_eff)
+        qe = quat_multiply(quat_conjugate(q), qd_eff)
         eq = 2.0 * (qe[1:] if qe[0] >= 0 else -qe[1:])
         rate = eq * self.gain
         if yaw_rate_ff:
-            rate = rate + qrot(qconj(q))[:, 2] * yaw_rate_ff
+            rate = rate + unit_quat_to_rot(quat_conjugate(q))[:, 2] * yaw_rate_ff
         return clip(rate, -self.rate_max, self.rate_max)
 
 

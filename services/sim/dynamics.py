@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from services.sim.params import G, VehicleParams
-from services.sim.quat import F64, clip, qexp, qmul, qnorm
+from services.sim.quat import F64, clip
+from tagvio.geometry import quat_canonical, quat_exp, quat_multiply
 
 
 @dataclass
@@ -121,7 +122,7 @@ class Multirotor:
         nwx, nwy, nwz = wx + dwx * dt, wy + dwy * dt, wz + dwz * dt
         px, py, pz = s.p.tolist()
         px, py, pz = px + nvx * dt, py + nvy * dt, pz + nvz * dt
-        q_new = qnorm(qmul(s.q, qexp(np.array([nwx * dt, nwy * dt, nwz * dt]))))
+        q_new = quat_canonical(quat_multiply(s.q, quat_exp(np.array([nwx * dt, nwy * dt, nwz * dt]))))
         on_ground = False
         if pz >= self.floor_z:
             # contact: the floor pushes back; resting when thrust cannot lift the vehicle

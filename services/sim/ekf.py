@@ -40,7 +40,8 @@ import numpy as np
 
 from services.sim.imu import ImuSample
 from services.sim.params import G
-from services.sim.quat import F64, clip, qexp, qmul, qnorm, qrot, skew, wrap_pi, yaw_of
+from services.sim.quat import F64, clip, wrap_pi, yaw_of
+from tagvio.geometry import quat_canonical, quat_exp, quat_multiply, skew, unit_quat_to_rot
 
 _E3G = np.array([0.0, 0.0, G])
 _I3 = np.eye(3)
@@ -164,10 +165,14 @@ class Ekf:
         dt = imu.dt
         f = imu.accel - x.ba
         w = imu.gyro - x.bg
-        R = qrot(x.q)
+        R = unit_quat_to_rot(x.q)
         a = R @ f + _E3G
         xn = _Nominal(
-            x.p + x.v * dt + 0.5 * a * dt * dt, x.v + a * dt, qnorm(qmul(x.q, qexp(w * dt))), x.ba, x.bg
+            x.p + x.v * dt + 0.5 * a * dt * dt,
+            x.v + a * dt,
+            quat_canonical(quat_multiply(x.q, quat_exp(w * dt))),
+            x.ba,
+            x.bg,
         )
         F = self._F
         if dt != self._F_dt:  # blocks that depend on dt only
@@ -357,7 +362,7 @@ class Ekf:
         assert s.vel is not None
         H = np.zeros((3, 15))
         if s.vel_frame == "body":  # z = R^T v: d z / d dv = R^T, d z / d dtheta = [R^T v]x
-            R = qrot(x.q)
+            R = unit_quat_to_rot(x.q)
             vb = R.T @ x.v
             H[:, 3:6] = R.T
             H[:, 6:9] = skew(vb)
@@ -380,7 +385,7 @@ class Ekf:
         for k in range(3):
             d = np.zeros(3)
             d[k] = eps
-            H[0, 6 + k] = wrap_pi(yaw_of(qmul(q, qexp(d))) - y0) / eps
+            H[0, 6 + k] = wrap_pi(yaw_of(quat_multiply(q, quat_exp(d))) - y0) / eps
         return H
 
     def _fuse_yaw(self, x: _Nominal, P: F64, yaw: float, var: float, tm: int) -> tuple[_Nominal, F64]:
@@ -397,8 +402,8 @@ class Ekf:
     def _reset_yaw(self, x: _Nominal, P: F64, yaw: float, var: float) -> tuple[_Nominal, F64]:
         dyaw = wrap_pi(yaw - yaw_of(x.q))
         qz = np.array([math.cos(dyaw / 2), 0.0, 0.0, math.sin(dyaw / 2)])
-        x.q = qnorm(qmul(qz, x.q))
-        Rz = qrot(qz)
+        x.q = quat_canonical(quat_multiply(qz, x.q))
+        Rz = unit_quat_to_rot(qz)
         x.v = Rz @ x.v
         P[6:9, :] = 0.0
         P[:, 6:9] = 0.0
@@ -412,7 +417,7 @@ class Ekf:
         dx = K @ y
         x.p = x.p + dx[0:3]
         x.v = x.v + dx[3:6]
-        x.q = qnorm(qmul(x.q, qexp(dx[6:9])))
+        x.q = quat_canonical(quat_multiply(x.q, quat_exp(dx[6:9])))
         x.ba = clip(x.ba + dx[9:12], -self.prm.acc_bias_lim, self.prm.acc_bias_lim)
         x.bg = clip(x.bg + dx[12:15], -self.prm.gyro_bias_lim, self.prm.gyro_bias_lim)
         IKH = np.eye(15) - K @ H

@@ -70,8 +70,9 @@ from services.sim.config import Config
 from services.sim.control import Setpoint
 from services.sim.ekf import VisionSample
 from services.sim.px4params import BY_NAME, PARAMS, decode_value, encode_value, param_id
-from services.sim.quat import euler_of, q_from_euler, qrot, yaw_of
+from services.sim.quat import euler_of, q_from_euler, yaw_of
 from services.sim.timesync import Timesync
+from tagvio.geometry import unit_quat_to_rot
 
 log = logging.getLogger("tagvio.sim.mavlink")
 
@@ -385,7 +386,7 @@ class MavlinkEndpoint:
         yaw = m.yaw if not mask & 1024 and math.isfinite(m.yaw) else math.nan
         yaw_rate = m.yaw_rate if not mask & 2048 and math.isfinite(m.yaw_rate) else math.nan
         if frame == mav.MAV_FRAME_BODY_NED:  # velocity/acceleration in a yaw-rotated frame
-            c = qrot(
+            c = unit_quat_to_rot(
                 np.array([math.cos(yaw_of(self.ap.ekf.x.q) / 2), 0, 0, math.sin(yaw_of(self.ap.ekf.x.q) / 2)])
             )
             vel = c @ vel if np.all(np.isfinite(vel)) else vel
@@ -554,7 +555,7 @@ class MavlinkEndpoint:
         e = self.ap.ekf
         x = e.x
         if self.cfg.odometry_velocity_frame == "body_frd":
-            child, vel = mav.MAV_FRAME_BODY_FRD, qrot(x.q).T @ x.v
+            child, vel = mav.MAV_FRAME_BODY_FRD, unit_quat_to_rot(x.q).T @ x.v
         else:
             child, vel = mav.MAV_FRAME_LOCAL_NED, x.v
         d = np.diag(e.P)

@@ -231,3 +231,94 @@ def test_invalid_quaternion_raises() -> None:
         g.weighted_mean_quaternion([[1, 0, 0, 0], [0, 0, 0, 0]])
     with pytest.raises(ValueError, match="N x 4"):
         g.weighted_mean_quaternion(np.zeros((0, 4)))
+
+
+# --- batch forms, exp and skew: each against scipy's Rotation or numpy's cross product --------
+
+rotvec = st.lists(st.floats(-3.0, 3.0, allow_nan=False), min_size=3, max_size=3)
+
+
+def _random_quats(n: int, seed: int) -> np.ndarray:
+    """n quaternions [w, x, y, z] of random rotations (scipy), half of them with w < 0."""
+    q = scipy_rotation().random(n, random_state=seed).as_quat(scalar_first=True)
+    q[::2] *= -1.0
+    return q
+
+
+def test_quat_to_rot_batch_matches_scipy_and_the_scalar_form() -> None:
+    """Random rotations, scaled by 0.5..2 (quat_to_rot_batch normalises; the unit form does not)."""
+    q = _random_quats(200, seed=1)
+    ref = scipy_rotation().from_quat(q, scalar_first=True).as_matrix()
+    scale = np.linspace(0.5, 2.0, len(q))[:, None]
+    assert np.allclose(g.quat_to_rot_batch(q * scale), ref, atol=1e-12)
+    assert np.allclose(g.unit_quat_to_rot_batch(q), ref, atol=1e-12)
+    assert np.allclose([g.unit_quat_to_rot(x) for x in q], ref, atol=1e-12)
+
+
+def test_rot_to_quat_batch_matches_scipy_including_half_turns() -> None:
+    """Random rotations plus rotations by pi - 1e-9 .. pi about random axes (the x/y/z branches)."""
+    rng = np.random.default_rng(2)
+    axes = rng.normal(size=(50, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    rot = scipy_rotation()
+    rots = rot.concatenate([rot.random(200, random_state=3), rot.from_rotvec(axes * (np.pi - 1e-9))])
+    q = g.rot_to_quat_batch(rots.as_matrix())
+    assert np.all(q[:, 0] >= 0.0)
+    ref = rots.as_quat(scalar_first=True)
+    assert np.all(np.minimum(np.abs(q - ref).max(axis=1), np.abs(q + ref).max(axis=1)) < 1e-9)
+
+
+def test_quat_multiply_batch_and_hamilton_tensor_compose_like_scipy() -> None:
+    """a ⊗ b (batch, broadcast with one (4,), and through HAMILTON) = scipy's composition a * b."""
+    a, b = _random_quats(100, seed=4), _random_quats(100, seed=5)
+    rot = scipy_rotation()
+    ref = (rot.from_quat(a, scalar_first=True) * rot.from_quat(b, scalar_first=True)).as_matrix()
+    assert np.allclose(g.quat_to_rot_batch(g.quat_multiply_batch(a, b)), ref, atol=1e-12)
+    one = (rot.from_quat(a[0], scalar_first=True) * rot.from_quat(b, scalar_first=True)).as_matrix()
+    assert np.allclose(g.quat_to_rot_batch(g.quat_multiply_batch(a[0], b)), one, atol=1e-12)
+    via_tensor = np.einsum("ijk,nj,nk->ni", g.HAMILTON, a, b)
+    assert np.allclose(g.quat_to_rot_batch(via_tensor), ref, atol=1e-12)
+    conj = a * g.QUAT_CONJUGATE_SIGNS
+    assert np.allclose(g.quat_to_rot_batch(conj), rot.from_quat(a, scalar_first=True).inv().as_matrix())
+
+
+@given(rotvec)
+def test_exp_maps_match_scipy_rotvec(w: list[float]) -> None:
+    """exp_so3 (cv2), exp_so3_batch (Rodrigues in numpy) and quat_exp = scipy's from_rotvec."""
+    wa = np.array(w)
+    ref = scipy_rotation().from_rotvec(wa)
+    assert np.allclose(g.exp_so3(wa), ref.as_matrix(), atol=1e-12)
+    assert np.allclose(g.exp_so3_batch(wa[None])[0], ref.as_matrix(), atol=1e-12)
+    assert np.allclose(g.quat_to_rot(g.quat_exp(wa)), ref.as_matrix(), atol=1e-12)
+
+
+def test_exp_maps_at_and_near_zero() -> None:
+    """w = 0 gives the identity; w = 1e-13 the first-order rotation I + [w]x (quat_exp: [1, w/2])."""
+    assert np.array_equal(g.exp_so3_batch(np.zeros((2, 3))), np.stack([np.eye(3)] * 2))
+    assert np.allclose(g.exp_so3(np.zeros(3)), np.eye(3))
+    tiny = np.array([1e-13, -2e-13, 3e-13])
+    assert np.allclose(g.quat_exp(tiny), [1.0, *(tiny / 2)], atol=0, rtol=1e-12)
+    assert np.allclose(g.exp_so3_batch(tiny[None])[0], np.eye(3) + g.skew(tiny), atol=1e-20)
+
+
+@given(rotvec, rotvec)
+def test_skew_is_the_cross_product(v: list[float], b: list[float]) -> None:
+    """skew(v) @ b = v x b (numpy's cross), scalar and batch; skew(v) is antisymmetric."""
+    va, ba = np.array(v), np.array(b)
+    assert np.allclose(g.skew(va) @ ba, np.cross(va, ba), atol=1e-12)
+    assert np.allclose(g.skew_batch(np.stack([va, ba]))[0] @ ba, np.cross(va, ba), atol=1e-12)
+    assert np.array_equal(g.skew(va), -g.skew(va).T)
+
+
+def test_angle_batches_match_scipy_magnitude() -> None:
+    """quat_angle_batch, rotation_angle_batch and their scalar forms = |a^-1 b| (scipy), sign-safe."""
+    a, b = _random_quats(100, seed=6), _random_quats(100, seed=7)
+    rot = scipy_rotation()
+    ra, rb = rot.from_quat(a, scalar_first=True), rot.from_quat(b, scalar_first=True)
+    ref = (ra.inv() * rb).magnitude()
+    assert np.allclose(g.quat_angle_batch(a, -b), ref, atol=1e-9)
+    assert np.allclose([g.quat_angle(x, y) for x, y in zip(a, b, strict=True)], ref, atol=1e-9)
+    assert np.allclose(g.rotation_angle_batch(ra.as_matrix(), rb.as_matrix()), ref, atol=1e-7)
+    assert np.allclose(
+        [g.rotation_angle(x, y) for x, y in zip(ra.as_matrix(), rb.as_matrix(), strict=True)], ref, atol=1e-7
+    )

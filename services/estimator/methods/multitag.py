@@ -36,32 +36,18 @@ from services.estimator.core import (
     PoseOut,
     candidates_of,
     observations,
-    rot_to_quat1,
     vision_pose,
 )
 from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import invert
+from tagvio.geometry import invert, skew
+from tagvio.geometry import rot_to_quat as rot_to_quat1  # TODO(#15): rename at the call in update()
 from tagvio.tagmap import TagMap
 from tagvio.tagpose import corner_poses
 
 F64 = NDArray[np.float64]
 NAME = "multitag"
-
-
-def exp_so3(w: F64) -> F64:
-    """Rotation matrix of a rotation vector (Rodrigues)."""
-    th = float(np.sqrt(w @ w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + (np.sin(th) / th) * K + ((1 - np.cos(th)) / (th * th)) * (K @ K)
-
-
-def skew(v: F64) -> F64:
-    """3x3 cross-product matrix [v]x."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 class Projector:

@@ -11,7 +11,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mav
 from sim_helpers import DT, Companion, acks, fly, make_sim
 
-from services.sim.quat import qrot, wrap_pi, yaw_of
+from services.sim.quat import wrap_pi, yaw_of
+from tagvio.geometry import unit_quat_to_rot
 
 SIGMA = 0.01  # VO noise, m (per axis)
 HOVER = (1.0, 1.0, -1.0)  # 1 m above the floor (map frame z down)
@@ -161,7 +162,7 @@ def test_hover_in_wind_leans_into_it() -> None:
     fly(clock, ap, ep, peer, 8.0, setpoint=HOVER)
     tr = ap.truth()
     assert np.linalg.norm(tr["p"] - np.array(HOVER)) < 0.10
-    thrust_dir = -qrot(tr["q"])[:, 2]  # thrust acts along body -z
+    thrust_dir = -unit_quat_to_rot(tr["q"])[:, 2]  # thrust acts along body -z
     assert thrust_dir[0] < -0.01  # leaning against the +x drag
 
 

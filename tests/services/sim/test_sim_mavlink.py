@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import common as mav
 from sim_helpers import DT, Companion, acks, make_sim
 
 from services.sim.ekf import EkfParams
-from services.sim.quat import qrot
+from tagvio.geometry import unit_quat_to_rot
 
 NAN = math.nan
 
@@ -109,7 +109,7 @@ def test_streams_rates_frames_and_message_interval(vel_frame: str) -> None:
     if vel_frame == "body_frd":
         assert (od.frame_id, od.child_frame_id) == (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_BODY_FRD)
         assert np.allclose([od.vx, od.vy, od.vz], [0.0, -1.0, 0.0], atol=1e-6)  # north = body left
-        assert np.allclose([od.vx, od.vy, od.vz], qrot(ap.ekf.x.q).T @ ap.ekf.x.v, atol=1e-6)
+        assert np.allclose([od.vx, od.vy, od.vz], unit_quat_to_rot(ap.ekf.x.q).T @ ap.ekf.x.v, atol=1e-6)
     else:
         assert (od.frame_id, od.child_frame_id) == (mav.MAV_FRAME_LOCAL_NED, mav.MAV_FRAME_LOCAL_NED)
         assert np.allclose([od.vx, od.vy, od.vz], [1.0, 0.0, 0.0], atol=1e-6)

@@ -13,7 +13,8 @@ from services.sim.dynamics import Multirotor
 from services.sim.ekf import Ekf, EkfParams, VisionSample
 from services.sim.imu import Imu, ImuNoise, ImuSample
 from services.sim.params import G, vehicle_params
-from services.sim.quat import q_from_euler, qrot
+from services.sim.quat import q_from_euler
+from tagvio.geometry import unit_quat_to_rot
 from tagvio.vehicle import load_vehicle
 
 PRESETS = ["qr01", "hr01"]
@@ -75,7 +76,7 @@ def test_imu_model_eq2() -> None:
     """At rest and level: accel mean = (0, 0, -g) + b_a, gyro mean = b_g, spreads = the noise."""
     noise = ImuNoise(gyro_bias_rw=0.0, accel_bias_rw=0.0)
     imu = Imu(noise, np.random.default_rng(2))
-    R = qrot(q_from_euler(0.0, 0.0, 0.7))
+    R = unit_quat_to_rot(q_from_euler(0.0, 0.0, 0.7))
     s = [imu.sample(k * 4000, 0.004, np.zeros(3), np.zeros(3), R) for k in range(20000)]
     acc = np.array([x.accel for x in s])
     gyr = np.array([x.gyro for x in s])
@@ -109,7 +110,7 @@ def test_attitude_law() -> None:
     assert rate == pytest.approx([6.5 * 0.1, 0.0, 0.0], rel=1e-3, abs=1e-9)
     # body_z_to_attitude: the body z axis and heading come out as asked
     b3 = np.array([0.1, -0.2, 1.0]) / np.linalg.norm([0.1, -0.2, 1.0])
-    R = qrot(body_z_to_attitude(b3, 0.4))
+    R = unit_quat_to_rot(body_z_to_attitude(b3, 0.4))
     assert R[:, 2] == pytest.approx(b3)
     assert math.atan2(R[1, 0], R[0, 0]) == pytest.approx(0.4, abs=0.05)
 
@@ -169,7 +170,7 @@ def test_position_controller_modes() -> None:
         0.008, Setpoint(pos=nan3, vel=nan3, acc=acc), np.zeros(3), np.array([0.4, 0.2, 0.1]), 0.0
     )
     f = acc - np.array([0.0, 0.0, G])
-    assert qrot(q_sp)[:, 2] == pytest.approx(-f / np.linalg.norm(f))
+    assert unit_quat_to_rot(q_sp)[:, 2] == pytest.approx(-f / np.linalg.norm(f))
     assert thr == pytest.approx(p.mass_kg * np.linalg.norm(f) / (4 * p.dynamics.motor_max_thrust_n))
     ctl.reset()
     _, thr_up = ctl.update(0.008, Setpoint(vel=np.array([0.0, 0.0, -0.5])), np.zeros(3), np.zeros(3), 0.0)
