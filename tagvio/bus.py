@@ -40,6 +40,53 @@ Message = dict[str, Any]
 
 
 @dataclass(frozen=True)
+class KeyFilter:
+    """Keys matched by any ``include`` key expression and by none of ``exclude``, as Zenoh matches.
+
+    Matching is zenoh.KeyExpr's own (``includes``): ``*`` is one chunk, ``**`` any number of
+    chunks (none included), ``$*`` part of a chunk; so what the recorder subscribes to and what
+    it filters agree by construction. Expressions are canonicalised (``a/**/**`` -> ``a/**``);
+    one that is not a key expression raises ConfigError naming it. A key that is not a valid
+    key (a recording's damaged topic) matches nothing. Verdicts are memoised per key (a stack
+    has a few dozen keys).
+    """
+
+    include: tuple[str, ...] = ("tagvio/**",)
+    exclude: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_inc", [self._expr(e) for e in self.include])
+        object.__setattr__(self, "_exc", [self._expr(e) for e in self.exclude])
+        object.__setattr__(self, "_memo", {})
+
+    @staticmethod
+    def _expr(expr: str) -> zenoh.KeyExpr:
+        try:
+            return zenoh.KeyExpr.autocanonize(expr)
+        except zenoh.ZError as err:
+            raise ConfigError(f"{expr!r} is not a Zenoh key expression: {err}") from err
+
+    def __call__(self, key: str) -> bool:
+        """True if ``key`` passes the filter."""
+        memo: dict[str, bool] = self._memo  # type: ignore[attr-defined]
+        ok = memo.get(key)
+        if ok is None:
+            ok = self._match(key)
+            if len(memo) < 4096:
+                memo[key] = ok
+        return ok
+
+    def _match(self, key: str) -> bool:
+        try:
+            k = zenoh.KeyExpr(key)
+        except zenoh.ZError:
+            return False
+        inc: list[zenoh.KeyExpr] = self._inc  # type: ignore[attr-defined]
+        exc: list[zenoh.KeyExpr] = self._exc  # type: ignore[attr-defined]
+        return any(e.includes(k) for e in inc) and not any(e.includes(k) for e in exc)
+
+
+@dataclass(frozen=True)
 class BusProfile:
     """How to open the Zenoh session."""
 

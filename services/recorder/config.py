@@ -34,3 +34,6 @@ class Config:
     def __post_init__(self) -> None:
         if self.chunk_size < 1024 or self.max_queue < 1 or self.flush_s <= 0:
             raise ValueError("chunk_size >= 1024, max_queue >= 1 and flush_s > 0 are required")
+        from tagvio.bus import KeyFilter  # Zenoh's matching: imported only where it is needed
+
+        KeyFilter(self.include, self.exclude)  # raises ConfigError naming a bad key expression

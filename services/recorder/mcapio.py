@@ -17,8 +17,7 @@ stops at the torn tail.
 from __future__ import annotations
 
 import json
-import re
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Literal
@@ -35,44 +34,6 @@ Compression = Literal["zstd", "lz4", "none"]
 _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 PROFILE = "tagvio"
 LIBRARY = "tagvio-recorder"
-
-
-# --- key expressions ----------------------------------------------------------------------
-
-
-def _chunk_regex(chunk: str) -> str:
-    if chunk == "*":
-        return "[^/]+"
-    return "".join("[^/]*" if c == "*" else re.escape(c) for c in chunk)
-
-
-def keyexpr_regex(expr: str) -> re.Pattern[str]:
-    """A regex of a Zenoh key expression: ``*`` = one chunk (or part of one), ``**`` = any chunks.
-
-    The regex matches the key with a leading ``/`` (so ``**`` can match nothing anywhere):
-    use ``KeyFilter`` rather than this directly.
-    """
-    rx = "".join("(?:/[^/]+)*" if c == "**" else "/" + _chunk_regex(c) for c in expr.strip("/").split("/"))
-    return re.compile(f"^{rx}$")
-
-
-@dataclass(frozen=True)
-class KeyFilter:
-    """Keys matching any ``include`` expression and none of ``exclude``."""
-
-    include: tuple[str, ...] = ("tagvio/**",)
-    exclude: tuple[str, ...] = ()
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "_inc", [keyexpr_regex(e) for e in self.include])
-        object.__setattr__(self, "_exc", [keyexpr_regex(e) for e in self.exclude])
-
-    def __call__(self, key: str) -> bool:
-        """True if ``key`` passes the filter."""
-        inc: list[re.Pattern[str]] = self._inc  # type: ignore[attr-defined]
-        exc: list[re.Pattern[str]] = self._exc  # type: ignore[attr-defined]
-        k = "/" + key.strip("/")
-        return any(r.match(k) for r in inc) and not any(r.match(k) for r in exc)
 
 
 # --- writing --------------------------------------------------------------------------------
@@ -220,11 +181,13 @@ class Record:
 
 def iter_recording(
     path: str | Path,
-    key_filter: KeyFilter | None = None,
+    key_filter: Callable[[str], bool] | None = None,
     *,
     truncated_ok: bool = True,
 ) -> Iterator[Record]:
     """Messages of a recording in file order (= arrival order), optionally filtered by key.
+
+    ``key_filter``: keep a record when it returns True for its key (tagvio.bus.KeyFilter).
 
     Reads linearly, so a file without summary or footer (recorder killed) is fine: with
     ``truncated_ok`` the torn last chunk ends the iteration instead of raising.
@@ -253,7 +216,7 @@ def iter_recording(
 
 
 def load_messages(
-    path: str | Path, key_filter: KeyFilter | None = None
+    path: str | Path, key_filter: Callable[[str], bool] | None = None
 ) -> dict[str, list[tuple[int, dict[str, Any]]]]:
     """Every message of a recording decoded, per key: ``{key: [(log_time_ns, msg), ...]}``."""
     out: dict[str, list[tuple[int, dict[str, Any]]]] = {}

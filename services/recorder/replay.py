@@ -16,7 +16,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 
-from services.recorder.mcapio import KeyFilter, Record, iter_recording
+from services.recorder.mcapio import Record, iter_recording
 
 log = logging.getLogger("tagvio.replay")
 
@@ -58,7 +58,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 def main(argv: Sequence[str]) -> int:
     """Replay the file once; exit 0 at its end (or on SIGINT/SIGTERM), 1 if it cannot be read."""
-    from tagvio.bus import Bus
+    from tagvio.bus import Bus, KeyFilter
 
     a = parse_args(argv)
     if a.rate < 0:

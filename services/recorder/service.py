@@ -11,7 +11,7 @@ import time
 from collections.abc import Sequence
 
 from services.recorder.config import Config
-from services.recorder.mcapio import KeyFilter, McapRecorder
+from services.recorder.mcapio import McapRecorder
 from tagvio import keys
 from tagvio.clock import WallClock
 from tagvio.config import load_config, parse_overrides
@@ -35,7 +35,7 @@ def main(argv: Sequence[str]) -> int:
     """Record until SIGINT/SIGTERM (or duration_s), then write the MCAP summary and exit 0."""
     import zenoh
 
-    from tagvio.bus import Bus
+    from tagvio.bus import Bus, KeyFilter
 
     a = parse_args(argv)
     ov = parse_overrides(a.set)

@@ -12,7 +12,7 @@ from conftest import Procs
 from samples import sample_messages
 
 from tagvio import keys, wire
-from tagvio.bus import Bus, BusProfile
+from tagvio.bus import Bus, BusProfile, KeyFilter
 from tagvio.errors import ConfigError
 
 PEER = str(Path(__file__).resolve().parent / "bus_peer.py")
@@ -110,3 +110,78 @@ def test_profile_from_env_and_errors() -> None:
         BusProfile.from_env({"TAGVIO_ZENOH_MODE": "mesh"})
     with pytest.raises(ConfigError, match="invalid Zenoh config"):
         BusProfile(config_file="/nonexistent.json5").to_config()
+
+
+# --- key filters: Zenoh's own matching -------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("key", "expected"),
+    [
+        ("tagvio/uav0/vo/main", False),  # excluded by tagvio/*/vo/**
+        ("tagvio/uav0/vo", False),  # ** matches no chunk too
+        ("tagvio/uav0/detections", True),
+        ("tagvio/uav0/camera/down/image", False),  # excluded by **/image
+        ("tagvio/uav0/camera/down/info", True),
+        ("tagvio/uav1/sim/truth", True),
+        ("tagvio/a/b/vo/main", True),  # * is exactly one chunk: tagvio/*/vo/** does not reach it
+        ("tagvio", True),  # tagvio/** includes tagvio itself
+        ("other/uav0/detections", False),  # not included
+        ("tagvio//x", False),  # not a key: matches nothing
+    ],
+)
+def test_key_filter_wildcards(key: str, expected: bool) -> None:
+    """* = one chunk, ** = any number of chunks (none too), include then exclude."""
+    flt = KeyFilter(("tagvio/**",), ("tagvio/*/vo/**", "**/image"))
+    assert flt(key) is expected
+    assert flt(key) is expected  # memoised verdict is the same
+
+
+def test_key_filter_canonicalises_and_names_a_bad_expression() -> None:
+    assert KeyFilter(("tagvio/**/**",))("tagvio/uav0/x")  # autocanonised to tagvio/**
+    with pytest.raises(ConfigError, match="'tagvio/ima\\*' is not a Zenoh key expression"):
+        KeyFilter(("tagvio/ima*",))
+    with pytest.raises(ConfigError, match="is not a Zenoh key expression"):
+        KeyFilter(exclude=("/leading",))
+
+
+def test_recorder_config_refuses_a_bad_key_expression() -> None:
+    from services.recorder.config import Config
+    from tagvio.config import load_config
+
+    with pytest.raises(ConfigError, match="'a//b' is not a Zenoh key expression: .*empty chunks"):
+        load_config(Config, None, overrides={"exclude": ["a//b"]}, env_prefix="TAGVIO_RECORDER_")
+
+
+@pytest.mark.parametrize("expr", ["tagvio/*/vo/**", "**/image", "tagvio/uav0/*", "tagvio/**/info"])
+def test_key_filter_agrees_with_a_zenoh_subscriber(expr: str) -> None:
+    """1. a real in-process Zenoh peer subscribes to ``expr``; 2. puts on twelve keys.
+
+    Result: the keys the subscriber receives are exactly those KeyFilter((expr,)) passes.
+    """
+    import zenoh
+
+    published = [
+        "tagvio/uav0/vo/main", "tagvio/uav0/vo", "tagvio/uav0/vo/a/b", "tagvio/uav1/vo/iqr",
+        "tagvio/uav0/camera/down/image", "tagvio/uav0/camera/down/info", "tagvio/uav0/detections",
+        "tagvio/uav0", "tagvio/a/b/vo/main", "other/image", "image", "tagvio/uav0/sim/truth",
+    ]  # fmt: skip
+    got: set[str] = set()
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with lock:
+            got.add(str(sample.key_expr))
+
+    conf = zenoh.Config.from_json5('{mode: "peer", scouting: {multicast: {enabled: false}}}')
+    with zenoh.open(conf) as session:
+        sub = session.declare_subscriber(expr, on_sample)
+        for key in published:
+            session.put(key, b"x")
+        deadline = time.monotonic() + 2.0
+        flt = KeyFilter((expr,))
+        want = {k for k in published if flt(k)}
+        while time.monotonic() < deadline and got != want:
+            time.sleep(0.02)
+        sub.undeclare()
+    assert want and got == want

@@ -1,4 +1,4 @@
-"""MCAP layout of a recording, key filters, pacing, and reading a torn file."""
+"""MCAP layout of a recording, pacing, and reading a torn file (key filters: tests/core/test_bus.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import msgpack
 import pytest
 from mcap.reader import make_reader
 
-from services.recorder.mcapio import KeyFilter, McapRecorder, iter_recording, load_messages
+from services.recorder.mcapio import McapRecorder, iter_recording, load_messages
 from services.recorder.replay import paced
 from tagvio import keys, wire
 from tagvio.clock import SimClock
@@ -72,23 +72,6 @@ def test_layout_one_channel_per_key_with_json_schemas(tmp_path: Path) -> None:
     assert m.publish_time == decoded["stamp_ns"] and ch.topic == keys.setpoint()
     per_key = load_messages(out)
     assert [m["seq"] for _, m in per_key[keys.truth()]] == list(range(1, 51))
-
-
-@pytest.mark.parametrize(
-    ("key", "expected"),
-    [
-        ("tagvio/uav0/vo/main", False),
-        ("tagvio/uav0/vo/iqr", False),
-        ("tagvio/uav0/detections", True),
-        ("tagvio/uav0/camera/down/image", False),
-        ("tagvio/uav0/camera/down/info", True),
-        ("tagvio/uav1/sim/truth", True),
-        ("other/uav0/detections", False),
-    ],
-)
-def test_key_filter(key: str, expected: bool) -> None:
-    flt = KeyFilter(("tagvio/**",), ("tagvio/*/vo/**", "**/image"))
-    assert flt(key) is expected
 
 
 def test_torn_file_reads_to_last_whole_chunk(tmp_path: Path) -> None:
