@@ -30,6 +30,7 @@ import numpy as np
 import yaml
 
 from apps.up import REPO, STACK_DIR, ServiceSpec, Stack, Supervisor, load_stack, service_exists
+from tagvio.camera_model import write_camera_info
 from tagvio.config import read_yaml
 
 DEFAULT_SCENARIO = REPO / "configs" / "scenarios" / "qr01-square.yaml"
@@ -56,24 +57,6 @@ def _config_fields(service: str) -> set[str] | None:
         return None
 
 
-def _write_camera_info(model: Any, path: Path) -> None:
-    """A ROS camera_info YAML of a CameraModel (what the camera service reads)."""
-    K = [float(x) for x in np.asarray(model.K, dtype=np.float64).reshape(-1)]
-    D = [float(x) for x in np.asarray(model.D, dtype=np.float64).reshape(-1)]
-    P = [K[0], K[1], K[2], 0.0, K[3], K[4], K[5], 0.0, K[6], K[7], K[8], 0.0]
-    doc = {
-        "image_width": int(model.width),
-        "image_height": int(model.height),
-        "camera_name": str(model.name),
-        "camera_matrix": {"rows": 3, "cols": 3, "data": K},
-        "distortion_model": str(model.model),
-        "distortion_coefficients": {"rows": 1, "cols": len(D), "data": D},
-        "rectification_matrix": {"rows": 3, "cols": 3, "data": [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]},
-        "projection_matrix": {"rows": 3, "cols": 4, "data": P},
-    }
-    path.write_text("# written by tagvio demo from the scenario's camera block\n" + yaml.safe_dump(doc))
-
-
 def scenario_overrides(scenario_path: Path, out: Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
     """Per-service config overrides that make the live stack fly the scenario.
 
@@ -91,7 +74,9 @@ def scenario_overrides(scenario_path: Path, out: Path) -> tuple[dict[str, dict[s
     start = scn.launch or (float(traj.waypoints[0][0]), float(traj.waypoints[0][1]))
     vehicle = scn.vehicle_file(out)
     cam_info = out / "camera_info.yaml"
-    _write_camera_info(scn.camera_model(), cam_info)
+    write_camera_info(
+        scn.camera_model(), cam_info, comment="written by tagvio demo from the scenario's camera block"
+    )
     if isinstance(scn.trajectory, str):
         trajectory = str(resolve_path(scn.trajectory, scn.path))
     else:

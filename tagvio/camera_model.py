@@ -231,3 +231,35 @@ def load_camera(path: str | Path) -> CameraModel:
     except yaml.YAMLError as err:
         raise CameraError(f"{p}: not valid YAML: {err}") from err
     return parse_camera(doc, str(p))
+
+
+def camera_info_doc(camera: CameraModel) -> dict[str, Any]:
+    """The ROS camera_info mapping of a camera, keys in the order ROS camera_calibration writes.
+
+    Rectification is the identity and the projection matrix is [K | 0] (a monocular camera
+    whose rectified image keeps K); :func:`parse_camera` reads it back to an equal model.
+    """
+    K = [float(x) for x in camera.K.reshape(-1)]
+    D = [float(x) for x in camera.D.reshape(-1)]
+    return {
+        "image_width": int(camera.width),
+        "image_height": int(camera.height),
+        "camera_name": str(camera.name),
+        "camera_matrix": {"rows": 3, "cols": 3, "data": K},
+        "distortion_model": str(camera.model),
+        "distortion_coefficients": {"rows": 1, "cols": len(D), "data": D},
+        "rectification_matrix": {"rows": 3, "cols": 3, "data": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]},
+        "projection_matrix": {"rows": 3, "cols": 4, "data": [*K[0:3], 0.0, *K[3:6], 0.0, *K[6:9], 0.0]},
+    }
+
+
+def write_camera_info(camera: CameraModel, path: str | Path, *, comment: str = "") -> Path:
+    """Write ``camera`` as a ROS camera_info YAML (what the camera service and the tools read).
+
+    ``comment``: a first line saying where the file comes from (written as ``# comment``).
+    Returns the path.
+    """
+    p = Path(path)
+    head = f"# {comment}\n" if comment else ""
+    p.write_text(head + yaml.safe_dump(camera_info_doc(camera), sort_keys=False))
+    return p

@@ -35,6 +35,7 @@ import yaml
 
 from apps.experiment.faults import Injector, describe, outcomes
 from apps.experiment.scenario import REPO, Scenario
+from tagvio.camera_model import write_camera_info
 from tagvio.ports import free_tcp_port, free_udp_port, wait_tcp_port
 
 log = logging.getLogger("apps.experiment.live")
@@ -112,20 +113,9 @@ class _Procs:
 
 
 def _camera_info_file(scn: Scenario, out: Path) -> Path:
-    cam = scn.camera_model()
-    K = [float(x) for x in cam.K.reshape(-1)]
-    D = [float(x) for x in cam.D.reshape(-1)]
-    doc = {
-        "image_width": cam.width,
-        "image_height": cam.height,
-        "camera_name": cam.name,
-        "camera_matrix": {"rows": 3, "cols": 3, "data": K},
-        "distortion_model": cam.model,
-        "distortion_coefficients": {"rows": 1, "cols": len(D), "data": D},
-    }
-    p = out / "camera_info.yaml"
-    p.write_text(f"# camera of scenario {scn.name}\n" + yaml.safe_dump(doc, sort_keys=False))
-    return p
+    return write_camera_info(
+        scn.camera_model(), out / "camera_info.yaml", comment=f"camera of scenario {scn.name}"
+    )
 
 
 def _trajectory_file(scn: Scenario, out: Path) -> Path:

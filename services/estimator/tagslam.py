@@ -32,7 +32,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from tagvio.camera_model import CameraModel
+from tagvio.camera_model import CameraModel, write_camera_info
 from tagvio.errors import CameraError, MapError
 from tagvio.geometry import pq_from_transform, transform, transform_from_pq
 from tagvio.tagmap import Tag, TagMap, build_map, save_map
@@ -155,19 +155,6 @@ def load_reference(folder: Path) -> dict[int, F64]:
     return out
 
 
-def write_camera_yaml(camera: CameraModel, path: Path) -> None:
-    """A ROS camera_info YAML of the camera."""
-    doc = {
-        "image_width": camera.width,
-        "image_height": camera.height,
-        "camera_name": camera.name,
-        "camera_matrix": {"rows": 3, "cols": 3, "data": camera.K.reshape(-1).tolist()},
-        "distortion_model": camera.model,
-        "distortion_coefficients": {"rows": 1, "cols": len(camera.D), "data": camera.D.tolist()},
-    }
-    path.write_text(yaml.safe_dump(doc, sort_keys=False))
-
-
 def import_folder(folder: Path, out: Path) -> dict[str, Path]:
     """Write map.yaml, camera.yaml, detections.csv (tagvio layout) and reference.csv into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -181,7 +168,7 @@ def import_folder(folder: Path, out: Path) -> dict[str, Path]:
         )
     }
     save_map(load_map(folder), paths["map"])
-    write_camera_yaml(load_camera(folder), paths["camera"])
+    write_camera_info(load_camera(folder), paths["camera"])
     with paths["detections"].open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["stamp_ns", "tag_id", "c0x", "c0y", "c1x", "c1y", "c2x", "c2y", "c3x", "c3y"])

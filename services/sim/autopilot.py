@@ -41,6 +41,7 @@ from services.sim.ekf import Ekf, VisionSample
 from services.sim.imu import Imu, ImuSample
 from services.sim.params import VehicleParams, vehicle_params
 from services.sim.quat import F64, q_from_yaw, yaw_of
+from tagvio import wire
 from tagvio.clock import Clock, WallClock
 from tagvio.geometry import quat_canonical, quat_exp, quat_multiply, unit_quat_to_rot
 from tagvio.vehicle import load_vehicle
@@ -505,3 +506,22 @@ class Autopilot:
             "offboard_signal": self.offboard_signal_ok(),
             "pos_valid": self.ekf.pos_valid(),
         }
+
+
+def truth_message(ap: Autopilot, seq: int, source: str = "sim") -> dict[str, Any]:
+    """The tagvio.Truth/1 message of ``ap``'s current simulated instant.
+
+    The one builder: the sim service publishes it on ``sim/truth``, and the lockstep runner
+    (same process, simulated clock) records the same message.
+    """
+    tr = ap.truth()
+    msg = wire.header("tagvio.Truth/1", stamp_ns=tr["stamp_ns"], seq=seq, source=source)
+    msg.update(
+        p=[float(v) for v in tr["p"]],
+        q=[float(v) for v in tr["q"]],
+        v=[float(v) for v in tr["v"]],
+        w=[float(v) for v in tr["w"]],
+        armed=bool(tr["armed"]),
+        t_sim_ns=int(tr["t_sim_ns"]),
+    )
+    return msg

@@ -18,10 +18,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.sim.autopilot import Autopilot
+from services.sim.autopilot import Autopilot, truth_message
 from services.sim.config import Config
 from services.sim.mavlink_endpoint import MavlinkEndpoint
-from tagvio import keys, wire
+from tagvio import keys
 from tagvio.clock import WallClock
 from tagvio.config import load_config, parse_overrides
 from tagvio.errors import ConfigError
@@ -89,21 +89,6 @@ def open_link(name: str, ap: Autopilot, cfg: Config, bind: str, remote: str) -> 
         raise ConfigError(f"{name}_bind {bind}: cannot bind: {err.strerror}") from err
     sock.setblocking(False)
     return UdpLink(name, MavlinkEndpoint(ap, cfg, name=name), sock, [(rhost, rport)])
-
-
-def truth_message(ap: Autopilot, seq: int, source: str) -> dict[str, Any]:
-    """A tagvio.Truth/1 message of the current simulated instant."""
-    tr = ap.truth()
-    msg = wire.header("tagvio.Truth/1", stamp_ns=tr["stamp_ns"], seq=seq, source=source)
-    msg.update(
-        p=[float(v) for v in tr["p"]],
-        q=[float(v) for v in tr["q"]],
-        v=[float(v) for v in tr["v"]],
-        w=[float(v) for v in tr["w"]],
-        armed=bool(tr["armed"]),
-        t_sim_ns=int(tr["t_sim_ns"]),
-    )
-    return msg
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:

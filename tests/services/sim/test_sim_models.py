@@ -216,3 +216,26 @@ def test_bad_vehicle_sections_name_the_file_and_key(section: dict, match: str) -
     v = Vehicle("x", 0.5, 0.25, np.eye(4), None, section, "configs/vehicles/x.yaml")
     with pytest.raises(ConfigError, match=f"x.yaml: .*{match}|x.yaml: {match}"):
         vehicle_params(v)
+
+
+def test_truth_message_is_the_simulated_state_and_valid_on_the_wire() -> None:
+    """1. an autopilot steps 0.5 s on a simulated clock; 2. truth_message of that instant.
+
+    Result: a valid tagvio.Truth/1 (encode + decode through the schema) with the body's own
+    state (p, q, v, w), the sim time and the autopilot's UNIX stamp.
+    """
+    from services.sim.autopilot import Autopilot, truth_message
+    from services.sim.config import Config
+    from tagvio import wire
+    from tagvio.clock import SimClock
+
+    ap = Autopilot(Config(), clock=SimClock())
+    for _ in range(125):
+        ap.step(0.004)
+    msg = wire.decode(wire.encode(truth_message(ap, seq=7)))
+    s = ap.body.state
+    assert (msg["schema"], msg["seq"], msg["source"]) == ("tagvio.Truth/1", 7, "sim")
+    assert msg["p"] == s.p.tolist() and msg["q"] == s.q.tolist()
+    assert msg["v"] == s.v.tolist() and msg["w"] == s.w.tolist()
+    assert msg["t_sim_ns"] == ap.t_sim_ns == 500_000_000 and msg["stamp_ns"] == ap.unix_ns()
+    assert msg["armed"] is False
