@@ -178,17 +178,17 @@ _EMPTY_POSE = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, float("inf")]  # p, q, reproj_
 _NAN8 = [float("nan")] * 8  # no undistorted corners
 
 
-def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
-    """The map tags of a Detections message as an ObsSet.
+def _empty_obs(n_tags: int) -> ObsSet:
+    """The ObsSet of a message with no map tag (``n_tags`` tags outside the map)."""
+    z = np.zeros
+    return ObsSet(
+        z(0, np.int64), z(0), z(0), z((0, 4, 4)), z((0, 4, 3)), z((0, 4, 2)), z((0, 2, 4, 4)),
+        z((0, 2)), z((0, 4, 4)), z(0, bool), z(0), n_tags, z((0, 4)),
+    )  # fmt: skip
 
-    Tags not in the map are skipped (they have no T_WA). A detection whose ``size_m``
-    differs from the map's has its IPPE translations rescaled to the map size (a planar
-    square's pose scales linearly with its size).
 
-    One Python pass over the tags gathers plain floats into flat lists (each converted to
-    an array once); the map values come from the cache's stacked arrays by one index.
-    """
-    tags = det.get("tags") or []
+def _map_tags(tags: list[Any], cache: MapCache) -> tuple[list[Any], NDArray[np.intp], NDArray[np.int64]]:
+    """(tags in the map, their MapCache rows, their ids), ids ascending (stable)."""
     row = cache.row.get
     sel: list[Any] = []
     idx: list[int] = []
@@ -200,23 +200,21 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
             sel.append(t)
             idx.append(i)
             id_l.append(tid)
-    n = len(sel)
-    if n == 0:
-        z = np.zeros
-        return ObsSet(
-            z(0, np.int64), z(0), z(0), z((0, 4, 4)), z((0, 4, 3)), z((0, 4, 2)), z((0, 2, 4, 4)),
-            z((0, 2)), z((0, 4, 4)), z(0, bool), z(0), len(tags), z((0, 4)),
-        )  # fmt: skip
     ids = np.array(id_l, dtype=np.int64)
-    if n > 1 and bool((ids[1:] < ids[:-1]).any()):
+    if len(sel) > 1 and bool((ids[1:] < ids[:-1]).any()):
         order = np.argsort(ids, kind="stable")
         sel = [sel[k] for k in order]
         idx = [idx[k] for k in order]
         ids = ids[order]
-    rows = np.array(idx, dtype=np.intp)
-    sizes = cache.sizes[rows]
-    # one pass: poses (2 x [p, q, err]) and undistorted corners (4 x [u, v]) as 24 plain
-    # floats per tag in one flat list (one conversion; nested lists convert slowly)
+    return sel, np.array(idx, dtype=np.intp), ids
+
+
+def _flat_poses(sel: list[Any]) -> F64:
+    """(N, 24) per tag: 2 x [p, q, reproj_err_px] (IPPE solutions) then 4 x [u, v] undistorted.
+
+    One pass gathers plain floats into one flat list, converted once (nested lists convert
+    slowly); a missing solution is ``_EMPTY_POSE`` (err inf), missing corners NaN.
+    """
     flat: list[float] = []
     empty = _EMPTY_POSE
     nan8 = _NAN8
@@ -237,26 +235,47 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
         else:
             for uv in c:
                 flat += uv
-    size_det = [t.get("size_m") or 0.0 for t in sel]
-    amb_l = [t.get("ambiguity_ratio") for t in sel]
-    arr = np.array(flat, dtype=np.float64).reshape(n, 24)
+    return np.array(flat, dtype=np.float64).reshape(len(sel), 24)
+
+
+def _ambiguity(amb_l: list[Any], errs: F64) -> F64:
+    """The messages' ambiguity ratios; where one is missing, err_best / err_alt (0 without both)."""
+    if None not in amb_l:
+        return np.array(amb_l, dtype=np.float64)
+    # err_best / err_alt where both solutions exist (a tag without poses has inf / inf)
+    e0, e1 = errs[:, 0], errs[:, 1]
+    ok = np.isfinite(e0) & np.isfinite(e1) & (e1 > 0)
+    fallback = np.divide(e0, e1, out=np.zeros(len(errs)), where=ok)
+    return np.array([fallback[i] if a is None else a for i, a in enumerate(amb_l)], dtype=np.float64)
+
+
+def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
+    """The map tags of a Detections message as an ObsSet.
+
+    Tags not in the map are skipped (they have no T_WA). A detection whose ``size_m``
+    differs from the map's has its IPPE translations rescaled to the map size (a planar
+    square's pose scales linearly with its size).
+
+    One Python pass over the tags gathers plain floats into flat lists (each converted to
+    an array once); the map values come from the cache's stacked arrays by one index.
+    """
+    tags = det.get("tags") or []
+    sel, rows, ids = _map_tags(tags, cache)
+    n = len(sel)
+    if n == 0:
+        return _empty_obs(len(tags))
+    sizes = cache.sizes[rows]
+    arr = _flat_poses(sel)
     sol = arr[:, :16].reshape(n, 2, 8)
     ps = sol[:, :, :3]
     qs = sol[:, :, 3:7]
     errs = np.ascontiguousarray(sol[:, :, 7])
     und = np.ascontiguousarray(arr[:, 16:]).reshape(n, 4, 2)
-    sd = np.array(size_det, dtype=np.float64)
+    sd = np.array([t.get("size_m") or 0.0 for t in sel], dtype=np.float64)
     if bool(((sd > 0) & (sd != sizes)).any()):
         scale = np.where(sd > 0, sizes / np.where(sd > 0, sd, 1.0), 1.0)
         ps = ps * scale[:, None, None]
-    if None in amb_l:
-        # err_best / err_alt where both solutions exist (a tag without poses has inf / inf)
-        e0, e1 = errs[:, 0], errs[:, 1]
-        ok = np.isfinite(e0) & np.isfinite(e1) & (e1 > 0)
-        fallback = np.divide(e0, e1, out=np.zeros(n), where=ok)
-        amb = np.array([fallback[i] if a is None else a for i, a in enumerate(amb_l)], dtype=np.float64)
-    else:
-        amb = np.array(amb_l, dtype=np.float64)
+    amb = _ambiguity([t.get("ambiguity_ratio") for t in sel], errs)
     qs = qs / np.linalg.norm(qs, axis=2, keepdims=True)
     T_CA = np.zeros((n, 2, 4, 4))
     T_CA[:, :, :3, :3] = unit_quat_to_rot_batch(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)

@@ -41,7 +41,7 @@ from services.estimator.core import (
 from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import invert, skew
+from tagvio.geometry import exp_so3, invert, skew
 from tagvio.geometry import rot_to_quat as rot_to_quat1  # TODO(#15): rename at the call in update()
 from tagvio.tagmap import TagMap
 from tagvio.tagpose import corner_poses
@@ -167,101 +167,129 @@ def solve_pose(
     return R, t, r
 
 
-def _lm(
-    proj: Projector, R: F64, t: F64, X: F64, U: F64, loss: str, scale: float, max_iter: int, W: F64 | None
-) -> tuple[F64, F64, F64, F64]:
-    """:func:`solve_pose`, also returning X_C (M, 3) at the solution.
+class _LmProblem:
+    """The residuals and normal equations of one :func:`_lm` solve, component-major.
 
-    Component-major layout inside (X_C as (3, M), residuals (2, M), the Jacobian with the
-    residuals as one (7, 2M) buffer reused across iterations): every elementwise op runs on
-    contiguous rows, one matrix product gives both J^T J and J^T r, the normalised
-    coordinates of the evaluation are reused by the Jacobian. 6x6 solve by OpenCV's LU (no
-    LAPACK dispatch), exp map by cv2.Rodrigues. Returned r (M, 2) and X_C (M, 3) are views.
+    X_C as (3, M), residuals (2, M), the Jacobian with the residuals as one (7, 2M) buffer
+    reused across iterations: every elementwise op runs on contiguous rows, one matrix
+    product gives both J^T J and J^T r, the normalised coordinates of the evaluation are
+    reused by the Jacobian.
     """
-    big = 1e4 * scale
-    plain = loss == "none"
-    M = len(X)
-    fx, fy = proj.fx, proj.fy
-    XT = np.ascontiguousarray(X.T)
-    f2c = np.array([[fx], [fy]])
-    c2u = np.array([[proj.cx], [proj.cy]]) - U.T  # r = f * (x, y) / z + c - u
-    WT = None if W is None else np.ascontiguousarray(W.transpose(1, 2, 0))  # (2, 2, M)
 
-    def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64, F64 | None, float]:
-        Xc = np.dot(R, XT)
+    def __init__(self, proj: Projector, X: F64, U: F64, loss: str, scale: float, W: F64 | None) -> None:
+        self.big = 1e4 * scale
+        self.plain = loss == "none"
+        self.loss, self.scale = loss, scale
+        M = len(X)
+        self.fx, self.fy = proj.fx, proj.fy
+        self.XT = np.ascontiguousarray(X.T)
+        self.f2c = np.array([[proj.fx], [proj.fy]])
+        self.c2u = np.array([[proj.cx], [proj.cy]]) - U.T  # r = f * (x, y) / z + c - u
+        self.WT = None if W is None else np.ascontiguousarray(W.transpose(1, 2, 0))  # (2, 2, M)
+        self.buf = np.empty((7, 2, M))  # J^T rows (dt, dθ) x (u, v) x corners, then r
+        self.buf[1, 0] = 0.0
+        self.buf[0, 1] = 0.0
+        self.Jw = None if W is None else np.empty((6, 2, M))
+        if self.Jw is not None:
+            self.Jw[1, 0] = 0.0
+            self.Jw[0, 1] = 0.0
+
+    def evaluate(self, R: F64, t: F64) -> tuple[F64, F64, F64, F64 | None, float]:
+        """(r (2, M), X_C (3, M), normalised (x, y) (2, M), IRLS weights or None, cost)."""
+        Xc = np.dot(R, self.XT)
         Xc += t[:, None]
         z = Xc[2]
         front = z > 1e-6
         all_front = bool(front.all())
         nrm = Xc[:2] / (z if all_front else np.where(z > 1e-9, z, 1e-9))
-        r = nrm * f2c
-        r += c2u
+        r = nrm * self.f2c
+        r += self.c2u
+        WT = self.WT
         if WT is not None:
             r = np.stack([WT[0, 0] * r[0] + WT[0, 1] * r[1], WT[1, 0] * r[0] + WT[1, 1] * r[1]])
-        if plain and all_front:  # the common case: no weights at all
+        if self.plain and all_front:  # the common case: no weights at all
             rf = r.reshape(-1)
             return r, Xc, nrm, None, 0.5 * float(np.dot(rf, rf))
         s = np.sqrt(r[0] * r[0] + r[1] * r[1])
-        s = np.where(front, s, big)
-        rho, w = _rho_w(s, loss, scale)
+        s = np.where(front, s, self.big)
+        rho, w = _rho_w(s, self.loss, self.scale)
         w = np.where(front, w, 0.0)
         return r, Xc, nrm, w, float(rho.sum())
 
-    buf = np.empty((7, 2, M))  # J^T rows (dt, dθ) x (u, v) x corners, then r
-    buf[1, 0] = 0.0
-    buf[0, 1] = 0.0
-    Jw = None if W is None else np.empty((6, 2, M))
-    if Jw is not None:
-        Jw[1, 0] = 0.0
-        Jw[0, 1] = 0.0
-    r, Xc, nrm, w, cost = evaluate(R, t)
-    lam = 1e-6
-    for _ in range(max_iter):
-        if w is not None and (w > 0).sum() < 3:
-            break
-        # Jacobian of (u, v) w.r.t. (dt, dθ) in normalised coordinates (see Projector.jacobian)
+    def normal_equations(self, r: F64, Xc: F64, nrm: F64, w: F64 | None) -> tuple[F64, F64]:
+        """(J^T W J (6, 6), J^T W r (6, 1)) at an evaluation (Jacobian: see Projector.jacobian)."""
+        buf, Jw, WT = self.buf, self.Jw, self.WT
         z = Xc[2]
         if w is None:
             xn, yn = nrm[0], nrm[1]
         else:
             z = np.where(z > 1e-6, z, 1.0)  # points behind: weight 0, any finite row will do
             xn, yn = Xc[0] / z, Xc[1] / z
-        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, fx, fy)
-        if Jw is not None:  # whitened: W (2x2 per corner) @ J
+        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, self.fx, self.fy)
+        if Jw is not None and WT is not None:  # whitened: W (2x2 per corner) @ J
             buf[:6, 0] = WT[0, 0] * Jw[:, 0] + WT[0, 1] * Jw[:, 1]
             buf[:6, 1] = WT[1, 0] * Jw[:, 0] + WT[1, 1] * Jw[:, 1]
         buf[6] = r
         Jr = buf.reshape(7, -1)
         HG = np.dot(Jr, Jr.T) if w is None else np.dot(Jr * np.concatenate([w, w]), Jr.T)
-        H = HG[:6, :6]
-        g = HG[:6, 6:7]
-        dH = H.diagonal() + 1e-12
-        step_ok = False
-        for _attempt in range(4):  # at the optimum no step helps: give up fast
-            A = H + np.diag(lam * dH)
-            ok, d = cv2.solve(A, g)
-            if not ok:
-                lam *= 10
-                continue
-            d = -d.reshape(6)
-            dR = cv2.Rodrigues(d[3:])[0]
-            R2 = np.dot(dR, R)
-            t2 = np.dot(dR, t) + d[:3]
-            r2, Xc2, nrm2, w2, cost2 = evaluate(R2, t2)
-            if cost2 <= cost:
-                step_ok = True
-                break
-            # at the optimum (the model promises less than the convergence tolerance, or the
-            # step is below the step tolerance) rounding makes every step "fail": stop now
-            # instead of retrying with larger damping (those retries cannot move the pose)
-            pred = -(float(np.dot(g[:, 0], d)) + 0.5 * float(d @ H @ d))
-            if pred <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7:
-                break
+        return HG[:6, :6], HG[:6, 6:7]
+
+
+_Evaluation = tuple[F64, F64, F64, F64 | None, float]
+
+
+def _damped_step(
+    pb: _LmProblem, H: F64, g: F64, R: F64, t: F64, cost: float, lam: float
+) -> tuple[float, F64, F64, F64, _Evaluation] | None:
+    """The first of up to four damped steps that does not raise the cost: (lam, d, R, t, evaluation).
+
+    None when none does, or at the optimum: when the model promises less than the
+    convergence tolerance, or the step is below the step tolerance, rounding makes every
+    step "fail", and retries with larger damping cannot move the pose.
+    """
+    dH = H.diagonal() + 1e-12
+    for _attempt in range(4):
+        A = H + np.diag(lam * dH)
+        ok, d = cv2.solve(A, g)
+        if not ok:
             lam *= 10
-        if not step_ok:
+            continue
+        d = -d.reshape(6)
+        dR = exp_so3(d[3:])
+        R2 = np.dot(dR, R)
+        t2 = np.dot(dR, t) + d[:3]
+        ev = pb.evaluate(R2, t2)
+        if ev[4] <= cost:
+            return lam, d, R2, t2, ev
+        pred = -(float(np.dot(g[:, 0], d)) + 0.5 * float(d @ H @ d))
+        if pred <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7:
+            return None
+        lam *= 10
+    return None
+
+
+def _lm(
+    proj: Projector, R: F64, t: F64, X: F64, U: F64, loss: str, scale: float, max_iter: int, W: F64 | None
+) -> tuple[F64, F64, F64, F64]:
+    """:func:`solve_pose`, also returning X_C (M, 3) at the solution.
+
+    Levenberg-Marquardt on :class:`_LmProblem` (its layout is what makes it fast); 6x6 solve
+    by OpenCV's LU (no LAPACK dispatch), exp map by cv2.Rodrigues (geometry.exp_so3).
+    Returned r (M, 2) and X_C (M, 3) are views.
+    """
+    pb = _LmProblem(proj, X, U, loss, scale, W)
+    r, Xc, nrm, w, cost = pb.evaluate(R, t)
+    lam = 1e-6
+    for _ in range(max_iter):
+        if w is not None and (w > 0).sum() < 3:
             break
+        H, g = pb.normal_equations(r, Xc, nrm, w)
+        step = _damped_step(pb, H, g, R, t, cost, lam)
+        if step is None:
+            break
+        lam, d, R, t, (r, Xc, nrm, w, cost2) = step
         done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7
-        R, t, r, Xc, nrm, w, cost = R2, t2, r2, Xc2, nrm2, w2, cost2
+        cost = cost2
         lam = max(lam * 0.1, 1e-9)
         if done:
             break
