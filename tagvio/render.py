@@ -210,57 +210,62 @@ def _group_planes(tags: Iterable[Tag]) -> list[list[Tag]]:
     return sorted(groups.values(), key=len, reverse=True)
 
 
-def _build_plane(tags: list[Tag], family: str, texel_m: float, look: Photometry, opaque: bool) -> _Plane:
-    """Draw a group of coplanar tags on paper; P = the floor frame W if the tags lie on z = 0."""
-    first = tags[0].T_WA
-    floorlike = np.allclose(first[:3, 2], [0, 0, 1], atol=1e-6) and abs(first[2, 3]) < 1e-6
-    T_WP = np.eye(4) if floorlike else first.copy()
-    T_PW = invert(T_WP)
+def _tag_affines(tags: list[Tag], T_PW: F64, family: str) -> tuple[F64, F64]:
+    """(A, corners): per tag the map tag plane -> plane P, and its printed outline in P.
+
+    A (n, 3, 3) maps tag-plane coordinates in units of the tag size to P metres; corners
+    (n, 4, 2), m, are the four corners of the tag's full printed width.
+    """
     info = family_info(family)
     half = info.total_width / (2.0 * info.width_at_border)  # printed half-width in tag sizes
     outline = np.array([[-half, -half, 1.0], [half, -half, 1.0], [half, half, 1.0], [-half, half, 1.0]])
     T_PA = T_PW @ np.stack([t.T_WA for t in tags])
     size = np.array([t.size for t in tags])[:, None]
-    A = np.zeros((len(tags), 3, 3))  # tag plane (units of the tag size) -> plane metric
+    A = np.zeros((len(tags), 3, 3))
     A[:, :2, 0] = size * T_PA[:, :2, 0]
     A[:, :2, 1] = size * T_PA[:, :2, 1]
     A[:, :2, 2] = T_PA[:, :2, 3]
     A[:, 2, 2] = 1.0
-    pts = (outline @ A.transpose(0, 2, 1))[:, :, :2]  # (n, 4, 2) printed corners, m
+    pts = (outline @ A.transpose(0, 2, 1))[:, :, :2]
+    return A, pts
+
+
+def _paper_extent(pts: F64, texel_m: float, margin_m: float) -> tuple[F64, NDArray[np.int_], float]:
+    """(lower corner (2,) m, size in texels (2,), texel m) of the paper around the printed tags.
+
+    The size is a multiple of the coarsest pyramid level; a paper beyond _MAX_TEXELS gets
+    coarser texels (doubled until it fits, logged).
+    """
     allp = pts.reshape(-1, 2)
-    m = look.paper_margin_m
     step = 1 << (_MAX_LEVELS - 1)
     while True:
-        lo = np.floor((allp.min(axis=0) - m) / texel_m) * texel_m
-        hi = allp.max(axis=0) + m
+        lo = np.floor((allp.min(axis=0) - margin_m) / texel_m) * texel_m
+        hi = allp.max(axis=0) + margin_m
         n = np.ceil((hi - lo) / texel_m / step).astype(int) * step
         if int(n[0]) * int(n[1]) <= _MAX_TEXELS:
-            break
+            return lo, n, texel_m
         texel_m *= 2.0
         log.warning(
             "plane of %d tags larger than %d texels: texel raised to %.1f mm",
-            len(tags),
+            len(pts),
             _MAX_TEXELS,
             texel_m * 1e3,
         )
-    w, h = int(n[0]), int(n[1])
-    a0, b0 = float(lo[0]), float(lo[1])
-    canvas = np.full((h, w), look.paper_dn, dtype=np.uint8)
-    S = np.array(
-        [
-            [1.0 / texel_m, 0.0, -a0 / texel_m - 0.5],
-            [0.0, 1.0 / texel_m, -b0 / texel_m - 0.5],
-            [0.0, 0.0, 1.0],
-        ]
-    )
-    H = S @ A  # (n, 3, 3) tag plane -> texel (OpenCV centres)
-    px = pts @ S[:2, :2].T + S[:2, 2]
+
+
+def _draw_tags(canvas: U8, tags: list[Tag], family: str, H: F64, px: F64, look: Photometry) -> None:
+    """Draw each tag through its homography H (tag plane -> texel) into ``canvas``, in place.
+
+    ``px`` (n, 4, 2): the printed corners in texels. Axis-aligned tags of one size and
+    sub-texel phase share their weights (their patches differ in position only) and are
+    drawn together; the others one patch each.
+    """
+    h, w = canvas.shape
     box = np.concatenate([np.floor(px.min(axis=1)) - 2, np.ceil(px.max(axis=1)) + 3], axis=1).astype(int)
     box = np.clip(box, 0, [w, h, w, h])  # (n, 4) patch x0, y0, x1, y1 around each tag
     boxes: list[list[int]] = box.tolist()
     aligned = is_axis_aligned(H)
-    # tags of one size and sub-texel phase share their weights (their patches differ in
-    # position only); the key is rounded far below any visible offset (1e-9 texel)
+    # the sharing key is rounded far below any visible offset (1e-9 texel)
     local = np.round(np.c_[H[:, 0, 0], H[:, 1, 1], H[:, 0, 2] - box[:, 0], H[:, 1, 2] - box[:, 1]], 9)
     keys: list[list[float]] = np.asarray(local).tolist()
     groups: dict[tuple[float, ...], list[int]] = {}
@@ -276,14 +281,39 @@ def _build_plane(tags: list[Tag], family: str, texel_m: float, look: Photometry,
         np.minimum(region, _ink(patch, look), out=region)
     for members in groups.values():
         _draw_aligned(canvas, [tags[i].id for i in members], family, H[members], box[members], look)
+
+
+def _pyramid(canvas: U8) -> list[U8]:
+    """``canvas`` and its _MAX_LEVELS - 1 halvings (area averaging)."""
     levels = [canvas]
     for _ in range(_MAX_LEVELS - 1):
         prev = levels[-1]
         half_size = (prev.shape[1] // 2, prev.shape[0] // 2)
         levels.append(np.asarray(cv2.resize(prev, half_size, interpolation=cv2.INTER_AREA), dtype=np.uint8))
-    alpha = []
-    if not opaque:
-        alpha = [np.full(lv.shape, 255, dtype=np.uint8) for lv in levels]
+    return levels
+
+
+def _build_plane(tags: list[Tag], family: str, texel_m: float, look: Photometry, opaque: bool) -> _Plane:
+    """Draw a group of coplanar tags on paper; P = the floor frame W if the tags lie on z = 0."""
+    first = tags[0].T_WA
+    floorlike = np.allclose(first[:3, 2], [0, 0, 1], atol=1e-6) and abs(first[2, 3]) < 1e-6
+    T_WP = np.eye(4) if floorlike else first.copy()
+    A, pts = _tag_affines(tags, invert(T_WP), family)
+    lo, n, texel_m = _paper_extent(pts, texel_m, look.paper_margin_m)
+    w, h = int(n[0]), int(n[1])
+    a0, b0 = float(lo[0]), float(lo[1])
+    canvas = np.full((h, w), look.paper_dn, dtype=np.uint8)
+    S = np.array(
+        [
+            [1.0 / texel_m, 0.0, -a0 / texel_m - 0.5],
+            [0.0, 1.0 / texel_m, -b0 / texel_m - 0.5],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    H = S @ A  # (n, 3, 3) tag plane -> texel (OpenCV centres)
+    _draw_tags(canvas, tags, family, H, pts @ S[:2, :2].T + S[:2, 2], look)
+    levels = _pyramid(canvas)
+    alpha = [] if opaque else [np.full(lv.shape, 255, dtype=np.uint8) for lv in levels]
     extent = np.array(
         [[a0, b0], [a0 + w * texel_m, b0], [a0 + w * texel_m, b0 + h * texel_m], [a0, b0 + h * texel_m]]
     )

@@ -197,6 +197,77 @@ SEED_IGNORED = frozenset(
 _V4_FILTERS = {0: [], 1: ["two-size"], 2: ["euc"], 3: ["iqr"], 4: ["iqr"], 5: ["iqr"], 6: ["iqr"]}
 
 
+_SEED_KEYS = frozenset(
+    {
+        "just_bigger_one",
+        "just_two_size",
+        "iqr_filter",
+        "euc_dist_filter",
+        "outliers_filter_choice",
+        "limit_to_big_sizes",
+        "fir",
+        "tag_ids",
+        "iqr_boundaries",
+    }
+)
+"""Any of these marks a document as the original node's parameters."""
+_ERA_V2_PLUS = frozenset(
+    {"iqr_filter", "just_two_size", "euc_dist_filter", "frame_weight", "fir", "fir_weight"}
+)
+"""Keys that appeared with V2 (filters, averaging): a file with none of them is V0/V1."""
+
+
+def _seed_filters(values: dict[str, Any], params: dict[str, Any], source: str) -> list[str]:
+    """The estimator name's parts before ``+fir`` (V4 choices, else the V3 flags; see translate_seed)."""
+    if values.get("just_bigger_one"):
+        return ["jbo"]
+    parts: list[str] = []
+    limit = values.get("limit_to_big_sizes", 0)
+    if limit in (1, 2):
+        parts.append("two-size")
+        params["two_size_classes"] = int(limit)
+    if "outliers_filter_choice" in values:
+        choice = values["outliers_filter_choice"]
+        if choice not in _V4_FILTERS:
+            raise ConfigError(f"{source}: outliers_filter_choice must be 0..6, got {choice!r}")
+        for f in _V4_FILTERS[choice]:
+            if f not in parts:
+                parts.append(f)
+    else:
+        if values.get("just_two_size") and "two-size" not in parts:
+            parts.append("two-size")
+        if values.get("iqr_filter", "iqr_boundaries" in values):
+            parts.append("iqr")
+        if values.get("euc_dist_filter"):
+            parts.append("euc")
+    if not parts:
+        # a V0/V1 file (no filtering or averaging keys at all) ran on one tag: jbo
+        parts = ["mean"] if _ERA_V2_PLUS & set(values) else ["jbo"]
+    return parts
+
+
+def _seed_estimator(values: dict[str, Any], params: dict[str, Any], source: str) -> str:
+    """The estimator name of a seed parameter file, e.g. ``two-size+iqr+fir``."""
+    parts = _seed_filters(values, params, source)
+    fir = values.get("fir", False)
+    if fir is True or (isinstance(fir, int) and not isinstance(fir, bool) and fir in (1, 2)):
+        parts.append("fir")
+    return "+".join(parts)
+
+
+def _seed_params(values: dict[str, Any]) -> dict[str, Any]:
+    """The methods' params of a seed file: ``params`` as given, the seed names, the renamed ones."""
+    params: dict[str, Any] = dict(values.get("params") or {})
+    for k in SEED_PARAMS:
+        if k in values:
+            params[k] = values[k]
+    if "euc_dist_to_sum" in values:  # the thesis' name for euc_dist_to_increase
+        params["euc_dist_to_increase"] = values["euc_dist_to_sum"]
+    if "iqr_boundaries" in values:
+        params["iqr_quantile"] = values["iqr_boundaries"]
+    return params
+
+
 def translate_seed(values: dict[str, Any], source: str) -> dict[str, Any]:
     """Map the original node's parameters (V3 and V4 names) onto Config keys.
 
@@ -211,77 +282,21 @@ def translate_seed(values: dict[str, Any], source: str) -> dict[str, Any]:
       one-tag behaviour of those versions; with averaging keys but no filter -> ``mean``.
     Non-seed documents pass through unchanged.
     """
-    seed_keys = {
-        "just_bigger_one",
-        "just_two_size",
-        "iqr_filter",
-        "euc_dist_filter",
-        "outliers_filter_choice",
-        "limit_to_big_sizes",
-        "fir",
-        "tag_ids",
-        "iqr_boundaries",
-    }
-    if not seed_keys & set(values):
+    if not _SEED_KEYS & set(values):
         return values
     out: dict[str, Any] = {}
-    params: dict[str, Any] = dict(values.get("params") or {})
     for k in ("name", "estimator", "map", "vehicle_model", "camera", "camera_name"):
         if k in values:
             out[k] = values[k]
     if "tag_ids" in values and "map" not in out:
         out["map"] = source
-    for k in ("roll_cam", "pitch_cam", "yaw_cam"):
+    for k in ("roll_cam", "pitch_cam", "yaw_cam", "offset_camera_body"):
         if k in values:
             out[k] = values[k]
-    if "offset_camera_body" in values:
-        out["offset_camera_body"] = values["offset_camera_body"]
-    for k in SEED_PARAMS:
-        if k in values:
-            params[k] = values[k]
-    if "euc_dist_to_sum" in values:  # the thesis' name for euc_dist_to_increase
-        params["euc_dist_to_increase"] = values["euc_dist_to_sum"]
-    if "iqr_boundaries" in values:
-        params["iqr_quantile"] = values["iqr_boundaries"]
+    params = _seed_params(values)
     if "estimator" not in out:
-        parts: list[str] = []
-        if values.get("just_bigger_one"):
-            parts = ["jbo"]
-        else:
-            limit = values.get("limit_to_big_sizes", 0)
-            if limit in (1, 2):
-                parts.append("two-size")
-                params["two_size_classes"] = int(limit)
-            if "outliers_filter_choice" in values:
-                choice = values["outliers_filter_choice"]
-                if choice not in _V4_FILTERS:
-                    raise ConfigError(f"{source}: outliers_filter_choice must be 0..6, got {choice!r}")
-                for f in _V4_FILTERS[choice]:
-                    if f not in parts:
-                        parts.append(f)
-            else:
-                if values.get("just_two_size") and "two-size" not in parts:
-                    parts.append("two-size")
-                if values.get("iqr_filter", "iqr_boundaries" in values):
-                    parts.append("iqr")
-                if values.get("euc_dist_filter"):
-                    parts.append("euc")
-            if not parts:
-                era_v2_plus = {
-                    "iqr_filter",
-                    "just_two_size",
-                    "euc_dist_filter",
-                    "frame_weight",
-                    "fir",
-                    "fir_weight",
-                }
-                # a V0/V1 file (no filtering or averaging keys at all) ran on one tag: jbo
-                parts = ["mean"] if era_v2_plus & set(values) else ["jbo"]
-        fir = values.get("fir", False)
-        if fir is True or (isinstance(fir, int) and not isinstance(fir, bool) and fir in (1, 2)):
-            parts.append("fir")
-        out["estimator"] = "+".join(parts)
-    unknown = set(values) - seed_keys - SEED_IGNORED - set(out) - {*SEED_PARAMS, "euc_dist_to_sum", "params"}
+        out["estimator"] = _seed_estimator(values, params, source)
+    unknown = set(values) - _SEED_KEYS - SEED_IGNORED - set(out) - {*SEED_PARAMS, "euc_dist_to_sum", "params"}
     for k in sorted(unknown):
         out[k] = values[k]  # let load_config name it as an unknown key
     if params:
