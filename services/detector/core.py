@@ -388,8 +388,34 @@ class DetectorCore:
         """
         if t0 is None:
             t0 = time.perf_counter()
+        raw, sizes, unknown = self._select(raw)
+        undist, poses = self._poses(raw, sizes, width, height)
+        tags = self._tag_entries(raw, undist, sizes, poses)
+        self._count(len(tags), unknown)
+        msg: dict[str, Any] = {
+            "schema": "tagvio.Detections/1",
+            "stamp_ns": int(stamp_ns),
+            "seq": int(seq),
+            "source": self.source,
+            "camera": camera_name or (self.camera.name if self.camera is not None else "camera"),
+            "family": self.family,
+            "tags": tags,
+            "width": int(width),
+            "height": int(height),
+            "unknown_ids": sorted(unknown),
+        }
+        if frame_seq is not None:
+            msg["frame_seq"] = int(frame_seq)
+        msg["detector_ms"] = (time.perf_counter() - t0) * 1e3
+        return msg
+
+    def _select(self, raw: RawDetections) -> tuple[RawDetections, F64, list[int]]:
+        """(the detections kept, ids ascending; their sizes, m; the decoded ids not in the map).
+
+        Without a map every id is kept at ``config.tag_size``; detections below
+        ``min_decision_margin`` are dropped and counted (``low_margin``).
+        """
         cfg = self.config
-        w, h = width, height
         ids = raw.ids
         n_all = len(ids)
         unknown: list[int] = []
@@ -415,42 +441,58 @@ class DetectorCore:
         if len(order) > 1 and np.any(order != np.arange(len(order))):
             raw = RawDetections(*(a[order] for a in raw))
             sizes = sizes[order]
-        n = len(raw.ids)
+        return raw, sizes, unknown
 
+    def _poses(
+        self, raw: RawDetections, sizes: F64, w: int, h: int
+    ) -> tuple[F64, list[tuple[list[dict[str, Any]], float] | None]]:
+        """(undistorted corners, per tag its poses and ambiguity or None).
+
+        No camera, or a camera of another image size (counted): the raw corners and no poses.
+        """
+        n = len(raw.ids)
         cam = self.camera
         if cam is not None and (cam.width, cam.height) != (w, h):
             self.stats.camera_size_mismatch += 1
             cam = None
-        corners = raw.corners
-        undist = corners
+        undist = raw.corners
         poses: list[tuple[list[dict[str, Any]], float] | None] = [None] * n
         if n and cam is not None:
-            xn, undist, bad = undistort_corners(cam, corners)
+            xn, undist, bad = undistort_corners(cam, raw.corners)
             self.stats.undistort_failed += int(bad.sum())
-            if cfg.poses:
-                sized = (sizes > 0.0) & ~bad
+            if self.config.poses:
+                cfg = self.config
                 res = tag_poses(
                     xn,
                     undist,
                     sizes,
-                    sized,
+                    (sizes > 0.0) & ~bad,
                     cam.K,
                     refine_iters=cfg.refine_iters,
                     ambiguity_floor_px=cfg.ambiguity_floor_px,
                 )
                 poses = res.poses
                 self.stats.pose_failed += res.failed
-        # --- the message ---------------------------------------------------------------
+        return undist, poses
+
+    def _tag_entries(
+        self,
+        raw: RawDetections,
+        undist: F64,
+        sizes: F64,
+        poses: list[tuple[list[dict[str, Any]], float] | None],
+    ) -> list[dict[str, Any]]:
+        """The ``tags`` list of the message (plain lists: one conversion per array)."""
         ids_l = raw.ids.tolist()
         ham_l = raw.hamming.tolist()
         dm_l = raw.decision_margin.tolist()
         cen_l = raw.centers.tolist()
-        cor_l = corners.tolist()
+        cor_l = raw.corners.tolist()
         und_l = undist.tolist()
         size_l = sizes.tolist()
         fam = self.family
         tags = []
-        for i in range(n):
+        for i in range(len(ids_l)):
             tag: dict[str, Any] = {
                 "id": ids_l[i],
                 "hamming": ham_l[i],
@@ -466,25 +508,13 @@ class DetectorCore:
             if entry is not None:
                 tag["poses"], tag["ambiguity_ratio"] = entry
             tags.append(tag)
+        return tags
+
+    def _count(self, n_tags: int, unknown: list[int]) -> None:
+        """Frame, tag and unknown-id counters (``stats``)."""
         self.stats.frames += 1
-        self.stats.tags += n
+        self.stats.tags += n_tags
         if unknown:
             self.stats.unknown_ids += len(unknown)
             for tid in unknown:
                 self.stats.by_id_unknown[tid] = self.stats.by_id_unknown.get(tid, 0) + 1
-        msg: dict[str, Any] = {
-            "schema": "tagvio.Detections/1",
-            "stamp_ns": int(stamp_ns),
-            "seq": int(seq),
-            "source": self.source,
-            "camera": camera_name or (self.camera.name if self.camera is not None else "camera"),
-            "family": fam,
-            "tags": tags,
-            "width": int(w),
-            "height": int(h),
-            "unknown_ids": sorted(unknown),
-        }
-        if frame_seq is not None:
-            msg["frame_seq"] = int(frame_seq)
-        msg["detector_ms"] = (time.perf_counter() - t0) * 1e3
-        return msg
