@@ -39,6 +39,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagvio import keys
+from tagvio.geometry import quat_angle_batch
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -299,9 +300,7 @@ def analyse(
             tp = _interp_p(data.vo_t[vsel], data.truth_t, data.truth_p)
             vo_err = np.linalg.norm(data.vo_p[vsel] - tp, axis=1)
             tq = _interp_q(data.vo_t[vsel], data.truth_t, data.truth_q)
-            qv = data.vo_q[vsel] / np.linalg.norm(data.vo_q[vsel], axis=1, keepdims=True)
-            d = np.clip(np.abs(np.sum(qv * tq, axis=1)), 0.0, 1.0)
-            rot_err = np.degrees(2.0 * np.arccos(d))
+            rot_err = np.degrees(quat_angle_batch(data.vo_q[vsel], tq))
         esel = in_span(data.ekf_t)
         if esel.any():
             ekf_err = np.linalg.norm(
@@ -458,6 +457,99 @@ def report_markdown(metrics: Mapping[str, Any], *, notes: Iterable[str] = ()) ->
     return "\n".join(parts) + "\n"
 
 
+@dataclass(frozen=True)
+class _Series:
+    """What every plot of a flight shares: relative times, the VO and EKF selections, the title."""
+
+    ts: NDArray[np.float64]  # setpoint, truth, EKF and VO times, s since the trajectory start
+    tt: NDArray[np.float64]
+    te: NDArray[np.float64]
+    tv: NDArray[np.float64]
+    v: NDArray[np.bool_]  # valid VO poses
+    ek: NDArray[np.bool_]  # EKF samples from the first pose on
+    title: str
+
+
+def _save(fig: Any, path: Path, plt: Any) -> Path:
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_position(plt: Any, data: FlightData, metrics: Mapping[str, Any], s: _Series, path: Path) -> Path:
+    """x, y, z against time: reference, EKF, truth, VO poses; the thesis windows in cyan."""
+    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    v, ek = s.v, s.ek
+    for k, ax in enumerate(axes):
+        for w in metrics["thesis"]["windows"]:
+            if w["axis"][0] == "XYZ"[k]:
+                ax.axvspan(w["t0"], w["t1"], color="cyan", alpha=0.25, lw=0)
+        if len(s.tv):
+            ax.plot(s.tv[v], data.vo_p[v, k], ".", ms=1.5, color="0.6", label="VO (vision pose)")
+        if len(s.tt):
+            ax.plot(s.tt, data.truth_p[:, k], "-", lw=0.8, color="tab:green", label="truth")
+        if ek.any():
+            ax.plot(s.te[ek], data.ekf_p[ek, k], "-", lw=1.0, color="tab:blue", label="EKF estimate")
+        if len(s.ts):
+            ax.plot(s.ts, data.setpoint_p[:, k], "--", lw=1.0, color="tab:red", label="reference")
+        ax.set_ylabel(f"{'xyz'[k]} [m]" + (" (down)" if k == 2 else ""))
+        ax.grid(True, alpha=0.3)
+    handles, labels = axes[0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="lower center", fontsize=8, ncol=4, markerscale=6)
+    axes[0].set_title(f"Position, {s.title}")
+    axes[-1].set_xlabel("t [s] since the trajectory start")
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    return _save(fig, path, plt)
+
+
+def _plot_path3d(plt: Any, data: FlightData, s: _Series, path: Path) -> Path:
+    """The 3-D path (altitude up): reference, EKF estimate, truth."""
+    fig = plt.figure(figsize=(7, 6))
+    ax3 = fig.add_subplot(projection="3d")
+    lines: list[tuple[bool, F64, dict[str, Any]]] = [
+        (len(s.ts) > 0, data.setpoint_p, {"linestyle": "--", "color": "tab:red", "label": "reference"}),
+        (bool(s.ek.any()), data.ekf_p[s.ek], {"color": "tab:blue", "lw": 1, "label": "EKF estimate"}),
+        (len(s.tt) > 0, data.truth_p, {"color": "tab:green", "lw": 0.8, "label": "truth"}),
+    ]
+    for present, p, style in lines:
+        if present:
+            ax3.plot(p[:, 0], p[:, 1], -p[:, 2], **style)
+    ax3.set_xlabel("x [m]")
+    ax3.set_ylabel("y [m]")
+    ax3.set_zlabel("altitude -z [m]")
+    ax3.set_title(f"3-D path, {s.title}")
+    if ax3.get_legend_handles_labels()[0]:
+        ax3.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
+def _plot_errors(plt: Any, data: FlightData, s: _Series, path: Path) -> Path:
+    """VO and EKF position errors against truth, per axis, cm."""
+    fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+    v, ek = s.v, s.ek
+    if len(data.truth_t) > 1:
+        if v.any():
+            ev = data.vo_p[v] - _interp_p(data.vo_t[v], data.truth_t, data.truth_p)
+            for k in range(3):
+                axes[0].plot(s.tv[v], 100 * ev[:, k], ".", ms=1.5, label=f"VO e_{'xyz'[k]}")
+        if ek.any():
+            ee = data.ekf_p[ek] - _interp_p(data.ekf_t[ek], data.truth_t, data.truth_p)
+            for k in range(3):
+                axes[1].plot(s.te[ek], 100 * ee[:, k], "-", lw=0.8, label=f"EKF e_{'xyz'[k]}")
+    axes[0].set_ylabel("VO - truth [cm]")
+    axes[1].set_ylabel("EKF - truth [cm]")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8, ncol=3, loc="upper right")
+    axes[0].set_title(f"Errors against truth, {s.title}")
+    axes[-1].set_xlabel("t [s] since the trajectory start")
+    fig.tight_layout()
+    return _save(fig, path, plt)
+
+
 def write_plots(data: FlightData, metrics: Mapping[str, Any], out_dir: Path) -> list[Path]:
     """Write the flight's plots into ``out_dir``.
 
@@ -471,107 +563,17 @@ def write_plots(data: FlightData, metrics: Mapping[str, Any], out_dir: Path) -> 
     import matplotlib.pyplot as plt
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    title = f"{metrics.get('estimator')}, {metrics.get('trajectory')}, {metrics.get('vehicle')}"
-    ts, te, tt, tv = (data.rel(x) for x in (data.setpoint_t, data.ekf_t, data.truth_t, data.vo_t))
     v = data.vo_valid
     # the EKF before its first vision fusion sits at its origin: plot it from the first pose on
     ekf_from = int(data.vo_t[v][0]) if v.any() else 0
-    ek = data.ekf_t >= ekf_from
-    written = []
-
-    fig, axes = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    for k, ax in enumerate(axes):
-        for w in metrics["thesis"]["windows"]:
-            if w["axis"][0] == "XYZ"[k]:
-                ax.axvspan(w["t0"], w["t1"], color="cyan", alpha=0.25, lw=0)
-        if len(tv):
-            ax.plot(tv[v], data.vo_p[v, k], ".", ms=1.5, color="0.6", label="VO (vision pose)")
-        if len(tt):
-            ax.plot(tt, data.truth_p[:, k], "-", lw=0.8, color="tab:green", label="truth")
-        if ek.any():
-            ax.plot(te[ek], data.ekf_p[ek, k], "-", lw=1.0, color="tab:blue", label="EKF estimate")
-        if len(ts):
-            ax.plot(ts, data.setpoint_p[:, k], "--", lw=1.0, color="tab:red", label="reference")
-        ax.set_ylabel(f"{'xyz'[k]} [m]" + (" (down)" if k == 2 else ""))
-        ax.grid(True, alpha=0.3)
-    handles, labels = axes[0].get_legend_handles_labels()
-    if handles:
-        fig.legend(handles, labels, loc="lower center", fontsize=8, ncol=4, markerscale=6)
-    axes[0].set_title(f"Position, {title}")
-    axes[-1].set_xlabel("t [s] since the trajectory start")
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
-    p = out_dir / "position.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    written.append(p)
-
-    fig = plt.figure(figsize=(7, 6))
-    ax3 = fig.add_subplot(projection="3d")
-    if len(ts):
-        ax3.plot(
-            data.setpoint_p[:, 0],
-            data.setpoint_p[:, 1],
-            -data.setpoint_p[:, 2],
-            "--",
-            color="tab:red",
-            label="reference",
-        )
-    if ek.any():
-        ax3.plot(
-            data.ekf_p[ek, 0],
-            data.ekf_p[ek, 1],
-            -data.ekf_p[ek, 2],
-            "-",
-            color="tab:blue",
-            lw=1,
-            label="EKF estimate",
-        )
-    if len(tt):
-        ax3.plot(
-            data.truth_p[:, 0],
-            data.truth_p[:, 1],
-            -data.truth_p[:, 2],
-            "-",
-            color="tab:green",
-            lw=0.8,
-            label="truth",
-        )
-    ax3.set_xlabel("x [m]")
-    ax3.set_ylabel("y [m]")
-    ax3.set_zlabel("altitude -z [m]")
-    ax3.set_title(f"3-D path, {title}")
-    if ax3.get_legend_handles_labels()[0]:
-        ax3.legend(fontsize=8)
-    fig.tight_layout()
-    p = out_dir / "path3d.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    written.append(p)
-
-    fig, axes = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
-    if len(data.truth_t) > 1:
-        if v.any():
-            ev = data.vo_p[v] - _interp_p(data.vo_t[v], data.truth_t, data.truth_p)
-            for k in range(3):
-                axes[0].plot(tv[v], 100 * ev[:, k], ".", ms=1.5, label=f"VO e_{'xyz'[k]}")
-        if ek.any():
-            ee = data.ekf_p[ek] - _interp_p(data.ekf_t[ek], data.truth_t, data.truth_p)
-            for k in range(3):
-                axes[1].plot(te[ek], 100 * ee[:, k], "-", lw=0.8, label=f"EKF e_{'xyz'[k]}")
-    axes[0].set_ylabel("VO - truth [cm]")
-    axes[1].set_ylabel("EKF - truth [cm]")
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=8, ncol=3, loc="upper right")
-    axes[0].set_title(f"Errors against truth, {title}")
-    axes[-1].set_xlabel("t [s] since the trajectory start")
-    fig.tight_layout()
-    p = out_dir / "error.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    written.append(p)
-    return written
+    ts, te, tt, tv = (data.rel(x) for x in (data.setpoint_t, data.ekf_t, data.truth_t, data.vo_t))
+    title = f"{metrics.get('estimator')}, {metrics.get('trajectory')}, {metrics.get('vehicle')}"
+    s = _Series(ts=ts, tt=tt, te=te, tv=tv, v=v, ek=data.ekf_t >= ekf_from, title=title)
+    return [
+        _plot_position(plt, data, metrics, s, out_dir / "position.png"),
+        _plot_path3d(plt, data, s, out_dir / "path3d.png"),
+        _plot_errors(plt, data, s, out_dir / "error.png"),
+    ]
 
 
 def write_outputs(
