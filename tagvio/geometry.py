@@ -158,23 +158,29 @@ def quat_to_rot_batch(q: F64) -> F64:
 def rot_to_quat(R: ArrayLike) -> F64:
     """Quaternion [w, x, y, z] (w >= 0) of a rotation matrix.
 
-    Shepperd's method: of the four ways to recover q from R, use the one whose divisor
-    (4w, 4x, 4y or 4z) is largest, so no branch divides by a number near zero. A matrix a
-    little off orthonormal gives the quaternion of a nearby rotation (normalised).
-    :func:`rot_to_quat_batch` is the vectorised form.
+    Shepperd's method (S. W. Shepperd, "Quaternion from rotation matrix", J. Guidance and
+    Control 1(3), 1978): the largest of trace, R_00, R_11, R_22 picks which component to
+    recover first (from a square root), so no branch divides by a number near zero. A
+    matrix a little off orthonormal gives the quaternion of a nearby rotation (normalised).
+    Plain floats (about twice as fast as numpy scalars: the simulator's attitude loop and
+    the estimator call it per step). :func:`rot_to_quat_batch` is the vectorised form.
     """
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(R, dtype=np.float64).reshape(3, 3).tolist()
     tr = m00 + m11 + m22
-    c = [m00, m11, m22, tr]
-    i = c.index(max(c))  # the first maximum, as np.argmax (plain floats: 2x faster than numpy scalars)
-    if i == 3:
-        q = [1.0 + tr, m21 - m12, m02 - m20, m10 - m01]
-    elif i == 0:
-        q = [m21 - m12, 1.0 - tr + 2.0 * m00, m10 + m01, m20 + m02]
-    elif i == 1:
-        q = [m02 - m20, m10 + m01, 1.0 - tr + 2.0 * m11, m21 + m12]
+    c = (tr, m00, m11, m22)
+    k = c.index(max(c))  # the first maximum, as np.argmax
+    if k == 0:
+        s = math.sqrt(1.0 + tr) * 2.0
+        q = [0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s]
+    elif k == 1:
+        s = math.sqrt(1.0 + 2.0 * m00 - tr) * 2.0
+        q = [(m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s]
+    elif k == 2:
+        s = math.sqrt(1.0 + 2.0 * m11 - tr) * 2.0
+        q = [(m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s]
     else:
-        q = [m10 - m01, m20 + m02, m21 + m12, 1.0 - tr + 2.0 * m22]
+        s = math.sqrt(1.0 + 2.0 * m22 - tr) * 2.0
+        q = [(m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s]
     return quat_canonical(q)
 
 
@@ -461,8 +467,8 @@ def rot_to_quat_batch(R: F64) -> F64:
 
     Picks, per matrix, the largest of 4w², 4x², 4y², 4z² to divide by (S. W. Shepperd,
     "Quaternion from rotation matrix", J. Guidance and Control 1(3), 1978), so it stays
-    accurate near 180° (where the trace method loses the signs). Vectorised; equals
-    :func:`rot_to_quat` per matrix.
+    accurate near 180° (where the trace method loses the signs). Vectorised; agrees with
+    :func:`rot_to_quat` per matrix to rounding (a few 1e-16).
     """
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     C = np.empty((*R.shape[:-2], 4, 4))  # row k = 4 q_k q
