@@ -15,6 +15,7 @@ import argparse
 import math
 import sys
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +95,159 @@ def render(tag_map: TagMap, cam: CameraModel, tags: list[tuple[int, NDArray[np.f
     return np.clip(canvas * 255.0 + 0.5, 0, 255).astype(np.uint8).tobytes()
 
 
+@dataclass(frozen=True)
+class _Flight:
+    """The settings of one synthetic flight that every frame needs."""
+
+    tag_map: TagMap
+    cam: CameraModel
+    T_BC: NDArray[np.float64]
+    vehicle: str
+    estimator: str
+    frames_every: int
+    centre: NDArray[np.float64]
+    radius: float
+    period_s: float
+    alt: float
+
+
+class _Messages:
+    """Message headers with one seq counter per schema (as each publisher numbers its own)."""
+
+    def __init__(self) -> None:
+        self.seq: dict[str, int] = {}
+
+    def __call__(self, schema: str, stamp_ns: int, src: str, **fields: Any) -> dict[str, Any]:
+        self.seq[schema] = self.seq.get(schema, 0) + 1
+        m = header(schema, stamp_ns=stamp_ns, seq=self.seq[schema], source=src)
+        m.update(fields)
+        return m
+
+
+def _detected_tags(tag_map: TagMap, tags: list[tuple[int, Any, Any]], rng: np.random.Generator) -> list[Any]:
+    """Detections' tag entries: the projected corners with 0.2 px of noise."""
+    det_tags = []
+    for tag_id, _T_CA, px in tags:
+        noisy = px + rng.normal(0, 0.2, px.shape)
+        det_tags.append(
+            {
+                "id": int(tag_id),
+                "hamming": 0,
+                "decision_margin": 80.0,
+                "center_px": [float(v) for v in noisy.mean(axis=0)],
+                "corners_px": [[float(a), float(b)] for a, b in noisy],
+                "corners_undist_px": [[float(a), float(b)] for a, b in noisy],
+                "size_m": tag_map.tags[tag_id].size,
+            }
+        )
+    return det_tags
+
+
+def _vision_pose(
+    msg: _Messages, stamp: int, p: NDArray[np.float64], q: NDArray[np.float64], det_tags: list[Any], rng: Any
+) -> dict[str, Any]:
+    """A VisionPose near truth: one candidate per tag, the last one an outlier with a reason."""
+    cands = [
+        {"id": d["id"], "p": list(p + rng.normal(0, 0.01, 3)), "q": list(q), "inlier": True, "reason": ""}
+        for d in det_tags
+    ]
+    if cands:
+        cands[-1]["p"] = list(p + np.array([0.25, -0.18, 0.12]))
+        cands[-1]["inlier"] = False
+        cands[-1]["reason"] = "iqr: outside fence"
+    p_vo = p + rng.normal(0, 0.008, 3)
+    cov = np.diag([1e-4, 1.5e-4, 4e-4, 1e-5, 1e-5, 1e-5]).reshape(-1)
+    n_used = sum(c["inlier"] for c in cands)
+    return msg(
+        "tagvio.VisionPose/1",
+        stamp,
+        "estimator",
+        estimator="iqr+fir",
+        valid=bool(n_used),
+        p=list(p_vo),
+        q=list(q),
+        cov=[float(c) for c in cov],
+        quality=80 if n_used else -1,
+        n_used=int(n_used),
+        n_tags=len(cands),
+        reset_counter=0,
+        compute_ms=float(rng.uniform(0.5, 1.5)),
+        candidates=cands,
+    )
+
+
+def _frame_items(
+    msg: _Messages,
+    stamp: int,
+    t_ns: int,
+    i: int,
+    fl: _Flight,
+    T_WB: NDArray[np.float64],
+    rng: np.random.Generator,
+) -> Iterator[Item]:
+    """What one camera frame causes, each with its arrival time.
+
+    Frame (every ``frames_every``), Detections, VisionPose, Odometry and Setpoint.
+    """
+    tag_map, cam, vehicle = fl.tag_map, fl.cam, fl.vehicle
+    t = t_ns * 1e-9
+    p, q = T_WB[:3, 3], rot_to_quat(T_WB[:3, :3])
+    tags = visible_tags(tag_map, cam, T_WB @ fl.T_BC)
+    if i % fl.frames_every == 0:
+        frame = msg(
+            "tagvio.Frame/1",
+            stamp,
+            "camera",
+            camera=cam.name,
+            width=cam.width,
+            height=cam.height,
+            encoding="mono8",
+            data=render(tag_map, cam, tags),
+        )
+        yield keys.image(vehicle, cam.name), frame, stamp + 3_000_000
+    det_tags = _detected_tags(tag_map, tags, rng)
+    det = msg(
+        "tagvio.Detections/1",
+        stamp,
+        "detector",
+        camera=cam.name,
+        family=tag_map.family,
+        tags=det_tags,
+        detector_ms=float(rng.uniform(2.0, 4.0)),
+    )
+    yield keys.detections(vehicle), det, stamp + 8_000_000
+    yield (
+        keys.vo(vehicle, fl.estimator),
+        _vision_pose(msg, stamp, p, q, det_tags, rng),
+        stamp + 10_000_000,
+    )
+    p_ekf = p + np.array([0.01 * math.sin(t), 0.01 * math.cos(t), 0.005])
+    odo = msg(
+        "tagvio.Odometry/1",
+        stamp + 12_000_000,
+        "px4bridge",
+        frame="local_frd",
+        p=list(p_ekf),
+        q=list(q),
+        v=[math.nan] * 3,
+        time_usec=int(t_ns / 1000) + 12_000,
+    )
+    yield keys.ekf_odometry(vehicle), odo, stamp + 13_000_000
+    T_sp = circle_pose(t + 0.3, fl.centre, fl.radius, fl.period_s, fl.alt)
+    sp = msg(
+        "tagvio.Setpoint/1",
+        stamp,
+        "offboard",
+        p=list(T_sp[:3, 3]),
+        v=[0.0, 0.0, 0.0],
+        a=[0.0, 0.0, 0.0],
+        yaw=0.0,
+        yaw_rate=0.0,
+        phase="motion",
+    )
+    yield keys.setpoint(vehicle), sp, stamp + 1_000_000
+
+
 def synthetic_flight(
     tag_map: TagMap,
     cam: CameraModel,
@@ -113,14 +267,8 @@ def synthetic_flight(
     rng = np.random.default_rng(seed)
     lo, hi = tag_map.extent()
     centre = (lo + hi) / 2.0
-    seq: dict[str, int] = {}
-
-    def msg(schema: str, stamp_ns: int, src: str, **fields: Any) -> dict[str, Any]:
-        seq[schema] = seq.get(schema, 0) + 1
-        m = header(schema, stamp_ns=stamp_ns, seq=seq[schema], source=src)
-        m.update(fields)
-        return m
-
+    fl = _Flight(tag_map, cam, T_BC, vehicle, estimator, frames_every, centre, radius, period_s, alt)
+    msg = _Messages()
     info = msg("tagvio.CameraInfo/1", T0_NS, "camera", **cam.to_message_fields())
     info["T_BC"] = [float(v) for v in T_BC.reshape(-1)]
     yield keys.camera_info(vehicle, cam.name), info, T0_NS
@@ -129,128 +277,18 @@ def synthetic_flight(
     events: list[tuple[int, str, int]] = [(int(i * 2e7), "truth", i) for i in range(n_truth)]
     events += [(int(i * 1e9 / rate_hz) + 1000, "frame", i) for i in range(n_frames)]
     events.sort()
+    a = 2 * math.pi / period_s
     for t_ns, kind, i in events:
         stamp = T0_NS + t_ns
         t = t_ns * 1e-9
         T_WB = circle_pose(t, centre, radius, period_s, alt)
-        p, q = T_WB[:3, 3], rot_to_quat(T_WB[:3, :3])
-        if kind == "truth":
-            a = 2 * math.pi / period_s
-            v = [-radius * a * math.sin(a * t), radius * a * math.cos(a * t), 0.0]
-            yield (
-                keys.truth(vehicle),
-                msg(
-                    "tagvio.Truth/1", stamp, "sim", p=list(p), q=list(q), v=v, w=[0.0, 0.0, a], t_sim_ns=t_ns
-                ),
-                stamp + 200_000,
-            )
+        if kind == "frame":
+            yield from _frame_items(msg, stamp, t_ns, i, fl, T_WB, rng)
             continue
-        T_WC = T_WB @ T_BC
-        tags = visible_tags(tag_map, cam, T_WC)
-        if i % frames_every == 0:
-            yield (
-                keys.image(vehicle, cam.name),
-                msg(
-                    "tagvio.Frame/1",
-                    stamp,
-                    "camera",
-                    camera=cam.name,
-                    width=cam.width,
-                    height=cam.height,
-                    encoding="mono8",
-                    data=render(tag_map, cam, tags),
-                ),
-                stamp + 3_000_000,
-            )
-        det_tags = []
-        for tag_id, _T_CA, px in tags:
-            noisy = px + rng.normal(0, 0.2, px.shape)
-            det_tags.append(
-                {
-                    "id": int(tag_id),
-                    "hamming": 0,
-                    "decision_margin": 80.0,
-                    "center_px": [float(v) for v in noisy.mean(axis=0)],
-                    "corners_px": [[float(a), float(b)] for a, b in noisy],
-                    "corners_undist_px": [[float(a), float(b)] for a, b in noisy],
-                    "size_m": tag_map.tags[tag_id].size,
-                }
-            )
-        yield (
-            keys.detections(vehicle),
-            msg(
-                "tagvio.Detections/1",
-                stamp,
-                "detector",
-                camera=cam.name,
-                family=tag_map.family,
-                tags=det_tags,
-                detector_ms=float(rng.uniform(2.0, 4.0)),
-            ),
-            stamp + 8_000_000,
-        )
-        cands = [
-            {"id": d["id"], "p": list(p + rng.normal(0, 0.01, 3)), "q": list(q), "inlier": True, "reason": ""}
-            for d in det_tags
-        ]
-        if cands:
-            cands[-1]["p"] = list(p + np.array([0.25, -0.18, 0.12]))
-            cands[-1]["inlier"] = False
-            cands[-1]["reason"] = "iqr: outside fence"
-        p_vo = p + rng.normal(0, 0.008, 3)
-        cov = np.diag([1e-4, 1.5e-4, 4e-4, 1e-5, 1e-5, 1e-5]).reshape(-1)
-        n_used = sum(c["inlier"] for c in cands)
-        yield (
-            keys.vo(vehicle, estimator),
-            msg(
-                "tagvio.VisionPose/1",
-                stamp,
-                "estimator",
-                estimator="iqr+fir",
-                valid=bool(n_used),
-                p=list(p_vo),
-                q=list(q),
-                cov=[float(c) for c in cov],
-                quality=80 if n_used else -1,
-                n_used=int(n_used),
-                n_tags=len(cands),
-                reset_counter=0,
-                compute_ms=float(rng.uniform(0.5, 1.5)),
-                candidates=cands,
-            ),
-            stamp + 10_000_000,
-        )
-        p_ekf = p + np.array([0.01 * math.sin(t), 0.01 * math.cos(t), 0.005])
-        yield (
-            keys.ekf_odometry(vehicle),
-            msg(
-                "tagvio.Odometry/1",
-                stamp + 12_000_000,
-                "px4bridge",
-                frame="local_frd",
-                p=list(p_ekf),
-                q=list(q),
-                v=[math.nan] * 3,
-                time_usec=int(t_ns / 1000) + 12_000,
-            ),
-            stamp + 13_000_000,
-        )
-        T_sp = circle_pose(t + 0.3, centre, radius, period_s, alt)
-        yield (
-            keys.setpoint(vehicle),
-            msg(
-                "tagvio.Setpoint/1",
-                stamp,
-                "offboard",
-                p=list(T_sp[:3, 3]),
-                v=[0.0, 0.0, 0.0],
-                a=[0.0, 0.0, 0.0],
-                yaw=0.0,
-                yaw_rate=0.0,
-                phase="motion",
-            ),
-            stamp + 1_000_000,
-        )
+        p, q = T_WB[:3, 3], rot_to_quat(T_WB[:3, :3])
+        v = [-radius * a * math.sin(a * t), radius * a * math.cos(a * t), 0.0]
+        truth = msg("tagvio.Truth/1", stamp, "sim", p=list(p), q=list(q), v=v, w=[0.0, 0.0, a], t_sim_ns=t_ns)
+        yield keys.truth(vehicle), truth, stamp + 200_000
 
 
 def main(argv: Sequence[str]) -> int:
