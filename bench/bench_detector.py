@@ -150,15 +150,68 @@ def _time_pair(cfg: Config, camera: CameraModel, frames: list[np.ndarray], reps:
     }
 
 
+def _free_endpoint() -> str:
+    """A Zenoh TCP endpoint on a free loopback port."""
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{int(sk.getsockname()[1])}"
+
+
+def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
+    """Terminate the processes, last started first (kill after 5 s)."""
+    for p in reversed(procs):
+        p.terminate()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            p.wait(timeout=5)
+        if p.poll() is None:
+            p.kill()
+
+
+def _round_trips(bus: Any, frames: list[np.ndarray], n: int) -> list[float]:
+    """Publish frames one at a time and time each until its Detections arrive, ms (5 warm-up)."""
+    from services.camera.core import FrameEncoder
+    from tagvio import keys
+
+    got: dict[int, float] = {}
+    cv = threading.Condition()
+
+    def on_det(msg: dict[str, Any], _k: str) -> None:
+        with cv:
+            got[msg["stamp_ns"]] = time.perf_counter()
+            cv.notify_all()
+
+    bus.subscribe(keys.detections("uav0"), on_det, expect="tagvio.Detections/1")
+    pub = bus.publisher(keys.image("uav0", "down"), heavy=True)
+    enc = FrameEncoder("down")
+    rtt: list[float] = []
+    stamp = 1_700_000_000_000_000_000
+    deadline = time.monotonic() + 30.0
+    warm = 0
+    while len(rtt) < n and time.monotonic() < deadline + n:
+        img = frames[(len(rtt) + warm) % len(frames)]
+        stamp += 1
+        msg = enc.encode(img, stamp_ns=stamp, seq=pub.next_seq(), source="bench-camera")
+        t0 = time.perf_counter()
+        pub.put(msg)
+        with cv:
+            cv.wait_for(lambda s=stamp: s in got, timeout=2.0)
+        if stamp in got:
+            if warm < 5:
+                warm += 1
+            else:
+                rtt.append((got[stamp] - t0) * 1e3)
+        elif time.monotonic() > deadline:
+            break
+    return rtt
+
+
 def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -> dict[str, Any]:
     """Frame -> router -> detector process -> Detections -> here, one frame in flight at a time."""
+    from services.camera.core import camera_info_message
     from tagvio import keys, wire
     from tagvio.bus import Bus
 
-    with socket.socket() as sk:
-        sk.bind(("127.0.0.1", 0))
-        port = int(sk.getsockname()[1])
-    ep = f"tcp/127.0.0.1:{port}"
+    ep = _free_endpoint()
     env = {**os.environ, "TAGVIO_ZENOH_CONNECT": ep, "PYTHONUNBUFFERED": "1", "TAGVIO_LOG": "WARNING"}
     py = [sys.executable, "-m", "apps.cli", "run"]
     router = subprocess.Popen([*py, "router", "--listen", ep], env=env, cwd=REPO, stderr=subprocess.DEVNULL)
@@ -174,46 +227,12 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
             stderr=subprocess.DEVNULL,
         )
         procs.append(svc)
-        info = wire.header("tagvio.CameraInfo/1", stamp_ns=1, seq=1, source="bench")
-        info.update(camera.to_message_fields())
-        info["camera"] = "down"
-        info_bytes = wire.encode(info)
-        got: dict[int, float] = {}
-        cv = threading.Condition()
+        info_bytes = wire.encode(camera_info_message(camera, name="down", stamp_ns=1, seq=1, source="bench"))
         health: list[dict[str, Any]] = []
-
-        def on_det(msg: dict[str, Any], _k: str) -> None:
-            with cv:
-                got[msg["stamp_ns"]] = time.perf_counter()
-                cv.notify_all()
-
         with Bus("bench-camera") as bus:
             bus.serve(keys.camera_info("uav0", "down"), lambda: info_bytes)
-            bus.subscribe(keys.detections("uav0"), on_det, expect="tagvio.Detections/1")
             bus.subscribe(keys.health("uav0", "detector"), lambda m, _k: health.append(m))
-            pub = bus.publisher(keys.image("uav0", "down"), heavy=True)
-            rtt = []
-            stamp = 1_700_000_000_000_000_000
-            deadline = time.monotonic() + 30.0
-            warm = 0
-            while len(rtt) < n and time.monotonic() < deadline + n:
-                img = frames[(len(rtt) + warm) % len(frames)]
-                stamp += 1
-                seq = pub.next_seq()
-                msg = wire.header("tagvio.Frame/1", stamp_ns=stamp, seq=seq, source="bench-camera")
-                msg.update(camera="down", width=img.shape[1], height=img.shape[0], encoding="mono8")
-                msg["data"] = img.tobytes()
-                t0 = time.perf_counter()
-                pub.put(msg)
-                with cv:
-                    cv.wait_for(lambda s=stamp: s in got, timeout=2.0)
-                if stamp in got:
-                    if warm < 5:
-                        warm += 1
-                    else:
-                        rtt.append((got[stamp] - t0) * 1e3)
-                elif time.monotonic() > deadline:
-                    break
+            rtt = _round_trips(bus, frames, n)
             time.sleep(1.2)
         proc = [h["latency_ms"]["process"]["p50"] for h in health if "process" in h["latency_ms"]]
         det = [h["latency_ms"]["detect"]["p50"] for h in health if "detect" in h["latency_ms"]]
@@ -229,19 +248,14 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
             os.environ.pop("TAGVIO_ZENOH_CONNECT", None)
         else:
             os.environ["TAGVIO_ZENOH_CONNECT"] = old
-        for p in reversed(procs):
-            p.terminate()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=5)
-            if p.poll() is None:
-                p.kill()
+        _stop(procs)
 
 
 DIST_BINS = (0.0, 0.75, 1.5, 2.5, 4.0)
 
 
-def pose_accuracy(n_frames: int, seed: int = 3) -> dict[str, Any]:
-    """Per-tag best-pose error vs truth on rendered frames, by size class and distance bin."""
+def _pose_rows(n_frames: int, seed: int) -> list[dict[str, Any]]:
+    """Per detected tag with poses: size class, distance, best-pose errors, flip, ambiguity."""
     tag_map = load_map(MAP)
     camera = load_camera(CAM720)
     r = Renderer(tag_map, camera, Effects(noise_sigma=2.0), seed=seed)
@@ -273,6 +287,11 @@ def pose_accuracy(n_frames: int, seed: int = 3) -> dict[str, Any]:
                 )
     finally:
         core.close()
+    return rows
+
+
+def _by_class_distance(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Error percentiles per size class and distance bin (flipped poses counted, not pooled)."""
     table = []
     for cls in ("XL", "L", "M", "S"):
         for lo, hi in itertools.pairwise(DIST_BINS):
@@ -296,8 +315,11 @@ def pose_accuracy(n_frames: int, seed: int = 3) -> dict[str, Any]:
                     "rot_deg_p90": float(np.percentile(re_, 90)),
                 }
             )
-    right = np.array([x["ratio"] for x in rows if not x["flipped"]])
-    flip = np.array([x["ratio"] for x in rows if x["flipped"]])
+    return table
+
+
+def _separation(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """How well max(err, floor) ratios separate right poses from flips, per floor and threshold."""
     flipped = np.array([x["flipped"] for x in rows], dtype=bool)
     eb = np.array([x["err_best_px"] for x in rows])
     ea = np.array([x["err_alt_px"] for x in rows])
@@ -319,6 +341,14 @@ def pose_accuracy(n_frames: int, seed: int = 3) -> dict[str, Any]:
                     else np.nan,
                 }
             )
+    return sep
+
+
+def pose_accuracy(n_frames: int, seed: int = 3) -> dict[str, Any]:
+    """Per-tag best-pose error vs truth on rendered frames, by size class and distance bin."""
+    rows = _pose_rows(n_frames, seed)
+    right = np.array([x["ratio"] for x in rows if not x["flipped"]])
+    flip = np.array([x["ratio"] for x in rows if x["flipped"]])
     return {
         "frames": n_frames,
         "tags": len(rows),
@@ -326,8 +356,8 @@ def pose_accuracy(n_frames: int, seed: int = 3) -> dict[str, Any]:
         "ratio_right_p50": float(np.median(right)) if right.size else float("nan"),
         "ratio_flipped_p50": float(np.median(flip)) if flip.size else float("nan"),
         "ratio_flipped_min": float(flip.min()) if flip.size else float("nan"),
-        "by_class_distance": table,
-        "separation": sep,
+        "by_class_distance": _by_class_distance(rows),
+        "separation": _separation(rows),
     }
 
 
