@@ -110,19 +110,11 @@ def lookup_figures(tag_map: Any, n_ids: int, reps: int) -> dict[str, float]:
     }
 
 
-def view_figures(tag_map: Any, n_frames: int, n_tags: int) -> dict[str, Any]:
-    """The detector-to-VisionPose path with ``n_tags`` in view (stage medians, microseconds)."""
-    from services.detector.config import Config
-    from services.detector.core import DetectorCore, RawDetections
-    from services.estimator.factory import make_estimator
+def _view_frames(tag_map: Any, cam: Any, T_BC: Any, n_frames: int, n_tags: int) -> list[Any]:
+    """Up to ``n_frames`` synthetic frames over the map with exactly ``n_tags`` tags in view."""
     from services.estimator.synth import make_frame
-    from tagvio import wire
-    from tagvio.camera_model import load_camera
     from tagvio.geometry import transform
-    from tagvio.vehicle import load_vehicle
 
-    cam = load_camera(REPO / "configs" / "cameras" / "qr01-picam.yaml")
-    T_BC = load_vehicle("qr01").T_BC
     rng = np.random.default_rng(7)
     frames = []
     tries = 0
@@ -142,6 +134,66 @@ def view_figures(tag_map: Any, n_frames: int, n_tags: int) -> dict[str, Any]:
         )
         if len(f.det["tags"]) == n_tags:
             frames.append(f)
+    return frames
+
+
+def _raw_detections(tags: list[dict[str, Any]]) -> Any:
+    """The library's RawDetections that would have given these Detections tags."""
+    from services.detector.core import RawDetections
+
+    corners = np.array([tg["corners_px"] for tg in tags], dtype=np.float64)
+    return RawDetections(
+        np.array([tg["id"] for tg in tags], dtype=np.int64),
+        np.zeros(len(tags), dtype=np.int64),
+        np.full(len(tags), 80.0),
+        corners.mean(axis=1),
+        corners,
+    )
+
+
+def _time_frame(
+    core: Any, ests: dict[str, Any], f: Any, cam: Any, t: dict[str, list[float]]
+) -> tuple[int, int]:
+    """Time each stage of one frame into ``t``: (Detections bytes, 1 if multitag gave a pose)."""
+    from tagvio import wire
+
+    raw = _raw_detections(f.det["tags"])
+    t0 = _clock()
+    det = core.assemble(raw, width=cam.width, height=cam.height, stamp_ns=f.det["stamp_ns"])
+    t1 = _clock()
+    data = wire.encode(det)
+    t2 = _clock()
+    msg = wire.decode(data, "tagvio.Detections/1")
+    t3 = _clock()
+    t["assemble"].append(t1 - t0)
+    t["det_encode"].append(t2 - t1)
+    t["det_decode"].append(t3 - t2)
+    valid = 0
+    for m, est in ests.items():
+        t4 = _clock()
+        out = est.update(msg, None)
+        t5 = _clock()
+        t[f"estimate:{m}"].append(t5 - t4)
+        if m == "multitag":
+            out["seq"], out["source"] = 1, "bench"
+            t6 = _clock()
+            wire.encode(out)
+            t["vo_encode"].append(_clock() - t6)
+            valid = int(out["valid"])
+    return len(data), valid
+
+
+def view_figures(tag_map: Any, n_frames: int, n_tags: int) -> dict[str, Any]:
+    """The detector-to-VisionPose path with ``n_tags`` in view (stage medians, microseconds)."""
+    from services.detector.config import Config
+    from services.detector.core import DetectorCore
+    from services.estimator.factory import make_estimator
+    from tagvio.camera_model import load_camera
+    from tagvio.vehicle import load_vehicle
+
+    cam = load_camera(REPO / "configs" / "cameras" / "qr01-picam.yaml")
+    T_BC = load_vehicle("qr01").T_BC
+    frames = _view_frames(tag_map, cam, T_BC, n_frames, n_tags)
     if not frames:
         return {"tags": n_tags, "frames": 0}
     # the core's library detector is never called here; a small family keeps its set-up cheap
@@ -150,39 +202,12 @@ def view_figures(tag_map: Any, n_frames: int, n_tags: int) -> dict[str, Any]:
     t: dict[str, list[float]] = {k: [] for k in ("assemble", "det_encode", "det_decode", "vo_encode")}
     t.update({f"estimate:{m}": [] for m in ests})
     n_out = 0
+    n_bytes = 0
     try:
         for _rep in range(3):
             for f in frames:
-                tags = f.det["tags"]
-                corners = np.array([tg["corners_px"] for tg in tags], dtype=np.float64)
-                raw = RawDetections(
-                    np.array([tg["id"] for tg in tags], dtype=np.int64),
-                    np.zeros(len(tags), dtype=np.int64),
-                    np.full(len(tags), 80.0),
-                    corners.mean(axis=1),
-                    corners,
-                )
-                t0 = _clock()
-                det = core.assemble(raw, width=cam.width, height=cam.height, stamp_ns=f.det["stamp_ns"])
-                t1 = _clock()
-                data = wire.encode(det)
-                t2 = _clock()
-                msg = wire.decode(data, "tagvio.Detections/1")
-                t3 = _clock()
-                t["assemble"].append(t1 - t0)
-                t["det_encode"].append(t2 - t1)
-                t["det_decode"].append(t3 - t2)
-                for m, est in ests.items():
-                    t4 = _clock()
-                    out = est.update(msg, None)
-                    t5 = _clock()
-                    t[f"estimate:{m}"].append(t5 - t4)
-                    if m == "multitag":
-                        out["seq"], out["source"] = 1, "bench"
-                        t6 = _clock()
-                        wire.encode(out)
-                        t["vo_encode"].append(_clock() - t6)
-                        n_out += int(out["valid"])
+                n_bytes, valid = _time_frame(core, ests, f, cam, t)
+                n_out += valid
     finally:
         core.close()
     med = {k: float(np.median(v) * 1e6) for k, v in t.items()}
@@ -193,7 +218,7 @@ def view_figures(tag_map: Any, n_frames: int, n_tags: int) -> dict[str, Any]:
         "tags": n_tags,
         "frames": len(frames),
         "valid_pose_frac": n_out / (3 * len(frames)),
-        "detections_bytes": len(data),
+        "detections_bytes": n_bytes,
         "us_p50": med,
         "path_us_p50": path,
     }
