@@ -314,5 +314,11 @@ def test_kills_mid_flight(tmp_path: Path) -> None:
     for f in faults:
         assert f["restarted"] and f["first_output_s"] is not None, f
         assert f["failsafes"] == [], f
-        assert f["ekf_err_max_m"] < 0.10, f
+        # the EKF dead-reckons while vision is gone: from the error it had before the fault
+        # (same span length), it may grow as a t^2 / 2 for an accelerometer bias a (0.08 m/s^2
+        # allowed); the outage is measured (kill -> restart -> first output), so a busy machine
+        # that restarts a service slowly, or flies worse already, gets the bound it earns
+        outage_s = (f["restart_ns"] - f["kill_ns"]) / 1e9 + f["first_output_s"]
+        bound = max(0.03, f["ekf_err_max_before_m"]) + 0.04 * outage_s**2
+        assert f["ekf_err_max_m"] < bound, (outage_s, bound, f)
     assert faults[0]["vo_gap_s"] > 0.5  # the detector was down: no pose for the outage
