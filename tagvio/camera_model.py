@@ -234,13 +234,14 @@ def load_camera(path: str | Path) -> CameraModel:
 
 
 def camera_info_doc(camera: CameraModel) -> dict[str, Any]:
-    """The ROS camera_info mapping of a camera, keys in the order ROS camera_calibration writes.
+    """The ROS camera_info YAML mapping of a camera (what :func:`load_camera` reads back).
 
-    Rectification is the identity and the projection matrix is [K | 0] (a monocular camera
-    whose rectified image keeps K); :func:`parse_camera` reads it back to an equal model.
+    ``projection_matrix`` is K with a zero fourth column and ``rectification_matrix`` the
+    identity: a monocular camera, as ROS ``camera_calibration`` writes it.
     """
     K = [float(x) for x in camera.K.reshape(-1)]
     D = [float(x) for x in camera.D.reshape(-1)]
+    P = [K[0], K[1], K[2], 0.0, K[3], K[4], K[5], 0.0, K[6], K[7], K[8], 0.0]
     return {
         "image_width": int(camera.width),
         "image_height": int(camera.height),
@@ -249,16 +250,12 @@ def camera_info_doc(camera: CameraModel) -> dict[str, Any]:
         "distortion_model": str(camera.model),
         "distortion_coefficients": {"rows": 1, "cols": len(D), "data": D},
         "rectification_matrix": {"rows": 3, "cols": 3, "data": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]},
-        "projection_matrix": {"rows": 3, "cols": 4, "data": [*K[0:3], 0.0, *K[3:6], 0.0, *K[6:9], 0.0]},
+        "projection_matrix": {"rows": 3, "cols": 4, "data": P},
     }
 
 
-def write_camera_info(camera: CameraModel, path: str | Path, *, comment: str = "") -> Path:
-    """Write ``camera`` as a ROS camera_info YAML (what the camera service and the tools read).
-
-    ``comment``: a first line saying where the file comes from (written as ``# comment``).
-    Returns the path.
-    """
+def save_camera(camera: CameraModel, path: str | Path, comment: str = "") -> Path:
+    """Write the camera as a ROS camera_info YAML (a ``# comment`` line first when given)."""
     p = Path(path)
     head = f"# {comment}\n" if comment else ""
     p.write_text(head + yaml.safe_dump(camera_info_doc(camera), sort_keys=False))

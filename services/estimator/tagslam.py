@@ -32,7 +32,7 @@ import numpy as np
 import yaml
 from numpy.typing import NDArray
 
-from tagvio.camera_model import CameraModel, write_camera_info
+from tagvio.camera_model import CameraModel, save_camera
 from tagvio.errors import CameraError, MapError
 from tagvio.geometry import pq_from_transform, transform, transform_from_pq
 from tagvio.tagmap import Tag, TagMap, build_map, save_map
@@ -168,7 +168,7 @@ def import_folder(folder: Path, out: Path) -> dict[str, Path]:
         )
     }
     save_map(load_map(folder), paths["map"])
-    write_camera_info(load_camera(folder), paths["camera"])
+    save_camera(load_camera(folder), paths["camera"])
     with paths["detections"].open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["stamp_ns", "tag_id", "c0x", "c0y", "c1x", "c1y", "c2x", "c2y", "c3x", "c3y"])

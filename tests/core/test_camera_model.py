@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from tagvio.camera_model import CameraModel, camera_info_doc, load_camera, write_camera_info
+from tagvio.camera_model import CameraModel, camera_info_doc, load_camera, save_camera
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -17,7 +17,7 @@ def test_written_file_equals_a_ros_camera_calibration_file(tmp_path: Path) -> No
     """configs/cameras/qr01-picam.yaml is laid out as ROS camera_calibration writes (all eight keys,
     in its order). Loaded and written again: the same mapping, key for key and in the same order."""
     ros = REPO / "configs" / "cameras" / "qr01-picam.yaml"
-    out = write_camera_info(load_camera(ros), tmp_path / "cam.yaml", comment="copy of qr01-picam")
+    out = save_camera(load_camera(ros), tmp_path / "cam.yaml", "copy of qr01-picam")
     assert out.read_text().startswith("# copy of qr01-picam\n")
     want, got = yaml.safe_load(ros.read_text()), yaml.safe_load(out.read_text())
     assert list(got) == list(want)
@@ -30,7 +30,7 @@ def test_written_file_equals_a_ros_camera_calibration_file(tmp_path: Path) -> No
 )
 def test_round_trip_both_models(tmp_path: Path, model: str, dist: list[float]) -> None:
     cam = CameraModel.simple(640, 400, 512.5, 510.25, 321.0, 198.5, dist, model=model, name="down")  # type: ignore[arg-type]
-    back = load_camera(write_camera_info(cam, tmp_path / "c.yaml"))
+    back = load_camera(save_camera(cam, tmp_path / "c.yaml"))
     assert (back.width, back.height, back.model, back.name) == (640, 400, model, "down")
     assert np.array_equal(back.K, cam.K) and np.array_equal(back.D, cam.D)
     doc = camera_info_doc(cam)
