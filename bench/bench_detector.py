@@ -454,9 +454,6 @@ def table(res: dict[str, Any]) -> list[str]:
 
 
 if __name__ == "__main__":
-    import json
+    from bench import script_main
 
-    r = run(quick="--quick" in sys.argv)
-    print("\n".join(table(r)))
-    if "--json" in sys.argv:
-        print(json.dumps(r, indent=1))
+    script_main(run, table)

@@ -287,10 +287,6 @@ def table(r: dict[str, Any]) -> list[str]:
 
 
 if __name__ == "__main__":
-    import json
-    import sys
+    from bench import script_main
 
-    res = run(quick="--quick" in sys.argv)
-    print("\n".join(table(res)))
-    if "--json" in sys.argv:
-        print(json.dumps(res, indent=1))
+    script_main(run, table)
