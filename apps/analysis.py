@@ -597,30 +597,13 @@ def write_outputs(
 
 
 def load_recording(path: str | Path) -> dict[str, list[tuple[int, dict[str, Any]]]]:
-    """``{key: [(log_time_ns, message)]}`` of an MCAP recording (torn tails tolerated)."""
-    import msgpack
-    from mcap.exceptions import McapError
-    from mcap.reader import NonSeekingReader
+    """``{key: [(log_time_ns, message)]}`` of an MCAP recording, frames left out (torn tails tolerated).
 
-    out: dict[str, list[tuple[int, dict[str, Any]]]] = {}
-    with open(path, "rb") as f:
-        it = NonSeekingReader(f).iter_messages(log_time_order=False)
-        while True:
-            try:
-                schema, channel, message = next(it)
-            except StopIteration:
-                break
-            except (McapError, EOFError, ValueError, OSError):
-                break
-            if schema is None or channel.message_encoding != "msgpack" or channel.topic.endswith("/image"):
-                continue
-            try:
-                msg = msgpack.unpackb(message.data, raw=False)
-            except (ValueError, msgpack.UnpackException):
-                continue
-            if isinstance(msg, dict):
-                out.setdefault(channel.topic, []).append((message.log_time, msg))
-    return out
+    The recorder's own reader (services.recorder.mcapio.load_messages), minus ``*/image``.
+    """
+    from services.recorder.mcapio import load_messages
+
+    return load_messages(path, lambda key: not key.endswith("/image"))
 
 
 def report_from_recording(
