@@ -22,8 +22,6 @@ from numpy.typing import NDArray
 from tagvio.geometry import (
     HAMILTON,
     QUAT_CONJUGATE_SIGNS,
-    invert,
-    pq_from_transform,
     rot_to_quat,
     rot_to_quat_batch,
     unit_quat_to_rot_batch,
@@ -34,7 +32,6 @@ from tagvio.wire import header
 F64 = NDArray[np.float64]
 VP = "tagvio.VisionPose/1"
 
-_NAN4 = [[0.0, 0.0]] * 4
 _SEED_SIZES = np.array([size for _, _, size in reversed(SEED_CLASSES)])  # S, M, L, XL
 
 
@@ -169,9 +166,6 @@ def markley_mean(Q: F64, w: F64) -> F64:
     q = V[0] if ok else np.linalg.eigh(A)[1][:, -1]  # (cv2 fails only on non-finite input)
     q = q / np.linalg.norm(q)
     return -q if q[0] < 0 else q
-
-
-_NONE = ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], float("inf"))
 
 
 _EMPTY_POSE = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, float("inf")]  # p, q, reproj_err_px
@@ -325,11 +319,6 @@ class Candidate:
         }
 
 
-def body_pose(T_WA: F64, T_CA: F64, T_CB: F64) -> F64:
-    """T_WB = T_WA · inv(T_CA) · T_CB."""
-    return T_WA @ invert(T_CA) @ T_CB
-
-
 def candidates_of(obs: ObsSet) -> list[Candidate]:
     """One Candidate (inlier, no reason yet) per observation with a pose."""
     p, q = obs.body_pq()
@@ -403,13 +392,3 @@ class Estimator(Protocol):
     def reset(self) -> None:
         """Forget all temporal state."""
         ...
-
-
-def pose_of(msg: dict[str, Any]) -> tuple[F64, F64]:
-    """(p, q) of a VisionPose or Odometry dict."""
-    return np.asarray(msg["p"], dtype=np.float64), np.asarray(msg["q"], dtype=np.float64)
-
-
-def T_pq(T: F64) -> tuple[F64, F64]:
-    """(p, q) of a transform (alias kept short for the methods)."""
-    return pq_from_transform(T)

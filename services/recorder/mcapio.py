@@ -17,7 +17,7 @@ stops at the torn tail.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Literal
@@ -229,11 +229,3 @@ def load_messages(
             continue
         out.setdefault(rec.key, []).append((rec.log_time_ns, msg))
     return out
-
-
-def recording_keys(records: Iterable[Record]) -> list[str]:
-    """The distinct keys of some records, in first-seen order."""
-    seen: dict[str, None] = {}
-    for r in records:
-        seen.setdefault(r.key, None)
-    return list(seen)

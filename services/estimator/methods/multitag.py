@@ -333,14 +333,6 @@ def normal_matrix(proj: Projector, Xc: F64, W: F64 | None = None) -> F64:
     return np.dot(Jf, Jf.T)
 
 
-def _orthonormal(R: F64) -> F64:
-    U, _, Vt = np.linalg.svd(R)
-    Rn = U @ Vt
-    if np.linalg.det(Rn) < 0:
-        Rn = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
-    return Rn
-
-
 class ConstantVelocity:
     """Per-axis constant-velocity Kalman filter on position (white-acceleration model)."""
 
