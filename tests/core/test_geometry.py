@@ -256,16 +256,24 @@ def test_quat_to_rot_batch_matches_scipy_and_the_scalar_form() -> None:
 
 
 def test_rot_to_quat_batch_matches_scipy_including_half_turns() -> None:
-    """Random rotations plus rotations by pi - 1e-9 .. pi about random axes (the x/y/z branches)."""
+    """Random rotations plus rotations by pi - 1e-9 and pi about random axes (the x/y/z branches)."""
     rng = np.random.default_rng(2)
     axes = rng.normal(size=(50, 3))
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     rot = scipy_rotation()
-    rots = rot.concatenate([rot.random(200, random_state=3), rot.from_rotvec(axes * (np.pi - 1e-9))])
+    rots = rot.concatenate(
+        [
+            rot.random(200, random_state=3),
+            rot.from_rotvec(axes * (np.pi - 1e-9)),
+            rot.from_rotvec(axes * np.pi),
+        ]
+    )
     q = g.rot_to_quat_batch(rots.as_matrix())
     assert np.all(q[:, 0] >= 0.0)
     ref = rots.as_quat(scalar_first=True)
     assert np.all(np.minimum(np.abs(q - ref).max(axis=1), np.abs(q + ref).max(axis=1)) < 1e-9)
+    scalar = np.array([g.rot_to_quat(R) for R in rots.as_matrix()])  # the scalar form agrees
+    assert np.all(np.minimum(np.abs(q - scalar).max(axis=1), np.abs(q + scalar).max(axis=1)) < 1e-9)
 
 
 def test_quat_multiply_batch_and_hamilton_tensor_compose_like_scipy() -> None:

@@ -20,7 +20,7 @@ from services.detector.synthetic import PlacedTag, distort, render
 from tagvio import wire
 from tagvio.camera_model import CameraModel
 from tagvio.errors import ConfigError
-from tagvio.geometry import quat_to_rot, rot_to_quat, rot_to_quat_batch, rotation_angle, transform
+from tagvio.geometry import quat_to_rot, rotation_angle, transform
 from tagvio.tagmap import Tag, build_map, tag_corners_local
 from tagvio.tagpose import ippe_square
 
@@ -90,19 +90,6 @@ def test_corner_order_is_the_one_ippe_square_requires() -> None:
     _, rvs, _tvs, _ = cv2.solvePnPGeneric(obj, img, K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
     errs = [rotation_angle(cv2.Rodrigues(r)[0], T[:3, :3]) for r in rvs]
     assert min(errs) < 1e-8
-
-
-def test_rot_to_quat_batch_matches_geometry() -> None:
-    """Vectorised Shepperd vs tagvio.geometry.rot_to_quat, including rotations near 180 deg."""
-    rng = np.random.default_rng(2)
-    Rs = [_rot(*rng.normal(size=3)) for _ in range(100)]
-    for axis in np.eye(3):
-        Rs.append(_rot(*(axis * (np.pi - 1e-7))))
-        Rs.append(_rot(*((axis + 0.01) / np.linalg.norm(axis + 0.01) * np.pi)))
-    Q = rot_to_quat_batch(np.array(Rs))
-    for R, q in zip(Rs, Q, strict=True):
-        ref = rot_to_quat(R)
-        assert np.allclose(q, ref, atol=1e-12) or (abs(ref[0]) < 1e-6 and np.allclose(q, -ref, atol=1e-9))
 
 
 def _one_tag(T_CA: np.ndarray, size: float, tag_id: int = 7) -> np.ndarray:

@@ -23,6 +23,7 @@ from pymavlink import mavutil
 
 from tagvio import keys
 from tagvio.bus import Bus
+from tagvio.geometry import quat_angle
 
 
 @dataclass
@@ -149,7 +150,7 @@ def test_mavsdk_sees_px4_and_reads_position_and_attitude(live_sim: LiveSim) -> N
         mode, landed = telemetry.flight_mode().name, telemetry.landed_state().name
         print(f"MAVSDK: position {p}, q {q}, mode {mode}, landed {landed}; truth {truth['p']}")
         assert np.linalg.norm(p - np.array(truth["p"])) < 0.03
-        angle = 2 * math.degrees(math.acos(min(1.0, abs(float(q @ np.array(truth["q"]))))))
+        angle = math.degrees(quat_angle(q, truth["q"]))
         assert angle < 1.0
         assert mode == "HOLD" and landed == "ON_GROUND"
 
