@@ -43,6 +43,7 @@ __all__ = [
     "exp_so3_batch",
     "invert",
     "is_rotation",
+    "markley_mean",
     "pq_from_transform",
     "quat_angle",
     "quat_angle_batch",
@@ -443,12 +444,29 @@ def weighted_mean_position(p: ArrayLike, w: ArrayLike | None = None) -> F64:
     return (wa[:, None] * pa).sum(axis=0) / wa.sum()
 
 
-def weighted_mean_quaternion(q: ArrayLike, w: ArrayLike | None = None) -> F64:
-    """Markley's weighted quaternion mean of N x 4 [w, x, y, z] quaternions, sign-safe.
+def markley_mean(Q: F64, w: F64) -> F64:
+    """Markley's weighted mean of unit quaternions Q (N, 4) with weights w (N,) >= 0, unchecked.
 
     The eigenvector of the largest eigenvalue of sum(w_i q_i q_i^T) (Markley, Cheng,
-    Crassidis, Oshman, "Averaging Quaternions", JGCD 2007); q_i and -q_i contribute the
-    same outer product, so input signs do not matter. Returned with w >= 0.
+    Crassidis, Oshman, "Averaging Quaternions", JGCD 2007; thesis eq. 16); q_i and -q_i
+    contribute the same outer product, so input signs do not matter. Returned with w >= 0.
+    One 4x4 symmetric eigen-decomposition by cv2.eigen (faster than numpy's on this size;
+    the estimators call it per frame); :func:`weighted_mean_quaternion` checks its input.
+    """
+    import cv2  # here, not at the top: see exp_so3
+
+    A = np.dot((Q * w[:, None]).T, Q)
+    ok, _, V = cv2.eigen(A)  # symmetric: eigenvalues descending, eigenvectors as rows
+    q = V[0] if ok else np.linalg.eigh(A)[1][:, -1]  # (cv2 fails only on non-finite input)
+    q = q / np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def weighted_mean_quaternion(q: ArrayLike, w: ArrayLike | None = None) -> F64:
+    """:func:`markley_mean` of N x 4 [w, x, y, z] quaternions (any norm, any sign), checked.
+
+    Raises ValueError for an empty or malformed set, zero or non-finite quaternions, or
+    weights that are negative, non-finite or all zero.
     """
     qa = np.array(q, dtype=np.float64, ndmin=2)
     if qa.ndim != 2 or qa.shape[1] != 4 or len(qa) == 0:
@@ -457,9 +475,7 @@ def weighted_mean_quaternion(q: ArrayLike, w: ArrayLike | None = None) -> F64:
     norms = np.linalg.norm(qa, axis=1)
     if not np.all(np.isfinite(norms)) or np.any(norms < 1e-12):
         raise ValueError("quaternions must be finite and non-zero")
-    qa = qa / norms[:, None]
-    _, vecs = np.linalg.eigh((qa * wa[:, None]).T @ qa)  # eigenvalues ascending
-    return quat_canonical(vecs[:, -1])
+    return markley_mean(qa / norms[:, None], wa)
 
 
 def rot_to_quat_batch(R: F64) -> F64:

@@ -15,7 +15,6 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -153,19 +152,6 @@ class MapCache:
         if self._q_CB is None or self._q_CB[0] != key:
             self._q_CB = (key, rot_to_quat(T_CB[:3, :3]))
         return self._q_CB[1]
-
-
-def markley_mean(Q: F64, w: F64) -> F64:
-    """Markley's weighted quaternion mean (thesis eq. 16): top eigenvector of sum w q q^T, w >= 0.
-
-    Same result as tagvio.geometry.weighted_mean_quaternion (a test checks it), with one
-    symmetric 4x4 eigen-decomposition instead of scipy's Rotation machinery.
-    """
-    A = np.dot((Q * w[:, None]).T, Q)
-    ok, _, V = cv2.eigen(A)  # symmetric: eigenvalues descending, eigenvectors as rows
-    q = V[0] if ok else np.linalg.eigh(A)[1][:, -1]  # (cv2 fails only on non-finite input)
-    q = q / np.linalg.norm(q)
-    return -q if q[0] < 0 else q
 
 
 _EMPTY_POSE = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, float("inf")]  # p, q, reproj_err_px

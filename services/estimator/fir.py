@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from services.estimator.core import Estimator, markley_mean
-from tagvio.geometry import align_quaternion_signs, weighted_mean_position
+from services.estimator.core import Estimator
+from tagvio.geometry import align_quaternion_signs, markley_mean, weighted_mean_position
 
 F64 = NDArray[np.float64]
 

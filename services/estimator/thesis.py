@@ -27,12 +27,11 @@ from services.estimator.core import (
     MapCache,
     PoseOut,
     candidates_of,
-    markley_mean,
     observations,
     vision_pose,
 )
 from services.estimator.jumpgate import jump_gate
-from tagvio.geometry import HAMILTON, QUAT_CONJUGATE_SIGNS, invert, weighted_mean_position
+from tagvio.geometry import HAMILTON, QUAT_CONJUGATE_SIGNS, invert, markley_mean, weighted_mean_position
 from tagvio.tagmap import TagMap
 
 F64 = NDArray[np.float64]

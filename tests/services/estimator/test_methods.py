@@ -281,18 +281,3 @@ def test_seed_files_translate(tmp_path):
     )
     cv4 = load_config(Config, v4, translate=translate_seed, ignore=SEED_IGNORED)
     assert cv4.estimator == "two-size+euc+fir" and cv4.params["two_size_classes"] == 2
-
-
-def test_markley_mean_matches_the_geometry_module():
-    """The estimator's eigh-based Markley mean equals tagvio.geometry's scipy-based one."""
-    from scipy.spatial.transform import Rotation
-
-    from services.estimator.core import markley_mean
-    from tagvio.geometry import weighted_mean_quaternion
-
-    rng = np.random.default_rng(0)
-    Q = Rotation.from_rotvec(rng.normal(0, 0.3, (7, 3)) + [0, 0, 2.5]).as_quat(scalar_first=True)
-    Q[::2] *= -1.0  # mixed signs
-    w = rng.uniform(1, 64, 7)
-    a, b = markley_mean(Q, w), weighted_mean_quaternion(Q, w)
-    assert abs(float(a @ b)) == pytest.approx(1.0, abs=1e-12)
