@@ -63,7 +63,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import invert
+from tagvio.geometry import exp_so3_batch, invert
 from tagvio.raster import draw_tag, is_axis_aligned, separable_weights
 from tagvio.tagfamily import family_info, tag_bitmap
 from tagvio.tagmap import Tag, TagMap
@@ -162,13 +162,7 @@ def pose_at(T_WC: F64, t_s: float | F64, v_W: F64 | None, w_C: F64 | None) -> F6
     t = np.atleast_1d(np.asarray(t_s, dtype=np.float64))
     out = np.repeat(np.asarray(T_WC, dtype=np.float64)[None], len(t), axis=0)
     if w_C is not None and np.any(w_C):
-        w = np.asarray(w_C, dtype=np.float64)
-        theta = np.linalg.norm(w) * t
-        k = w / np.linalg.norm(w)
-        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
-        dR = np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
-        out[:, :3, :3] = out[:, :3, :3] @ dR
+        out[:, :3, :3] = out[:, :3, :3] @ exp_so3_batch(t[:, None] * np.asarray(w_C, dtype=np.float64))
     if v_W is not None and np.any(v_W):
         out[:, :3, 3] += t[:, None] * np.asarray(v_W, dtype=np.float64)[None]
     return out[0] if np.ndim(t_s) == 0 else out

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from services.estimator.detections import detections_from_corners
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import apply, invert, transform
+from tagvio.geometry import apply, exp_so3, invert, transform
 from tagvio.tagmap import TagMap
 
 F64 = NDArray[np.float64]
@@ -45,10 +45,8 @@ def random_camera_pose(
     yaw = rng.uniform(-np.pi, np.pi)
     tilt = np.radians(rng.uniform(0, tilt_deg))
     az = rng.uniform(-np.pi, np.pi)
-    from scipy.spatial.transform import Rotation
-
-    R_yaw = Rotation.from_rotvec([0, 0, yaw]).as_matrix()
-    R_tilt = Rotation.from_rotvec([tilt * np.cos(az), tilt * np.sin(az), 0]).as_matrix()
+    R_yaw = exp_so3([0.0, 0.0, yaw])
+    R_tilt = exp_so3([tilt * np.cos(az), tilt * np.sin(az), 0.0])
     return transform(R_tilt @ R_yaw, [x, y, -h])
 
 

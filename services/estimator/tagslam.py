@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 
 from tagvio.camera_model import CameraModel, save_camera
 from tagvio.errors import CameraError, MapError
-from tagvio.geometry import pq_from_transform, transform, transform_from_pq
+from tagvio.geometry import exp_so3, pq_from_transform, transform, transform_from_pq
 from tagvio.tagmap import Tag, TagMap, build_map, save_map
 
 F64 = NDArray[np.float64]
@@ -47,12 +47,9 @@ def _T_xyzw(tx: float, ty: float, tz: float, qx: float, qy: float, qz: float, qw
 
 
 def _axis_angle_T(pose: dict[str, Any]) -> F64:
-    from scipy.spatial.transform import Rotation
-
     p = pose.get("position", {})
     r = pose.get("rotation", {})
-    R = Rotation.from_rotvec([float(r.get(k, 0.0)) for k in "xyz"]).as_matrix()
-    return transform(R, [float(p.get(k, 0.0)) for k in "xyz"])
+    return transform(exp_so3([float(r.get(k, 0.0)) for k in "xyz"]), [float(p.get(k, 0.0)) for k in "xyz"])
 
 
 def load_camera(folder: Path) -> CameraModel:
