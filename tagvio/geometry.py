@@ -15,6 +15,10 @@ The conversions are closed forms in numpy, not scipy's ``Rotation``: importing
 scipy.spatial costs ~0.3 s, paid at every service (re)start by whichever call came first
 (the map load converts every tag's quaternion), and a single scipy conversion costs tens of
 microseconds where the closed form costs a few. The tests check them against scipy.
+Two calls go to OpenCV (imported inside them, so the simulator and the bridge never load
+it): exp_so3 (cv2.Rodrigues) and markley_mean (cv2.eigen), the fastest forms for one 3-vector
+and one 4x4. Each operation has one scalar form (plain floats, for the per-step loops) and,
+where many are needed at once, one ``_batch`` form; the two agree to rounding.
 """
 
 from __future__ import annotations
@@ -81,12 +85,7 @@ def quat_canonical(q: ArrayLike) -> F64:
     Raises ValueError for a zero or non-finite quaternion. Cheap enough for the
     simulator's inner loops (plain-float norm, no array validation beyond it).
     """
-    qa = (
-        q
-        if type(q) is np.ndarray and q.shape == (4,) and q.dtype == np.float64
-        else np.asarray(q, np.float64)
-    )
-    qa = qa.reshape(4)
+    qa = np.asarray(q, dtype=np.float64).reshape(4)
     n = math.sqrt(float(qa @ qa))
     if not math.isfinite(n) or n < 1e-12:
         raise ValueError(f"not a valid quaternion: {qa.tolist()}")
@@ -183,6 +182,35 @@ def rot_to_quat(R: ArrayLike) -> F64:
         s = math.sqrt(1.0 + 2.0 * m22 - tr) * 2.0
         q = [(m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s]
     return quat_canonical(q)
+
+
+def rot_to_quat_batch(R: F64) -> F64:
+    """Quaternions [w, x, y, z] (w >= 0) of rotation matrices (..., 3, 3), Shepperd's method.
+
+    Picks, per matrix, the largest of 4w², 4x², 4y², 4z² to divide by (S. W. Shepperd,
+    "Quaternion from rotation matrix", J. Guidance and Control 1(3), 1978), so it stays
+    accurate near 180° (where the trace method loses the signs). Vectorised; agrees with
+    :func:`rot_to_quat` per matrix to rounding (a few 1e-16).
+    """
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    C = np.empty((*R.shape[:-2], 4, 4))  # row k = 4 q_k q
+    C[..., 0, 0] = 1.0 + m00 + m11 + m22
+    C[..., 1, 1] = 1.0 + m00 - m11 - m22
+    C[..., 2, 2] = 1.0 - m00 + m11 - m22
+    C[..., 3, 3] = 1.0 - m00 - m11 + m22
+    C[..., 0, 1] = C[..., 1, 0] = R[..., 2, 1] - R[..., 1, 2]
+    C[..., 0, 2] = C[..., 2, 0] = R[..., 0, 2] - R[..., 2, 0]
+    C[..., 0, 3] = C[..., 3, 0] = R[..., 1, 0] - R[..., 0, 1]
+    C[..., 1, 2] = C[..., 2, 1] = R[..., 1, 0] + R[..., 0, 1]
+    C[..., 1, 3] = C[..., 3, 1] = R[..., 0, 2] + R[..., 2, 0]
+    C[..., 2, 3] = C[..., 3, 2] = R[..., 2, 1] + R[..., 1, 2]
+    shape = R.shape[:-2]
+    Cf = C.reshape(-1, 4, 4)
+    rows = np.arange(Cf.shape[0])
+    k = np.argmax(np.diagonal(Cf, axis1=1, axis2=2), axis=1)
+    q = Cf[rows, k] * (0.5 / np.sqrt(Cf[rows, k, k]))[:, None]
+    q = q.reshape(*shape, 4)
+    return q * np.where(q[..., :1] < 0.0, -1.0, 1.0)
 
 
 def quat_multiply(a: Sequence[float] | F64, b: Sequence[float] | F64) -> F64:
@@ -476,32 +504,3 @@ def weighted_mean_quaternion(q: ArrayLike, w: ArrayLike | None = None) -> F64:
     if not np.all(np.isfinite(norms)) or np.any(norms < 1e-12):
         raise ValueError("quaternions must be finite and non-zero")
     return markley_mean(qa / norms[:, None], wa)
-
-
-def rot_to_quat_batch(R: F64) -> F64:
-    """Quaternions [w, x, y, z] (w >= 0) of rotation matrices (..., 3, 3), Shepperd's method.
-
-    Picks, per matrix, the largest of 4w², 4x², 4y², 4z² to divide by (S. W. Shepperd,
-    "Quaternion from rotation matrix", J. Guidance and Control 1(3), 1978), so it stays
-    accurate near 180° (where the trace method loses the signs). Vectorised; agrees with
-    :func:`rot_to_quat` per matrix to rounding (a few 1e-16).
-    """
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    C = np.empty((*R.shape[:-2], 4, 4))  # row k = 4 q_k q
-    C[..., 0, 0] = 1.0 + m00 + m11 + m22
-    C[..., 1, 1] = 1.0 + m00 - m11 - m22
-    C[..., 2, 2] = 1.0 - m00 + m11 - m22
-    C[..., 3, 3] = 1.0 - m00 - m11 + m22
-    C[..., 0, 1] = C[..., 1, 0] = R[..., 2, 1] - R[..., 1, 2]
-    C[..., 0, 2] = C[..., 2, 0] = R[..., 0, 2] - R[..., 2, 0]
-    C[..., 0, 3] = C[..., 3, 0] = R[..., 1, 0] - R[..., 0, 1]
-    C[..., 1, 2] = C[..., 2, 1] = R[..., 1, 0] + R[..., 0, 1]
-    C[..., 1, 3] = C[..., 3, 1] = R[..., 0, 2] + R[..., 2, 0]
-    C[..., 2, 3] = C[..., 3, 2] = R[..., 2, 1] + R[..., 1, 2]
-    shape = R.shape[:-2]
-    Cf = C.reshape(-1, 4, 4)
-    rows = np.arange(Cf.shape[0])
-    k = np.argmax(np.diagonal(Cf, axis1=1, axis2=2), axis=1)
-    q = Cf[rows, k] * (0.5 / np.sqrt(Cf[rows, k, k]))[:, None]
-    q = q.reshape(*shape, 4)
-    return q * np.where(q[..., :1] < 0.0, -1.0, 1.0)
