@@ -49,10 +49,10 @@ from gtsam.symbol_shorthand import A, K, S, X
 from numpy.typing import NDArray
 
 from services.estimator.factory import make_estimator
-from services.estimator.methods.multitag import MultiTagEstimator, Projector, skew
+from services.estimator.methods.multitag import MultiTagEstimator, Projector
 from tagvio.camera_model import CameraModel
 from tagvio.errors import MapError, TagvioError
-from tagvio.geometry import invert, quat_to_rot, transform
+from tagvio.geometry import invert, quat_to_rot, skew, transform
 from tagvio.mapsheets import Sheet, sheets_from_doc
 from tagvio.tagmap import Tag, TagMap, build_map, tag_corners_local
 
