@@ -239,8 +239,9 @@ def main(argv: Sequence[str]) -> int:
     info = write_outputs(tag_map, Path(a.out), a.width, a.height, a.dpm)
     if page is not None:
         sheets = write_pages(tag_map, Path(a.out), a.width, a.height, a.dpm, page, a.margin)
-        # laid by hand: 5 mm / 1 deg per sheet; paper on a floor lies flat (0.1 deg tilt)
-        prior = {"sigma_position_m": 0.005, "sigma_rotation_deg": 1.0, "sigma_tilt_deg": 0.1}
+        # laid by hand: 5 mm / 1 deg per sheet; paper on a floor lies flat (0.02 deg tilt; measured:
+        # tags tilted by corner biases otherwise cost the VO, configs/maps/README.md)
+        prior = {"sigma_position_m": 0.005, "sigma_rotation_deg": 1.0, "sigma_tilt_deg": 0.02}
         save_map(tag_map, Path(a.out) / "map.yaml", {"prior": prior, "sheets": [s.to_doc() for s in sheets]})
         cut = len(tag_map) - sum(len(s.tags) for s in sheets)
         print(

@@ -34,7 +34,7 @@ def test_mapgen_sheet_writes_pages_and_the_sheets_block(tmp_path):
     assert mapgen.main(["--width", "1.46", "--height", "1.46", "--out", str(tmp_path), "--sheet", "A4"]) == 0
     m, extra = load_map_doc(tmp_path / "map.yaml")
     sheets = sheets_from_doc(extra["sheets"], "map", m.ids())
-    assert extra["prior"]["sigma_tilt_deg"] == 0.1
+    assert extra["prior"]["sigma_tilt_deg"] == 0.02
     pdf = (tmp_path / "map-pages.pdf").read_bytes()
     assert (
         pdf.count(b"/Type /Page\n") + pdf.count(b"/Type /Page ") + pdf.count(b"/Type /Page/")
