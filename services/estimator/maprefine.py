@@ -533,10 +533,6 @@ def _solve(
     params.setRelativeErrorTol(1e-7)  # the cost's relative change: 1e-7 moves no tag by 1 um here
     params.setAbsoluteErrorTol(1e-9)
     params.setMaxIterations(opts.max_iterations)
-    # nested dissection: a floor map's tags form a 2-D graph whose COLAMD elimination ends in
-    # one dense clique of all co-visible tags (4.4k unknowns on the seed map); METIS keeps the
-    # separators small
-    params.setOrderingType("METIS")
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     return opt.optimize(), int(opt.iterations())
 
