@@ -1,5 +1,14 @@
 """``tagvio map refine`` on a 5-minute recording of the seed 737-tag map (goal: under a minute).
 
+NOT YET IN ``make bench`` (named so that bench/__main__.py does not find it; rename to
+bench_refine.py once it runs): on this synthetic whole-map recording the refinement does not
+converge in reasonable time. Measured 2026-12-17 (load 7-9): 300 frames written, 150 used,
+12225 observations (81 tags per frame), 731 tags, 5286 unknowns: round 1 took 322 s and
+made 0 LM iterations with an initial corner RMS of 618 px, i.e. some multitag
+initialisations on this recording are wrong (to be found) and every rejected LM step costs
+a full elimination whose last clique holds all co-visible tags (~4.4k unknowns). The real
+flight of configs/maps/README.md (269 tags, 300 frames) refines in 41 s.
+
 The recording: 6000 frames at 20 Hz (5 min) along a lawnmower path over the whole map at
 0.8-1.2 m with a slowly turning yaw, every tag fully in view projected through the
 seed camera with 0.3 px corner noise, written as our MCAP (CameraInfo + Detections, as the
