@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -32,7 +33,9 @@ from numpy.typing import NDArray
 
 from services.estimator.config import Params
 from services.estimator.core import (
+    Candidate,
     MapCache,
+    ObsSet,
     PoseOut,
     candidates_of,
     observations,
@@ -365,6 +368,46 @@ class ConstantVelocity:
         return self.x[:3].copy(), self.P[:3, :3].copy()
 
 
+def _angle(Ra: F64, Rb: F64) -> float:
+    """Angle (rad) of the rotation between rotation matrices Ra and Rb."""
+    return float(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1)))
+
+
+@dataclass
+class _Frame:
+    """One Detections message's working set inside :meth:`MultiTagEstimator.update`.
+
+    ``usable`` indexes the ObsSet rows with finite corners; X (4n, 3) / U (4n, 2) are their
+    world corners and undistorted pixels, Wt the raw-pixel metric, T_AW their map inverses.
+    """
+
+    det: dict[str, Any]
+    stamp: int
+    obs: ObsSet
+    out: PoseOut
+    by_id: dict[int, Candidate]
+    usable: NDArray[np.intp]
+    X: F64 = field(default_factory=lambda: np.zeros((0, 3)))
+    U: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    Wt: F64 | None = None
+    ids_u: list[int] = field(default_factory=list)
+    T_AW: F64 = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    prev: tuple[int, F64, F64] | None = None
+
+
+@dataclass
+class _Solution:
+    """The joint solve on the inlier tags: mask, T_CW (R, t), residuals, inlier corners."""
+
+    inl: NDArray[np.bool_]
+    R: F64
+    t: F64
+    r: F64
+    Xi: F64
+    Ui: F64
+    Wi: F64 | None
+
+
 class MultiTagEstimator:
     """Joint multi-tag pose (see the module docstring)."""
 
@@ -453,51 +496,83 @@ class MultiTagEstimator:
     def update(self, det: dict[str, Any], ekf: dict[str, Any] | None) -> dict[str, Any]:
         """One VisionPose from one Detections message (ekf is not used by this method)."""
         t0 = time.perf_counter()
-        flags: list[str] = []
-        self.last_flags = flags
+        self.last_flags = []
+        fr = self._frame(det)
+        self._estimate(fr)
+        return vision_pose(
+            fr.det,
+            self.name,
+            fr.out,
+            reset_counter=self.gate.reset_counter,
+            compute_ms=(time.perf_counter() - t0) * 1e3,
+        )
+
+    def _frame(self, det: dict[str, Any]) -> _Frame:
+        """The frame's map tags, candidates and the tags usable for the solve (corners known)."""
         stamp = int(det.get("stamp_ns", 0))
         det = self._fill_poses(det)
         obs = observations(det, self.cache, self.T_CB)
         cands = candidates_of(obs)
-        out = PoseOut(n_tags=obs.n_tags, candidates=cands)
-        by_id = {c.id: c for c in cands}
-
-        def finish(out: PoseOut) -> dict[str, Any]:
-            return vision_pose(
-                det,
-                self.name,
-                out,
-                reset_counter=self.gate.reset_counter,
-                compute_ms=(time.perf_counter() - t0) * 1e3,
-            )
-
         usable = (
             np.nonzero(np.isfinite(obs.corners_undist).all(axis=(1, 2)))[0] if len(obs) else np.zeros(0, int)
         )
-        if self.proj is None:
-            for c in cands:
-                c.inlier, c.reason = False, "multitag: no camera model yet"
-            flags.append("no_camera")
-            return finish(out)
-        if len(usable) == 0:
-            return finish(out)
-        p = self.params
-        proj = self.proj
-        n_u = len(usable)
-        if n_u == len(obs):  # the usual case: every map tag came with its corners
-            X = obs.corners_world.reshape(-1, 3)
-            U = obs.corners_undist.reshape(-1, 2)
-        else:
-            X = obs.corners_world[usable].reshape(-1, 3)
-            U = obs.corners_undist[usable].reshape(-1, 2)
-        ids_u = obs.ids[usable].tolist()
-        Wt = self._raw_metric(U)
+        return _Frame(
+            det, stamp, obs, PoseOut(n_tags=obs.n_tags, candidates=cands), {c.id: c for c in cands}, usable
+        )
 
-        # 1. hypotheses: T_CW = T_CA · inv(T_WA) for both IPPE solutions of the tags that
-        # look largest (their single-tag poses are the best determined), scored on the
-        # corners of at most max_score_tags tags spread over the list: O(N), not O(N^2)
+    def _gather(self, fr: _Frame) -> None:
+        """World points X, undistorted pixels U, the raw-pixel metric and ids of the usable tags."""
+        obs, usable = fr.obs, fr.usable
+        if len(usable) == len(obs):  # the usual case: every map tag came with its corners
+            fr.X = obs.corners_world.reshape(-1, 3)
+            fr.U = obs.corners_undist.reshape(-1, 2)
+        else:
+            fr.X = obs.corners_world[usable].reshape(-1, 3)
+            fr.U = obs.corners_undist[usable].reshape(-1, 2)
+        fr.ids_u = obs.ids[usable].tolist()
+        fr.Wt = self._raw_metric(fr.U)
+        fr.T_AW = self.cache.T_AW[obs.rows[usable]]
+
+    def _estimate(self, fr: _Frame) -> None:
+        """Steps 1-6 of the module docstring; fills ``fr.out`` (left invalid when no pose)."""
+        flags = self.last_flags
+        if self.proj is None:
+            for cand in fr.out.candidates:
+                cand.inlier, cand.reason = False, "multitag: no camera model yet"
+            flags.append("no_camera")
+            return
+        if len(fr.usable) == 0:
+            return
+        self._gather(fr)
+        fr.prev = self._fresh_prev(fr.stamp)
+        hyp = self._hypotheses(fr)
+        if len(hyp) == 0:
+            return
+        score, best, d_best = self._score(fr, hyp)
+        R, t, r, Xc_fin, ls_done = self._refine(fr, hyp[best], d_best)
+        inl, reasons, R, t, r = self._reject(fr, R, t, r, Xc_fin)
+        for i, why in reasons.items():
+            c = fr.by_id.get(fr.ids_u[i])
+            if c is not None:
+                c.inlier, c.reason = False, why
+        if not inl.any():
+            flags.append("no_consistent_tags")
+            return
+        sol = self._solve_inliers(fr, inl, R, t, r if ls_done and inl.all() else None)
+        quality_cap = self._disambiguate(fr, sol, hyp, score)
+        if quality_cap is None:
+            return
+        self._publish(fr, sol, quality_cap, bool(reasons))
+
+    def _hypotheses(self, fr: _Frame) -> F64:
+        """Step 1: the hypotheses T_CW (H, 4, 4).
+
+        T_CW = T_CA · inv(T_WA) for both IPPE solutions of the tags that look largest (their
+        single-tag poses are the best determined), plus the previous pose when it is recent.
+        """
+        obs, usable, p = fr.obs, fr.usable, self.params
+        n_u = len(usable)
         has = np.isfinite(obs.errs[usable])  # (n, 2)
-        T_AW = self.cache.T_AW[obs.rows[usable]]
         if n_u > p.max_hypothesis_tags:
             c = obs.corners_undist[usable]
             d1, d2 = c[:, 2] - c[:, 0], c[:, 3] - c[:, 1]
@@ -505,55 +580,68 @@ class MultiTagEstimator:
             src = np.sort(np.argsort(-area, kind="stable")[: p.max_hypothesis_tags])
         else:
             src = np.arange(n_u)
-        hyp = (obs.T_CA[usable[src]] @ T_AW[src][:, None]).reshape(-1, 4, 4)[has[src].reshape(-1)]
-        prev = self._fresh_prev(stamp)
+        hyp = (obs.T_CA[usable[src]] @ fr.T_AW[src][:, None]).reshape(-1, 4, 4)[has[src].reshape(-1)]
+        prev = fr.prev
         if prev is not None:
             Tp = np.eye(4)
             Tp[:3, :3], Tp[:3, 3] = prev[1], prev[2]
             hyp = np.concatenate([hyp, Tp[None]])
-        if len(hyp) == 0:
-            return finish(out)
+        return hyp
+
+    def _score(self, fr: _Frame, hyp: F64) -> tuple[F64, int, F64]:
+        """Step 1, scoring: (score per hypothesis, the best one, its squared errors on all corners).
+
+        Truncated scores min(e^2, reject_px^2) on the corners of at most max_score_tags tags
+        spread over the list: O(N), not O(N^2).
+        """
+        p, X, U, Wt = self.params, fr.X, fr.U, fr.Wt
+        n_u = len(fr.usable)
         c2 = p.reject_px**2
-
-        f2c = np.array([[proj.fx], [proj.fy]])
-        c2c = np.array([[proj.cx], [proj.cy]])
-
-        def sq_err(hyp: F64, X: F64, U: F64, W: F64 | None) -> F64:
-            """Squared reprojection errors (H, M) of each hypothesis, inf behind the camera."""
-            Xc = np.matmul(hyp[:, :3, :3], X.T) + hyp[:, :3, 3:4]  # (H, 3, M)
-            z = Xc[:, 2]
-            ok = z > 1e-9
-            all_ok = bool(ok.all())
-            zs = z if all_ok else np.where(ok, z, 1e-9)
-            P = Xc[:, :2] / zs[:, None]
-            P *= f2c
-            P += c2c - U.T
-            if W is not None:
-                du, dv = P[:, 0], P[:, 1]
-                P = np.stack([W[:, 0, 0] * du + W[:, 0, 1] * dv, W[:, 1, 0] * du + W[:, 1, 1] * dv], axis=1)
-            P *= P
-            d = P[:, 0] + P[:, 1]
-            return d if all_ok else np.where(ok, d, np.inf)
-
-        # truncated scores min(e^2, reject_px^2); the best hypothesis' raw errors kept
         if n_u > p.max_score_tags:
             st = np.unique(np.linspace(0, n_u - 1, p.max_score_tags).round().astype(int))
             cols = (st[:, None] * 4 + np.arange(4)).reshape(-1)
-            d_sub = sq_err(hyp, X[cols], U[cols], None if Wt is None else Wt[cols])
+            d_sub = self._sq_err(hyp, X[cols], U[cols], None if Wt is None else Wt[cols])
             score = np.minimum(d_sub, c2).sum(axis=1)
             best = int(np.argmin(score))
-            d_best = sq_err(hyp[best : best + 1], X, U, Wt)[0]
+            d_best = self._sq_err(hyp[best : best + 1], X, U, Wt)[0]
         else:
-            d_all = sq_err(hyp, X, U, Wt)
+            d_all = self._sq_err(hyp, X, U, Wt)
             score = np.minimum(d_all, c2).sum(axis=1)
             best = int(np.argmin(score))
             d_best = d_all[best]
-        e2_best = np.minimum(d_best, c2)
-        R0, t0v = hyp[best, :3, :3], hyp[best, :3, 3]
+        return score, best, d_best
 
-        # 2. refinement on all usable corners. Fast path: unless the best hypothesis already
-        # shows gross outliers, plain least squares from it; if every corner then fits within
-        # reject_px there is nothing to reject and no robust stage runs.
+    def _sq_err(self, hyp: F64, X: F64, U: F64, W: F64 | None) -> F64:
+        """Squared reprojection errors (H, M) of each hypothesis, inf behind the camera."""
+        proj = self.proj
+        assert proj is not None
+        Xc = np.matmul(hyp[:, :3, :3], X.T) + hyp[:, :3, 3:4]  # (H, 3, M)
+        z = Xc[:, 2]
+        ok = z > 1e-9
+        all_ok = bool(ok.all())
+        zs = z if all_ok else np.where(ok, z, 1e-9)
+        P = Xc[:, :2] / zs[:, None]
+        P *= np.array([[proj.fx], [proj.fy]])
+        P += np.array([[proj.cx], [proj.cy]]) - U.T
+        if W is not None:
+            du, dv = P[:, 0], P[:, 1]
+            P = np.stack([W[:, 0, 0] * du + W[:, 0, 1] * dv, W[:, 1, 0] * du + W[:, 1, 1] * dv], axis=1)
+        P *= P
+        d = P[:, 0] + P[:, 1]
+        return d if all_ok else np.where(ok, d, np.inf)
+
+    def _refine(self, fr: _Frame, T0: F64, d_best: F64) -> tuple[F64, F64, F64, F64, bool]:
+        """Step 2: refinement on all usable corners from the best hypothesis T0.
+
+        Fast path: unless T0 already shows gross outliers, plain least squares; if every
+        corner then fits within reject_px there is nothing to reject and no robust stage
+        runs (ls_done). Returns (R, t, residuals, X_C, ls_done).
+        """
+        p, proj, X, U, Wt = self.params, self.proj, fr.X, fr.U, fr.Wt
+        assert proj is not None
+        c2 = p.reject_px**2
+        e2_best = np.minimum(d_best, c2)
+        R0, t0v = T0[:3, :3], T0[:3, 3]
         r = None
         ls_done = False
         gross2 = (10.0 * p.reject_px) ** 2
@@ -567,8 +655,19 @@ class MultiTagEstimator:
             R, t, r, Xc_fin = _lm(
                 proj, R0, t0v, X, U, p.robust_loss, p.robust_scale_px, min(4, p.max_iter), Wt
             )
+        return R, t, r, Xc_fin, ls_done
 
-        # 3. reject inconsistent tags, re-solve the inliers with plain least squares
+    def _reject(
+        self, fr: _Frame, R: F64, t: F64, r: F64, Xc_fin: F64
+    ) -> tuple[NDArray[np.bool_], dict[int, str], F64, F64, F64]:
+        """Step 3: rejection, (inlier mask, reason per dropped index, R, t, residuals).
+
+        A tag whose worst corner stays beyond reject_px is dropped, and the rest re-solved
+        robustly after each drop.
+        """
+        p, proj, X, U, Wt = self.params, self.proj, fr.X, fr.U, fr.Wt
+        assert proj is not None
+        n_u = len(fr.usable)
         inl = np.ones(n_u, dtype=bool)
         reasons: dict[int, str] = {}
         front = (Xc_fin[:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
@@ -579,147 +678,153 @@ class MultiTagEstimator:
             if not bad.any():
                 break
             if bad.sum() >= inl.sum():
-                for i in np.nonzero(bad)[0]:
+                for i in np.nonzero(bad)[0].tolist():
                     reasons[i] = self._reason(s[i], p.reject_px)
                 inl[:] = False
                 break
             # gross offenders all at once, marginal ones one at a time (worst first):
             # one bad tag can drag good ones a little off before it is removed
             gross = bad & (worst > 3.0 * p.reject_px)
-            drop = np.nonzero(gross)[0] if gross.any() else [int(np.argmax(np.where(bad, worst, -1.0)))]
+            drop = (
+                np.nonzero(gross)[0].tolist() if gross.any() else [int(np.argmax(np.where(bad, worst, -1.0)))]
+            )
             for i in drop:
                 reasons[int(i)] = self._reason(s[i], p.reject_px)
                 inl[i] = False
             sel = np.repeat(inl, 4)
             R, t, _ = solve_pose(
-                proj,
-                R,
-                t,
-                X[sel],
-                U[sel],
-                loss=p.robust_loss,
-                scale=p.robust_scale_px,
-                max_iter=p.max_iter,
-                W=None if Wt is None else Wt[sel],
-            )
+                proj, R, t, X[sel], U[sel], loss=p.robust_loss, scale=p.robust_scale_px,
+                max_iter=p.max_iter, W=None if Wt is None else Wt[sel],
+            )  # fmt: skip
             r, Xc_all = proj.residuals(R, t, X, U, Wt)
             front = (Xc_all[:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
-        for i, why in reasons.items():
-            c = by_id.get(ids_u[i])
-            if c is not None:
-                c.inlier, c.reason = False, why
-        if not inl.any():
-            flags.append("no_consistent_tags")
-            return finish(out)
+        return inl, reasons, R, t, r
+
+    def _solve_inliers(
+        self, fr: _Frame, inl: NDArray[np.bool_], R: F64, t: F64, r_done: F64 | None
+    ) -> _Solution:
+        """Step 3, end: the inliers re-solved with plain least squares (r_done: already so)."""
         if inl.all():
-            Xi, Ui, Wi = X, U, Wt
+            Xi, Ui, Wi = fr.X, fr.U, fr.Wt
         else:
             sel = np.repeat(inl, 4)
-            Xi, Ui = X[sel], U[sel]
-            Wi = None if Wt is None else Wt[sel]
-        if ls_done and inl.all():
-            r_in = r  # the fast path's least squares is already the final solution
+            Xi, Ui = fr.X[sel], fr.U[sel]
+            Wi = None if fr.Wt is None else fr.Wt[sel]
+        if r_done is not None:
+            r_in = r_done  # the fast path's least squares is already the final solution
         else:
-            R, t, r_in = solve_pose(proj, R, t, Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi)
-        n_in = int(inl.sum())
+            assert self.proj is not None
+            R, t, r_in = solve_pose(self.proj, R, t, Xi, Ui, loss="none", max_iter=self.params.max_iter, W=Wi)
+        return _Solution(inl, R, t, r_in, Xi, Ui, Wi)
 
-        # 5. ambiguity with few tags: refine the best alternative hypothesis
+    def _disambiguate(self, fr: _Frame, sol: _Solution, hyp: F64, score: F64) -> int | None:
+        """Step 5: ambiguity with one or two inlier tags; the quality cap, or None for no pose.
+
+        The best alternative hypothesis is refined too; if it fits comparably the previous
+        pose decides (cap 30) or, without one, there is no pose. ``sol`` becomes the chosen
+        solution.
+        """
+        n_in = int(sol.inl.sum())
+        if n_in > 2:
+            return 100
+        p, proj, prev = self.params, self.proj, fr.prev
+        assert proj is not None
         quality_cap = 100
-        if n_in <= 2:
-            rms = float(np.sqrt(np.mean((r_in * r_in).sum(axis=1))))
+        R, Xi, Ui, Wi = sol.R, sol.Xi, sol.Ui, sol.Wi
+        rms = float(np.sqrt(np.mean((sol.r * sol.r).sum(axis=1))))
+        alt = None
+        for h in np.argsort(score):
+            if _angle(hyp[h, :3, :3], R) > np.radians(5):
+                alt = h
+                break
+        # a lone tag whose own IPPE solutions fit about equally well is ambiguous even
+        # when both refine to nearby minima (the rotation is then poorly determined)
+        lone = int(np.nonzero(sol.inl)[0][0]) if n_in == 1 else None
+        ambiguous = lone is not None and float(fr.obs.ambiguity[fr.usable[lone]]) > p.ambiguity_ratio_max
+        if ambiguous and prev is not None:
+            assert lone is not None
+            quality_cap = 30
+            self.last_flags.append("ambiguity_resolved_by_prior")
+            # both solutions of the lone tag, the one nearer the previous rotation wins
+            sols = fr.obs.T_CA[fr.usable[lone]] @ fr.T_AW[lone]
+            k = int(np.argmin([_angle(prev[1], T[:3, :3]) for T in sols]))
+            sol.R, sol.t, sol.r = solve_pose(
+                proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
+            )
             alt = None
-            order = np.argsort(score)
-            for h in order:
-                Rh = hyp[h, :3, :3]
-                if np.arccos(np.clip((np.trace(Rh.T @ R) - 1) / 2, -1, 1)) > np.radians(5):
-                    alt = h
-                    break
-            # a lone tag whose own IPPE solutions fit about equally well is ambiguous even
-            # when both refine to nearby minima (the rotation is then poorly determined)
-            lone = int(np.nonzero(inl)[0][0]) if n_in == 1 else None
-            ambiguous = lone is not None and float(obs.ambiguity[usable[lone]]) > p.ambiguity_ratio_max
-            if ambiguous and prev is not None:
-                quality_cap = 30
-                flags.append("ambiguity_resolved_by_prior")
-                # both solutions of the lone tag, the one nearer the previous rotation wins
-                sols = obs.T_CA[usable[lone]] @ T_AW[lone]
-                d = [np.arccos(np.clip((np.trace(prev[1].T @ T[:3, :3]) - 1) / 2, -1, 1)) for T in sols]
-                k = int(np.argmin(d))
-                R, t, r_in = solve_pose(
-                    proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
-                )
-                alt = None
-            if alt is not None and not ambiguous:
-                Ra, ta, ra = solve_pose(
-                    proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
-                )
-                rms_a = float(np.sqrt(np.mean((ra * ra).sum(axis=1))))
-                ang = np.arccos(np.clip((np.trace(Ra.T @ R) - 1) / 2, -1, 1))
-                if ang > np.radians(5) and rms / max(rms_a, 1e-12) > p.ambiguity_ratio_max:
-                    ambiguous = True
-                    if prev is not None:
-                        d_best = np.arccos(np.clip((np.trace(prev[1].T @ R) - 1) / 2, -1, 1))
-                        d_alt = np.arccos(np.clip((np.trace(prev[1].T @ Ra) - 1) / 2, -1, 1))
-                        if d_alt < d_best:
-                            R, t, r_in = Ra, ta, ra
-                        quality_cap = 30
-                        flags.append("ambiguity_resolved_by_prior")
-            if ambiguous and prev is None:
-                for i in np.nonzero(inl)[0].tolist():
-                    c = by_id.get(ids_u[i])
-                    if c is not None:
-                        c.reason = "multitag: ambiguous (two poses fit), no previous pose"
-                flags.append("ambiguous_no_prior")
-                out.n_used = 0
-                return finish(out)
+        if alt is not None and not ambiguous:
+            Ra, ta, ra = solve_pose(
+                proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
+            )
+            rms_a = float(np.sqrt(np.mean((ra * ra).sum(axis=1))))
+            if _angle(Ra, R) > np.radians(5) and rms / max(rms_a, 1e-12) > p.ambiguity_ratio_max:
+                ambiguous = True
+                if prev is not None:
+                    if _angle(prev[1], Ra) < _angle(prev[1], R):
+                        sol.R, sol.t, sol.r = Ra, ta, ra
+                    quality_cap = 30
+                    self.last_flags.append("ambiguity_resolved_by_prior")
+        if ambiguous and prev is None:
+            for i in np.nonzero(sol.inl)[0].tolist():
+                c = fr.by_id.get(fr.ids_u[i])
+                if c is not None:
+                    c.reason = "multitag: ambiguous (two poses fit), no previous pose"
+            self.last_flags.append("ambiguous_no_prior")
+            fr.out.n_used = 0
+            return None
+        return quality_cap
 
-        # 4. covariance of (dt, dθ) -> (p_WB, φ_W)
-        H = normal_matrix(proj, np.dot(Xi, R.T) + t, Wi)
+    def _covariance(self, sol: _Solution) -> tuple[F64, F64, F64]:
+        """Step 4: (J^T J)^-1 sigma_px^2 of (dt, dθ) -> cov of (p_WB, φ_W); returns (p, q, cov) of T_WB."""
+        assert self.proj is not None
+        R, t = sol.R, sol.t
+        H = normal_matrix(self.proj, np.dot(sol.Xi, R.T) + t, sol.Wi)
         ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
-        cov_d = H_inv * p.sigma_px**2 if ok else np.eye(6)
+        cov_d = H_inv * self.params.sigma_px**2 if ok else np.eye(6)
         RT = R.T
         A = np.zeros((6, 6))
         A[:3, :3] = -RT
         A[:3, 3:] = np.dot(RT, self._skew_pCB)
         A[3:, 3:] = -RT
         cov = A @ cov_d @ A.T
-        if n_in == 1:
+        if int(sol.inl.sum()) == 1:
             # a lone tag pins its rotation poorly and the linearisation is optimistic there
             # (errors of several linear sigmas seen in tests): report 3x the sigma
             cov *= 9.0
         T_WC = np.eye(4)
         T_WC[:3, :3], T_WC[:3, 3] = RT, -RT @ t
         T_WB = T_WC @ self.T_CB
-        pos = T_WB[:3, 3].copy()
-        q = rot_to_quat1(T_WB[:3, :3])
+        return T_WB[:3, 3].copy(), rot_to_quat1(T_WB[:3, :3]), cov
 
-        # 6. re-initialisation / jump gate, temporal stage
-        verdict = self.gate.check(stamp, pos, q)
+    def _publish(self, fr: _Frame, sol: _Solution, quality_cap: int, touched: bool) -> None:
+        """Step 6: the jump gate, the temporal stage, quality; fills ``fr.out``."""
+        p, flags, out = self.params, self.last_flags, fr.out
+        pos, q, cov = self._covariance(sol)
+        verdict = self.gate.check(fr.stamp, pos, q)
         if verdict == "held":
-            for c in cands:
-                c.inlier, c.reason = False, "multitag: jump held until the next frames confirm it"
+            for cand in out.candidates:
+                cand.inlier, cand.reason = False, "multitag: jump held until the next frames confirm it"
             flags.append("jump_held")
-            return finish(out)
+            return
         if verdict == "reset":
             self.fir.reset()
             self.cv.reset()
             flags.append("reset")
-        self.prev = (stamp, R.copy(), t.copy())
+        self.prev = (fr.stamp, sol.R.copy(), sol.t.copy())
         if p.temporal == "fir":
-            pos, q = self.fir.push(stamp, pos, q)
+            pos, q = self.fir.push(fr.stamp, pos, q)
         elif p.temporal == "cv":
-            pos, cpos = self.cv.update(stamp, pos, cov[:3, :3])
+            pos, cpos = self.cv.update(fr.stamp, pos, cov[:3, :3])
             cov[:3, :3] = cpos
             cov[:3, 3:] = 0.0
             cov[3:, :3] = 0.0
-
-        rf = r_in.reshape(-1)
-        rms = math.sqrt(float(np.dot(rf, rf)) / len(r_in))
-        n_corners = 4 * n_in
-        qual = 100.0 * min(1.0, n_corners / 12.0) * min(1.0, 2.0 * p.sigma_px / max(rms, 2.0 * p.sigma_px))
-        if reasons:  # (otherwise no candidate was touched; with duplicate ids one may have been)
-            for i in np.nonzero(inl)[0].tolist():
-                c = by_id.get(ids_u[i])
+        n_in = int(sol.inl.sum())
+        rf = sol.r.reshape(-1)
+        rms = math.sqrt(float(np.dot(rf, rf)) / len(sol.r))
+        qual = 100.0 * min(1.0, 4 * n_in / 12.0) * min(1.0, 2.0 * p.sigma_px / max(rms, 2.0 * p.sigma_px))
+        if touched:  # (otherwise no candidate was touched; with duplicate ids one may have been)
+            for i in np.nonzero(sol.inl)[0].tolist():
+                c = fr.by_id.get(fr.ids_u[i])
                 if c is not None:
                     c.inlier, c.reason = True, ""
         out.valid = True
@@ -728,7 +833,6 @@ class MultiTagEstimator:
         if n_in == 1:
             quality_cap = min(quality_cap, 30)
         out.quality = max(1, min(100, round(min(qual, quality_cap))))
-        return finish(out)
 
     @staticmethod
     def _reason(s: F64, thr: float) -> str:
