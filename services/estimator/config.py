@@ -60,6 +60,14 @@ class Params:
         jump_confirm_frames: a jump is published, with reset_counter + 1, only once this
             many consecutive frames agree on it; until then the frames give no pose. The
             first pose after prior_max_age_s without one also increments reset_counter.
+        jump_min_tags (multitag): a pose beyond the gate from the motion prior (the EKF or
+            the track, jumpgate.py) on fewer inlier tags never confirms while the track
+            lives; multitag then solves on the tags that agree with the prior, if any.
+        quarantine_frames (multitag): a tag whose corners all miss the accepted pose in
+            this many consecutive frames (moved, duplicated, misdecoded: the map is wrong
+            about it) is left out of the solve (0 disables);
+            quarantine_release_frames: it rejoins after this many consecutive frames in
+            which it fits the pose solved without it.
     """
 
     frame_weight: tuple[float, float, float, float] = (1.0, 4.0, 16.0, 64.0)
@@ -90,6 +98,9 @@ class Params:
     jump_gate_m: float = 0.3
     jump_gate_rad: float = 0.5
     jump_confirm_frames: int = 2
+    jump_min_tags: int = 3
+    quarantine_frames: int = 3
+    quarantine_release_frames: int = 5
     temporal: str = "none"
     cv_accel_sigma: float = 2.0
 
@@ -102,6 +113,10 @@ class Params:
             raise ValueError("frame_weight must hold 4 positive weights (S, M, L, XL)")
         if self.robust_loss not in ("huber", "cauchy", "none"):
             raise ValueError(f"robust_loss must be huber, cauchy or none, got {self.robust_loss!r}")
+        if min(self.jump_min_tags, self.quarantine_release_frames) < 1 or self.quarantine_frames < 0:
+            raise ValueError(
+                "jump_min_tags and quarantine_release_frames must be >= 1, quarantine_frames >= 0"
+            )
         if self.jump_confirm_frames < 1:
             raise ValueError(f"jump_confirm_frames must be >= 1, got {self.jump_confirm_frames}")
         if self.temporal not in ("none", "fir", "cv"):

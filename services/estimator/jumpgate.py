@@ -2,11 +2,23 @@
 
 EKF2 treats a change of ``reset_counter`` as "the vision frame was reset": it resets its
 vision fusion to the new pose instead of gating it. So a wrong pose published with a new
-``reset_counter`` (one misdecoded tag seen alone, a flipped lone-tag solution) would yank the
-autopilot's position by metres. A drone cannot move 0.3 m between two frames 33 ms apart,
-so within ``max_age_s`` of the last accepted pose a jump is held back until
-``confirm`` consecutive frames agree on it (each within the gate of the one before);
-a frame that agrees with the track again drops the held jump (counted ``jump_rejected``).
+``reset_counter`` (one misdecoded tag seen alone, a flipped lone-tag solution, a tag that is
+not where the map says) would yank the autopilot's position by metres. A drone cannot move
+0.3 m between two frames 33 ms apart, so within ``max_age_s`` of the last accepted pose a
+pose far from the motion prior is a jump:
+
+- the motion prior (:meth:`JumpGate.prior`) is the last accepted pose, that pose
+  extrapolated to the frame's stamp with the velocity of the last two, and the autopilot's
+  odometry extrapolated likewise when it is fresh and agreed with the last accepted pose (so
+  an EKF that has not yet fused vision is never trusted); a pose within the gate of any of
+  them is no jump (so a pose the plain last-pose gate accepts is never held);
+- a jump seen on fewer than ``min_tags`` inlier tags is held and never confirms while the
+  track lives (one or two tags that disagree with the prior cannot move the drone: a moved,
+  duplicated or misdecoded tag looks exactly like that);
+- a jump on ``min_tags`` or more tags is held until ``confirm`` consecutive such frames
+  agree on it (each within the gate of the one before); a frame that agrees with the prior
+  again drops the held jump (counted ``jump_rejected``).
+
 A held frame publishes no pose (flag ``jump_held``). After ``max_age_s`` without an
 accepted pose the next one re-initialises the track at once (there is nothing left to
 contradict it), which also bounds how long a true jump can be held.
@@ -15,7 +27,7 @@ contradict it), which also bounds how long a true jump can be held.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,6 +37,15 @@ from tagvio.geometry import quat_angle
 
 F64 = NDArray[np.float64]
 Verdict = Literal["track", "reset", "held"]
+Pose = tuple[int, F64, F64]  # (stamp_ns, p, q [w, x, y, z])
+
+
+@dataclass(frozen=True)
+class Prior:
+    """Where the body is expected at a frame: ``poses`` (any of them will do) and their source."""
+
+    poses: tuple[Pose, ...]
+    source: Literal["ekf", "track"]
 
 
 @dataclass
@@ -35,42 +56,100 @@ class JumpGate:
     gate_rad: float
     max_age_s: float
     confirm: int
+    min_tags: int = 1
     reset_counter: int = 0
     rejected: int = 0
-    _last: tuple[int, F64, F64] | None = None
-    _pending: list[tuple[int, F64, F64]] = field(default_factory=list)
+    _last: Pose | None = None
+    _vel: F64 | None = None  # m/s, from the last two accepted poses of the track
+    _ekf_ok: bool = False  # the autopilot's odometry agreed with the last accepted pose
+    _pending: list[Pose] = field(default_factory=list)
     _had_pose: bool = False
+
+    @property
+    def enabled(self) -> bool:
+        """False when both gates are 0 (every pose is accepted, nothing is a jump)."""
+        return self.gate_m > 0 or self.gate_rad > 0
 
     def forget(self) -> None:
         """Drop the track (an explicit estimator reset): the next pose re-initialises it."""
         self._last = None
+        self._vel = None
+        self._ekf_ok = False
         self._pending.clear()
 
-    def _apart(self, a: tuple[int, F64, F64], p: F64, q: F64) -> bool:
+    def apart(self, a: Pose, p: F64, q: F64) -> bool:
+        """Whether (p, q) is beyond the gate from pose ``a``."""
         dp = float(np.linalg.norm(p - a[1]))
         dr = quat_angle(q, a[2])
         return (self.gate_m > 0 and dp > self.gate_m) or (self.gate_rad > 0 and dr > self.gate_rad)
 
-    def check(self, stamp_ns: int, p: F64, q: F64) -> Verdict:
-        """Judge the pose (p, q [w, x, y, z]) of ``stamp_ns``; "track" and "reset" accept it."""
-        pose = (stamp_ns, np.array(p, dtype=np.float64), np.array(q, dtype=np.float64))
+    def far(self, prior: Prior, p: F64, q: F64) -> bool:
+        """Whether (p, q) is beyond the gate from every pose of the prior."""
+        return all(self.apart(a, p, q) for a in prior.poses)
+
+    def prior(self, stamp_ns: int, ekf: dict[str, Any] | None = None) -> Prior | None:
+        """The motion prior at ``stamp_ns`` (module docstring), or None without a live track."""
         last = self._last
         if last is None or not 0 <= stamp_ns - last[0] <= self.max_age_s * 1e9:
-            return self._accept(pose, reset=self._had_pose)
-        if not self._apart(last, pose[1], pose[2]):
+            return None
+        poses = [last]
+        if self._vel is not None:
+            poses.append((stamp_ns, last[1] + self._vel * ((stamp_ns - last[0]) * 1e-9), last[2]))
+        e = self._ekf_at(ekf, stamp_ns) if self._ekf_ok else None
+        if e is not None:
+            return Prior((e, *poses), "ekf")
+        return Prior(tuple(poses), "track")
+
+    def _ekf_at(self, ekf: dict[str, Any] | None, stamp_ns: int) -> Pose | None:
+        """The odometry extrapolated to ``stamp_ns`` with its velocity, if within max_age_s."""
+        if ekf is None:
+            return None
+        dt = (stamp_ns - int(ekf.get("stamp_ns", 0))) * 1e-9
+        if abs(dt) > self.max_age_s:
+            return None
+        p = np.asarray(ekf["p"], dtype=np.float64)
+        v = np.asarray(ekf.get("v") or [0.0, 0.0, 0.0], dtype=np.float64)
+        if np.all(np.isfinite(v)):
+            p = p + v * dt
+        pose = (stamp_ns, p, np.asarray(ekf["q"], dtype=np.float64))
+        return pose if np.all(np.isfinite(pose[1])) and np.all(np.isfinite(pose[2])) else None
+
+    def check(
+        self, stamp_ns: int, p: F64, q: F64, *, n_tags: int | None = None, ekf: dict[str, Any] | None = None
+    ) -> Verdict:
+        """Judge the pose (p, q [w, x, y, z]) of ``stamp_ns``; "track" and "reset" accept it.
+
+        ``n_tags``: inlier tags behind the pose (None: not counted, no min_tags rule);
+        ``ekf``: the latest Odometry/1, for the motion prior.
+        """
+        pose = (stamp_ns, np.array(p, dtype=np.float64), np.array(q, dtype=np.float64))
+        ref = self.prior(stamp_ns, ekf)
+        if ref is None:
+            return self._accept(pose, ekf, reset=self._had_pose)
+        if not self.far(ref, pose[1], pose[2]):
             if self._pending:
                 self.rejected += 1
                 self._pending.clear()
-            return self._accept(pose, reset=False)
-        if self._pending and not self._apart(self._pending[-1], pose[1], pose[2]):
+            return self._accept(pose, ekf, reset=False)
+        if n_tags is not None and n_tags < self.min_tags:
+            return "held"
+        if self._pending and not self.apart(self._pending[-1], pose[1], pose[2]):
             self._pending.append(pose)
         else:
             self._pending = [pose]
         if len(self._pending) >= self.confirm:
-            return self._accept(pose, reset=True)
+            return self._accept(pose, ekf, reset=True)
         return "held"
 
-    def _accept(self, pose: tuple[int, F64, F64], *, reset: bool) -> Verdict:
+    def _accept(self, pose: Pose, ekf: dict[str, Any] | None, *, reset: bool) -> Verdict:
+        last = self._last
+        dt = 0.0 if last is None else (pose[0] - last[0]) * 1e-9
+        if reset or last is None:
+            self._vel = None
+        elif dt >= 0.005:  # (closer stamps would turn pose noise into a wild velocity)
+            self._vel = (pose[1] - last[1]) / dt
+        e = self._ekf_at(ekf, pose[0])
+        self._ekf_ok = e is not None and not self.apart(e, pose[1], pose[2])
         self._last = pose
         self._pending.clear()
         self._had_pose = True
@@ -81,7 +160,11 @@ class JumpGate:
 
 
 def jump_gate(params: Params) -> JumpGate:
-    """The gate configured by an estimator's params (jump_gate_*, prior_max_age_s, jump_confirm_frames)."""
+    """The gate configured by an estimator's params (jump_gate_*, prior_max_age_s, jump_*)."""
     return JumpGate(
-        params.jump_gate_m, params.jump_gate_rad, params.prior_max_age_s, params.jump_confirm_frames
+        params.jump_gate_m,
+        params.jump_gate_rad,
+        params.prior_max_age_s,
+        params.jump_confirm_frames,
+        min_tags=params.jump_min_tags,
     )

@@ -118,6 +118,8 @@ class EstimatorService:
         inner = getattr(self.est, "inner", self.est)
         for flag in getattr(inner, "last_flags", []):
             self.bus.stats.count(flag)
+        for line in getattr(inner, "last_events", []):
+            log.warning("%s", line)
         self.bus.stats.observe_ms("estimate", out["compute_ms"])
         self.bus.stats.count("poses" if out["valid"] else "no_pose")
         return out

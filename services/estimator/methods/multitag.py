@@ -15,16 +15,22 @@
 5. Ambiguity: with one or two inlier tags the best alternative hypothesis is refined too;
    if its error is comparable (ratio above ambiguity_ratio_max) the previous pose decides
    (quality capped at 30) or, without one, no pose is published.
-6. The jump gate (jumpgate.py: a jump is held until confirmed; reset_counter counts
-   re-initialisations and confirmed jumps), then the optional temporal stage
-   (``temporal: fir | cv``).
+6. The motion prior and the jump gate (jumpgate.py): a pose beyond the gate from the prior
+   (the EKF, else the track) on fewer than ``jump_min_tags`` inlier tags is solved again on
+   the tags that agree with the prior; if none do it is held, and only a jump on enough tags
+   can be confirmed (reset_counter counts re-initialisations and confirmed jumps). Then the
+   optional temporal stage (``temporal: fir | cv``).
+7. Per-tag consistency (quarantine.py): each accepted pose judges every tag in view; a tag
+   whose corners all miss it ``quarantine_frames`` times in a row is left out of step 1 until
+   it fits again (a tag that is not where the map says cannot move the drone later, when
+   it is seen alone).
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -45,6 +51,7 @@ from services.estimator.core import (
 from services.estimator.detections import ippe_square
 from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
+from services.estimator.quarantine import TagConsistency
 from tagvio.camera_model import CameraModel
 from tagvio.geometry import invert
 from tagvio.tagmap import TagMap
@@ -387,6 +394,8 @@ class _Frame:
     out: PoseOut
     by_id: dict[int, Candidate]
     usable: NDArray[np.intp]
+    finite: NDArray[np.intp]  # usable + the quarantined tags with corners (all are judged)
+    ekf: dict[str, Any] | None = None
     X: F64 = field(default_factory=lambda: np.zeros((0, 3)))
     U: F64 = field(default_factory=lambda: np.zeros((0, 2)))
     Wt: F64 | None = None
@@ -425,6 +434,8 @@ class MultiTagEstimator:
         self.fir = Fir(params.fir_weight, params.fir_reset_gap_s)
         self.cv = ConstantVelocity(params.cv_accel_sigma)
         self.last_flags: list[str] = []
+        self.last_events: list[str] = []  # log lines (a tag quarantined or back)
+        self.consistency = TagConsistency(params.quarantine_frames, params.quarantine_release_frames)
         self._metric_cam: tuple[CameraModel, bool] | None = None  # (camera, raw metric needed)
         self._skew_pCB = skew(self.T_CB[:3, 3])
 
@@ -439,6 +450,7 @@ class MultiTagEstimator:
         self.gate.forget()
         self.fir.reset()
         self.cv.reset()
+        self.consistency.reset()
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -494,10 +506,11 @@ class MultiTagEstimator:
     # -- the estimate ------------------------------------------------------------------
 
     def update(self, det: dict[str, Any], ekf: dict[str, Any] | None) -> dict[str, Any]:
-        """One VisionPose from one Detections message (ekf is not used by this method)."""
+        """One VisionPose from one Detections message (ekf: the motion prior, jumpgate.py)."""
         t0 = time.perf_counter()
         self.last_flags = []
-        fr = self._frame(det)
+        self.last_events = []
+        fr = self._frame(det, ekf)
         self._estimate(fr)
         return vision_pose(
             fr.det,
@@ -507,18 +520,29 @@ class MultiTagEstimator:
             compute_ms=(time.perf_counter() - t0) * 1e3,
         )
 
-    def _frame(self, det: dict[str, Any]) -> _Frame:
-        """The frame's map tags, candidates and the tags usable for the solve (corners known)."""
+    def _frame(self, det: dict[str, Any], ekf: dict[str, Any] | None) -> _Frame:
+        """The frame's map tags, candidates and the tags usable for the solve (corners known, not quarantined)."""
         stamp = int(det.get("stamp_ns", 0))
         det = self._fill_poses(det)
         obs = observations(det, self.cache, self.T_CB)
         cands = candidates_of(obs)
-        usable = (
+        by_id = {c.id: c for c in cands}
+        finite = (
             np.nonzero(np.isfinite(obs.corners_undist).all(axis=(1, 2)))[0] if len(obs) else np.zeros(0, int)
         )
-        return _Frame(
-            det, stamp, obs, PoseOut(n_tags=obs.n_tags, candidates=cands), {c.id: c for c in cands}, usable
-        )
+        usable = finite
+        quarantined = self.consistency.quarantined
+        if quarantined and len(finite):
+            out = np.isin(obs.ids[finite], list(quarantined))
+            if out.any():
+                usable = finite[~out]
+                self.last_flags.append("quarantined_tag_left_out")
+                for tid in obs.ids[finite[out]].tolist():
+                    c = by_id.get(tid)
+                    if c is not None:
+                        c.inlier, c.reason = False, self.consistency.reason()
+        pose_out = PoseOut(n_tags=obs.n_tags, candidates=cands)
+        return _Frame(det, stamp, obs, pose_out, by_id, usable, finite, ekf)
 
     def _gather(self, fr: _Frame) -> None:
         """World points X, undistorted pixels U, the raw-pixel metric and ids of the usable tags."""
@@ -543,11 +567,20 @@ class MultiTagEstimator:
             return
         if len(fr.usable) == 0:
             return
-        self._gather(fr)
         fr.prev = self._fresh_prev(fr.stamp)
+        res = self._pipeline(fr)
+        if res is not None:
+            fr, res = self._fit_in(fr, res)
+            fr, res = self._against_prior(fr, res)
+            self._publish(fr, *res)
+
+    def _pipeline(self, fr: _Frame) -> tuple[_Solution, int, bool] | None:
+        """Steps 1-5 on ``fr.usable``: (solution, quality cap, candidates touched) or None (no pose)."""
+        flags = self.last_flags
+        self._gather(fr)
         hyp = self._hypotheses(fr)
         if len(hyp) == 0:
-            return
+            return None
         score, best, d_best = self._score(fr, hyp)
         R, t, r, Xc_fin, ls_done = self._refine(fr, hyp[best], d_best)
         inl, reasons, R, t, r = self._reject(fr, R, t, r, Xc_fin)
@@ -557,12 +590,97 @@ class MultiTagEstimator:
                 c.inlier, c.reason = False, why
         if not inl.any():
             flags.append("no_consistent_tags")
-            return
+            return None
         sol = self._solve_inliers(fr, inl, R, t, r if ls_done and inl.all() else None)
         quality_cap = self._disambiguate(fr, sol, hyp, score)
         if quality_cap is None:
-            return
-        self._publish(fr, sol, quality_cap, bool(reasons))
+            return None
+        return sol, quality_cap, bool(reasons)
+
+    def _against_prior(
+        self, fr: _Frame, res: tuple[_Solution, int, bool]
+    ) -> tuple[_Frame, tuple[_Solution, int, bool]]:
+        """Step 6, first half: a pose far from the motion prior on too few tags is re-solved.
+
+        The tags that agree with the prior are solved alone; their solution replaces the
+        pose if it fits the prior, and the far tags' candidates say why they were left out.
+        Without such tags, or when it does not fit, the pose goes to the gate unchanged
+        (which holds it).
+        """
+        sol = res[0]
+        if int(sol.inl.sum()) >= self.gate.min_tags or not self.gate.enabled:
+            return fr, res
+        prior = self.gate.prior(fr.stamp, fr.ekf)
+        if prior is None:
+            return fr, res
+        pos, q, _ = self._covariance(sol)
+        if not self.gate.far(prior, pos, q):
+            return fr, res
+        near = self._body_near(fr, fr.usable, [a[1] for a in prior.poses], self._gate_m())
+        if not near.any() or near.all():
+            return fr, res
+        sub = replace(fr, usable=fr.usable[near])
+        res2 = self._pipeline(sub)
+        if res2 is None:
+            return fr, res
+        pos2, q2, _ = self._covariance(res2[0])
+        if self.gate.far(prior, pos2, q2):
+            return fr, res
+        self.last_flags.append("prior_decided")
+        why = f"multitag: far from the motion prior ({prior.source}) that the other tags fit"
+        for i in np.nonzero(~near)[0].tolist():
+            c = fr.by_id.get(fr.ids_u[i])
+            if c is not None:
+                c.inlier, c.reason = False, why
+        return sub, (res2[0], res2[1], True)
+
+    def _fit_in(
+        self, fr: _Frame, res: tuple[_Solution, int, bool]
+    ) -> tuple[_Frame, tuple[_Solution, int, bool]]:
+        """Step 7, in the solve: quarantined tags near the pose solved without them join the solve.
+
+        Near: one of its IPPE solutions puts the body within the jump gate of that pose (the
+        right print of a duplicated id, seen beside the wrong one); the joint solve's
+        rejection then judges it among the others as usual.
+        """
+        held = np.setdiff1d(fr.finite, fr.usable)
+        if len(held) == 0:
+            return fr, res
+        pos = self._covariance(res[0])[0]
+        fit = held[self._body_near(fr, held, [pos], self._gate_m())]
+        if len(fit) == 0:
+            return fr, res
+        sub = replace(fr, usable=np.union1d(fr.usable, fit))
+        res2 = self._pipeline(sub)
+        if res2 is None:
+            return fr, res
+        return sub, (res2[0], res2[1], True)
+
+    def _corner_errors(self, fr: _Frame, rows: NDArray[np.intp], sol: _Solution) -> F64:
+        """Corner residuals (k, 4) px of ObsSet ``rows`` at the solution (inf behind the camera)."""
+        assert self.proj is not None
+        obs = fr.obs
+        U = obs.corners_undist[rows].reshape(-1, 2)
+        X = obs.corners_world[rows].reshape(-1, 3)
+        r, Xc = self.proj.residuals(sol.R, sol.t, X, U, self._raw_metric(U))
+        s = np.sqrt((r * r).sum(axis=1)).reshape(-1, 4)
+        return np.where((Xc[:, 2] > 1e-6).reshape(-1, 4), s, np.inf)
+
+    def _gate_m(self) -> float:
+        return self.gate.gate_m if self.gate.gate_m > 0 else float("inf")
+
+    def _body_near(
+        self, fr: _Frame, rows: NDArray[np.intp], refs: list[F64], radius: float
+    ) -> NDArray[np.bool_]:
+        """Per ObsSet row: whether one of its IPPE solutions puts the body within ``radius`` of a ref position."""
+        obs = fr.obs
+        T_CW = obs.T_CA[rows] @ self.cache.T_AW[obs.rows[rows]][:, None]  # (n, 2, 4, 4)
+        R_WC = np.swapaxes(T_CW[..., :3, :3], -1, -2)
+        p_WC = -np.einsum("...ij,...j->...i", R_WC, T_CW[..., :3, 3])
+        p_WB = np.einsum("...ij,j->...i", R_WC, self.T_CB[:3, 3]) + p_WC
+        d = np.min([np.linalg.norm(p_WB - ref, axis=-1) for ref in refs], axis=0)
+        d = np.where(np.isfinite(obs.errs[rows]), d, np.inf)
+        return np.asarray(d.min(axis=1) <= radius)
 
     def _hypotheses(self, fr: _Frame) -> F64:
         """Step 1: the hypotheses T_CW (H, 4, 4).
@@ -800,7 +918,8 @@ class MultiTagEstimator:
         """Step 6: the jump gate, the temporal stage, quality; fills ``fr.out``."""
         p, flags, out = self.params, self.last_flags, fr.out
         pos, q, cov = self._covariance(sol)
-        verdict = self.gate.check(fr.stamp, pos, q)
+        n_in = int(sol.inl.sum())
+        verdict = self.gate.check(fr.stamp, pos, q, n_tags=n_in, ekf=fr.ekf)
         if verdict == "held":
             for cand in out.candidates:
                 cand.inlier, cand.reason = False, "multitag: jump held until the next frames confirm it"
@@ -811,6 +930,7 @@ class MultiTagEstimator:
             self.cv.reset()
             flags.append("reset")
         self.prev = (fr.stamp, sol.R.copy(), sol.t.copy())
+        self._judge(fr, sol)
         if p.temporal == "fir":
             pos, q = self.fir.push(fr.stamp, pos, q)
         elif p.temporal == "cv":
@@ -818,7 +938,6 @@ class MultiTagEstimator:
             cov[:3, :3] = cpos
             cov[:3, 3:] = 0.0
             cov[3:, :3] = 0.0
-        n_in = int(sol.inl.sum())
         rf = sol.r.reshape(-1)
         rms = math.sqrt(float(np.dot(rf, rf)) / len(sol.r))
         qual = 100.0 * min(1.0, 4 * n_in / 12.0) * min(1.0, 2.0 * p.sigma_px / max(rms, 2.0 * p.sigma_px))
@@ -833,6 +952,28 @@ class MultiTagEstimator:
         if n_in == 1:
             quality_cap = min(quality_cap, 30)
         out.quality = max(1, min(100, round(min(qual, quality_cap))))
+
+    def _judge(self, fr: _Frame, sol: _Solution) -> None:
+        """Step 7: every tag in view (quarantined ones too) against the accepted pose.
+
+        A tag agrees when all its corners fit within reject_px and disagrees when none does
+        (one corner off is an occlusion, no verdict); an id seen twice disagrees if either does.
+        """
+        if self.consistency.after <= 0 or self.proj is None or len(fr.finite) == 0:
+            return
+        s = self._corner_errors(fr, fr.finite, sol)
+        thr = self.params.reject_px
+        verdicts: dict[int, bool] = {}
+        for tid, worst, best in zip(
+            fr.obs.ids[fr.finite].tolist(), s.max(axis=1), s.min(axis=1), strict=True
+        ):
+            if best > thr:
+                verdicts[tid] = False
+            elif worst <= thr:
+                verdicts[tid] = verdicts.get(tid, True)
+        for line in self.consistency.judge(verdicts):
+            self.last_events.append(line)
+            self.last_flags.append("tag_quarantined" if "quarantined" in line else "tag_rejoined")
 
     @staticmethod
     def _reason(s: F64, thr: float) -> str:
