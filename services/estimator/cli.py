@@ -14,7 +14,10 @@ the first ``tagvio.CameraInfo/1`` in the file.
 
 Without ``--vehicle`` (or seed extrinsics in ``--config``) the body is the camera.
 Output header: ``stamp_ns,x,y,z,qw,qx,qy,qz,var_x,var_y,var_z,var_rx,var_ry,var_rz,n_used,quality``;
-a frame without a pose keeps its row with the pose fields empty.
+a frame without a pose keeps its row with the pose fields empty, and the end of the run
+prints those frames counted by reason (no tag, jump held, rejected, ...). ``--independent``
+resets the estimator before every frame (no jump gate, motion prior or quarantine): the
+switch for unrelated views, such as a benchmark set, which the jump gate would mostly hold.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import argparse
 import csv
 import json
 import sys
+from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -151,6 +155,72 @@ def pose_row(msg: dict[str, Any]) -> list[Any]:
     return [msg["stamp_ns"], *[f"{float(v):.9g}" for v in vals], msg["n_used"], msg["quality"]]
 
 
+def estimates(
+    *,
+    tag_map: TagMap,
+    camera: CameraModel | None,
+    detections: Path,
+    estimator: str | dict[str, Any],
+    T_BC: np.ndarray | None = None,
+    params: dict[str, Any] | None = None,
+    independent: bool = False,
+) -> Iterator[tuple[dict[str, Any], list[str], float]]:
+    """(VisionPose, the estimator's flags, compute ms) per frame of a CSV or MCAP file, in order.
+
+    ``independent``: the estimator is reset before every frame, so nothing temporal (jump
+    gate, motion prior, quarantine, FIR, previous pose) links the frames: for unrelated views.
+    """
+    is_mcap = detections.suffix.lower() == ".mcap"
+    events: list[tuple[str, dict[str, Any]]] = []
+    if is_mcap:
+        events, cam_rec = read_mcap(detections)
+        camera = camera or cam_rec
+    elif camera is None:
+        raise InputError("a CSV of raw corners needs --camera (to undistort and solve each tag)")
+    est = make_estimator(estimator, tag_map, T_BC, camera, params)
+    inner = getattr(est, "inner", est)
+    ekf: dict[str, Any] | None = None
+    if is_mcap:
+        it: Iterator[tuple[str, dict[str, Any]]] = iter(events)
+    else:
+        assert camera is not None
+        assemble = make_assembler(tag_map, camera)
+        it = (
+            ("det", assemble(stamp, tags, i)) for i, (stamp, tags) in enumerate(read_corner_csv(detections))
+        )
+    for kind, msg in it:
+        if kind == "ekf":
+            ekf = msg
+            continue
+        if independent:
+            est.reset()
+        res = est.update(msg, ekf)
+        yield res, list(getattr(inner, "last_flags", [])), float(res["compute_ms"])
+
+
+_NO_POSE_FLAGS = (
+    ("no_camera", "no camera model"),
+    ("jump_held", "jump held"),
+    ("ambiguous_no_prior", "ambiguous lone tag"),
+    ("no_consistent_tags", "rejected"),
+)
+
+
+def no_pose_reason(vp: dict[str, Any], flags: list[str]) -> str:
+    """Why a frame gave no pose, in a few words (the counts ``tagvio estimate`` prints)."""
+    if int(vp.get("n_tags", 0)) == 0:
+        return "no tag"
+    cands = vp.get("candidates") or []
+    if not cands:
+        return "no map tag with a pose"
+    for flag, why in _NO_POSE_FLAGS:
+        if flag in flags:
+            return why
+    if all("quarantined" in c.get("reason", "") for c in cands):
+        return "quarantined tags only"
+    return "rejected"
+
+
 def run_estimate(
     *,
     tag_map: TagMap,
@@ -160,46 +230,38 @@ def run_estimate(
     out: Path,
     T_BC: np.ndarray | None = None,
     params: dict[str, Any] | None = None,
+    independent: bool = False,
 ) -> dict[str, Any]:
-    """Run ``estimator`` over a CSV or MCAP file and write poses.csv; returns a summary."""
-    is_mcap = detections.suffix.lower() == ".mcap"
-    events: list[tuple[str, dict[str, Any]]] = []
-    if is_mcap:
-        events, cam_rec = read_mcap(detections)
-        camera = camera or cam_rec
-    elif camera is None:
-        raise InputError("a CSV of raw corners needs --camera (to undistort and solve each tag)")
-    est = make_estimator(estimator, tag_map, T_BC, camera, params)
+    """Run ``estimator`` over a CSV or MCAP file and write poses.csv; returns a summary.
+
+    The summary's ``no_pose`` counts the frames without a pose by :func:`no_pose_reason`.
+    """
     frames = valid = 0
     ms: list[float] = []
+    no_pose: Counter[str] = Counter()
+    name = ""
+    stream = estimates(
+        tag_map=tag_map, camera=camera, detections=detections, estimator=estimator,
+        T_BC=T_BC, params=params, independent=independent,
+    )  # fmt: skip
     with out.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(POSE_HEADER)
-        ekf: dict[str, Any] | None = None
-        source = events if is_mcap else None
-        if source is None:
-            assert camera is not None
-            assemble = make_assembler(tag_map, camera)
-            it: Iterator[tuple[str, dict[str, Any]]] = (
-                ("det", assemble(stamp, tags, i))
-                for i, (stamp, tags) in enumerate(read_corner_csv(detections))
-            )
-        else:
-            it = iter(source)
-        for kind, msg in it:
-            if kind == "ekf":
-                ekf = msg
-                continue
-            res = est.update(msg, ekf)
+        for res, flags, compute_ms in stream:
             frames += 1
-            valid += int(res["valid"])
-            ms.append(res["compute_ms"])
+            name = res["estimator"]
+            if res["valid"]:
+                valid += 1
+            else:
+                no_pose[no_pose_reason(res, flags)] += 1
+            ms.append(compute_ms)
             w.writerow(pose_row(res))
     return {
         "frames": frames,
         "poses": valid,
-        "estimator": est.name,
+        "estimator": name,
         "compute_ms_p50": float(np.median(ms)) if ms else 0.0,
+        "no_pose": dict(no_pose.most_common()),
         "out": str(out),
     }
 
@@ -300,6 +362,11 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--vehicle", help="vehicle preset or file for T_BC (default: body = camera)")
     ap.add_argument("--config", help="estimator config (native or a seed apriltag_virtual_map.yaml)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="estimator parameter")
+    ap.add_argument(
+        "--independent",
+        action="store_true",
+        help="unrelated views: every frame solved on its own (no jump gate, motion prior, quarantine)",
+    )
     a = ap.parse_args(argv)
     try:
         from services.estimator.service import resolve_T_BC
@@ -334,6 +401,7 @@ def main(argv: list[str]) -> int:
             out=Path(a.out),
             T_BC=T_BC,
             params=params,
+            independent=a.independent,
         )
     except (TagvioError, OSError) as err:
         print(f"tagvio estimate: {err}", file=sys.stderr)
@@ -342,6 +410,10 @@ def main(argv: list[str]) -> int:
         f"{res['estimator']}: {res['poses']}/{res['frames']} frames with a pose, "
         f"median {res['compute_ms_p50']:.3f} ms/frame -> {res['out']}"
     )
+    if res["no_pose"]:
+        why = ", ".join(f"{k} {n}" for k, n in res["no_pose"].items())
+        hint = "; unrelated views? --independent" if "jump held" in res["no_pose"] else ""
+        print(f"frames without a pose: {res['frames'] - res['poses']} ({why}{hint})")
     return 0
 
 
