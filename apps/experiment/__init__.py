@@ -10,7 +10,9 @@ writes into DIR: metrics.json (exactly the keys of DESIGN.md section 5), report.
 thesis-style table and the truth metrics), plots/*.png, recording.mcap, timing.json (wall
 and compute times) and viz.rrd with ``--rrd``. ``--matrix`` flies every estimator on every
 scenario (default: the four thesis cases in configs/scenarios) into DIR/<scenario>/<estimator>/
-and writes DIR/matrix.md and DIR/matrix.json.
+and writes DIR/matrix.md and DIR/matrix.json. A single run exits 1, with the cause and the
+fix, when the vehicle never armed, never left the ground or had no vision pose
+(flightcheck.py).
 
 Lockstep (default): one process, simulated clock, deterministic for a seed (see
 lockstep.py). Live: the real services as processes over Zenoh (a private router) and
@@ -211,4 +213,18 @@ def main(argv: Sequence[str]) -> int:
             | {"thesis_sigma_e_cm": metrics["thesis"]["sigma_e_cm"]}
         )
     )
+    failure = _flight_failure(scn, out, metrics)
+    if failure:
+        print(failure, file=sys.stderr)
+        return 1
     return 0
+
+
+def _flight_failure(scn: Scenario, out: Path, metrics: dict[str, Any]) -> str | None:
+    """flightcheck.flight_failure of the run in ``out`` (its recording's simulator truth)."""
+    from apps.analysis import load_recording
+    from apps.experiment.flightcheck import flight_failure
+    from tagvio import keys
+
+    truth = [m for _, m in load_recording(out / "recording.mcap").get(keys.truth(), [])]
+    return flight_failure(scn.name, metrics, truth)

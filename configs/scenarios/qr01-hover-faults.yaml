@@ -17,7 +17,6 @@ seed: 1
 # failsafe (LAND) in about half the runs. A vehicle whose bridge may restart wants a longer
 # COM_OF_LOSS_T; 2 s here.
 sim: {physics_hz: 250, com_of_loss_t: 2.0}
-vehicle_overrides: {dynamics: {ground_clearance_m: 0.25}}   # see qr01-hover.yaml
 launch: [2.45, 1.675]
 faults:
   - {at_s: 7.5, kill: detector, restart_after_s: 0.5}

@@ -12,12 +12,7 @@ estimator: iqr+fir
 seed: 1
 # Speed: at most 4 motion-blur sub-frames per frame, physics at the IMU rate (250 Hz).
 sim: {physics_hz: 250}
-# Ground clearance: with the seed extrinsics the camera sits 5 cm above the mat when landed
-# (QR01: camera at body height, body 0.05 m up) and sees no whole tag, so the
-# EKF has no position on the ground and PX4 (and our bridge) refuse offboard. The thesis'
-# vehicles armed and took off on the offboard setpoint at t = 1 s, so their cameras saw the
-# mat when landed: here the legs put the camera 0.25 m above it (footprint 0.30 x 0.20 m),
-# and the vehicle stands where at least 3 tags are in full view (launch; then the seed's
-# step setpoint to StartingPoint is the take-off).
-vehicle_overrides: {dynamics: {ground_clearance_m: 0.25}}
+# The vehicle stands where at least 3 tags are in full view (launch; then the seed's
+# step setpoint to StartingPoint is the take-off); its landing gear (ground_clearance_m in
+# the vehicle file) lets the camera see them on the ground.
 launch: [3.45, 2.775]

@@ -29,7 +29,12 @@ dynamics:
   drag_linear_n_s_m: [0.3, 0.3, 0.4]
   drag_quadratic_n_s2_m2: 0.05
   drag_rotational_nm_s: 3.0e-3
-  ground_clearance_m: 0.15
+  # Landing gear: body origin 0.35 m above the floor when landed; the camera hangs 0.10 m
+  # below the body (offset_camera_body), so it sees the mat from 0.25 m (footprint ~0.30 x
+  # 0.20 m: whole tags in view). Lower, it sees no whole tag on the ground, so there is no
+  # vision position, no EKF position and no offboard (PX4 and our bridge refuse it) and
+  # the vehicle never takes off (see qr01.yaml).
+  ground_clearance_m: 0.35
 controller:
   pos_p_xy: 0.95
   pos_p_z: 1.0

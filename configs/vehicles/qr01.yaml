@@ -30,7 +30,13 @@ dynamics:
   drag_linear_n_s_m: [0.05, 0.05, 0.08]   # body x, y, z
   drag_quadratic_n_s2_m2: 0.006           # ~0.5 rho Cd A, A ~ 0.01 m^2
   drag_rotational_nm_s: 1.0e-4
-  ground_clearance_m: 0.05       # body origin above the floor when landed
+  # Landing gear: body origin 0.25 m above the floor when landed, so the downward camera
+  # (at body height) sees the mat from 0.25 m (footprint ~0.30 x 0.20 m: whole tags in
+  # view). Lower, it sees no whole tag on the ground, so there is no vision position, no
+  # EKF position and no offboard (PX4 and our bridge refuse it) and the vehicle never
+  # takes off. The thesis' vehicles armed and took off on the setpoint at t = 1 s, so their
+  # cameras saw the mat when landed.
+  ground_clearance_m: 0.25
 # PX4-like cascade (PX4 defaults for the outer loops; SI rate gains tuned in the sim).
 controller:
   pos_p_xy: 0.95
