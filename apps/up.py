@@ -12,7 +12,10 @@ Zenoh router (if this machine hosts it) and an optional ``until`` condition. ``t
 4. subscribes to ``tagvio/<v>/health/*`` and reports when each service's first Health
    arrives (and any ``failed`` state);
 5. restarts a service that died (non-zero exit or a signal) after a backoff that doubles
-   from ``backoff_s`` to ``backoff_max_s`` and resets once it has run ``stable_s``;
+   from ``backoff_s`` to ``backoff_max_s`` and resets once it has run ``stable_s``; a
+   service that fails the same way (exit code and last output line) within ``stable_s`` of
+   each of ``crash_loop_tries`` starts in a row is in a crash loop: it is not restarted
+   again, one line says why, the rest of the stack runs on and ``tagvio up`` exits 1;
 6. stops when the ``until`` condition holds (``exit: SERVICE``: that service exited 0;
    ``setpoint_phase: done``: the vehicle's Setpoint reports that phase for ``hold_s``), after
    ``timeout_s``, or on SIGINT/SIGTERM: the signal is forwarded to every service (router last),
@@ -20,6 +23,8 @@ Zenoh router (if this machine hosts it) and an optional ``until`` condition. ``t
    kills at once. Exit code 0 on a requested stop or a met ``until``, 1 if a service kept
    failing (``max_restarts``) or the timeout passed first. If ``tagvio up`` itself is killed
    (SIGKILL, a crash), the kernel kills its children (Linux PR_SET_PDEATHSIG): no orphans.
+
+``--out DIR`` (``${out}``) is created before any service starts, when the stack uses it.
 
 A service whose module does not exist yet (``services/<name>/service.py``) is skipped with
 a message (``optional: false`` entries make that an error).
@@ -32,7 +37,7 @@ Stack file (every key but ``services`` optional)::
     router: {listen: tcp/127.0.0.1:7447, config: null}   # null/absent: this machine has none
     monitor: {zenoh: null}          # Zenoh profile of tagvio up's own Health subscription
     defaults: {restart: on-failure, backoff_s: 0.5, backoff_max_s: 10, stable_s: 10,
-               stop_timeout_s: 5, max_restarts: 20}
+               stop_timeout_s: 5, max_restarts: 20, crash_loop_tries: 3}
     services:
       camera:                       # the instance name (log prefix)
         service: camera             # default: the instance name
@@ -96,6 +101,7 @@ class ServiceSpec:
     stable_s: float = 10.0
     stop_timeout_s: float = 5.0
     max_restarts: int = 20
+    crash_loop_tries: int = 3  # the same quick failure this many starts in a row: stop restarting
     command: tuple[str, ...] = ()  # a raw argv instead of ``tagvio run`` (tests, tools)
     after: tuple[str, ...] = ()  # start only once each of these services reports Health
 
@@ -116,6 +122,7 @@ class Stack:
     until_hold_s: float = 1.0
     until_linger_s: float = 0.0  # keep running this long after the until condition (landing)
     timeout_s: float | None = None
+    out: str | None = None  # ${out}, when the stack file uses it (created before the start)
 
 
 def _expand(value: str, variables: Mapping[str, str], where: str) -> str:
@@ -225,6 +232,7 @@ def load_stack(
             "stable_s",
             "stop_timeout_s",
             "max_restarts",
+            "crash_loop_tries",
             "enabled",
             "after",
         }
@@ -263,6 +271,7 @@ def load_stack(
                 stable_s=_num(merged, "stable_s", 10.0, w),
                 stop_timeout_s=_num(merged, "stop_timeout_s", 5.0, w),
                 max_restarts=int(_num(merged, "max_restarts", 20, w)),
+                crash_loop_tries=int(_num(merged, "crash_loop_tries", 3, w)),
                 command=tuple(_expand(str(c), variables, f"{w}.command") for c in command),
                 after=tuple(str(a) for a in sdoc.get("after") or ()),
             )
@@ -299,6 +308,7 @@ def load_stack(
         until_hold_s=_num(udoc, "hold_s", 1.0, f"{where}: until"),
         until_linger_s=_num(udoc, "linger_s", 0.0, f"{where}: until"),
         timeout_s=_num(doc, "timeout_s", 0, where) if timeout is not None else None,
+        out=variables["out"] if "${out}" in p.read_text() else None,
     )
 
 
@@ -393,6 +403,19 @@ class _Child:
     health_state: str | None = None
     reader: threading.Thread | None = None
     held: bool = False  # killed on purpose (a fault): not restarted until restart()
+    last_line: str = ""  # the last non-empty output line of the current run
+    failure: tuple[int, str] | None = (
+        None  # (exit code, last line with digits masked) of the last quick failure
+    )
+    same_failures: int = 0  # consecutive quick failures with that signature
+
+
+_STAMP = re.compile(r"^\d{4}-\d\d-\d\d[ T][\d:,.]+\s*")
+
+
+def _signature(code: int, line: str) -> tuple[int, str]:
+    """What makes two failures "the same way": exit code and last line, stamps and numbers masked."""
+    return code, re.sub(r"\d+", "#", _STAMP.sub("", line))
 
 
 class Supervisor:
@@ -429,6 +452,7 @@ class Supervisor:
         self._t0 = time.monotonic()
         self.missing: list[str] = []
         self.exit_codes: dict[str, int] = {}
+        self.crash_looped: list[str] = []  # services stopped in a crash loop (tagvio up exits 1)
         base = dict(os.environ if env is None else env)
         base["PYTHONUNBUFFERED"] = "1"
         connect = self._connect_endpoint()
@@ -479,15 +503,21 @@ class Supervisor:
             self.out.flush()
 
     def _pump(self, child: _Child, stream: IO[bytes]) -> None:
-        if self.log_dir is not None:
-            with open(self.log_dir / f"{child.spec.name}.log", "ab") as f:
-                for raw in iter(stream.readline, b""):
+        f = open(self.log_dir / f"{child.spec.name}.log", "ab") if self.log_dir is not None else None  # noqa: SIM115
+        try:
+            for raw in iter(stream.readline, b""):
+                line = raw.decode("utf-8", "replace").rstrip("\r\n")
+                if line.strip():
+                    child.last_line = line.strip()
+                if f is not None:
                     f.write(raw)
                     f.flush()
-        else:
-            for raw in iter(stream.readline, b""):
-                self.say(raw.decode("utf-8", "replace").rstrip("\r\n"), child.spec.name)
-        stream.close()
+                else:
+                    self.say(line, child.spec.name)
+        finally:
+            if f is not None:
+                f.close()
+            stream.close()
 
     # -- processes ----------------------------------------------------------------------------
 
@@ -512,6 +542,7 @@ class Supervisor:
         )
         child.started_at = time.monotonic()
         child.next_start = None
+        child.last_line = ""
         assert child.proc.stdout is not None
         child.reader = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True)
         child.reader.start()
@@ -571,6 +602,8 @@ class Supervisor:
             return
         ran = now - child.started_at
         child.failures = 0 if ran >= spec.stable_s else child.failures + 1
+        if self._crash_loop(child, code, ran):
+            return
         if child.restarts >= spec.max_restarts:
             self.say(f"{spec.name} {_describe_exit(code)}; gave up after {child.restarts} restarts")
             child.done = True
@@ -582,6 +615,26 @@ class Supervisor:
         child.restarts += 1
         what = _describe_exit(code)
         self.say(f"{spec.name} {what} after {ran:.1f} s; restart #{child.restarts} in {delay:.1f} s")
+
+    def _crash_loop(self, child: _Child, code: int, ran: float) -> bool:
+        """Count a failure; True (and the one line that says why) once it is a crash loop."""
+        spec = child.spec
+        if ran >= spec.stable_s:
+            child.failure, child.same_failures = None, 0
+            return False
+        sig = _signature(code, child.last_line)
+        child.same_failures = child.same_failures + 1 if sig == child.failure else 1
+        child.failure = sig
+        if spec.crash_loop_tries <= 0 or child.same_failures < spec.crash_loop_tries:
+            return False
+        last = f": {child.last_line}" if child.last_line else ""
+        self.say(
+            f"{spec.name} crash loop: {_describe_exit(code)} within {spec.stable_s:.0f} s of each of its last "
+            f"{child.same_failures} starts, the same way each time{last}; not restarted again (fix the cause)"
+        )
+        child.done = True
+        self.crash_looped.append(spec.name)
+        return True
 
     def _terminate(self, children: Sequence[_Child], sig: int) -> None:
         live = [c for c in children if c.proc is not None and c.proc.poll() is None]
@@ -607,7 +660,7 @@ class Supervisor:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(c.proc.pid, signal.SIGKILL)
             if c.reader is not None:
-                c.reader.join(timeout=1.0)
+                c.reader.join(timeout=5.0)
             c.proc = None
 
     # -- stop requests ---------------------------------------------------------------------------
@@ -734,7 +787,7 @@ class Supervisor:
                         code = c.proc.poll()
                         if code is not None:
                             if c.reader is not None:
-                                c.reader.join(timeout=1.0)
+                                c.reader.join(timeout=5.0)
                             self._on_exit(c, code, now)
                     elif (
                         not c.done
@@ -774,6 +827,9 @@ class Supervisor:
             if install_signals:
                 for s, h in old.items():
                     signal.signal(s, h)
+        if self.crash_looped and not self._failure:
+            self._failure = True
+            self._stop_reason = f"{', '.join(self.crash_looped)} stopped in a crash loop"
         if self._failure:
             self.say(f"stopped with an error: {self._stop_reason}")
             return 1
@@ -840,4 +896,9 @@ def main(argv: Sequence[str], *, configure: Callable[[Stack], Stack] | None = No
             zen = f"TAGVIO_ZENOH_CONFIG={spec.zenoh} " if spec.zenoh else ""
             print(f"{spec.name}: {zen}{' '.join(build_argv(spec, 'python'))}{flag}")
         return 0
+    if st.out:
+        try:
+            Path(st.out).mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"--out {st.out}: cannot create the output directory: {err}") from err
     return Supervisor(st, health=not a.no_health).run()

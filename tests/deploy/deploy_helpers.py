@@ -60,6 +60,25 @@ class LineProcess:
             if m:
                 return m
 
+    def find(self, pattern: str, timeout: float = 60.0, since: int = 0) -> re.Match[str]:
+        """Wait until a line from index ``since`` on matches ``pattern``, in whatever order the processes printed.
+
+        (:meth:`expect` reads the lines in order; this one searches every line seen, so lines
+        of different processes may arrive in any order.) AssertionError with the log on timeout.
+        """
+        rx = re.compile(pattern)
+        deadline = time.monotonic() + timeout
+        while True:
+            for line in self.lines[since:]:
+                m = rx.search(line)
+                if m:
+                    return m
+            if time.monotonic() > deadline or (self.proc.poll() is not None and not self._t.is_alive()):
+                raise AssertionError(
+                    f"no line matching {pattern!r} in {timeout} s; log:\n" + "\n".join(self.lines)
+                )
+            time.sleep(0.05)
+
     def wait(self, timeout: float = 20.0) -> int:
         """Wait for exit; the return code."""
         code = self.proc.wait(timeout=timeout)

@@ -54,32 +54,36 @@ def test_up_prefixes_logs_restarts_killed_service_and_stops_on_sigint(tmp_path: 
     )
     up = UpProcess("--stack", str(stack))
     try:
-        up.expect(r"all 2 services report Health", timeout=40)
-        log = "\n".join(up.lines)
-        assert re.search(
-            r"^router\s+\| .*zenoh router listening", log, re.M
-        )  # the router's own log, prefixed
-        pid_a = int(re.search(r"^up\s+\| a started: pid (\d+)", log, re.M).group(1))
-        pid_b = int(re.search(r"^up\s+\| b started: pid (\d+)", log, re.M).group(1))
+        # every wait is on a condition with a generous deadline, never on the order in which
+        # the router, the children and up print (a loaded machine reorders them)
+        up.find(r"all 2 services report Health", timeout=90)
+        up.find(r"^router\s+\| .*zenoh router listening", timeout=60)  # the router's own log, prefixed
+        pid_a = int(up.find(r"^up\s+\| a started: pid (\d+)").group(1))
+        pid_b = int(up.find(r"^up\s+\| b started: pid (\d+)").group(1))
         for name in "ab":  # each child's own output, prefixed with its name (in any order)
-            assert re.search(rf"^{name}\s+\| toy {name} running on uav0$", log, re.M), log
+            up.find(rf"^{name}\s+\| toy {name} running on uav0$")
         children = psutil.Process(up.proc.pid).children(recursive=True)
         pids = {c.pid for c in children}
         assert {pid_a, pid_b} <= pids and len(pids) >= 3  # router, a, b
+        since = len(up.lines)
         psutil.Process(pid_b).kill()  # kill -9
-        m = up.expect(r"b killed by SIGKILL after [\d.]+ s; restart #1 in ([\d.]+) s")
+        m = up.find(r"b killed by SIGKILL after [\d.]+ s; restart #1 in ([\d.]+) s", since=since)
         assert float(m.group(1)) == pytest.approx(0.3)
-        new_b = int(up.expect(r"b restarted \(#1\): pid (\d+)").group(1))
+        new_b = int(up.find(r"b restarted \(#1\): pid (\d+)", since=since).group(1))
         assert new_b != pid_b
-        up.expect(r"b reports Health \(ok\)", timeout=20)
+        up.find(r"b reports Health \(ok\)", timeout=90, since=since)
+        up.find(r"^b\s+\| toy b running on uav0$", since=since)  # its signal handler is in place
         pids |= {c.pid for c in psutil.Process(up.proc.pid).children(recursive=True)}
         up.proc.send_signal(signal.SIGINT)
-        assert up.wait(30) == 0
-        log = "\n".join(up.lines)
-        assert "toy a got a stop signal" in log and "toy b got a stop signal" in log
-        assert re.search(r"a stopped \(exit code 0\)", log)
-        assert re.search(r"router stopped", log)
-        deadline = time.monotonic() + 5
+        assert up.wait(60) == 0
+        for line in (
+            r"toy a got a stop signal",
+            r"toy b got a stop signal",
+            r"a stopped \(exit code 0\)",
+            "router stopped",
+        ):
+            up.find(line, timeout=5)
+        deadline = time.monotonic() + 30
         while any(pid_alive(p) for p in pids) and time.monotonic() < deadline:
             time.sleep(0.1)
         assert [p for p in pids if pid_alive(p)] == []
@@ -98,7 +102,7 @@ def test_up_backoff_doubles_and_gives_up(tmp_path: Path) -> None:
         tmp_path,
         {
             "router": {"listen": f"tcp/127.0.0.1:{port}"},
-            "defaults": {"backoff_s": 0.2, "max_restarts": 3},
+            "defaults": {"backoff_s": 0.2, "max_restarts": 3, "crash_loop_tries": 0},
             "services": {"bad": toy("bad", "--exit-after", "0", "--code", "3")},
         },
     )
@@ -113,6 +117,69 @@ def test_up_backoff_doubles_and_gives_up(tmp_path: Path) -> None:
         ]
         assert delays == pytest.approx([0.2, 0.4, 0.8])
         assert any("gave up after 3 restarts" in line for line in up.lines)
+    finally:
+        up.stop()
+
+
+@pytest.mark.slow
+def test_up_stops_a_crash_loop_with_one_line(tmp_path: Path) -> None:
+    """Steps: a service that fails the same way right after each start (exit 3), beside a runner.
+
+    Result: after 3 such starts (not max_restarts = 20) one line names the loop, its exit and
+    its last output line; it is not restarted again; the runner runs on until the timeout;
+    tagvio up exits 1 and says why.
+    """
+    port = free_port()
+    stack = write_stack(
+        tmp_path,
+        {
+            "router": {"listen": f"tcp/127.0.0.1:{port}"},
+            "defaults": {"backoff_s": 0.1, "max_restarts": 20},
+            "services": {"runner": toy("runner"), "bad": toy("bad", "--exit-after", "0", "--code", "3")},
+            "timeout_s": 20,
+        },
+    )
+    up = UpProcess("--stack", str(stack), "--no-health")
+    try:
+        assert up.wait(90) == 1
+        log = "\n".join(up.lines)
+        loop = [line for line in up.lines if "crash loop:" in line]
+        assert len(loop) == 1, log
+        assert re.search(
+            r"bad crash loop: exit code 3 within 10 s of each of its last 3 starts, the same way each "
+            r"time: toy bad exiting with 3; not restarted again",
+            loop[0],
+        ), log
+        assert len(re.findall(r"^up\s+\| bad (re)?started", log, re.M)) == 3, log
+        assert "timeout of 20 s reached" in log and "toy runner got a stop signal" in log, log
+        assert "stopped with an error: bad stopped in a crash loop" in log, log
+    finally:
+        up.stop()
+
+
+@pytest.mark.slow
+def test_up_out_creates_a_new_directory_for_the_recorder(tmp_path: Path) -> None:
+    """Steps: router + the real recorder writing ${out}/recording.mcap, --out a directory that does not exist.
+
+    Result: the directory is created, the recorder reports Health, is never restarted, and
+    the recording is there after the stop.
+    """
+    port = free_port()
+    stack = write_stack(
+        tmp_path,
+        {
+            "router": {"listen": f"tcp/127.0.0.1:{port}"},
+            "services": {"recorder": {"args": ["--out", "${out}/recording.mcap"]}},
+        },
+    )
+    out = tmp_path / "new" / "run"
+    up = UpProcess("--stack", str(stack), "--out", str(out))
+    try:
+        up.find(r"recorder reports Health", timeout=90)
+        up.proc.send_signal(signal.SIGINT)
+        assert up.wait(60) == 0
+        assert (out / "recording.mcap").stat().st_size > 0
+        assert not any("restart" in line for line in up.lines), "\n".join(up.lines)
     finally:
         up.stop()
 
