@@ -88,6 +88,8 @@ def run_one(
     if live:
         from apps.experiment.live import run_live
 
+        if scn.estimator_map:
+            raise ConfigError(f"{scn.path}: estimator_map is for lockstep runs (the live services load map)")
         return run_live(scn, out, rrd=rrd, record_images=record_images)
     if scn.faults:
         raise ConfigError(f"{scn.path}: faults kill processes: run it with --live (lockstep has none)")

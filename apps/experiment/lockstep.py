@@ -141,8 +141,9 @@ class _Flight:
         self.bridge = BridgeCore(bridge_cfg, self.clock, source="px4bridge")
         self.renderer = Renderer(self.tag_map, self.camera, scn.effects(), seed=scn.seed)
         det_cfg = load_config(DetectorConfig, None, overrides={"quad_decimate": 2.0, **scn.detector})
-        self.detector = DetectorCore(det_cfg, self.tag_map, self.camera, source="detector")
-        self.estimator = make_estimator(scn.estimator, self.tag_map, self.T_BC, self.camera)
+        believed = load_map(scn.estimator_map) if scn.estimator_map else self.tag_map  # a map may be wrong
+        self.detector = DetectorCore(det_cfg, believed, self.camera, source="detector")
+        self.estimator = make_estimator(scn.estimator, believed, self.T_BC, self.camera)
         self.offboard = OffboardCore(self.traj, self.clock, source="offboard", arm=True)
         self.flog = FlightLog()
         self.rec = McapRecorder(

@@ -17,6 +17,8 @@ lockstep: {camera_ms: 10, detector_ms: 4, estimator_ms: 1, transport_ms: 1}
 vehicle_overrides: {dynamics: {ground_clearance_m: 0.2}}   # merged into the vehicle file
 launch: [2.45, 1.675]                   # where the vehicle stands before take-off (default: below A)
 faults: [{at_s: 9.0, kill: detector, restart_after_s: 0.5}]  # live runs only (faults.py)
+estimator_map: wrong-map.yaml           # lockstep only: the map the detector and estimator are
+                                        # given (default: map); the world is rendered from map
 ```
 
 ``vehicle_overrides`` is deep-merged into the vehicle file (configs/vehicles/<name>.yaml);
@@ -65,6 +67,7 @@ _KNOWN = {
     "vehicle_overrides",
     "launch",
     "faults",
+    "estimator_map",
 }
 
 
@@ -109,6 +112,7 @@ class Scenario:
     vehicle_overrides: dict[str, Any] = field(default_factory=dict)
     launch: tuple[float, float] | None = None
     faults: tuple[Fault, ...] = ()
+    estimator_map: Path | None = None  # what the detector and estimator believe (default map_path)
 
     @property
     def estimator_name(self) -> str:
@@ -263,6 +267,7 @@ def scenario_from_dict(doc: dict[str, Any], path: Path | None = None) -> Scenari
         vehicle_overrides=dict(doc.get("vehicle_overrides") or {}),
         launch=_launch(doc.get("launch"), where),
         faults=parse_faults(doc.get("faults"), where),
+        estimator_map=resolve_path(doc["estimator_map"], path) if doc.get("estimator_map") else None,
     )
 
 

@@ -1,0 +1,135 @@
+"""A tag that is not where the map says must not move the pose (issue 18, item 1).
+
+Data: the TagSLAM recordings of tests/data/tagslam (test 17: 3 tags in every frame, test 16:
+4-5), imported as in test_tagslam.py. Steps: run ``tagvio estimate`` with the true map, then
+with one tag moved in the map by 5, 10 and 25 m (or with the detections of one tag relabelled
+as another id: a second print of that id elsewhere); compare the poses by stamp; run
+``tagvio map check`` on the wrong case. Result: no pose more than 5 cm from the unmodified
+run, no frame loses its pose, and map check names the tag (moved / duplicate) with the
+distance. A harder case, test 17 with one good tag dropped in every other block of 40 frames
+(the wrong tag then sits beside one good tag, as in the real recording of the issue), keeps
+every pose and stays within 15 cm (a lone good tag's own pose differs that much from the
+two-tag one here); before the motion prior and the quarantine it jumped 25 m.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from apps.mapcli import main as map_main
+from services.estimator.cli import main, read_poses
+from tests.conftest import DATA
+
+TS = DATA / "tagslam"
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """test_16 and test_17 imported (map.yaml, camera.yaml, detections.csv, base.csv: the true map's poses)."""
+    root = tmp_path_factory.mktemp("tagslam")
+    out = {}
+    for test in ("test_16", "test_17"):
+        f = root / test
+        assert main(["import-tagslam", str(TS / test), str(f)]) == 0
+        _estimate(f, f / "map.yaml", f / "detections.csv", f / "base.csv")
+        out[test] = f
+    return out
+
+
+def _estimate(folder: Path, tag_map: Path, detections: Path, out: Path) -> dict[int, np.ndarray]:
+    argv = ["--map", str(tag_map), "--camera", str(folder / "camera.yaml"), "--detections", str(detections)]
+    assert main([*argv, "--estimator", "multitag", "--out", str(out)]) == 0
+    return read_poses(out)
+
+
+def _moved_map(folder: Path, tag: int, offset_m: float, out: Path) -> Path:
+    doc = yaml.safe_load((folder / "map.yaml").read_text())
+    for t in doc["tags"]:
+        if t["id"] == tag:
+            t["position"][0] += offset_m
+    out.write_text(yaml.safe_dump(doc))
+    return out
+
+
+def _rewrite(src: Path, out: Path, keep) -> Path:  # keep(frame index, row) -> row | None
+    with src.open(newline="") as f, out.open("w", newline="") as g:
+        rows = csv.reader(f)
+        w = csv.writer(g)
+        w.writerow(next(rows))
+        frame, last = -1, None
+        for row in rows:
+            if row[0] != last:
+                frame, last = frame + 1, row[0]
+            new = keep(frame, row)
+            if new is not None:
+                w.writerow(new)
+    return out
+
+
+def _worst(base: dict[int, np.ndarray], other: dict[int, np.ndarray]) -> tuple[float, int]:
+    """(largest position difference on common stamps, frames of base without a pose in other)."""
+    common = sorted(set(base) & set(other))
+    d = [float(np.linalg.norm(base[s][:3] - other[s][:3])) for s in common]
+    return max(d), len(set(base) - set(other))
+
+
+def _check(folder: Path, tag_map: Path, detections: Path, capsys: pytest.CaptureFixture[str]) -> str:
+    capsys.readouterr()
+    rc = map_main(["check", str(detections), "--map", str(tag_map), "--camera", str(folder / "camera.yaml")])
+    out = capsys.readouterr().out
+    assert rc == 3, out
+    return out
+
+
+@pytest.mark.parametrize(("test", "tag"), [("test_17", 0), ("test_16", 2)])
+@pytest.mark.parametrize("offset_m", [5.0, 10.0, 25.0])
+def test_a_moved_tag_does_not_move_the_pose_and_is_named(imported, tmp_path, capsys, test, tag, offset_m):
+    """One tag moved in the map: every pose within 5 cm of the true map's, none lost, the tag named."""
+    folder = imported[test]
+    det = folder / "detections.csv"
+    base = read_poses(folder / "base.csv")
+    wrong = _moved_map(folder, tag, offset_m, tmp_path / "moved.yaml")
+    worst, lost = _worst(base, _estimate(folder, wrong, det, tmp_path / "moved.csv"))
+    assert worst <= 0.05 and lost == 0, (worst, lost)
+    out = _check(folder, wrong, det, capsys)
+    assert f"tag {tag} moved: seen {offset_m:.2f} m from its map position" in out, out
+    assert out.count(" moved: ") == 1 and "duplicate" not in out, out
+
+
+@pytest.mark.parametrize(("test", "fake", "as_id"), [("test_17", 0, 2), ("test_16", 4, 0)])
+def test_a_duplicated_id_does_not_move_the_pose_and_is_named(imported, tmp_path, capsys, test, fake, as_id):
+    """Tag ``fake``'s detections carry id ``as_id`` (a second print of it): poses within 5 cm, named duplicate."""
+    folder = imported[test]
+    base = read_poses(folder / "base.csv")
+    det = _rewrite(
+        folder / "detections.csv",
+        tmp_path / "dup.csv",
+        lambda _k, row: [row[0], str(as_id), *row[2:]] if int(row[1]) == fake else row,
+    )
+    worst, lost = _worst(base, _estimate(folder, folder / "map.yaml", det, tmp_path / "dup_poses.csv"))
+    assert worst <= 0.05 and lost == 0, (worst, lost)
+    out = _check(folder, folder / "map.yaml", det, capsys)
+    assert f"tag {as_id} duplicate: fits its map position in" in out and "seen twice in one frame" in out, out
+
+
+def test_a_moved_tag_beside_one_good_tag_does_not_teleport(imported, tmp_path):
+    """test_17, tag 2 moved 25 m, tag 4 dropped in every other block of 40 frames (moved + one good tag).
+
+    Result: every frame keeps its pose and none is more than 15 cm from the true map's run
+    on the same detections (a lone good tag's pose differs that much from the two-tag one).
+    """
+    folder = imported["test_17"]
+    det = _rewrite(
+        folder / "detections.csv",
+        tmp_path / "two.csv",
+        lambda k, row: None if (k // 40) % 2 == 1 and int(row[1]) == 4 else row,
+    )
+    base = _estimate(folder, folder / "map.yaml", det, tmp_path / "base.csv")
+    wrong = _moved_map(folder, 2, 25.0, tmp_path / "moved.yaml")
+    worst, lost = _worst(base, _estimate(folder, wrong, det, tmp_path / "moved.csv"))
+    assert worst <= 0.15 and lost == 0, (worst, lost)
