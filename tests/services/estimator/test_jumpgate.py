@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from services.estimator.jumpgate import JumpGate
 
@@ -76,3 +77,39 @@ def test_confirm_one_is_the_old_behaviour() -> None:
 def test_disabled_gate_never_holds() -> None:
     g = JumpGate(gate_m=0.0, gate_rad=0.0, max_age_s=0.5, confirm=2)
     assert run(g, [0.0, 5.0, -5.0]) == ["track", "track", "track"]
+
+
+def test_the_prior_follows_the_track_velocity() -> None:
+    """A track moving 0.2 m per 33 ms frame (6 m/s): the plain last-pose gate would hold the
+    third frame (0.4 m from the second); the velocity prior expects it there. After a gap of
+    3 frames the extrapolation still finds it (0.8 m from the last accepted pose)."""
+    g = gate()
+    assert run(g, [0.0, 0.2, 0.4, 0.6]) == ["track"] * 4
+    assert g.check(7 * 33 * MS, p(1.4), Q0) == "track"
+
+
+def test_a_jump_on_too_few_tags_never_confirms_while_the_track_lives() -> None:
+    """min_tags 3: a far pose seen on 1 or 2 tags is held for as long as the track is alive
+    (2 frames would confirm it otherwise), one on 3 tags confirms on its second frame."""
+    g = JumpGate(gate_m=0.3, gate_rad=0.5, max_age_s=0.5, confirm=2, min_tags=3)
+    assert g.check(0, p(0.0), Q0, n_tags=5) == "track"
+    assert [g.check(k * 33 * MS, p(25.0), Q0, n_tags=2) for k in (1, 2, 3, 4)] == ["held"] * 4
+    assert g.check(5 * 33 * MS, p(0.0), Q0, n_tags=5) == "track"
+    assert [g.check(k * 33 * MS, p(3.0), Q0, n_tags=3) for k in (6, 7)] == ["held", "reset"]
+
+
+def _odom(stamp_ns: int, x: float, vx: float = 0.0) -> dict:
+    return {"stamp_ns": stamp_ns, "p": [x, 0.0, -1.0], "q": list(Q0), "v": [vx, 0.0, 0.0]}
+
+
+def test_the_ekf_is_the_prior_only_once_it_agreed_with_the_track() -> None:
+    """An EKF that has not fused vision (at the origin while vision says x = 2) is not trusted:
+    vision keeps its track. Once the EKF agrees with an accepted pose it is the prior, with
+    its velocity: after a 0.4 s gap it predicts x = 2.4 and a pose there is no jump."""
+    g = gate()
+    assert g.check(0, p(2.0), Q0, ekf=_odom(0, 0.0)) == "track"
+    assert g.prior(33 * MS, _odom(33 * MS, 0.0)).source == "track"
+    assert g.check(33 * MS, p(2.0), Q0, ekf=_odom(33 * MS, 2.0, vx=1.0)) == "track"
+    prior = g.prior(433 * MS, _odom(33 * MS, 2.0, vx=1.0))
+    assert prior.source == "ekf" and prior.poses[0][1][0] == pytest.approx(2.4)
+    assert g.check(433 * MS, p(2.4), Q0, ekf=_odom(33 * MS, 2.0, vx=1.0)) == "track"
