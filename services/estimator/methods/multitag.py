@@ -643,9 +643,9 @@ class MultiTagEstimator:
         right print of a duplicated id, seen beside the wrong one); the joint solve's
         rejection then judges it among the others as usual.
         """
-        held = np.setdiff1d(fr.finite, fr.usable)
-        if len(held) == 0:
+        if len(fr.finite) == len(fr.usable):  # (usable is finite minus the quarantined tags)
             return fr, res
+        held = np.setdiff1d(fr.finite, fr.usable)
         pos = self._covariance(res[0])[0]
         fit = held[self._body_near(fr, held, [pos], self._gate_m())]
         if len(fit) == 0:
@@ -662,7 +662,8 @@ class MultiTagEstimator:
         obs = fr.obs
         U = obs.corners_undist[rows].reshape(-1, 2)
         X = obs.corners_world[rows].reshape(-1, 3)
-        r, Xc = self.proj.residuals(sol.R, sol.t, X, U, self._raw_metric(U))
+        W = fr.Wt if len(rows) == len(fr.usable) and rows is fr.finite else self._raw_metric(U)
+        r, Xc = self.proj.residuals(sol.R, sol.t, X, U, W)
         s = np.sqrt((r * r).sum(axis=1)).reshape(-1, 4)
         return np.where((Xc[:, 2] > 1e-6).reshape(-1, 4), s, np.inf)
 
