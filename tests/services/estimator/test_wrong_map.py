@@ -133,3 +133,15 @@ def test_a_moved_tag_beside_one_good_tag_does_not_teleport(imported, tmp_path):
     wrong = _moved_map(folder, 2, 25.0, tmp_path / "moved.yaml")
     worst, lost = _worst(base, _estimate(folder, wrong, det, tmp_path / "moved.csv"))
     assert worst <= 0.15 and lost == 0, (worst, lost)
+
+
+def test_map_check_bad_input_exits_1_with_a_message(tmp_path, capsys):
+    """A recording that does not exist, or a CSV without --camera: exit 1 and one line naming the problem."""
+    m = DATA / "tagslam" / "missing.csv"
+    seed = Path(__file__).resolve().parents[3] / "configs/maps/seed-737.yaml"
+    assert map_main(["check", str(m), "--map", str(seed)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("tagvio map check: ") and "--camera" in err and err.count("\n") == 1, err
+    cam = seed.parents[1] / "cameras/default.yaml"
+    assert map_main(["check", str(m), "--map", str(seed), "--camera", str(cam)]) == 1
+    assert "missing.csv" in capsys.readouterr().err
