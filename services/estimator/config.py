@@ -63,6 +63,8 @@ class Params:
         jump_min_tags (multitag): a pose beyond the gate from the motion prior (the EKF or
             the track, jumpgate.py) on fewer inlier tags never confirms while the track
             lives; multitag then solves on the tags that agree with the prior, if any.
+        prior_ekf_max_age_s (multitag): the autopilot's odometry, once it agreed with an
+            accepted pose, stays the prior this long after that pose (beyond prior_max_age_s).
         quarantine_frames (multitag): a tag whose corners all miss the accepted pose in
             this many consecutive frames (moved, duplicated, misdecoded: the map is wrong
             about it) is left out of the solve (0 disables);
@@ -99,6 +101,7 @@ class Params:
     jump_gate_rad: float = 0.5
     jump_confirm_frames: int = 2
     jump_min_tags: int = 3
+    prior_ekf_max_age_s: float = 3.0
     quarantine_frames: int = 3
     quarantine_release_frames: int = 5
     temporal: str = "none"

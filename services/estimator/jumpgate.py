@@ -12,6 +12,8 @@ pose far from the motion prior is a jump:
   odometry extrapolated likewise when it is fresh and agreed with the last accepted pose (so
   an EKF that has not yet fused vision is never trusted); a pose within the gate of any of
   them is no jump (so a pose the plain last-pose gate accepts is never held);
+- after ``max_age_s`` without an accepted pose the trusted EKF alone stays the prior, up to
+  ``ekf_max_age_s`` after that pose (the autopilot dead-reckons meanwhile);
 - a jump seen on fewer than ``min_tags`` inlier tags is held and never confirms while the
   track lives (one or two tags that disagree with the prior cannot move the drone: a moved,
   duplicated or misdecoded tag looks exactly like that);
@@ -20,7 +22,7 @@ pose far from the motion prior is a jump:
   again drops the held jump (counted ``jump_rejected``).
 
 A held frame publishes no pose (flag ``jump_held``). After ``max_age_s`` without an
-accepted pose the next one re-initialises the track at once (there is nothing left to
+accepted pose (and ``ekf_max_age_s`` with a trusted EKF) the next one re-initialises the track at once (there is nothing left to
 contradict it), which also bounds how long a true jump can be held.
 """
 
@@ -57,6 +59,7 @@ class JumpGate:
     max_age_s: float
     confirm: int
     min_tags: int = 1
+    ekf_max_age_s: float = 0.0  # how long after the last accepted pose a trusted EKF alone is the prior
     reset_counter: int = 0
     rejected: int = 0
     _last: Pose | None = None
@@ -87,11 +90,26 @@ class JumpGate:
         """Whether (p, q) is beyond the gate from every pose of the prior."""
         return all(self.apart(a, p, q) for a in prior.poses)
 
+    def _alive(self, stamp_ns: int, age_s: float) -> bool:
+        return self._last is not None and 0 <= stamp_ns - self._last[0] <= age_s * 1e9
+
     def prior(self, stamp_ns: int, ekf: dict[str, Any] | None = None) -> Prior | None:
-        """The motion prior at ``stamp_ns`` (module docstring), or None without a live track."""
+        """The motion prior at ``stamp_ns`` (module docstring), or None without a live track.
+
+        Beyond ``max_age_s`` after the last accepted pose only a trusted, fresh EKF is one, up
+        to ``ekf_max_age_s`` (the autopilot dead-reckons meanwhile; a lone wrong tag seen for a
+        while then still cannot move the drone).
+        """
         last = self._last
-        if last is None or not 0 <= stamp_ns - last[0] <= self.max_age_s * 1e9:
+        if last is None:
             return None
+        if not self._alive(stamp_ns, self.max_age_s):
+            e = (
+                self._ekf_at(ekf, stamp_ns)
+                if self._ekf_ok and self._alive(stamp_ns, self.ekf_max_age_s)
+                else None
+            )
+            return None if e is None else Prior((e,), "ekf")
         poses = [last]
         if self._vel is not None:
             poses.append((stamp_ns, last[1] + self._vel * ((stamp_ns - last[0]) * 1e-9), last[2]))
@@ -130,7 +148,7 @@ class JumpGate:
             if self._pending:
                 self.rejected += 1
                 self._pending.clear()
-            return self._accept(pose, ekf, reset=False)
+            return self._accept(pose, ekf, reset=not self._alive(stamp_ns, self.max_age_s))
         if n_tags is not None and n_tags < self.min_tags:
             return "held"
         if self._pending and not self.apart(self._pending[-1], pose[1], pose[2]):
@@ -167,4 +185,5 @@ def jump_gate(params: Params) -> JumpGate:
         params.prior_max_age_s,
         params.jump_confirm_frames,
         min_tags=params.jump_min_tags,
+        ekf_max_age_s=params.prior_ekf_max_age_s,
     )

@@ -113,3 +113,15 @@ def test_the_ekf_is_the_prior_only_once_it_agreed_with_the_track() -> None:
     prior = g.prior(433 * MS, _odom(33 * MS, 2.0, vx=1.0))
     assert prior.source == "ekf" and prior.poses[0][1][0] == pytest.approx(2.4)
     assert g.check(433 * MS, p(2.4), Q0, ekf=_odom(33 * MS, 2.0, vx=1.0)) == "track"
+
+
+def test_a_trusted_ekf_outlives_the_track_as_the_prior() -> None:
+    """Track and EKF agree at x = 0; then no accepted pose for 1 s (only a lone tag 25 m off):
+    the EKF (fresh, x = 0) still holds it, and a pose on the EKF is accepted (a reset: the
+    track had expired). 3 s after the last accepted pose nothing holds a new one any more."""
+    g = JumpGate(gate_m=0.3, gate_rad=0.5, max_age_s=0.5, confirm=2, min_tags=3, ekf_max_age_s=3.0)
+    assert g.check(0, p(0.0), Q0, n_tags=4, ekf=_odom(0, 0.0)) == "track"
+    lone = [g.check(k * 100 * MS, p(25.0), Q0, n_tags=1, ekf=_odom(k * 100 * MS, 0.0)) for k in range(1, 11)]
+    assert lone == ["held"] * 10
+    assert g.check(1100 * MS, p(0.05), Q0, n_tags=1, ekf=_odom(1100 * MS, 0.0)) == "reset"
+    assert g.check(4200 * MS, p(25.0), Q0, n_tags=1, ekf=_odom(4200 * MS, 0.0)) == "reset"
