@@ -636,6 +636,13 @@ class Supervisor:
         self.crash_looped.append(spec.name)
         return True
 
+    def _crash_loop_failure(self) -> bool:
+        """A crash loop makes the run a failure (exit 1) even after a requested stop."""
+        if self.crash_looped:
+            self._failure = True
+            self._stop_reason = f"{', '.join(self.crash_looped)} stopped in a crash loop"
+        return bool(self.crash_looped)
+
     def _terminate(self, children: Sequence[_Child], sig: int) -> None:
         live = [c for c in children if c.proc is not None and c.proc.poll() is None]
         for c in live:
@@ -827,10 +834,7 @@ class Supervisor:
             if install_signals:
                 for s, h in old.items():
                     signal.signal(s, h)
-        if self.crash_looped and not self._failure:
-            self._failure = True
-            self._stop_reason = f"{', '.join(self.crash_looped)} stopped in a crash loop"
-        if self._failure:
+        if self._failure or self._crash_loop_failure():
             self.say(f"stopped with an error: {self._stop_reason}")
             return 1
         self.say("all stopped")
