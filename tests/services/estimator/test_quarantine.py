@@ -70,3 +70,35 @@ def _shift(dx: float) -> np.ndarray:
     S = np.zeros((4, 4))
     S[0, 3] = dx
     return S
+
+
+def test_the_service_logs_the_tag_and_counts_it_in_health(caplog) -> None:
+    """Through the service adapter on a real (loopback) Bus: the quarantine is one warning log
+    line naming the tag, and Health counters ``tag_quarantined`` (once) and
+    ``quarantined_tag_left_out`` (each frame after)."""
+    import logging
+
+    from services.estimator.config import Config
+    from services.estimator.service import EstimatorService
+    from tagvio.bus import Bus
+
+    true_map = floor_map(
+        [(0, 0.128, 0.0, 0.0), (1, 0.128, 0.3, 0.0), (2, 0.128, 0.0, 0.3), (3, 0.128, 0.3, 0.3)]
+    )
+    wrong = build_map([Tag(t.id, t.size, t.T_WA + (_shift(0.5) if t.id == 3 else 0.0)) for t in true_map])
+    T_WC = looking_down(0.15, 0.15, 1.0)
+    rng = np.random.default_rng(5)
+    with (
+        Bus("estimator", instance="estimator-test") as bus,
+        caplog.at_level(logging.WARNING, "tagvio.estimator"),
+    ):
+        svc = EstimatorService(Config(), make_estimator("multitag", wrong, np.eye(4), CAM), bus)
+        for k in range(6):
+            det = det_from_pose(
+                true_map, T_WC, [0, 1, 2, 3], stamp_ns=10**18 + k * 50_000_000, noise=0.2, rng=rng
+            )
+            assert svc.handle(det)["valid"]
+        lines = [r.getMessage() for r in caplog.records if "quarantined" in r.getMessage()]
+        assert len(lines) == 1 and lines[0].startswith("tag 3 quarantined"), lines
+        assert bus.stats.counter("tag_quarantined") == 1
+        assert bus.stats.counter("quarantined_tag_left_out") == 3
