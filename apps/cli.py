@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("apps.up", "start a stack of services as processes (tagvio up --profile sim)"),
     "demo": ("apps.demo", "fly the simulated square through the live stack and print the report"),
     "mapgen": ("tagvio.mapgen", "generate a seed-layout tag map: map.yaml + printable map.png/.pdf"),
-    "map": ("apps.mapcli", "inspect or convert maps: tagvio map info|convert"),
+    "map": ("apps.mapcli", "inspect, convert or check maps: tagvio map info|convert|check"),
     "render": ("apps.render_cli", "render what a camera at a pose sees of a map"),
     "detect": ("services.detector.cli", "detect AprilTags in images, print JSON"),
     "estimate": ("services.estimator.cli", "re-estimate poses from recorded detections (CSV/MCAP)"),
