@@ -142,6 +142,7 @@ def test_closed_loop_offboard_takeoff_hover_land_with_the_sim() -> None:
     assert ls.core.offboard_state == "landing"
     st = ls.ap.status()
     assert st["landed"] and not st["armed"], st  # landed, then auto-disarmed
-    assert ls.ap.truth()["p"][2] > -0.1  # on the floor (body origin above the skids)
+    floor_z = -ls.ap.vp.dynamics.ground_clearance_m  # body origin on its landing gear
+    assert ls.ap.truth()["p"][2] > floor_z - 0.1  # on the floor
     assert any("-> LAND" in text for _, text in ls.ap.events.items)
     assert math.isfinite(odo["stamp_ns"])
