@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 
 from apps.experiment.scenario import Scenario
+from services.camera.core import FrameEncoder, camera_info_message
+from services.sim.autopilot import truth_message
 from tagvio import keys, wire
 from tagvio.clock import SimClock
 
@@ -72,18 +74,6 @@ class _Events:
         while self._heap and self._heap[0][0] <= now_ns:
             _, _, fn = heapq.heappop(self._heap)
             fn()
-
-
-def _truth_msg(tr: dict[str, Any], seq: int) -> dict[str, Any]:
-    return {
-        **wire.header("tagvio.Truth/1", stamp_ns=int(tr["stamp_ns"]), seq=seq, source="sim"),
-        "p": [float(x) for x in tr["p"]],
-        "q": [float(x) for x in tr["q"]],
-        "v": [float(x) for x in tr["v"]],
-        "w": [float(x) for x in tr["w"]],
-        "armed": bool(tr["armed"]),
-        "t_sim_ns": int(tr["t_sim_ns"]),
-    }
 
 
 @dataclass
@@ -153,6 +143,7 @@ class _Flight:
         self.to_ap: list[bytes] = []
         self.wall: dict[str, list[float]] = {"render": [], "detector": [], "estimator": []}
         self.seqs = {"frame": 0, "det": 0, "truth": 0}
+        self.frames = FrameEncoder(self.camera.name)
 
     def publish(self, key: str, msg: dict[str, Any], t_ns: int | None = None) -> None:
         """Keep a message (flight log and MCAP) as arriving at ``t_ns`` (default now)."""
@@ -164,12 +155,11 @@ class _Flight:
 
     def publish_camera_info(self) -> None:
         """The camera's CameraInfo (with T_BC), once at the start."""
-        info_msg = {
-            **wire.header("tagvio.CameraInfo/1", stamp_ns=self.clock.now_ns(), seq=1, source="camera"),
-            **self.camera.to_message_fields(),
-            "T_BC": [float(x) for x in self.T_BC.reshape(-1)],
-        }
-        self.publish(keys.camera_info(c=self.camera.name), wire.validate(info_msg))
+        cam = self.camera
+        msg = camera_info_message(
+            cam, name=cam.name, stamp_ns=self.clock.now_ns(), seq=1, source="camera", T_BC=self.T_BC
+        )
+        self.publish(keys.camera_info(c=cam.name), wire.validate(msg))
 
     def bridge_in(self, datagrams: list[bytes]) -> None:
         """The autopilot's datagrams into the bridge; its EKF odometry published."""
@@ -197,17 +187,14 @@ class _Flight:
         return int(tr["stamp_ns"]), img
 
     def _publish_frame(self, stamp: int, img: Any) -> None:
-        cam = self.camera
-        frame = {
-            **wire.header("tagvio.Frame/1", stamp_ns=stamp, seq=self.seqs["frame"], source="camera"),
-            "camera": cam.name,
-            "width": cam.width,
-            "height": cam.height,
-            "encoding": "mono8",
-            "data": img.tobytes(),
-            "exposure_s": float(self.scn.camera.get("exposure_s", 0.0)),
-        }
-        self.publish(keys.image(c=cam.name), frame)
+        frame = self.frames.encode(
+            img,
+            stamp_ns=stamp,
+            seq=self.seqs["frame"],
+            source="camera",
+            exposure_s=float(self.scn.camera.get("exposure_s", 0.0)),
+        )
+        self.publish(keys.image(c=self.camera.name), frame)
 
     def camera_frame(self) -> None:
         """Render a frame now; detection, estimation and delivery follow after the modelled delays."""
@@ -279,7 +266,7 @@ class _Flight:
         if now >= due["truth"]:
             due["truth"] += periods["truth"]
             self.seqs["truth"] += 1
-            self.publish(keys.truth(), _truth_msg(self.ap.truth(), self.seqs["truth"]))
+            self.publish(keys.truth(), truth_message(self.ap, self.seqs["truth"]))
         if now >= due["cam"]:
             due["cam"] += periods["cam"]
             self.camera_frame()
