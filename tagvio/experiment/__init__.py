@@ -55,6 +55,16 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--lockstep", action="store_true", help="one process, simulated clock (default)")
     mode.add_argument("--live", action="store_true", help="real processes over Zenoh and MAVLink, real time")
+    ap.add_argument(
+        "--autopilot",
+        choices=("sim", "px4-sitl"),
+        default="sim",
+        help="sim: our simulator; px4-sitl: PX4 SITL from PX4_SITL_DIR (live only)",
+    )
+    ap.add_argument("--px4-params", help="PX4 .params file (default configs/px4/<vehicle>-sih.params)")
+    ap.add_argument(
+        "--px4-set", action="append", default=[], metavar="NAME=VALUE", help="PX4 parameter override"
+    )
     ap.add_argument("--rrd", action="store_true", help="also write viz.rrd (Rerun)")
     ap.add_argument("--record-images", action="store_true", help="record camera frames too (large)")
     ap.add_argument("--matrix", action="store_true", help="every estimator on every scenario, one table")
@@ -81,12 +91,23 @@ def run_one(
     rrd: bool = False,
     record_images: bool = False,
     progress: bool = False,
+    autopilot: str = "sim",
+    px4_params: str | None = None,
+    px4_set: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Fly one scenario (lockstep or live) into ``out``; return its metrics."""
-    if live:
+    """Fly one scenario (lockstep or live; px4-sitl is always live) into ``out``; return its metrics."""
+    if live or autopilot != "sim":
         from tagvio.experiment.live import run_live
 
-        return run_live(scn, out, rrd=rrd, record_images=record_images)
+        return run_live(
+            scn,
+            out,
+            rrd=rrd,
+            record_images=record_images,
+            autopilot=autopilot,
+            px4_params=Path(px4_params) if px4_params else None,
+            px4_set=px4_set,
+        )
     if scn.faults:
         raise ConfigError(f"{scn.path}: faults kill processes: run it with --live (lockstep has none)")
     from tagvio.experiment.lockstep import run_lockstep
@@ -204,11 +225,22 @@ def main(argv: Sequence[str]) -> int:
         metrics = run_replay(scn, a.replay, out, rate=a.rate)
         print(json.dumps({"vo": metrics["vo"], "availability": metrics["availability"]}))
         return 0
-    metrics = run_one(scn, out, live=a.live, rrd=a.rrd, record_images=a.record_images, progress=a.progress)
+    metrics = run_one(
+        scn,
+        out,
+        live=a.live,
+        rrd=a.rrd,
+        record_images=a.record_images,
+        progress=a.progress,
+        autopilot=a.autopilot,
+        px4_params=a.px4_params,
+        px4_set=a.px4_set,
+    )
     print(
         json.dumps(
             {k: metrics[k] for k in ("availability", "vo", "ekf")}
             | {"thesis_sigma_e_cm": metrics["thesis"]["sigma_e_cm"]}
+            | ({"px4": {k: metrics["px4"].get(k) for k in ("hover_p2p_cm", "ekf_vs_truth")}} if "px4" in metrics else {})
         )
     )
     return 0

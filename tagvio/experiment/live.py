@@ -29,10 +29,12 @@ import sys
 import threading
 import time
 from pathlib import Path
+from collections.abc import Sequence
 from typing import IO, Any
 
 import yaml
 
+from apps.experiment.px4sitl import Px4Backend
 from tagvio.experiment.faults import Injector, describe, outcomes
 from tagvio.experiment.scenario import REPO, Scenario
 from tagvio.ports import free_tcp_port, free_udp_port, wait_tcp_port
@@ -66,16 +68,20 @@ class _Procs:
         self.args: dict[str, tuple[str, ...]] = {}
 
     def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+        return self.start_module(name, "tagvio.cli", *args)
+
+    def start_module(self, name: str, module: str, *args: str) -> subprocess.Popen[bytes]:
+        """Start ``python -m module args...`` as ``name`` (restartable like start)."""
         f = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115 - closed in stop_all
         p = subprocess.Popen(
-            [sys.executable, "-m", "tagvio.cli", *args],
+            [sys.executable, "-m", module, *args],
             env=self.env,
             cwd=REPO,
             stdout=f,
             stderr=subprocess.STDOUT,
         )
         self.procs.append((name, p, f))
-        self.args[name] = args
+        self.args[name] = (module, *args)
         return p
 
     def kill9(self, name: str) -> None:
@@ -87,7 +93,7 @@ class _Procs:
 
     def restart(self, name: str) -> None:
         """Start ``name`` again with its arguments (its log continues)."""
-        self.start(name, *self.args[name])
+        self.start_module(name, *self.args[name])
 
     def dead(self) -> list[str]:
         return [n for n, p, _ in self.procs if p.poll() is not None]
@@ -139,9 +145,20 @@ def _trajectory_file(scn: Scenario, out: Path) -> Path:
 
 
 def run_live(
-    scn: Scenario, out_dir: str | Path, *, rrd: bool = False, record_images: bool = False
+    scn: Scenario,
+    out_dir: str | Path,
+    *,
+    rrd: bool = False,
+    record_images: bool = False,
+    autopilot: str = "sim",
+    px4_params: Path | None = None,
+    px4_set: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Fly the scenario with the real processes; analyse the recording; return the metrics."""
+    """Fly the scenario with the real processes; analyse the recording; return the metrics.
+
+    ``autopilot``: ``sim`` (our simulator) or ``px4-sitl`` (PX4 SITL from PX4_SITL_DIR with
+    ``px4_params`` and ``px4_set`` NAME=VALUE overrides; see px4sitl.py).
+    """
     from tagvio import keys
     from tagvio.analysis import load_recording, report_from_recording
     from tagvio.bus import Bus, BusProfile
@@ -159,6 +176,7 @@ def run_live(
     udp_sim, udp_bridge = free_udp_port(), free_udp_port()
     env = {**os.environ, "TAGVIO_ZENOH_CONNECT": endpoint, "PYTHONUNBUFFERED": "1"}
     procs = _Procs(env, out / "logs")
+    backend = Px4Backend(scn, out, px4_params, list(px4_set)) if autopilot == "px4-sitl" else None
     c = scn.camera
     effects: dict[str, Any] = {
         k: c[k]
@@ -191,7 +209,11 @@ def run_live(
                 "mavlink_remote": f"127.0.0.1:{udp_bridge}",
                 **scn.sim,
             }
-            procs.start("sim", "run", "sim", "--airframe", vehicle_file, *_sets(sim_set))
+            if backend is None:
+                procs.start("sim", "run", "sim", "--airframe", vehicle_file, *_sets(sim_set))
+                connection = f"udpin:127.0.0.1:{udp_bridge}"
+            else:
+                connection = backend.start(procs, vehicle_file, start, float(traj.yaw))
             cam_set: dict[str, Any] = {
                 "source": "sim",
                 "camera": str(c.get("name", "down")),
@@ -202,30 +224,31 @@ def run_live(
                 "seed": scn.seed,
                 **effects,
             }
-            procs.start("camera", "run", "camera", *_sets(cam_set))
-            det_set: dict[str, Any] = {"quad_decimate": 2.0, **scn.detector}
-            procs.start("detector", "run", "detector", "--map", str(scn.map_path.resolve()), *_sets(det_set))
-            est_set: dict[str, Any] = {
-                "estimator": scn.estimator,
-                "name": "main",
-                "vehicle_model": vehicle_file,
-            }
-            procs.start(
-                "estimator", "run", "estimator", "--map", str(scn.map_path.resolve()), *_sets(est_set)
-            )
+            if backend is None or not backend.perfect:
+                procs.start("camera", "run", "camera", *_sets(cam_set))
+                det_set: dict[str, Any] = {"quad_decimate": 2.0, **scn.detector}
+                map_file = str(scn.map_path.resolve())
+                procs.start("detector", "run", "detector", "--map", map_file, *_sets(det_set))
+                est_set: dict[str, Any] = {
+                    "estimator": scn.estimator,
+                    "name": "main",
+                    "vehicle_model": vehicle_file,
+                }
+                procs.start("estimator", "run", "estimator", "--map", map_file, *_sets(est_set))
             br_set: dict[str, Any] = {"offboard": True, **scn.px4bridge}
             procs.start(
                 "px4bridge",
                 "run",
                 "px4bridge",
                 "--connection",
-                f"udpin:127.0.0.1:{udp_bridge}",
+                connection,
                 *_sets(br_set),
             )
+            needed = _needed_before_offboard(backend)
             deadline = time.monotonic() + 90.0
             while time.monotonic() < deadline:
                 with lock:
-                    ready = all(s in health_seen for s in SERVICES_BEFORE_OFFBOARD)
+                    ready = all(s in health_seen for s in needed)
                 if ready:
                     break
                 dead = procs.dead()
@@ -234,7 +257,7 @@ def run_live(
                 time.sleep(0.2)
             else:
                 with lock:
-                    missing = [s for s in SERVICES_BEFORE_OFFBOARD if s not in health_seen]
+                    missing = [s for s in needed if s not in health_seen]
                 raise RuntimeError(f"live run: no Health from {missing} after 90 s; see {out / 'logs'}")
             log.info(
                 "all services up after %.1f s; flying %s (%.0f s)",
@@ -256,6 +279,8 @@ def run_live(
     finally:
         stop_faults.set()
         codes = procs.stop_all()
+        if backend is not None:
+            backend.stop()
     wall = time.monotonic() - wall0
     notes = [
         f"Live run: real processes over Zenoh ({endpoint}) and MAVLink (UDP {udp_sim}/{udp_bridge}); "
@@ -264,9 +289,13 @@ def run_live(
     ]
     fault_results = outcomes(load_recording(out / "recording.mcap"), injector.events) if scn.faults else []
     notes += [describe(r) for r in fault_results]
-    metrics = report_from_recording(
-        out / "recording.mcap", out, {**scn.info(), "name": scn.name}, notes=notes
-    )
+    if backend is not None:
+        notes.append(f"Autopilot: PX4 SITL ({backend.sitl_dir()}), parameters in px4.params, ULog px4.ulg.")
+        metrics = backend.report({**scn.info(), "name": scn.name}, notes)
+    else:
+        metrics = report_from_recording(
+            out / "recording.mcap", out, {**scn.info(), "name": scn.name}, notes=notes
+        )
     if fault_results:
         (out / "faults.json").write_text(json.dumps(fault_results, indent=2) + "\n")
         metrics["faults"] = fault_results
@@ -276,6 +305,15 @@ def run_live(
     if rrd:
         _rrd_from_recording(scn, out, vehicle_file)
     return metrics
+
+
+def _needed_before_offboard(backend: Px4Backend | None) -> tuple[str, ...]:
+    """The services whose Health must be seen before offboard starts."""
+    if backend is None:
+        return SERVICES_BEFORE_OFFBOARD
+    if backend.perfect:
+        return ("px4truth", "px4bridge", "recorder")
+    return ("px4truth", *(s for s in SERVICES_BEFORE_OFFBOARD if s != "sim"))
 
 
 def _rrd_from_recording(scn: Scenario, out: Path, vehicle_file: str) -> None:

@@ -1,0 +1,203 @@
+"""The ``px4-sitl`` autopilot of live experiments: real PX4 v1.17 SITL (SIH) instead of our sim.
+
+``tagvio experiment SCENARIO --live --autopilot px4-sitl`` (and ``tagvio demo --autopilot
+px4-sitl``) fly the same stack as ``--live`` (camera from ``sim/truth``, detector, estimator,
+px4bridge, offboard, recorder) against PX4 SITL started from ``PX4_SITL_DIR``:
+
+- PX4 runs in a fresh working directory (apps/px4sitl.py) with airframe 10040 (SIH quadrotor)
+  and our parameter file (default ``configs/px4/<vehicle>-sih.params``; ``--px4-set NAME=VALUE``
+  adds or overrides, for the experiments of services/px4bridge/README.md), applied at boot;
+- ground truth: SIH's HIL_STATE_QUATERNION is raised to 250 Hz on its display link and
+  relayed as ``sim/truth`` by apps/px4truth.py, so the camera renders from PX4's physics.
+  The map frame is SIH's NED turned by the trajectory's start yaw and shifted to the launch
+  point; SIH's ground lies ``ground_clearance_m`` (the vehicle file's) below the tag mat, the
+  height at which our sim's vehicle stands on its legs, so the camera sees tags when landed;
+- the estimator ``truth`` (``--estimator truth``) is the perfect estimator: no camera, detector
+  or estimator; the relay publishes the truth as the VisionPose at the camera rate (the
+  control of every PX4 experiment);
+- the analysis uses PX4's exact truth from its ULog (``vehicle_local_position_groundtruth``,
+  ``vehicle_attitude_groundtruth``: floats, 250 Hz, instead of the 1 cm lat/lon steps of the
+  MAVLink relay), put on the UNIX clock with the bridge's timesync (each recorded
+  ``ekf/odometry`` carries PX4's time_usec and its UNIX stamp), and adds PX4's own view
+  (apps/experiment/px4ulog.py) to report.md and ``metrics.json["px4"]``.
+
+Why SIH and not simulator_mavlink (our physics as HIL_SENSOR, lockstep): SIH is PX4's own
+code end to end (sensors, noise, physics) and needs nothing from us but the truth relay;
+simulator_mavlink would need our sim to emit PX4-grade HIL_SENSOR/HIL_GPS streams and obey
+PX4's lockstep on TCP 4560, which is a project of its own. SIH's costs: real time only and a
+1 cm truth on MAVLink (the camera renders from it: about 3 mm of VO noise), while the ULog's
+truth is exact for the analysis.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from apps.px4sitl import ONBOARD_REMOTE_PORT, SIH_DISPLAY_LOCAL_PORT, SIH_DISPLAY_REMOTE_PORT, Px4Sitl
+from tagvio import keys
+from tagvio.errors import ConfigError
+from tagvio.px4params import Param, load_params
+from tagvio.px4truth import SihFrame
+
+REPO = Path(__file__).resolve().parents[2]
+PERFECT_ESTIMATOR = "truth"
+# SIH's home (float32 parameters: the values SIH computes with, to the last bit).
+SIH_HOME = {"SIH_LOC_LAT0": 47.397742, "SIH_LOC_LON0": 8.545594, "SIH_LOC_H0": 489.4}
+HIL_RATE_HZ = 250
+
+
+def default_params_file(vehicle: str) -> Path:
+    """configs/px4/<vehicle>-sih.params (qr01 for a vehicle file path)."""
+    name = vehicle if (REPO / "configs" / "px4" / f"{vehicle}-sih.params").exists() else "qr01"
+    return REPO / "configs" / "px4" / f"{name}-sih.params"
+
+
+def parse_sets(items: list[str]) -> list[Param]:
+    """``NAME=VALUE`` strings as Params (integers without a dot are INT32, others REAL32)."""
+    out = []
+    for it in items:
+        name, sep, value = it.partition("=")
+        if not sep or not name:
+            raise ConfigError(f"--px4-set {it!r}: expected NAME=VALUE")
+        try:
+            v = float(value)
+        except ValueError as err:
+            raise ConfigError(f"--px4-set {it!r}: {value!r} is not a number") from err
+        is_int = "." not in value and "e" not in value.lower()
+        out.append(Param(name.upper(), v, 6 if is_int else 9))
+    return out
+
+
+def merged(base: list[Param], extra: list[Param]) -> list[Param]:
+    """``base`` with ``extra`` overriding same-named entries, then added."""
+    over = {p.name: p for p in extra}
+    return [over.pop(p.name, p) for p in base] + list(over.values())
+
+
+def _f32(x: float) -> float:
+    return float(np.float32(x))
+
+
+@dataclass
+class Px4Backend:
+    """PX4 SITL + truth relay for one live flight (start before the stack, finish after)."""
+
+    scn: Any
+    out: Path
+    params_file: Path | None = None
+    sets: list[str] = field(default_factory=list)
+    sitl: Px4Sitl | None = None
+    frame: SihFrame | None = None
+
+    @property
+    def perfect(self) -> bool:
+        """True for the perfect-estimator control flight."""
+        return bool(self.scn.estimator_name == PERFECT_ESTIMATOR)
+
+    def sitl_dir(self) -> str:
+        """The PX4 SITL directory flown (for the report)."""
+        return str(self.sitl.sitl_dir) if self.sitl is not None else "?"
+
+    def params(self) -> list[Param]:
+        """Our file + SIH's home + the --px4-set overrides."""
+        f = self.params_file or default_params_file(self.scn.vehicle)
+        home = [Param(k, v, 9) for k, v in SIH_HOME.items()]
+        return merged(merged(load_params(f), home), parse_sets(self.sets))
+
+    def sih_frame(self, vehicle_file: str, start_xy: tuple[float, float], yaw: float) -> SihFrame:
+        """Where SIH's NED lies in the map (see the module docstring)."""
+        from tagvio.vehicle import resolve_vehicle_path
+
+        import yaml
+
+        doc = yaml.safe_load(resolve_vehicle_path(vehicle_file).read_text()) or {}
+        clearance = float((doc.get("dynamics") or {}).get("ground_clearance_m", 0.05))
+        return SihFrame(
+            _f32(SIH_HOME["SIH_LOC_LAT0"]),
+            _f32(SIH_HOME["SIH_LOC_LON0"]),
+            _f32(SIH_HOME["SIH_LOC_H0"]),
+            (start_xy[0], start_xy[1], -clearance),
+            yaw,
+        )
+
+    def start(self, procs: Any, vehicle_file: str, start_xy: tuple[float, float], yaw: float) -> str:
+        """Start PX4 and the truth relay; returns the bridge's connection string."""
+        self.frame = self.sih_frame(vehicle_file, start_xy, yaw)
+        (self.out / "px4.params").write_text(
+            "\n".join(f"{p.name}\t{p.text()}" for p in self.params()) + "\n"
+        )
+        self.sitl = Px4Sitl(self.params())
+        self.sitl.start()
+        u = str(SIH_DISPLAY_LOCAL_PORT)
+        self.sitl.shell("mavlink", "stream", "-r", str(HIL_RATE_HZ), "-s", "HIL_STATE_QUATERNION", "-u", u)
+        self.sitl.shell("mavlink", "stream", "-r", "0", "-s", "HIL_ACTUATOR_CONTROLS", "-u", u)
+        fr = self.frame
+        args = [
+            "--connection",
+            f"udpin:127.0.0.1:{SIH_DISPLAY_REMOTE_PORT}",
+            "--lat0",
+            repr(fr.lat0_deg),
+            "--lon0",
+            repr(fr.lon0_deg),
+            "--alt0",
+            repr(fr.alt0_m),
+            "--origin",
+            ",".join(repr(float(x)) for x in fr.origin),
+            "--yaw0-deg",
+            repr(math.degrees(fr.yaw0_rad)),
+        ]
+        if self.perfect:
+            args += ["--vision-hz", str(self.scn.rate_hz)]
+        procs.start_module("px4truth", "apps.px4truth", *args)
+        return f"udpin:127.0.0.1:{ONBOARD_REMOTE_PORT}"
+
+    def stop(self) -> None:
+        """Shut PX4 down (px4-shutdown, then kill) and keep its ULog and console in ``out``."""
+        if self.sitl is None:
+            return
+        self.sitl.stop()
+        logs = self.sitl.ulogs()
+        if logs:
+            shutil.copy(logs[-1], self.out / "px4.ulg")
+        shutil.copy(self.sitl.workdir / "px4.log", self.out / "px4.log")
+        self.sitl.cleanup()
+
+    # -- analysis -------------------------------------------------------------------------------
+
+    def report(self, info: dict[str, Any], notes: list[str]) -> dict[str, Any]:
+        """Analyse the recording with the ULog's exact truth; metrics.json, report.md, plots."""
+        from apps.experiment.px4ulog import hover_peak_to_peak, px4_view, px4_view_markdown, ulog_truth
+        from tagvio.analysis import FlightData, analyse, load_recording, write_outputs
+
+        per_key = load_recording(self.out / "recording.mcap")
+        ulog = self.out / "px4.ulg"
+        if ulog.exists() and self.frame is not None:
+            offset_ns = clock_offset_ns(per_key)
+            if offset_ns is not None:
+                per_key[keys.truth()] = ulog_truth(ulog, self.frame, offset_ns)
+                notes.append(
+                    "Truth: PX4's own (ULog vehicle_local_position_groundtruth / _attitude_groundtruth, "
+                    f"250 Hz), put on the UNIX clock with the bridge's timesync (offset {offset_ns / 1e9:.6f} s)."
+                )
+        data = FlightData.from_messages(per_key)
+        metrics = analyse(data, info=info)
+        view = px4_view(ulog) if ulog.exists() else {}
+        metrics["px4"] = {"hover_p2p_cm": hover_peak_to_peak(data), **view}
+        notes.append(px4_view_markdown(metrics["px4"]))
+        write_outputs(data, metrics, self.out, notes=notes)
+        return metrics
+
+
+def clock_offset_ns(per_key: dict[str, list[tuple[int, dict[str, Any]]]]) -> int | None:
+    """UNIX ns minus PX4 hrt ns, from the recorded ekf/odometry (stamp_ns = the bridge's mapping)."""
+    odo = per_key.get(keys.ekf_odometry(), [])
+    d = [int(m["stamp_ns"]) - int(m["time_usec"]) * 1000 for _, m in odo if int(m.get("time_usec", 0)) > 0]
+    if len(d) < 10:
+        return None
+    return int(np.median(d[len(d) // 2 :]))  # the second half: timesync long converged
