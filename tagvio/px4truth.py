@@ -71,8 +71,10 @@ class SihFrame:
 
 def truth_fields(frame: SihFrame, hil: dict[str, float | list[float]]) -> dict[str, list[float]]:
     """p, q, v, w of a Truth message from a HIL_STATE_QUATERNION's fields (pymavlink to_dict())."""
-    lat = float(hil["lat"]) * 1e-7  # type: ignore[arg-type]
-    lon = float(hil["lon"]) * 1e-7  # type: ignore[arg-type]
+    # PX4 casts lat * 1e7 to int32 (truncation toward zero): +0.5 step takes out the half-step
+    # bias (5.6 mm north, 3.8 mm east at SIH's home); |lat|, |lon| > 0 assumed, true of any SIH home
+    lat = (float(hil["lat"]) + math.copysign(0.5, float(hil["lat"]))) * 1e-7  # type: ignore[arg-type]
+    lon = (float(hil["lon"]) + math.copysign(0.5, float(hil["lon"]))) * 1e-7  # type: ignore[arg-type]
     alt = float(hil["alt"]) * 1e-3  # type: ignore[arg-type]
     p = frame.to_map(frame.ned_from_lla(lat, lon, alt))
     v_ned = np.array([float(hil["vx"]), float(hil["vy"]), float(hil["vz"])]) * 0.01  # type: ignore[arg-type]

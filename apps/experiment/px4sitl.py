@@ -178,26 +178,41 @@ class Px4Backend:
         per_key = load_recording(self.out / "recording.mcap")
         ulog = self.out / "px4.ulg"
         if ulog.exists() and self.frame is not None:
-            offset_ns = clock_offset_ns(per_key)
-            if offset_ns is not None:
-                per_key[keys.truth()] = ulog_truth(ulog, self.frame, offset_ns)
+            cmap = clock_map(per_key)
+            if cmap is not None:
+                per_key[keys.truth()] = ulog_truth(ulog, self.frame, cmap)
                 notes.append(
                     "Truth: PX4's own (ULog vehicle_local_position_groundtruth / _attitude_groundtruth, "
-                    f"250 Hz), put on the UNIX clock with the bridge's timesync (offset {offset_ns / 1e9:.6f} s)."
+                    "250 Hz), put on the UNIX clock with the bridge's timesync (PX4's clock ran at "
+                    f"{cmap[0]:.5f} x the wall clock)."
                 )
         data = FlightData.from_messages(per_key)
         metrics = analyse(data, info=info)
-        view = px4_view(ulog) if ulog.exists() else {}
+        view = px4_view(ulog, self.frame) if ulog.exists() and self.frame is not None else {}
         metrics["px4"] = {"hover_p2p_cm": hover_peak_to_peak(data), **view}
         notes.append(px4_view_markdown(metrics["px4"]))
         write_outputs(data, metrics, self.out, notes=notes)
         return metrics
 
 
-def clock_offset_ns(per_key: dict[str, list[tuple[int, dict[str, Any]]]]) -> int | None:
-    """UNIX ns minus PX4 hrt ns, from the recorded ekf/odometry (stamp_ns = the bridge's mapping)."""
+def clock_map(per_key: dict[str, list[tuple[int, dict[str, Any]]]]) -> tuple[float, float] | None:
+    """(scale, offset_ns): UNIX ns = scale * PX4 hrt ns + offset, from the recorded ekf/odometry.
+
+    Each Odometry carries PX4's time_usec and the UNIX stamp the bridge mapped it to with its
+    timesync. A line, not a constant: PX4 SITL's clock is SIH's lockstep clock, which runs about
+    1 % slow of the wall clock on this loaded machine (0.3 s over a 30 s flight).
+    """
     odo = per_key.get(keys.ekf_odometry(), [])
-    d = [int(m["stamp_ns"]) - int(m["time_usec"]) * 1000 for _, m in odo if int(m.get("time_usec", 0)) > 0]
-    if len(d) < 10:
+    pairs = [(int(m["time_usec"]) * 1000, int(m["stamp_ns"])) for _, m in odo if int(m.get("time_usec", 0)) > 0]
+    if len(pairs) < 10:
         return None
-    return int(np.median(d[len(d) // 2 :]))  # the second half: timesync long converged
+    hrt = np.array([p[0] for p in pairs], dtype=np.float64)
+    unix = np.array([p[1] for p in pairs], dtype=np.int64)
+    h0, u0 = hrt[0], int(unix[0])
+    x, y = hrt - h0, (unix - u0).astype(np.float64)
+    keep = np.ones(len(x), dtype=bool)
+    for _ in range(3):  # a line through the pairs, refitted without the > 3 sigma outliers
+        scale, icpt = np.polyfit(x[keep], y[keep], 1)
+        r = y - (scale * x + icpt)
+        keep = np.abs(r) <= 3.0 * max(float(np.std(r[keep])), 1e5)
+    return float(scale), float(u0 + icpt - scale * h0)

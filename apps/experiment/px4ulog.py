@@ -57,8 +57,13 @@ def _load(path: Path, topics: tuple[str, ...] = TOPICS) -> dict[str, dict[str, n
     return out
 
 
-def ulog_truth(path: Path, frame: SihFrame, offset_ns: int) -> list[tuple[int, dict[str, Any]]]:
-    """SIH's truth from the ULog as (log_time_ns, Truth/1) in the map frame, UNIX-stamped."""
+def ulog_truth(
+    path: Path, frame: SihFrame, clock: tuple[float, float]
+) -> list[tuple[int, dict[str, Any]]]:
+    """SIH's truth from the ULog as (log_time_ns, Truth/1) in the map frame, UNIX-stamped.
+
+    ``clock`` = (scale, offset_ns): UNIX ns = scale * hrt ns + offset (apps/experiment/px4sitl.py).
+    """
     t = _load(path, TOPICS[:2])
     lp, at = t.get("vehicle_local_position_groundtruth"), t.get("vehicle_attitude_groundtruth")
     if lp is None or at is None:
@@ -74,7 +79,7 @@ def ulog_truth(path: Path, frame: SihFrame, offset_ns: int) -> list[tuple[int, d
     idx = np.clip(np.searchsorted(ta, ts), 0, len(ta) - 1)
     out = []
     for i in range(len(ts)):
-        stamp = int(ts[i]) * 1000 + offset_ns
+        stamp = int(clock[0] * float(ts[i]) * 1000.0 + clock[1])
         msg = {
             **wire.header("tagvio.Truth/1", stamp_ns=stamp, seq=i, source="px4-ulog"),
             "p": [float(x) for x in p[i]],
@@ -121,8 +126,8 @@ def _aid_summary(d: dict[str, np.ndarray] | None, n: int) -> dict[str, Any] | No
     }
 
 
-def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]]) -> dict[str, Any] | None:
-    """EKF2's vehicle_local_position minus SIH's truth, both on PX4's clock, while in offboard."""
+def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame) -> dict[str, Any] | None:
+    """EKF2's vehicle_local_position (map frame) minus SIH's truth (put in the map), PX4's clock, in offboard."""
     lp, gt, st = (t.get(k) for k in ("vehicle_local_position", "vehicle_local_position_groundtruth", "vehicle_status"))
     if lp is None or gt is None:
         return None
@@ -134,12 +139,11 @@ def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]]) -> dict[str, Any] | None:
         sel = (st["nav_state"][k] == NAV_STATE_OFFBOARD) & (st["arming_state"][k] == 2)
     if sel.sum() < 10:
         return None
-    e = np.column_stack([
-        lp[a][sel] - np.interp(te[sel], tg, gt[a]) for a in ("x", "y", "z")
-    ])
-    ev = np.column_stack([
-        lp[a][sel] - np.interp(te[sel], tg, gt[a]) for a in ("vx", "vy", "vz")
-    ])
+    R = frame.rotation()
+    gp = np.column_stack([np.interp(te[sel], tg, gt[a]) for a in ("x", "y", "z")]) @ R.T + np.asarray(frame.origin)
+    gv = np.column_stack([np.interp(te[sel], tg, gt[a]) for a in ("vx", "vy", "vz")]) @ R.T
+    e = np.column_stack([lp[a][sel] for a in ("x", "y", "z")]) - gp
+    ev = np.column_stack([lp[a][sel] for a in ("vx", "vy", "vz")]) - gv
     return {
         "samples": int(sel.sum()),
         "pos_rmse_m": round(float(np.sqrt(np.mean(np.sum(e**2, axis=1)))), 5),
@@ -148,7 +152,7 @@ def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]]) -> dict[str, Any] | None:
     }
 
 
-def px4_view(path: Path) -> dict[str, Any]:
+def px4_view(path: Path, frame: SihFrame) -> dict[str, Any]:
     """PX4's own view of the flight (module docstring); times in s since PX4's boot."""
     t = _load(path)
     out: dict[str, Any] = {"ulog": path.name}
@@ -174,7 +178,7 @@ def px4_view(path: Path) -> dict[str, Any]:
         out["nav_states"] = [[round(float(ts[0]), 2), int(vs["nav_state"][0])]] + [
             [round(float(ts[i]), 2), int(vs["nav_state"][i])] for i in changes
         ]
-    ekf = _ekf_vs_truth(t)
+    ekf = _ekf_vs_truth(t, frame)
     if ekf is not None:
         out["ekf_vs_truth"] = ekf
     return out
