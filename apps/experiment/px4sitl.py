@@ -173,7 +173,7 @@ class Px4Backend:
     def report(self, info: dict[str, Any], notes: list[str]) -> dict[str, Any]:
         """Analyse the recording with the ULog's exact truth; metrics.json, report.md, plots."""
         from apps.experiment.px4ulog import hover_peak_to_peak, px4_view, px4_view_markdown, ulog_truth
-        from tagvio.analysis import FlightData, analyse, load_recording, write_outputs
+        from apps.analysis import FlightData, analyse, load_recording, write_outputs
 
         per_key = load_recording(self.out / "recording.mcap")
         ulog = self.out / "px4.ulg"

@@ -212,7 +212,7 @@ def px4_view_markdown(view: dict[str, Any]) -> str:
 
 def hover_peak_to_peak(data: Any, length_s: float = 8.0) -> float | None:
     """Largest per-axis peak-to-peak (cm) of the true position in the ``length_s`` before the first leg."""
-    from tagvio.analysis import flown_span
+    from apps.analysis import flown_span
 
     if len(data.truth_t) < 10 or len(data.setpoint_t) < 3:
         return None
