@@ -211,12 +211,42 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         "--partial-s", type=float, default=20.0, help="run time when offboard is missing (default 20 s)"
     )
     ap.add_argument("--report-only", metavar="DIR", help="only analyse DIR/recording.mcap")
+    ap.add_argument(
+        "--autopilot",
+        choices=("sim", "px4-sitl"),
+        default="sim",
+        help="sim: our simulator (the stack); px4-sitl: real PX4 SITL from PX4_SITL_DIR (the live runner)",
+    )
     return ap.parse_args(list(argv))
+
+
+def px4_demo(a: argparse.Namespace) -> int:
+    """The demo on PX4 SITL: the scenario through the live runner's px4-sitl backend, with a .rrd."""
+    from apps.experiment.live import run_live
+    from apps.experiment.scenario import load_scenario
+
+    out = Path(a.out).resolve() if a.out else REPO / "runs" / time.strftime("demo-px4-%Y%m%d-%H%M%S")
+    print(f"tagvio demo: {Path(a.scenario).name} on PX4 SITL -> {out}", flush=True)
+    m = run_live(load_scenario(a.scenario), out, rrd=True, autopilot="px4-sitl")
+    print("")
+    print(f"output:    {out}")
+    print(f"recording: {out / 'recording.mcap'}")
+    print(f"report:    {out / 'report.md'}")
+    print(f"rerun:     {out / 'viz.rrd'}   (view: rerun {out / 'viz.rrd'})")
+    print(f"PX4 ULog:  {out / 'px4.ulg'}")
+    print(
+        json.dumps(
+            {"ekf": m["ekf"], "sigma_e_cm": m["thesis"]["sigma_e_cm"], "px4": m["px4"].get("ekf_vs_truth")}
+        )
+    )
+    return 0
 
 
 def main(argv: Sequence[str]) -> int:
     """``tagvio demo``: 0 when the flight, the report and the .rrd all exist; 1 otherwise."""
     a = parse_args(argv)
+    if a.autopilot == "px4-sitl":
+        return px4_demo(a)
     scen_path: Path | None = Path(a.scenario).resolve()
     missing: list[str] = []
     scenario: dict[str, Any] = {}

@@ -240,7 +240,11 @@ def main(argv: Sequence[str]) -> int:
         json.dumps(
             {k: metrics[k] for k in ("availability", "vo", "ekf")}
             | {"thesis_sigma_e_cm": metrics["thesis"]["sigma_e_cm"]}
-            | ({"px4": {k: metrics["px4"].get(k) for k in ("hover_p2p_cm", "ekf_vs_truth")}} if "px4" in metrics else {})
+            | (
+                {"px4": {k: metrics["px4"].get(k) for k in ("hover_p2p_cm", "ekf_vs_truth")}}
+                if "px4" in metrics
+                else {}
+            )
         )
     )
     return 0

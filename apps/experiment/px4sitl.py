@@ -112,9 +112,9 @@ class Px4Backend:
 
     def sih_frame(self, vehicle_file: str, start_xy: tuple[float, float], yaw: float) -> SihFrame:
         """Where SIH's NED lies in the map (see the module docstring)."""
-        from tagvio.vehicle import resolve_vehicle_path
-
         import yaml
+
+        from tagvio.vehicle import resolve_vehicle_path
 
         doc = yaml.safe_load(resolve_vehicle_path(vehicle_file).read_text()) or {}
         clearance = float((doc.get("dynamics") or {}).get("ground_clearance_m", 0.05))
@@ -129,9 +129,7 @@ class Px4Backend:
     def start(self, procs: Any, vehicle_file: str, start_xy: tuple[float, float], yaw: float) -> str:
         """Start PX4 and the truth relay; returns the bridge's connection string."""
         self.frame = self.sih_frame(vehicle_file, start_xy, yaw)
-        (self.out / "px4.params").write_text(
-            "\n".join(f"{p.name}\t{p.text()}" for p in self.params()) + "\n"
-        )
+        (self.out / "px4.params").write_text("\n".join(f"{p.name}\t{p.text()}" for p in self.params()) + "\n")
         self.sitl = Px4Sitl(self.params())
         self.sitl.start()
         u = str(SIH_DISPLAY_LOCAL_PORT)
@@ -172,8 +170,8 @@ class Px4Backend:
 
     def report(self, info: dict[str, Any], notes: list[str]) -> dict[str, Any]:
         """Analyse the recording with the ULog's exact truth; metrics.json, report.md, plots."""
-        from apps.experiment.px4ulog import hover_peak_to_peak, px4_view, px4_view_markdown, ulog_truth
         from apps.analysis import FlightData, analyse, load_recording, write_outputs
+        from apps.experiment.px4ulog import hover_peak_to_peak, px4_view, px4_view_markdown, ulog_truth
 
         per_key = load_recording(self.out / "recording.mcap")
         ulog = self.out / "px4.ulg"
@@ -203,7 +201,9 @@ def clock_map(per_key: dict[str, list[tuple[int, dict[str, Any]]]]) -> tuple[flo
     1 % slow of the wall clock on this loaded machine (0.3 s over a 30 s flight).
     """
     odo = per_key.get(keys.ekf_odometry(), [])
-    pairs = [(int(m["time_usec"]) * 1000, int(m["stamp_ns"])) for _, m in odo if int(m.get("time_usec", 0)) > 0]
+    pairs = [
+        (int(m["time_usec"]) * 1000, int(m["stamp_ns"])) for _, m in odo if int(m.get("time_usec", 0)) > 0
+    ]
     if len(pairs) < 10:
         return None
     hrt = np.array([p[0] for p in pairs], dtype=np.float64)

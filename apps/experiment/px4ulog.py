@@ -57,9 +57,7 @@ def _load(path: Path, topics: tuple[str, ...] = TOPICS) -> dict[str, dict[str, n
     return out
 
 
-def ulog_truth(
-    path: Path, frame: SihFrame, clock: tuple[float, float]
-) -> list[tuple[int, dict[str, Any]]]:
+def ulog_truth(path: Path, frame: SihFrame, clock: tuple[float, float]) -> list[tuple[int, dict[str, Any]]]:
     """SIH's truth from the ULog as (log_time_ns, Truth/1) in the map frame, UNIX-stamped.
 
     ``clock`` = (scale, offset_ns): UNIX ns = scale * hrt ns + offset (apps/experiment/px4sitl.py).
@@ -128,7 +126,9 @@ def _aid_summary(d: dict[str, np.ndarray] | None, n: int) -> dict[str, Any] | No
 
 def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame) -> dict[str, Any] | None:
     """EKF2's vehicle_local_position (map frame) minus SIH's truth (put in the map), PX4's clock, in offboard."""
-    lp, gt, st = (t.get(k) for k in ("vehicle_local_position", "vehicle_local_position_groundtruth", "vehicle_status"))
+    lp, gt, st = (
+        t.get(k) for k in ("vehicle_local_position", "vehicle_local_position_groundtruth", "vehicle_status")
+    )
     if lp is None or gt is None:
         return None
     te = lp["timestamp_sample"].astype(np.int64)
@@ -140,7 +140,9 @@ def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame) -> dict[
     if sel.sum() < 10:
         return None
     R = frame.rotation()
-    gp = np.column_stack([np.interp(te[sel], tg, gt[a]) for a in ("x", "y", "z")]) @ R.T + np.asarray(frame.origin)
+    gp = np.column_stack([np.interp(te[sel], tg, gt[a]) for a in ("x", "y", "z")]) @ R.T + np.asarray(
+        frame.origin
+    )
     gv = np.column_stack([np.interp(te[sel], tg, gt[a]) for a in ("vx", "vy", "vz")]) @ R.T
     e = np.column_stack([lp[a][sel] for a in ("x", "y", "z")]) - gp
     ev = np.column_stack([lp[a][sel] for a in ("vx", "vy", "vz")]) - gv
@@ -160,7 +162,10 @@ def px4_view(path: Path, frame: SihFrame) -> dict[str, Any]:
     if fl is not None and len(fl["timestamp"]):
         ts = fl["timestamp"] / 1e6
         out["aiding_s"] = {f: _spans(ts, fl[f].astype(bool)) for f in AID_FLAGS if f in fl}
-        out["rejections"] = {k: int(np.sum(np.diff(fl[k].astype(int)) > 0)) for k in ("reject_hor_pos", "reject_ver_pos", "reject_yaw")}
+        out["rejections"] = {
+            k: int(np.sum(np.diff(fl[k].astype(int)) > 0))
+            for k in ("reject_hor_pos", "reject_ver_pos", "reject_yaw")
+        }
     for name, n in (("ev_pos", 2), ("ev_hgt", 1), ("ev_yaw", 1)):
         s = _aid_summary(t.get(f"estimator_aid_src_{name}"), n)
         if s is not None:
@@ -168,7 +173,8 @@ def px4_view(path: Path, frame: SihFrame) -> dict[str, Any]:
     es = t.get("estimator_status")
     if es is not None and len(es["timestamp"]):
         out["resets"] = {
-            k: int(es[k][-1] - es[k][0]) for k in ("reset_count_pos_ne", "reset_count_pod_d", "reset_count_vel_ne", "reset_count_quat")
+            k: int(es[k][-1] - es[k][0])
+            for k in ("reset_count_pos_ne", "reset_count_pod_d", "reset_count_vel_ne", "reset_count_quat")
         }
     vs = t.get("vehicle_status")
     if vs is not None and len(vs["timestamp"]):
@@ -206,7 +212,9 @@ def px4_view_markdown(view: dict[str, Any]) -> str:
     if "aiding_s" in view:
         on = {k: v for k, v in view["aiding_s"].items() if v}
         lines.append(f"aiding on {on}; rejections {view.get('rejections')};")
-    lines.append(f"resets {view.get('resets')}; failsafe {view.get('failsafe_s')}; nav states {view.get('nav_states')}.")
+    lines.append(
+        f"resets {view.get('resets')}; failsafe {view.get('failsafe_s')}; nav states {view.get('nav_states')}."
+    )
     return " ".join(lines)
 
 
