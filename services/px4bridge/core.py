@@ -57,7 +57,7 @@ from __future__ import annotations
 import logging
 import math
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -71,6 +71,7 @@ from services.px4bridge.convert import (
     map_velocity,
     pose_covariance_urt,
 )
+from services.px4bridge.offboard import AutopilotView, Command, OffboardHandshake
 from services.px4bridge.timesync import TimesyncEstimator
 from tagvio.clock import Clock
 from tagvio.health import HealthStats
@@ -79,7 +80,6 @@ from tagvio.wire import header
 log = logging.getLogger("tagvio.px4bridge")
 
 NAN = math.nan
-PX4_MAIN_MODE_OFFBOARD = 6
 PX4_CUSTOM_MAIN_MODE_SHIFT = 16
 _SETPOINT_FRAME = mavlink.MAV_FRAME_LOCAL_NED
 _IGNORE_V = 8 | 16 | 32
@@ -102,11 +102,6 @@ AUTOPILOT_TELEMETRY = frozenset(
     }
 )
 """Messages only an autopilot streams (PX4: 10-100 Hz on the onboard link): enough to bind."""
-_TERMINAL_REFUSALS = (
-    mavlink.MAV_RESULT_DENIED,
-    mavlink.MAV_RESULT_UNSUPPORTED,
-    mavlink.MAV_RESULT_FAILED,
-)
 
 
 @dataclass
@@ -131,28 +126,6 @@ class Component:
     def px4_main_mode(self) -> int:
         """PX4 custom main mode (6 = OFFBOARD) from custom_mode bits 16..23."""
         return (self.custom_mode >> PX4_CUSTOM_MAIN_MODE_SHIFT) & 0xFF
-
-
-@dataclass
-class PendingCommand:
-    """A COMMAND_LONG waiting for its COMMAND_ACK."""
-
-    command: int
-    params: tuple[float, ...]
-    sent_at: float
-    attempts: int = 1
-
-
-@dataclass
-class Offboard:
-    """The offboard handshake: idle -> streaming -> mode -> arm -> active (-> landing)."""
-
-    state: str = "idle"
-    streamed: int = 0
-    pending: PendingCommand | None = None
-    land_sent: bool = False
-    reason: str = ""
-    history: list[str] = field(default_factory=list)
 
 
 class BridgeCore:
@@ -194,7 +167,7 @@ class BridgeCore:
         self._vo_streak_since = math.inf
         self._setpoint: dict[str, Any] | None = None
         self._setpoint_at = -math.inf
-        self._offboard = Offboard()
+        self._offboard = OffboardHandshake(config, self.stats)
         self._last_attitude: tuple[int, list[float]] | None = None
         self._last_odometry_rx = -math.inf
         self._odom_seq = 0
@@ -364,7 +337,7 @@ class BridgeCore:
         out = self._offboard_step(self.clock.monotonic())
         if self.autopilot is not None and self.link_up and self._streaming():
             out.append(self._setpoint_packet())
-            self._offboard.streamed += 1
+            self._offboard.streamed_one()
             self._next_setpoint = self.clock.monotonic() + 1.0 / self.config.setpoint_hz
         return out
 
@@ -519,27 +492,8 @@ class BridgeCore:
         tgt_comp = getattr(m, "target_component", 0)
         if tgt_sys not in (0, self._sysid) or tgt_comp not in (0, self.config.source_component):
             return
-        ob = self._offboard
-        pend = ob.pending
-        if pend is None or int(m.command) != pend.command:
+        if not self._offboard.on_ack(int(m.command), int(m.result), self.clock.monotonic()):
             self.stats.count("command_ack_unexpected")
-            return
-        result = int(m.result)
-        self.stats.count(f"command_ack.{pend.command}.{result}")
-        if result == mavlink.MAV_RESULT_ACCEPTED:
-            ob.pending = None
-            if pend.command == mavlink.MAV_CMD_DO_SET_MODE:
-                self._set_offboard("arm")
-            elif pend.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
-                self._set_offboard("active")
-            elif pend.command == mavlink.MAV_CMD_NAV_LAND:
-                self._set_offboard("landing")
-        elif result == mavlink.MAV_RESULT_IN_PROGRESS:
-            pend.sent_at = self.clock.monotonic()
-        elif result in _TERMINAL_REFUSALS:
-            ob.pending = None
-            self._set_offboard("refused", f"command {pend.command} refused (MAV_RESULT {result})")
-        # TEMPORARILY_REJECTED: the timeout resends it
 
     def _stamp_from_autopilot_us(self, t_us: int) -> int:
         local = self.timesync.to_local(t_us * 1000) if self.timesync.converged else None
@@ -630,7 +584,7 @@ class BridgeCore:
         if self._streaming() and now >= self._next_setpoint:
             self._next_setpoint = now + 1.0 / self.config.setpoint_hz
             out.append(self._setpoint_packet())
-            self._offboard.streamed += 1
+            self._offboard.streamed_one()
         return out
 
     def _watchdog(self, now: float) -> None:
@@ -651,7 +605,7 @@ class BridgeCore:
         self._ts_pending.clear()
         self._was_converged = False
         self._gauge("timesync_converged", 0)
-        self._offboard = Offboard()
+        self._offboard.reset()
 
     # -- setpoints and the offboard handshake ------------------------------------------------
 
@@ -693,27 +647,13 @@ class BridgeCore:
             )
         )
 
-    def _set_offboard(self, state: str, reason: str = "") -> None:
-        ob = self._offboard
-        if ob.state != state:
-            ob.history.append(state)
-            log.info("px4bridge: offboard %s -> %s %s", ob.state, state, reason)
-        ob.state, ob.reason = state, reason
-        if state == "refused":
-            self.stats.count("offboard_refused")
-            log.warning("px4bridge: offboard handshake stopped: %s", reason)
-
-    def _command(self, command: int, params: tuple[float, ...], confirmation: int = 0) -> bytes:
+    def _command(self, c: Command) -> bytes:
         assert self.autopilot is not None
-        p = [*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
-        self.stats.count(f"command_sent.{command}")
+        p = [*c.params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0][:7]
+        self.stats.count(f"command_sent.{c.command}")
         return self._pack(
-            self._mav.command_long_encode(self.autopilot[0], self.autopilot[1], command, confirmation, *p)
+            self._mav.command_long_encode(self.autopilot[0], self.autopilot[1], c.command, c.confirmation, *p)
         )
-
-    def _send_pending(self, now: float, command: int, params: tuple[float, ...]) -> bytes:
-        self._offboard.pending = PendingCommand(command, params, now)
-        return self._command(command, params)
 
     def _vision_ready(self, now: float) -> bool:
         need = self.config.offboard_require_vision_s
@@ -722,64 +662,16 @@ class BridgeCore:
         return now - self._vo_last_at <= 0.5 and now - self._vo_streak_since >= need
 
     def _offboard_step(self, now: float) -> list[bytes]:
-        """Advance the handshake; only ever acts with Config.offboard true and Setpoint.arm true."""
-        ob = self._offboard
+        """Advance the handshake (offboard.py); only ever acts with Config.offboard and Setpoint.arm."""
         sp = self._setpoint
         if not self.config.offboard or sp is None or self.autopilot is None or not self.link_up:
             return []
         comp = self.components[self.autopilot]
-        out: list[bytes] = []
-        if ob.pending is not None and now - ob.pending.sent_at > self.config.command_timeout_s:
-            pend = ob.pending
-            if pend.attempts >= self.config.command_retries:
-                ob.pending = None
-                self._set_offboard("refused", f"command {pend.command}: no ACK after {pend.attempts} tries")
-            else:
-                pend.attempts += 1
-                pend.sent_at = now
-                out.append(self._command(pend.command, pend.params, confirmation=pend.attempts - 1))
-        wants_arm = sp.get("arm") is True
-        if sp.get("phase") == "land" and ob.state in ("active", "arm", "mode", "streaming"):
-            if comp.armed and not ob.land_sent:
-                ob.land_sent = True
-                self._set_offboard("land_pending")
-                out.append(
-                    self._send_pending(now, mavlink.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, NAN, NAN, NAN, NAN))
-                )
-            return out
-        if ob.state == "idle":
-            if wants_arm and self._streaming():
-                ob.streamed = 0
-                self._set_offboard("streaming")
-        elif ob.state == "streaming":
-            if not wants_arm:
-                self._set_offboard("idle")
-            elif ob.streamed >= self.config.offboard_warmup and self._vision_ready(now):
-                if comp.px4_main_mode == PX4_MAIN_MODE_OFFBOARD:
-                    self._set_offboard("arm")
-                else:
-                    self._set_offboard("mode")
-                    out.append(
-                        self._send_pending(
-                            now,
-                            mavlink.MAV_CMD_DO_SET_MODE,
-                            (float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(PX4_MAIN_MODE_OFFBOARD)),
-                        )
-                    )
-        elif ob.state == "mode" and not wants_arm and ob.pending is None:
-            self._set_offboard("idle")
-        if ob.state == "arm" and ob.pending is None:
-            if comp.armed:
-                self._set_offboard("active")
-            elif wants_arm:
-                out.append(self._send_pending(now, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,)))
-            else:
-                self._set_offboard("idle")
-        if ob.state == "refused" and not wants_arm:
-            self._offboard = Offboard()  # the user toggles arm to try again
-        elif ob.state in ("active", "land_pending", "landing") and not wants_arm and not comp.armed:
-            self._offboard = Offboard()  # landed and disarmed: a later arm request starts over
-        return out
+        view = AutopilotView(armed=comp.armed, px4_main_mode=comp.px4_main_mode)
+        cmds = self._offboard.step(
+            now, sp, view, streaming=self._streaming(), vision_ready=self._vision_ready(now)
+        )
+        return [self._command(c) for c in cmds]
 
     # -- status ------------------------------------------------------------------------------
 
