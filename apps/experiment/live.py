@@ -193,10 +193,14 @@ def run_live(
         health_seen: dict[str, str] = {}
         lock = threading.Lock()
         with Bus("experiment", profile=BusProfile.from_env(env)) as bus:
+            bridge_counters: dict[str, int] = {}
 
             def on_health(msg: dict[str, Any], key: str) -> None:
                 with lock:
-                    health_seen[key.rsplit("/", 1)[-1]] = msg["state"]
+                    name = key.rsplit("/", 1)[-1]
+                    health_seen[name] = msg["state"]
+                    if name == "px4bridge":
+                        bridge_counters.update(msg["counters"])
 
             bus.subscribe(keys.health("uav0", "*"), on_health, expect="tagvio.Health/1")
             exclude = [] if record_images else ["--exclude", "**/image"]
@@ -259,6 +263,8 @@ def run_live(
                 with lock:
                     missing = [s for s in needed if s not in health_seen]
                 raise RuntimeError(f"live run: no Health from {missing} after 90 s; see {out / 'logs'}")
+            if backend is not None:
+                backend.wait_px4_timesync(lambda: bridge_counters.get("timesync_answered", 0))
             log.info(
                 "all services up after %.1f s; flying %s (%.0f s)",
                 time.monotonic() - wall0,

@@ -31,8 +31,11 @@ truth is exact for the analysis.
 
 from __future__ import annotations
 
+import logging
 import math
 import shutil
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,11 +48,19 @@ from tagvio.errors import ConfigError
 from tagvio.px4params import Param, load_params
 from tagvio.px4truth import SihFrame
 
+log = logging.getLogger("apps.experiment.px4sitl")
 REPO = Path(__file__).resolve().parents[2]
 PERFECT_ESTIMATOR = "truth"
 # SIH's home (float32 parameters: the values SIH computes with, to the last bit).
 SIH_HOME = {"SIH_LOC_LAT0": 47.397742, "SIH_LOC_LON0": 8.545594, "SIH_LOC_H0": 489.4}
 HIL_RATE_HZ = 250
+# PX4's Timesync (src/lib/timesync) uses a remote stamp only after CONVERGENCE_WINDOW = 500
+# accepted round trips; before that it replaces ODOMETRY.time_usec by the arrival time. At
+# PX4's default TIMESYNC rate (10 Hz) that is 50 s after the bridge starts answering; the
+# backend raises the onboard link's TIMESYNC stream to 100 Hz and waits for 500 answers.
+PX4_TIMESYNC_CONVERGED = 500
+TIMESYNC_RATE_HZ = 100
+ONBOARD_LOCAL_PORT = 14580
 
 
 def default_params_file(vehicle: str) -> Path:
@@ -135,6 +146,8 @@ class Px4Backend:
         u = str(SIH_DISPLAY_LOCAL_PORT)
         self.sitl.shell("mavlink", "stream", "-r", str(HIL_RATE_HZ), "-s", "HIL_STATE_QUATERNION", "-u", u)
         self.sitl.shell("mavlink", "stream", "-r", "0", "-s", "HIL_ACTUATOR_CONTROLS", "-u", u)
+        onboard = str(ONBOARD_LOCAL_PORT)
+        self.sitl.shell("mavlink", "stream", "-r", str(TIMESYNC_RATE_HZ), "-s", "TIMESYNC", "-u", onboard)
         fr = self.frame
         args = [
             "--connection",
@@ -154,6 +167,21 @@ class Px4Backend:
             args += ["--vision-hz", str(self.scn.rate_hz)]
         procs.start_module("px4truth", "apps.px4truth", *args)
         return f"udpin:127.0.0.1:{ONBOARD_REMOTE_PORT}"
+
+    def wait_px4_timesync(self, answered: Callable[[], int], timeout: float = 30.0) -> int:
+        """Block until the bridge has answered PX4_TIMESYNC_CONVERGED of PX4's TIMESYNC requests.
+
+        ``answered`` reads the bridge's ``timesync_answered`` counter (from its Health); returns
+        it (a timeout only logs: the flight then starts with arrival-stamped vision).
+        """
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            n = answered()
+            if n >= PX4_TIMESYNC_CONVERGED + 2 * TIMESYNC_RATE_HZ:  # + 2 s: Health is 1 s behind
+                return n
+            time.sleep(0.2)
+        log.warning("PX4's timesync not converged after %.0f s: vision is stamped by arrival", timeout)
+        return answered()
 
     def stop(self) -> None:
         """Shut PX4 down (px4-shutdown, then kill) and keep its ULog and console in ``out``."""
@@ -182,7 +210,7 @@ class Px4Backend:
                 notes.append(
                     "Truth: PX4's own (ULog vehicle_local_position_groundtruth / _attitude_groundtruth, "
                     "250 Hz), put on the UNIX clock with the bridge's timesync (PX4's clock ran at "
-                    f"{cmap[0]:.5f} x the wall clock)."
+                    f"{_rate(cmap):.4f} x the wall clock on average)."
                 )
         data = FlightData.from_messages(per_key)
         metrics = analyse(data, info=info)
@@ -193,26 +221,29 @@ class Px4Backend:
         return metrics
 
 
-def clock_map(per_key: dict[str, list[tuple[int, dict[str, Any]]]]) -> tuple[float, float] | None:
-    """(scale, offset_ns): UNIX ns = scale * PX4 hrt ns + offset, from the recorded ekf/odometry.
+def _rate(cmap: tuple[np.ndarray, np.ndarray]) -> float:
+    """PX4's clock rate relative to the wall clock over the flight."""
+    h, d = cmap
+    return float((h[-1] - h[0]) / ((h[-1] + d[-1]) - (h[0] + d[0])))
+
+
+def clock_map(per_key: dict[str, list[tuple[int, dict[str, Any]]]]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(hrt_ns, offset_ns) knots: UNIX ns = hrt + interp(hrt, knots), from the recorded ekf/odometry.
 
     Each Odometry carries PX4's time_usec and the UNIX stamp the bridge mapped it to with its
-    timesync. A line, not a constant: PX4 SITL's clock is SIH's lockstep clock, which runs about
-    1 % slow of the wall clock on this loaded machine (0.3 s over a 30 s flight).
+    timesync. Knots, not one offset: PX4 SITL's clock is SIH's lockstep clock, which runs
+    0.5-3 % slow of the wall clock on this loaded machine, at a rate that changes with the load;
+    a running median over 21 samples (~0.7 s) takes out the mapping's jitter.
     """
     odo = per_key.get(keys.ekf_odometry(), [])
-    pairs = [
+    pairs = sorted(
         (int(m["time_usec"]) * 1000, int(m["stamp_ns"])) for _, m in odo if int(m.get("time_usec", 0)) > 0
-    ]
-    if len(pairs) < 10:
+    )
+    if len(pairs) < 21:
         return None
-    hrt = np.array([p[0] for p in pairs], dtype=np.float64)
-    unix = np.array([p[1] for p in pairs], dtype=np.int64)
-    h0, u0 = hrt[0], int(unix[0])
-    x, y = hrt - h0, (unix - u0).astype(np.float64)
-    keep = np.ones(len(x), dtype=bool)
-    for _ in range(3):  # a line through the pairs, refitted without the > 3 sigma outliers
-        scale, icpt = np.polyfit(x[keep], y[keep], 1)
-        r = y - (scale * x + icpt)
-        keep = np.abs(r) <= 3.0 * max(float(np.std(r[keep])), 1e5)
-    return float(scale), float(u0 + icpt - scale * h0)
+    hrt = np.array([p[0] for p in pairs], dtype=np.int64)
+    d = np.array([p[1] - p[0] for p in pairs], dtype=np.int64)
+    k = 10
+    padded = np.concatenate([np.full(k, d[0]), d, np.full(k, d[-1])])
+    smooth = np.array([np.median(padded[i : i + 2 * k + 1]) for i in range(len(d))])
+    return hrt.astype(np.float64), smooth

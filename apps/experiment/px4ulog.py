@@ -57,10 +57,12 @@ def _load(path: Path, topics: tuple[str, ...] = TOPICS) -> dict[str, dict[str, n
     return out
 
 
-def ulog_truth(path: Path, frame: SihFrame, clock: tuple[float, float]) -> list[tuple[int, dict[str, Any]]]:
+def ulog_truth(
+    path: Path, frame: SihFrame, clock: tuple[np.ndarray, np.ndarray]
+) -> list[tuple[int, dict[str, Any]]]:
     """SIH's truth from the ULog as (log_time_ns, Truth/1) in the map frame, UNIX-stamped.
 
-    ``clock`` = (scale, offset_ns): UNIX ns = scale * hrt ns + offset (apps/experiment/px4sitl.py).
+    ``clock`` = (hrt_ns, offset_ns) knots: UNIX ns = hrt + interp (apps/experiment/px4sitl.py).
     """
     t = _load(path, TOPICS[:2])
     lp, at = t.get("vehicle_local_position_groundtruth"), t.get("vehicle_attitude_groundtruth")
@@ -72,12 +74,13 @@ def ulog_truth(path: Path, frame: SihFrame, clock: tuple[float, float]) -> list[
     R = frame.rotation()
     p = p_ned @ R.T + np.asarray(frame.origin)
     v = v_ned @ R.T
+    unix = ts * 1000 + np.interp(ts * 1000.0, clock[0], clock[1]).astype(np.int64)
     ta = at["timestamp_sample"].astype(np.int64)
     qa = np.column_stack([at[f"q[{i}]"] for i in range(4)]).astype(np.float64)
     idx = np.clip(np.searchsorted(ta, ts), 0, len(ta) - 1)
     out = []
     for i in range(len(ts)):
-        stamp = int(clock[0] * float(ts[i]) * 1000.0 + clock[1])
+        stamp = int(unix[i])
         msg = {
             **wire.header("tagvio.Truth/1", stamp_ns=stamp, seq=i, source="px4-ulog"),
             "p": [float(x) for x in p[i]],
