@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("apps.experiment", "run a closed-loop simulated flight and analyse it"),
     "replay": ("services.recorder.replay", "republish an MCAP recording"),
     "certs": ("apps.certs", "create TLS certificates for the Zenoh profiles"),
+    "px4": ("apps.px4cli", "PX4 tools: tagvio px4 params FILE --connection URL (set, read back, diff)"),
 }
 
 

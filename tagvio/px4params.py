@@ -15,6 +15,7 @@ apps/px4params_cli.py, PX4 SITL start-up uses :func:`sitl_env` (PX4's rcS applie
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,3 +113,23 @@ def diff(wanted: list[Param], actual: dict[str, float | None]) -> list[tuple[str
 def sitl_env(params: list[Param]) -> dict[str, str]:
     """``PX4_PARAM_<NAME>=value`` for PX4 SITL's rcS (applied before EKF2 starts)."""
     return {f"PX4_PARAM_{p.name}": p.text() for p in params}
+
+
+def to_wire(p: Param) -> float:
+    """The float PARAM_SET / PARAM_VALUE carries: integers bytewise (PX4's encoding), reals as is."""
+    if p.is_int:
+        return float(struct.unpack("<f", struct.pack("<i", int(p.value)))[0])
+    return float(p.value)
+
+
+def from_wire(raw: float, ptype: int) -> float:
+    """A PARAM_VALUE's value: integer types decoded bytewise (PX4), REAL32 as is."""
+    if ptype in _INT_TYPES:
+        return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+    return float(raw)
+
+
+def param_name(raw: object) -> str:
+    """A PARAM_* message's param_id as text (pymavlink gives str or bytes, NUL-padded)."""
+    text = raw.decode("ascii", errors="replace") if isinstance(raw, bytes) else str(raw)
+    return text.split("\x00", 1)[0]

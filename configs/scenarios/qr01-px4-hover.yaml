@@ -1,0 +1,18 @@
+# A short PX4 SITL flight for tests (tests/px4/) and for exploring PX4 parameters:
+# `tagvio experiment configs/scenarios/qr01-px4-hover.yaml --autopilot px4-sitl --out DIR`.
+# Take off to 0.8 m, hover, 0.3 m step up at t = 14 s, hover, land (about 20 s of flight).
+# The estimator is killed (-9) at t = 10 s and restarted 1 s later: PX4 flies on its IMU
+# through the vision gap and fuses vision again after the restart (the test checks it).
+# Same camera, map, vehicle and ground clearance as qr01-hover.yaml.
+name: qr01-px4-hover
+map: configs/maps/seed-737.yaml
+vehicle: qr01
+camera: {width: 720, height: 480, fx: 600, fy: 600, cx: 360, cy: 240, dist: [0, 0, 0, 0, 0],
+         rate_hz: 20, exposure_s: 0.008, noise_sigma: 2.0, vignetting: 0.2, rolling_shutter_s: 0.0, max_blur_samples: 4}
+trajectory: {test: 2, MotionStart: 14.0, Tmotion: 2.0, Trest: 3.0, StartingPoint: [2.45, 1.725, -0.8], deltaZ: 0.3}
+estimator: multitag
+seed: 1
+vehicle_overrides: {dynamics: {ground_clearance_m: 0.25}}
+launch: [2.45, 1.675]
+faults:
+  - {at_s: 10.0, kill: estimator, restart_after_s: 1.0}
