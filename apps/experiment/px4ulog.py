@@ -43,6 +43,7 @@ TOPICS = (
     "estimator_aid_src_ev_hgt",
     "estimator_aid_src_ev_yaw",
     "vehicle_status",
+    "vehicle_visual_odometry",
 )
 
 
@@ -187,6 +188,17 @@ def px4_view(path: Path, frame: SihFrame) -> dict[str, Any]:
         out["nav_states"] = [[round(float(ts[0]), 2), int(vs["nav_state"][0])]] + [
             [round(float(ts[i]), 2), int(vs["nav_state"][i])] for i in changes
         ]
+    vo = t.get("vehicle_visual_odometry")
+    if vo is not None and len(vo["timestamp"]):
+        tv = vo["timestamp"] / 1e6
+        gaps = np.nonzero(np.diff(tv) > 0.3)[0]
+        out["ev_s"] = {
+            "first": round(float(tv[0]), 2),
+            "last": round(float(tv[-1]), 2),
+            "gaps": [[round(float(tv[i]), 2), round(float(tv[i + 1]), 2)] for i in gaps],
+        }
+    if vs is not None and len(vs["timestamp"]):
+        out["disarmed_s"] = _spans(vs["timestamp"] / 1e6, vs["arming_state"] != 2)
     ekf = _ekf_vs_truth(t, frame)
     if ekf is not None:
         out["ekf_vs_truth"] = ekf

@@ -1,8 +1,9 @@
 # A short PX4 SITL flight for tests (tests/px4/) and for exploring PX4 parameters:
 # `tagvio experiment configs/scenarios/qr01-px4-hover.yaml --autopilot px4-sitl --out DIR`.
 # Take off to 0.8 m, hover, 0.3 m step up at t = 14 s, hover, land (about 20 s of flight).
-# The estimator is killed (-9) at t = 10 s and restarted 1 s later: PX4 flies on its IMU
-# through the vision gap and fuses vision again after the restart (the test checks it).
+# The estimator is killed (-9) at t = 10 s and not restarted: vision is lost for good, and
+# PX4 (EKF2_NOAID_TOUT 1 s in configs/px4/qr01-sih.params) must declare its position invalid
+# and fail safe (land) within a few seconds (tests/px4 checks it in PX4's ULog).
 # Same camera, map, vehicle and ground clearance as qr01-hover.yaml.
 name: qr01-px4-hover
 map: configs/maps/seed-737.yaml
@@ -15,4 +16,4 @@ seed: 1
 vehicle_overrides: {dynamics: {ground_clearance_m: 0.25}}
 launch: [2.45, 1.675]
 faults:
-  - {at_s: 10.0, kill: estimator, restart_after_s: 1.0}
+  - {at_s: 10.0, kill: estimator, restart_after_s: null}

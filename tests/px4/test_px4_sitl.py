@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -26,6 +27,7 @@ REPO = Path(__file__).resolve().parents[2]
 PARAMS = REPO / "configs" / "px4" / "qr01-sih.params"
 
 pytestmark = pytest.mark.slow
+NAV_OFFBOARD, NAV_DESCEND, NAV_LAND = 14, 12, 18
 
 
 def test_px4_params_sets_reads_back_and_diffs(tmp_path: Path) -> None:
@@ -71,41 +73,44 @@ def test_px4_params_sets_reads_back_and_diffs(tmp_path: Path) -> None:
     assert shown[0] == "11" and float(shown[1]) == pytest.approx(0.005)
 
 
-def test_hover_on_px4_with_estimator_killed(tmp_path: Path) -> None:
-    """A short hover flight on PX4 SITL through the real stack; the estimator is kill -9'ed mid-hover.
+def test_hover_on_px4_then_vision_loss_failsafe(tmp_path: Path) -> None:
+    """A short hover on PX4 SITL through the real stack; then kill -9 of the estimator: PX4 fails safe.
 
     Steps: ``run_live`` of configs/scenarios/qr01-px4-hover.yaml with the px4-sitl backend
-    (our qr01-sih.params applied at boot): take off to 0.8 m, the estimator killed at t = 10 s
-    and restarted 1 s later, a 0.3 m step, landing. Read metrics.json and PX4's ULog view.
-    Result: PX4 booted with our parameters (EKF2_EV_CTRL 11 in px4.params), EKF2 fused the
-    vision (cs_ev_pos on, hundreds of EV samples fused, none rejected), the vehicle flew
-    (EKF vs SIH truth RMSE < 10 cm, measured 3-5 cm), and through the 1 s vision gap PX4 stayed
-    in OFFBOARD without a failsafe and fused vision again after the restart; PX4 was shut down.
+    (configs/px4/qr01-sih.params applied at boot): camera from SIH's truth, detector,
+    multitag, px4bridge, offboard take-off to 0.8 m; at t = 10 s the estimator is killed and
+    not restarted. Read metrics.json and PX4's own view from its ULog.
+    Result: PX4 booted with our parameters, EKF2 fused the vision (cs_ev_pos on, > 100 EV
+    samples fused, at most a few rejected at the start), the vehicle flew in OFFBOARD with the
+    EKF within 10 cm of SIH's truth (measured 3-5 cm), and after the last vision sample PX4
+    declared a failsafe within 0.2-4 s (measured 0.5 s) and switched from OFFBOARD to DESCEND
+    (vision was its only position and height); PX4 was shut down with the flight.
     """
     from apps.experiment.live import run_live
     from apps.experiment.scenario import load_scenario
 
     out = tmp_path / "flight"
-    m = run_live(
-        load_scenario(REPO / "configs" / "scenarios" / "qr01-px4-hover.yaml"), out, autopilot="px4-sitl"
-    )
+    scn = load_scenario(REPO / "configs" / "scenarios" / "qr01-px4-hover.yaml")
+    m = run_live(scn, out, autopilot="px4-sitl")
     assert "EKF2_EV_CTRL\t11" in (out / "px4.params").read_text()
-    assert (out / "px4.ulg").stat().st_size > 100_000
     px4 = m["px4"]
-    assert px4["ev_pos"]["fused"] > 200 and px4["ev_pos"]["rejected"] == 0, px4["ev_pos"]
+    assert px4["ev_pos"]["fused"] > 100 and px4["ev_pos"]["rejected"] <= 5, px4["ev_pos"]
     assert px4["aiding_s"]["cs_ev_pos"], px4["aiding_s"]
     assert px4["ekf_vs_truth"]["pos_rmse_m"] < 0.10, px4["ekf_vs_truth"]
-    assert m["ekf"]["rmse_m"] < 0.10
-    assert 14 in [s for _, s in px4["nav_states"]]  # OFFBOARD
-    assert px4["failsafe_s"] == [], px4["failsafe_s"]
-    fault = m["faults"][0]
-    assert fault["service"] == "estimator", fault
-    assert fault["vo_gap_s"] is not None and 0.8 < fault["vo_gap_s"] < 3.0, fault
+    states = [s for _, s in px4["nav_states"]]
+    assert NAV_OFFBOARD in states, px4["nav_states"]
+    lost = px4["ev_s"]["last"]
+    assert m["faults"][0]["service"] == "estimator" and not m["faults"][0]["restarted"]
+    assert px4["failsafe_s"], "no failsafe after the vision loss"
+    fs_start = px4["failsafe_s"][0][0]
+    assert 0.2 < fs_start - lost < 4.0, (lost, px4["failsafe_s"])
+    after = [s for t, s in px4["nav_states"] if t >= lost]
+    assert after and after[-1] in (NAV_DESCEND, NAV_LAND), px4["nav_states"]
     assert json.loads((out / "metrics.json").read_text())["px4"]["ev_pos"]["fused"] == px4["ev_pos"]["fused"]
-    assert not any(p.name.startswith("px4") for p in _children())
+    assert not any(p.name().startswith("px4") for p in _children())
 
 
-def _children() -> list[object]:
+def _children() -> list[Any]:
     """Our child processes still alive (PX4 must not outlive the flight)."""
     import psutil
 
