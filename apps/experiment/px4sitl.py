@@ -199,7 +199,13 @@ class Px4Backend:
     def report(self, info: dict[str, Any], notes: list[str]) -> dict[str, Any]:
         """Analyse the recording with the ULog's exact truth; metrics.json, report.md, plots."""
         from apps.analysis import FlightData, analyse, load_recording, write_outputs
-        from apps.experiment.px4ulog import hover_peak_to_peak, px4_view, px4_view_markdown, ulog_truth
+        from apps.experiment.px4ulog import (
+            hover_peak_to_peak,
+            px4_view,
+            px4_view_markdown,
+            ulog_truth,
+            write_ekf2_plot,
+        )
 
         per_key = load_recording(self.out / "recording.mcap")
         ulog = self.out / "px4.ulg"
@@ -217,6 +223,8 @@ class Px4Backend:
         view = px4_view(ulog, self.frame) if ulog.exists() and self.frame is not None else {}
         metrics["px4"] = {"hover_p2p_cm": hover_peak_to_peak(data), **view}
         notes.append(px4_view_markdown(metrics["px4"]))
+        if ulog.exists() and write_ekf2_plot(ulog, self.out / "plots" / "px4_ekf2.png") is not None:
+            notes.append("PX4 EKF2 over the flight: ![px4 ekf2](plots/px4_ekf2.png)")
         write_outputs(data, metrics, self.out, notes=notes)
         return metrics
 

@@ -246,3 +246,46 @@ def hover_peak_to_peak(data: Any, length_s: float = 8.0) -> float | None:
         return None
     p = data.truth_p[sel]
     return round(float(np.max(p.max(axis=0) - p.min(axis=0))) * 100.0, 2)
+
+
+def write_ekf2_plot(path: Path, out_png: Path) -> Path | None:
+    """plots/px4_ekf2.png: EV innovations, test ratios and EKF2's aiding flags over PX4's time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = _load(path)
+    pos, hgt, fl = (
+        t.get(k) for k in ("estimator_aid_src_ev_pos", "estimator_aid_src_ev_hgt", "estimator_status_flags")
+    )
+    if pos is None or fl is None:
+        return None
+    fig, ax = plt.subplots(3, 1, figsize=(11, 8), sharex=True)
+    tp = pos["timestamp"] / 1e6
+    for i, name in enumerate("xy"):
+        ax[0].plot(tp, pos[f"innovation[{i}]"] * 100, lw=0.8, label=f"EV pos {name}")
+        ax[1].plot(tp, pos[f"test_ratio[{i}]"], lw=0.8, label=f"EV pos {name}")
+    if hgt is not None:
+        ax[0].plot(hgt["timestamp"] / 1e6, hgt["innovation"] * 100, lw=0.8, label="EV height")
+        ax[1].plot(hgt["timestamp"] / 1e6, hgt["test_ratio"], lw=0.8, label="EV height")
+    rej = np.nonzero(pos["innovation_rejected"])[0]
+    ax[0].plot(tp[rej], np.zeros(len(rej)), "rx", label="rejected")
+    ax[0].set_ylabel("innovation [cm]")
+    ax[0].set_ylim(-20, 20)
+    ax[1].set_ylabel("test ratio")
+    ax[1].set_yscale("log")
+    tf = fl["timestamp"] / 1e6
+    for k, f in enumerate(f for f in AID_FLAGS if f in fl):
+        ax[2].step(tf, fl[f].astype(float) * 0.8 + k, where="post", lw=1.0, label=f)
+    ax[2].set_yticks(range(len(AID_FLAGS)), AID_FLAGS, fontsize=7)
+    ax[2].set_xlabel("PX4 time [s since boot]")
+    for a in ax[:2]:
+        a.legend(fontsize=7, loc="upper right")
+        a.grid(alpha=0.3)
+    ax[0].set_title("PX4 EKF2 (ULog): external-vision innovations, test ratios, aiding flags")
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=90)
+    plt.close(fig)
+    return out_png
