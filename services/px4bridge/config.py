@@ -99,6 +99,12 @@ class Config:
     offboard_require_vision_s: float = 1.0
     """start the handshake only after VisionPose has been forwarded without a gap (> 0.5 s) for
     this long, so that EKF2 has a position to arm with; 0 = do not wait (e.g. GPS flights)."""
+    offboard_require_timesync_answers: int = 0
+    """start the handshake only after this many of the autopilot's TIMESYNC requests have been
+    answered on this link. PX4 v1.17 uses our ODOMETRY time_usec only after 500 accepted round
+    trips (src/lib/timesync CONVERGENCE_WINDOW) and stamps vision with its arrival time before
+    that: 500 = 50 s at PX4's default 10 Hz TIMESYNC stream (the px4-sitl backend raises it to
+    100 Hz); 0 = do not wait."""
     command_timeout_s: float = 1.0
     """resend a COMMAND_LONG without an ACK after this (confirmation incremented)."""
     command_retries: int = 5
@@ -117,6 +123,8 @@ class Config:
             raise ValueError("timesync_wait_s must be >= 0")
         if self.setpoint_hz < 10.0 and self.forward_setpoints:
             raise ValueError("setpoint_hz must be >= 10 (PX4 offboard needs a steady stream)")
+        if self.offboard_require_timesync_answers < 0:
+            raise ValueError("offboard_require_timesync_answers must be >= 0")
         if self.timesync_window < 1:
             raise ValueError("timesync_window must be >= 1")
         if self.timesync_min_samples < 1:

@@ -168,6 +168,7 @@ class BridgeCore:
         self._setpoint: dict[str, Any] | None = None
         self._setpoint_at = -math.inf
         self._offboard = OffboardHandshake(config, self.stats)
+        self._answered_on_link = 0
         self._last_attitude: tuple[int, list[float]] | None = None
         self._last_odometry_rx = -math.inf
         self._odom_seq = 0
@@ -455,6 +456,7 @@ class BridgeCore:
                 return
             self._outbox.append(self._pack(self._mav.timesync_encode(now, ts1)))
             self.stats.count("timesync_answered")
+            self._answered_on_link += 1
             return
         if ts1 not in self._ts_pending:  # an answer to someone else's request (PX4 broadcasts)
             self.stats.count("timesync_not_ours")
@@ -606,6 +608,7 @@ class BridgeCore:
         self._was_converged = False
         self._gauge("timesync_converged", 0)
         self._offboard.reset()
+        self._answered_on_link = 0
 
     # -- setpoints and the offboard handshake ------------------------------------------------
 
@@ -656,6 +659,9 @@ class BridgeCore:
         )
 
     def _vision_ready(self, now: float) -> bool:
+        """Vision has flowed for offboard_require_vision_s and the autopilot's timesync had its answers."""
+        if self._answered_on_link < self.config.offboard_require_timesync_answers:
+            return False
         need = self.config.offboard_require_vision_s
         if need <= 0:
             return True

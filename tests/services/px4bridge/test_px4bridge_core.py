@@ -519,6 +519,26 @@ def test_offboard_handshake_only_when_enabled_and_requested() -> None:
     assert len(ls.peer.of_type("SET_POSITION_TARGET_LOCAL_NED")) == n
 
 
+def test_offboard_waits_for_the_autopilots_timesync_answers() -> None:
+    """offboard_require_timesync_answers: no handshake before that many TIMESYNC answers.
+
+    PX4 uses our time_usec only after 500 answered round trips; the sim asks at 10 Hz.
+    1. Config(offboard=True, offboard_require_timesync_answers=60), linked for 2 s, then
+       setpoints + vision for 3 s: about 50 requests answered -> no COMMAND_LONG (streaming).
+    2. 3 s more (about 80 answered) -> DO_SET_MODE, then ARM.
+    """
+    ls = linked(Config(offboard=True, offboard_require_timesync_answers=60))
+    _fly(ls, 3.0, arm=True)
+    answered = ls.core.stats.counter("timesync_answered")
+    assert 30 <= answered < 60, answered
+    assert ls.peer.of_type("COMMAND_LONG") == [] and ls.core.offboard_state == "streaming"
+    _fly(ls, 3.0, arm=True)
+    assert [c.msg.command for c in ls.peer.of_type("COMMAND_LONG")][:2] == [
+        mavlink.MAV_CMD_DO_SET_MODE,
+        mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+    ]
+
+
 def test_offboard_refused_is_reported_and_not_retried_forever() -> None:
     """An autopilot that denies OFFBOARD: the bridge stops at 'refused' (counted), until arm toggles."""
     ls = linked(Config(offboard=True))
