@@ -31,11 +31,9 @@ truth is exact for the analysis.
 
 from __future__ import annotations
 
-import logging
 import math
 import shutil
-import time
-from collections.abc import Callable
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,16 +46,18 @@ from tagvio.errors import ConfigError
 from tagvio.px4params import Param, load_params
 from tagvio.px4truth import SihFrame
 
-log = logging.getLogger("apps.experiment.px4sitl")
 REPO = Path(__file__).resolve().parents[2]
 PERFECT_ESTIMATOR = "truth"
 # SIH's home (float32 parameters: the values SIH computes with, to the last bit).
 SIH_HOME = {"SIH_LOC_LAT0": 47.397742, "SIH_LOC_LON0": 8.545594, "SIH_LOC_H0": 489.4}
 HIL_RATE_HZ = 250
+VISION_CHAIN = ("camera", "detector", "estimator")
+"""Left out with the perfect estimator (the truth relay publishes the VisionPose)."""
 # PX4's Timesync (src/lib/timesync) uses a remote stamp only after CONVERGENCE_WINDOW = 500
 # accepted round trips; before that it replaces ODOMETRY.time_usec by the arrival time. At
 # PX4's default TIMESYNC rate (10 Hz) that is 50 s after the bridge starts answering; the
-# backend raises the onboard link's TIMESYNC stream to 100 Hz and waits for 500 answers.
+# backend raises the onboard link's TIMESYNC stream to 100 Hz and the bridge holds the offboard
+# handshake until it has answered 500 (px4bridge offboard_require_timesync_answers).
 PX4_TIMESYNC_CONVERGED = 500
 TIMESYNC_RATE_HZ = 100
 ONBOARD_LOCAL_PORT = 14580
@@ -137,18 +137,24 @@ class Px4Backend:
             yaw,
         )
 
-    def start(self, procs: Any, vehicle_file: str, start_xy: tuple[float, float], yaw: float) -> str:
-        """Start PX4 and the truth relay; returns the bridge's connection string."""
-        self.frame = self.sih_frame(vehicle_file, start_xy, yaw)
+    def prepare(self) -> None:
+        """The SIH frame from the scenario (launch point, start yaw, vehicle's ground clearance)."""
+        traj = self.scn.trajectory_params()
+        start = self.scn.launch or (float(traj.StartingPoint[0]), float(traj.StartingPoint[1]))
+        self.frame = self.sih_frame(self.scn.vehicle_file(self.out), start, float(traj.yaw))
         (self.out / "px4.params").write_text("\n".join(f"{p.name}\t{p.text()}" for p in self.params()) + "\n")
-        self.sitl = Px4Sitl(self.params())
-        self.sitl.start()
-        u = str(SIH_DISPLAY_LOCAL_PORT)
-        self.sitl.shell("mavlink", "stream", "-r", str(HIL_RATE_HZ), "-s", "HIL_STATE_QUATERNION", "-u", u)
-        self.sitl.shell("mavlink", "stream", "-r", "0", "-s", "HIL_ACTUATOR_CONTROLS", "-u", u)
-        onboard = str(ONBOARD_LOCAL_PORT)
-        self.sitl.shell("mavlink", "stream", "-r", str(TIMESYNC_RATE_HZ), "-s", "TIMESYNC", "-u", onboard)
+
+    def bridge_sets(self) -> dict[str, Any]:
+        """px4bridge settings: PX4's onboard link, and wait for PX4's own timesync before offboard."""
+        return {
+            "connection": f"udpin:127.0.0.1:{ONBOARD_REMOTE_PORT}",
+            "offboard_require_timesync_answers": PX4_TIMESYNC_CONVERGED,
+        }
+
+    def truth_command(self) -> tuple[str, ...]:
+        """The argv of the truth relay (apps/px4truth.py), with the perfect VO when ``perfect``."""
         fr = self.frame
+        assert fr is not None, "prepare() first"
         args = [
             "--connection",
             f"udpin:127.0.0.1:{SIH_DISPLAY_REMOTE_PORT}",
@@ -165,23 +171,17 @@ class Px4Backend:
         ]
         if self.perfect:
             args += ["--vision-hz", str(self.scn.rate_hz)]
-        procs.start_module("px4truth", "apps.px4truth", *args)
-        return f"udpin:127.0.0.1:{ONBOARD_REMOTE_PORT}"
+        return (sys.executable, "-m", "apps.px4truth", *args)
 
-    def wait_px4_timesync(self, answered: Callable[[], int], timeout: float = 30.0) -> int:
-        """Block until the bridge has answered PX4_TIMESYNC_CONVERGED of PX4's TIMESYNC requests.
-
-        ``answered`` reads the bridge's ``timesync_answered`` counter (from its Health); returns
-        it (a timeout only logs: the flight then starts with arrival-stamped vision).
-        """
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            n = answered()
-            if n >= PX4_TIMESYNC_CONVERGED + 2 * TIMESYNC_RATE_HZ:  # + 2 s: Health is 1 s behind
-                return n
-            time.sleep(0.2)
-        log.warning("PX4's timesync not converged after %.0f s: vision is stamped by arrival", timeout)
-        return answered()
+    def start(self) -> None:
+        """Start PX4 with our parameters; raise its truth and TIMESYNC streams."""
+        self.sitl = Px4Sitl(self.params())
+        self.sitl.start()
+        u = str(SIH_DISPLAY_LOCAL_PORT)
+        self.sitl.shell("mavlink", "stream", "-r", str(HIL_RATE_HZ), "-s", "HIL_STATE_QUATERNION", "-u", u)
+        self.sitl.shell("mavlink", "stream", "-r", "0", "-s", "HIL_ACTUATOR_CONTROLS", "-u", u)
+        onboard = str(ONBOARD_LOCAL_PORT)
+        self.sitl.shell("mavlink", "stream", "-r", str(TIMESYNC_RATE_HZ), "-s", "TIMESYNC", "-u", onboard)
 
     def stop(self) -> None:
         """Shut PX4 down (px4-shutdown, then kill) and keep its ULog and console in ``out``."""
