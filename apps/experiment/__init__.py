@@ -5,6 +5,7 @@
     tagvio experiment SCENARIO.yaml --out DIR [--estimator NAME] [--seed N] [--lockstep|--live] [--rrd]
     tagvio experiment [SCENARIO.yaml ...] --matrix --out DIR [--estimators jbo,iqr+fir,...] [--jobs N]
     tagvio experiment SCENARIO.yaml --replay RECORDING --estimator NAME --out DIR [--rate R]
+    tagvio experiment SCENARIO.yaml --autopilot px4-sitl --out DIR [--px4-params F] [--px4-set N=V ...]
 
 writes into DIR: metrics.json (exactly the keys of DESIGN.md section 5), report.md (the
 thesis-style table and the truth metrics), plots/*.png, recording.mcap, timing.json (wall
