@@ -120,7 +120,7 @@ def apply_params(link: Any, params: list[Param], *, retries: int, dry_run: bool)
             {
                 "name": p.name,
                 "before": _shown(p, before),
-                "wanted": p.text(),
+                "wanted": _shown(p, p.value),
                 "after": _shown(p, after),
                 "status": status,
             }
