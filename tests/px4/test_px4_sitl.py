@@ -116,3 +116,92 @@ def _children() -> list[Any]:
     import psutil
 
     return [p for p in psutil.Process().children(recursive=True) if p.is_running()]
+
+
+def _feed_px4(sock: Any, core: Any, seconds: float, pose_at: Any) -> None:
+    """Run the bridge core against PX4 over UDP for ``seconds``; VisionPose at 20 Hz from ``pose_at(t)``."""
+    import time
+
+    from apps.px4truth import vision_from_truth
+
+    t0 = time.monotonic()
+    next_vo = t0
+    seq = 0
+    while (now := time.monotonic()) - t0 < seconds:
+        try:
+            while True:
+                core.receive(sock.recv(65536))
+        except (TimeoutError, BlockingIOError):
+            pass
+        out = core.tick()
+        if now >= next_vo:
+            next_vo += 0.05
+            seq += 1
+            p, rc = pose_at(now - t0)
+            truth = {"stamp_ns": time.time_ns(), "p": p, "q": [1.0, 0.0, 0.0, 0.0], "v": [0.0, 0.0, 0.0]}
+            out += core.on_vision_pose({**vision_from_truth(truth, seq, "test"), "reset_counter": rc})
+        for pkt in out:
+            sock.sendto(pkt, ("127.0.0.1", 14580))
+        time.sleep(0.005)
+
+
+def test_reset_counter_change_resets_ekf2_ev_fusion(tmp_path: Path) -> None:
+    """PX4 behaviour the estimators rely on: a reset_counter change makes EKF2 reset to the vision.
+
+    Steps: boot PX4 SITL with configs/px4/qr01-sih.params (on the ground, not armed); our
+    BridgeCore on PX4's onboard UDP link sends ODOMETRY at 20 Hz: 8 s at (1, 2, -0.3); then the
+    pose jumps 1 m in x with the same reset_counter (4 s); then 1 m more with reset_counter 1.
+    Read PX4's ULog (estimator_aid_src_ev_pos, estimator_status, vehicle_local_position).
+    Result: the jump without a counter change is rejected by EKF2's innovation gate and its
+    position stays put for at least 0.5 s (measured: 20 samples rejected over 1 s, then EKF2
+    resets by itself); after the counter change EKF2 resets its horizontal position
+    (reset_count_pos_ne + 1) and is at the new pose within 0.5 s (measured: at once), without
+    rejections.
+    """
+    import socket
+
+    import numpy as np
+    from pyulog import ULog
+
+    from services.px4bridge.config import Config
+    from services.px4bridge.core import BridgeCore
+    from tagvio.clock import WallClock
+    from tagvio.px4params import load_params
+
+    def pose_at(t: float) -> tuple[list[float], int]:
+        if t < 8.0:
+            return [1.0, 2.0, -0.3], 0
+        if t < 12.0:
+            return [2.0, 2.0, -0.3], 0
+        return [3.0, 2.0, -0.3], 1
+
+    sitl = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4")
+    sitl.start()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(("127.0.0.1", 14540))
+        sock.setblocking(False)
+        _feed_px4(sock, BridgeCore(Config(), WallClock()), 15.0, pose_at)
+    finally:
+        sock.close()
+        sitl.stop()
+    ulog = ULog(
+        str(sitl.ulogs()[-1]), ["estimator_aid_src_ev_pos", "estimator_status", "vehicle_local_position"]
+    )
+    d = {x.name: x.data for x in ulog.data_list}
+    ev, st, lp = d["estimator_aid_src_ev_pos"], d["estimator_status"], d["vehicle_local_position"]
+    t_ev = ev["timestamp"] / 1e6
+    obs = ev["observation[0]"]
+    jump1 = t_ev[np.argmax(obs > 1.5)]
+    jump2 = t_ev[np.argmax(obs > 2.5)]
+    t_lp = lp["timestamp"] / 1e6
+    x_at = lambda t: float(np.interp(t, t_lp, lp["x"]))  # noqa: E731
+    rejected = ev["innovation_rejected"].astype(bool)
+    assert rejected[(t_ev > jump1) & (t_ev < jump1 + 1.0)].any()
+    assert x_at(jump1 + 0.5) < 1.5, x_at(jump1 + 0.5)
+    resets = st["reset_count_pos_ne"]
+    t_st = st["timestamp"] / 1e6
+    before = resets[t_st < jump2][-1]
+    assert resets[t_st > jump2 + 0.5][0] == before + 1
+    assert abs(x_at(jump2 + 0.5) - 3.0) < 0.1, x_at(jump2 + 0.5)
+    assert not rejected[(t_ev > jump2 + 0.2) & (t_ev < jump2 + 2.0)].any()
