@@ -205,3 +205,60 @@ def test_reset_counter_change_resets_ekf2_ev_fusion(tmp_path: Path) -> None:
     assert resets[t_st > jump2 + 0.5][0] == before + 1
     assert abs(x_at(jump2 + 0.5) - 3.0) < 0.1, x_at(jump2 + 0.5)
     assert not rejected[(t_ev > jump2 + 0.2) & (t_ev < jump2 + 2.0)].any()
+
+
+def test_px4bridge_restart_keeps_px4_fusing_correct_stamps(tmp_path: Path) -> None:
+    """px4bridge restarted against a PX4 whose timesync converged on the previous instance.
+
+    Steps: boot PX4 SITL (qr01-sih.params; its TIMESYNC stream at 100 Hz, as the px4-sitl
+    backend does); bridge A (BridgeCore on PX4's onboard UDP link) sends a stationary
+    VisionPose at 20 Hz for 9 s, long enough for PX4's own timesync to converge (500 answers);
+    A stops and a fresh bridge B (a restart: new timesync, new state) takes over for 6 s.
+    Read PX4's ULog (vehicle_visual_odometry: timestamp vs timestamp_sample).
+    Result: PX4 used our capture stamps before and after the restart (age != 0: before
+    convergence PX4 stamps by arrival, age exactly 0), every sample's age is within +-100 ms
+    (a UNIX-stamped pose would be ~1.7e9 s off; measured -17..+13 ms while PX4's filter
+    converges, +-5 ms after: SITL's lockstep clock drifts ~1 % against ours), and the vision
+    gap at the restart is < 0.5 s.
+    """
+    import socket
+
+    import numpy as np
+    from pyulog import ULog
+
+    from services.px4bridge.config import Config
+    from services.px4bridge.core import BridgeCore
+    from tagvio.clock import WallClock
+    from tagvio.px4params import load_params
+
+    def still(_t: float) -> tuple[list[float], int]:
+        return [1.0, 2.0, -0.3], 0
+
+    sitl = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4")
+    sitl.start()
+    sitl.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.bind(("127.0.0.1", 14540))
+        sock.setblocking(False)
+        _feed_px4(sock, BridgeCore(Config(), WallClock()), 9.0, still)
+        restart_hrt_s = (
+            float(
+                sitl.shell("listener", "vehicle_visual_odometry", "-n", "1")
+                .split("timestamp: ")[1]
+                .split()[0]
+            )
+            / 1e6
+        )
+        _feed_px4(sock, BridgeCore(Config(), WallClock()), 6.0, still)
+    finally:
+        sock.close()
+        sitl.stop()
+    vo = ULog(str(sitl.ulogs()[-1]), ["vehicle_visual_odometry"]).data_list[0].data
+    t = vo["timestamp"] / 1e6
+    age = (vo["timestamp"].astype(np.int64) - vo["timestamp_sample"].astype(np.int64)) / 1e6
+    before, after = t < restart_hrt_s, t > restart_hrt_s + 1.0
+    assert (age[before] != 0).any() and (age[after] != 0).sum() > 50, (age[before][-5:], age[after][:5])
+    assert (np.abs(age) < 0.1).all(), (age.min(), age.max())
+    gaps = np.diff(t[t > restart_hrt_s - 1.0])
+    assert gaps.max() < 0.5, gaps.max()
