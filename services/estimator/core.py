@@ -15,18 +15,22 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from tagvio.geometry import invert, pq_from_transform
+from tagvio.geometry import (
+    HAMILTON,
+    QUAT_CONJUGATE_SIGNS,
+    rot_to_quat,
+    rot_to_quat_batch,
+    unit_quat_to_rot_batch,
+)
 from tagvio.tagmap import SEED_CLASSES, TagMap
 from tagvio.wire import header
 
 F64 = NDArray[np.float64]
 VP = "tagvio.VisionPose/1"
 
-_NAN4 = [[0.0, 0.0]] * 4
 _SEED_SIZES = np.array([size for _, _, size in reversed(SEED_CLASSES)])  # S, M, L, XL
 
 
@@ -52,131 +56,6 @@ def size_weight(size: float, frame_weight: tuple[float, ...]) -> float:
     """
     c = size_class_index(size)
     return float(frame_weight[c]) * (size / float(_SEED_SIZES[c])) ** 2
-
-
-def _quat_rot_tensor() -> tuple[F64, F64]:
-    """(C (16, 9), E (9,)) with R(q).flat = E + (q q^T).flat @ C for unit [w, x, y, z] q."""
-    C = np.zeros((4, 4, 3, 3))
-    w, x, y, z = 0, 1, 2, 3
-    for (i, j), terms in {
-        (0, 0): [(y, y, -2), (z, z, -2)],
-        (0, 1): [(x, y, 2), (w, z, -2)],
-        (0, 2): [(x, z, 2), (w, y, 2)],
-        (1, 0): [(x, y, 2), (w, z, 2)],
-        (1, 1): [(x, x, -2), (z, z, -2)],
-        (1, 2): [(y, z, 2), (w, x, -2)],
-        (2, 0): [(x, z, 2), (w, y, -2)],
-        (2, 1): [(y, z, 2), (w, x, 2)],
-        (2, 2): [(x, x, -2), (y, y, -2)],
-    }.items():
-        for a, b, c in terms:
-            C[a, b, i, j] = c
-    return C.reshape(16, 9), np.eye(3).reshape(9)
-
-
-_QR_C, _QR_E = _quat_rot_tensor()
-
-
-def quats_to_rots(q: F64) -> F64:
-    """Rotation matrices (N, 3, 3) of quaternions (N, 4) [w, x, y, z] (normalised here).
-
-    R_ij = delta_ij + 2 * (products of components), e.g. R_00 = 1 - 2 (y^2 + z^2): all nine
-    entries by one (N, 16) @ (16, 9) product of the outer products q q^T.
-    """
-    return unit_quats_to_rots(q / np.linalg.norm(q, axis=1, keepdims=True))
-
-
-def unit_quats_to_rots(q: F64) -> F64:
-    """:func:`quats_to_rots` of quaternions already of unit norm (not normalised again)."""
-    qq = (q[:, :, None] * q[:, None, :]).reshape(-1, 16)
-    return (np.dot(qq, _QR_C) + _QR_E).reshape(-1, 3, 3)
-
-
-def rots_to_quats(R: F64) -> F64:
-    """Quaternions (N, 4) [w, x, y, z], w >= 0, of rotation matrices (N, 3, 3) (Shepperd)."""
-    n = len(R)
-    m00, m11, m22 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
-    tr = m00 + m11 + m22
-    cands = np.stack([tr, m00, m11, m22], axis=1)
-    k = np.argmax(cands, axis=1)
-    q = np.empty((n, 4))
-    for case in range(4):
-        sel = k == case
-        if not sel.any():
-            continue
-        r = R[sel]
-        if case == 0:
-            s = np.sqrt(1.0 + tr[sel]) * 2
-            q[sel] = np.stack(
-                [
-                    0.25 * s,
-                    (r[:, 2, 1] - r[:, 1, 2]) / s,
-                    (r[:, 0, 2] - r[:, 2, 0]) / s,
-                    (r[:, 1, 0] - r[:, 0, 1]) / s,
-                ],
-                1,
-            )
-        elif case == 1:
-            s = np.sqrt(1.0 + 2 * r[:, 0, 0] - tr[sel]) * 2
-            q[sel] = np.stack(
-                [
-                    (r[:, 2, 1] - r[:, 1, 2]) / s,
-                    0.25 * s,
-                    (r[:, 0, 1] + r[:, 1, 0]) / s,
-                    (r[:, 0, 2] + r[:, 2, 0]) / s,
-                ],
-                1,
-            )
-        elif case == 2:
-            s = np.sqrt(1.0 + 2 * r[:, 1, 1] - tr[sel]) * 2
-            q[sel] = np.stack(
-                [
-                    (r[:, 0, 2] - r[:, 2, 0]) / s,
-                    (r[:, 0, 1] + r[:, 1, 0]) / s,
-                    0.25 * s,
-                    (r[:, 1, 2] + r[:, 2, 1]) / s,
-                ],
-                1,
-            )
-        else:
-            s = np.sqrt(1.0 + 2 * r[:, 2, 2] - tr[sel]) * 2
-            q[sel] = np.stack(
-                [
-                    (r[:, 1, 0] - r[:, 0, 1]) / s,
-                    (r[:, 0, 2] + r[:, 2, 0]) / s,
-                    (r[:, 1, 2] + r[:, 2, 1]) / s,
-                    0.25 * s,
-                ],
-                1,
-            )
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q[q[:, 0] < 0] *= -1.0
-    return q
-
-
-def rot_to_quat1(R: F64) -> F64:
-    """:func:`rots_to_quats` of one matrix (3, 3), in scalar arithmetic (same cases, same formulas)."""
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
-    tr = m00 + m11 + m22
-    c = (tr, m00, m11, m22)
-    k = c.index(max(c))  # first maximum, as np.argmax
-    if k == 0:
-        s = math.sqrt(1.0 + tr) * 2
-        q = (0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s)
-    elif k == 1:
-        s = math.sqrt(1.0 + 2 * m00 - tr) * 2
-        q = ((m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s)
-    elif k == 2:
-        s = math.sqrt(1.0 + 2 * m11 - tr) * 2
-        q = ((m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s)
-    else:
-        s = math.sqrt(1.0 + 2 * m22 - tr) * 2
-        q = ((m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s)
-    out = np.array(q)
-    out /= math.sqrt(float(out @ out))
-    if out[0] < 0:
-        out *= -1.0
-    return out
 
 
 def invert_many(T: F64) -> F64:
@@ -245,7 +124,7 @@ class MapCache:
         self.weights = np.array([size_weight(tag.size, frame_weight) for tag in tags]).reshape(m)
         self.T_WA = np.array([np.asarray(tag.T_WA, dtype=np.float64) for tag in tags]).reshape(m, 4, 4)
         self.corners = np.array([tag.corners_world() for tag in tags], dtype=np.float64).reshape(m, 4, 3)
-        self.q_WA = rots_to_quats(self.T_WA[:, :3, :3]) if m else np.zeros((0, 4))
+        self.q_WA = rot_to_quat_batch(self.T_WA[:, :3, :3]) if m else np.zeros((0, 4))
         self.T_AW = invert_many(self.T_WA)
         self._q_CB: tuple[bytes, F64] | None = None
         self._q_map: tuple[bytes, F64] | None = None
@@ -264,75 +143,32 @@ class MapCache:
             q_CB = self.q_CB(T_CB)
             Rm = np.einsum("ijk,k->ij", HAMILTON, q_CB)  # v ⊗ q_CB = Rm @ v
             L = np.einsum("ijk,nj->nik", HAMILTON, self.q_WA)  # q_WA ⊗ v = L @ v
-            self._q_map = (key, np.matmul(Rm, L) * _CONJ)
+            self._q_map = (key, np.matmul(Rm, L) * QUAT_CONJUGATE_SIGNS)
         return self._q_map[1]
 
     def q_CB(self, T_CB: F64) -> F64:
         """Quaternion of T_CB (cached)."""
         key = T_CB.tobytes()
         if self._q_CB is None or self._q_CB[0] != key:
-            self._q_CB = (key, rot_to_quat1(T_CB[:3, :3]))
+            self._q_CB = (key, rot_to_quat(T_CB[:3, :3]))
         return self._q_CB[1]
-
-
-def _hamilton_tensor() -> F64:
-    """G with (a ⊗ b)_i = sum_jk G_ijk a_j b_k for [w, x, y, z] quaternions."""
-    G = np.zeros((4, 4, 4))
-    e = np.eye(4)
-    for j in range(4):
-        for k in range(4):
-            G[:, j, k] = _qmul1(e[j], e[k])
-    return G
-
-
-def _qmul1(a: F64, b: F64) -> F64:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
-HAMILTON = _hamilton_tensor()
-_CONJ = np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def markley_mean(Q: F64, w: F64) -> F64:
-    """Markley's weighted quaternion mean (thesis eq. 16): top eigenvector of sum w q q^T, w >= 0.
-
-    Same result as tagvio.geometry.weighted_mean_quaternion (a test checks it), with one
-    symmetric 4x4 eigen-decomposition instead of scipy's Rotation machinery.
-    """
-    A = np.dot((Q * w[:, None]).T, Q)
-    ok, _, V = cv2.eigen(A)  # symmetric: eigenvalues descending, eigenvectors as rows
-    q = V[0] if ok else np.linalg.eigh(A)[1][:, -1]  # (cv2 fails only on non-finite input)
-    q = q / np.linalg.norm(q)
-    return -q if q[0] < 0 else q
-
-
-_NONE = ([0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], float("inf"))
 
 
 _EMPTY_POSE = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, float("inf")]  # p, q, reproj_err_px
 _NAN8 = [float("nan")] * 8  # no undistorted corners
 
 
-def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
-    """The map tags of a Detections message as an ObsSet.
+def _empty_obs(n_tags: int) -> ObsSet:
+    """The ObsSet of a message with no map tag (``n_tags`` tags outside the map)."""
+    z = np.zeros
+    return ObsSet(
+        z(0, np.int64), z(0), z(0), z((0, 4, 4)), z((0, 4, 3)), z((0, 4, 2)), z((0, 2, 4, 4)),
+        z((0, 2)), z((0, 4, 4)), z(0, bool), z(0), n_tags, z((0, 4)),
+    )  # fmt: skip
 
-    Tags not in the map are skipped (they have no T_WA). A detection whose ``size_m``
-    differs from the map's has its IPPE translations rescaled to the map size (a planar
-    square's pose scales linearly with its size).
 
-    One Python pass over the tags gathers plain floats into flat lists (each converted to
-    an array once); the map values come from the cache's stacked arrays by one index.
-    """
-    tags = det.get("tags") or []
+def _map_tags(tags: list[Any], cache: MapCache) -> tuple[list[Any], NDArray[np.intp], NDArray[np.int64]]:
+    """(tags in the map, their MapCache rows, their ids), ids ascending (stable)."""
     row = cache.row.get
     sel: list[Any] = []
     idx: list[int] = []
@@ -344,23 +180,21 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
             sel.append(t)
             idx.append(i)
             id_l.append(tid)
-    n = len(sel)
-    if n == 0:
-        z = np.zeros
-        return ObsSet(
-            z(0, np.int64), z(0), z(0), z((0, 4, 4)), z((0, 4, 3)), z((0, 4, 2)), z((0, 2, 4, 4)),
-            z((0, 2)), z((0, 4, 4)), z(0, bool), z(0), len(tags), z((0, 4)),
-        )  # fmt: skip
     ids = np.array(id_l, dtype=np.int64)
-    if n > 1 and bool((ids[1:] < ids[:-1]).any()):
+    if len(sel) > 1 and bool((ids[1:] < ids[:-1]).any()):
         order = np.argsort(ids, kind="stable")
         sel = [sel[k] for k in order]
         idx = [idx[k] for k in order]
         ids = ids[order]
-    rows = np.array(idx, dtype=np.intp)
-    sizes = cache.sizes[rows]
-    # one pass: poses (2 x [p, q, err]) and undistorted corners (4 x [u, v]) as 24 plain
-    # floats per tag in one flat list (one conversion; nested lists convert slowly)
+    return sel, np.array(idx, dtype=np.intp), ids
+
+
+def _flat_poses(sel: list[Any]) -> F64:
+    """(N, 24) per tag: 2 x [p, q, reproj_err_px] (IPPE solutions) then 4 x [u, v] undistorted.
+
+    One pass gathers plain floats into one flat list, converted once (nested lists convert
+    slowly); a missing solution is ``_EMPTY_POSE`` (err inf), missing corners NaN.
+    """
     flat: list[float] = []
     empty = _EMPTY_POSE
     nan8 = _NAN8
@@ -381,29 +215,50 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
         else:
             for uv in c:
                 flat += uv
-    size_det = [t.get("size_m") or 0.0 for t in sel]
-    amb_l = [t.get("ambiguity_ratio") for t in sel]
-    arr = np.array(flat, dtype=np.float64).reshape(n, 24)
+    return np.array(flat, dtype=np.float64).reshape(len(sel), 24)
+
+
+def _ambiguity(amb_l: list[Any], errs: F64) -> F64:
+    """The messages' ambiguity ratios; where one is missing, err_best / err_alt (0 without both)."""
+    if None not in amb_l:
+        return np.array(amb_l, dtype=np.float64)
+    # err_best / err_alt where both solutions exist (a tag without poses has inf / inf)
+    e0, e1 = errs[:, 0], errs[:, 1]
+    ok = np.isfinite(e0) & np.isfinite(e1) & (e1 > 0)
+    fallback = np.divide(e0, e1, out=np.zeros(len(errs)), where=ok)
+    return np.array([fallback[i] if a is None else a for i, a in enumerate(amb_l)], dtype=np.float64)
+
+
+def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
+    """The map tags of a Detections message as an ObsSet.
+
+    Tags not in the map are skipped (they have no T_WA). A detection whose ``size_m``
+    differs from the map's has its IPPE translations rescaled to the map size (a planar
+    square's pose scales linearly with its size).
+
+    One Python pass over the tags gathers plain floats into flat lists (each converted to
+    an array once); the map values come from the cache's stacked arrays by one index.
+    """
+    tags = det.get("tags") or []
+    sel, rows, ids = _map_tags(tags, cache)
+    n = len(sel)
+    if n == 0:
+        return _empty_obs(len(tags))
+    sizes = cache.sizes[rows]
+    arr = _flat_poses(sel)
     sol = arr[:, :16].reshape(n, 2, 8)
     ps = sol[:, :, :3]
     qs = sol[:, :, 3:7]
     errs = np.ascontiguousarray(sol[:, :, 7])
     und = np.ascontiguousarray(arr[:, 16:]).reshape(n, 4, 2)
-    sd = np.array(size_det, dtype=np.float64)
+    sd = np.array([t.get("size_m") or 0.0 for t in sel], dtype=np.float64)
     if bool(((sd > 0) & (sd != sizes)).any()):
         scale = np.where(sd > 0, sizes / np.where(sd > 0, sd, 1.0), 1.0)
         ps = ps * scale[:, None, None]
-    if None in amb_l:
-        # err_best / err_alt where both solutions exist (a tag without poses has inf / inf)
-        e0, e1 = errs[:, 0], errs[:, 1]
-        ok = np.isfinite(e0) & np.isfinite(e1) & (e1 > 0)
-        fallback = np.divide(e0, e1, out=np.zeros(n), where=ok)
-        amb = np.array([fallback[i] if a is None else a for i, a in enumerate(amb_l)], dtype=np.float64)
-    else:
-        amb = np.array(amb_l, dtype=np.float64)
+    amb = _ambiguity([t.get("ambiguity_ratio") for t in sel], errs)
     qs = qs / np.linalg.norm(qs, axis=2, keepdims=True)
     T_CA = np.zeros((n, 2, 4, 4))
-    T_CA[:, :, :3, :3] = unit_quats_to_rots(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
+    T_CA[:, :, :3, :3] = unit_quat_to_rot_batch(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
     T_CA[:, :, :3, 3] = ps
     T_CA[:, :, 3, 3] = 1.0
     has_pose = np.isfinite(errs[:, 0])
@@ -416,21 +271,6 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
         ids, sizes, cache.weights[rows], T_WA, cache.corners[rows], und, T_CA, errs, T_WB, has_pose, amb,
         len(tags), q_WB, rows,
     )  # fmt: skip
-
-
-def qmul(a: F64, b: F64) -> F64:
-    """Hamilton products a ⊗ b of [w, x, y, z] quaternions (N, 4) (either may be one (4,))."""
-    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
 
 
 @dataclass
@@ -463,11 +303,6 @@ class Candidate:
             "size_m": float(self.size),
             "weight": float(self.weight),
         }
-
-
-def body_pose(T_WA: F64, T_CA: F64, T_CB: F64) -> F64:
-    """T_WB = T_WA · inv(T_CA) · T_CB."""
-    return T_WA @ invert(T_CA) @ T_CB
 
 
 def candidates_of(obs: ObsSet) -> list[Candidate]:
@@ -543,13 +378,3 @@ class Estimator(Protocol):
     def reset(self) -> None:
         """Forget all temporal state."""
         ...
-
-
-def pose_of(msg: dict[str, Any]) -> tuple[F64, F64]:
-    """(p, q) of a VisionPose or Odometry dict."""
-    return np.asarray(msg["p"], dtype=np.float64), np.asarray(msg["q"], dtype=np.float64)
-
-
-def T_pq(T: F64) -> tuple[F64, F64]:
-    """(p, q) of a transform (alias kept short for the methods)."""
-    return pq_from_transform(T)
