@@ -4,7 +4,7 @@
 # The estimator is killed (-9) at t = 10 s and not restarted: vision is lost for good, and
 # PX4 (EKF2_NOAID_TOUT 1 s in configs/px4/qr01-sih.params) must declare its position invalid
 # and fail safe (land) within a few seconds (tests/px4 checks it in PX4's ULog).
-# Same camera, map, vehicle and ground clearance as qr01-hover.yaml.
+# Same camera, map and vehicle (its landing gear: configs/vehicles/qr01.yaml) as qr01-hover.yaml.
 name: qr01-px4-hover
 map: configs/maps/seed-737.yaml
 vehicle: qr01
@@ -13,7 +13,6 @@ camera: {width: 720, height: 480, fx: 600, fy: 600, cx: 360, cy: 240, dist: [0, 
 trajectory: {test: 2, MotionStart: 14.0, Tmotion: 2.0, Trest: 3.0, StartingPoint: [2.45, 1.725, -0.8], deltaZ: 0.3}
 estimator: multitag
 seed: 1
-vehicle_overrides: {dynamics: {ground_clearance_m: 0.25}}
 launch: [2.45, 1.675]
 faults:
   - {at_s: 10.0, kill: estimator, restart_after_s: null}
