@@ -51,8 +51,7 @@ from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
 from services.estimator.quarantine import TagConsistency
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import exp_so3, invert, skew
-from tagvio.geometry import rot_to_quat as rot_to_quat1  # TODO(#15): rename at the call in update()
+from tagvio.geometry import exp_so3, invert, rot_to_quat, rotation_angle, skew
 from tagvio.tagmap import TagMap
 from tagvio.tagpose import corner_poses
 
@@ -379,11 +378,6 @@ class ConstantVelocity:
         self.x = self.x + Kg @ (p - self.x[:3])
         self.P = self.P - Kg @ self.P[:3, :]
         return self.x[:3].copy(), self.P[:3, :3].copy()
-
-
-def _angle(Ra: F64, Rb: F64) -> float:
-    """Angle (rad) of the rotation between rotation matrices Ra and Rb."""
-    return float(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1)))
 
 
 @dataclass
@@ -859,7 +853,7 @@ class MultiTagEstimator:
         rms = float(np.sqrt(np.mean((sol.r * sol.r).sum(axis=1))))
         alt = None
         for h in np.argsort(score):
-            if _angle(hyp[h, :3, :3], R) > np.radians(5):
+            if rotation_angle(hyp[h, :3, :3], R) > np.radians(5):
                 alt = h
                 break
         # a lone tag whose own IPPE solutions fit about equally well is ambiguous even
@@ -872,7 +866,7 @@ class MultiTagEstimator:
             self.last_flags.append("ambiguity_resolved_by_prior")
             # both solutions of the lone tag, the one nearer the previous rotation wins
             sols = fr.obs.T_CA[fr.usable[lone]] @ fr.T_AW[lone]
-            k = int(np.argmin([_angle(prev[1], T[:3, :3]) for T in sols]))
+            k = int(np.argmin([rotation_angle(prev[1], T[:3, :3]) for T in sols]))
             sol.R, sol.t, sol.r = solve_pose(
                 proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
             )
@@ -882,10 +876,10 @@ class MultiTagEstimator:
                 proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
             )
             rms_a = float(np.sqrt(np.mean((ra * ra).sum(axis=1))))
-            if _angle(Ra, R) > np.radians(5) and rms / max(rms_a, 1e-12) > p.ambiguity_ratio_max:
+            if rotation_angle(Ra, R) > np.radians(5) and rms / max(rms_a, 1e-12) > p.ambiguity_ratio_max:
                 ambiguous = True
                 if prev is not None:
-                    if _angle(prev[1], Ra) < _angle(prev[1], R):
+                    if rotation_angle(prev[1], Ra) < rotation_angle(prev[1], R):
                         sol.R, sol.t, sol.r = Ra, ta, ra
                     quality_cap = 30
                     self.last_flags.append("ambiguity_resolved_by_prior")
@@ -919,7 +913,7 @@ class MultiTagEstimator:
         T_WC = np.eye(4)
         T_WC[:3, :3], T_WC[:3, 3] = RT, -RT @ t
         T_WB = T_WC @ self.T_CB
-        return T_WB[:3, 3].copy(), rot_to_quat1(T_WB[:3, :3]), cov
+        return T_WB[:3, 3].copy(), rot_to_quat(T_WB[:3, :3]), cov
 
     def _publish(self, fr: _Frame, sol: _Solution, quality_cap: int, touched: bool) -> None:
         """Step 6: the jump gate, the temporal stage, quality; fills ``fr.out``."""
