@@ -17,6 +17,18 @@ from tagvio import keys
 from tagvio.bus import Bus, BusProfile
 
 
+def wait_for_subscriber(session: zenoh.Session, key: str, timeout: float = 60.0) -> None:
+    """Until the subscriber's interest has reached this session (a fixed sleep lost the first
+    messages on a loaded machine): a probe publisher on the key reports a match."""
+    probe = session.declare_publisher(key)
+    deadline = time.monotonic() + timeout
+    while not probe.matching_status.matching:
+        if time.monotonic() > deadline:
+            raise SystemExit(f"no subscriber matched {key} in {timeout:.0f} s")
+        time.sleep(0.02)
+    probe.undeclare()
+
+
 def main() -> int:
     role, n = sys.argv[1], int(sys.argv[2])
     key = keys.detections("bustest")
@@ -47,7 +59,7 @@ def main() -> int:
     if role == "pub":
         with Bus("pub", vehicle="bustest") as bus:
             pub = bus.publisher(key)
-            time.sleep(1.0)  # subscriber interest reaches us through the router
+            wait_for_subscriber(bus.session, key)
             msg = sample_messages()["tagvio.Detections/1"]
             for _ in range(n):
                 msg["seq"] = pub.next_seq()
@@ -56,7 +68,7 @@ def main() -> int:
         return 0
     session = zenoh.open(BusProfile.from_env().to_config())
     pub = session.declare_publisher(key)
-    time.sleep(1.0)
+    wait_for_subscriber(session, key)
     bad = sample_messages()["tagvio.Detections/1"]
     bad["tags"] = "not a list"
     import msgpack

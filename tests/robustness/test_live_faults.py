@@ -23,6 +23,7 @@ from pathlib import Path
 
 import msgpack
 import pytest
+import yaml
 
 REPO = Path(__file__).resolve().parents[2]
 sys.path[:0] = [str(REPO / "tests"), str(REPO / "tests" / "robustness")]
@@ -311,14 +312,18 @@ def test_kills_mid_flight(tmp_path: Path) -> None:
     print("", *faults, f"exit codes {codes}", sep="\n")
     assert [f["service"] for f in faults] == ["detector", "px4bridge"]
     assert codes["offboard"] == 0
+    com_of_loss_t = yaml.safe_load(Path(scenario).read_text())["sim"]["com_of_loss_t"]
     for f in faults:
         assert f["restarted"] and f["first_output_s"] is not None, f
-        assert f["failsafes"] == [], f
+        outage_s = (f["restart_ns"] - f["kill_ns"]) / 1e9 + f["first_output_s"]
+        # px4bridge carries the setpoints too: the autopilot's offboard-loss failsafe is right
+        # when its restart (slow on a busy machine) kept them away longer than COM_OF_LOSS_T
+        allowed = ["offboard_loss"] if f["service"] == "px4bridge" and outage_s > com_of_loss_t else []
+        assert f["failsafes"] in ([], allowed), (outage_s, f)
         # the EKF dead-reckons while vision is gone: from the error it had before the fault
         # (same span length), it may grow as a t^2 / 2 for an accelerometer bias a (0.08 m/s^2
         # allowed); the outage is measured (kill -> restart -> first output), so a busy machine
         # that restarts a service slowly, or flies worse already, gets the bound it earns
-        outage_s = (f["restart_ns"] - f["kill_ns"]) / 1e9 + f["first_output_s"]
         bound = max(0.03, f["ekf_err_max_before_m"]) + 0.04 * outage_s**2
         assert f["ekf_err_max_m"] < bound, (outage_s, bound, f)
     assert faults[0]["vo_gap_s"] > 0.5  # the detector was down: no pose for the outage
