@@ -13,6 +13,17 @@ a remote router (drone <-> ground), ``router`` is the router itself; a Zenoh JSO
 (``configs/zenoh/*.json5``, TLS and credentials) may be given instead.
 Env: TAGVIO_ZENOH_MODE, TAGVIO_ZENOH_CONNECT, TAGVIO_ZENOH_LISTEN, TAGVIO_ZENOH_CONFIG
 (comma-separated endpoint lists).
+
+Several services in one process (a group, apps/group.py) share one session: each has its
+own Bus (``Bus(..., session=shared)``: its own Health key and counters; closing it leaves the
+session open). Between them a message goes one of two ways, the group's ``delivery``:
+
+- ``zenoh``: Zenoh delivers a session's own publications to its own subscribers; the message
+  is encoded, decoded and validated as between processes;
+- ``direct``: a :class:`LocalHub` hands the message dict itself to the subscribers of the
+  process (validated once, by the publisher, never encoded for them); Zenoh carries it only
+  to subscribers in other processes, and the publisher encodes it only while one matches.
+  A delivered dict is shared by every local subscriber: receivers read it, never change it.
 """
 
 from __future__ import annotations
@@ -107,18 +118,76 @@ class _Once:
             return True
 
 
+class LocalHub:
+    """Direct hand-over of message dicts between the Buses of one process (delivery ``direct``).
+
+    Subscribers register a handler per key expression; ``deliver`` calls every handler whose
+    expression intersects the published key, in the publisher's thread. The handlers matching
+    a key are cached until the next (un)registration.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._subs: list[tuple[zenoh.KeyExpr, Callable[[Message, str], None]]] = []
+        self._cache: dict[str, list[Callable[[Message, str], None]]] = {}
+
+    def add(self, key: str, handler: Callable[[Message, str], None]) -> _HubToken:
+        """Register ``handler(msg, key)`` for messages on keys matching ``key``."""
+        entry = (zenoh.KeyExpr(key), handler)
+        with self._lock:
+            self._subs.append(entry)
+            self._cache.clear()
+        return _HubToken(self, entry)
+
+    def remove(self, entry: tuple[zenoh.KeyExpr, Callable[[Message, str], None]]) -> None:
+        """Unregister (idempotent)."""
+        with self._lock:
+            if entry in self._subs:
+                self._subs.remove(entry)
+            self._cache.clear()
+
+    def deliver(self, key: str, msg: Message) -> int:
+        """Hand ``msg`` to every local subscriber of ``key``; how many there were."""
+        with self._lock:
+            handlers = self._cache.get(key)
+            if handlers is None:
+                ke = zenoh.KeyExpr(key)
+                handlers = self._cache[key] = [h for k, h in self._subs if k.intersects(ke)]
+        for h in handlers:
+            h(msg, key)
+        return len(handlers)
+
+
+class _HubToken:
+    """What Bus closes to unregister a hub handler."""
+
+    def __init__(self, hub: LocalHub, entry: tuple[zenoh.KeyExpr, Callable[[Message, str], None]]) -> None:
+        self._hub = hub
+        self._entry = entry
+
+    def close(self) -> None:
+        self._hub.remove(self._entry)
+
+
 class Publisher:
-    """Encodes and puts messages on one key; numbers its messages with ``seq``."""
+    """Encodes and puts messages on one key; numbers its messages with ``seq``.
+
+    On a Bus with a LocalHub the Zenoh publisher reaches remote subscribers only, the message
+    is encoded only while one matches, and the dict goes to the local subscribers directly.
+    """
 
     def __init__(self, bus: Bus, key: str, heavy: bool) -> None:
         self.key = key
         self._bus = bus
+        self._hub = bus.hub
         self._pub = bus.session.declare_publisher(
             key,
             congestion_control=zenoh.CongestionControl.DROP if heavy else zenoh.CongestionControl.BLOCK,
             express=True,
             priority=zenoh.Priority.DATA,
+            allowed_destination=zenoh.Locality.REMOTE if self._hub is not None else None,
         )
+        self._tick = f"out:{key.rsplit('/', 1)[-1]}"
         self.seq = 0
 
     def next_seq(self) -> int:
@@ -126,10 +195,23 @@ class Publisher:
         self.seq += 1
         return self.seq
 
-    def put(self, msg: Message) -> None:
-        """Validate, encode and publish; a message that does not validate raises WireError."""
-        self._pub.put(wire.encode(msg))
-        self._bus.stats.tick(f"out:{self.key.rsplit('/', 1)[-1]}")
+    def put(self, msg: Message, *, check: bool = True) -> None:
+        """Validate (with ``check``), encode and publish; an invalid message raises WireError.
+
+        With a LocalHub: validated as the dict itself (no encoding), encoded only for a
+        matching remote subscriber (before the local hand-over, so that a receiver here cannot
+        change what leaves), then handed to the local subscribers.
+        """
+        if self._hub is None:
+            self._pub.put(wire.encode(msg, check=check))
+        else:
+            if check:
+                wire.validate(msg)
+            # the stub types matching_status as bool; it is a MatchingStatus (1.10)
+            if self._pub.matching_status.matching:  # type: ignore[attr-defined]
+                self._pub.put(wire.encode(msg, check=False))
+            self._hub.deliver(self.key, msg)
+        self._bus.stats.tick(self._tick)
 
     def put_bytes(self, payload: bytes) -> None:
         """Publish pre-encoded bytes (already validated by the caller)."""
@@ -154,8 +236,9 @@ class LatestSubscriber:
         # a ring of one kept here: the Zenoh callback overwrites it and wakes recv() at once
         # (polling a RingChannel with short sleeps cost ~2 % CPU idle and ~0.3 ms per frame)
         self._cv = threading.Condition()
-        self._sample: zenoh.Sample | None = None
-        self._sub = bus.session.declare_subscriber(key, self._on_sample)
+        self._sample: zenoh.Sample | Message | None = None  # a dict: handed over by a LocalHub
+        self._sub = bus.declare_subscriber(key, self._on_sample)
+        self._local = bus.hub.add(key, self._on_message) if bus.hub is not None else None
         self._last_seq: dict[str, int] = {}
         self.dropped = 0
 
@@ -167,7 +250,7 @@ class LatestSubscriber:
             sample = self._recv_sample(remaining)
             if sample is None:
                 return None
-            msg = self._bus.decode_sample(sample, self._expect)
+            msg = self._bus.decode_sample(sample, self._expect) if not isinstance(sample, dict) else sample
             if msg is not None:
                 src, seq = msg["source"], msg["seq"]
                 last = self._last_seq.get(src)
@@ -180,12 +263,16 @@ class LatestSubscriber:
             if deadline is not None and time.monotonic() >= deadline:
                 return None
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, sample: zenoh.Sample | Message) -> None:
         with self._cv:
             self._sample = sample
             self._cv.notify()
 
-    def _recv_sample(self, timeout: float | None) -> zenoh.Sample | None:
+    def _on_message(self, msg: Message, key: str) -> None:
+        if self._bus.accept_local(msg, key, self._expect):
+            self._on_sample(msg)
+
+    def _recv_sample(self, timeout: float | None) -> zenoh.Sample | Message | None:
         with self._cv:
             self._cv.wait_for(lambda: self._sample is not None, timeout)
             sample, self._sample = self._sample, None
@@ -193,11 +280,18 @@ class LatestSubscriber:
 
     def close(self) -> None:
         """Undeclare the subscriber."""
+        if self._local is not None:
+            self._local.close()
         self._sub.undeclare()
 
 
 class Bus:
-    """One Zenoh session of one service, with health reporting. Use as a context manager."""
+    """One service's view of a Zenoh session, with health reporting. Use as a context manager.
+
+    ``session``: a session shared with other services of this process (not closed by this
+    Bus); default: a session of its own from ``profile``. ``hub``: the process's LocalHub
+    (delivery ``direct``; see the module docstring).
+    """
 
     def __init__(
         self,
@@ -207,6 +301,8 @@ class Bus:
         vehicle: str = keys.DEFAULT_VEHICLE,
         instance: str | None = None,
         health_period_s: float = 1.0,
+        session: zenoh.Session | None = None,
+        hub: LocalHub | None = None,
     ) -> None:
         self.service = service
         self.vehicle = vehicle
@@ -218,6 +314,11 @@ class Bus:
         self._stop = threading.Event()
         self._health_period_s = health_period_s
         self._health_thread: threading.Thread | None = None
+        self.hub = hub
+        self._owns_session = session is None
+        if session is not None:
+            self.session = session
+            return
         try:
             self.session = zenoh.open(self.profile.to_config())
         except ConfigError:
@@ -250,7 +351,8 @@ class Bus:
                 c.undeclare() if hasattr(c, "undeclare") else c.close()
             except Exception as err:  # undeclare after a dead link raises; nothing to do
                 log.debug("undeclare failed: %s", err)
-        self.session.close()
+        if self._owns_session:
+            self.session.close()
 
     @property
     def closed(self) -> bool:
@@ -299,6 +401,26 @@ class Bus:
         self.stats.tick(f"in:{key.rsplit('/', 1)[-1]}")
         return msg
 
+    def accept_local(self, msg: Message, key: str, expect: str | Iterable[str] | None) -> bool:
+        """Whether a message handed over by the LocalHub is the expected kind (counted like decode).
+
+        It was validated by its publisher in this process; only the schema name is checked.
+        """
+        if (
+            expect is not None
+            and msg["schema"] != expect
+            and (isinstance(expect, str) or msg["schema"] not in expect)
+        ):
+            self.bad_input(key, WireError(f"expected {expect}, got {msg['schema']}", kind="schema"))
+            return False
+        self.stats.tick(f"in:{key.rsplit('/', 1)[-1]}")
+        return True
+
+    def declare_subscriber(self, key: str, handler: Callable[[zenoh.Sample], None]) -> zenoh.Subscriber:
+        """A raw Zenoh subscriber (remote publications only when a LocalHub delivers the local ones)."""
+        origin = zenoh.Locality.REMOTE if self.hub is not None else None
+        return self.session.declare_subscriber(key, handler, allowed_origin=origin)
+
     # -- pub/sub ------------------------------------------------------------------------
 
     def publisher(self, key: str, *, heavy: bool = False) -> Publisher:
@@ -320,18 +442,26 @@ class Bus:
         subscription lives on.
         """
 
-        def handler(sample: zenoh.Sample) -> None:
-            msg = self.decode_sample(sample, expect)
-            if msg is None:
-                return
+        def call(msg: Message, msg_key: str) -> None:
             try:
-                callback(msg, str(sample.key_expr))
+                callback(msg, msg_key)
             except Exception:
                 self.stats.count("callback_error")
                 if self._once.first(key, "callback"):
                     log.exception("%s: callback for %s failed", self.source, key)
 
-        sub = self.session.declare_subscriber(key, handler)
+        def handler(sample: zenoh.Sample) -> None:
+            msg = self.decode_sample(sample, expect)
+            if msg is not None:
+                call(msg, str(sample.key_expr))
+
+        def local(msg: Message, msg_key: str) -> None:
+            if self.accept_local(msg, msg_key, expect):
+                call(msg, msg_key)
+
+        if self.hub is not None:
+            self._closables.append(self.hub.add(key, local))
+        sub = self.declare_subscriber(key, handler)
         self._closables.append(sub)
         return sub
 

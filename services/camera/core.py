@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -230,3 +230,47 @@ class SimCamera:
         """Render this truth whatever its stamp (the caller keeps the schedule): (image, stamp_ns)."""
         m = camera_motion(truth, self.T_BC)
         return self.renderer.render(m.T_WC, v_W=m.v_W, w_C=m.w_C), int(truth["stamp_ns"])
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What the camera does after a source failure or at the end of its input (SourcePolicy).
+
+    ``action``: ``retry`` (after ``delay_s``), ``hold`` (keep serving CameraInfo until
+    stopped) or ``exit`` (with ``code``); ``state`` and ``message``: the Health to report now.
+    """
+
+    action: Literal["retry", "hold", "exit"]
+    state: str
+    message: str
+    code: int = 0
+    delay_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class SourcePolicy:
+    """The camera's retry and end-of-input rules, pure so that they are tested without a device.
+
+    Config keys on_failure, max_retries (0 = forever), retry_delay_s and on_end.
+    """
+
+    on_failure: Literal["exit", "retry"] = "exit"
+    max_retries: int = 0
+    retry_delay_s: float = 1.0
+    on_end: Literal["exit", "fail", "loop", "hold"] = "exit"
+
+    def failure(self, err: Exception, attempt: int) -> Verdict:
+        """The ``attempt``-th consecutive failure (1 = the first): retry, or give up with code 1."""
+        if self.on_failure == "retry" and (self.max_retries == 0 or attempt <= self.max_retries):
+            return Verdict("retry", "degraded", f"source failed, retrying: {err}", delay_s=self.retry_delay_s)
+        return Verdict("exit", "failed", f"source failed: {err}", code=1)
+
+    def end(self, frames: int) -> Verdict:
+        """The input ended after ``frames`` frames (``loop`` never ends: the source starts over)."""
+        if self.on_end == "hold":
+            return Verdict(
+                "hold", "degraded", f"end of input after {frames} frames; holding (CameraInfo still served)"
+            )
+        if self.on_end == "fail":
+            return Verdict("exit", "failed", f"end of input after {frames} frames", code=1)
+        return Verdict("exit", "stopped", f"end of input after {frames} frames")

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
-import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from concurrent.futures import wait as wait_for
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -26,6 +25,7 @@ from services.camera.core import (
     FrameEncoder,
     FrameSchedule,
     SimCamera,
+    SourcePolicy,
     camera_info_message,
     scaled_camera,
 )
@@ -34,7 +34,7 @@ from tagvio import keys, wire
 from tagvio.camera_model import CameraModel, load_camera
 from tagvio.clock import WallClock
 from tagvio.config import load_config, parse_overrides
-from tagvio.errors import TagvioError
+from tagvio.service import ServiceDef, service_main
 from tagvio.vehicle import load_vehicle
 
 if TYPE_CHECKING:
@@ -47,7 +47,7 @@ END_LINGER_S = 0.5
 """Pause before exiting at the end of input so the last frames leave the session."""
 
 
-def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+def _parser() -> argparse.ArgumentParser:
     """Command-line options of the service."""
     ap = argparse.ArgumentParser(prog="tagvio run camera", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", help="YAML config file (keys of services/camera/config.py)")
@@ -56,7 +56,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     ap.add_argument("--source", choices=("sim", "device", "video", "images"), help="same as --set source=")
     ap.add_argument("--path", help="video file or image folder/glob (same as --set path=)")
     ap.add_argument("--camera-info", help="ROS camera_info YAML (same as --set camera_info=)")
-    return ap.parse_args(list(argv))
+    return ap
 
 
 def _repo_path(p: str) -> Path:
@@ -107,8 +107,17 @@ def build_sim_renderer(cfg: Config, camera: CameraModel) -> Renderer:
 class CameraService:
     """State of one running camera service: publishers, the calibration, the stop flag."""
 
-    def __init__(self, cfg: Config, bus: Any, camera: CameraModel, T_BC: np.ndarray | None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        bus: Any,
+        camera: CameraModel,
+        T_BC: np.ndarray | None,
+        build: Future[Renderer] | None = None,
+    ) -> None:
         self.cfg = cfg
+        self.build = build
+        self.policy = SourcePolicy(cfg.on_failure, cfg.max_retries, cfg.retry_delay_s, cfg.on_end)
         self.bus = bus
         self.camera = camera
         self.T_BC = T_BC
@@ -276,125 +285,143 @@ class CameraService:
         )
 
     def _fail(self, err: Exception, attempt: int) -> bool:
-        """Report a source failure; True to retry, False to give up."""
-        cfg = self.cfg
+        """Report a source failure (core.SourcePolicy decides); True to retry, False to give up."""
         self.bus.stats.count("source_errors")
-        retry = cfg.on_failure == "retry" and (cfg.max_retries == 0 or attempt <= cfg.max_retries)
-        if retry:
-            log.warning("source failed (%s); retry %d in %.1f s", err, attempt, cfg.retry_delay_s)
-            self.health_now("degraded", f"source failed, retrying: {err}")
-            return not self.stop.wait(cfg.retry_delay_s)
+        verdict = self.policy.failure(err, attempt)
+        self.health_now(verdict.state, verdict.message)
+        if verdict.action == "retry":
+            log.warning("source failed (%s); retry %d in %.1f s", err, attempt, verdict.delay_s)
+            return not self.stop.wait(verdict.delay_s)
         log.error("source failed: %s", err)
-        self.health_now("failed", f"source failed: {err}")
         return False
+
+    def _open(self, src: Any) -> bool:
+        """Open the source, retrying as the policy says; False when it gave up (or was stopped)."""
+        attempt = 0
+        while True:
+            try:
+                src.open()
+                return True
+            except SourceError as err:
+                attempt += 1
+                if not self._fail(err, attempt):
+                    return False
 
     def run_capture(self) -> int:
         """Device, video or images: read, publish, pace; handle the end and failures."""
         cfg = self.cfg
         src = self._open_source()
-        attempt = 0
-        while True:
-            try:
-                src.open()
-                break
-            except SourceError as err:
-                attempt += 1
-                if not self._fail(err, attempt):
-                    return 0 if self.stop.is_set() else 1
+        if not self._open(src):
+            return 0 if self.stop.is_set() else 1
         period = 1.0 / cfg.rate_hz if cfg.rate_hz > 0 else 0.0  # 0: as fast as subscribers keep up
         self.health_now("ok")
         if period == 0.0 and cfg.source in ("images", "video") and not self.wait_for_subscriber():
             log.warning("no subscriber after %.1f s; publishing anyway", cfg.wait_subscribers_s)
-        next_t = time.monotonic()
         try:
-            while not self.stop.is_set():
-                self.tick_info()
-                try:
-                    cap = src.read()
-                except SourceError as err:
-                    attempt += 1
-                    if not self._fail(err, attempt):
-                        return 0 if self.stop.is_set() else 1
-                    src.close()
-                    try:
-                        src.open()
-                    except SourceError as err2:
-                        log.warning("reopen failed: %s", err2)
-                    continue
-                if cap is None:
-                    return self._at_end()
-                attempt = 0
-                stamp = cap.stamp_ns if cap.stamp_ns is not None else self.clock.now_ns()
-                exposure = cfg.device_exposure if cfg.source == "device" and cfg.device_exposure else None
-                self.publish(cap.image, stamp, exposure)
-                if period > 0:
-                    next_t += period
-                    delay = next_t - time.monotonic()
-                    if delay < -period:
-                        self.bus.stats.count("late_frames")
-                        next_t = time.monotonic()
-                    elif delay > 0:
-                        self.stop.wait(delay)
-            return 0
+            return self._capture_loop(src, period)
         finally:
             src.close()
 
-    def _at_end(self) -> int:
+    def _capture_loop(self, src: Any, period: float) -> int:
         cfg = self.cfg
-        n = self.frame_pub.seq
-        if cfg.on_end == "hold":
-            self.health_now("degraded", f"end of input after {n} frames; holding (CameraInfo still served)")
+        attempt = 0
+        next_t = time.monotonic()
+        exposure = cfg.device_exposure if cfg.source == "device" and cfg.device_exposure else None
+        while not self.stop.is_set():
+            self.tick_info()
+            try:
+                cap = src.read()
+            except SourceError as err:
+                attempt += 1
+                if not self._fail(err, attempt):
+                    return 0 if self.stop.is_set() else 1
+                src.close()
+                try:
+                    src.open()
+                except SourceError as err2:
+                    log.warning("reopen failed: %s", err2)
+                continue
+            if cap is None:
+                return self._at_end()
+            attempt = 0
+            stamp = cap.stamp_ns if cap.stamp_ns is not None else self.clock.now_ns()
+            self.publish(cap.image, stamp, exposure)
+            if period > 0:
+                next_t += period
+                delay = next_t - time.monotonic()
+                if delay < -period:
+                    self.bus.stats.count("late_frames")
+                    next_t = time.monotonic()
+                elif delay > 0:
+                    self.stop.wait(delay)
+        return 0
+
+    def _at_end(self) -> int:
+        verdict = self.policy.end(self.frame_pub.seq)
+        self.health_now(verdict.state, verdict.message)
+        if verdict.action == "hold":
             while not self.stop.wait(0.2):
                 self.tick_info()
             return 0
-        state = "failed" if cfg.on_end == "fail" else "stopped"
-        self.health_now(state, f"end of input after {n} frames")
-        log.info("end of input after %d frames", n)
+        log.info("%s", verdict.message)
         self.stop.wait(END_LINGER_S)
-        return 1 if cfg.on_end == "fail" else 0
+        return verdict.code
+
+    # -- the service ----------------------------------------------------------------------
+
+    def run(self, stop: threading.Event) -> int:
+        """The source's loop until it ends (as configured) or ``stop`` is set; the exit code."""
+        self.stop = stop
+        log.info(
+            "camera %s: source %s, %dx%d %s%s on %s",
+            self.cfg.camera,
+            self.cfg.source,
+            self.camera.width,
+            self.camera.height,
+            self.cfg.encoding,
+            " (jpeg)" if self.cfg.jpeg else "",
+            self.image_key,
+        )
+        return self.run_sim(self.build) if self.build is not None else self.run_capture()
+
+    def close(self) -> None:
+        """Nothing to free: the source closes with its loop, the Bus undeclares the rest."""
 
 
-def main(argv: Sequence[str]) -> int:
-    """Run the camera service until the source ends (as configured) or SIGINT/SIGTERM."""
-    from tagvio.bus import Bus
+@dataclass(frozen=True)
+class Setup:
+    """The camera's config and calibration; for ``sim``, the renderer being built meanwhile."""
 
-    a = parse_args(argv)
+    cfg: Config
+    camera: CameraModel
+    T_BC: np.ndarray | None
+    build: Future[Renderer] | None
+
+
+def setup(a: argparse.Namespace) -> Setup:
+    """Config, vehicle, calibration (ConfigError, exit 2); the sim's renderer starts building."""
     overrides = parse_overrides(a.set)
     for key, value in (("source", a.source), ("path", a.path), ("camera_info", a.camera_info)):
         if value:
             overrides[key] = value
-    try:
-        cfg = load_config(Config, a.config, overrides=overrides, env_prefix="TAGVIO_CAMERA_")
-        vehicle = load_vehicle(cfg.vehicle) if cfg.vehicle else None
-        camera = resolve_calibration(cfg, vehicle.camera_calibration if vehicle else None)
-    except TagvioError as err:
-        print(f"tagvio run camera: {err}", file=sys.stderr)
-        return 2
+    cfg = load_config(Config, a.config, overrides=overrides, env_prefix="TAGVIO_CAMERA_")
+    vehicle = load_vehicle(cfg.vehicle) if cfg.vehicle else None
+    camera = resolve_calibration(cfg, vehicle.camera_calibration if vehicle else None)
     build: Future[Renderer] | None = None
     if cfg.source == "sim":  # the textures are drawn while the session opens
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-renderer")
         build = pool.submit(build_sim_renderer, cfg, camera)
         pool.shutdown(wait=False)
-    stop_handlers: list[Callable[[], None]] = []
+    return Setup(cfg, camera, vehicle.T_BC if vehicle else None, build)
 
-    def on_signal(*_: object) -> None:
-        for h in stop_handlers:
-            h()
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    with Bus("camera", vehicle=a.vehicle) as bus:
-        svc = CameraService(cfg, bus, camera, vehicle.T_BC if vehicle else None)
-        stop_handlers.append(svc.stop.set)
-        bus.start_health()
-        log.info(
-            "camera %s: source %s, %dx%d %s%s on %s",
-            cfg.camera,
-            cfg.source,
-            camera.width,
-            camera.height,
-            cfg.encoding,
-            " (jpeg)" if cfg.jpeg else "",
-            svc.image_key,
-        )
-        return svc.run_sim(build) if build is not None else svc.run_capture()
+def _build(st: Setup, bus: Any) -> CameraService:
+    return CameraService(st.cfg, bus, st.camera, st.T_BC, st.build)
+
+
+SERVICE = ServiceDef("camera", _parser, setup, _build)
+
+
+def main(argv: Sequence[str]) -> int:
+    """Run the camera service until the source ends (as configured) or SIGINT/SIGTERM."""
+    return service_main(SERVICE, argv)

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import yaml
@@ -22,11 +22,13 @@ from services.detector.libapriltag import Building
 from tagvio import keys
 from tagvio.config import parse_overrides
 from tagvio.errors import TagvioError, WireError
+from tagvio.service import ServiceDef, service_main
 from tagvio.tagmap import TagMap, load_map, parse_map
 
 if TYPE_CHECKING:
     from services.detector.core import DetectorCore, DetectorStats
     from tagvio.bus import Bus
+    from tagvio.camera_model import CameraModel
 
 log = logging.getLogger("tagvio.detector")
 
@@ -91,111 +93,149 @@ def _mirror(stats: DetectorStats, seen: dict[str, int], bus: Bus) -> None:
             seen[name] = value
 
 
-def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) -> int:
-    """The service loop until ``stop`` is set.
+@dataclass(frozen=True)
+class Setup:
+    """What the detector has before its session opens (a bad config or map fails here)."""
 
-    Start-up is ordered for a fast restart (README, "Start-up"): the family's decode table
-    (~0.24 s of C that releases the GIL) is built in a thread from the moment family and
-    max_hamming are known (a map file or ``family``), while this thread imports cv2 and zenoh,
-    opens the session, subscribes and asks for the CameraInfo; so the first frame after the
-    table is ready is detected, with poses. (A served map is known only once the session is
-    open: the table is built after it then.)
+    cfg: Config
+    tag_map: TagMap | None
+    building: Building | None
+    camera: CameraModel | None
+
+
+def setup(a: argparse.Namespace) -> Setup:
+    """Config, map, calibration; and the family's decode table starts building in a thread.
+
+    Start-up is ordered for a fast restart (README, "Start-up"): the table (~0.24 s of C that
+    releases the GIL) builds from the moment family and max_hamming are known (a map file or
+    ``family``), while service_main imports zenoh and opens the session and ``build``
+    subscribes and asks for the CameraInfo; so the first frame after the table is ready is
+    detected, with poses. (A served map is known only once the session is open: the table
+    is built after it then.)
     """
+    overrides = parse_overrides(a.set)
+    if a.map:
+        overrides["map"] = a.map
+    if a.camera:
+        overrides["camera"] = a.camera
+    cfg = load(a.config, overrides)
     tag_map = load_map(cfg.map) if cfg.map else None
     building = Building(cfg.family_for(tag_map), cfg.max_hamming) if cfg.map or cfg.family else None
-    # imported here, not at the top, so that the table builds meanwhile (~0.1 s of imports)
-    from services.detector.core import DetectorCore, FrameError, frame_to_gray
-    from tagvio import wire
-    from tagvio.bus import Bus
-    from tagvio.camera_model import CameraModel, load_camera
+    from tagvio.camera_model import load_camera
 
     camera = load_camera(cfg.camera_file) if cfg.camera_file else None
-    have_info = threading.Event()
-    if camera is not None:
-        have_info.set()
-    with Bus("detector", vehicle=vehicle, instance=instance) as bus:
-        info_key = keys.camera_info(vehicle, cfg.camera)
-        image_key = keys.image(vehicle, cfg.camera)
-        infos = _Latest()
-        bus.subscribe(info_key, lambda msg, _key: infos.put(msg), expect=CAMERA_INFO)
+    return Setup(cfg, tag_map, building, camera)
 
-        def query_info() -> None:
-            # the latched CameraInfo: asked at once (Bus.get retries the empty answers of a
-            # session that just opened), then once a second until one arrives (the camera may
-            # start after the detector); updates come by the subscription. (The bus closes
-            # under it if start-up fails.)
-            while not (stop.is_set() or have_info.is_set() or bus.closed):
-                got = bus.get(info_key, expect=CAMERA_INFO, timeout=cfg.camera_info_timeout_s)
-                if got is not None:
-                    infos.put(got)
-                    return
-                stop.wait(1.0)
 
-        threading.Thread(target=query_info, name="detector-camera-info", daemon=True).start()
-        sub = bus.subscribe_latest(image_key, expect=FRAME)
-        pub = bus.publisher(keys.detections(vehicle))
-        if not cfg.map:
-            tag_map = _served_map(cfg, bus, vehicle)
-        built = building.result() if building is not None else None
-        core = DetectorCore(cfg, tag_map, camera, source=bus.source, built=built)
-        bus.start_health()
-        seen: dict[str, int] = {}
-        size: tuple[int, int] | None = None
+class DetectorService:
+    """The running detector on one Bus: Frames in, Detections out (see the module docstring)."""
+
+    def __init__(self, st: Setup, bus: Bus) -> None:
+        # imported here, not at the top, so that the table builds meanwhile (~0.1 s of imports)
+        from services.detector.core import DetectorCore
+
+        cfg, vehicle = st.cfg, bus.vehicle
+        self.cfg, self.bus = cfg, bus
+        self.have_info = threading.Event()
+        self._closed = threading.Event()
+        if st.camera is not None:
+            self.have_info.set()
+        self.info_key = keys.camera_info(vehicle, cfg.camera)
+        self.image_key = keys.image(vehicle, cfg.camera)
+        self.infos = _Latest()
+        bus.subscribe(self.info_key, lambda msg, _key: self.infos.put(msg), expect=CAMERA_INFO)
+        threading.Thread(target=self._query_info, name="detector-camera-info", daemon=True).start()
+        self.sub = bus.subscribe_latest(self.image_key, expect=FRAME)
+        self.pub = bus.publisher(keys.detections(vehicle))
+        tag_map = st.tag_map if cfg.map else _served_map(cfg, bus, vehicle)
+        built = st.building.result() if st.building is not None else None
+        self.core = DetectorCore(cfg, tag_map, st.camera, source=bus.source, built=built)
+        self._seen: dict[str, int] = {}
+        self._size: tuple[int, int] | None = None
         log.info(
             "detector %s: %s on %s, map %s, camera %s",
             bus.source,
-            core.family,
-            image_key,
+            self.core.family,
+            self.image_key,
             f"{len(tag_map)} tags" if tag_map else "none",
-            "from file" if camera else "waiting for CameraInfo",
+            "from file" if st.camera else "waiting for CameraInfo",
         )
+
+    def _query_info(self) -> None:
+        """Ask for the latched CameraInfo until one arrives.
+
+        Asked at once (Bus.get retries the empty answers of a session that just opened),
+        then once a second (the camera may start after the detector); updates come by the
+        subscription.
+        """
+        while not (self._closed.is_set() or self.have_info.is_set() or self.bus.closed):
+            got = self.bus.get(self.info_key, expect=CAMERA_INFO, timeout=self.cfg.camera_info_timeout_s)
+            if got is not None:
+                self.infos.put(got)
+                return
+            self._closed.wait(1.0)
+
+    def run(self, stop: threading.Event) -> int:
+        """Detect the newest frame, again and again, until ``stop`` is set."""
         while not stop.is_set():
-            info = infos.take()
-            if info is not None:
-                try:
-                    core.set_camera(CameraModel.from_message(info))
-                    have_info.set()
-                except TagvioError as err:
-                    bus.bad_input(info_key, WireError(f"unusable CameraInfo: {err}", kind="camera_info"))
-            _state(bus, core, size)
-            frame = sub.recv(timeout=0.2)
-            if frame is None:
-                continue
-            t0 = time.perf_counter()
-            size = (frame["width"], frame["height"])
-            try:
-                gray = frame_to_gray(frame)
-            except FrameError as err:
-                bus.bad_input(image_key, WireError(str(err), kind="frame"))
-                continue
-            try:
-                msg = core.detect(
-                    gray,
-                    stamp_ns=frame["stamp_ns"],
-                    seq=pub.next_seq(),
-                    frame_seq=frame["seq"],
-                    camera_name=frame["camera"],
-                )
-                if cfg.validate_output:
-                    pub.put(msg)
-                else:
-                    pub.put_bytes(wire.encode(msg, check=False))
-                    bus.stats.tick("out:detections")
-            except (TagvioError, ValueError) as err:
-                bus.stats.count("detect_error")
-                if bus.stats.counter("detect_error") == 1:
-                    log.exception("detector %s: frame %s failed: %s", bus.source, frame["seq"], err)
-                continue
-            bus.stats.observe_ms("detect", msg["detector_ms"])
-            bus.stats.observe_ms("process", (time.perf_counter() - t0) * 1e3)
-            age_ms = (time.time_ns() - frame["stamp_ns"]) / 1e6
-            if age_ms >= 0.0:
-                bus.stats.observe_ms("age", age_ms)
-            else:  # a capture stamp from the future: camera and detector clocks disagree
-                bus.stats.count("stamp_in_future")
-            _mirror(core.stats, seen, bus)
-        core.close()
-    return 0
+            self._take_info()
+            _state(self.bus, self.core, self._size)
+            frame = self.sub.recv(timeout=0.2)
+            if frame is not None:
+                self.handle(frame)
+        return 0
+
+    def _take_info(self) -> None:
+        from tagvio.camera_model import CameraModel
+
+        info = self.infos.take()
+        if info is None:
+            return
+        try:
+            self.core.set_camera(CameraModel.from_message(info))
+            self.have_info.set()
+        except TagvioError as err:
+            self.bus.bad_input(self.info_key, WireError(f"unusable CameraInfo: {err}", kind="camera_info"))
+
+    def handle(self, frame: dict[str, Any]) -> None:
+        """One Frame -> one Detections (published); a bad frame or a failed detect is counted."""
+        from services.detector.core import FrameError, frame_to_gray
+
+        bus, cfg = self.bus, self.cfg
+        t0 = time.perf_counter()
+        self._size = (frame["width"], frame["height"])
+        try:
+            gray = frame_to_gray(frame)
+        except FrameError as err:
+            bus.bad_input(self.image_key, WireError(str(err), kind="frame"))
+            return
+        try:
+            msg = self.core.detect(
+                gray,
+                stamp_ns=frame["stamp_ns"],
+                seq=self.pub.next_seq(),
+                frame_seq=frame["seq"],
+                camera_name=frame["camera"],
+            )
+            self.pub.put(msg, check=cfg.validate_output)
+        except (TagvioError, ValueError) as err:
+            bus.stats.count("detect_error")
+            if bus.stats.counter("detect_error") == 1:
+                log.exception("detector %s: frame %s failed: %s", bus.source, frame["seq"], err)
+            return
+        bus.stats.observe_ms("detect", msg["detector_ms"])
+        bus.stats.observe_ms("process", (time.perf_counter() - t0) * 1e3)
+        age_ms = (time.time_ns() - frame["stamp_ns"]) / 1e6
+        if age_ms >= 0.0:
+            bus.stats.observe_ms("age", age_ms)
+        else:  # a capture stamp from the future: camera and detector clocks disagree
+            bus.stats.count("stamp_in_future")
+        _mirror(self.core.stats, self._seen, bus)
+
+    def close(self) -> None:
+        """Stop the CameraInfo query and free the C detector."""
+        self._closed.set()
+        self.core.close()
 
 
 def _state(bus: Bus, core: DetectorCore, size: tuple[int, int] | None) -> None:
@@ -212,21 +252,9 @@ def _state(bus: Bus, core: DetectorCore, size: tuple[int, int] | None) -> None:
         bus.stats.set_state("ok")
 
 
+SERVICE = ServiceDef("detector", _parser, setup, DetectorService)
+
+
 def main(argv: Sequence[str]) -> int:
-    """Parse arguments, run until SIGINT/SIGTERM, exit 0 (1 on a bad config or map)."""
-    a = _parser().parse_args(list(argv))
-    overrides = parse_overrides(a.set)
-    if a.map:
-        overrides["map"] = a.map
-    if a.camera:
-        overrides["camera"] = a.camera
-    cfg = load(a.config, overrides)
-    stop = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        log.info("signal %d: stopping", signum)
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    return run(cfg, a.vehicle, a.instance, stop)
+    """``tagvio run detector``: run until SIGINT/SIGTERM; exit 0, 2 on a bad config or map."""
+    return service_main(SERVICE, argv)

@@ -11,10 +11,10 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,7 @@ from tagvio.camera_model import CameraModel, load_camera
 from tagvio.config import load_config, parse_overrides
 from tagvio.errors import ConfigError, TagvioError, WireError
 from tagvio.geometry import invert, transform_cam_body_seed
+from tagvio.service import ServiceDef, service_main
 from tagvio.tagmap import load_map
 
 log = logging.getLogger("tagvio.estimator")
@@ -76,15 +77,78 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-class EstimatorService:
-    """Decoded messages in, VisionPose out; owns the estimator and the EKF/camera state."""
+@dataclass(frozen=True)
+class Setup:
+    """The estimator made from its config before the session opens (map, extrinsics, method)."""
 
-    def __init__(self, cfg: Config, est: Any, bus: Bus) -> None:
-        self.cfg = cfg
-        self.est = est
+    cfg: Config
+    est: Any
+    camera: CameraModel | None
+
+
+def setup(a: argparse.Namespace) -> Setup:
+    """Config, map, T_BC and the estimator; ConfigError on anything wrong."""
+    overrides = parse_overrides(a.set)
+    for k in ("map", "estimator", "name"):
+        if getattr(a, k):
+            overrides[k] = getattr(a, k)
+    cfg = load(a.config, overrides)
+    if not cfg.map:
+        raise ConfigError("estimator: no map (set map=FILE or --map)")
+    tag_map = load_map(cfg.map)
+    camera = load_camera(cfg.camera) if cfg.camera else None
+    est = make_estimator({"method": cfg.estimator, "params": cfg.params}, tag_map, resolve_T_BC(cfg), camera)
+    return Setup(cfg, est, camera)
+
+
+class EstimatorService:
+    """Decoded messages in, VisionPose out; owns the estimator and the EKF/camera state.
+
+    Detections wait in an inbox of 4 (a slow estimator skips the OLDEST frame, never queues
+    latency); ``run`` estimates them one by one and publishes ``vo/<name>``.
+    """
+
+    def __init__(self, st: Setup, bus: Bus) -> None:
+        self.cfg = st.cfg
+        self.est = st.est
         self.bus = bus
         self.ekf: dict[str, Any] | None = None
         self._lock = threading.Lock()
+        self.inbox: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=4)
+        self._declare(st.camera)
+
+    def _declare(self, camera: CameraModel | None) -> None:
+        cfg, bus, vehicle = self.cfg, self.bus, self.bus.vehicle
+        info_key = keys.camera_info(vehicle, cfg.camera_name)
+        bus.subscribe(info_key, self.on_camera_info, expect="tagvio.CameraInfo/1")
+        bus.subscribe(keys.ekf_odometry(vehicle), self.on_ekf, expect="tagvio.Odometry/1")
+        bus.subscribe(keys.detections(vehicle), self.on_detections, expect="tagvio.Detections/1")
+        self.pub = bus.publisher(keys.vo(vehicle, cfg.name))
+        if camera is None and hasattr(getattr(self.est, "inner", self.est), "set_camera"):
+            first = bus.get(info_key, expect="tagvio.CameraInfo/1", timeout=1.0)
+            if first is not None:
+                self.on_camera_info(first, info_key)
+        bus.stats.set_state("ok")
+        log.info(
+            "estimator %s (%s) on %s -> %s",
+            cfg.name,
+            self.est.name,
+            keys.detections(vehicle),
+            keys.vo(vehicle, cfg.name),
+        )
+
+    def on_detections(self, msg: dict[str, Any], _key: str) -> None:
+        """Queue a Detections; a full inbox drops its oldest (counted ``dropped``)."""
+        while True:
+            try:
+                self.inbox.put_nowait(msg)
+                return
+            except queue.Full:
+                try:
+                    self.inbox.get_nowait()
+                    self.bus.stats.count("dropped")
+                except queue.Empty:
+                    pass
 
     def on_ekf(self, msg: dict[str, Any], _key: str) -> None:
         """Keep the newest EKF odometry."""
@@ -122,88 +186,41 @@ class EstimatorService:
         self.bus.stats.count("poses" if out["valid"] else "no_pose")
         return out
 
-
-def run(cfg: Config, vehicle: str, instance: str | None, stop: threading.Event) -> int:
-    """The service loop until ``stop`` is set."""
-    if not cfg.map:
-        raise ConfigError("estimator: no map (set map=FILE or --map)")
-    tag_map = load_map(cfg.map)
-    T_BC = resolve_T_BC(cfg)
-    camera = load_camera(cfg.camera) if cfg.camera else None
-    est = make_estimator({"method": cfg.estimator, "params": cfg.params}, tag_map, T_BC, camera)
-    with Bus("estimator", vehicle=vehicle, instance=instance or f"estimator-{cfg.name}") as bus:
-        svc = EstimatorService(cfg, est, bus)
-        inbox: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=4)
-
-        def on_det(msg: dict[str, Any], _key: str) -> None:
-            while True:
-                try:
-                    inbox.put_nowait(msg)
-                    return
-                except queue.Full:  # a slow estimator skips the OLDEST frame, never queues latency
-                    try:
-                        inbox.get_nowait()
-                        bus.stats.count("dropped")
-                    except queue.Empty:
-                        pass
-
-        info_key = keys.camera_info(vehicle, cfg.camera_name)
-        bus.subscribe(info_key, svc.on_camera_info, expect="tagvio.CameraInfo/1")
-        bus.subscribe(keys.ekf_odometry(vehicle), svc.on_ekf, expect="tagvio.Odometry/1")
-        bus.subscribe(keys.detections(vehicle), on_det, expect="tagvio.Detections/1")
-        pub = bus.publisher(keys.vo(vehicle, cfg.name))
-        bus.start_health()
-        if camera is None and hasattr(getattr(est, "inner", est), "set_camera"):
-            first = bus.get(info_key, expect="tagvio.CameraInfo/1", timeout=1.0)
-            if first is not None:
-                svc.on_camera_info(first, info_key)
-        bus.stats.set_state("ok")
-        log.info(
-            "estimator %s (%s) on %s -> %s",
-            cfg.name,
-            est.name,
-            keys.detections(vehicle),
-            keys.vo(vehicle, cfg.name),
-        )
+    def run(self, stop: threading.Event) -> int:
+        """Estimate queued Detections until ``stop`` is set."""
         while not stop.is_set():
             try:
-                det = inbox.get(timeout=0.2)
+                det = self.inbox.get(timeout=0.2)
             except queue.Empty:
                 continue
-            out = svc.handle(det)
-            if out is None:
-                continue
-            out["seq"] = pub.next_seq()
-            out["source"] = bus.source
-            try:
-                pub.put(out)
-            except WireError as err:  # our own bug; count it, never publish a bad pose
-                bus.stats.count("bad_output")
-                log.error("estimator %s: output failed validation: %s", cfg.name, err)
-            bus.stats.observe_ms("age", (time.time_ns() - det["stamp_ns"]) / 1e6)
-    return 0
+            self.publish(det)
+        return 0
+
+    def publish(self, det: dict[str, Any]) -> None:
+        """Estimate one Detections and publish the VisionPose (an invalid one is never published)."""
+        out = self.handle(det)
+        if out is None:
+            return
+        out["seq"] = self.pub.next_seq()
+        out["source"] = self.bus.source
+        try:
+            self.pub.put(out)
+        except WireError as err:  # our own bug; count it, never publish a bad pose
+            self.bus.stats.count("bad_output")
+            log.error("estimator %s: output failed validation: %s", self.cfg.name, err)
+        self.bus.stats.observe_ms("age", (time.time_ns() - det["stamp_ns"]) / 1e6)
+
+    def close(self) -> None:
+        """Nothing native to free (the Bus undeclares the subscriptions)."""
+
+
+def _instance(a: argparse.Namespace, st: Setup) -> str:
+    return str(a.instance or f"estimator-{st.cfg.name}")
+
+
+SERVICE = ServiceDef("estimator", _parser, setup, EstimatorService, _instance)
 
 
 def main(argv: Sequence[str]) -> int:
-    """Entry point of ``tagvio run estimator``."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    a = _parser().parse_args(list(argv))
-    try:
-        overrides = parse_overrides(a.set)
-        for k in ("map", "estimator", "name"):
-            if getattr(a, k):
-                overrides[k] = getattr(a, k)
-        cfg = load(a.config, overrides)
-    except TagvioError as err:
-        log.error("%s", err)
-        return 2
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    try:
-        return run(cfg, a.vehicle, a.instance, stop)
-    except TagvioError as err:
-        log.error("%s", err)
-        return 2
-    finally:
-        time.sleep(0)
+    """``tagvio run estimator``: run until SIGINT/SIGTERM; exit 0, 2 on a bad config."""
+    return service_main(SERVICE, argv)

@@ -2,14 +2,14 @@
 
 Zenoh callbacks (VisionPose, Setpoint) and the MAVLink loop (receive, tick every 10 ms)
 share the core under one lock; packets go out through a pymavlink connection, which is
-reopened after an I/O error or a lost link (serial/TCP). SIGINT/SIGTERM exit cleanly (0).
+reopened after an I/O error or a lost link (serial/TCP). SIGINT/SIGTERM exit cleanly (0);
+a bad config or connection string exits 2 (tagvio/service.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import threading
 import time
 from collections.abc import Sequence
@@ -23,13 +23,14 @@ from tagvio.bus import Bus
 from tagvio.clock import WallClock
 from tagvio.config import load_config, parse_overrides
 from tagvio.errors import TagvioError
+from tagvio.service import ServiceDef, service_main
 
 log = logging.getLogger("tagvio.px4bridge")
 
 TICK_S = 0.01
 
 
-def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+def parse_args_parser() -> argparse.ArgumentParser:
     """The command line of ``tagvio run px4bridge``."""
     ap = argparse.ArgumentParser(prog="tagvio run px4bridge", description="Zenoh <-> MAVLink bridge for PX4")
     ap.add_argument("--config", help="YAML config file (see services/px4bridge/README.md)")
@@ -37,15 +38,34 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     ap.add_argument("--vehicle", default=keys.DEFAULT_VEHICLE, help="vehicle namespace (default uav0)")
     ap.add_argument("--instance", default=None, help="instance name in Health (default px4bridge)")
     ap.add_argument("--connection", default=None, help="shortcut for --set connection=URL")
-    return ap.parse_args(list(argv))
+    return ap
+
+
+def setup(args: argparse.Namespace) -> Config:
+    """The bridge's config; the connection string is checked here (ConfigError, exit 2)."""
+    overrides = parse_overrides(args.set)
+    if args.connection:
+        overrides["connection"] = args.connection
+    cfg = load_config(Config, args.config, overrides=overrides, env_prefix=ENV_PREFIX)
+    parse_connection(cfg.connection, cfg.baud)
+    return cfg
 
 
 class Service:
-    """The running bridge: owns the Bus, the MAVLink connection and the core."""
+    """The running bridge: owns the MAVLink connection and the core, on one Bus.
 
-    def __init__(self, cfg: Config, bus: Bus, link: MavLink) -> None:
+    ``Service(cfg, bus)`` subscribes (the link opens at the first step, and reopens after a
+    loss); ``run(stop)`` steps it every TICK_S; ``close()`` closes the link. (``link``: a
+    MavLink of the caller's, for tests.)
+    """
+
+    def __init__(self, cfg: Config, bus: Bus, link: MavLink | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
+        if link is None:
+            src_sys = cfg.source_system or cfg.target_system or 1
+            endpoint = parse_connection(cfg.connection, cfg.baud)
+            link = MavLink(endpoint, source_system=src_sys, source_component=cfg.source_component)
         self.link = link
         self.core = BridgeCore(cfg, WallClock(), stats=bus.stats, source=bus.source)
         self.lock = threading.Lock()
@@ -53,6 +73,26 @@ class Service:
         self._io_failed = False
         self._opened_at = -1e9
         self._was_up = False
+        v = bus.vehicle
+        bus.subscribe(keys.vo(v, cfg.estimator_name), self.on_vision_pose, expect="tagvio.VisionPose/1")
+        bus.subscribe(keys.setpoint(v), self.on_setpoint, expect="tagvio.Setpoint/1")
+        log.info(
+            "px4bridge: %s <-> %s (vo/%s, offboard %s)",
+            keys.root(v),
+            cfg.connection,
+            cfg.estimator_name,
+            "ENABLED" if cfg.offboard else "off",
+        )
+
+    def run(self, stop: threading.Event) -> int:
+        """Step until ``stop`` is set."""
+        while not stop.is_set():
+            self.step()
+        return 0
+
+    def close(self) -> None:
+        """Close the MAVLink connection."""
+        self.link.close()
 
     def send(self, packets: list[bytes]) -> None:
         """Write packets; an I/O error marks the link for reopening (counted)."""
@@ -122,39 +162,9 @@ class Service:
                 log.warning("px4bridge: Odometry not published: %s", err)
 
 
+SERVICE = ServiceDef("px4bridge", parse_args_parser, setup, Service)
+
+
 def main(argv: Sequence[str]) -> int:
-    """Entry point of ``tagvio run px4bridge`` / ``python -m services.px4bridge``."""
-    args = parse_args(argv)
-    try:
-        overrides = parse_overrides(args.set)
-        if args.connection:
-            overrides["connection"] = args.connection
-        cfg = load_config(Config, args.config, overrides=overrides, env_prefix=ENV_PREFIX)
-        endpoint = parse_connection(cfg.connection, cfg.baud)
-    except TagvioError as err:
-        log.error("px4bridge: %s", err)
-        return 1
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    src_sys = cfg.source_system or cfg.target_system or 1
-    with (
-        Bus("px4bridge", vehicle=args.vehicle, instance=args.instance) as bus,
-        MavLink(endpoint, source_system=src_sys, source_component=cfg.source_component) as link,
-    ):
-        svc = Service(cfg, bus, link)
-        bus.subscribe(
-            keys.vo(args.vehicle, cfg.estimator_name), svc.on_vision_pose, expect="tagvio.VisionPose/1"
-        )
-        bus.subscribe(keys.setpoint(args.vehicle), svc.on_setpoint, expect="tagvio.Setpoint/1")
-        bus.start_health()
-        log.info(
-            "px4bridge: %s <-> %s (vo/%s, offboard %s)",
-            keys.root(args.vehicle),
-            cfg.connection,
-            cfg.estimator_name,
-            "ENABLED" if cfg.offboard else "off",
-        )
-        while not stop.is_set():
-            svc.step()
-    return 0
+    """``tagvio run px4bridge``: run until SIGINT/SIGTERM; exit 0, 2 on a bad config or connection."""
+    return service_main(SERVICE, argv)

@@ -69,6 +69,6 @@ def test_offboard_is_off_by_default() -> None:
     assert Config().offboard is False
 
 
-def test_main_exits_1_on_a_bad_connection() -> None:
-    assert main(["--connection", "bluetooth:xx"]) == 1
-    assert main(["--set", "setpoint_hz=1"]) == 1
+def test_main_exits_2_on_a_bad_connection() -> None:
+    assert main(["--connection", "bluetooth:xx"]) == 2
+    assert main(["--set", "setpoint_hz=1"]) == 2
