@@ -1,7 +1,8 @@
 """``tagvio run SERVICE``: start one service in this process.
 
 Each service is a package ``services/<name>/`` whose ``service.py`` has ``main(argv) -> int``
-(``python -m services.<name>`` does the same). ``router`` is built in: a Zenoh router.
+(``python -m services.<name>`` does the same). ``router`` is built in: a Zenoh router;
+``group`` runs several services in one process (apps/group.py).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from types import ModuleType
 
 SERVICES: tuple[str, ...] = (
     "router",
+    "group",
     "camera",
     "detector",
     "estimator",
@@ -60,6 +62,10 @@ def main(argv: Sequence[str]) -> int:
         return 2
     if name == "router":
         return _router(rest)
+    if name == "group":
+        from apps.group import main as group_main
+
+        return group_main(rest)
     module = import_built(f"services.{name}.service")
     if module is None:
         print(f"tagvio run {name}: service not built yet in this version", file=sys.stderr)
