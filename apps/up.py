@@ -97,6 +97,8 @@ class ServiceSpec:
     stop_timeout_s: float = 5.0
     max_restarts: int = 20
     command: tuple[str, ...] = ()  # a raw argv instead of ``tagvio run`` (tests, tools)
+    members: tuple[str, ...] = ()  # a group (service "group"): its members' names
+    member_services: tuple[str, ...] = ()  # ... and their services
 
 
 @dataclass(frozen=True)
@@ -133,6 +135,46 @@ def _num(doc: Mapping[str, Any], key: str, default: float, where: str) -> float:
     return float(v)
 
 
+_STACK_KEYS = {
+    "tagvio_stack",
+    "description",
+    "vehicle",
+    "router",
+    "monitor",
+    "defaults",
+    "services",
+    "groups",
+    "until",
+    "timeout_s",
+}
+_SERVICE_KEYS = {
+    "service",
+    "args",
+    "vehicle",
+    "zenoh",
+    "env",
+    "restart",
+    "optional",
+    "command",
+    "backoff_s",
+    "backoff_max_s",
+    "stable_s",
+    "stop_timeout_s",
+    "max_restarts",
+    "enabled",
+}
+_GROUP_KEYS = {
+    "services",
+    "delivery",
+    "restart",
+    "backoff_s",
+    "backoff_max_s",
+    "stable_s",
+    "stop_timeout_s",
+    "max_restarts",
+}
+
+
 def load_stack(
     path: str | Path,
     *,
@@ -154,7 +196,8 @@ def load_stack(
         overrides: ``SERVICE.key=value`` items, passed to that service as ``--set key=value``.
 
     Returns:
-        The stack with every ``${var}`` expanded.
+        The stack with every ``${var}`` expanded; each group is one ServiceSpec (``service:
+        group``) in place of its first member, the members in its ``members``.
 
     Raises:
         ConfigError: naming the file and key of anything wrong.
@@ -163,17 +206,7 @@ def load_stack(
     doc = read_yaml(p, "stack file")
     if not isinstance(doc.get("services"), dict):
         raise ConfigError(f"{p}: a stack file is a mapping with a 'services' mapping")
-    unknown = set(doc) - {
-        "tagvio_stack",
-        "description",
-        "vehicle",
-        "router",
-        "monitor",
-        "defaults",
-        "services",
-        "until",
-        "timeout_s",
-    }
+    unknown = set(doc) - _STACK_KEYS
     if unknown:
         raise ConfigError(f"{p}: unknown keys {sorted(unknown)}")
     veh = vehicle or str(doc.get("vehicle") or "uav0")
@@ -195,85 +228,11 @@ def load_stack(
     )
     mdoc = doc.get("monitor") or {}
     monitor = _expand(str(mdoc["zenoh"]), variables, f"{where}: monitor.zenoh") if mdoc.get("zenoh") else None
-    defaults = doc.get("defaults") or {}
-    sets: dict[str, list[str]] = {}
-    for item in overrides:
-        name, dot, kv = item.partition(".")
-        if not dot or "=" not in kv:
-            raise ConfigError(f"--set {item!r}: expected SERVICE.key=value (e.g. camera.rate_hz=10)")
-        sets.setdefault(name, []).append(kv)
-    specs = []
-    for name, sdoc in doc["services"].items():
-        w = f"{where}: services.{name}"
-        if sdoc is None:
-            sdoc = {}
-        if not isinstance(sdoc, dict):
-            raise ConfigError(f"{w}: expected a mapping")
-        bad = set(sdoc) - {
-            "service",
-            "args",
-            "vehicle",
-            "zenoh",
-            "env",
-            "restart",
-            "optional",
-            "command",
-            "backoff_s",
-            "backoff_max_s",
-            "stable_s",
-            "stop_timeout_s",
-            "max_restarts",
-            "enabled",
-        }
-        if bad:
-            raise ConfigError(f"{w}: unknown keys {sorted(bad)}")
-        if sdoc.get("enabled", True) is False:
-            continue
-        args = sdoc.get("args") or []
-        if not isinstance(args, list):
-            raise ConfigError(f"{w}.args: expected a list of strings")
-        args = [_expand(str(a), variables, f"{w}.args") for a in args]
-        for kv in sets.pop(name, []):
-            args += ["--set", kv]
-        v = sdoc.get("vehicle", True)
-        spec_vehicle = (
-            veh if v is True else (None if v is False or v is None else _expand(str(v), variables, w))
-        )
-        restart = sdoc.get("restart", defaults.get("restart", "on-failure"))
-        if restart not in ("always", "on-failure", "never"):
-            raise ConfigError(f"{w}.restart: expected always, on-failure or never, got {restart!r}")
-        merged = {**defaults, **sdoc}
-        command = sdoc.get("command") or []
-        env = {str(k): _expand(str(val), variables, f"{w}.env") for k, val in (sdoc.get("env") or {}).items()}
-        specs.append(
-            ServiceSpec(
-                name=str(name),
-                service=str(sdoc.get("service", name)),
-                args=tuple(args),
-                vehicle=spec_vehicle,
-                zenoh=_expand(str(sdoc["zenoh"]), variables, f"{w}.zenoh") if sdoc.get("zenoh") else None,
-                env=env,
-                restart=restart,
-                optional=bool(sdoc.get("optional", True)),
-                backoff_s=_num(merged, "backoff_s", 0.5, w),
-                backoff_max_s=_num(merged, "backoff_max_s", 10.0, w),
-                stable_s=_num(merged, "stable_s", 10.0, w),
-                stop_timeout_s=_num(merged, "stop_timeout_s", 5.0, w),
-                max_restarts=int(_num(merged, "max_restarts", 20, w)),
-                command=tuple(_expand(str(c), variables, f"{w}.command") for c in command),
-            )
-        )
-    if sets:
-        raise ConfigError(
-            f"--set: no service named {sorted(sets)} in {p}; services: {[s.name for s in specs]}"
-        )
-    udoc = doc.get("until") or {}
-    if not isinstance(udoc, dict) or set(udoc) - {"exit", "setpoint_phase", "hold_s"}:
-        raise ConfigError(
-            f"{where}: until: expected {{exit: SERVICE}} or {{setpoint_phase: PHASE, hold_s: S}}"
-        )
-    if udoc.get("exit") and udoc["exit"] not in [s.name for s in specs]:
-        raise ConfigError(f"{where}: until.exit: no service named {udoc['exit']!r}")
+    specs = _service_specs(doc, veh, variables, overrides, where)
+    specs = _group_specs(
+        doc.get("groups") or {}, specs, set(doc["services"]), doc.get("defaults") or {}, where
+    )
+    udoc = _until(doc.get("until") or {}, specs, where)
     timeout = doc.get("timeout_s")
     return Stack(
         path=p,
@@ -290,14 +249,202 @@ def load_stack(
     )
 
 
+def _service_specs(
+    doc: Mapping[str, Any], veh: str, variables: Mapping[str, str], overrides: Sequence[str], where: str
+) -> list[ServiceSpec]:
+    """The enabled ``services`` entries, with the ``--set SERVICE.key=value`` overrides added."""
+    defaults = doc.get("defaults") or {}
+    sets: dict[str, list[str]] = {}
+    for item in overrides:
+        name, dot, kv = item.partition(".")
+        if not dot or "=" not in kv:
+            raise ConfigError(f"--set {item!r}: expected SERVICE.key=value (e.g. camera.rate_hz=10)")
+        sets.setdefault(name, []).append(kv)
+    specs = []
+    for name, sdoc in doc["services"].items():
+        spec = _service_spec(str(name), sdoc, defaults, veh, variables, sets.pop(str(name), []), where)
+        if spec is not None:
+            specs.append(spec)
+    if sets:
+        raise ConfigError(
+            f"--set: no service named {sorted(sets)} in {where}; services: {[s.name for s in specs]}"
+        )
+    return specs
+
+
+def _service_spec(
+    name: str,
+    sdoc: Any,
+    defaults: Mapping[str, Any],
+    veh: str,
+    variables: Mapping[str, str],
+    sets: list[str],
+    where: str,
+) -> ServiceSpec | None:
+    """One ``services`` entry (None when ``enabled: false``)."""
+    w = f"{where}: services.{name}"
+    if sdoc is None:
+        sdoc = {}
+    if not isinstance(sdoc, dict):
+        raise ConfigError(f"{w}: expected a mapping")
+    bad = set(sdoc) - _SERVICE_KEYS
+    if bad:
+        raise ConfigError(f"{w}: unknown keys {sorted(bad)}")
+    if sdoc.get("enabled", True) is False:
+        return None
+    args = sdoc.get("args") or []
+    if not isinstance(args, list):
+        raise ConfigError(f"{w}.args: expected a list of strings")
+    args = [_expand(str(a), variables, f"{w}.args") for a in args]
+    for kv in sets:
+        args += ["--set", kv]
+    v = sdoc.get("vehicle", True)
+    spec_vehicle = veh if v is True else (None if v is False or v is None else _expand(str(v), variables, w))
+    restart = sdoc.get("restart", defaults.get("restart", "on-failure"))
+    if restart not in ("always", "on-failure", "never"):
+        raise ConfigError(f"{w}.restart: expected always, on-failure or never, got {restart!r}")
+    merged = {**defaults, **sdoc}
+    command = sdoc.get("command") or []
+    env = {str(k): _expand(str(val), variables, f"{w}.env") for k, val in (sdoc.get("env") or {}).items()}
+    return ServiceSpec(
+        name=name,
+        service=str(sdoc.get("service", name)),
+        args=tuple(args),
+        vehicle=spec_vehicle,
+        zenoh=_expand(str(sdoc["zenoh"]), variables, f"{w}.zenoh") if sdoc.get("zenoh") else None,
+        env=env,
+        restart=restart,
+        optional=bool(sdoc.get("optional", True)),
+        command=tuple(_expand(str(c), variables, f"{w}.command") for c in command),
+        **_timing(merged, w),
+    )
+
+
+def _timing(doc: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """The restart/stop timing keys of a service or group entry."""
+    return {
+        "backoff_s": _num(doc, "backoff_s", 0.5, where),
+        "backoff_max_s": _num(doc, "backoff_max_s", 10.0, where),
+        "stable_s": _num(doc, "stable_s", 10.0, where),
+        "stop_timeout_s": _num(doc, "stop_timeout_s", 5.0, where),
+        "max_restarts": int(_num(doc, "max_restarts", 20, where)),
+    }
+
+
+def _group_specs(
+    groups: Any, specs: list[ServiceSpec], declared: set[str], defaults: Mapping[str, Any], where: str
+) -> list[ServiceSpec]:
+    """Replace the members of each group by one ``tagvio run group`` spec (see configs/stack/README.md).
+
+    A group is ``NAME: [service, ...]`` or ``NAME: {services: [...], delivery: direct|zenoh,
+    restart, backoff_s, ...}``. Members share one process and so one Zenoh profile and env;
+    a member that is disabled (``enabled: false``) is left out, a group left empty is dropped.
+    """
+    if not isinstance(groups, dict):
+        raise ConfigError(f"{where}: groups: expected a mapping NAME: [service, ...]")
+    by_name = {s.name: s for s in specs}
+    grouped: dict[str, ServiceSpec] = {}
+    first: dict[str, str] = {}
+    for gname, gdoc in groups.items():
+        w = f"{where}: groups.{gname}"
+        gdoc = {"services": gdoc} if isinstance(gdoc, list) else gdoc
+        if (
+            not isinstance(gdoc, dict)
+            or not isinstance(gdoc.get("services"), list)
+            or set(gdoc) - _GROUP_KEYS
+        ):
+            raise ConfigError(f"{w}: expected [service, ...] or {{services: [...], delivery: direct|zenoh}}")
+        unknown = [m for m in gdoc["services"] if m not in declared]
+        if unknown:
+            raise ConfigError(f"{w}: no service named {unknown} in services")
+        members = [by_name[m] for m in gdoc["services"] if m in by_name]
+        _check_members(gname, gdoc, members, by_name, grouped, w)
+        if not members:
+            continue
+        spec = _group_spec(str(gname), members, {**defaults, **gdoc}, w)
+        for m in members:
+            grouped[m.name] = spec
+        first[members[0].name] = str(gname)
+    out = []
+    for s in specs:
+        if s.name in first:
+            out.append(grouped[s.name])
+        elif s.name not in grouped:
+            out.append(s)
+    return out
+
+
+def _check_members(
+    gname: str,
+    gdoc: Mapping[str, Any],
+    members: list[ServiceSpec],
+    by_name: Mapping[str, ServiceSpec],
+    grouped: Mapping[str, ServiceSpec],
+    w: str,
+) -> None:
+    for m in gdoc["services"]:
+        if not isinstance(m, str):
+            raise ConfigError(f"{w}: {m!r} is not a service name")
+        if m in grouped:
+            raise ConfigError(f"{w}: {m} is already in group {grouped[m].name}")
+    if gname in by_name:
+        raise ConfigError(f"{w}: a group cannot have the name of a service")
+    if gdoc.get("delivery", "direct") not in ("direct", "zenoh"):
+        raise ConfigError(f"{w}.delivery: expected direct or zenoh, got {gdoc['delivery']!r}")
+    for m in members:
+        if m.command or m.service in ("router", "group"):
+            raise ConfigError(f"{w}: {m.name} runs a command, not a service: it cannot join a group")
+    if len({(m.zenoh, tuple(sorted(m.env.items()))) for m in members}) > 1:
+        raise ConfigError(f"{w}: members share one process: give them the same zenoh profile and env")
+
+
+def _group_spec(name: str, members: list[ServiceSpec], doc: Mapping[str, Any], w: str) -> ServiceSpec:
+    args: list[str] = ["--delivery", str(doc.get("delivery", "direct"))]
+    for m in members:
+        args += ["--", *member_argv(m)]
+    restart = doc.get("restart", "on-failure")
+    if restart not in ("always", "on-failure", "never"):
+        raise ConfigError(f"{w}.restart: expected always, on-failure or never, got {restart!r}")
+    return ServiceSpec(
+        name=name,
+        service="group",
+        args=tuple(args),
+        vehicle=None,
+        zenoh=members[0].zenoh,
+        env=members[0].env,
+        restart=restart,
+        optional=all(m.optional for m in members),
+        members=tuple(m.name for m in members),
+        member_services=tuple(m.service for m in members),
+        **_timing(doc, w),
+    )
+
+
+def _until(udoc: Any, specs: list[ServiceSpec], where: str) -> Mapping[str, Any]:
+    if not isinstance(udoc, dict) or set(udoc) - {"exit", "setpoint_phase", "hold_s"}:
+        raise ConfigError(
+            f"{where}: until: expected {{exit: SERVICE}} or {{setpoint_phase: PHASE, hold_s: S}}"
+        )
+    if udoc.get("exit") and udoc["exit"] not in [s.name for s in specs]:
+        inside = [s.name for s in specs if udoc["exit"] in s.members]
+        why = f" (it is in group {inside[0]}: a group ends when all its members have)" if inside else ""
+        raise ConfigError(f"{where}: until.exit: no service named {udoc['exit']!r}{why}")
+    return udoc
+
+
+def member_argv(spec: ServiceSpec) -> list[str]:
+    """``SERVICE ARGS [--vehicle V]``: a service's part of ``tagvio run`` (alone or in a group)."""
+    argv = [spec.service, *spec.args]
+    if spec.vehicle is not None and spec.service not in ("router", "group"):
+        argv += ["--vehicle", spec.vehicle]
+    return argv
+
+
 def build_argv(spec: ServiceSpec, python: str = sys.executable) -> list[str]:
     """The command line of one service: ``python -m apps.cli run SERVICE ARGS [--vehicle V]``."""
     if spec.command:
         return list(spec.command)
-    argv = [python, "-m", "apps.cli", "run", spec.service, *spec.args]
-    if spec.vehicle is not None and spec.service != "router":
-        argv += ["--vehicle", spec.vehicle]
-    return argv
+    return [python, "-m", "apps.cli", "run", *member_argv(spec)]
 
 
 def router_spec(stack: Stack) -> ServiceSpec | None:
@@ -312,7 +459,7 @@ def router_spec(stack: Stack) -> ServiceSpec | None:
 
 def service_exists(service: str) -> bool:
     """True if ``tagvio run SERVICE`` has a module to run (router is built in)."""
-    if service == "router":
+    if service in ("router", "group"):
         return True
     # by file, not by import: the children run from the repo, whatever this process's sys.path
     return (REPO / "services" / service / "service.py").is_file()
@@ -380,6 +527,28 @@ class _Child:
     first_health: float | None = None
     health_state: str | None = None
     reader: threading.Thread | None = None
+    members_seen: set[str] = field(default_factory=set)  # members whose Health came since...
+    members_since: float | None = None  # ... this start
+
+
+def _health_of(spec: ServiceSpec, source: str, service: str) -> str | None:
+    """Which service of ``spec`` a Health from (source, service) is about (None: not spec's).
+
+    A plain service: its own name. A group: the member whose name or service matches, so
+    that each member's first Health is reported and the group counts as up once all have.
+    """
+    if not spec.members:
+        if spec.name in (source, service) or spec.service in (source, service):
+            return spec.name
+        return None
+    pairs = list(zip(spec.members, spec.member_services, strict=True))
+    for name, svc in pairs:  # an instance name first: two estimators share a service name
+        if source in (name, svc):
+            return name
+    for name, svc in pairs:
+        if service in (name, svc):
+            return name
+    return None
 
 
 class Supervisor:
@@ -592,14 +761,17 @@ class Supervisor:
         source, service, state = msg["source"], msg["service"], msg["state"]
         now = time.monotonic()
         for c in self.children:
-            spec_v = c.spec.vehicle or self.stack.vehicle
-            if spec_v != v or (
-                c.spec.name not in (source, service) and c.spec.service not in (source, service)
-            ):
+            member = _health_of(c.spec, source, service)
+            if (c.spec.vehicle or self.stack.vehicle) != v or member is None:
                 continue
-            if c.first_health is None or c.first_health < c.started_at:
-                c.first_health = now
-                self.say(f"{c.spec.name} reports Health ({state}) {now - c.started_at:.1f} s after start")
+            if c.members_since != c.started_at:  # (re)started since: every member anew
+                c.members_seen, c.members_since = set(), c.started_at
+            if member not in c.members_seen:
+                c.members_seen.add(member)
+                who = c.spec.name if member == c.spec.name else f"{c.spec.name}/{member}"
+                self.say(f"{who} reports Health ({state}) {now - c.started_at:.1f} s after start")
+                if len(c.members_seen) >= max(1, len(c.spec.members)):
+                    c.first_health = now
             if state == "failed" and c.health_state != "failed":
                 self.say(f"{c.spec.name} reports state failed: {msg.get('message', '')}")
             c.health_state = state

@@ -239,3 +239,76 @@ def test_children_die_with_a_killed_supervisor(tmp_path: Path) -> None:
         assert [names.get(p, p) for p in pids if pid_alive(p)] == []
     finally:
         up.stop()
+
+
+def test_a_group_is_one_tagvio_run_group_line_with_each_members_own_arguments(tmp_path: Path) -> None:
+    """Result: the members of a group become one ``tagvio run group`` spec in place of the first
+    member (each member's args, --set overrides and --vehicle kept), the rest stay separate;
+    misuse (unknown member, twice grouped, mixed Zenoh profiles, until.exit inside) is named."""
+    doc = {
+        "services": {
+            "camera": {"args": ["--source", "sim"]},
+            "detector": {"args": ["--set", "map=M"]},
+            "viz": {},
+            "px4bridge": {"args": ["--connection", "udpin:127.0.0.1:1"]},
+        },
+        "groups": {"onboard": {"services": ["camera", "detector", "px4bridge"], "delivery": "zenoh"}},
+    }
+    st = load_stack(write_stack(tmp_path, doc), vehicle="uav2", overrides=["detector.nthreads=2"])
+    assert [s.name for s in st.services] == ["onboard", "viz"]
+    g = st.services[0]
+    assert g.members == ("camera", "detector", "px4bridge") and g.service == "group"
+    assert build_argv(g, "python") == [
+        *("python", "-m", "apps.cli", "run", "group", "--delivery", "zenoh"),
+        *("--", "camera", "--source", "sim", "--vehicle", "uav2"),
+        *("--", "detector", "--set", "map=M", "--set", "nthreads=2", "--vehicle", "uav2"),
+        *("--", "px4bridge", "--connection", "udpin:127.0.0.1:1", "--vehicle", "uav2"),
+    ]
+    bad = [
+        ({"g": ["camera", "nope"]}, r"groups.g: no service named \['nope'\]"),
+        ({"g": ["camera"], "h": ["camera"]}, "camera is already in group g"),
+        ({"g": {"services": ["camera"], "delivery": "pigeon"}}, "delivery: expected direct or zenoh"),
+    ]
+    for groups, match in bad:
+        with pytest.raises(ConfigError, match=match):
+            load_stack(write_stack(tmp_path, {**doc, "groups": groups}))
+    mixed = {
+        **doc,
+        "services": {**doc["services"], "viz": {"zenoh": "z.json5"}},
+        "groups": {"g": ["camera", "viz"]},
+    }
+    with pytest.raises(ConfigError, match="same zenoh profile"):
+        load_stack(write_stack(tmp_path, mixed))
+    with pytest.raises(ConfigError, match="it is in group onboard"):
+        load_stack(write_stack(tmp_path, {**doc, "until": {"exit": "camera"}}))
+
+
+@pytest.mark.slow
+def test_up_runs_a_group_and_reports_each_members_health(tmp_path: Path) -> None:
+    """Steps: a stack of router + group {estimator, px4bridge} + a toy outside; SIGINT after all
+    report. Result: one process for the group, each member's first Health reported by name,
+    'all 2 services report Health', exit code 0."""
+    port = free_port()
+    map_path = str(REPO / "configs" / "maps" / "seed-737.yaml")
+    doc = {
+        "router": {"listen": f"tcp/127.0.0.1:{port}"},
+        "services": {
+            "estimator": {"args": ["--map", map_path]},
+            "px4bridge": {"args": ["--connection", f"udpin:127.0.0.1:{free_port()}"]},
+            "t": toy("t"),
+        },
+        "groups": {"pair": ["estimator", "px4bridge"]},
+    }
+    up = UpProcess("--stack", str(write_stack(tmp_path, doc)))
+    try:
+        up.expect(r"all 2 services report Health", timeout=60)
+        log = "\n".join(up.lines)
+        assert re.search(r"pair/estimator reports Health", log) and re.search(
+            r"pair/px4bridge reports Health", log
+        )
+        assert len(re.findall(r"^up\s+\| pair started: pid", log, re.M)) == 1
+        up.proc.send_signal(signal.SIGINT)
+        assert up.wait(30) == 0
+        assert re.search(r"pair stopped \(exit code 0\)", "\n".join(up.lines))
+    finally:
+        up.stop()
