@@ -40,6 +40,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -180,14 +181,22 @@ def prepare_frames(folder: Path, n: int) -> list[np.ndarray]:
     return frames
 
 
-def bare_ms(frames: list[np.ndarray], seconds: float) -> tuple[list[float], list[float]]:
-    """Bare pupil-apriltags per-frame wall and thread-CPU ms (default detector config) for ~``seconds``."""
+def bare_ms(
+    frames: list[np.ndarray], seconds: float, cpus: set[int] | None = None
+) -> tuple[list[float], list[float]]:
+    """Bare pupil-apriltags per-frame wall and thread-CPU ms (default detector config) for ~``seconds``.
+
+    ``cpus``: this thread runs on those cores meanwhile (the one-core runs' reference).
+    """
     from bench.bench_detector import _bare, _dispose_pupil
     from services.detector.config import Config
 
     det = _bare(Config())
     out: list[float] = []
     cpu: list[float] = []
+    before = os.sched_getaffinity(0)
+    if cpus:
+        os.sched_setaffinity(0, cpus)  # pid 0: this thread only
     try:
         for img in frames[:3]:
             det.detect(img)
@@ -200,6 +209,7 @@ def bare_ms(frames: list[np.ndarray], seconds: float) -> tuple[list[float], list
                 out.append((time.perf_counter() - t0) * 1e3)
                 cpu.append((time.thread_time() - c0) * 1e3)
     finally:
+        os.sched_setaffinity(0, before)
         _dispose_pupil(det)
     return out, cpu
 
@@ -224,45 +234,28 @@ def hot_path(frames: list[np.ndarray], n: int) -> dict[str, Any]:
     again), Zenoh's ZBytes.to_bytes (the receive-side copy), wire.decode (msgpack copies the
     bin again), frame_to_gray (a view), the detector's copy into its aligned image; then the
     messages after it: the core's Python per frame (detect - bare), Detections and
-    VisionPose encode/decode, the estimator update (multitag), the bridge's ODOMETRY.
+    VisionPose encode/decode (and validate, the dict as built: a direct hand-over), the
+    estimator update (multitag), the bridge's ODOMETRY. ``separate_sum_us`` and
+    ``direct_sum_us`` add up the steps each deployment pays per frame (thread CPU).
     """
-    import zenoh
-
     from bench.bench_detector import _bare, _dispose_pupil
-    from services.camera.core import FrameEncoder
     from services.detector.config import Config
     from services.detector.core import DetectorCore, frame_to_gray
     from services.estimator.factory import make_estimator
-    from services.px4bridge.config import Config as BridgeConfig
-    from services.px4bridge.core import BridgeCore
     from tagvio import wire
     from tagvio.camera_model import load_camera
-    from tagvio.clock import WallClock
     from tagvio.tagmap import load_map
     from tagvio.vehicle import load_vehicle
 
     cam = load_camera(CAM720)
     tag_map = load_map(MAP)
-    img = frames[0]
-    enc = FrameEncoder("down", "mono8", False, 90)
-    fmsg = enc.encode(img, stamp_ns=time.time_ns(), seq=1, source="camera")
-    fbytes = wire.encode(fmsg)
-    z = zenoh.ZBytes(fbytes)
-    fdec = wire.decode(fbytes, "tagvio.Frame/1")
-    gray = frame_to_gray(fdec)
+    out: dict[str, Any] = {}
+    fmsg = _hot_frame(frames[0], n, out)
+    gray = frame_to_gray(wire.decode(wire.encode(fmsg), "tagvio.Frame/1"))
     core = DetectorCore(Config(), tag_map, cam)
     bare = _bare(Config())
     est = make_estimator("multitag", tag_map, load_vehicle("qr01").T_BC, cam)
-    out: dict[str, Any] = {}
     try:
-        out["frame_encode"] = _med_us(lambda: enc.encode(img, stamp_ns=1, seq=1, source="camera"), n)
-        out["frame_wire_encode_checked"] = _med_us(lambda: wire.encode(fmsg), n)
-        out["frame_wire_encode_unchecked"] = _med_us(lambda: wire.encode(fmsg, check=False), n)
-        out["zbytes_to_bytes"] = _med_us(z.to_bytes, n)
-        out["frame_wire_decode"] = _med_us(lambda: wire.decode(fbytes, "tagvio.Frame/1"), n)
-        out["frame_to_gray"] = _med_us(lambda: frame_to_gray(fdec), n)
-        buf = np.empty_like(gray)
-        out["image_copy"] = _med_us(lambda: np.copyto(buf, gray), n)
         nd = max(5, n // 20)
         out["bare_detect"] = _med_us(lambda: bare.detect(gray), nd)
         out["core_detect"] = _med_us(lambda: core.detect(gray, stamp_ns=fmsg["stamp_ns"]), nd)
@@ -272,42 +265,117 @@ def hot_path(frames: list[np.ndarray], n: int) -> dict[str, Any]:
             lambda: core.assemble(raw, width=gray.shape[1], height=gray.shape[0], stamp_ns=fmsg["stamp_ns"]),
             nd,
         )
-        dbytes = wire.encode(det)
-        out["detections_tags"] = len(det["tags"])
-        out["detections_bytes"] = len(dbytes)
-        out["detections_encode_checked"] = _med_us(lambda: wire.encode(det), n)
-        out["detections_encode_unchecked"] = _med_us(lambda: wire.encode(det, check=False), n)
-        out["detections_decode"] = _med_us(lambda: wire.decode(dbytes, "tagvio.Detections/1"), n)
-        ddec = wire.decode(dbytes, "tagvio.Detections/1")
-        out["estimate_multitag"] = _med_us(lambda: est.update(ddec, None), nd)
-        vo = est.update(ddec, None)
-        vo.update(seq=1, source="estimator-main")
-        vbytes = wire.encode(vo)
-        out["vision_pose_bytes"] = len(vbytes)
-        out["vision_pose_encode_checked"] = _med_us(lambda: wire.encode(vo), n)
-        out["vision_pose_encode_unchecked"] = _med_us(lambda: wire.encode(vo, check=False), n)
-        out["vision_pose_decode"] = _med_us(lambda: wire.decode(vbytes, "tagvio.VisionPose/1"), n)
-        # timesync_wait_s 0: send at once, unsynced (UNIX stamps: the same encoding work as mapped)
-        bridge = BridgeCore(BridgeConfig(timesync_wait_s=0.0), WallClock())
-        vdec = wire.decode(vbytes, "tagvio.VisionPose/1")
-        from pymavlink.dialects.v20 import common as mavlink
-
-        ap = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-        hb = ap.heartbeat_encode(
-            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_STANDBY
-        ).pack(ap)
-        bridge.receive(hb)  # bound and linked
-
-        def odometry() -> None:
-            vdec["stamp_ns"] = time.time_ns()  # each call a new pose
-            if not bridge.on_vision_pose(vdec):
-                raise RuntimeError("bridge dropped the pose")
-
-        out["bridge_vision_pose_to_odometry"] = _med_us(odometry, n)
+        vo = _hot_messages(det, est, n, nd, out)
+        out["bridge_vision_pose_to_odometry"] = _hot_bridge(vo, n)
     finally:
         core.close()
         _dispose_pupil(bare)
+    _hot_sums(out)
     return out
+
+
+def _hot_frame(img: np.ndarray, n: int, out: dict[str, Any]) -> dict[str, Any]:
+    """The Frame's steps camera -> detector; the Frame message."""
+    import zenoh
+
+    from services.camera.core import FrameEncoder
+    from services.detector.core import frame_to_gray
+    from tagvio import wire
+
+    enc = FrameEncoder("down", "mono8", False, 90)
+    fmsg = enc.encode(img, stamp_ns=time.time_ns(), seq=1, source="camera")
+    fbytes = wire.encode(fmsg)
+    z = zenoh.ZBytes(fbytes)
+    fdec = wire.decode(fbytes, "tagvio.Frame/1")
+    gray = frame_to_gray(fdec)
+    out["frame_encode"] = _med_us(lambda: enc.encode(img, stamp_ns=1, seq=1, source="camera"), n)
+    out["frame_wire_encode_checked"] = _med_us(lambda: wire.encode(fmsg), n)
+    out["frame_wire_encode_unchecked"] = _med_us(lambda: wire.encode(fmsg, check=False), n)
+    out["zbytes_to_bytes"] = _med_us(z.to_bytes, n)
+    out["frame_wire_decode"] = _med_us(lambda: wire.decode(fbytes, "tagvio.Frame/1"), n)
+    out["frame_to_gray"] = _med_us(lambda: frame_to_gray(fdec), n)
+    buf = np.empty_like(gray)
+    out["image_copy"] = _med_us(lambda: np.copyto(buf, gray), n)
+    return fmsg
+
+
+def _hot_messages(det: dict[str, Any], est: Any, n: int, nd: int, out: dict[str, Any]) -> dict[str, Any]:
+    """Detections and VisionPose on the wire and as dicts, and the estimate; the decoded VisionPose."""
+    from tagvio import wire
+
+    dbytes = wire.encode(det)
+    out["detections_tags"] = len(det["tags"])
+    out["detections_bytes"] = len(dbytes)
+    out["detections_encode_checked"] = _med_us(lambda: wire.encode(det), n)
+    out["detections_encode_unchecked"] = _med_us(lambda: wire.encode(det, check=False), n)
+    out["detections_decode"] = _med_us(lambda: wire.decode(dbytes, "tagvio.Detections/1"), n)
+    out["detections_validate_dict"] = _med_us(lambda: wire.validate(det), n)
+    ddec = wire.decode(dbytes, "tagvio.Detections/1")
+    out["estimate_multitag"] = _med_us(lambda: est.update(ddec, None), nd)
+    vo = est.update(ddec, None)
+    vo.update(seq=1, source="estimator-main")
+    vbytes = wire.encode(vo)
+    out["vision_pose_bytes"] = len(vbytes)
+    out["vision_pose_encode_checked"] = _med_us(lambda: wire.encode(vo), n)
+    out["vision_pose_encode_unchecked"] = _med_us(lambda: wire.encode(vo, check=False), n)
+    out["vision_pose_decode"] = _med_us(lambda: wire.decode(vbytes, "tagvio.VisionPose/1"), n)
+    out["vision_pose_validate_dict"] = _med_us(lambda: wire.validate(vo), n)
+    return wire.decode(vbytes, "tagvio.VisionPose/1")
+
+
+def _hot_bridge(vdec: dict[str, Any], n: int) -> dict[str, float]:
+    """The bridge's VisionPose -> ODOMETRY, linked, unsynced (the same encoding work as mapped)."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    from services.px4bridge.config import Config as BridgeConfig
+    from services.px4bridge.core import BridgeCore
+    from tagvio.clock import WallClock
+
+    bridge = BridgeCore(BridgeConfig(timesync_wait_s=0.0), WallClock())
+    ap = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    hb = ap.heartbeat_encode(
+        mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, mavlink.MAV_STATE_STANDBY
+    ).pack(ap)
+    bridge.receive(hb)  # bound and linked
+
+    def odometry() -> None:
+        vdec["stamp_ns"] = time.time_ns()  # each call a new pose
+        if not bridge.on_vision_pose(vdec):
+            raise RuntimeError("bridge dropped the pose")
+
+    return _med_us(odometry, n)
+
+
+SEPARATE_STEPS = (
+    "frame_encode",
+    "frame_wire_encode_checked",
+    "zbytes_to_bytes",
+    "frame_wire_decode",
+    "core_detect",
+    "detections_encode_unchecked",
+    "detections_decode",
+    "estimate_multitag",
+    "vision_pose_encode_checked",
+    "vision_pose_decode",
+    "bridge_vision_pose_to_odometry",
+)
+"""What one frame costs through four processes (the detector sends Detections unvalidated)."""
+DIRECT_STEPS = (
+    "frame_encode",
+    "frame_to_gray",
+    "core_detect",
+    "estimate_multitag",
+    "vision_pose_validate_dict",
+    "bridge_vision_pose_to_odometry",
+)
+"""... and through one group with delivery direct, nobody outside listening."""
+
+
+def _hot_sums(out: dict[str, Any]) -> None:
+    for name, steps in (("separate", SEPARATE_STEPS), ("direct", DIRECT_STEPS)):
+        total = sum(out[k]["cpu_us"] for k in steps)
+        out[f"{name}_sum_us"] = total
+        out[f"{name}_over_bare"] = total / out["bare_detect"]["cpu_us"]
 
 
 class Stack:
@@ -326,16 +394,38 @@ class Stack:
         }
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
 
-    def start(self, name: str, *args: str) -> None:
-        """Start ``tagvio run <args>`` as ``name`` (under cProfile when profiling)."""
+    def start(self, name: str, *args: str, cpus: set[int] | None = None) -> None:
+        """Start ``tagvio run <args>`` as ``name`` (under cProfile when profiling; on ``cpus``)."""
         py = [sys.executable]
         if self.profile_dir is not None and name != "router":
             py += ["-m", "cProfile", "-o", str(self.profile_dir / f"{name}.prof")]
-        log = open(self.workdir / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
+        log = open(self.workdir / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
+        pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
         self.procs[name] = subprocess.Popen(
-            [*py, "-m", "apps.cli", "run", *args], env=self.env, cwd=REPO, stdout=log, stderr=log
+            [*py, "-m", "apps.cli", "run", *args],
+            env=self.env,
+            cwd=REPO,
+            stdout=log,
+            stderr=log,
+            preexec_fn=pin,  # sched_setaffinity only: no Python state between fork and exec
         )
         log.close()
+
+    def all_started(self, names: tuple[str, ...]) -> bool:
+        """True once each of ``names`` has written its start-up log line (or exited)."""
+        return all(
+            self.procs[n].poll() is not None or (self.workdir / f"{n}.log").stat().st_size > 0 for n in names
+        )
+
+    def pin_router(self, cpus: set[int] | None) -> None:
+        """Put every thread of the router on ``cpus`` (None: back on every core)."""
+        p = self.procs.get("router")
+        if p is None:
+            return
+        target = cpus or set(range(os.cpu_count() or 1))
+        for task in Path(f"/proc/{p.pid}/task").iterdir():
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(int(task.name), target)
 
     def stop(self, name: str) -> None:
         """SIGTERM one process, SIGKILL after 8 s."""
@@ -399,6 +489,11 @@ class Listener:
     def _on_health(self, m: dict[str, Any], _k: str) -> None:
         with self.lock:
             self.health[m["source"]] = m
+
+    def healthy_since(self, sources: tuple[str, ...], since_ns: int) -> bool:
+        """True once each of ``sources`` has sent a Health stamped after ``since_ns``."""
+        with self.lock:
+            return all(s in self.health and self.health[s]["stamp_ns"] > since_ns for s in sources)
 
     def take(self) -> tuple[list[tuple[int, int, int, int]], list[tuple[int, int, bool]]]:
         """Everything received since the last call."""
@@ -490,17 +585,185 @@ def _wait(pred: Any, timeout: float) -> bool:
     return False
 
 
+@dataclass(frozen=True)
+class RunSpec:
+    """One measured run: offered rate (0: 1.5 x the bare rate), estimator, how it is deployed.
+
+    ``mode``: ``separate`` (camera, detector, estimator, px4bridge: four processes), ``direct``
+    or ``zenoh`` (the four in one ``tagvio run group`` process with that delivery).
+    ``pin``: every process of the run (and the router) on core 0, the bare detector too.
+    """
+
+    label: str
+    rate_hz: float
+    estimator: str = "multitag"
+    mode: str = "separate"
+    pin: bool = False
+
+
+PIPELINE = ("detector", "estimator", "px4bridge", "camera")
+CORE0 = {0}
+
+
+def _member_args(work: Path, stack: Stack, spec: RunSpec, offered: float) -> dict[str, list[str]]:
+    """Each service's ``tagvio run`` arguments in one run (the same alone and in a group)."""
+    return {
+        "detector": ["detector", "--map", str(MAP)],
+        "estimator": ["estimator", "--map", str(MAP), "--estimator", spec.estimator],
+        "px4bridge": ["px4bridge", "--connection", f"udpin:127.0.0.1:{stack.bridge_port}"],
+        "camera": [
+            *("camera", "--source", "images", "--path", str(work / "frames")),
+            *("--set", f"rate_hz={offered}", "--set", "on_end=loop"),
+        ],
+    }
+
+
+def _start_run(work: Path, stack: Stack, lis: Listener, spec: RunSpec, offered: float) -> list[str]:
+    """Start the run's processes (camera last when separate); their names."""
+    args = _member_args(work, stack, spec, offered)
+    cpus = CORE0 if spec.pin else None
+    if spec.mode == "separate":
+        since = time.time_ns()
+        for name in PIPELINE[:3]:
+            stack.start(name, *args[name], cpus=cpus)
+        _wait(lambda: lis.healthy_since(("detector", "estimator-main", "px4bridge"), since), 60.0)
+        time.sleep(0.5)  # every subscription declared before the first frame
+        stack.start("camera", *args["camera"], cpus=cpus)
+        return list(PIPELINE)
+    group = ["group", "--delivery", spec.mode]
+    for name in PIPELINE:
+        group += ["--", *args[name]]
+    stack.start("onboard", *group, cpus=cpus)
+    return ["onboard"]
+
+
+def _measure(stack: Stack, lis: Listener, px4: MiniPX4, seconds: float) -> dict[str, Any]:
+    """One window: what arrived, the CPU each process used, the Health counters before and after."""
+    load = os.getloadavg()
+    lis.take()
+    px4.take()
+    with lis.lock:
+        health0 = dict(lis.health)
+    cpu0 = stack.cpu_s()
+    t0 = time.time_ns()
+    time.sleep(seconds)
+    t1 = time.time_ns()
+    cpu1 = stack.cpu_s()
+    time.sleep(1.0)  # the last frames of the window reach the end
+    det, vo = lis.take()
+    res = analyse(det, vo, px4.take(), t0, t1)
+    cpu_s = {n: cpu1[n] - cpu0[n] for n in cpu1 if n in cpu0}
+    with lis.lock:
+        res["health"] = _health_summary(lis.health, health0)
+    res["loadavg"] = [round(x, 2) for x in load]
+    res["cpu_s"] = cpu_s
+    return res
+
+
+def _cpu_per_frame(res: dict[str, Any], names: list[str]) -> None:
+    """CPU ms per frame of each process (by the frames it handled) and summed over the run's."""
+    per = {
+        "camera": res["frames_published"],
+        "detector": res["detections"],
+        "estimator": res["poses"],
+        "px4bridge": res["odometry"],
+        "onboard": res["frames_published"],
+        "router": res["frames_published"],
+    }
+    cpu = res.pop("cpu_s")
+    res["cpu_ms_per_frame"] = {n: round(1e3 * cpu[n] / k, 3) for n, k in per.items() if k and n in cpu}
+    frames = res["frames_published"]
+    res["onboard_cpu_ms_per_frame"] = (
+        1e3 * sum(cpu[n] for n in names if n in cpu) / frames if frames else np.nan
+    )
+
+
+def one_run(
+    work: Path,
+    frames: list[np.ndarray],
+    stack: Stack,
+    lis: Listener,
+    px4: MiniPX4,
+    spec: RunSpec,
+    seconds: float,
+    warm_s: float,
+) -> dict[str, Any]:
+    """Start a run's processes, measure one window, stop them; the run's figures."""
+    bare, bare_cpu = bare_ms(frames, 2.0, cpus=CORE0 if spec.pin else None)
+    bare_p50, bare_cpu_p50 = float(np.median(bare)), float(np.median(bare_cpu))
+    bare_hz = 1e3 / bare_p50
+    offered = spec.rate_hz if spec.rate_hz > 0 else round(1.5 * bare_hz)
+    stack.pin_router(CORE0 if spec.pin else None)
+    px4.take()  # the previous run's last ODOMETRY must not count as this run's first
+    names = _start_run(work, stack, lis, spec, offered)
+    try:
+        ok = _wait(lambda: bool(px4.odometry), 40.0)  # first pose through
+        time.sleep(warm_s)
+        res = _measure(stack, lis, px4, seconds)
+        res["exited"] = {k: v for k, v in stack.alive().items() if v is not None}
+        for name in res["exited"]:  # why a process of the run died: the end of its log
+            res.setdefault("exited_log", {})[name] = (work / f"{name}.log").read_text()[-1500:]
+    finally:
+        for name in reversed(names):
+            stack.stop(name)
+        stack.pin_router(None)
+    _cpu_per_frame(res, names)
+    det_cpu = res["cpu_ms_per_frame"].get("detector", np.nan)
+    res.update(
+        label=spec.label,
+        mode=spec.mode,
+        pinned=spec.pin,
+        rate_hz=offered,
+        estimator=spec.estimator,
+        started=ok,
+        seconds=seconds,
+        bare_ms_p50=bare_p50,
+        bare_hz=bare_hz,
+        bare_cpu_ms_p50=bare_cpu_p50,
+        throughput_ratio=res["delivered_hz"] / min(offered, bare_hz),
+        saturated_ratio=res["delivered_hz"] / bare_hz,
+        e2e_p50_over_bare=res["e2e_ms"]["p50"] / bare_p50,
+        detector_cpu_over_bare_cpu=det_cpu / bare_cpu_p50,
+        onboard_cpu_over_bare_cpu=res["onboard_cpu_ms_per_frame"] / bare_cpu_p50,
+    )
+    print(
+        f"   {spec.label}: e2e p50 {res['e2e_ms']['p50']:.1f} ms, delivered {res['delivered_hz']:.1f} Hz, "
+        f"dropped {res['dropped_frac']:.3f}, load {res['loadavg'][0]:.1f}",
+        file=sys.stderr,
+        flush=True,
+    )
+    return res
+
+
+def _idle_cpu(stack: Stack, lis: Listener) -> dict[str, float]:
+    """CPU % of detector, estimator and px4bridge with no frames (started for this, then stopped)."""
+    stack.start("px4bridge", "px4bridge", "--connection", f"udpin:127.0.0.1:{stack.bridge_port}")
+    stack.start("detector", "detector", "--map", str(MAP))
+    stack.start("estimator", "estimator", "--map", str(MAP))
+    try:
+        # only once every service is up (imports done, first Health out)
+        _wait(lambda: all(w in lis.health for w in ("detector", "estimator-main", "px4bridge")), 60.0)
+        time.sleep(1.5)
+        c0, w0 = stack.cpu_s(), time.monotonic()
+        time.sleep(3.0)
+        c1, w1 = stack.cpu_s(), time.monotonic()
+    finally:
+        for name in ("estimator", "detector", "px4bridge"):
+            stack.stop(name)
+    return {n: round(100 * (c1[n] - c0[n]) / (w1 - w0), 2) for n in c1 if n in c0 and n != "router"}
+
+
 def run_pipeline(
-    rates: list[tuple[str, float, str]],
+    runs: list[RunSpec],
     seconds: float,
     warm_s: float,
     n_frames: int,
     profile_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """Run the live pipeline for each (label, rate_hz or 0 for 'max', estimator method)."""
+    """Run the live pipeline once per RunSpec, each with its processes started afresh."""
     from tagvio.bus import Bus
 
-    runs: list[dict[str, Any]] = []
+    out: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tagvio-bench-") as tmp:
         work = Path(tmp)
         frames = prepare_frames(work / "frames", n_frames)
@@ -513,120 +776,50 @@ def run_pipeline(
             time.sleep(1.0)
             with MiniPX4(stack.bridge_port) as px4, Bus("bench-pipeline") as bus:
                 lis = Listener(bus)
-                stack.start("px4bridge", "px4bridge", "--connection", f"udpin:127.0.0.1:{stack.bridge_port}")
-                stack.start("detector", "detector", "--map", str(MAP))
-                method = rates[0][2]
-                stack.start("estimator", "estimator", "--map", str(MAP), "--estimator", method)
-                # idle CPU only once every service is up (imports done, first Health out)
-                want = ("detector", "estimator-main", "px4bridge")
-                _wait(lambda: all(w in lis.health for w in want), 60.0)
-                time.sleep(1.5)
-                c0, w0 = stack.cpu_s(), time.monotonic()
-                time.sleep(3.0)
-                c1, w1 = stack.cpu_s(), time.monotonic()
-                idle_cpu_pct = {n: round(100 * (c1[n] - c0[n]) / (w1 - w0), 2) for n in c1 if n in c0}
-                for label, rate, est in rates:
-                    if est != method:
-                        stack.stop("estimator")
-                        stack.start("estimator", "estimator", "--map", str(MAP), "--estimator", est)
-                        method = est
-                    bare, bare_cpu = bare_ms(frames, 2.0)
-                    bare_p50 = float(np.median(bare))
-                    bare_cpu_p50 = float(np.median(bare_cpu))
-                    bare_hz = 1e3 / bare_p50
-                    offered = rate if rate > 0 else round(1.5 * bare_hz)
-                    px4.take()
-                    stack.start(
-                        "camera",
-                        "camera",
-                        "--source",
-                        "images",
-                        "--path",
-                        str(work / "frames"),
-                        "--set",
-                        f"rate_hz={offered}",
-                        "--set",
-                        "on_end=loop",
-                    )
-                    ok = _wait(lambda: bool(px4.odometry), 40.0)  # first pose through
-                    time.sleep(warm_s)
-                    load = os.getloadavg()
-                    lis.take()
-                    px4.take()
-                    with lis.lock:
-                        health0 = dict(lis.health)
-                    cpu0 = stack.cpu_s()
-                    t0 = time.time_ns()
-                    time.sleep(seconds)
-                    t1 = time.time_ns()
-                    cpu1 = stack.cpu_s()
-                    time.sleep(1.0)  # the last frames of the window reach the end
-                    det, vo = lis.take()
-                    odo = px4.take()
-                    res = analyse(det, vo, odo, t0, t1)
-                    per = {
-                        "camera": res["frames_published"],
-                        "detector": res["detections"],
-                        "estimator": res["poses"],
-                        "px4bridge": res["odometry"],
-                    }
-                    res["cpu_ms_per_frame"] = {
-                        n: round(1e3 * (cpu1[n] - cpu0[n]) / k, 3)
-                        for n, k in per.items()
-                        if k and n in cpu0 and n in cpu1
-                    }
-                    res["detector_cpu_over_bare_cpu"] = (
-                        res["cpu_ms_per_frame"].get("detector", np.nan) / bare_cpu_p50
-                    )
-                    with lis.lock:
-                        health = _health_summary(lis.health, health0)
-                    stack.stop("camera")
-                    res.update(
-                        label=label,
-                        rate_hz=offered,
-                        estimator=est,
-                        started=ok,
-                        seconds=seconds,
-                        bare_ms_p50=bare_p50,
-                        bare_hz=bare_hz,
-                        bare_cpu_ms_p50=bare_cpu_p50,
-                        throughput_ratio=res["delivered_hz"] / min(offered, bare_hz),
-                        saturated_ratio=res["delivered_hz"] / bare_hz,
-                        e2e_p50_over_bare=res["e2e_ms"]["p50"] / bare_p50,
-                        loadavg=[round(x, 2) for x in load],
-                        health=health,
-                        exited={k: v for k, v in stack.alive().items() if v is not None},
-                    )
-                    runs.append(res)
-                    print(
-                        f"   {label}: e2e p50 {res['e2e_ms']['p50']:.1f} ms, dropped {res['dropped_frac']:.3f}, "
-                        f"load {load[0]:.1f}",
-                        file=sys.stderr,
-                        flush=True,
-                    )
+                idle_cpu_pct = _idle_cpu(stack, lis)
+                for spec in runs:
+                    out.append(one_run(work, frames, stack, lis, px4, spec, seconds, warm_s))
         finally:
             stack.stop_all()
             if old is None:
                 os.environ.pop("TAGVIO_ZENOH_CONNECT", None)
             else:
                 os.environ["TAGVIO_ZENOH_CONNECT"] = old
-    return {"runs": runs, "idle_cpu_pct": idle_cpu_pct, "hot_path": hot}
+    return {"runs": out, "idle_cpu_pct": idle_cpu_pct, "hot_path": hot}
 
 
-def run(quick: bool) -> dict[str, Any]:
-    """The pipeline section: the 20 Hz multitag run at the top level, every run in ``runs``."""
-    if quick:
-        rates = [("20 Hz", 20.0, "multitag"), ("60 Hz", 60.0, "multitag")]
-        out = run_pipeline(rates, seconds=6.0, warm_s=1.5, n_frames=12)
-    else:
-        rates = [
-            ("20 Hz", 20.0, "multitag"),
-            ("60 Hz", 60.0, "multitag"),
-            ("max", 0.0, "multitag"),
-            ("20 Hz iqr+fir", 20.0, "iqr+fir"),
-        ]
-        out = run_pipeline(rates, seconds=20.0, warm_s=3.0, n_frames=24)
-    head = out["runs"][0]
+QUICK_RUNS = [
+    RunSpec("20 Hz", 20.0),
+    RunSpec("20 Hz composed", 20.0, mode="direct"),
+    RunSpec("20 Hz composed zenoh", 20.0, mode="zenoh"),
+    RunSpec("max composed", 0.0, mode="direct"),
+    RunSpec("max 1 core", 0.0, pin=True),
+    RunSpec("max 1 core composed", 0.0, mode="direct", pin=True),
+]
+FULL_RUNS = [
+    RunSpec("20 Hz", 20.0),
+    RunSpec("60 Hz", 60.0),
+    RunSpec("max", 0.0),
+    RunSpec("20 Hz iqr+fir", 20.0, "iqr+fir"),
+    RunSpec("20 Hz composed", 20.0, mode="direct"),
+    RunSpec("20 Hz composed zenoh", 20.0, mode="zenoh"),
+    RunSpec("max composed", 0.0, mode="direct"),
+    RunSpec("max 1 core", 0.0, pin=True),
+    RunSpec("max 1 core composed", 0.0, mode="direct", pin=True),
+]
+
+
+def _first(runs: list[dict[str, Any]], label: str) -> dict[str, Any] | None:
+    return next((r for r in runs if r["label"] == label), None)
+
+
+def summary(out: dict[str, Any]) -> None:
+    """The issue's figures at the top level of the section (in place; keys in bench/README.md).
+
+    Old keys (the 20 Hz separate run: ``e2e_ms``, ``dropped_frac``, ...) are kept.
+    """
+    runs = out["runs"]
+    head = runs[0]
     out.update(
         rate_hz=head["rate_hz"],
         e2e_ms={k: head["e2e_ms"][k] for k in ("p50", "p99", "max")},
@@ -635,73 +828,135 @@ def run(quick: bool) -> dict[str, Any]:
         bare_ms_p50=head["bare_ms_p50"],
         loadavg=head["loadavg"],
         detector_cpu_over_bare_cpu=head["detector_cpu_over_bare_cpu"],
+        separate_cpu_over_bare_cpu=head["onboard_cpu_over_bare_cpu"],
     )
-    sat = [r for r in out["runs"] if r["label"] == "max"]
-    if sat:
-        out["saturated_throughput_ratio"] = sat[0]["saturated_ratio"]
+    pairs = {
+        "saturated_throughput_ratio": ("max", "saturated_ratio"),
+        "composed_saturated_throughput_ratio": ("max composed", "saturated_ratio"),
+        "composed_cpu_over_bare_cpu": ("20 Hz composed", "onboard_cpu_over_bare_cpu"),
+        "one_core_rate_over_bare": ("max 1 core", "saturated_ratio"),
+        "composed_one_core_rate_over_bare": ("max 1 core composed", "saturated_ratio"),
+    }
+    for key, (label, field_name) in pairs.items():
+        r = _first(runs, label)
+        if r is not None:
+            out[key] = r[field_name]
+    for label, key in (
+        ("20 Hz composed", "composed_e2e_ms"),
+        ("20 Hz composed zenoh", "composed_zenoh_e2e_ms"),
+    ):
+        r = _first(runs, label)
+        if r is not None:
+            out[key] = {k: r["e2e_ms"][k] for k in ("p50", "p99", "max")}
+
+
+def run(quick: bool) -> dict[str, Any]:
+    """The pipeline section: every run in ``runs``, the issue's figures at the top (summary)."""
+    if quick:
+        out = run_pipeline(QUICK_RUNS, seconds=6.0, warm_s=1.5, n_frames=12)
+    else:
+        out = run_pipeline(FULL_RUNS, seconds=20.0, warm_s=3.0, n_frames=24)
+    summary(out)
     return out
 
 
-def table(res: dict[str, Any]) -> list[str]:
-    """Markdown table of the runs, then the goals measured against the 20 Hz run."""
+def _run_lines(runs: list[dict[str, Any]]) -> list[str]:
     lines = [
-        "| run | estimator | rate Hz | tags | e2e p50 ms | p99 | max | det age p50 | pose age p50 | dropped | "
-        "delivered Hz | thr ratio | bare ms | load |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| run | mode | estimator | rate Hz | tags | e2e p50 ms | p99 | max | det age p50 | pose age p50 | "
+        "dropped | delivered Hz | thr ratio | bare ms | load |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    cpu_lines = [
-        "",
-        "CPU ms per frame (all threads of each process, over the window) vs bare pupil-apriltags thread CPU:",
-        "| run | bare | camera | detector | estimator | px4bridge | detector / bare |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    for r in res["runs"]:
+    for r in runs:
+        mode = r.get("mode", "separate") + (", core 0" if r.get("pinned") else "")
         lines.append(
-            f"| {r['label']} | {r['estimator']} | {r['rate_hz']:g} | {r['tags_per_frame']:.1f} | "
+            f"| {r['label']} | {mode} | {r['estimator']} | {r['rate_hz']:g} | {r['tags_per_frame']:.1f} | "
             f"{r['e2e_ms']['p50']:.2f} | {r['e2e_ms']['p99']:.2f} | {r['e2e_ms']['max']:.2f} | "
             f"{r['detections_age_ms']['p50']:.2f} | {r['pose_age_ms']['p50']:.2f} | {r['dropped_frac']:.3f} | "
             f"{r['delivered_hz']:.1f} | {r['throughput_ratio']:.2f} | {r['bare_ms_p50']:.2f} | {r['loadavg'][0]:.1f} |"
         )
+    return lines
+
+
+def _cpu_lines(runs: list[dict[str, Any]]) -> list[str]:
+    names = ("camera", "detector", "estimator", "px4bridge", "onboard", "router")
+    lines = [
+        "",
+        "CPU ms per frame (all threads of each process, over the window) vs bare pupil-apriltags thread CPU;",
+        "'onboard' = the group process; 'sum' = camera + detector + estimator + px4bridge (or the group):",
+        "| run | bare | " + " | ".join(names) + " | sum | sum / bare |",
+        "|---|---:|" + "---:|" * (len(names) + 2),
+    ]
+    nan = float("nan")
+    for r in runs:
         c = r.get("cpu_ms_per_frame", {})
-        cpu_lines.append(
-            f"| {r['label']} | {r.get('bare_cpu_ms_p50', float('nan')):.2f} | "
-            + " | ".join(
-                f"{c.get(n, float('nan')):.2f}" for n in ("camera", "detector", "estimator", "px4bridge")
-            )
-            + f" | {r.get('detector_cpu_over_bare_cpu', float('nan')):.3f} |"
-        )
-    lines += cpu_lines
-    hp = res.get("hot_path")
-    if hp:
-        lines += [
-            "",
-            f"per-frame steps in one process ({hp['detections_tags']} tags; thread CPU us, wall us):",
-            "| step | CPU us | wall us |",
-            "|---|---:|---:|",
-        ]
-        for k, v in hp.items():
-            if isinstance(v, dict):
-                lines.append(f"| {k} | {v['cpu_us']:.0f} | {v['wall_us']:.0f} |")
         lines.append(
-            f"Detections {hp['detections_bytes']} B, VisionPose {hp['vision_pose_bytes']} B; "
-            f"core/bare CPU {hp['core_detect']['cpu_us'] / hp['bare_detect']['cpu_us']:.3f}"
+            f"| {r['label']} | {r.get('bare_cpu_ms_p50', nan):.2f} | "
+            + " | ".join(f"{c[n]:.2f}" if n in c else "" for n in names)
+            + f" | {r.get('onboard_cpu_ms_per_frame', nan):.2f} | {r.get('onboard_cpu_over_bare_cpu', nan):.3f} |"
         )
+    return lines
+
+
+def _hot_lines(hp: dict[str, Any]) -> list[str]:
+    lines = [
+        "",
+        f"per-frame steps in one process ({hp['detections_tags']} tags; thread CPU us, wall us):",
+        "| step | CPU us | wall us |",
+        "|---|---:|---:|",
+    ]
+    for k, v in hp.items():
+        if isinstance(v, dict):
+            lines.append(f"| {k} | {v['cpu_us']:.0f} | {v['wall_us']:.0f} |")
+    lines.append(
+        f"Detections {hp['detections_bytes']} B, VisionPose {hp['vision_pose_bytes']} B; "
+        f"core/bare CPU {hp['core_detect']['cpu_us'] / hp['bare_detect']['cpu_us']:.3f}"
+    )
+    if "separate_sum_us" in hp:
+        lines.append(
+            f"hot path sum, CPU: separate {hp['separate_sum_us']:.0f} us ({hp['separate_over_bare']:.2f} x bare), "
+            f"composed direct {hp['direct_sum_us']:.0f} us ({hp['direct_over_bare']:.2f} x bare; goal <= 1.25)"
+        )
+    return lines
+
+
+def _goal_lines(res: dict[str, Any]) -> list[str]:
+    b = res["bare_ms_p50"]
+    p50, p99 = res["e2e_ms"]["p50"], res["e2e_ms"]["p99"]
+    lines = [
+        f"goals at {res['rate_hz']:g} Hz, separate: e2e p50 {p50:.2f} ms vs 1.5 x bare + 2 = {1.5 * b + 2:.2f} ms; "
+        f"p99 {p99:.2f} vs 2 x p50 = {2 * p50:.2f} ms; dropped {res['dropped_frac']:.3f} (goal 0)"
+    ]
+    ce = res.get("composed_e2e_ms")
+    if ce:
+        lines.append(
+            f"composed: e2e p50 {ce['p50']:.2f} ms vs 1.15 x bare + 2 = {1.15 * b + 2:.2f} ms; "
+            f"p99 {ce['p99']:.2f} vs 2 x p50 = {2 * ce['p50']:.2f} ms"
+        )
+    goals = (
+        ("saturated_throughput_ratio", "saturated pipeline throughput / bare detector throughput", ">= 0.8"),
+        ("composed_saturated_throughput_ratio", "the same, composed", ">= 0.9"),
+        ("separate_cpu_over_bare_cpu", "onboard CPU per frame / bare, separate", "<= 1.3"),
+        ("composed_cpu_over_bare_cpu", "onboard CPU per frame / bare, composed", "<= 1.3"),
+        ("one_core_rate_over_bare", "sustained rate on one core / bare's, separate", ">= 0.8"),
+        ("composed_one_core_rate_over_bare", "sustained rate on one core / bare's, composed", ">= 0.8"),
+    )
+    for key, what, goal in goals:
+        if key in res:
+            lines.append(f"{what}: {res[key]:.2f} (goal {goal})")
+    return lines
+
+
+def table(res: dict[str, Any]) -> list[str]:
+    """Markdown table of the runs, the CPU table, the hot path, then the goals."""
+    lines = _run_lines(res["runs"]) + _cpu_lines(res["runs"])
+    if res.get("hot_path"):
+        lines += _hot_lines(res["hot_path"])
     if "idle_cpu_pct" in res:
         lines.append(
             "idle CPU % (no frames flowing): "
             + ", ".join(f"{k} {v:g}" for k, v in res["idle_cpu_pct"].items())
         )
-    b = res["bare_ms_p50"]
-    p50, p99 = res["e2e_ms"]["p50"], res["e2e_ms"]["p99"]
-    lines.append(
-        f"goals at {res['rate_hz']:g} Hz: e2e p50 {p50:.2f} ms vs 1.15 x bare + 2 = {1.15 * b + 2:.2f} ms; "
-        f"p99 {p99:.2f} vs 2 x p50 = {2 * p50:.2f} ms; dropped {res['dropped_frac']:.3f} (goal 0)"
-    )
-    if "saturated_throughput_ratio" in res:
-        lines.append(
-            f"saturated pipeline throughput / bare detector throughput: {res['saturated_throughput_ratio']:.2f}"
-        )
-    return lines
+    return lines + _goal_lines(res)
 
 
 def _print_profiles(folder: Path, top: int = 25) -> None:
@@ -727,7 +982,7 @@ if __name__ == "__main__":
     if a.profile:
         pdir = Path(a.profile).resolve()
         pdir.mkdir(parents=True, exist_ok=True)
-        r = run_pipeline([("20 Hz", 20.0, "multitag")], a.seconds, 3.0, 24, profile_dir=pdir)
+        r = run_pipeline([RunSpec("20 Hz", 20.0)], a.seconds, 3.0, 24, profile_dir=pdir)
         r.update(
             {
                 k: r["runs"][0][k]

@@ -1,7 +1,10 @@
 """Wire codec cost on the per-frame path: a 30-tag Detections and a 720x480 Frame.
 
 Compares our spec validator with a generic JSON Schema validator (jsonschema) on the same
-decoded message, so the "validation must be cheap" claim is a measured ratio.
+decoded message, so the "validation must be cheap" claim is a measured ratio; and with
+msgspec (issue 17's candidate codec): typed Structs of the same Detections contract
+(finite floats, fixed-length vectors, bounded lists, unknown fields ignored), msgpack
+decode and validation in one pass, plus msgspec's untyped decode followed by our validator.
 """
 
 from __future__ import annotations
@@ -29,6 +32,32 @@ def _median_us(fn: Any, n: int) -> float:
     return float(np.median(t) * 1e6)
 
 
+def _msgspec(data: bytes, det: dict[str, Any], n: int) -> dict[str, Any]:
+    """msgspec on the same 30-tag Detections bytes; NaN rejected as ours does (checked)."""
+    import msgspec
+
+    from bench.msgspec_detections import Detections
+
+    typed = msgspec.msgpack.Decoder(Detections)
+    untyped = msgspec.msgpack.Decoder()
+    enc = msgspec.msgpack.Encoder()
+    bad = dict(det, tags=[dict(det["tags"][0], decision_margin=float("nan"))])
+    try:
+        typed.decode(wire.encode(bad, check=False))
+        rejects_nan = False
+    except msgspec.ValidationError:
+        rejects_nan = True
+    return {
+        "detections30_msgspec_typed_decode_us": _median_us(lambda: typed.decode(data), n),
+        "detections30_msgspec_untyped_decode_ours_validate_us": _median_us(
+            lambda: wire.validate(untyped.decode(data)), n
+        ),
+        "detections30_msgspec_encode_us": _median_us(lambda: enc.encode(det), n),
+        "detections30_msgspec_rejects_nan": rejects_nan,
+        "msgspec_version": msgspec.__version__,
+    }
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     """Median microseconds of encode / decode+validate / validate / jsonschema validate."""
     import jsonschema
@@ -51,6 +80,10 @@ def run(quick: bool = False) -> dict[str, Any]:
         "frame720x480_decode_validate_us": _median_us(lambda: wire.decode(fdata), n),
     }
     out["jsonschema_over_ours"] = out["detections30_jsonschema_us"] / out["detections30_validate_us"]
+    out.update(_msgspec(data, det, n))
+    out["ours_over_msgspec_typed"] = (
+        out["detections30_decode_validate_us"] / out["detections30_msgspec_typed_decode_us"]
+    )
     return out
 
 
@@ -61,4 +94,8 @@ def table(r: dict[str, Any]) -> list[str]:
         f"decode+validate {r['detections30_decode_validate_us']:.0f} us, validate {r['detections30_validate_us']:.0f} us",
         f"  jsonschema validate {r['detections30_jsonschema_us']:.0f} us = {r['jsonschema_over_ours']:.1f} x ours",
         f"Frame 720x480 mono8 decode+validate {r['frame720x480_decode_validate_us']:.0f} us",
+        f"msgspec {r['msgspec_version']}: typed decode+validate {r['detections30_msgspec_typed_decode_us']:.0f} us "
+        f"(ours {r['ours_over_msgspec_typed']:.1f} x that), untyped decode + our validate "
+        f"{r['detections30_msgspec_untyped_decode_ours_validate_us']:.0f} us, encode "
+        f"{r['detections30_msgspec_encode_us']:.0f} us; rejects NaN: {r['detections30_msgspec_rejects_nan']}",
     ]

@@ -56,6 +56,7 @@ def _pipeline_result() -> dict[str, Any]:
         "runs": [run],
         "rate_hz": 20.0,
         "e2e_ms": {"p50": 12.0, "p99": 24.0, "max": 36.0},
+        "composed_e2e_ms": {"p50": 10.0, "p99": 14.0, "max": 16.0},
         "dropped_frac": 0.0,
         "throughput_ratio": 1.0,
         "bare_ms_p50": 8.0,
@@ -75,9 +76,9 @@ def test_pipeline_table_formats_a_result() -> None:
     """The pipeline table prints every run, the CPU table, the hot path and the goals line."""
     lines = bench_pipeline.table(_pipeline_result())
     text = "\n".join(lines)
-    assert "| 20 Hz | multitag | 20 |" in text
+    assert "| 20 Hz | separate | multitag | 20 |" in text
     assert "12.00" in text and "core/bare CPU 1.143" in text
-    assert "1.15 x bare + 2 = 11.20 ms" in text
+    assert "1.5 x bare + 2 = 14.00 ms" in text and "1.15 x bare + 2 = 11.20 ms" in text
     assert "saturated pipeline throughput / bare detector throughput: 0.90" in text
 
 
