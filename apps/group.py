@@ -151,6 +151,9 @@ def main(argv: Sequence[str]) -> int:
         if not members:
             raise ConfigError("group: no members (tagvio run group -- SERVICE ARGS -- SERVICE ARGS ...)")
         prepared = [prepare(definition(m[0]), m[1:]) for m in members]
+        raw = [p.name for p in prepared if not p.definition.direct_ok]
+        if raw and a.delivery == "direct":
+            raise ConfigError(f"group: {raw} read raw Zenoh samples: use --delivery zenoh for this group")
         names = [p.name for p in prepared]
         if len(set(names)) != len(names):
             raise ConfigError(f"group: two members with one instance name: {names}")

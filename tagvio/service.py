@@ -54,6 +54,10 @@ def _no_instance(_args: argparse.Namespace, _config: Any) -> str | None:
     return getattr(_args, "instance", None)
 
 
+def _always(_config: Any) -> bool:
+    return True
+
+
 @dataclass(frozen=True)
 class ServiceDef:
     """How to start one service; see the module docstring.
@@ -62,13 +66,18 @@ class ServiceDef:
     it may start work that overlaps with the session opening (the camera's renderer).
     ``build`` may raise TagvioError too (a map that a query returned unusable, ...).
     ``instance`` names the Health key ``tagvio/<v>/health/<instance>`` (None: the service name).
+    ``uses_bus(config)`` False: no session at all, ``build(config, None)`` (the sim's --no-bus).
+    ``direct_ok`` False: it reads raw Zenoh samples (the recorder), so a group with delivery
+    ``direct`` (whose hand-over bypasses Zenoh) cannot hold it.
     """
 
     service: str
     parser: Callable[[], argparse.ArgumentParser]
     setup: Callable[[argparse.Namespace], Any]
-    build: Callable[[Any, Bus], Running]
+    build: Callable[[Any, Any], Running]
     instance: Callable[[argparse.Namespace, Any], str | None] = _no_instance
+    uses_bus: Callable[[Any], bool] = _always
+    direct_ok: bool = True
 
 
 @dataclass(frozen=True)
@@ -140,6 +149,8 @@ def service_main(definition: ServiceDef, argv: Sequence[str], stop: threading.Ev
     if stop is None:
         stop = threading.Event()
         stop_on_signals(stop)
+    if not definition.uses_bus(prepared.config):
+        return _run(definition.build(prepared.config, None), stop)
     from tagvio.bus import Bus  # after setup: the detector builds its decode table meanwhile
 
     try:
@@ -153,7 +164,11 @@ def service_main(definition: ServiceDef, argv: Sequence[str], stop: threading.Ev
         except TagvioError as err:
             log.error("%s: %s", prepared.name, err)
             return EXIT_CONFIG
-        try:
-            return svc.run(stop)
-        finally:
-            svc.close()
+        return _run(svc, stop)
+
+
+def _run(svc: Running, stop: threading.Event) -> int:
+    try:
+        return svc.run(stop)
+    finally:
+        svc.close()

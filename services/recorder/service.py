@@ -5,21 +5,22 @@ from __future__ import annotations
 import argparse
 import logging
 import queue
-import signal
 import threading
 import time
 from collections.abc import Sequence
+from typing import Any
 
 from services.recorder.config import Config
 from services.recorder.mcapio import KeyFilter, McapRecorder
 from tagvio import keys
 from tagvio.clock import WallClock
 from tagvio.config import load_config, parse_overrides
+from tagvio.service import ServiceDef, service_main
 
 log = logging.getLogger("tagvio.recorder")
 
 
-def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+def _parser() -> argparse.ArgumentParser:
     """Command-line options of the service."""
     ap = argparse.ArgumentParser(prog="tagvio run recorder", description=__doc__)
     ap.add_argument("--config", help="YAML config file (keys of services/recorder/config.py)")
@@ -28,16 +29,11 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     ap.add_argument("--out", help="MCAP file (same as --set out=...)")
     ap.add_argument("--include", action="append", help="key expression to record (repeatable)")
     ap.add_argument("--exclude", action="append", help="key expression not to record (repeatable)")
-    return ap.parse_args(list(argv))
+    return ap
 
 
-def main(argv: Sequence[str]) -> int:
-    """Record until SIGINT/SIGTERM (or duration_s), then write the MCAP summary and exit 0."""
-    import zenoh
-
-    from tagvio.bus import Bus
-
-    a = parse_args(argv)
+def setup(a: argparse.Namespace) -> Config:
+    """The recorder's config."""
     ov = parse_overrides(a.set)
     if a.out:
         ov["out"] = a.out
@@ -45,59 +41,80 @@ def main(argv: Sequence[str]) -> int:
         ov["include"] = a.include
     if a.exclude:
         ov["exclude"] = a.exclude
-    cfg = load_config(Config, a.config, overrides=ov, env_prefix="TAGVIO_RECORDER_")
-    flt = KeyFilter(cfg.include, cfg.exclude)
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    clock = WallClock()
-    q: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=cfg.max_queue)
-    with Bus("recorder", vehicle=a.vehicle) as bus:
-        stats = bus.stats
+    return load_config(Config, a.config, overrides=ov, env_prefix="TAGVIO_RECORDER_")
+
+
+class RecorderService:
+    """Raw payloads of the included keys, queued by the Zenoh callbacks, written by ``run``.
+
+    It records what Zenoh delivers, so in a group it needs ``delivery: zenoh`` (a direct
+    hand-over never reaches Zenoh's subscribers in the process; apps/group.py refuses it).
+    """
+
+    def __init__(self, cfg: Config, bus: Any) -> None:
+        import zenoh
+
+        self.cfg = cfg
+        self.bus = bus
+        self.clock = WallClock()
+        self.flt = KeyFilter(cfg.include, cfg.exclude)
+        self.q: queue.Queue[tuple[str, bytes, int]] = queue.Queue(maxsize=cfg.max_queue)
 
         def on_sample(sample: zenoh.Sample) -> None:
             key = str(sample.key_expr)
-            if not flt(key):
+            if not self.flt(key):
                 return
             try:
-                q.put_nowait((key, sample.payload.to_bytes(), clock.now_ns()))
-                stats.tick("in")
+                self.q.put_nowait((key, sample.payload.to_bytes(), self.clock.now_ns()))
+                bus.stats.tick("in")
             except queue.Full:
-                stats.count("dropped")
+                bus.stats.count("dropped")
 
-        subs = [bus.session.declare_subscriber(expr, on_sample) for expr in cfg.include]
-        bus.start_health()
-        rec = McapRecorder(
+        self.subs = [bus.session.declare_subscriber(expr, on_sample) for expr in cfg.include]
+        self.rec = McapRecorder(
             cfg.out,
-            clock=clock,
+            clock=self.clock,
             chunk_size=cfg.chunk_size,
             compression=cfg.compression,
             flush_s=cfg.flush_s,
             metadata={"include": ",".join(cfg.include), "exclude": ",".join(cfg.exclude)},
         )
-        stats.set_state("ok")
+
+    def run(self, stop: threading.Event) -> int:
+        """Write until ``stop`` (or ``duration_s``)."""
+        cfg, rec = self.cfg, self.rec
+        self.bus.stats.set_state("ok")
         log.info("recording %s (minus %s) into %s", cfg.include, cfg.exclude or "nothing", cfg.out)
         t_end = time.monotonic() + cfg.duration_s if cfg.duration_s > 0 else None
-        try:
-            while not stop.is_set():
-                if t_end is not None and time.monotonic() >= t_end:
-                    break
-                try:
-                    key, payload, t = q.get(timeout=0.1)
-                except queue.Empty:
-                    rec.maybe_flush()
-                    continue
-                rec.write(key, payload, log_time_ns=t)
-                stats.count("recorded")
-        finally:
-            while True:
-                try:
-                    key, payload, t = q.get_nowait()
-                except queue.Empty:
-                    break
-                rec.write(key, payload, log_time_ns=t)
-            for sub in subs:
-                sub.undeclare()
-            rec.close()
-            log.info("wrote %d messages to %s", rec.count, cfg.out)
-    return 0
+        while not stop.is_set():
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+            try:
+                key, payload, t = self.q.get(timeout=0.1)
+            except queue.Empty:
+                rec.maybe_flush()
+                continue
+            rec.write(key, payload, log_time_ns=t)
+            self.bus.stats.count("recorded")
+        return 0
+
+    def close(self) -> None:
+        """Write what is still queued, then the MCAP summary."""
+        for sub in self.subs:
+            sub.undeclare()
+        while True:
+            try:
+                key, payload, t = self.q.get_nowait()
+            except queue.Empty:
+                break
+            self.rec.write(key, payload, log_time_ns=t)
+        self.rec.close()
+        log.info("wrote %d messages to %s", self.rec.count, self.cfg.out)
+
+
+SERVICE = ServiceDef("recorder", _parser, setup, RecorderService, direct_ok=False)
+
+
+def main(argv: Sequence[str]) -> int:
+    """Record until SIGINT/SIGTERM (or duration_s), then write the MCAP summary and exit 0."""
+    return service_main(SERVICE, argv)

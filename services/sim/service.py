@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import logging
 import select
-import signal
 import socket
 import threading
 import time
@@ -25,6 +24,7 @@ from tagvio import keys, wire
 from tagvio.clock import WallClock
 from tagvio.config import load_config, parse_overrides
 from tagvio.errors import ConfigError
+from tagvio.service import ServiceDef, service_main
 
 log = logging.getLogger("tagvio.sim")
 MAX_CATCHUP_TICKS = 25
@@ -106,7 +106,7 @@ def truth_message(ap: Autopilot, seq: int, source: str) -> dict[str, Any]:
     return msg
 
 
-def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+def _parser() -> argparse.ArgumentParser:
     """Command-line options of the service."""
     p = argparse.ArgumentParser(prog="tagvio run sim", description=__doc__)
     p.add_argument("--config", help="YAML config file (keys of services/sim/config.py)")
@@ -115,41 +115,63 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--airframe", help="vehicle preset or file (same as --set vehicle=...)")
     p.add_argument("--no-bus", action="store_true", help="MAVLink only: do not publish Truth on Zenoh")
     p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: run)")
-    return p.parse_args(list(argv))
+    return p
 
 
-def main(argv: Sequence[str]) -> int:
-    """Run the simulator in real time until SIGINT/SIGTERM (or --duration)."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    a = parse_args(argv)
+@dataclass
+class Setup:
+    """The simulator with its MAVLink sockets bound (a port in use is a ConfigError, exit 2)."""
+
+    cfg: Config
+    ap: Autopilot
+    links: list[UdpLink]
+    vehicle: str
+    no_bus: bool
+    duration: float
+
+
+def setup(a: argparse.Namespace) -> Setup:
+    """Config, autopilot, the bound UDP links."""
     overrides = parse_overrides(a.set)
     if a.airframe:
         overrides["vehicle"] = a.airframe
-    try:
-        cfg = load_config(Config, a.config, overrides=overrides, env_prefix="TAGVIO_SIM_")
-        ap = Autopilot(cfg, clock=WallClock())
-        links = [open_link("mavlink", ap, cfg, cfg.mavlink_bind, cfg.mavlink_remote)]
-        if cfg.gcs_bind:
+    cfg = load_config(Config, a.config, overrides=overrides, env_prefix="TAGVIO_SIM_")
+    ap = Autopilot(cfg, clock=WallClock())
+    links = [open_link("mavlink", ap, cfg, cfg.mavlink_bind, cfg.mavlink_remote)]
+    if cfg.gcs_bind:
+        try:
             links.append(open_link("gcs", ap, cfg, cfg.gcs_bind, cfg.gcs_remote))
-    except ConfigError as err:
-        log.error("%s", err)
-        return 2
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    try:
-        if a.no_bus:
-            run(ap, cfg, links, stop, None, a.vehicle, a.duration)
-        else:
-            from tagvio.bus import Bus
+        except ConfigError:
+            links[0].sock.close()
+            raise
+    return Setup(cfg, ap, links, a.vehicle, a.no_bus, a.duration)
 
-            with Bus("sim", vehicle=a.vehicle) as bus:
-                bus.start_health()
-                run(ap, cfg, links, stop, bus, a.vehicle, a.duration)
-    finally:
-        for link in links:
+
+class SimService:
+    """The real-time simulator on a Bus (None: MAVLink only)."""
+
+    def __init__(self, st: Setup, bus: Any) -> None:
+        self.st = st
+        self.bus = bus
+
+    def run(self, stop: threading.Event) -> int:
+        """Until ``stop`` (or ``--duration``)."""
+        st = self.st
+        run(st.ap, st.cfg, st.links, stop, self.bus, st.vehicle, st.duration)
+        return 0
+
+    def close(self) -> None:
+        """Close the UDP sockets."""
+        for link in self.st.links:
             link.sock.close()
-    return 0
+
+
+SERVICE = ServiceDef("sim", _parser, setup, SimService, uses_bus=lambda st: not st.no_bus)
+
+
+def main(argv: Sequence[str]) -> int:
+    """Run the simulator in real time until SIGINT/SIGTERM (or --duration); 2 on a bad config."""
+    return service_main(SERVICE, argv)
 
 
 def run(

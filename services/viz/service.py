@@ -11,11 +11,11 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import threading
 import time
 from collections import deque
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ from tagvio.bus import Bus, LatestSubscriber
 from tagvio.camera_model import CameraModel
 from tagvio.config import load_config, parse_overrides
 from tagvio.errors import ConfigError, TagvioError
+from tagvio.service import ServiceDef, service_main
 from tagvio.tagmap import TagMap, load_map, parse_map
 from tagvio.vehicle import load_vehicle
 
@@ -230,9 +231,17 @@ def build_arg_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: Sequence[str]) -> int:
-    """Entry point: parse, open the bus and the sink, log until SIGINT/SIGTERM."""
-    a = build_arg_parser().parse_args(list(argv))
+@dataclass(frozen=True)
+class Setup:
+    """The viewer's config and vehicle model (bad ones fail before any session: exit 2)."""
+
+    cfg: Config
+    vehicle_model: Any
+    duration_s: float | None
+
+
+def setup(a: argparse.Namespace) -> Setup:
+    """Config from the options; ``nice`` applied (to the whole process: in a group, to all)."""
     over = parse_overrides(a.set)
     if a.mode:
         over["mode"] = a.mode
@@ -247,45 +256,62 @@ def main(argv: Sequence[str]) -> int:
     if a.estimator:
         over["estimators"] = list(a.estimator)
     cfg = load_config(Config, a.config, overrides=over, env_prefix="TAGVIO_VIZ_")
-    if cfg.nice:
-        os.nice(cfg.nice)  # a viewer must never take the CPU from the pose path
     try:
         vehicle_model = load_vehicle(cfg.vehicle_model)
     except ConfigError as err:
         raise ConfigError(f"viz: vehicle_model: {err}") from err
+    if cfg.nice:
+        os.nice(cfg.nice)  # a viewer must never take the CPU from the pose path
+    return Setup(cfg, vehicle_model, a.duration)
 
-    with Bus("viz", vehicle=a.vehicle) as bus:
-        tag_map = _get_map(cfg, bus, a.vehicle)
-        info = bus.get(keys.camera_info(a.vehicle, cfg.camera), expect="tagvio.CameraInfo/1", timeout=1.0)
+
+class VizRunning:
+    """The viewer on a Bus: map and calibration fetched, the sink open, subscriptions declared."""
+
+    def __init__(self, st: Setup, bus: Bus) -> None:
+        cfg, v = st.cfg, bus.vehicle
+        self.duration_s = st.duration_s
+        tag_map = _get_map(cfg, bus, v)
+        info = bus.get(keys.camera_info(v, cfg.camera), expect="tagvio.CameraInfo/1", timeout=1.0)
         camera = CameraModel.from_message(info) if info else None
         # a file gains nothing from 200 ms chunks: 1 s batches mean fewer, larger chunks
         batcher = rr.ChunkBatcherConfig(flush_tick=1.0) if cfg.mode == "save" else None
-        rec = rr.RecordingStream(
-            "tagvio", recording_id=f"tagvio-{a.vehicle}-{time.time_ns()}", batcher_config=batcher
+        self.rec = rr.RecordingStream(
+            "tagvio", recording_id=f"tagvio-{v}-{time.time_ns()}", batcher_config=batcher
         )
         blueprint = default_blueprint(tag_map, camera)
-        where = open_sink(cfg, rec, blueprint)
-        viz = VizLogger(
-            rec,
+        where = open_sink(cfg, self.rec, blueprint)
+        self.viz = VizLogger(
+            self.rec,
             tag_map,
             camera=camera,
-            T_BC=vehicle_model.T_BC,
+            T_BC=st.vehicle_model.T_BC,
             config=cfg,
-            vehicle_size_m=vehicle_model.size_m,
+            vehicle_size_m=st.vehicle_model.size_m,
         )
-        viz.log_map()
+        self.viz.log_map()
         if info:
-            viz.log_camera_info(info)
-        svc = VizService(cfg, bus, rec, viz, blueprint)
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: (svc.stop.set(), svc.wake.set()))
-        svc.subscribe(a.vehicle)
-        bus.start_health()
-        log.info("viz: vehicle %s, %s", a.vehicle, where)
-        try:
-            svc.run(a.duration)
-        finally:
-            viz.finish()
-            rec.flush(timeout_sec=5.0)
-            rec.disconnect()
-    return 0
+            self.viz.log_camera_info(info)
+        self.svc = VizService(cfg, bus, self.rec, self.viz, blueprint)
+        self.svc.subscribe(v)
+        log.info("viz: vehicle %s, %s", v, where)
+
+    def run(self, stop: threading.Event) -> int:
+        """Log until ``stop`` (or ``--duration``)."""
+        self.svc.stop = stop
+        self.svc.run(self.duration_s)
+        return 0
+
+    def close(self) -> None:
+        """Finish the recording (the .rrd footer) and disconnect the sink."""
+        self.viz.finish()
+        self.rec.flush(timeout_sec=5.0)
+        self.rec.disconnect()
+
+
+SERVICE = ServiceDef("viz", build_arg_parser, setup, VizRunning)
+
+
+def main(argv: Sequence[str]) -> int:
+    """Entry point: parse, open the bus and the sink, log until SIGINT/SIGTERM; 2 on a bad config."""
+    return service_main(SERVICE, argv)

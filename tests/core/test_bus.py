@@ -110,3 +110,50 @@ def test_profile_from_env_and_errors() -> None:
         BusProfile.from_env({"TAGVIO_ZENOH_MODE": "mesh"})
     with pytest.raises(ConfigError, match="invalid Zenoh config"):
         BusProfile(config_file="/nonexistent.json5").to_config()
+
+
+def test_shared_session_direct_hand_over_and_remote_copy(zenoh_router: str) -> None:
+    """Steps: two Buses on one session with a LocalHub (a direct group) and one Bus of its own
+    (outside); the first publishes Detections, a bad one, then a Frame on a key nobody reads.
+    Result: the sibling gets the very dict, once (no second copy through Zenoh); the outside
+    Bus gets an equal decoded copy; the invalid one raises at the publisher and reaches no
+    one; each Bus keeps its own counters; closing the Buses leaves the shared session open."""
+    import zenoh
+
+    from tagvio.bus import LocalHub
+
+    session = zenoh.open(BusProfile.from_env().to_config())
+    hub = LocalHub()
+    msg = sample_messages()["tagvio.Detections/1"]
+    mine: list[dict] = []
+    outside: list[dict] = []
+    try:
+        with (
+            Bus("detector", session=session, hub=hub) as a,
+            Bus("estimator", session=session, hub=hub) as b,
+            Bus("viewer") as c,
+        ):
+            b.subscribe(keys.detections(), lambda m, _k: mine.append(m), expect="tagvio.Detections/1")
+            c.subscribe(keys.detections(), lambda m, _k: outside.append(m), expect="tagvio.Detections/1")
+            pub = a.publisher(keys.detections())
+            deadline = time.monotonic() + 5.0
+            while not pub._pub.matching_status.matching and time.monotonic() < deadline:  # the route to c
+                time.sleep(0.02)
+            pub.put(msg)
+            with pytest.raises(Exception, match="tags"):
+                pub.put({**msg, "tags": "none"})
+            a.publisher(keys.image()).put(sample_messages()["tagvio.Frame/1"])
+            deadline = time.monotonic() + 5.0
+            while not outside and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.2)
+            assert len(mine) == 1 and mine[0] is msg
+            assert outside == [msg]
+            assert (
+                b.stats.counter("bad_input") == 0
+                and c.stats.snapshot()["rates_hz"].get("in:detections", 0) > 0
+            )
+            assert "in:detections" not in a.stats.snapshot()["rates_hz"]
+        assert not session.is_closed()
+    finally:
+        session.close()

@@ -199,3 +199,32 @@ def test_config_checks() -> None:
         Config(source="images")
     with pytest.raises(ValueError, match="jpeg_quality"):
         Config(jpeg_quality=0)
+
+
+def test_source_policy_retries_as_configured_then_gives_up_with_code_1() -> None:
+    """Result: on_failure=retry with max_retries=2 retries twice (degraded, the delay), then
+    gives up (failed, code 1); max_retries 0 retries forever; on_failure=exit gives up at once."""
+    from services.camera.core import SourcePolicy
+
+    err = OSError("gone")
+    p = SourcePolicy(on_failure="retry", max_retries=2, retry_delay_s=0.3)
+    assert [p.failure(err, k).action for k in (1, 2, 3)] == ["retry", "retry", "exit"]
+    v = p.failure(err, 1)
+    assert (v.state, v.delay_s) == ("degraded", 0.3) and "retrying: gone" in v.message
+    v = p.failure(err, 3)
+    assert (v.state, v.code) == ("failed", 1) and v.message == "source failed: gone"
+    assert SourcePolicy(on_failure="retry", max_retries=0).failure(err, 10_000).action == "retry"
+    assert SourcePolicy(on_failure="exit").failure(err, 1).action == "exit"
+
+
+@pytest.mark.parametrize(
+    ("on_end", "action", "state", "code"),
+    [("exit", "exit", "stopped", 0), ("fail", "exit", "failed", 1), ("hold", "hold", "degraded", 0)],
+)
+def test_source_policy_at_the_end_of_input(on_end: str, action: str, state: str, code: int) -> None:
+    """Result: exit -> stopped, code 0; fail -> failed, code 1; hold -> keep serving CameraInfo."""
+    from services.camera.core import SourcePolicy
+
+    v = SourcePolicy(on_end=on_end).end(42)  # type: ignore[arg-type]
+    assert (v.action, v.state, v.code) == (action, state, code)
+    assert "end of input after 42 frames" in v.message
