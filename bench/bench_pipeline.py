@@ -394,8 +394,10 @@ class Stack:
         }
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
 
-    def start(self, name: str, *args: str, cpus: set[int] | None = None) -> None:
-        """Start ``tagvio run <args>`` as ``name`` (under cProfile when profiling; on ``cpus``)."""
+    def start(
+        self, name: str, *args: str, cpus: set[int] | None = None, env: dict[str, str] | None = None
+    ) -> None:
+        """Start ``tagvio run <args>`` as ``name`` (under cProfile when profiling; on ``cpus``; more ``env``)."""
         py = [sys.executable]
         if self.profile_dir is not None and name != "router":
             py += ["-m", "cProfile", "-o", str(self.profile_dir / f"{name}.prof")]
@@ -403,7 +405,7 @@ class Stack:
         pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
         self.procs[name] = subprocess.Popen(
             [*py, "-m", "apps.cli", "run", *args],
-            env=self.env,
+            env={**self.env, **(env or {})},
             cwd=REPO,
             stdout=log,
             stderr=log,
@@ -592,6 +594,7 @@ class RunSpec:
     ``mode``: ``separate`` (camera, detector, estimator, px4bridge: four processes), ``direct``
     or ``zenoh`` (the four in one ``tagvio run group`` process with that delivery).
     ``pin``: every process of the run (and the router) on core 0, the bare detector too.
+    ``shm``: frames from Zenoh shared memory (the default); False: copied (TAGVIO_ZENOH_SHM=0).
     """
 
     label: str
@@ -599,6 +602,7 @@ class RunSpec:
     estimator: str = "multitag"
     mode: str = "separate"
     pin: bool = False
+    shm: bool = True
 
 
 PIPELINE = ("detector", "estimator", "px4bridge", "camera")
@@ -622,18 +626,19 @@ def _start_run(work: Path, stack: Stack, lis: Listener, spec: RunSpec, offered: 
     """Start the run's processes (camera last when separate); their names."""
     args = _member_args(work, stack, spec, offered)
     cpus = CORE0 if spec.pin else None
+    env = {} if spec.shm else {"TAGVIO_ZENOH_SHM": "0"}
     if spec.mode == "separate":
         since = time.time_ns()
         for name in PIPELINE[:3]:
-            stack.start(name, *args[name], cpus=cpus)
+            stack.start(name, *args[name], cpus=cpus, env=env)
         _wait(lambda: lis.healthy_since(("detector", "estimator-main", "px4bridge"), since), 60.0)
         time.sleep(0.5)  # every subscription declared before the first frame
-        stack.start("camera", *args["camera"], cpus=cpus)
+        stack.start("camera", *args["camera"], cpus=cpus, env=env)
         return list(PIPELINE)
     group = ["group", "--delivery", spec.mode]
     for name in PIPELINE:
         group += ["--", *args[name]]
-    stack.start("onboard", *group, cpus=cpus)
+    stack.start("onboard", *group, cpus=cpus, env=env)
     return ["onboard"]
 
 
@@ -713,6 +718,7 @@ def one_run(
         label=spec.label,
         mode=spec.mode,
         pinned=spec.pin,
+        shm=spec.shm,
         rate_hz=offered,
         estimator=spec.estimator,
         started=ok,
@@ -790,6 +796,7 @@ def run_pipeline(
 
 QUICK_RUNS = [
     RunSpec("20 Hz", 20.0),
+    RunSpec("20 Hz copy", 20.0, shm=False),
     RunSpec("20 Hz composed", 20.0, mode="direct"),
     RunSpec("20 Hz composed zenoh", 20.0, mode="zenoh"),
     RunSpec("max composed", 0.0, mode="direct"),
@@ -798,6 +805,7 @@ QUICK_RUNS = [
 ]
 FULL_RUNS = [
     RunSpec("20 Hz", 20.0),
+    RunSpec("20 Hz copy", 20.0, shm=False),
     RunSpec("60 Hz", 60.0),
     RunSpec("max", 0.0),
     RunSpec("20 Hz iqr+fir", 20.0, "iqr+fir"),
@@ -835,6 +843,7 @@ def summary(out: dict[str, Any]) -> None:
         "composed_saturated_throughput_ratio": ("max composed", "saturated_ratio"),
         "composed_cpu_over_bare_cpu": ("20 Hz composed", "onboard_cpu_over_bare_cpu"),
         "one_core_rate_over_bare": ("max 1 core", "saturated_ratio"),
+        "copy_cpu_over_bare_cpu": ("20 Hz copy", "onboard_cpu_over_bare_cpu"),
         "composed_one_core_rate_over_bare": ("max 1 core composed", "saturated_ratio"),
     }
     for key, (label, field_name) in pairs.items():
@@ -867,7 +876,11 @@ def _run_lines(runs: list[dict[str, Any]]) -> list[str]:
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in runs:
-        mode = r.get("mode", "separate") + (", core 0" if r.get("pinned") else "")
+        mode = (
+            r.get("mode", "separate")
+            + (", core 0" if r.get("pinned") else "")
+            + ("" if r.get("shm", True) else ", copy")
+        )
         lines.append(
             f"| {r['label']} | {mode} | {r['estimator']} | {r['rate_hz']:g} | {r['tags_per_frame']:.1f} | "
             f"{r['e2e_ms']['p50']:.2f} | {r['e2e_ms']['p99']:.2f} | {r['e2e_ms']['max']:.2f} | "

@@ -12,7 +12,10 @@ router``) is running; a peer keeps retrying while the router is down. ``client``
 a remote router (drone <-> ground), ``router`` is the router itself; a Zenoh JSON5 file
 (``configs/zenoh/*.json5``, TLS and credentials) may be given instead.
 Env: TAGVIO_ZENOH_MODE, TAGVIO_ZENOH_CONNECT, TAGVIO_ZENOH_LISTEN, TAGVIO_ZENOH_CONFIG
-(comma-separated endpoint lists).
+(comma-separated endpoint lists), TAGVIO_ZENOH_SHM (0: frames are not put from shared memory).
+
+Heavy publications (frames) are put from Zenoh shared memory (``shm_provider``): a
+subscriber process on the same host maps them instead of reading them through a socket.
 
 Several services in one process (a group, apps/group.py) share one session: each has its
 own Bus (``Bus(..., session=shared)``: its own Health key and counters; closing it leaves the
@@ -59,6 +62,9 @@ class BusProfile:
     listen: tuple[str, ...] = ()
     config_file: str | None = None
     multicast: bool = False
+    shm: bool = True
+    """Heavy publications (frames) from our shared-memory pool (SHM_MIN_BYTES); env TAGVIO_ZENOH_SHM=0:
+    no shared memory at all (Zenoh 1.10 otherwise copies big payloads into a pool of its own)."""
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -74,6 +80,8 @@ class BusProfile:
             kw["listen"] = tuple(x for x in e["TAGVIO_ZENOH_LISTEN"].split(",") if x)
         if e.get("TAGVIO_ZENOH_CONFIG"):
             kw["config_file"] = e["TAGVIO_ZENOH_CONFIG"]
+        if e.get("TAGVIO_ZENOH_SHM"):
+            kw["shm"] = e["TAGVIO_ZENOH_SHM"].lower() not in ("0", "false", "no", "off")
         kw.update({k: v for k, v in overrides.items() if v is not None})
         prof = cls(**kw)
         if prof.mode not in ("peer", "client", "router"):
@@ -95,12 +103,39 @@ class BusProfile:
             # Peers learnt later by gossip are connected in the background all the same.
             scouting["delay"] = 0
         doc: dict[str, Any] = {"mode": self.mode, "scouting": scouting}
+        if not self.shm:  # no shared memory at all, not even Zenoh's own for big payloads
+            doc["transport"] = {"shared_memory": {"enabled": False}}
         if self.connect and self.mode != "router":
             doc["connect"] = {"endpoints": list(self.connect)}
         if self.listen or self.mode == "router":
             doc["listen"] = {"endpoints": list(self.listen or (DEFAULT_ROUTER,))}
         doc.update(self.extra)
         return zenoh.Config.from_json5(json.dumps(doc))
+
+
+SHM_MIN_BYTES = 64 * 1024
+"""A heavy message at least this big goes out of shared memory (one copy into it, none on the way)."""
+SHM_POOL_BYTES = 32 * 1024 * 1024
+"""The process's shared-memory pool: ~90 720x480 mono8 frames in flight at most."""
+_shm_lock = threading.Lock()
+_shm_pool: list[Any] = []
+
+
+def shm_provider() -> Any:
+    """The process's Zenoh shared-memory provider (made on first use), or None where there is none.
+
+    Zenoh (1.x) hands a shared-memory payload to a subscriber on the same host without a
+    copy through the socket; to one elsewhere (or one with shared memory off) it copies it,
+    so this changes nothing on the wire. Measured in bench/bench_shm.py.
+    """
+    with _shm_lock:
+        if not _shm_pool:
+            try:
+                _shm_pool.append(zenoh.shm.ShmProvider.default_backend(SHM_POOL_BYTES))
+            except Exception as err:  # no POSIX shared memory here (a container without /dev/shm)
+                log.info("no Zenoh shared memory (%s): frames are copied", err)
+                _shm_pool.append(None)
+        return _shm_pool[0]
 
 
 class _Once:
@@ -188,6 +223,7 @@ class Publisher:
             allowed_destination=zenoh.Locality.REMOTE if self._hub is not None else None,
         )
         self._tick = f"out:{key.rsplit('/', 1)[-1]}"
+        self._shm = shm_provider() if heavy and bus.profile.shm else None
         self.seq = 0
 
     def next_seq(self) -> int:
@@ -203,18 +239,27 @@ class Publisher:
         change what leaves), then handed to the local subscribers.
         """
         if self._hub is None:
-            self._pub.put(wire.encode(msg, check=check))
+            self.put_bytes(wire.encode(msg, check=check))
         else:
             if check:
                 wire.validate(msg)
             # the stub types matching_status as bool; it is a MatchingStatus (1.10)
             if self._pub.matching_status.matching:  # type: ignore[attr-defined]
-                self._pub.put(wire.encode(msg, check=False))
+                self.put_bytes(wire.encode(msg, check=False))
             self._hub.deliver(self.key, msg)
         self._bus.stats.tick(self._tick)
 
     def put_bytes(self, payload: bytes) -> None:
-        """Publish pre-encoded bytes (already validated by the caller)."""
+        """Publish pre-encoded bytes (already validated by the caller); heavy ones from shared memory."""
+        if self._shm is not None and len(payload) >= SHM_MIN_BYTES:
+            try:
+                buf = self._shm.alloc(len(payload), zenoh.shm.GarbageCollect())
+            except Exception:  # the pool is full (slow subscribers hold buffers): copy this one
+                self._bus.stats.count("shm_full")
+            else:
+                buf[0 : len(payload)] = payload
+                self._pub.put(zenoh.ZBytes(buf))
+                return
         self._pub.put(payload)
 
     def close(self) -> None:
