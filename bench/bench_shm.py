@@ -39,8 +39,6 @@ def publish(endpoint: str, n: int, rate_hz: float, shm: bool) -> dict[str, float
     prof = BusProfile(
         mode="peer", connect=(), listen=(endpoint,), shm=os.environ.get("TAGVIO_ZENOH_SHM") != "0"
     )
-    if not shm:
-        tagvio.bus.SHM_MIN_BYTES = 1 << 62  # never from our pool
     img = np.random.default_rng(1).integers(0, 255, (H, W), dtype=np.uint8).tobytes()
     with Bus("bench-shm", profile=prof) as bus:
         pub = bus.publisher("bench/shm/frame", heavy=True)
