@@ -666,13 +666,14 @@ def _measure(stack: Stack, lis: Listener, px4: MiniPX4, seconds: float) -> dict[
 
 
 def _cpu_per_frame(res: dict[str, Any], names: list[str]) -> None:
-    """CPU ms per frame of each process (by the frames it handled) and summed over the run's."""
+    """CPU ms per frame of each process (by the frames it handled) and summed over the run's
+    processes per frame the detector handled (``onboard_cpu_ms_per_frame``)."""
     per = {
         "camera": res["frames_published"],
         "detector": res["detections"],
         "estimator": res["poses"],
         "px4bridge": res["odometry"],
-        "onboard": res["frames_published"],
+        "onboard": res["detections"],
         "router": res["frames_published"],
     }
     cpu = res.pop("cpu_s")

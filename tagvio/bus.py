@@ -224,7 +224,17 @@ class Publisher:
         )
         self._tick = f"out:{key.rsplit('/', 1)[-1]}"
         self._shm = shm_provider() if heavy and bus.profile.shm else None
+        self._remote = False  # a subscriber elsewhere matches (LocalHub only)
+        self._listener = None
+        if self._hub is not None:
+            # a listener keeps the answer: reading matching_status per put blocks on Zenoh's runtime
+            # (measured in a direct group: detect p50 43 ms instead of 12.6 ms, frames dropped)
+            self._listener = self._pub.declare_matching_listener(self._on_matching)
+            self._remote = bool(self._pub.matching_status.matching)  # type: ignore[attr-defined]
         self.seq = 0
+
+    def _on_matching(self, status: zenoh.MatchingStatus) -> None:
+        self._remote = bool(status.matching)
 
     def next_seq(self) -> int:
         """The seq for the next message (monotonic per publisher)."""
@@ -243,8 +253,7 @@ class Publisher:
         else:
             if check:
                 wire.validate(msg)
-            # the stub types matching_status as bool; it is a MatchingStatus (1.10)
-            if self._pub.matching_status.matching:  # type: ignore[attr-defined]
+            if self._remote:
                 self.put_bytes(wire.encode(msg, check=False))
             self._hub.deliver(self.key, msg)
         self._bus.stats.tick(self._tick)
@@ -264,6 +273,8 @@ class Publisher:
 
     def close(self) -> None:
         """Undeclare the publisher."""
+        if self._listener is not None:
+            self._listener.undeclare()
         self._pub.undeclare()
 
 

@@ -137,7 +137,7 @@ def test_shared_session_direct_hand_over_and_remote_copy(zenoh_router: str) -> N
             c.subscribe(keys.detections(), lambda m, _k: outside.append(m), expect="tagvio.Detections/1")
             pub = a.publisher(keys.detections())
             deadline = time.monotonic() + 5.0
-            while not pub._pub.matching_status.matching and time.monotonic() < deadline:  # the route to c
+            while not pub._remote and time.monotonic() < deadline:  # the matching listener saw c
                 time.sleep(0.02)
             pub.put(msg)
             with pytest.raises(Exception, match="tags"):
