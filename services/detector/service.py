@@ -178,9 +178,9 @@ class DetectorService:
     def run(self, stop: threading.Event) -> int:
         """Detect the newest frame, again and again, until ``stop`` is set."""
         while not stop.is_set():
-            self._take_info()
             _state(self.bus, self.core, self._size)
             frame = self.sub.recv(timeout=0.2)
+            self._take_info()  # a CameraInfo that came before the frame is used for it
             if frame is not None:
                 self.handle(frame)
         return 0
