@@ -67,7 +67,7 @@ from typing import IO, Any, Literal
 from tagvio.config import read_yaml
 from tagvio.errors import ConfigError
 
-__all__ = ["ServiceSpec", "Stack", "Supervisor", "build_argv", "load_stack", "main"]
+__all__ = ["GroupSpec", "ServiceSpec", "Stack", "Supervisor", "build_argv", "load_stack", "main", "processes"]
 
 REPO = Path(__file__).resolve().parent.parent
 STACK_DIR = REPO / "configs" / "stack"
@@ -116,6 +116,18 @@ class Stack:
     until_phase: str | None = None
     until_hold_s: float = 1.0
     timeout_s: float | None = None
+    groups: tuple[GroupSpec, ...] = ()  # resolved into processes by processes(stack)
+
+
+@dataclass(frozen=True)
+class GroupSpec:
+    """Services of a stack that run in one process (``groups:``; configs/stack/README.md)."""
+
+    name: str
+    members: tuple[str, ...]
+    delivery: Literal["direct", "zenoh"] = "direct"
+    restart: Restart = "on-failure"
+    timing: Mapping[str, Any] = field(default_factory=dict)  # backoff_s, ..., as in ServiceSpec
 
 
 def _expand(value: str, variables: Mapping[str, str], where: str) -> str:
@@ -229,12 +241,9 @@ def load_stack(
     mdoc = doc.get("monitor") or {}
     monitor = _expand(str(mdoc["zenoh"]), variables, f"{where}: monitor.zenoh") if mdoc.get("zenoh") else None
     specs = _service_specs(doc, veh, variables, overrides, where)
-    specs = _group_specs(
-        doc.get("groups") or {}, specs, set(doc["services"]), doc.get("defaults") or {}, where
-    )
-    udoc = _until(doc.get("until") or {}, specs, where)
+    groups = _parse_groups(doc.get("groups") or {}, set(doc["services"]), doc.get("defaults") or {}, where)
     timeout = doc.get("timeout_s")
-    return Stack(
+    stack = Stack(
         path=p,
         description=str(doc.get("description", "")),
         vehicle=veh,
@@ -242,10 +251,15 @@ def load_stack(
         router_config=router_config,
         monitor_zenoh=monitor,
         services=tuple(specs),
+        timeout_s=_num(doc, "timeout_s", 0, where) if timeout is not None else None,
+        groups=groups,
+    )
+    udoc = _until(doc.get("until") or {}, processes(stack), where)  # processes() checks the groups
+    return replace(
+        stack,
         until_exit=udoc.get("exit"),
         until_phase=udoc.get("setpoint_phase"),
         until_hold_s=_num(udoc, "hold_s", 1.0, f"{where}: until"),
-        timeout_s=_num(doc, "timeout_s", 0, where) if timeout is not None else None,
     )
 
 
@@ -331,20 +345,18 @@ def _timing(doc: Mapping[str, Any], where: str) -> dict[str, Any]:
     }
 
 
-def _group_specs(
-    groups: Any, specs: list[ServiceSpec], declared: set[str], defaults: Mapping[str, Any], where: str
-) -> list[ServiceSpec]:
-    """Replace the members of each group by one ``tagvio run group`` spec (see configs/stack/README.md).
+def _parse_groups(
+    groups: Any, declared: set[str], defaults: Mapping[str, Any], where: str
+) -> tuple[GroupSpec, ...]:
+    """The ``groups`` of a stack file (their members are checked by ``processes``).
 
-    A group is ``NAME: [service, ...]`` or ``NAME: {services: [...], delivery: direct|zenoh,
-    restart, backoff_s, ...}``. Members share one process and so one Zenoh profile and env;
-    a member that is disabled (``enabled: false``) is left out, a group left empty is dropped.
+    ``NAME: [service, ...]`` or ``NAME: {services: [...], delivery: direct|zenoh, restart,
+    backoff_s, ...}``; the timing keys default to ``defaults``.
     """
     if not isinstance(groups, dict):
         raise ConfigError(f"{where}: groups: expected a mapping NAME: [service, ...]")
-    by_name = {s.name: s for s in specs}
-    grouped: dict[str, ServiceSpec] = {}
-    first: dict[str, str] = {}
+    out: list[GroupSpec] = []
+    seen: dict[str, str] = {}
     for gname, gdoc in groups.items():
         w = f"{where}: groups.{gname}"
         gdoc = {"services": gdoc} if isinstance(gdoc, list) else gdoc
@@ -354,43 +366,48 @@ def _group_specs(
             or set(gdoc) - _GROUP_KEYS
         ):
             raise ConfigError(f"{w}: expected [service, ...] or {{services: [...], delivery: direct|zenoh}}")
-        unknown = [m for m in gdoc["services"] if m not in declared]
-        if unknown:
-            raise ConfigError(f"{w}: no service named {unknown} in services")
-        members = [by_name[m] for m in gdoc["services"] if m in by_name]
-        _check_members(gname, gdoc, members, by_name, grouped, w)
+        for m in gdoc["services"]:
+            if not isinstance(m, str) or m not in declared:
+                raise ConfigError(f"{w}: no service named {m!r} in services")
+            if m in seen:
+                raise ConfigError(f"{w}: {m} is already in group {seen[m]}")
+            seen[m] = str(gname)
+        if gname in declared:
+            raise ConfigError(f"{w}: a group cannot have the name of a service")
+        delivery = gdoc.get("delivery", "direct")
+        if delivery not in ("direct", "zenoh"):
+            raise ConfigError(f"{w}.delivery: expected direct or zenoh, got {delivery!r}")
+        merged = {**defaults, **gdoc}
+        restart = merged.get("restart", "on-failure")
+        if restart not in ("always", "on-failure", "never"):
+            raise ConfigError(f"{w}.restart: expected always, on-failure or never, got {restart!r}")
+        out.append(GroupSpec(str(gname), tuple(gdoc["services"]), delivery, restart, _timing(merged, w)))
+    return tuple(out)
+
+
+def processes(stack: Stack) -> tuple[ServiceSpec, ...]:
+    """The processes of a stack: its services, each group as one ``tagvio run group`` spec.
+
+    The group takes the place of its first member; its members' args are taken as they are
+    now, so overrides applied to ``stack.services`` (demo, experiments) reach them. A member
+    that is disabled is left out, a group left empty is dropped. ConfigError if members
+    cannot share a process (a raw command, different Zenoh profiles or env).
+    """
+    by_name = {s.name: s for s in stack.services}
+    first: dict[str, ServiceSpec] = {}
+    grouped: set[str] = set()
+    for g in stack.groups:
+        members = [by_name[m] for m in g.members if m in by_name]
         if not members:
             continue
-        spec = _group_spec(str(gname), members, {**defaults, **gdoc}, w)
-        for m in members:
-            grouped[m.name] = spec
-        first[members[0].name] = str(gname)
-    out = []
-    for s in specs:
-        if s.name in first:
-            out.append(grouped[s.name])
-        elif s.name not in grouped:
-            out.append(s)
-    return out
+        _check_members(g, members)
+        first[members[0].name] = _group_spec(g, members)
+        grouped |= {m.name for m in members}
+    return tuple(first.get(s.name, s) for s in stack.services if s.name in first or s.name not in grouped)
 
 
-def _check_members(
-    gname: str,
-    gdoc: Mapping[str, Any],
-    members: list[ServiceSpec],
-    by_name: Mapping[str, ServiceSpec],
-    grouped: Mapping[str, ServiceSpec],
-    w: str,
-) -> None:
-    for m in gdoc["services"]:
-        if not isinstance(m, str):
-            raise ConfigError(f"{w}: {m!r} is not a service name")
-        if m in grouped:
-            raise ConfigError(f"{w}: {m} is already in group {grouped[m].name}")
-    if gname in by_name:
-        raise ConfigError(f"{w}: a group cannot have the name of a service")
-    if gdoc.get("delivery", "direct") not in ("direct", "zenoh"):
-        raise ConfigError(f"{w}.delivery: expected direct or zenoh, got {gdoc['delivery']!r}")
+def _check_members(g: GroupSpec, members: list[ServiceSpec]) -> None:
+    w = f"groups.{g.name}"
     for m in members:
         if m.command or m.service in ("router", "group"):
             raise ConfigError(f"{w}: {m.name} runs a command, not a service: it cannot join a group")
@@ -398,29 +415,26 @@ def _check_members(
         raise ConfigError(f"{w}: members share one process: give them the same zenoh profile and env")
 
 
-def _group_spec(name: str, members: list[ServiceSpec], doc: Mapping[str, Any], w: str) -> ServiceSpec:
-    args: list[str] = ["--delivery", str(doc.get("delivery", "direct"))]
+def _group_spec(g: GroupSpec, members: list[ServiceSpec]) -> ServiceSpec:
+    args: list[str] = ["--delivery", g.delivery]
     for m in members:
         args += ["--", *member_argv(m)]
-    restart = doc.get("restart", "on-failure")
-    if restart not in ("always", "on-failure", "never"):
-        raise ConfigError(f"{w}.restart: expected always, on-failure or never, got {restart!r}")
     return ServiceSpec(
-        name=name,
+        name=g.name,
         service="group",
         args=tuple(args),
         vehicle=None,
         zenoh=members[0].zenoh,
         env=members[0].env,
-        restart=restart,
+        restart=g.restart,
         optional=all(m.optional for m in members),
         members=tuple(m.name for m in members),
         member_services=tuple(m.service for m in members),
-        **_timing(doc, w),
+        **g.timing,
     )
 
 
-def _until(udoc: Any, specs: list[ServiceSpec], where: str) -> Mapping[str, Any]:
+def _until(udoc: Any, specs: Sequence[ServiceSpec], where: str) -> Mapping[str, Any]:
     if not isinstance(udoc, dict) or set(udoc) - {"exit", "setpoint_phase", "hold_s"}:
         raise ConfigError(
             f"{where}: until: expected {{exit: SERVICE}} or {{setpoint_phase: PHASE, hold_s: S}}"
@@ -587,7 +601,7 @@ class Supervisor:
         r = router_spec(stack)
         if r is not None:
             self.router = _Child(r)
-        for s in stack.services:
+        for s in processes(stack):
             if not s.command and not service_exists(s.service):
                 if not s.optional:
                     raise ConfigError(
@@ -929,7 +943,7 @@ def main(argv: Sequence[str], *, configure: Callable[[Stack], Stack] | None = No
         st = configure(st)
     if a.dry_run:
         r = router_spec(st)
-        for spec in [*([r] if r else []), *st.services]:
+        for spec in [*([r] if r else []), *processes(st)]:
             flag = "" if spec.command or service_exists(spec.service) else "   # not built yet"
             zen = f"TAGVIO_ZENOH_CONFIG={spec.zenoh} " if spec.zenoh else ""
             print(f"{spec.name}: {zen}{' '.join(build_argv(spec, 'python'))}{flag}")

@@ -19,7 +19,7 @@ import yaml
 from conftest import free_port
 from deploy_helpers import REPO, TOY, UpProcess, pid_alive
 
-from apps.up import build_argv, load_stack, router_spec
+from apps.up import build_argv, load_stack, processes, router_spec
 from tagvio.errors import ConfigError
 
 
@@ -184,11 +184,13 @@ def test_shipped_stacks_load_and_build_tagvio_run_commands() -> None:
     assert {f.stem for f in files} >= {"sim", "onboard", "ground"}
     for f in files:
         st = load_stack(f, vehicle="uav7")
-        for spec in st.services:
+        for spec in processes(st):
             argv = build_argv(spec, "python")
             assert argv[1:4] == ["-m", "apps.cli", "run"] and argv[4] in SERVICES, (f, argv)
             if spec.vehicle is not None:
                 assert argv[-2:] == ["--vehicle", "uav7"]
+            if spec.members:  # a group: each member with its own --vehicle
+                assert argv.count("--vehicle") == len(spec.members) and argv[-2:] == ["--vehicle", "uav7"]
         r = router_spec(st)
         if r is not None:
             assert build_argv(r, "python")[4:6] == ["router", "--listen"]
@@ -242,8 +244,9 @@ def test_children_die_with_a_killed_supervisor(tmp_path: Path) -> None:
 
 
 def test_a_group_is_one_tagvio_run_group_line_with_each_members_own_arguments(tmp_path: Path) -> None:
-    """Result: the members of a group become one ``tagvio run group`` spec in place of the first
-    member (each member's args, --set overrides and --vehicle kept), the rest stay separate;
+    """Result: the stack keeps every service; its processes have the members of a group as one
+    ``tagvio run group`` spec in place of the first member (each member's args, --set
+    overrides and --vehicle kept), the rest stay separate;
     misuse (unknown member, twice grouped, mixed Zenoh profiles, until.exit inside) is named."""
     doc = {
         "services": {
@@ -255,8 +258,9 @@ def test_a_group_is_one_tagvio_run_group_line_with_each_members_own_arguments(tm
         "groups": {"onboard": {"services": ["camera", "detector", "px4bridge"], "delivery": "zenoh"}},
     }
     st = load_stack(write_stack(tmp_path, doc), vehicle="uav2", overrides=["detector.nthreads=2"])
-    assert [s.name for s in st.services] == ["onboard", "viz"]
-    g = st.services[0]
+    assert [s.name for s in st.services] == ["camera", "detector", "px4bridge", "viz"]  # all kept
+    assert [s.name for s in processes(st)] == ["onboard", "viz"]
+    g = processes(st)[0]
     assert g.members == ("camera", "detector", "px4bridge") and g.service == "group"
     assert build_argv(g, "python") == [
         *("python", "-m", "apps.cli", "run", "group", "--delivery", "zenoh"),
