@@ -269,7 +269,7 @@ def test_a_group_is_one_tagvio_run_group_line_with_each_members_own_arguments(tm
         *("--", "px4bridge", "--connection", "udpin:127.0.0.1:1", "--vehicle", "uav2"),
     ]
     bad = [
-        ({"g": ["camera", "nope"]}, r"groups.g: no service named \['nope'\]"),
+        ({"g": ["camera", "nope"]}, "groups.g: no service named 'nope'"),
         ({"g": ["camera"], "h": ["camera"]}, "camera is already in group g"),
         ({"g": {"services": ["camera"], "delivery": "pigeon"}}, "delivery: expected direct or zenoh"),
     ]
