@@ -8,8 +8,8 @@
 # writes the report. Every service talks to the router as a Zenoh client (tcp/zenohd:7447)
 # on the compose network; the router is also published on the laptop's loopback
 # (127.0.0.1:7447) so that local tools (tagvio up --profile ground, a viewer) can join.
-# The simulator and px4bridge speak MAVLink over UDP between their containers, as PX4 SITL
-# and a companion computer would.
+# The simulator and px4bridge (in the "onboard" container) speak MAVLink over UDP between
+# their containers, as PX4 SITL and a companion computer would.
 name: tagvio
 
 x-tagvio: &tagvio
@@ -38,24 +38,18 @@ services:
   sim:
     <<: *tagvio
     command: ["tagvio", "run", "sim", "--vehicle", "uav0",
-              "--set", "mavlink_bind=0.0.0.0:14580", "--set", "mavlink_remote=px4bridge:14540"]
+              "--set", "mavlink_bind=0.0.0.0:14580", "--set", "mavlink_remote=onboard:14540"]
 
-  camera:
+  # the vehicle's own path in one container and one process (configs/stack/sim.yaml, group
+  # "onboard"): camera, detector, estimator, px4bridge; the others see every key as before
+  onboard:
     <<: *tagvio
-    command: ["tagvio", "run", "camera", "--vehicle", "uav0", "--source", "sim"]
-
-  detector:
-    <<: *tagvio
-    command: ["tagvio", "run", "detector", "--vehicle", "uav0", "--set", "map=configs/maps/seed-737.yaml"]
-
-  estimator:
-    <<: *tagvio
-    command: ["tagvio", "run", "estimator", "--vehicle", "uav0", "--set", "map=configs/maps/seed-737.yaml"]
-
-  px4bridge:
-    <<: *tagvio
-    command: ["tagvio", "run", "px4bridge", "--vehicle", "uav0",
-              "--set", "connection=udpin:0.0.0.0:14540", "--set", "offboard=true"]
+    command: ["tagvio", "run", "group", "--delivery", "direct",
+              "--", "camera", "--source", "sim", "--vehicle", "uav0",
+              "--", "detector", "--set", "map=configs/maps/seed-737.yaml", "--vehicle", "uav0",
+              "--", "estimator", "--set", "map=configs/maps/seed-737.yaml", "--vehicle", "uav0",
+              "--", "px4bridge", "--set", "connection=udpin:0.0.0.0:14540", "--set", "offboard=true",
+              "--vehicle", "uav0"]
 
   recorder:
     <<: *tagvio

@@ -1,6 +1,8 @@
 # The ground station's half of an offloaded deployment: the router (TLS, usrpwd, ACL), the
 # detector and the estimator (each with its own user: the ACL lets only them publish
 # detections and the pose), viz and the recorder. See onboard.yaml for the drone's half.
+# No group here: detector and estimator log in as different users (the ACL lets only each
+# publish its own output), and a group is one session, one user.
 # Prepare once: `tagvio certs certs --host ground.local --router tls/ground.local:7447`,
 # then `tagvio up --profile ground --certs certs`.
 tagvio_stack: 1

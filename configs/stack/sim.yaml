@@ -2,6 +2,9 @@
 # `docker compose up` run. Simulated vehicle + autopilot (MAVLink like PX4 SITL), synthetic
 # camera, detector, estimator, px4bridge (offboard enabled: it is a simulator), the offboard
 # square, recorder and viz saving an .rrd. Ends by itself when offboard finishes the trajectory.
+# The vehicle's own path (camera -> detector -> estimator -> px4bridge) runs as one process,
+# the group "onboard" (delivery direct: messages handed over in-process; viz and the recorder
+# still see every key); `make bench` measures it against four processes (bench/README.md).
 tagvio_stack: 1
 description: simulated flight of the square, everything on this machine
 vehicle: uav0
@@ -27,5 +30,7 @@ services:
   offboard:
     args: [--set, trajectory=configs/trajectories/square.yaml, --set, arm=true, --set, exit_when_done=true]
     restart: never
+groups:
+  onboard: [camera, detector, estimator, px4bridge]
 until: {exit: offboard}
 timeout_s: 400

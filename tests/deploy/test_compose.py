@@ -23,8 +23,9 @@ import pytest
 import yaml
 from conftest import DATA, REPO, free_udp_port
 
+from apps.group import split_members
 from apps.runner import SERVICES
-from apps.up import load_stack, service_exists
+from apps.up import load_stack, processes, service_exists
 
 COMPOSE = REPO / "compose.yaml"
 
@@ -60,14 +61,19 @@ def test_compose_is_the_sim_stack_with_a_zenohd_router() -> None:
     assert "tcp/0.0.0.0:7447" in router["command"]
     svcs = tagvio_services(doc)
     stack = load_stack(REPO / "configs" / "stack" / "sim.yaml")
-    assert set(svcs) == {s.name for s in stack.services}
+    procs = processes(stack)
+    assert set(svcs) == {s.name for s in procs}
     for name, s in svcs.items():
         cmd = s["command"]
-        assert cmd[:3] == ["tagvio", "run", name] and name in SERVICES, cmd
+        spec = next(x for x in procs if x.name == name)
+        if spec.members:  # a group container: the group of the stack file, member by member
+            assert cmd[:3] == ["tagvio", "run", "group"], cmd
+            assert [m[0] for m in split_members(cmd[3:])[1]] == list(spec.member_services)
+        else:
+            assert cmd[:3] == ["tagvio", "run", name] and name in SERVICES, cmd
         assert s["environment"]["TAGVIO_ZENOH_CONNECT"] == "tcp/zenohd:7447"
         assert "zenohd" in s["depends_on"]
         assert "./configs:/app/configs:ro" in s["volumes"]
-        spec = next(x for x in stack.services if x.name == name)
         set_keys = lambda args: sorted(a.split("=")[0] for a in args if "=" in a)  # noqa: E731
         assert set_keys(cmd) == set_keys(spec.args), name
         for arg in cmd:
@@ -95,7 +101,7 @@ def _local_argv(cmd: list[str], out: Path, udp: dict[str, int]) -> list[str]:
     res = []
     for a in argv:
         a = a.replace("runs/compose", str(out))
-        a = re.sub(r"\b(0\.0\.0\.0|px4bridge|sim|zenohd)(?=:\d)", "127.0.0.1", a)
+        a = re.sub(r"\b(0\.0\.0\.0|px4bridge|onboard|sim|zenohd)(?=:\d)", "127.0.0.1", a)
         for port, free in udp.items():
             a = a.replace(f":{port}", f":{free}")
         res.append(a)
@@ -122,6 +128,9 @@ def test_every_container_command_runs_locally(zenoh_router: str, tmp_path: Path)
         "PYTHONUNBUFFERED": "1",
         "TAGVIO_ZENOH_MODE": "client",
     }
+    expect = set()  # the Health 'service' names: a group container's are its members'
+    for n, s in built.items():
+        expect |= {m[0] for m in split_members(s["command"][3:])[1]} if s["command"][2] == "group" else {n}
     seen: dict[str, str] = {}
     procs: dict[str, subprocess.Popen[bytes]] = {}
     with Bus("test", vehicle="uav0") as bus:
@@ -136,7 +145,7 @@ def test_every_container_command_runs_locally(zenoh_router: str, tmp_path: Path)
                     stderr=subprocess.PIPE,
                 )
             deadline = time.monotonic() + 90  # eight interpreters importing numpy/cv2/rerun on 2 cores
-            while time.monotonic() < deadline and not set(built) <= set(seen):
+            while time.monotonic() < deadline and not expect <= set(seen):
                 if any(p.poll() not in (None, 0) for p in procs.values()):
                     break
                 time.sleep(0.2)
@@ -154,6 +163,6 @@ def test_every_container_command_runs_locally(zenoh_router: str, tmp_path: Path)
                 errs[name] = err.decode(errors="replace")[-2000:]
     codes = {n: p.returncode for n, p in procs.items()}
     assert all(c == 0 for c in codes.values()), (codes, {n: e for n, e in errs.items() if codes[n]})
-    assert set(built) <= set(seen), (sorted(seen), errs)
+    assert expect <= set(seen), (sorted(seen), errs)
     if missing:
         pytest.skip(f"ran {sorted(built)}; not built yet: {missing}")
