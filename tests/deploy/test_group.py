@@ -24,6 +24,7 @@ from tagvio import keys
 from tagvio.bus import Bus
 
 MAP = str(REPO / "configs" / "maps" / "seed-737.yaml")
+CAM = str(REPO / "configs" / "cameras" / "qr01-picam.yaml")  # the frames' (and qr01's) calibration
 N_FRAMES = 24
 VOLATILE = {"stamp_ns", "seq", "detector_ms", "compute_ms", "frame_seq"}
 pytestmark = pytest.mark.slow
@@ -47,8 +48,10 @@ class Recorder:
 
 def _members(frames: Path, udp_port: int) -> list[list[str]]:
     return [
-        ["detector", "--map", MAP],
-        ["estimator", "--map", MAP],
+        # the calibration from its file, not from the first CameraInfo: four processes start in
+        # their own time, and a detector without it yet sends corners without poses
+        ["detector", "--map", MAP, "--set", f"camera_file={CAM}"],
+        ["estimator", "--map", MAP, "--set", f"camera={CAM}"],
         ["px4bridge", "--connection", f"udpin:127.0.0.1:{udp_port}"],
         ["camera", "--source", "images", "--path", str(frames), "--set", "rate_hz=8", "--set", "on_end=hold"],
     ]
