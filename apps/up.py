@@ -883,6 +883,26 @@ class Supervisor:
 
     # -- main loop ---------------------------------------------------------------------------------
 
+    def _start_router(self) -> None:
+        """Start the stack's router and wait for its port (or use one already listening there)."""
+        if self.router is None:
+            return
+        listen = self.router.spec.args[1]
+        if port_open(listen):
+            self.say(f"a router is already listening at {listen}; using it")
+            self.router = None
+            return
+        self._start(self.router)
+        deadline = time.monotonic() + 15.0
+        while not port_open(listen) and time.monotonic() < deadline and not self._stop.is_set():
+            if self.router.proc is not None and self.router.proc.poll() is not None:
+                raise ConfigError(
+                    f"the router exited at start ({_describe_exit(self.router.proc.returncode)})"
+                )
+            time.sleep(0.05)
+        if not self._stop.is_set():
+            self.say(f"router ready at {listen}")
+
     def run(self, *, install_signals: bool = True) -> int:
         """Run until the until-condition, a timeout, a signal or a permanent failure; the exit code."""
         self._failure = False
@@ -895,22 +915,7 @@ class Supervisor:
             self.say(f"stack {title}: {self.stack.description}".rstrip(": "))
             for name in self.missing:
                 self.say(f"{name}: not built yet in this version; skipped")
-            if self.router is not None:
-                listen = self.router.spec.args[1]
-                if port_open(listen):
-                    self.say(f"a router is already listening at {listen}; using it")
-                    self.router = None
-                else:
-                    self._start(self.router)
-                    deadline = time.monotonic() + 15.0
-                    while not port_open(listen) and time.monotonic() < deadline and not self._stop.is_set():
-                        if self.router.proc is not None and self.router.proc.poll() is not None:
-                            raise ConfigError(
-                                f"the router exited at start ({_describe_exit(self.router.proc.returncode)})"
-                            )
-                        time.sleep(0.05)
-                    if not self._stop.is_set():
-                        self.say(f"router ready at {listen}")
+            self._start_router()
             if self.health_enabled and not self._stop.is_set():
                 monitor = self._open_monitor()
             for c in self.children:

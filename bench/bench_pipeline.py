@@ -678,7 +678,7 @@ def _cpu_per_frame(res: dict[str, Any], names: list[str]) -> None:
     }
     cpu = res.pop("cpu_s")
     res["cpu_ms_per_frame"] = {n: round(1e3 * cpu[n] / k, 3) for n, k in per.items() if k and n in cpu}
-    frames = res["frames_published"]
+    frames = res["detections"]  # frames the detector handled (a skipped one costs little)
     res["onboard_cpu_ms_per_frame"] = (
         1e3 * sum(cpu[n] for n in names if n in cpu) / frames if frames else np.nan
     )
