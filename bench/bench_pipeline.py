@@ -854,6 +854,7 @@ def summary(out: dict[str, Any]) -> None:
     for label, key in (
         ("20 Hz composed", "composed_e2e_ms"),
         ("20 Hz composed zenoh", "composed_zenoh_e2e_ms"),
+        ("20 Hz copy", "copy_e2e_ms"),
     ):
         r = _first(runs, label)
         if r is not None:
