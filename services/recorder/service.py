@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from services.recorder.config import Config
-from services.recorder.mcapio import KeyFilter, McapRecorder
+from services.recorder.mcapio import McapRecorder
 from tagvio import keys
 from tagvio.clock import WallClock
 from tagvio.config import load_config, parse_overrides
@@ -41,7 +41,11 @@ def setup(a: argparse.Namespace) -> Config:
         ov["include"] = a.include
     if a.exclude:
         ov["exclude"] = a.exclude
-    return load_config(Config, a.config, overrides=ov, env_prefix="TAGVIO_RECORDER_")
+    cfg = load_config(Config, a.config, overrides=ov, env_prefix="TAGVIO_RECORDER_")
+    from tagvio.bus import KeyFilter
+
+    KeyFilter(cfg.include, cfg.exclude)  # a bad key expression: ConfigError here, exit 2
+    return cfg
 
 
 class RecorderService:
@@ -53,6 +57,8 @@ class RecorderService:
 
     def __init__(self, cfg: Config, bus: Any) -> None:
         import zenoh
+
+        from tagvio.bus import KeyFilter
 
         self.cfg = cfg
         self.bus = bus

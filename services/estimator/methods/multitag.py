@@ -15,15 +15,22 @@
 5. Ambiguity: with one or two inlier tags the best alternative hypothesis is refined too;
    if its error is comparable (ratio above ambiguity_ratio_max) the previous pose decides
    (quality capped at 30) or, without one, no pose is published.
-6. The jump gate (jumpgate.py: a jump is held until confirmed; reset_counter counts
-   re-initialisations and confirmed jumps), then the optional temporal stage
-   (``temporal: fir | cv``).
+6. The motion prior and the jump gate (jumpgate.py): a pose beyond the gate from the prior
+   (the EKF, else the track) on fewer than ``jump_min_tags`` inlier tags is solved again on
+   the tags that agree with the prior; if none do it is held, and only a jump on enough tags
+   can be confirmed (reset_counter counts re-initialisations and confirmed jumps). Then the
+   optional temporal stage (``temporal: fir | cv``).
+7. Per-tag consistency (quarantine.py): each accepted pose judges every tag in view; a tag
+   whose corners all miss it ``quarantine_frames`` times in a row is left out of step 1 until
+   it fits again (a tag that is not where the map says cannot move the drone later, when
+   it is seen alone).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -32,36 +39,24 @@ from numpy.typing import NDArray
 
 from services.estimator.config import Params
 from services.estimator.core import (
+    Candidate,
     MapCache,
+    ObsSet,
     PoseOut,
     candidates_of,
     observations,
-    rot_to_quat1,
     vision_pose,
 )
 from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
+from services.estimator.quarantine import TagConsistency
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import invert
+from tagvio.geometry import exp_so3, invert, rot_to_quat, rotation_angle, skew
 from tagvio.tagmap import TagMap
 from tagvio.tagpose import corner_poses
 
 F64 = NDArray[np.float64]
 NAME = "multitag"
-
-
-def exp_so3(w: F64) -> F64:
-    """Rotation matrix of a rotation vector (Rodrigues)."""
-    th = float(np.sqrt(w @ w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + (np.sin(th) / th) * K + ((1 - np.cos(th)) / (th * th)) * (K @ K)
-
-
-def skew(v: F64) -> F64:
-    """3x3 cross-product matrix [v]x."""
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 class Projector:
@@ -181,101 +176,129 @@ def solve_pose(
     return R, t, r
 
 
-def _lm(
-    proj: Projector, R: F64, t: F64, X: F64, U: F64, loss: str, scale: float, max_iter: int, W: F64 | None
-) -> tuple[F64, F64, F64, F64]:
-    """:func:`solve_pose`, also returning X_C (M, 3) at the solution.
+class _LmProblem:
+    """The residuals and normal equations of one :func:`_lm` solve, component-major.
 
-    Component-major layout inside (X_C as (3, M), residuals (2, M), the Jacobian with the
-    residuals as one (7, 2M) buffer reused across iterations): every elementwise op runs on
-    contiguous rows, one matrix product gives both J^T J and J^T r, the normalised
-    coordinates of the evaluation are reused by the Jacobian. 6x6 solve by OpenCV's LU (no
-    LAPACK dispatch), exp map by cv2.Rodrigues. Returned r (M, 2) and X_C (M, 3) are views.
+    X_C as (3, M), residuals (2, M), the Jacobian with the residuals as one (7, 2M) buffer
+    reused across iterations: every elementwise op runs on contiguous rows, one matrix
+    product gives both J^T J and J^T r, the normalised coordinates of the evaluation are
+    reused by the Jacobian.
     """
-    big = 1e4 * scale
-    plain = loss == "none"
-    M = len(X)
-    fx, fy = proj.fx, proj.fy
-    XT = np.ascontiguousarray(X.T)
-    f2c = np.array([[fx], [fy]])
-    c2u = np.array([[proj.cx], [proj.cy]]) - U.T  # r = f * (x, y) / z + c - u
-    WT = None if W is None else np.ascontiguousarray(W.transpose(1, 2, 0))  # (2, 2, M)
 
-    def evaluate(R: F64, t: F64) -> tuple[F64, F64, F64, F64 | None, float]:
-        Xc = np.dot(R, XT)
+    def __init__(self, proj: Projector, X: F64, U: F64, loss: str, scale: float, W: F64 | None) -> None:
+        self.big = 1e4 * scale
+        self.plain = loss == "none"
+        self.loss, self.scale = loss, scale
+        M = len(X)
+        self.fx, self.fy = proj.fx, proj.fy
+        self.XT = np.ascontiguousarray(X.T)
+        self.f2c = np.array([[proj.fx], [proj.fy]])
+        self.c2u = np.array([[proj.cx], [proj.cy]]) - U.T  # r = f * (x, y) / z + c - u
+        self.WT = None if W is None else np.ascontiguousarray(W.transpose(1, 2, 0))  # (2, 2, M)
+        self.buf = np.empty((7, 2, M))  # J^T rows (dt, dθ) x (u, v) x corners, then r
+        self.buf[1, 0] = 0.0
+        self.buf[0, 1] = 0.0
+        self.Jw = None if W is None else np.empty((6, 2, M))
+        if self.Jw is not None:
+            self.Jw[1, 0] = 0.0
+            self.Jw[0, 1] = 0.0
+
+    def evaluate(self, R: F64, t: F64) -> tuple[F64, F64, F64, F64 | None, float]:
+        """(r (2, M), X_C (3, M), normalised (x, y) (2, M), IRLS weights or None, cost)."""
+        Xc = np.dot(R, self.XT)
         Xc += t[:, None]
         z = Xc[2]
         front = z > 1e-6
         all_front = bool(front.all())
         nrm = Xc[:2] / (z if all_front else np.where(z > 1e-9, z, 1e-9))
-        r = nrm * f2c
-        r += c2u
+        r = nrm * self.f2c
+        r += self.c2u
+        WT = self.WT
         if WT is not None:
             r = np.stack([WT[0, 0] * r[0] + WT[0, 1] * r[1], WT[1, 0] * r[0] + WT[1, 1] * r[1]])
-        if plain and all_front:  # the common case: no weights at all
+        if self.plain and all_front:  # the common case: no weights at all
             rf = r.reshape(-1)
             return r, Xc, nrm, None, 0.5 * float(np.dot(rf, rf))
         s = np.sqrt(r[0] * r[0] + r[1] * r[1])
-        s = np.where(front, s, big)
-        rho, w = _rho_w(s, loss, scale)
+        s = np.where(front, s, self.big)
+        rho, w = _rho_w(s, self.loss, self.scale)
         w = np.where(front, w, 0.0)
         return r, Xc, nrm, w, float(rho.sum())
 
-    buf = np.empty((7, 2, M))  # J^T rows (dt, dθ) x (u, v) x corners, then r
-    buf[1, 0] = 0.0
-    buf[0, 1] = 0.0
-    Jw = None if W is None else np.empty((6, 2, M))
-    if Jw is not None:
-        Jw[1, 0] = 0.0
-        Jw[0, 1] = 0.0
-    r, Xc, nrm, w, cost = evaluate(R, t)
-    lam = 1e-6
-    for _ in range(max_iter):
-        if w is not None and (w > 0).sum() < 3:
-            break
-        # Jacobian of (u, v) w.r.t. (dt, dθ) in normalised coordinates (see Projector.jacobian)
+    def normal_equations(self, r: F64, Xc: F64, nrm: F64, w: F64 | None) -> tuple[F64, F64]:
+        """(J^T W J (6, 6), J^T W r (6, 1)) at an evaluation (Jacobian: see Projector.jacobian)."""
+        buf, Jw, WT = self.buf, self.Jw, self.WT
         z = Xc[2]
         if w is None:
             xn, yn = nrm[0], nrm[1]
         else:
             z = np.where(z > 1e-6, z, 1.0)  # points behind: weight 0, any finite row will do
             xn, yn = Xc[0] / z, Xc[1] / z
-        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, fx, fy)
-        if Jw is not None:  # whitened: W (2x2 per corner) @ J
+        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, self.fx, self.fy)
+        if Jw is not None and WT is not None:  # whitened: W (2x2 per corner) @ J
             buf[:6, 0] = WT[0, 0] * Jw[:, 0] + WT[0, 1] * Jw[:, 1]
             buf[:6, 1] = WT[1, 0] * Jw[:, 0] + WT[1, 1] * Jw[:, 1]
         buf[6] = r
         Jr = buf.reshape(7, -1)
         HG = np.dot(Jr, Jr.T) if w is None else np.dot(Jr * np.concatenate([w, w]), Jr.T)
-        H = HG[:6, :6]
-        g = HG[:6, 6:7]
-        dH = H.diagonal() + 1e-12
-        step_ok = False
-        for _attempt in range(4):  # at the optimum no step helps: give up fast
-            A = H + np.diag(lam * dH)
-            ok, d = cv2.solve(A, g)
-            if not ok:
-                lam *= 10
-                continue
-            d = -d.reshape(6)
-            dR = cv2.Rodrigues(d[3:])[0]
-            R2 = np.dot(dR, R)
-            t2 = np.dot(dR, t) + d[:3]
-            r2, Xc2, nrm2, w2, cost2 = evaluate(R2, t2)
-            if cost2 <= cost:
-                step_ok = True
-                break
-            # at the optimum (the model promises less than the convergence tolerance, or the
-            # step is below the step tolerance) rounding makes every step "fail": stop now
-            # instead of retrying with larger damping (those retries cannot move the pose)
-            pred = -(float(np.dot(g[:, 0], d)) + 0.5 * float(d @ H @ d))
-            if pred <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7:
-                break
+        return HG[:6, :6], HG[:6, 6:7]
+
+
+_Evaluation = tuple[F64, F64, F64, F64 | None, float]
+
+
+def _damped_step(
+    pb: _LmProblem, H: F64, g: F64, R: F64, t: F64, cost: float, lam: float
+) -> tuple[float, F64, F64, F64, _Evaluation] | None:
+    """The first of up to four damped steps that does not raise the cost: (lam, d, R, t, evaluation).
+
+    None when none does, or at the optimum: when the model promises less than the
+    convergence tolerance, or the step is below the step tolerance, rounding makes every
+    step "fail", and retries with larger damping cannot move the pose.
+    """
+    dH = H.diagonal() + 1e-12
+    for _attempt in range(4):
+        A = H + np.diag(lam * dH)
+        ok, d = cv2.solve(A, g)
+        if not ok:
             lam *= 10
-        if not step_ok:
+            continue
+        d = -d.reshape(6)
+        dR = exp_so3(d[3:])
+        R2 = np.dot(dR, R)
+        t2 = np.dot(dR, t) + d[:3]
+        ev = pb.evaluate(R2, t2)
+        if ev[4] <= cost:
+            return lam, d, R2, t2, ev
+        pred = -(float(np.dot(g[:, 0], d)) + 0.5 * float(d @ H @ d))
+        if pred <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7:
+            return None
+        lam *= 10
+    return None
+
+
+def _lm(
+    proj: Projector, R: F64, t: F64, X: F64, U: F64, loss: str, scale: float, max_iter: int, W: F64 | None
+) -> tuple[F64, F64, F64, F64]:
+    """:func:`solve_pose`, also returning X_C (M, 3) at the solution.
+
+    Levenberg-Marquardt on :class:`_LmProblem` (its layout is what makes it fast); 6x6 solve
+    by OpenCV's LU (no LAPACK dispatch), exp map by cv2.Rodrigues (geometry.exp_so3).
+    Returned r (M, 2) and X_C (M, 3) are views.
+    """
+    pb = _LmProblem(proj, X, U, loss, scale, W)
+    r, Xc, nrm, w, cost = pb.evaluate(R, t)
+    lam = 1e-6
+    for _ in range(max_iter):
+        if w is not None and (w > 0).sum() < 3:
             break
+        H, g = pb.normal_equations(r, Xc, nrm, w)
+        step = _damped_step(pb, H, g, R, t, cost, lam)
+        if step is None:
+            break
+        lam, d, R, t, (r, Xc, nrm, w, cost2) = step
         done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7
-        R, t, r, Xc, nrm, w, cost = R2, t2, r2, Xc2, nrm2, w2, cost2
+        cost = cost2
         lam = max(lam * 0.1, 1e-9)
         if done:
             break
@@ -319,14 +342,6 @@ def normal_matrix(proj: Projector, Xc: F64, W: F64 | None = None) -> F64:
     return np.dot(Jf, Jf.T)
 
 
-def _orthonormal(R: F64) -> F64:
-    U, _, Vt = np.linalg.svd(R)
-    Rn = U @ Vt
-    if np.linalg.det(Rn) < 0:
-        Rn = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
-    return Rn
-
-
 class ConstantVelocity:
     """Per-axis constant-velocity Kalman filter on position (white-acceleration model)."""
 
@@ -365,6 +380,43 @@ class ConstantVelocity:
         return self.x[:3].copy(), self.P[:3, :3].copy()
 
 
+@dataclass
+class _Frame:
+    """One Detections message's working set inside :meth:`MultiTagEstimator.update`.
+
+    ``usable`` indexes the ObsSet rows with finite corners; X (4n, 3) / U (4n, 2) are their
+    world corners and undistorted pixels, Wt the raw-pixel metric, T_AW their map inverses.
+    """
+
+    det: dict[str, Any]
+    stamp: int
+    obs: ObsSet
+    out: PoseOut
+    by_id: dict[int, Candidate]
+    usable: NDArray[np.intp]
+    finite: NDArray[np.intp]  # usable + the quarantined tags with corners (all are judged)
+    ekf: dict[str, Any] | None = None
+    X: F64 = field(default_factory=lambda: np.zeros((0, 3)))
+    U: F64 = field(default_factory=lambda: np.zeros((0, 2)))
+    Wt: F64 | None = None
+    ids_u: list[int] = field(default_factory=list)
+    T_AW: F64 = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    prev: tuple[int, F64, F64] | None = None
+
+
+@dataclass
+class _Solution:
+    """The joint solve on the inlier tags: mask, T_CW (R, t), residuals, inlier corners."""
+
+    inl: NDArray[np.bool_]
+    R: F64
+    t: F64
+    r: F64
+    Xi: F64
+    Ui: F64
+    Wi: F64 | None
+
+
 class MultiTagEstimator:
     """Joint multi-tag pose (see the module docstring)."""
 
@@ -382,6 +434,8 @@ class MultiTagEstimator:
         self.fir = Fir(params.fir_weight, params.fir_reset_gap_s)
         self.cv = ConstantVelocity(params.cv_accel_sigma)
         self.last_flags: list[str] = []
+        self.last_events: list[str] = []  # log lines (a tag quarantined or back)
+        self.consistency = TagConsistency(params.quarantine_frames, params.quarantine_release_frames)
         self._metric_cam: tuple[CameraModel, bool] | None = None  # (camera, raw metric needed)
         self._skew_pCB = skew(self.T_CB[:3, 3])
 
@@ -396,6 +450,7 @@ class MultiTagEstimator:
         self.gate.forget()
         self.fir.reset()
         self.cv.reset()
+        self.consistency.reset()
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -451,53 +506,192 @@ class MultiTagEstimator:
     # -- the estimate ------------------------------------------------------------------
 
     def update(self, det: dict[str, Any], ekf: dict[str, Any] | None) -> dict[str, Any]:
-        """One VisionPose from one Detections message (ekf is not used by this method)."""
+        """One VisionPose from one Detections message (ekf: the motion prior, jumpgate.py)."""
         t0 = time.perf_counter()
-        flags: list[str] = []
-        self.last_flags = flags
+        self.last_flags = []
+        self.last_events = []
+        fr = self._frame(det, ekf)
+        self._estimate(fr)
+        return vision_pose(
+            fr.det,
+            self.name,
+            fr.out,
+            reset_counter=self.gate.reset_counter,
+            compute_ms=(time.perf_counter() - t0) * 1e3,
+        )
+
+    def _frame(self, det: dict[str, Any], ekf: dict[str, Any] | None) -> _Frame:
+        """The frame's map tags, candidates and the tags usable for the solve (corners known, not quarantined)."""
         stamp = int(det.get("stamp_ns", 0))
         det = self._fill_poses(det)
         obs = observations(det, self.cache, self.T_CB)
         cands = candidates_of(obs)
-        out = PoseOut(n_tags=obs.n_tags, candidates=cands)
         by_id = {c.id: c for c in cands}
-
-        def finish(out: PoseOut) -> dict[str, Any]:
-            return vision_pose(
-                det,
-                self.name,
-                out,
-                reset_counter=self.gate.reset_counter,
-                compute_ms=(time.perf_counter() - t0) * 1e3,
-            )
-
-        usable = (
+        finite = (
             np.nonzero(np.isfinite(obs.corners_undist).all(axis=(1, 2)))[0] if len(obs) else np.zeros(0, int)
         )
-        if self.proj is None:
-            for c in cands:
-                c.inlier, c.reason = False, "multitag: no camera model yet"
-            flags.append("no_camera")
-            return finish(out)
-        if len(usable) == 0:
-            return finish(out)
-        p = self.params
-        proj = self.proj
-        n_u = len(usable)
-        if n_u == len(obs):  # the usual case: every map tag came with its corners
-            X = obs.corners_world.reshape(-1, 3)
-            U = obs.corners_undist.reshape(-1, 2)
-        else:
-            X = obs.corners_world[usable].reshape(-1, 3)
-            U = obs.corners_undist[usable].reshape(-1, 2)
-        ids_u = obs.ids[usable].tolist()
-        Wt = self._raw_metric(U)
+        usable = finite
+        quarantined = self.consistency.quarantined
+        if quarantined and len(finite):
+            out = np.isin(obs.ids[finite], list(quarantined))
+            if out.any():
+                usable = finite[~out]
+                self.last_flags.append("quarantined_tag_left_out")
+                for tid in obs.ids[finite[out]].tolist():
+                    c = by_id.get(tid)
+                    if c is not None:
+                        c.inlier, c.reason = False, self.consistency.reason()
+        pose_out = PoseOut(n_tags=obs.n_tags, candidates=cands)
+        return _Frame(det, stamp, obs, pose_out, by_id, usable, finite, ekf)
 
-        # 1. hypotheses: T_CW = T_CA · inv(T_WA) for both IPPE solutions of the tags that
-        # look largest (their single-tag poses are the best determined), scored on the
-        # corners of at most max_score_tags tags spread over the list: O(N), not O(N^2)
+    def _gather(self, fr: _Frame) -> None:
+        """World points X, undistorted pixels U, the raw-pixel metric and ids of the usable tags."""
+        obs, usable = fr.obs, fr.usable
+        if len(usable) == len(obs):  # the usual case: every map tag came with its corners
+            fr.X = obs.corners_world.reshape(-1, 3)
+            fr.U = obs.corners_undist.reshape(-1, 2)
+        else:
+            fr.X = obs.corners_world[usable].reshape(-1, 3)
+            fr.U = obs.corners_undist[usable].reshape(-1, 2)
+        fr.ids_u = obs.ids[usable].tolist()
+        fr.Wt = self._raw_metric(fr.U)
+        fr.T_AW = self.cache.T_AW[obs.rows[usable]]
+
+    def _estimate(self, fr: _Frame) -> None:
+        """Steps 1-6 of the module docstring; fills ``fr.out`` (left invalid when no pose)."""
+        flags = self.last_flags
+        if self.proj is None:
+            for cand in fr.out.candidates:
+                cand.inlier, cand.reason = False, "multitag: no camera model yet"
+            flags.append("no_camera")
+            return
+        if len(fr.usable) == 0:
+            return
+        fr.prev = self._fresh_prev(fr.stamp)
+        res = self._pipeline(fr)
+        if res is not None:
+            fr, res = self._fit_in(fr, res)
+            fr, res = self._against_prior(fr, res)
+            self._publish(fr, *res)
+
+    def _pipeline(self, fr: _Frame) -> tuple[_Solution, int, bool] | None:
+        """Steps 1-5 on ``fr.usable``: (solution, quality cap, candidates touched) or None (no pose)."""
+        flags = self.last_flags
+        self._gather(fr)
+        hyp = self._hypotheses(fr)
+        if len(hyp) == 0:
+            return None
+        score, best, d_best = self._score(fr, hyp)
+        R, t, r, Xc_fin, ls_done = self._refine(fr, hyp[best], d_best)
+        inl, reasons, R, t, r = self._reject(fr, R, t, r, Xc_fin)
+        for i, why in reasons.items():
+            c = fr.by_id.get(fr.ids_u[i])
+            if c is not None:
+                c.inlier, c.reason = False, why
+        if not inl.any():
+            flags.append("no_consistent_tags")
+            return None
+        sol = self._solve_inliers(fr, inl, R, t, r if ls_done and inl.all() else None)
+        quality_cap = self._disambiguate(fr, sol, hyp, score)
+        if quality_cap is None:
+            return None
+        return sol, quality_cap, bool(reasons)
+
+    def _against_prior(
+        self, fr: _Frame, res: tuple[_Solution, int, bool]
+    ) -> tuple[_Frame, tuple[_Solution, int, bool]]:
+        """Step 6, first half: a pose far from the motion prior on too few tags is re-solved.
+
+        The tags that agree with the prior are solved alone; their solution replaces the
+        pose if it fits the prior, and the far tags' candidates say why they were left out.
+        Without such tags, or when it does not fit, the pose goes to the gate unchanged
+        (which holds it).
+        """
+        sol = res[0]
+        if int(sol.inl.sum()) >= self.gate.min_tags or not self.gate.enabled:
+            return fr, res
+        prior = self.gate.prior(fr.stamp, fr.ekf)
+        if prior is None:
+            return fr, res
+        pos, q, _ = self._covariance(sol)
+        if not self.gate.far(prior, pos, q):
+            return fr, res
+        near = self._body_near(fr, fr.usable, [a[1] for a in prior.poses], self._gate_m())
+        if not near.any() or near.all():
+            return fr, res
+        sub = replace(fr, usable=fr.usable[near])
+        res2 = self._pipeline(sub)
+        if res2 is None:
+            return fr, res
+        pos2, q2, _ = self._covariance(res2[0])
+        if self.gate.far(prior, pos2, q2):
+            return fr, res
+        self.last_flags.append("prior_decided")
+        why = f"multitag: far from the motion prior ({prior.source}) that the other tags fit"
+        for i in np.nonzero(~near)[0].tolist():
+            c = fr.by_id.get(fr.ids_u[i])
+            if c is not None:
+                c.inlier, c.reason = False, why
+        return sub, (res2[0], res2[1], True)
+
+    def _fit_in(
+        self, fr: _Frame, res: tuple[_Solution, int, bool]
+    ) -> tuple[_Frame, tuple[_Solution, int, bool]]:
+        """Step 7, in the solve: quarantined tags near the pose solved without them join the solve.
+
+        Near: one of its IPPE solutions puts the body within the jump gate of that pose (the
+        right print of a duplicated id, seen beside the wrong one); the joint solve's
+        rejection then judges it among the others as usual.
+        """
+        if len(fr.finite) == len(fr.usable):  # (usable is finite minus the quarantined tags)
+            return fr, res
+        held = np.setdiff1d(fr.finite, fr.usable)
+        pos = self._covariance(res[0])[0]
+        fit = held[self._body_near(fr, held, [pos], self._gate_m())]
+        if len(fit) == 0:
+            return fr, res
+        sub = replace(fr, usable=np.union1d(fr.usable, fit))
+        res2 = self._pipeline(sub)
+        if res2 is None:
+            return fr, res
+        return sub, (res2[0], res2[1], True)
+
+    def _corner_errors(self, fr: _Frame, rows: NDArray[np.intp], sol: _Solution) -> F64:
+        """Corner residuals (k, 4) px of ObsSet ``rows`` at the solution (inf behind the camera)."""
+        assert self.proj is not None
+        obs = fr.obs
+        U = obs.corners_undist[rows].reshape(-1, 2)
+        X = obs.corners_world[rows].reshape(-1, 3)
+        W = fr.Wt if len(rows) == len(fr.usable) and rows is fr.finite else self._raw_metric(U)
+        r, Xc = self.proj.residuals(sol.R, sol.t, X, U, W)
+        s = np.sqrt((r * r).sum(axis=1)).reshape(-1, 4)
+        return np.where((Xc[:, 2] > 1e-6).reshape(-1, 4), s, np.inf)
+
+    def _gate_m(self) -> float:
+        return self.gate.gate_m if self.gate.gate_m > 0 else float("inf")
+
+    def _body_near(
+        self, fr: _Frame, rows: NDArray[np.intp], refs: list[F64], radius: float
+    ) -> NDArray[np.bool_]:
+        """Per ObsSet row: whether one of its IPPE solutions puts the body within ``radius`` of a ref position."""
+        obs = fr.obs
+        T_CW = obs.T_CA[rows] @ self.cache.T_AW[obs.rows[rows]][:, None]  # (n, 2, 4, 4)
+        R_WC = np.swapaxes(T_CW[..., :3, :3], -1, -2)
+        p_WC = -np.einsum("...ij,...j->...i", R_WC, T_CW[..., :3, 3])
+        p_WB = np.einsum("...ij,j->...i", R_WC, self.T_CB[:3, 3]) + p_WC
+        d = np.min([np.linalg.norm(p_WB - ref, axis=-1) for ref in refs], axis=0)
+        d = np.where(np.isfinite(obs.errs[rows]), d, np.inf)
+        return np.asarray(d.min(axis=1) <= radius)
+
+    def _hypotheses(self, fr: _Frame) -> F64:
+        """Step 1: the hypotheses T_CW (H, 4, 4).
+
+        T_CW = T_CA · inv(T_WA) for both IPPE solutions of the tags that look largest (their
+        single-tag poses are the best determined), plus the previous pose when it is recent.
+        """
+        obs, usable, p = fr.obs, fr.usable, self.params
+        n_u = len(usable)
         has = np.isfinite(obs.errs[usable])  # (n, 2)
-        T_AW = self.cache.T_AW[obs.rows[usable]]
         if n_u > p.max_hypothesis_tags:
             c = obs.corners_undist[usable]
             d1, d2 = c[:, 2] - c[:, 0], c[:, 3] - c[:, 1]
@@ -505,55 +699,68 @@ class MultiTagEstimator:
             src = np.sort(np.argsort(-area, kind="stable")[: p.max_hypothesis_tags])
         else:
             src = np.arange(n_u)
-        hyp = (obs.T_CA[usable[src]] @ T_AW[src][:, None]).reshape(-1, 4, 4)[has[src].reshape(-1)]
-        prev = self._fresh_prev(stamp)
+        hyp = (obs.T_CA[usable[src]] @ fr.T_AW[src][:, None]).reshape(-1, 4, 4)[has[src].reshape(-1)]
+        prev = fr.prev
         if prev is not None:
             Tp = np.eye(4)
             Tp[:3, :3], Tp[:3, 3] = prev[1], prev[2]
             hyp = np.concatenate([hyp, Tp[None]])
-        if len(hyp) == 0:
-            return finish(out)
+        return hyp
+
+    def _score(self, fr: _Frame, hyp: F64) -> tuple[F64, int, F64]:
+        """Step 1, scoring: (score per hypothesis, the best one, its squared errors on all corners).
+
+        Truncated scores min(e^2, reject_px^2) on the corners of at most max_score_tags tags
+        spread over the list: O(N), not O(N^2).
+        """
+        p, X, U, Wt = self.params, fr.X, fr.U, fr.Wt
+        n_u = len(fr.usable)
         c2 = p.reject_px**2
-
-        f2c = np.array([[proj.fx], [proj.fy]])
-        c2c = np.array([[proj.cx], [proj.cy]])
-
-        def sq_err(hyp: F64, X: F64, U: F64, W: F64 | None) -> F64:
-            """Squared reprojection errors (H, M) of each hypothesis, inf behind the camera."""
-            Xc = np.matmul(hyp[:, :3, :3], X.T) + hyp[:, :3, 3:4]  # (H, 3, M)
-            z = Xc[:, 2]
-            ok = z > 1e-9
-            all_ok = bool(ok.all())
-            zs = z if all_ok else np.where(ok, z, 1e-9)
-            P = Xc[:, :2] / zs[:, None]
-            P *= f2c
-            P += c2c - U.T
-            if W is not None:
-                du, dv = P[:, 0], P[:, 1]
-                P = np.stack([W[:, 0, 0] * du + W[:, 0, 1] * dv, W[:, 1, 0] * du + W[:, 1, 1] * dv], axis=1)
-            P *= P
-            d = P[:, 0] + P[:, 1]
-            return d if all_ok else np.where(ok, d, np.inf)
-
-        # truncated scores min(e^2, reject_px^2); the best hypothesis' raw errors kept
         if n_u > p.max_score_tags:
             st = np.unique(np.linspace(0, n_u - 1, p.max_score_tags).round().astype(int))
             cols = (st[:, None] * 4 + np.arange(4)).reshape(-1)
-            d_sub = sq_err(hyp, X[cols], U[cols], None if Wt is None else Wt[cols])
+            d_sub = self._sq_err(hyp, X[cols], U[cols], None if Wt is None else Wt[cols])
             score = np.minimum(d_sub, c2).sum(axis=1)
             best = int(np.argmin(score))
-            d_best = sq_err(hyp[best : best + 1], X, U, Wt)[0]
+            d_best = self._sq_err(hyp[best : best + 1], X, U, Wt)[0]
         else:
-            d_all = sq_err(hyp, X, U, Wt)
+            d_all = self._sq_err(hyp, X, U, Wt)
             score = np.minimum(d_all, c2).sum(axis=1)
             best = int(np.argmin(score))
             d_best = d_all[best]
-        e2_best = np.minimum(d_best, c2)
-        R0, t0v = hyp[best, :3, :3], hyp[best, :3, 3]
+        return score, best, d_best
 
-        # 2. refinement on all usable corners. Fast path: unless the best hypothesis already
-        # shows gross outliers, plain least squares from it; if every corner then fits within
-        # reject_px there is nothing to reject and no robust stage runs.
+    def _sq_err(self, hyp: F64, X: F64, U: F64, W: F64 | None) -> F64:
+        """Squared reprojection errors (H, M) of each hypothesis, inf behind the camera."""
+        proj = self.proj
+        assert proj is not None
+        Xc = np.matmul(hyp[:, :3, :3], X.T) + hyp[:, :3, 3:4]  # (H, 3, M)
+        z = Xc[:, 2]
+        ok = z > 1e-9
+        all_ok = bool(ok.all())
+        zs = z if all_ok else np.where(ok, z, 1e-9)
+        P = Xc[:, :2] / zs[:, None]
+        P *= np.array([[proj.fx], [proj.fy]])
+        P += np.array([[proj.cx], [proj.cy]]) - U.T
+        if W is not None:
+            du, dv = P[:, 0], P[:, 1]
+            P = np.stack([W[:, 0, 0] * du + W[:, 0, 1] * dv, W[:, 1, 0] * du + W[:, 1, 1] * dv], axis=1)
+        P *= P
+        d = P[:, 0] + P[:, 1]
+        return d if all_ok else np.where(ok, d, np.inf)
+
+    def _refine(self, fr: _Frame, T0: F64, d_best: F64) -> tuple[F64, F64, F64, F64, bool]:
+        """Step 2: refinement on all usable corners from the best hypothesis T0.
+
+        Fast path: unless T0 already shows gross outliers, plain least squares; if every
+        corner then fits within reject_px there is nothing to reject and no robust stage
+        runs (ls_done). Returns (R, t, residuals, X_C, ls_done).
+        """
+        p, proj, X, U, Wt = self.params, self.proj, fr.X, fr.U, fr.Wt
+        assert proj is not None
+        c2 = p.reject_px**2
+        e2_best = np.minimum(d_best, c2)
+        R0, t0v = T0[:3, :3], T0[:3, 3]
         r = None
         ls_done = False
         gross2 = (10.0 * p.reject_px) ** 2
@@ -567,8 +774,19 @@ class MultiTagEstimator:
             R, t, r, Xc_fin = _lm(
                 proj, R0, t0v, X, U, p.robust_loss, p.robust_scale_px, min(4, p.max_iter), Wt
             )
+        return R, t, r, Xc_fin, ls_done
 
-        # 3. reject inconsistent tags, re-solve the inliers with plain least squares
+    def _reject(
+        self, fr: _Frame, R: F64, t: F64, r: F64, Xc_fin: F64
+    ) -> tuple[NDArray[np.bool_], dict[int, str], F64, F64, F64]:
+        """Step 3: rejection, (inlier mask, reason per dropped index, R, t, residuals).
+
+        A tag whose worst corner stays beyond reject_px is dropped, and the rest re-solved
+        robustly after each drop.
+        """
+        p, proj, X, U, Wt = self.params, self.proj, fr.X, fr.U, fr.Wt
+        assert proj is not None
+        n_u = len(fr.usable)
         inl = np.ones(n_u, dtype=bool)
         reasons: dict[int, str] = {}
         front = (Xc_fin[:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
@@ -579,147 +797,154 @@ class MultiTagEstimator:
             if not bad.any():
                 break
             if bad.sum() >= inl.sum():
-                for i in np.nonzero(bad)[0]:
+                for i in np.nonzero(bad)[0].tolist():
                     reasons[i] = self._reason(s[i], p.reject_px)
                 inl[:] = False
                 break
             # gross offenders all at once, marginal ones one at a time (worst first):
             # one bad tag can drag good ones a little off before it is removed
             gross = bad & (worst > 3.0 * p.reject_px)
-            drop = np.nonzero(gross)[0] if gross.any() else [int(np.argmax(np.where(bad, worst, -1.0)))]
+            drop = (
+                np.nonzero(gross)[0].tolist() if gross.any() else [int(np.argmax(np.where(bad, worst, -1.0)))]
+            )
             for i in drop:
                 reasons[int(i)] = self._reason(s[i], p.reject_px)
                 inl[i] = False
             sel = np.repeat(inl, 4)
             R, t, _ = solve_pose(
-                proj,
-                R,
-                t,
-                X[sel],
-                U[sel],
-                loss=p.robust_loss,
-                scale=p.robust_scale_px,
-                max_iter=p.max_iter,
-                W=None if Wt is None else Wt[sel],
-            )
+                proj, R, t, X[sel], U[sel], loss=p.robust_loss, scale=p.robust_scale_px,
+                max_iter=p.max_iter, W=None if Wt is None else Wt[sel],
+            )  # fmt: skip
             r, Xc_all = proj.residuals(R, t, X, U, Wt)
             front = (Xc_all[:, 2] > 1e-6).reshape(n_u, 4).all(axis=1)
-        for i, why in reasons.items():
-            c = by_id.get(ids_u[i])
-            if c is not None:
-                c.inlier, c.reason = False, why
-        if not inl.any():
-            flags.append("no_consistent_tags")
-            return finish(out)
+        return inl, reasons, R, t, r
+
+    def _solve_inliers(
+        self, fr: _Frame, inl: NDArray[np.bool_], R: F64, t: F64, r_done: F64 | None
+    ) -> _Solution:
+        """Step 3, end: the inliers re-solved with plain least squares (r_done: already so)."""
         if inl.all():
-            Xi, Ui, Wi = X, U, Wt
+            Xi, Ui, Wi = fr.X, fr.U, fr.Wt
         else:
             sel = np.repeat(inl, 4)
-            Xi, Ui = X[sel], U[sel]
-            Wi = None if Wt is None else Wt[sel]
-        if ls_done and inl.all():
-            r_in = r  # the fast path's least squares is already the final solution
+            Xi, Ui = fr.X[sel], fr.U[sel]
+            Wi = None if fr.Wt is None else fr.Wt[sel]
+        if r_done is not None:
+            r_in = r_done  # the fast path's least squares is already the final solution
         else:
-            R, t, r_in = solve_pose(proj, R, t, Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi)
-        n_in = int(inl.sum())
+            assert self.proj is not None
+            R, t, r_in = solve_pose(self.proj, R, t, Xi, Ui, loss="none", max_iter=self.params.max_iter, W=Wi)
+        return _Solution(inl, R, t, r_in, Xi, Ui, Wi)
 
-        # 5. ambiguity with few tags: refine the best alternative hypothesis
+    def _disambiguate(self, fr: _Frame, sol: _Solution, hyp: F64, score: F64) -> int | None:
+        """Step 5: ambiguity with one or two inlier tags; the quality cap, or None for no pose.
+
+        The best alternative hypothesis is refined too; if it fits comparably the previous
+        pose decides (cap 30) or, without one, there is no pose. ``sol`` becomes the chosen
+        solution.
+        """
+        n_in = int(sol.inl.sum())
+        if n_in > 2:
+            return 100
+        p, proj, prev = self.params, self.proj, fr.prev
+        assert proj is not None
         quality_cap = 100
-        if n_in <= 2:
-            rms = float(np.sqrt(np.mean((r_in * r_in).sum(axis=1))))
+        R, Xi, Ui, Wi = sol.R, sol.Xi, sol.Ui, sol.Wi
+        rms = float(np.sqrt(np.mean((sol.r * sol.r).sum(axis=1))))
+        alt = None
+        for h in np.argsort(score):
+            if rotation_angle(hyp[h, :3, :3], R) > np.radians(5):
+                alt = h
+                break
+        # a lone tag whose own IPPE solutions fit about equally well is ambiguous even
+        # when both refine to nearby minima (the rotation is then poorly determined)
+        lone = int(np.nonzero(sol.inl)[0][0]) if n_in == 1 else None
+        ambiguous = lone is not None and float(fr.obs.ambiguity[fr.usable[lone]]) > p.ambiguity_ratio_max
+        if ambiguous and prev is not None:
+            assert lone is not None
+            quality_cap = 30
+            self.last_flags.append("ambiguity_resolved_by_prior")
+            # both solutions of the lone tag, the one nearer the previous rotation wins
+            sols = fr.obs.T_CA[fr.usable[lone]] @ fr.T_AW[lone]
+            k = int(np.argmin([rotation_angle(prev[1], T[:3, :3]) for T in sols]))
+            sol.R, sol.t, sol.r = solve_pose(
+                proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
+            )
             alt = None
-            order = np.argsort(score)
-            for h in order:
-                Rh = hyp[h, :3, :3]
-                if np.arccos(np.clip((np.trace(Rh.T @ R) - 1) / 2, -1, 1)) > np.radians(5):
-                    alt = h
-                    break
-            # a lone tag whose own IPPE solutions fit about equally well is ambiguous even
-            # when both refine to nearby minima (the rotation is then poorly determined)
-            lone = int(np.nonzero(inl)[0][0]) if n_in == 1 else None
-            ambiguous = lone is not None and float(obs.ambiguity[usable[lone]]) > p.ambiguity_ratio_max
-            if ambiguous and prev is not None:
-                quality_cap = 30
-                flags.append("ambiguity_resolved_by_prior")
-                # both solutions of the lone tag, the one nearer the previous rotation wins
-                sols = obs.T_CA[usable[lone]] @ T_AW[lone]
-                d = [np.arccos(np.clip((np.trace(prev[1].T @ T[:3, :3]) - 1) / 2, -1, 1)) for T in sols]
-                k = int(np.argmin(d))
-                R, t, r_in = solve_pose(
-                    proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
-                )
-                alt = None
-            if alt is not None and not ambiguous:
-                Ra, ta, ra = solve_pose(
-                    proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
-                )
-                rms_a = float(np.sqrt(np.mean((ra * ra).sum(axis=1))))
-                ang = np.arccos(np.clip((np.trace(Ra.T @ R) - 1) / 2, -1, 1))
-                if ang > np.radians(5) and rms / max(rms_a, 1e-12) > p.ambiguity_ratio_max:
-                    ambiguous = True
-                    if prev is not None:
-                        d_best = np.arccos(np.clip((np.trace(prev[1].T @ R) - 1) / 2, -1, 1))
-                        d_alt = np.arccos(np.clip((np.trace(prev[1].T @ Ra) - 1) / 2, -1, 1))
-                        if d_alt < d_best:
-                            R, t, r_in = Ra, ta, ra
-                        quality_cap = 30
-                        flags.append("ambiguity_resolved_by_prior")
-            if ambiguous and prev is None:
-                for i in np.nonzero(inl)[0].tolist():
-                    c = by_id.get(ids_u[i])
-                    if c is not None:
-                        c.reason = "multitag: ambiguous (two poses fit), no previous pose"
-                flags.append("ambiguous_no_prior")
-                out.n_used = 0
-                return finish(out)
+        if alt is not None and not ambiguous:
+            Ra, ta, ra = solve_pose(
+                proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
+            )
+            rms_a = float(np.sqrt(np.mean((ra * ra).sum(axis=1))))
+            if rotation_angle(Ra, R) > np.radians(5) and rms / max(rms_a, 1e-12) > p.ambiguity_ratio_max:
+                ambiguous = True
+                if prev is not None:
+                    if rotation_angle(prev[1], Ra) < rotation_angle(prev[1], R):
+                        sol.R, sol.t, sol.r = Ra, ta, ra
+                    quality_cap = 30
+                    self.last_flags.append("ambiguity_resolved_by_prior")
+        if ambiguous and prev is None:
+            for i in np.nonzero(sol.inl)[0].tolist():
+                c = fr.by_id.get(fr.ids_u[i])
+                if c is not None:
+                    c.reason = "multitag: ambiguous (two poses fit), no previous pose"
+            self.last_flags.append("ambiguous_no_prior")
+            fr.out.n_used = 0
+            return None
+        return quality_cap
 
-        # 4. covariance of (dt, dθ) -> (p_WB, φ_W)
-        H = normal_matrix(proj, np.dot(Xi, R.T) + t, Wi)
+    def _covariance(self, sol: _Solution) -> tuple[F64, F64, F64]:
+        """Step 4: (J^T J)^-1 sigma_px^2 of (dt, dθ) -> cov of (p_WB, φ_W); returns (p, q, cov) of T_WB."""
+        assert self.proj is not None
+        R, t = sol.R, sol.t
+        H = normal_matrix(self.proj, np.dot(sol.Xi, R.T) + t, sol.Wi)
         ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
-        cov_d = H_inv * p.sigma_px**2 if ok else np.eye(6)
+        cov_d = H_inv * self.params.sigma_px**2 if ok else np.eye(6)
         RT = R.T
         A = np.zeros((6, 6))
         A[:3, :3] = -RT
         A[:3, 3:] = np.dot(RT, self._skew_pCB)
         A[3:, 3:] = -RT
         cov = A @ cov_d @ A.T
-        if n_in == 1:
+        if int(sol.inl.sum()) == 1:
             # a lone tag pins its rotation poorly and the linearisation is optimistic there
             # (errors of several linear sigmas seen in tests): report 3x the sigma
             cov *= 9.0
         T_WC = np.eye(4)
         T_WC[:3, :3], T_WC[:3, 3] = RT, -RT @ t
         T_WB = T_WC @ self.T_CB
-        pos = T_WB[:3, 3].copy()
-        q = rot_to_quat1(T_WB[:3, :3])
+        return T_WB[:3, 3].copy(), rot_to_quat(T_WB[:3, :3]), cov
 
-        # 6. re-initialisation / jump gate, temporal stage
-        verdict = self.gate.check(stamp, pos, q)
+    def _publish(self, fr: _Frame, sol: _Solution, quality_cap: int, touched: bool) -> None:
+        """Step 6: the jump gate, the temporal stage, quality; fills ``fr.out``."""
+        p, flags, out = self.params, self.last_flags, fr.out
+        pos, q, cov = self._covariance(sol)
+        n_in = int(sol.inl.sum())
+        verdict = self.gate.check(fr.stamp, pos, q, n_tags=n_in, ekf=fr.ekf)
         if verdict == "held":
-            for c in cands:
-                c.inlier, c.reason = False, "multitag: jump held until the next frames confirm it"
+            for cand in out.candidates:
+                cand.inlier, cand.reason = False, "multitag: jump held until the next frames confirm it"
             flags.append("jump_held")
-            return finish(out)
+            return
         if verdict == "reset":
             self.fir.reset()
             self.cv.reset()
             flags.append("reset")
-        self.prev = (stamp, R.copy(), t.copy())
+        self.prev = (fr.stamp, sol.R.copy(), sol.t.copy())
+        self._judge(fr, sol)
         if p.temporal == "fir":
-            pos, q = self.fir.push(stamp, pos, q)
+            pos, q = self.fir.push(fr.stamp, pos, q)
         elif p.temporal == "cv":
-            pos, cpos = self.cv.update(stamp, pos, cov[:3, :3])
+            pos, cpos = self.cv.update(fr.stamp, pos, cov[:3, :3])
             cov[:3, :3] = cpos
             cov[:3, 3:] = 0.0
             cov[3:, :3] = 0.0
-
-        rf = r_in.reshape(-1)
-        rms = math.sqrt(float(np.dot(rf, rf)) / len(r_in))
-        n_corners = 4 * n_in
-        qual = 100.0 * min(1.0, n_corners / 12.0) * min(1.0, 2.0 * p.sigma_px / max(rms, 2.0 * p.sigma_px))
-        if reasons:  # (otherwise no candidate was touched; with duplicate ids one may have been)
-            for i in np.nonzero(inl)[0].tolist():
-                c = by_id.get(ids_u[i])
+        rf = sol.r.reshape(-1)
+        rms = math.sqrt(float(np.dot(rf, rf)) / len(sol.r))
+        qual = 100.0 * min(1.0, 4 * n_in / 12.0) * min(1.0, 2.0 * p.sigma_px / max(rms, 2.0 * p.sigma_px))
+        if touched:  # (otherwise no candidate was touched; with duplicate ids one may have been)
+            for i in np.nonzero(sol.inl)[0].tolist():
+                c = fr.by_id.get(fr.ids_u[i])
                 if c is not None:
                     c.inlier, c.reason = True, ""
         out.valid = True
@@ -728,7 +953,28 @@ class MultiTagEstimator:
         if n_in == 1:
             quality_cap = min(quality_cap, 30)
         out.quality = max(1, min(100, round(min(qual, quality_cap))))
-        return finish(out)
+
+    def _judge(self, fr: _Frame, sol: _Solution) -> None:
+        """Step 7: every tag in view (quarantined ones too) against the accepted pose.
+
+        A tag agrees when all its corners fit within reject_px and disagrees when none does
+        (one corner off is an occlusion, no verdict); an id seen twice disagrees if either does.
+        """
+        if self.consistency.after <= 0 or self.proj is None or len(fr.finite) == 0:
+            return
+        s = self._corner_errors(fr, fr.finite, sol)
+        thr = self.params.reject_px
+        verdicts: dict[int, bool] = {}
+        for tid, worst, best in zip(
+            fr.obs.ids[fr.finite].tolist(), s.max(axis=1), s.min(axis=1), strict=True
+        ):
+            if best > thr:
+                verdicts[tid] = False
+            elif worst <= thr:
+                verdicts[tid] = verdicts.get(tid, True)
+        for line in self.consistency.judge(verdicts):
+            self.last_events.append(line)
+            self.last_flags.append("tag_quarantined" if "quarantined" in line else "tag_rejoined")
 
     @staticmethod
     def _reason(s: F64, thr: float) -> str:
