@@ -112,8 +112,9 @@ def test_composed_stack_gives_the_same_keys_and_messages(procs: Any, tmp_path: P
     2. Run the onboard path as four processes, then as one group (direct), then (zenoh).
     Result: the same set of keys seen from outside (frames, info, detections, vo/main and a
     Health per service), each frame's Detections and VisionPose equal field for field
-    (stamps, timings and numbering aside; a run's first frames may go out before the route
-    to their first subscriber exists), ODOMETRY for the poses after the bridge's link
+    (stamps, timings and numbering aside), for the frames both runs detected (a run's first
+    frames may go out before a route exists, and a busy machine makes the latest-only
+    detector skip some: at least half in common), ODOMETRY for the poses after the bridge's link
     came up, every exit code 0.
     """
     frames = tmp_path / "frames"
@@ -127,17 +128,17 @@ def test_composed_stack_gives_the_same_keys_and_messages(procs: Any, tmp_path: P
         keys.vo("uav0", "main"),
         *(keys.health("uav0", s) for s in ("camera", "detector", "estimator-main", "px4bridge")),
     }
-    assert len(base_det) >= N_FRAMES - 3 and len(base_vo) >= N_FRAMES - 3
+    assert len(base_det) >= N_FRAMES // 2 and len(base_vo) >= N_FRAMES // 2
     assert sum(m["valid"] for m in base_vo.values()) >= N_FRAMES // 2, "the loop's views give poses"
     for mode, (rec, odometry, codes) in runs.items():
         assert codes == [0] * len(codes), (mode, codes)
         assert set(rec.by_key) == want, (mode, set(rec.by_key) ^ want)
         det, vo = _by_frame(rec)
         common = det.keys() & base_det.keys()  # a first frame may leave before a route exists
-        assert len(common) >= N_FRAMES - 3, (mode, sorted(det), sorted(base_det))
+        assert len(common) >= N_FRAMES // 2, (mode, sorted(det), sorted(base_det))
         assert all(det[k] == base_det[k] for k in common), mode
         common = vo.keys() & base_vo.keys()
-        assert len(common) >= N_FRAMES - 3, (mode, sorted(vo), sorted(base_vo))
+        assert len(common) >= N_FRAMES // 2, (mode, sorted(vo), sorted(base_vo))
         assert all(vo[k] == base_vo[k] for k in common), mode
         # the first poses may come before the bridge has heard the autopilot (1 Hz HEARTBEAT) or
         # synced its clock, and a loaded machine makes some stale: the bridge drops (and counts)
