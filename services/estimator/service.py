@@ -108,16 +108,20 @@ class EstimatorService:
     latency); ``run`` estimates them one by one and publishes ``vo/<name>``.
     """
 
-    def __init__(self, st: Setup, bus: Bus) -> None:
-        self.cfg = st.cfg
-        self.est = st.est
+    def __init__(self, cfg: Config, est: Any, bus: Bus) -> None:
+        self.cfg = cfg
+        self.est = est
         self.bus = bus
         self.ekf: dict[str, Any] | None = None
         self._lock = threading.Lock()
         self.inbox: queue.Queue[dict[str, Any]] = queue.Queue(maxsize=4)
-        self._declare(st.camera)
+        self.pub: Any = None
 
-    def _declare(self, camera: CameraModel | None) -> None:
+    def declare(self, camera: CameraModel | None) -> None:
+        """Subscribe, declare the VisionPose publisher, ask for the CameraInfo.
+
+        The service does this; the handlers (``handle``, ``on_ekf``, ...) work without it.
+        """
         cfg, bus, vehicle = self.cfg, self.bus, self.bus.vehicle
         info_key = keys.camera_info(vehicle, cfg.camera_name)
         bus.subscribe(info_key, self.on_camera_info, expect="tagvio.CameraInfo/1")
@@ -220,7 +224,13 @@ def _instance(a: argparse.Namespace, st: Setup) -> str:
     return str(a.instance or f"estimator-{st.cfg.name}")
 
 
-SERVICE = ServiceDef("estimator", _parser, setup, EstimatorService, _instance)
+def _build(st: Setup, bus: Bus) -> EstimatorService:
+    svc = EstimatorService(st.cfg, st.est, bus)
+    svc.declare(st.camera)
+    return svc
+
+
+SERVICE = ServiceDef("estimator", _parser, setup, _build, _instance)
 
 
 def main(argv: Sequence[str]) -> int:
