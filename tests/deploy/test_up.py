@@ -19,7 +19,7 @@ import yaml
 from conftest import free_port
 from deploy_helpers import REPO, TOY, UpProcess, pid_alive
 
-from apps.up import build_argv, load_stack, router_spec
+from apps.up import build_argv, load_stack, processes, router_spec
 from tagvio.errors import ConfigError
 
 
@@ -251,11 +251,13 @@ def test_shipped_stacks_load_and_build_tagvio_run_commands() -> None:
     assert {f.stem for f in files} >= {"sim", "onboard", "ground"}
     for f in files:
         st = load_stack(f, vehicle="uav7")
-        for spec in st.services:
+        for spec in processes(st):
             argv = build_argv(spec, "python")
             assert argv[1:4] == ["-m", "apps.cli", "run"] and argv[4] in SERVICES, (f, argv)
             if spec.vehicle is not None:
                 assert argv[-2:] == ["--vehicle", "uav7"]
+            if spec.members:  # a group: each member with its own --vehicle
+                assert argv.count("--vehicle") == len(spec.members) and argv[-2:] == ["--vehicle", "uav7"]
         r = router_spec(st)
         if r is not None:
             assert build_argv(r, "python")[4:6] == ["router", "--listen"]
@@ -304,5 +306,80 @@ def test_children_die_with_a_killed_supervisor(tmp_path: Path) -> None:
             time.sleep(0.1)
         print(f"children gone {time.monotonic() - t_kill:.1f} s after the supervisor was killed")
         assert [names.get(p, p) for p in pids if pid_alive(p)] == []
+    finally:
+        up.stop()
+
+
+def test_a_group_is_one_tagvio_run_group_line_with_each_members_own_arguments(tmp_path: Path) -> None:
+    """Result: the stack keeps every service; its processes have the members of a group as one
+    ``tagvio run group`` spec in place of the first member (each member's args, --set
+    overrides and --vehicle kept), the rest stay separate;
+    misuse (unknown member, twice grouped, mixed Zenoh profiles, until.exit inside) is named."""
+    doc = {
+        "services": {
+            "camera": {"args": ["--source", "sim"]},
+            "detector": {"args": ["--set", "map=M"]},
+            "viz": {},
+            "px4bridge": {"args": ["--connection", "udpin:127.0.0.1:1"]},
+        },
+        "groups": {"onboard": {"services": ["camera", "detector", "px4bridge"], "delivery": "zenoh"}},
+    }
+    st = load_stack(write_stack(tmp_path, doc), vehicle="uav2", overrides=["detector.nthreads=2"])
+    assert [s.name for s in st.services] == ["camera", "detector", "px4bridge", "viz"]  # all kept
+    assert [s.name for s in processes(st)] == ["onboard", "viz"]
+    g = processes(st)[0]
+    assert g.members == ("camera", "detector", "px4bridge") and g.service == "group"
+    assert build_argv(g, "python") == [
+        *("python", "-m", "apps.cli", "run", "group", "--delivery", "zenoh"),
+        *("--", "camera", "--source", "sim", "--vehicle", "uav2"),
+        *("--", "detector", "--set", "map=M", "--set", "nthreads=2", "--vehicle", "uav2"),
+        *("--", "px4bridge", "--connection", "udpin:127.0.0.1:1", "--vehicle", "uav2"),
+    ]
+    bad = [
+        ({"g": ["camera", "nope"]}, "groups.g: no service named 'nope'"),
+        ({"g": ["camera"], "h": ["camera"]}, "camera is already in group g"),
+        ({"g": {"services": ["camera"], "delivery": "pigeon"}}, "delivery: expected direct or zenoh"),
+    ]
+    for groups, match in bad:
+        with pytest.raises(ConfigError, match=match):
+            load_stack(write_stack(tmp_path, {**doc, "groups": groups}))
+    mixed = {
+        **doc,
+        "services": {**doc["services"], "viz": {"zenoh": "z.json5"}},
+        "groups": {"g": ["camera", "viz"]},
+    }
+    with pytest.raises(ConfigError, match="same zenoh profile"):
+        load_stack(write_stack(tmp_path, mixed))
+    with pytest.raises(ConfigError, match="it is in group onboard"):
+        load_stack(write_stack(tmp_path, {**doc, "until": {"exit": "camera"}}))
+
+
+@pytest.mark.slow
+def test_up_runs_a_group_and_reports_each_members_health(tmp_path: Path) -> None:
+    """Steps: a stack of router + group {estimator, px4bridge} + a toy outside; SIGINT after all
+    report. Result: one process for the group, each member's first Health reported by name,
+    'all 2 services report Health', exit code 0."""
+    port = free_port()
+    map_path = str(REPO / "configs" / "maps" / "seed-737.yaml")
+    doc = {
+        "router": {"listen": f"tcp/127.0.0.1:{port}"},
+        "services": {
+            "estimator": {"args": ["--map", map_path]},
+            "px4bridge": {"args": ["--connection", f"udpin:127.0.0.1:{free_port()}"]},
+            "t": toy("t"),
+        },
+        "groups": {"pair": ["estimator", "px4bridge"]},
+    }
+    up = UpProcess("--stack", str(write_stack(tmp_path, doc)))
+    try:
+        up.expect(r"all 2 services report Health", timeout=60)
+        log = "\n".join(up.lines)
+        assert re.search(r"pair/estimator reports Health", log) and re.search(
+            r"pair/px4bridge reports Health", log
+        )
+        assert len(re.findall(r"^up\s+\| pair started: pid", log, re.M)) == 1
+        up.proc.send_signal(signal.SIGINT)
+        assert up.wait(30) == 0
+        assert re.search(r"pair stopped \(exit code 0\)", "\n".join(up.lines))
     finally:
         up.stop()
