@@ -20,13 +20,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("apps.up", "start a stack of services as processes (tagvio up --profile sim)"),
     "demo": ("apps.demo", "fly the simulated square through the live stack and print the report"),
     "mapgen": ("tagvio.mapgen", "generate a seed-layout tag map: map.yaml + printable map.png/.pdf"),
-    "map": ("apps.mapcli", "maps: tagvio map info|convert|refine|diff|misprint"),
+    "map": ("apps.mapcli", "maps: tagvio map info|convert|check|refine|diff|misprint"),
     "render": ("apps.render_cli", "render what a camera at a pose sees of a map"),
     "detect": ("services.detector.cli", "detect AprilTags in images, print JSON"),
     "estimate": ("services.estimator.cli", "re-estimate poses from recorded detections (CSV/MCAP)"),
     "experiment": ("apps.experiment", "run a closed-loop simulated flight and analyse it"),
     "replay": ("services.recorder.replay", "republish an MCAP recording"),
     "certs": ("apps.certs", "create TLS certificates for the Zenoh profiles"),
+    "px4": ("apps.px4cli", "PX4 tools: tagvio px4 params FILE --connection URL (set, read back, diff)"),
 }
 
 

@@ -12,7 +12,10 @@ Zenoh router (if this machine hosts it) and an optional ``until`` condition. ``t
 4. subscribes to ``tagvio/<v>/health/*`` and reports when each service's first Health
    arrives (and any ``failed`` state);
 5. restarts a service that died (non-zero exit or a signal) after a backoff that doubles
-   from ``backoff_s`` to ``backoff_max_s`` and resets once it has run ``stable_s``;
+   from ``backoff_s`` to ``backoff_max_s`` and resets once it has run ``stable_s``; a
+   service that fails the same way (exit code and last output line) within ``stable_s`` of
+   each of ``crash_loop_tries`` starts in a row is in a crash loop: it is not restarted
+   again, one line says why, the rest of the stack runs on and ``tagvio up`` exits 1;
 6. stops when the ``until`` condition holds (``exit: SERVICE``: that service exited 0;
    ``setpoint_phase: done``: the vehicle's Setpoint reports that phase for ``hold_s``), after
    ``timeout_s``, or on SIGINT/SIGTERM: the signal is forwarded to every service (router last),
@@ -20,6 +23,8 @@ Zenoh router (if this machine hosts it) and an optional ``until`` condition. ``t
    kills at once. Exit code 0 on a requested stop or a met ``until``, 1 if a service kept
    failing (``max_restarts``) or the timeout passed first. If ``tagvio up`` itself is killed
    (SIGKILL, a crash), the kernel kills its children (Linux PR_SET_PDEATHSIG): no orphans.
+
+``--out DIR`` (``${out}``) is created before any service starts, when the stack uses it.
 
 A service whose module does not exist yet (``services/<name>/service.py``) is skipped with
 a message (``optional: false`` entries make that an error).
@@ -32,7 +37,7 @@ Stack file (every key but ``services`` optional)::
     router: {listen: tcp/127.0.0.1:7447, config: null}   # null/absent: this machine has none
     monitor: {zenoh: null}          # Zenoh profile of tagvio up's own Health subscription
     defaults: {restart: on-failure, backoff_s: 0.5, backoff_max_s: 10, stable_s: 10,
-               stop_timeout_s: 5, max_restarts: 20}
+               stop_timeout_s: 5, max_restarts: 20, crash_loop_tries: 3}
     services:
       camera:                       # the instance name (log prefix)
         service: camera             # default: the instance name
@@ -67,7 +72,7 @@ from typing import IO, Any, Literal
 from tagvio.config import read_yaml
 from tagvio.errors import ConfigError
 
-__all__ = ["ServiceSpec", "Stack", "Supervisor", "build_argv", "load_stack", "main"]
+__all__ = ["GroupSpec", "ServiceSpec", "Stack", "Supervisor", "build_argv", "load_stack", "main", "processes"]
 
 REPO = Path(__file__).resolve().parent.parent
 STACK_DIR = REPO / "configs" / "stack"
@@ -96,8 +101,11 @@ class ServiceSpec:
     stable_s: float = 10.0
     stop_timeout_s: float = 5.0
     max_restarts: int = 20
+    crash_loop_tries: int = 3  # the same quick failure this many starts in a row: stop restarting
     command: tuple[str, ...] = ()  # a raw argv instead of ``tagvio run`` (tests, tools)
     after: tuple[str, ...] = ()  # start only once each of these services reports Health
+    members: tuple[str, ...] = ()  # a group (service "group"): its members' names
+    member_services: tuple[str, ...] = ()  # ... and their services
 
 
 @dataclass(frozen=True)
@@ -116,6 +124,19 @@ class Stack:
     until_hold_s: float = 1.0
     until_linger_s: float = 0.0  # keep running this long after the until condition (landing)
     timeout_s: float | None = None
+    out: str | None = None  # ${out}, when the stack file uses it (created before the start)
+    groups: tuple[GroupSpec, ...] = ()  # resolved into processes by processes(stack)
+
+
+@dataclass(frozen=True)
+class GroupSpec:
+    """Services of a stack that run in one process (``groups:``; configs/stack/README.md)."""
+
+    name: str
+    members: tuple[str, ...]
+    delivery: Literal["direct", "zenoh"] = "direct"
+    restart: Restart = "on-failure"
+    timing: Mapping[str, Any] = field(default_factory=dict)  # backoff_s, ..., as in ServiceSpec
 
 
 def _expand(value: str, variables: Mapping[str, str], where: str) -> str:
@@ -133,6 +154,49 @@ def _num(doc: Mapping[str, Any], key: str, default: float, where: str) -> float:
     if isinstance(v, bool) or not isinstance(v, int | float) or v < 0:
         raise ConfigError(f"{where}.{key}: expected a non-negative number, got {v!r}")
     return float(v)
+
+
+_STACK_KEYS = {
+    "tagvio_stack",
+    "description",
+    "vehicle",
+    "router",
+    "monitor",
+    "defaults",
+    "services",
+    "groups",
+    "until",
+    "timeout_s",
+}
+_SERVICE_KEYS = {
+    "service",
+    "args",
+    "vehicle",
+    "zenoh",
+    "env",
+    "restart",
+    "optional",
+    "command",
+    "backoff_s",
+    "backoff_max_s",
+    "stable_s",
+    "stop_timeout_s",
+    "max_restarts",
+    "crash_loop_tries",
+    "enabled",
+    "after",
+}
+_GROUP_KEYS = {
+    "services",
+    "delivery",
+    "restart",
+    "backoff_s",
+    "backoff_max_s",
+    "stable_s",
+    "stop_timeout_s",
+    "max_restarts",
+    "crash_loop_tries",
+}
 
 
 def load_stack(
@@ -156,7 +220,8 @@ def load_stack(
         overrides: ``SERVICE.key=value`` items, passed to that service as ``--set key=value``.
 
     Returns:
-        The stack with every ``${var}`` expanded.
+        The stack with every ``${var}`` expanded; each group is one ServiceSpec (``service:
+        group``) in place of its first member, the members in its ``members``.
 
     Raises:
         ConfigError: naming the file and key of anything wrong.
@@ -165,17 +230,7 @@ def load_stack(
     doc = read_yaml(p, "stack file")
     if not isinstance(doc.get("services"), dict):
         raise ConfigError(f"{p}: a stack file is a mapping with a 'services' mapping")
-    unknown = set(doc) - {
-        "tagvio_stack",
-        "description",
-        "vehicle",
-        "router",
-        "monitor",
-        "defaults",
-        "services",
-        "until",
-        "timeout_s",
-    }
+    unknown = set(doc) - _STACK_KEYS
     if unknown:
         raise ConfigError(f"{p}: unknown keys {sorted(unknown)}")
     veh = vehicle or str(doc.get("vehicle") or "uav0")
@@ -197,6 +252,35 @@ def load_stack(
     )
     mdoc = doc.get("monitor") or {}
     monitor = _expand(str(mdoc["zenoh"]), variables, f"{where}: monitor.zenoh") if mdoc.get("zenoh") else None
+    specs = _service_specs(doc, veh, variables, overrides, where)
+    groups = _parse_groups(doc.get("groups") or {}, set(doc["services"]), doc.get("defaults") or {}, where)
+    timeout = doc.get("timeout_s")
+    stack = Stack(
+        path=p,
+        description=str(doc.get("description", "")),
+        vehicle=veh,
+        router_listen=str(router_listen) if router_listen else None,
+        router_config=router_config,
+        monitor_zenoh=monitor,
+        services=tuple(specs),
+        timeout_s=_num(doc, "timeout_s", 0, where) if timeout is not None else None,
+        out=variables["out"] if "${out}" in p.read_text() else None,
+        groups=groups,
+    )
+    udoc = _until(doc.get("until") or {}, processes(stack), where)  # processes() checks the groups
+    return replace(
+        stack,
+        until_exit=udoc.get("exit"),
+        until_phase=udoc.get("setpoint_phase"),
+        until_hold_s=_num(udoc, "hold_s", 1.0, f"{where}: until"),
+        until_linger_s=_num(udoc, "linger_s", 0.0, f"{where}: until"),
+    )
+
+
+def _service_specs(
+    doc: Mapping[str, Any], veh: str, variables: Mapping[str, str], overrides: Sequence[str], where: str
+) -> list[ServiceSpec]:
+    """The enabled ``services`` entries, with the ``--set SERVICE.key=value`` overrides added."""
     defaults = doc.get("defaults") or {}
     sets: dict[str, list[str]] = {}
     for item in overrides:
@@ -206,66 +290,12 @@ def load_stack(
         sets.setdefault(name, []).append(kv)
     specs = []
     for name, sdoc in doc["services"].items():
-        w = f"{where}: services.{name}"
-        if sdoc is None:
-            sdoc = {}
-        if not isinstance(sdoc, dict):
-            raise ConfigError(f"{w}: expected a mapping")
-        bad = set(sdoc) - {
-            "service",
-            "args",
-            "vehicle",
-            "zenoh",
-            "env",
-            "restart",
-            "optional",
-            "command",
-            "backoff_s",
-            "backoff_max_s",
-            "stable_s",
-            "stop_timeout_s",
-            "max_restarts",
-            "enabled",
-            "after",
-        }
-        if bad:
-            raise ConfigError(f"{w}: unknown keys {sorted(bad)}")
-        if sdoc.get("enabled", True) is False:
-            continue
-        args = sdoc.get("args") or []
-        if not isinstance(args, list):
-            raise ConfigError(f"{w}.args: expected a list of strings")
-        args = [_expand(str(a), variables, f"{w}.args") for a in args]
-        for kv in sets.pop(name, []):
-            args += ["--set", kv]
-        v = sdoc.get("vehicle", True)
-        spec_vehicle = (
-            veh if v is True else (None if v is False or v is None else _expand(str(v), variables, w))
-        )
-        restart = sdoc.get("restart", defaults.get("restart", "on-failure"))
-        if restart not in ("always", "on-failure", "never"):
-            raise ConfigError(f"{w}.restart: expected always, on-failure or never, got {restart!r}")
-        merged = {**defaults, **sdoc}
-        command = sdoc.get("command") or []
-        env = {str(k): _expand(str(val), variables, f"{w}.env") for k, val in (sdoc.get("env") or {}).items()}
-        specs.append(
-            ServiceSpec(
-                name=str(name),
-                service=str(sdoc.get("service", name)),
-                args=tuple(args),
-                vehicle=spec_vehicle,
-                zenoh=_expand(str(sdoc["zenoh"]), variables, f"{w}.zenoh") if sdoc.get("zenoh") else None,
-                env=env,
-                restart=restart,
-                optional=bool(sdoc.get("optional", True)),
-                backoff_s=_num(merged, "backoff_s", 0.5, w),
-                backoff_max_s=_num(merged, "backoff_max_s", 10.0, w),
-                stable_s=_num(merged, "stable_s", 10.0, w),
-                stop_timeout_s=_num(merged, "stop_timeout_s", 5.0, w),
-                max_restarts=int(_num(merged, "max_restarts", 20, w)),
-                command=tuple(_expand(str(c), variables, f"{w}.command") for c in command),
-                after=tuple(str(a) for a in sdoc.get("after") or ()),
-            )
+        spec = _service_spec(str(name), sdoc, defaults, veh, variables, sets.pop(str(name), []), where)
+        if spec is not None:
+            specs.append(spec)
+    if sets:
+        raise ConfigError(
+            f"--set: no service named {sorted(sets)} in {where}; services: {[s.name for s in specs]}"
         )
     names = {s.name for s in specs}
     for spec in specs:
@@ -273,43 +303,186 @@ def load_stack(
             raise ConfigError(
                 f"{where}: services.{spec.name}.after: no service named {sorted(set(spec.after) - names)}"
             )
-    if sets:
-        raise ConfigError(
-            f"--set: no service named {sorted(sets)} in {p}; services: {[s.name for s in specs]}"
-        )
-    udoc = doc.get("until") or {}
+    return specs
+
+
+def _service_spec(
+    name: str,
+    sdoc: Any,
+    defaults: Mapping[str, Any],
+    veh: str,
+    variables: Mapping[str, str],
+    sets: list[str],
+    where: str,
+) -> ServiceSpec | None:
+    """One ``services`` entry (None when ``enabled: false``)."""
+    w = f"{where}: services.{name}"
+    if sdoc is None:
+        sdoc = {}
+    if not isinstance(sdoc, dict):
+        raise ConfigError(f"{w}: expected a mapping")
+    bad = set(sdoc) - _SERVICE_KEYS
+    if bad:
+        raise ConfigError(f"{w}: unknown keys {sorted(bad)}")
+    if sdoc.get("enabled", True) is False:
+        return None
+    args = sdoc.get("args") or []
+    if not isinstance(args, list):
+        raise ConfigError(f"{w}.args: expected a list of strings")
+    args = [_expand(str(a), variables, f"{w}.args") for a in args]
+    for kv in sets:
+        args += ["--set", kv]
+    v = sdoc.get("vehicle", True)
+    spec_vehicle = veh if v is True else (None if v is False or v is None else _expand(str(v), variables, w))
+    restart = sdoc.get("restart", defaults.get("restart", "on-failure"))
+    if restart not in ("always", "on-failure", "never"):
+        raise ConfigError(f"{w}.restart: expected always, on-failure or never, got {restart!r}")
+    merged = {**defaults, **sdoc}
+    command = sdoc.get("command") or []
+    env = {str(k): _expand(str(val), variables, f"{w}.env") for k, val in (sdoc.get("env") or {}).items()}
+    return ServiceSpec(
+        name=name,
+        service=str(sdoc.get("service", name)),
+        args=tuple(args),
+        vehicle=spec_vehicle,
+        zenoh=_expand(str(sdoc["zenoh"]), variables, f"{w}.zenoh") if sdoc.get("zenoh") else None,
+        env=env,
+        restart=restart,
+        optional=bool(sdoc.get("optional", True)),
+        command=tuple(_expand(str(c), variables, f"{w}.command") for c in command),
+        after=tuple(str(a) for a in sdoc.get("after") or ()),
+        **_timing(merged, w),
+    )
+
+
+def _timing(doc: Mapping[str, Any], where: str) -> dict[str, Any]:
+    """The restart/stop timing keys of a service or group entry."""
+    return {
+        "backoff_s": _num(doc, "backoff_s", 0.5, where),
+        "backoff_max_s": _num(doc, "backoff_max_s", 10.0, where),
+        "stable_s": _num(doc, "stable_s", 10.0, where),
+        "stop_timeout_s": _num(doc, "stop_timeout_s", 5.0, where),
+        "max_restarts": int(_num(doc, "max_restarts", 20, where)),
+        "crash_loop_tries": int(_num(doc, "crash_loop_tries", 3, where)),
+    }
+
+
+def _parse_groups(
+    groups: Any, declared: set[str], defaults: Mapping[str, Any], where: str
+) -> tuple[GroupSpec, ...]:
+    """The ``groups`` of a stack file (their members are checked by ``processes``).
+
+    ``NAME: [service, ...]`` or ``NAME: {services: [...], delivery: direct|zenoh, restart,
+    backoff_s, ...}``; the timing keys default to ``defaults``.
+    """
+    if not isinstance(groups, dict):
+        raise ConfigError(f"{where}: groups: expected a mapping NAME: [service, ...]")
+    out: list[GroupSpec] = []
+    seen: dict[str, str] = {}
+    for gname, gdoc in groups.items():
+        w = f"{where}: groups.{gname}"
+        gdoc = {"services": gdoc} if isinstance(gdoc, list) else gdoc
+        if (
+            not isinstance(gdoc, dict)
+            or not isinstance(gdoc.get("services"), list)
+            or set(gdoc) - _GROUP_KEYS
+        ):
+            raise ConfigError(f"{w}: expected [service, ...] or {{services: [...], delivery: direct|zenoh}}")
+        for m in gdoc["services"]:
+            if not isinstance(m, str) or m not in declared:
+                raise ConfigError(f"{w}: no service named {m!r} in services")
+            if m in seen:
+                raise ConfigError(f"{w}: {m} is already in group {seen[m]}")
+            seen[m] = str(gname)
+        if gname in declared:
+            raise ConfigError(f"{w}: a group cannot have the name of a service")
+        delivery = gdoc.get("delivery", "direct")
+        if delivery not in ("direct", "zenoh"):
+            raise ConfigError(f"{w}.delivery: expected direct or zenoh, got {delivery!r}")
+        merged = {**defaults, **gdoc}
+        restart = merged.get("restart", "on-failure")
+        if restart not in ("always", "on-failure", "never"):
+            raise ConfigError(f"{w}.restart: expected always, on-failure or never, got {restart!r}")
+        out.append(GroupSpec(str(gname), tuple(gdoc["services"]), delivery, restart, _timing(merged, w)))
+    return tuple(out)
+
+
+def processes(stack: Stack) -> tuple[ServiceSpec, ...]:
+    """The processes of a stack: its services, each group as one ``tagvio run group`` spec.
+
+    The group takes the place of its first member; its members' args are taken as they are
+    now, so overrides applied to ``stack.services`` (demo, experiments) reach them. A member
+    that is disabled is left out, a group left empty is dropped. ConfigError if members
+    cannot share a process (a raw command, different Zenoh profiles or env).
+    """
+    by_name = {s.name: s for s in stack.services}
+    first: dict[str, ServiceSpec] = {}
+    grouped: set[str] = set()
+    for g in stack.groups:
+        members = [by_name[m] for m in g.members if m in by_name]
+        if not members:
+            continue
+        _check_members(g, members)
+        first[members[0].name] = _group_spec(g, members)
+        grouped |= {m.name for m in members}
+    return tuple(first.get(s.name, s) for s in stack.services if s.name in first or s.name not in grouped)
+
+
+def _check_members(g: GroupSpec, members: list[ServiceSpec]) -> None:
+    w = f"groups.{g.name}"
+    for m in members:
+        if m.command or m.service in ("router", "group"):
+            raise ConfigError(f"{w}: {m.name} runs a command, not a service: it cannot join a group")
+    if len({(m.zenoh, tuple(sorted(m.env.items()))) for m in members}) > 1:
+        raise ConfigError(f"{w}: members share one process: give them the same zenoh profile and env")
+
+
+def _group_spec(g: GroupSpec, members: list[ServiceSpec]) -> ServiceSpec:
+    args: list[str] = ["--delivery", g.delivery]
+    for m in members:
+        args += ["--", *member_argv(m)]
+    return ServiceSpec(
+        name=g.name,
+        service="group",
+        args=tuple(args),
+        vehicle=None,
+        zenoh=members[0].zenoh,
+        env=members[0].env,
+        restart=g.restart,
+        optional=all(m.optional for m in members),
+        members=tuple(m.name for m in members),
+        member_services=tuple(m.service for m in members),
+        after=tuple(sorted({a for m in members for a in m.after} - {m.name for m in members})),
+        **g.timing,
+    )
+
+
+def _until(udoc: Any, specs: Sequence[ServiceSpec], where: str) -> Mapping[str, Any]:
     if not isinstance(udoc, dict) or set(udoc) - {"exit", "setpoint_phase", "hold_s", "linger_s"}:
         raise ConfigError(
             f"{where}: until: expected {{exit: SERVICE}} or {{setpoint_phase: PHASE, hold_s: S}}"
             " (and optionally linger_s: S)"
         )
     if udoc.get("exit") and udoc["exit"] not in [s.name for s in specs]:
-        raise ConfigError(f"{where}: until.exit: no service named {udoc['exit']!r}")
-    timeout = doc.get("timeout_s")
-    return Stack(
-        path=p,
-        description=str(doc.get("description", "")),
-        vehicle=veh,
-        router_listen=str(router_listen) if router_listen else None,
-        router_config=router_config,
-        monitor_zenoh=monitor,
-        services=tuple(specs),
-        until_exit=udoc.get("exit"),
-        until_phase=udoc.get("setpoint_phase"),
-        until_hold_s=_num(udoc, "hold_s", 1.0, f"{where}: until"),
-        until_linger_s=_num(udoc, "linger_s", 0.0, f"{where}: until"),
-        timeout_s=_num(doc, "timeout_s", 0, where) if timeout is not None else None,
-    )
+        inside = [s.name for s in specs if udoc["exit"] in s.members]
+        why = f" (it is in group {inside[0]}: a group ends when all its members have)" if inside else ""
+        raise ConfigError(f"{where}: until.exit: no service named {udoc['exit']!r}{why}")
+    return udoc
+
+
+def member_argv(spec: ServiceSpec) -> list[str]:
+    """``SERVICE ARGS [--vehicle V]``: a service's part of ``tagvio run`` (alone or in a group)."""
+    argv = [spec.service, *spec.args]
+    if spec.vehicle is not None and spec.service not in ("router", "group"):
+        argv += ["--vehicle", spec.vehicle]
+    return argv
 
 
 def build_argv(spec: ServiceSpec, python: str = sys.executable) -> list[str]:
     """The command line of one service: ``python -m apps.cli run SERVICE ARGS [--vehicle V]``."""
     if spec.command:
         return list(spec.command)
-    argv = [python, "-m", "apps.cli", "run", spec.service, *spec.args]
-    if spec.vehicle is not None and spec.service != "router":
-        argv += ["--vehicle", spec.vehicle]
-    return argv
+    return [python, "-m", "apps.cli", "run", *member_argv(spec)]
 
 
 def router_spec(stack: Stack) -> ServiceSpec | None:
@@ -324,7 +497,7 @@ def router_spec(stack: Stack) -> ServiceSpec | None:
 
 def service_exists(service: str) -> bool:
     """True if ``tagvio run SERVICE`` has a module to run (router is built in)."""
-    if service == "router":
+    if service in ("router", "group"):
         return True
     # by file, not by import: the children run from the repo, whatever this process's sys.path
     return (REPO / "services" / service / "service.py").is_file()
@@ -393,6 +566,41 @@ class _Child:
     health_state: str | None = None
     reader: threading.Thread | None = None
     held: bool = False  # killed on purpose (a fault): not restarted until restart()
+    members_seen: set[str] = field(default_factory=set)  # members whose Health came since...
+    members_since: float | None = None  # ... this start
+    last_line: str = ""  # the last non-empty output line of the current run
+    failure: tuple[int, str] | None = (
+        None  # (exit code, last line with digits masked) of the last quick failure
+    )
+    same_failures: int = 0  # consecutive quick failures with that signature
+
+
+_STAMP = re.compile(r"^\d{4}-\d\d-\d\d[ T][\d:,.]+\s*")
+
+
+def _signature(code: int, line: str) -> tuple[int, str]:
+    """What makes two failures "the same way": exit code and last line, stamps and numbers masked."""
+    return code, re.sub(r"\d+", "#", _STAMP.sub("", line))
+
+
+def _health_of(spec: ServiceSpec, source: str, service: str) -> str | None:
+    """Which service of ``spec`` a Health from (source, service) is about (None: not spec's).
+
+    A plain service: its own name. A group: the member whose name or service matches, so
+    that each member's first Health is reported and the group counts as up once all have.
+    """
+    if not spec.members:
+        if spec.name in (source, service) or spec.service in (source, service):
+            return spec.name
+        return None
+    pairs = list(zip(spec.members, spec.member_services, strict=True))
+    for name, svc in pairs:  # an instance name first: two estimators share a service name
+        if source in (name, svc):
+            return name
+    for name, svc in pairs:
+        if service in (name, svc):
+            return name
+    return None
 
 
 class Supervisor:
@@ -429,6 +637,7 @@ class Supervisor:
         self._t0 = time.monotonic()
         self.missing: list[str] = []
         self.exit_codes: dict[str, int] = {}
+        self.crash_looped: list[str] = []  # services stopped in a crash loop (tagvio up exits 1)
         base = dict(os.environ if env is None else env)
         base["PYTHONUNBUFFERED"] = "1"
         connect = self._connect_endpoint()
@@ -440,7 +649,7 @@ class Supervisor:
         r = router_spec(stack)
         if r is not None:
             self.router = _Child(r)
-        for s in stack.services:
+        for s in processes(stack):
             if not s.command and not service_exists(s.service):
                 if not s.optional:
                     raise ConfigError(
@@ -479,15 +688,21 @@ class Supervisor:
             self.out.flush()
 
     def _pump(self, child: _Child, stream: IO[bytes]) -> None:
-        if self.log_dir is not None:
-            with open(self.log_dir / f"{child.spec.name}.log", "ab") as f:
-                for raw in iter(stream.readline, b""):
+        f = open(self.log_dir / f"{child.spec.name}.log", "ab") if self.log_dir is not None else None  # noqa: SIM115
+        try:
+            for raw in iter(stream.readline, b""):
+                line = raw.decode("utf-8", "replace").rstrip("\r\n")
+                if line.strip():
+                    child.last_line = line.strip()
+                if f is not None:
                     f.write(raw)
                     f.flush()
-        else:
-            for raw in iter(stream.readline, b""):
-                self.say(raw.decode("utf-8", "replace").rstrip("\r\n"), child.spec.name)
-        stream.close()
+                else:
+                    self.say(line, child.spec.name)
+        finally:
+            if f is not None:
+                f.close()
+            stream.close()
 
     # -- processes ----------------------------------------------------------------------------
 
@@ -512,6 +727,7 @@ class Supervisor:
         )
         child.started_at = time.monotonic()
         child.next_start = None
+        child.last_line = ""
         assert child.proc.stdout is not None
         child.reader = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True)
         child.reader.start()
@@ -524,6 +740,9 @@ class Supervisor:
         for c in self.children:
             if c.spec.name == name:
                 return c
+        for c in self.children:
+            if name in c.spec.members:
+                raise KeyError(f"{name!r} runs in group {c.spec.name!r}: kill or restart the group")
         raise KeyError(f"no service named {name!r} in this stack")
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
@@ -548,6 +767,7 @@ class Supervisor:
         if not child.spec.after or child.restarts or child.started_at or not self.health_enabled:
             return False
         healthy = {c.spec.name for c in self.children if c.first_health is not None}
+        healthy |= {m for c in self.children for m in c.members_seen}  # members of groups
         return not set(child.spec.after) <= healthy
 
     def _on_exit(self, child: _Child, code: int, now: float) -> None:
@@ -571,6 +791,8 @@ class Supervisor:
             return
         ran = now - child.started_at
         child.failures = 0 if ran >= spec.stable_s else child.failures + 1
+        if self._crash_loop(child, code, ran):
+            return
         if child.restarts >= spec.max_restarts:
             self.say(f"{spec.name} {_describe_exit(code)}; gave up after {child.restarts} restarts")
             child.done = True
@@ -582,6 +804,33 @@ class Supervisor:
         child.restarts += 1
         what = _describe_exit(code)
         self.say(f"{spec.name} {what} after {ran:.1f} s; restart #{child.restarts} in {delay:.1f} s")
+
+    def _crash_loop(self, child: _Child, code: int, ran: float) -> bool:
+        """Count a failure; True (and the one line that says why) once it is a crash loop."""
+        spec = child.spec
+        if ran >= spec.stable_s:
+            child.failure, child.same_failures = None, 0
+            return False
+        sig = _signature(code, child.last_line)
+        child.same_failures = child.same_failures + 1 if sig == child.failure else 1
+        child.failure = sig
+        if spec.crash_loop_tries <= 0 or child.same_failures < spec.crash_loop_tries:
+            return False
+        last = f": {child.last_line}" if child.last_line else ""
+        self.say(
+            f"{spec.name} crash loop: {_describe_exit(code)} within {spec.stable_s:.0f} s of each of its last "
+            f"{child.same_failures} starts, the same way each time{last}; not restarted again (fix the cause)"
+        )
+        child.done = True
+        self.crash_looped.append(spec.name)
+        return True
+
+    def _crash_loop_failure(self) -> bool:
+        """A crash loop makes the run a failure (exit 1) even after a requested stop."""
+        if self.crash_looped:
+            self._failure = True
+            self._stop_reason = f"{', '.join(self.crash_looped)} stopped in a crash loop"
+        return bool(self.crash_looped)
 
     def _terminate(self, children: Sequence[_Child], sig: int) -> None:
         live = [c for c in children if c.proc is not None and c.proc.poll() is None]
@@ -607,7 +856,7 @@ class Supervisor:
             with contextlib.suppress(ProcessLookupError, PermissionError):
                 os.killpg(c.proc.pid, signal.SIGKILL)
             if c.reader is not None:
-                c.reader.join(timeout=1.0)
+                c.reader.join(timeout=5.0)
             c.proc = None
 
     # -- stop requests ---------------------------------------------------------------------------
@@ -666,14 +915,17 @@ class Supervisor:
         source, service, state = msg["source"], msg["service"], msg["state"]
         now = time.monotonic()
         for c in self.children:
-            spec_v = c.spec.vehicle or self.stack.vehicle
-            if spec_v != v or (
-                c.spec.name not in (source, service) and c.spec.service not in (source, service)
-            ):
+            member = _health_of(c.spec, source, service)
+            if (c.spec.vehicle or self.stack.vehicle) != v or member is None:
                 continue
-            if c.first_health is None or c.first_health < c.started_at:
-                c.first_health = now
-                self.say(f"{c.spec.name} reports Health ({state}) {now - c.started_at:.1f} s after start")
+            if c.members_since != c.started_at:  # (re)started since: every member anew
+                c.members_seen, c.members_since = set(), c.started_at
+            if member not in c.members_seen:
+                c.members_seen.add(member)
+                who = c.spec.name if member == c.spec.name else f"{c.spec.name}/{member}"
+                self.say(f"{who} reports Health ({state}) {now - c.started_at:.1f} s after start")
+                if len(c.members_seen) >= max(1, len(c.spec.members)):
+                    c.first_health = now
             if state == "failed" and c.health_state != "failed":
                 self.say(f"{c.spec.name} reports state failed: {msg.get('message', '')}")
             c.health_state = state
@@ -692,6 +944,26 @@ class Supervisor:
 
     # -- main loop ---------------------------------------------------------------------------------
 
+    def _start_router(self) -> None:
+        """Start the stack's router and wait for its port (or use one already listening there)."""
+        if self.router is None:
+            return
+        listen = self.router.spec.args[1]
+        if port_open(listen):
+            self.say(f"a router is already listening at {listen}; using it")
+            self.router = None
+            return
+        self._start(self.router)
+        deadline = time.monotonic() + 15.0
+        while not port_open(listen) and time.monotonic() < deadline and not self._stop.is_set():
+            if self.router.proc is not None and self.router.proc.poll() is not None:
+                raise ConfigError(
+                    f"the router exited at start ({_describe_exit(self.router.proc.returncode)})"
+                )
+            time.sleep(0.05)
+        if not self._stop.is_set():
+            self.say(f"router ready at {listen}")
+
     def run(self, *, install_signals: bool = True) -> int:
         """Run until the until-condition, a timeout, a signal or a permanent failure; the exit code."""
         self._failure = False
@@ -704,22 +976,7 @@ class Supervisor:
             self.say(f"stack {title}: {self.stack.description}".rstrip(": "))
             for name in self.missing:
                 self.say(f"{name}: not built yet in this version; skipped")
-            if self.router is not None:
-                listen = self.router.spec.args[1]
-                if port_open(listen):
-                    self.say(f"a router is already listening at {listen}; using it")
-                    self.router = None
-                else:
-                    self._start(self.router)
-                    deadline = time.monotonic() + 15.0
-                    while not port_open(listen) and time.monotonic() < deadline and not self._stop.is_set():
-                        if self.router.proc is not None and self.router.proc.poll() is not None:
-                            raise ConfigError(
-                                f"the router exited at start ({_describe_exit(self.router.proc.returncode)})"
-                            )
-                        time.sleep(0.05)
-                    if not self._stop.is_set():
-                        self.say(f"router ready at {listen}")
+            self._start_router()
             if self.health_enabled and not self._stop.is_set():
                 monitor = self._open_monitor()
             for c in self.children:
@@ -734,7 +991,7 @@ class Supervisor:
                         code = c.proc.poll()
                         if code is not None:
                             if c.reader is not None:
-                                c.reader.join(timeout=1.0)
+                                c.reader.join(timeout=5.0)
                             self._on_exit(c, code, now)
                     elif (
                         not c.done
@@ -774,7 +1031,7 @@ class Supervisor:
             if install_signals:
                 for s, h in old.items():
                     signal.signal(s, h)
-        if self._failure:
+        if self._failure or self._crash_loop_failure():
             self.say(f"stopped with an error: {self._stop_reason}")
             return 1
         self.say("all stopped")
@@ -835,9 +1092,14 @@ def main(argv: Sequence[str], *, configure: Callable[[Stack], Stack] | None = No
         st = configure(st)
     if a.dry_run:
         r = router_spec(st)
-        for spec in [*([r] if r else []), *st.services]:
+        for spec in [*([r] if r else []), *processes(st)]:
             flag = "" if spec.command or service_exists(spec.service) else "   # not built yet"
             zen = f"TAGVIO_ZENOH_CONFIG={spec.zenoh} " if spec.zenoh else ""
             print(f"{spec.name}: {zen}{' '.join(build_argv(spec, 'python'))}{flag}")
         return 0
+    if st.out:
+        try:
+            Path(st.out).mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ConfigError(f"--out {st.out}: cannot create the output directory: {err}") from err
     return Supervisor(st, health=not a.no_health).run()

@@ -14,6 +14,10 @@ service's output in ``DIR/logs/<service>.log`` and the supervisor's own lines in
    exits when done), and the scenario's ``faults`` (faults.py: kill -9 a service
    mid-flight, restart it) from then on.
 
+``autopilot="px4-sitl"`` flies real PX4 SITL instead of the sim (px4sitl.py): PX4 starts
+before the stack and stops after it, the ``px4truth`` relay replaces the sim, and with the
+estimator ``truth`` (the perfect estimator) the camera, detector and estimator are left out.
+
 When offboard exits, the stack lingers ``TAIL_S`` (landing and disarm), then every process
 gets SIGINT/SIGTERM and the recording is analysed with ``apps.analysis.report_from_recording``
 into the same files a lockstep run writes. Real time here means the flight takes the
@@ -27,11 +31,12 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import IO, Any
 
 from apps.experiment.faults import Injector, describe, outcomes
+from apps.experiment.px4sitl import VISION_CHAIN, Px4Backend
 from apps.experiment.scenario import Scenario
 from apps.experiment.stackset import scenario_sets, set_args
 from apps.up import ServiceSpec, Stack, Supervisor
@@ -68,20 +73,39 @@ def _not_started(sup: Supervisor, name: str, out: Path) -> RuntimeError:
     return RuntimeError(f"live run: {name} never started; no Health from {silent}; see {out / 'logs'}")
 
 
-def flight_stack(scn: Scenario, out: Path, *, record_images: bool = False) -> tuple[Stack, str]:
-    """The stack of a live flight of ``scn`` (private router and UDP ports); and its endpoint."""
+def flight_stack(
+    scn: Scenario, out: Path, *, record_images: bool = False, backend: Px4Backend | None = None
+) -> tuple[Stack, str]:
+    """The stack of a live flight of ``scn`` (private router and UDP ports); and its endpoint.
+
+    With a PX4 ``backend`` the px4truth relay replaces the sim and the bridge talks to PX4.
+    """
     sets, dropped = scenario_sets(scn, out)
     if dropped:
         log.warning("scenario keys no service takes (ignored): %s", ", ".join(dropped))
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    udp_sim, udp_bridge = free_udp_port(), free_udp_port()
-    sets["sim"].update(mavlink_bind=f"127.0.0.1:{udp_sim}", mavlink_remote=f"127.0.0.1:{udp_bridge}")
-    sets["px4bridge"]["connection"] = f"udpin:127.0.0.1:{udp_bridge}"
+    extra: tuple[ServiceSpec, ...] = ()
+    names: tuple[str, ...] = BEFORE_OFFBOARD[1:]
+    if backend is None:
+        udp_sim, udp_bridge = free_udp_port(), free_udp_port()
+        sets["sim"].update(mavlink_bind=f"127.0.0.1:{udp_sim}", mavlink_remote=f"127.0.0.1:{udp_bridge}")
+        sets["px4bridge"]["connection"] = f"udpin:127.0.0.1:{udp_bridge}"
+    else:
+        sets["px4bridge"].update(backend.bridge_sets())
+        skip = {"sim", *(VISION_CHAIN if backend.perfect else ())}
+        names = tuple(n for n in names if n not in skip)
+        extra = (
+            ServiceSpec(
+                name="px4truth", service="px4truth", command=backend.truth_command(), restart="never"
+            ),
+        )
+    before = ("recorder", *(e.name for e in extra), *names)
     exclude = () if record_images else ("--exclude", "**/image")
     services = (
         _spec("recorder", "--out", str(out / "recording.mcap"), *exclude),
-        *(_spec(n, *set_args(sets[n])) for n in BEFORE_OFFBOARD[1:]),
-        _spec("offboard", *set_args(sets["offboard"]), after=BEFORE_OFFBOARD),
+        *extra,
+        *(_spec(n, *set_args(sets[n])) for n in names),
+        _spec("offboard", *set_args(sets["offboard"]), after=before),
     )
     duration = _duration(scn)
     stack = Stack(
@@ -106,14 +130,28 @@ def _duration(scn: Scenario) -> float:
 
 
 def run_live(
-    scn: Scenario, out_dir: str | Path, *, rrd: bool = False, record_images: bool = False
+    scn: Scenario,
+    out_dir: str | Path,
+    *,
+    rrd: bool = False,
+    record_images: bool = False,
+    autopilot: str = "sim",
+    px4_params: Path | None = None,
+    px4_set: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Fly the scenario with the real processes; analyse the recording; return the metrics."""
+    """Fly the scenario with the real processes; analyse the recording; return the metrics.
+
+    ``autopilot``: ``sim`` (our simulator) or ``px4-sitl`` (PX4 SITL from PX4_SITL_DIR with
+    ``px4_params`` and ``px4_set`` NAME=VALUE overrides; see px4sitl.py).
+    """
     from apps.analysis import load_recording, report_from_recording
 
     out = Path(out_dir).resolve()
     (out / "logs").mkdir(parents=True, exist_ok=True)
-    stack, endpoint = flight_stack(scn, out, record_images=record_images)
+    backend = Px4Backend(scn, out, px4_params, list(px4_set)) if autopilot == "px4-sitl" else None
+    if backend is not None:
+        backend.prepare()
+    stack, endpoint = flight_stack(scn, out, record_images=record_images, backend=backend)
     wall0 = time.monotonic()
     stop_faults = threading.Event()
     started = threading.Event()
@@ -128,9 +166,13 @@ def run_live(
         sup = _supervisor(stack, out, up_log, on_start)
         injector = Injector(scn.faults, sup.kill, sup.restart, stop_faults)
         try:
+            if backend is not None:
+                backend.start()
             _run(sup)
         finally:
             stop_faults.set()
+            if backend is not None:
+                backend.stop()
     if "offboard" not in sup.exit_codes:
         raise _not_started(sup, "offboard", out)
     codes = dict(sup.exit_codes)
@@ -142,9 +184,13 @@ def run_live(
     ]
     fault_results = outcomes(load_recording(out / "recording.mcap"), injector.events) if scn.faults else []
     notes += [describe(r) for r in fault_results]
-    metrics = report_from_recording(
-        out / "recording.mcap", out, {**scn.info(), "name": scn.name}, notes=notes
-    )
+    if backend is not None:
+        notes.append(f"Autopilot: PX4 SITL ({backend.sitl_dir()}), parameters in px4.params, ULog px4.ulg.")
+        metrics = backend.report({**scn.info(), "name": scn.name}, notes)
+    else:
+        metrics = report_from_recording(
+            out / "recording.mcap", out, {**scn.info(), "name": scn.name}, notes=notes
+        )
     if fault_results:
         (out / "faults.json").write_text(json.dumps(fault_results, indent=2) + "\n")
         metrics["faults"] = fault_results

@@ -3,8 +3,8 @@
 Steps: the seed 737-tag layout tiled on A3 sheets (mapgen's tiling); the map as laid: every
 sheet shifted 2-10 mm and rotated up to 0.5 deg, one sheet under the flight printed 0.5 %
 too large (tagvio map misprint); a 13 s lockstep flight (a 0.4 m square at 0.8 m) whose
-camera renders the laid map (scenario ``render_map``) while detector and estimator use
-the nominal one; ``tagvio map refine`` on its recording. Result: the shape of the refined
+camera renders the laid map (scenario ``map``) while detector and estimator use
+the nominal one (``estimator_map``); ``tagvio map refine`` on its recording. Result: the shape of the refined
 map (after the rigid best fit that images cannot fix, the gauge) matches the laid map
 within 1.5 mm RMS and 4x better than the nominal one over the tags seen in >= 20 frames
 (measured 1.04 mm against 7.0 mm; the 75 s flight of configs/maps/README.md gives
@@ -62,7 +62,7 @@ def test_refine_from_a_flight_over_a_laid_map(tmp_path: Path) -> None:
     assert applied[under.name]["scale"] == 1.005
 
     doc = yaml.safe_load((REPO / "configs" / "scenarios" / "qr01-hover.yaml").read_text())
-    doc.update(name="laid", map=str(nominal), render_map=str(laid), trajectory=SQUARE, estimator="multitag")
+    doc.update(name="laid", map=str(laid), estimator_map=str(nominal), trajectory=SQUARE, estimator="multitag")
     doc["launch"] = [2.65, 1.875]
     scn = tmp_path / "laid-scn.yaml"
     scn.write_text(yaml.safe_dump(doc))
