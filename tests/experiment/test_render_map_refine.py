@@ -51,7 +51,11 @@ def test_refine_from_a_flight_over_a_laid_map(tmp_path: Path) -> None:
     m = seed_layout(4.9, 3.45)
     sheets = sheets_for(m, 4.9, 3.45, page_size("A3"), 0.01)
     nominal = tmp_path / "nominal.yaml"
-    prior = {"sigma_position_m": 0.005, "sigma_rotation_deg": 1.0, "sigma_tilt_deg": 0.02}  # as mapgen --sheet
+    prior = {
+        "sigma_position_m": 0.005,
+        "sigma_rotation_deg": 1.0,
+        "sigma_tilt_deg": 0.02,
+    }  # as mapgen --sheet
     save_map(m, nominal, {"prior": prior, "sheets": [s.to_doc() for s in sheets]})
     # the sheet under the square's first corner is the one printed too large
     under = next(s for s in sheets if s.tags and s.origin[0] <= 2.65 < s.origin[0] + s.size[0]
@@ -62,7 +66,9 @@ def test_refine_from_a_flight_over_a_laid_map(tmp_path: Path) -> None:
     assert applied[under.name]["scale"] == 1.005
 
     doc = yaml.safe_load((REPO / "configs" / "scenarios" / "qr01-hover.yaml").read_text())
-    doc.update(name="laid", map=str(laid), estimator_map=str(nominal), trajectory=SQUARE, estimator="multitag")
+    doc.update(
+        name="laid", map=str(laid), estimator_map=str(nominal), trajectory=SQUARE, estimator="multitag"
+    )
     doc["launch"] = [2.65, 1.875]
     scn = tmp_path / "laid-scn.yaml"
     scn.write_text(yaml.safe_dump(doc))
