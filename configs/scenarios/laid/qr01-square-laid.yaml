@@ -1,3 +1,5 @@
+# Not in configs/scenarios/ itself: it needs two maps made first (below), so it is no scenario a clean
+# clone can fly as is (the scenario tests load every configs/scenarios/*.yaml).
 # The thesis' square (qr01-square) over the seed 737-tag map as a person lays it from A3 prints:
 # the camera renders runs/laid/true.yaml (map:) (every sheet shifted 2-10 mm and rotated up to 0.5 deg,
 # sheet r7c13 printed 0.5 % too large), the detector and estimator use the nominal layout
@@ -15,5 +17,4 @@ trajectory: configs/trajectories/square.yaml
 estimator: multitag
 seed: 1
 sim: {physics_hz: 250}
-vehicle_overrides: {dynamics: {ground_clearance_m: 0.25}}
 launch: [3.45, 2.775]
