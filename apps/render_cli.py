@@ -59,12 +59,18 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--camera", default="default", help="camera_info YAML or a configs/cameras name")
     ap.add_argument("--pose", required=True, help="T_WC as x,y,z,qw,qx,qy,qz (map frame, m)")
     ap.add_argument("--out", required=True, help="output image (PNG)")
-    ap.add_argument("--noise", type=float, default=0.0, help="Gaussian read noise sigma, DN")
+    ap.add_argument(
+        "--noise", dest="noise_sigma", type=float, default=0.0, help="Gaussian read noise sigma, DN"
+    )
     ap.add_argument("--shot-noise", type=float, default=0.0, help="shot-noise variance per DN")
     ap.add_argument("--vignetting", type=float, default=0.0, help="corner darkening, 0..1")
     ap.add_argument("--gain-jitter", type=float, default=0.0, help="per-frame gain sigma")
-    ap.add_argument("--exposure", type=float, default=0.0, help="exposure time for motion blur, s")
-    ap.add_argument("--rolling-shutter", type=float, default=0.0, help="readout time, s")
+    ap.add_argument(
+        "--exposure", dest="exposure_s", type=float, default=0.0, help="exposure time for motion blur, s"
+    )
+    ap.add_argument(
+        "--rolling-shutter", dest="rolling_shutter_s", type=float, default=0.0, help="readout time, s"
+    )
     ap.add_argument("--velocity", default="0,0,0", help="camera velocity in the map frame vx,vy,vz (m/s)")
     ap.add_argument("--omega", default="0,0,0", help="camera angular rate in the camera frame (rad/s)")
     ap.add_argument("--seed", type=int, default=0, help="noise seed")
@@ -83,14 +89,7 @@ def main(argv: Sequence[str]) -> int:
         v_W = _floats(a.velocity, 3, "--velocity")
         w_C = _floats(a.omega, 3, "--omega")
         try:
-            effects = Effects(
-                noise_sigma=a.noise,
-                shot_noise=a.shot_noise,
-                exposure_s=a.exposure,
-                vignetting=a.vignetting,
-                gain_jitter=a.gain_jitter,
-                rolling_shutter_s=a.rolling_shutter,
-            )
+            effects = Effects.from_settings(a)
         except ValueError as err:
             raise TagvioError(str(err)) from err
         tag_map = load_map(a.map)

@@ -47,6 +47,7 @@ Stack file (every key but ``services`` optional)::
         env: {KEY: value}
         restart: on-failure         # always | on-failure | never
         optional: true
+        cpus: [0]                   # pin to these cores (sched_setaffinity, like taskset)
     until: {exit: offboard}         # or {setpoint_phase: done, hold_s: 1}
     timeout_s: 300
 """
@@ -106,6 +107,7 @@ class ServiceSpec:
     after: tuple[str, ...] = ()  # start only once each of these services reports Health
     members: tuple[str, ...] = ()  # a group (service "group"): its members' names
     member_services: tuple[str, ...] = ()  # ... and their services
+    cpus: frozenset[int] = frozenset()  # pin the process to these cores (empty: wherever the OS likes)
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,21 @@ class Stack:
     timeout_s: float | None = None
     out: str | None = None  # ${out}, when the stack file uses it (created before the start)
     groups: tuple[GroupSpec, ...] = ()  # resolved into processes by processes(stack)
+
+    @classmethod
+    def of(
+        cls, description: str, services: Sequence[ServiceSpec] = (), *, router_listen: str | None = None
+    ) -> Stack:
+        """A stack built in code (benches, tests) rather than read from a file: vehicle uav0."""
+        return cls(
+            path=None,
+            description=description,
+            vehicle="uav0",
+            router_listen=router_listen,
+            router_config=None,
+            monitor_zenoh=None,
+            services=tuple(services),
+        )
 
 
 @dataclass(frozen=True)
@@ -169,6 +186,7 @@ _STACK_KEYS = {
     "timeout_s",
 }
 _SERVICE_KEYS = {
+    "cpus",
     "service",
     "args",
     "vehicle",
@@ -351,8 +369,19 @@ def _service_spec(
         optional=bool(sdoc.get("optional", True)),
         command=tuple(_expand(str(c), variables, f"{w}.command") for c in command),
         after=tuple(str(a) for a in sdoc.get("after") or ()),
+        cpus=_cpus(sdoc.get("cpus"), f"{w}.cpus"),
         **_timing(merged, w),
     )
+
+
+def _cpus(value: Any, where: str) -> frozenset[int]:
+    """A ``cpus`` entry: a list of core numbers this machine has (absent: not pinned)."""
+    if value is None:
+        return frozenset()
+    n = os.cpu_count() or 1
+    if not isinstance(value, list) or not value or not all(isinstance(c, int) and 0 <= c < n for c in value):
+        raise ConfigError(f"{where}: expected a list of core numbers 0..{n - 1}, got {value!r}")
+    return frozenset(value)
 
 
 def _timing(doc: Mapping[str, Any], where: str) -> dict[str, Any]:
@@ -453,6 +482,7 @@ def _group_spec(g: GroupSpec, members: list[ServiceSpec]) -> ServiceSpec:
         members=tuple(m.name for m in members),
         member_services=tuple(m.service for m in members),
         after=tuple(sorted({a for m in members for a in m.after} - {m.name for m in members})),
+        cpus=frozenset().union(*(m.cpus for m in members)),
         **g.timing,
     )
 
@@ -533,12 +563,17 @@ except OSError:  # not Linux/glibc: children are still stopped by process group
     _LIBC = None
 
 
-def _die_with_parent(sig: int) -> Callable[[], None]:
-    """A preexec_fn: the child gets ``sig`` when the supervisor dies, even by SIGKILL (Linux)."""
+def _child_setup(sig: int, cpus: frozenset[int]) -> Callable[[], None]:
+    """A preexec_fn: ``sig`` when the supervisor dies (even by SIGKILL, Linux); pinned to ``cpus``.
 
-    def setup() -> None:  # runs in the child between fork and exec: prctl only, no Python state
+    Pinning is what ``taskset`` does; an empty set leaves the child where the OS puts it.
+    """
+
+    def setup() -> None:  # runs in the child between fork and exec: two syscalls, no Python state
         if _LIBC is not None:
             _LIBC.prctl(_PR_SET_PDEATHSIG, sig)
+        if cpus:
+            os.sched_setaffinity(0, cpus)
 
     return setup
 
@@ -723,7 +758,7 @@ class Supervisor:
             # if tagvio up itself dies (SIGKILL, crash) nothing may survive it: SIGKILL, because a
             # graceful exit could wait on a router that is going away at the same moment (seen in
             # tests); the normal stop path (Ctrl-C, SIGTERM, until) is the graceful one
-            preexec_fn=_die_with_parent(signal.SIGKILL),
+            preexec_fn=_child_setup(signal.SIGKILL, spec.cpus),
         )
         child.started_at = time.monotonic()
         child.next_start = None
@@ -754,6 +789,39 @@ class Supervisor:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(proc.pid, sig)
             proc.wait()
+
+    def add(self, spec: ServiceSpec) -> None:
+        """Start one more service while the stack runs (at the main loop's next turn)."""
+        if any(c.spec.name == spec.name for c in self.children):
+            raise ConfigError(f"a service named {spec.name!r} runs already")
+        self.exit_codes.pop(spec.name, None)  # a service of that name that ran before
+        self.children.append(_Child(spec))
+
+    def remove(self, name: str, timeout_s: float | None = None) -> int | None:
+        """Stop service ``name`` (SIGTERM, SIGKILL after its stop_timeout_s) and forget it; its exit code."""
+        c = self._child(name)
+        c.held = True
+        proc = c.proc
+        if proc is not None and proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=c.spec.stop_timeout_s if timeout_s is None else timeout_s)
+            except subprocess.TimeoutExpired:
+                self.say(f"{name} did not stop: killing it")
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+        if c.reader is not None:
+            c.reader.join(timeout=5.0)
+        self.children.remove(c)
+        return None if proc is None else proc.returncode
+
+    def pid(self, name: str) -> int | None:
+        """The process id of a running service (``router`` for the router), None when it is not running."""
+        c = self.router if name == "router" else self._child(name)
+        proc = None if c is None else c.proc
+        return proc.pid if proc is not None and proc.poll() is None else None
 
     def restart(self, name: str) -> None:
         """Start a service that :meth:`kill` stopped again, at the main loop's next turn."""

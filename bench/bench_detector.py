@@ -19,13 +19,10 @@ how well ``ambiguity_ratio`` separates right from flipped best solutions.
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import itertools
 import os
-import socket
-import subprocess
-import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -34,6 +31,7 @@ from typing import Any
 import numpy as np
 import pupil_apriltags
 
+from bench.stack import BenchStack
 from services.detector.config import Config
 from services.detector.core import DetectorCore
 from tagvio.camera_model import CameraModel, load_camera
@@ -150,23 +148,6 @@ def _time_pair(cfg: Config, camera: CameraModel, frames: list[np.ndarray], reps:
     }
 
 
-def _free_endpoint() -> str:
-    """A Zenoh TCP endpoint on a free loopback port."""
-    with socket.socket() as sk:
-        sk.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{int(sk.getsockname()[1])}"
-
-
-def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
-    """Terminate the processes, last started first (kill after 5 s)."""
-    for p in reversed(procs):
-        p.terminate()
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            p.wait(timeout=5)
-        if p.poll() is None:
-            p.kill()
-
-
 def _round_trips(bus: Any, frames: list[np.ndarray], n: int) -> list[float]:
     """Publish frames one at a time and time each until its Detections arrive, ms (5 warm-up)."""
     from services.camera.core import FrameEncoder
@@ -211,22 +192,12 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
     from tagvio import keys, wire
     from tagvio.bus import Bus
 
-    ep = _free_endpoint()
-    env = {**os.environ, "TAGVIO_ZENOH_CONNECT": ep, "PYTHONUNBUFFERED": "1", "TAGVIO_LOG": "WARNING"}
-    py = [sys.executable, "-m", "apps.cli", "run"]
-    router = subprocess.Popen([*py, "router", "--listen", ep], env=env, cwd=REPO, stderr=subprocess.DEVNULL)
-    procs = [router]
+    tmp = tempfile.TemporaryDirectory(prefix="tagvio-bench-detector-")
+    stack = BenchStack(Path(tmp.name))
     old = os.environ.get("TAGVIO_ZENOH_CONNECT")
-    os.environ["TAGVIO_ZENOH_CONNECT"] = ep
+    os.environ["TAGVIO_ZENOH_CONNECT"] = stack.endpoint
     try:
-        time.sleep(1.0)
-        svc = subprocess.Popen(
-            [*py, "detector", "--map", str(MAP), "--set", "camera_info_timeout_s=1"],
-            env=env,
-            cwd=REPO,
-            stderr=subprocess.DEVNULL,
-        )
-        procs.append(svc)
+        stack.start("detector", "detector", "--map", str(MAP), "--set", "camera_info_timeout_s=1")
         info_bytes = wire.encode(camera_info_message(camera, name="down", stamp_ns=1, seq=1, source="bench"))
         health: list[dict[str, Any]] = []
         with Bus("bench-camera") as bus:
@@ -248,7 +219,8 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
             os.environ.pop("TAGVIO_ZENOH_CONNECT", None)
         else:
             os.environ["TAGVIO_ZENOH_CONNECT"] = old
-        _stop(procs)
+        stack.close()
+        tmp.cleanup()
 
 
 DIST_BINS = (0.0, 0.75, 1.5, 2.5, 4.0)

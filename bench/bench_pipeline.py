@@ -35,7 +35,6 @@ import contextlib
 import os
 import select
 import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -47,6 +46,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from bench.stack import BenchStack
 from tagvio.geometry import transform
 
 REPO = Path(__file__).resolve().parent.parent
@@ -55,12 +55,6 @@ CAM720 = REPO / "configs" / "cameras" / "qr01-picam.yaml"
 AP_OFFSET_NS = -37_000_000_000
 """The tiny autopilot's clock = UNIX - 37 s (like the px4bridge live test)."""
 MATCH_NS = 5_000_000
-
-
-def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _pct(a: list[float] | np.ndarray, q: float) -> float:
@@ -378,92 +372,6 @@ def _hot_sums(out: dict[str, Any]) -> None:
         out[f"{name}_over_bare"] = total / out["bare_detect"]["cpu_us"]
 
 
-class Stack:
-    """The router and the services of one pipeline, as child processes."""
-
-    def __init__(self, workdir: Path, profile_dir: Path | None = None) -> None:
-        self.workdir = workdir
-        self.profile_dir = profile_dir
-        self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
-        self.bridge_port = _free_port(socket.SOCK_DGRAM)
-        self.env = {
-            **os.environ,
-            "TAGVIO_ZENOH_CONNECT": self.endpoint,
-            "PYTHONUNBUFFERED": "1",
-            "TAGVIO_LOG": "WARNING",
-        }
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
-
-    def start(
-        self, name: str, *args: str, cpus: set[int] | None = None, env: dict[str, str] | None = None
-    ) -> None:
-        """Start ``tagvio run <args>`` as ``name`` (under cProfile when profiling; on ``cpus``; more ``env``)."""
-        py = [sys.executable]
-        if self.profile_dir is not None and name != "router":
-            py += ["-m", "cProfile", "-o", str(self.profile_dir / f"{name}.prof")]
-        log = open(self.workdir / f"{name}.log", "ab")  # noqa: SIM115 - closed with the process
-        pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
-        self.procs[name] = subprocess.Popen(
-            [*py, "-m", "apps.cli", "run", *args],
-            env={**self.env, **(env or {})},
-            cwd=REPO,
-            stdout=log,
-            stderr=log,
-            preexec_fn=pin,  # sched_setaffinity only: no Python state between fork and exec
-        )
-        log.close()
-
-    def all_started(self, names: tuple[str, ...]) -> bool:
-        """True once each of ``names`` has written its start-up log line (or exited)."""
-        return all(
-            self.procs[n].poll() is not None or (self.workdir / f"{n}.log").stat().st_size > 0 for n in names
-        )
-
-    def pin_router(self, cpus: set[int] | None) -> None:
-        """Put every thread of the router on ``cpus`` (None: back on every core)."""
-        p = self.procs.get("router")
-        if p is None:
-            return
-        target = cpus or set(range(os.cpu_count() or 1))
-        for task in Path(f"/proc/{p.pid}/task").iterdir():
-            with contextlib.suppress(OSError):
-                os.sched_setaffinity(int(task.name), target)
-
-    def stop(self, name: str) -> None:
-        """SIGTERM one process, SIGKILL after 8 s."""
-        p = self.procs.pop(name, None)
-        if p is None:
-            return
-        if p.poll() is None:
-            p.terminate()
-        try:
-            p.wait(timeout=8)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(timeout=5)
-
-    def stop_all(self) -> None:
-        """Stop everything, the router last."""
-        for name in [n for n in self.procs if n != "router"]:
-            self.stop(name)
-        self.stop("router")
-
-    def cpu_s(self) -> dict[str, float]:
-        """CPU seconds (user + system, all threads) used so far by each service process."""
-        import psutil
-
-        out = {}
-        for n, p in self.procs.items():
-            with contextlib.suppress(psutil.Error):
-                t = psutil.Process(p.pid).cpu_times()
-                out[n] = t.user + t.system
-        return out
-
-    def alive(self) -> dict[str, int | None]:
-        """Exit code of each process (None = running)."""
-        return {n: p.poll() for n, p in self.procs.items()}
-
-
 class Listener:
     """A Zenoh session in this process: Detections, VisionPose and Health, stamped on arrival."""
 
@@ -609,7 +517,7 @@ PIPELINE = ("detector", "estimator", "px4bridge", "camera")
 CORE0 = {0}
 
 
-def _member_args(work: Path, stack: Stack, spec: RunSpec, offered: float) -> dict[str, list[str]]:
+def _member_args(work: Path, stack: BenchStack, spec: RunSpec, offered: float) -> dict[str, list[str]]:
     """Each service's ``tagvio run`` arguments in one run (the same alone and in a group)."""
     return {
         "detector": ["detector", "--map", str(MAP)],
@@ -622,7 +530,7 @@ def _member_args(work: Path, stack: Stack, spec: RunSpec, offered: float) -> dic
     }
 
 
-def _start_run(work: Path, stack: Stack, lis: Listener, spec: RunSpec, offered: float) -> list[str]:
+def _start_run(work: Path, stack: BenchStack, lis: Listener, spec: RunSpec, offered: float) -> list[str]:
     """Start the run's processes (camera last when separate); their names."""
     args = _member_args(work, stack, spec, offered)
     cpus = CORE0 if spec.pin else None
@@ -642,7 +550,7 @@ def _start_run(work: Path, stack: Stack, lis: Listener, spec: RunSpec, offered: 
     return ["onboard"]
 
 
-def _measure(stack: Stack, lis: Listener, px4: MiniPX4, seconds: float) -> dict[str, Any]:
+def _measure(stack: BenchStack, lis: Listener, px4: MiniPX4, seconds: float) -> dict[str, Any]:
     """One window: what arrived, the CPU each process used, the Health counters before and after."""
     load = os.getloadavg()
     lis.take()
@@ -687,7 +595,7 @@ def _cpu_per_frame(res: dict[str, Any], names: list[str]) -> None:
 def one_run(
     work: Path,
     frames: list[np.ndarray],
-    stack: Stack,
+    stack: BenchStack,
     lis: Listener,
     px4: MiniPX4,
     spec: RunSpec,
@@ -706,7 +614,7 @@ def one_run(
         ok = _wait(lambda: bool(px4.odometry), 40.0)  # first pose through
         time.sleep(warm_s)
         res = _measure(stack, lis, px4, seconds)
-        res["exited"] = {k: v for k, v in stack.alive().items() if v is not None}
+        res["exited"] = stack.exited()
         for name in res["exited"]:  # why a process of the run died: the end of its log
             res.setdefault("exited_log", {})[name] = (work / f"{name}.log").read_text()[-1500:]
     finally:
@@ -742,7 +650,7 @@ def one_run(
     return res
 
 
-def _idle_cpu(stack: Stack, lis: Listener) -> dict[str, float]:
+def _idle_cpu(stack: BenchStack, lis: Listener) -> dict[str, float]:
     """CPU % of detector, estimator and px4bridge with no frames (started for this, then stopped)."""
     stack.start("px4bridge", "px4bridge", "--connection", f"udpin:127.0.0.1:{stack.bridge_port}")
     stack.start("detector", "detector", "--map", str(MAP))
@@ -775,19 +683,17 @@ def run_pipeline(
         work = Path(tmp)
         frames = prepare_frames(work / "frames", n_frames)
         hot = hot_path(frames, 50 if n_frames < 20 else 200)
-        stack = Stack(work, profile_dir)
+        stack = BenchStack(work, profile_dir)
         old = os.environ.get("TAGVIO_ZENOH_CONNECT")
         os.environ["TAGVIO_ZENOH_CONNECT"] = stack.endpoint
         try:
-            stack.start("router", "router", "--listen", stack.endpoint)
-            time.sleep(1.0)
             with MiniPX4(stack.bridge_port) as px4, Bus("bench-pipeline") as bus:
                 lis = Listener(bus)
                 idle_cpu_pct = _idle_cpu(stack, lis)
                 for spec in runs:
                     out.append(one_run(work, frames, stack, lis, px4, spec, seconds, warm_s))
         finally:
-            stack.stop_all()
+            stack.close()
             if old is None:
                 os.environ.pop("TAGVIO_ZENOH_CONNECT", None)
             else:

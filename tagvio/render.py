@@ -115,6 +115,14 @@ class Effects:
     gain_jitter: float = 0.0
     rolling_shutter_s: float = 0.0
 
+    @classmethod
+    def from_settings(cls, settings: object) -> Effects:
+        """The effects an object names by field (a camera Config, ``tagvio render``'s arguments).
+
+        One mapping from settings to effects for every caller; a field the object lacks stays off.
+        """
+        return cls(**{f.name: getattr(settings, f.name) for f in fields(cls) if hasattr(settings, f.name)})
+
     def __post_init__(self) -> None:
         for name in ("noise_sigma", "shot_noise", "exposure_s", "vignetting", "gain_jitter"):
             v = getattr(self, name)

@@ -32,6 +32,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import IO, Any
 
@@ -108,14 +109,8 @@ def flight_stack(
         _spec("offboard", *set_args(sets["offboard"]), after=before),
     )
     duration = _duration(scn)
-    stack = Stack(
-        path=None,
-        description=f"live flight of {scn.name}",
-        vehicle="uav0",
-        router_listen=endpoint,
-        router_config=None,
-        monitor_zenoh=None,
-        services=services,
+    stack = replace(
+        Stack.of(f"live flight of {scn.name}", services, router_listen=endpoint),
         until_exit="offboard",
         until_linger_s=TAIL_S,
         timeout_s=duration + 210.0,
@@ -245,24 +240,19 @@ def run_replay(
         str(Path(recording).resolve()),
     )
     replay_argv += ("--exclude", "tagvio/*/vo/**", "--exclude", "tagvio/*/health/**", "--rate", str(rate))
-    stack = Stack(
-        path=None,
-        description=f"replay of {recording}",
-        vehicle="uav0",
-        router_listen=f"tcp/127.0.0.1:{free_tcp_port()}",
-        router_config=None,
-        monitor_zenoh=None,
-        services=(
-            _spec("recorder", "--out", str(out / "recording.mcap")),
-            _spec("estimator", *set_args(sets["estimator"])),
-            ServiceSpec(
-                name="replay",
-                service="replay",
-                command=replay_argv,
-                restart="never",
-                after=("recorder", "estimator"),
-            ),
+    services = (
+        _spec("recorder", "--out", str(out / "recording.mcap")),
+        _spec("estimator", *set_args(sets["estimator"])),
+        ServiceSpec(
+            name="replay",
+            service="replay",
+            command=replay_argv,
+            restart="never",
+            after=("recorder", "estimator"),
         ),
+    )
+    stack = replace(
+        Stack.of(f"replay of {recording}", services, router_listen=f"tcp/127.0.0.1:{free_tcp_port()}"),
         until_exit="replay",
         until_linger_s=1.5,
         timeout_s=3600.0,

@@ -87,16 +87,7 @@ def build_sim_renderer(cfg: Config, camera: CameraModel) -> Renderer:
     from tagvio.render import Effects, Renderer, noise_bank
     from tagvio.tagmap import load_map
 
-    effects = Effects(
-        noise_sigma=cfg.noise_sigma,
-        shot_noise=cfg.shot_noise,
-        exposure_s=cfg.exposure_s,
-        motion_blur=cfg.motion_blur,
-        max_blur_samples=cfg.max_blur_samples,
-        vignetting=cfg.vignetting,
-        gain_jitter=cfg.gain_jitter,
-        rolling_shutter_s=cfg.rolling_shutter_s,
-    )
+    effects = Effects.from_settings(cfg)
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="noise-bank") as pool:
         if effects.noise_sigma or effects.shot_noise:
             pool.submit(noise_bank, cfg.seed, camera.height, camera.width)

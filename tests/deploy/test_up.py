@@ -7,9 +7,11 @@ supervision itself is under test whatever other services exist yet.
 
 from __future__ import annotations
 
+import io
 import re
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -19,7 +21,8 @@ import yaml
 from conftest import free_port
 from deploy_helpers import REPO, TOY, UpProcess, pid_alive
 
-from apps.up import build_argv, load_stack, processes, router_spec
+from apps.up import ServiceSpec, Supervisor, build_argv, load_stack, processes, router_spec
+from apps.up import Stack as UpStack
 from tagvio.errors import ConfigError
 
 
@@ -383,3 +386,58 @@ def test_up_runs_a_group_and_reports_each_members_health(tmp_path: Path) -> None
         assert re.search(r"pair stopped \(exit code 0\)", "\n".join(up.lines))
     finally:
         up.stop()
+
+
+@pytest.mark.slow
+def test_cpus_pins_a_service_and_a_bad_entry_names_the_key(tmp_path: Path) -> None:
+    """Steps: a stack with ``cpus: [last core]`` for toy a; then one with ``cpus: [99]``.
+
+    Result: toy a runs with exactly that affinity (read back from the kernel); the bad entry
+    is refused at load with the key's path.
+    """
+    core = (psutil.cpu_count() or 1) - 1
+    port = free_port()
+    doc = {"router": {"listen": f"tcp/127.0.0.1:{port}"}, "services": {"a": {**toy("a"), "cpus": [core]}}}
+    up = UpProcess("--stack", str(write_stack(tmp_path, doc)))
+    try:
+        up.expect(r"all 1 services report Health", timeout=40)
+        kids = psutil.Process(up.proc.pid).children(recursive=True)
+        toys = [c for c in kids if str(TOY) in c.cmdline()]
+        assert len(toys) == 1
+        assert toys[0].cpu_affinity() == [core]
+    finally:
+        up.stop()
+    doc["services"]["a"]["cpus"] = [99]
+    with pytest.raises(ConfigError, match=r"services\.a\.cpus: expected a list of core numbers"):
+        load_stack(write_stack(tmp_path, doc))
+
+
+def test_supervisor_adds_and_removes_services_while_it_runs(tmp_path: Path) -> None:
+    """Steps: a Supervisor with no services; add a sleeper, then remove it (the benches do this).
+
+    Result: the sleeper starts (a pid), is stopped by SIGTERM within its stop timeout and
+    forgotten; a second service of the same name can then be added, and its start does not
+    inherit the first one's exit code.
+    """
+    sleeper = (sys.executable, "-c", "import time; time.sleep(60)")
+    st = UpStack.of("dynamic")
+    sup = Supervisor(st, out=io.StringIO(), health=False, log_dir=tmp_path)
+    thread = threading.Thread(target=sup.run, kwargs={"install_signals": False}, daemon=True)
+    thread.start()
+    try:
+        for _ in range(2):
+            sup.add(ServiceSpec(name="s", service="s", command=sleeper, restart="never", stop_timeout_s=5.0))
+            deadline = time.monotonic() + 10.0
+            while sup.pid("s") is None and time.monotonic() < deadline:
+                time.sleep(0.01)
+            pid = sup.pid("s")
+            assert pid is not None and "s" not in sup.exit_codes
+            with pytest.raises(ConfigError, match="runs already"):
+                sup.add(ServiceSpec(name="s", service="s", command=sleeper))
+            assert sup.remove("s") == -signal.SIGTERM
+            assert not pid_alive(pid)
+            assert [c.spec.name for c in sup.children] == []
+    finally:
+        sup.request_stop("test done")
+        thread.join(timeout=30.0)
+    assert not thread.is_alive()

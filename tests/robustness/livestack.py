@@ -194,15 +194,7 @@ class Stack:
             )
             for n in names
         )
-        stack = UpStack(
-            path=None,
-            description="robustness live stack",
-            vehicle="uav0",
-            router_listen=None,
-            router_config=None,
-            monitor_zenoh=None,
-            services=specs,
-        )
+        stack = UpStack.of("robustness live stack", specs)
         self._started: dict[str, float] = {}
         self._up_log = open(out / "logs" / "up.log", "a")  # noqa: SIM115 - closed in stop()
         self.sup = Supervisor(

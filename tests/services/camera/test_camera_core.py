@@ -228,3 +228,27 @@ def test_source_policy_at_the_end_of_input(on_end: str, action: str, state: str,
     v = SourcePolicy(on_end=on_end).end(42)  # type: ignore[arg-type]
     assert (v.action, v.state, v.code) == (action, state, code)
     assert "end of input after 42 frames" in v.message
+
+
+def test_every_render_effect_is_a_camera_key_and_reaches_the_renderer() -> None:
+    """Each Effects field is a camera config key of the same name; values set there arrive as set."""
+    from dataclasses import fields, replace
+
+    from tagvio.render import Effects
+
+    names = [f.name for f in fields(Effects)]
+    assert set(names) <= {f.name for f in fields(Config)}
+    cfg = replace(
+        Config(),
+        noise_sigma=1.5,
+        shot_noise=0.1,
+        exposure_s=0.004,
+        motion_blur=False,
+        max_blur_samples=3,
+        vignetting=0.3,
+        gain_jitter=0.02,
+        rolling_shutter_s=0.01,
+    )
+    effects = Effects.from_settings(cfg)
+    assert {n: getattr(effects, n) for n in names} == {n: getattr(cfg, n) for n in names}
+    assert Effects.from_settings(object()) == Effects()
