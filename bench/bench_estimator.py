@@ -16,6 +16,7 @@ import numpy as np
 from services.estimator.factory import make_estimator
 from services.estimator.synth import make_frame
 from tagvio.camera_model import CameraModel
+from tagvio.geometry import rot_to_quat
 from tagvio.tagmap import load_map
 from tagvio.vehicle import load_vehicle
 
@@ -36,8 +37,12 @@ def _reference_op_us() -> float:
     return round((time.process_time() - c0) / 5000 * 1e6, 2)
 
 
-def run(quick: bool = False) -> dict[str, dict[str, float]]:
+def run(
+    quick: bool = False, sizes: tuple[int, ...] = SIZES, count: int | None = None
+) -> dict[str, dict[str, float]]:
     """``{method: {"5": us, "30": us, "100": us}}`` medians per frame (wall, microseconds).
+
+    ``sizes`` and ``count`` (frames per size) shrink it for the smoke test.
 
     ``cpu:<method>`` entries hold the same medians in process CPU time: on a shared,
     overloaded machine the wall figure includes time the process was not running.
@@ -50,10 +55,10 @@ def run(quick: bool = False) -> dict[str, dict[str, float]]:
     cam = CameraModel.simple(1280, 960, 500)
     T_BC = load_vehicle("qr01").T_BC
     rng = np.random.default_rng(11)
-    count = 10 if quick else 40
+    count = count or (10 if quick else 40)
     reps = 1 if quick else 3
     out: dict[str, dict[str, float]] = {m: {} for m in METHODS}
-    for n in SIZES:
+    for n in sizes:
         frames = []
         while len(frames) < count:
             f = make_frame(
@@ -69,7 +74,14 @@ def run(quick: bool = False) -> dict[str, dict[str, float]]:
             )
             if len(f.det["tags"]) == n:
                 frames.append(f)
-        ekf = [{"stamp_ns": f.det["stamp_ns"], "p": f.T_WB[:3, 3].tolist()} for f in frames]
+        ekf = [  # what an Odometry message carries (the estimator's motion prior)
+            {
+                "stamp_ns": f.det["stamp_ns"],
+                "p": f.T_WB[:3, 3].tolist(),
+                "q": rot_to_quat(f.T_WB[:3, :3]).tolist(),
+            }
+            for f in frames
+        ]
         out.setdefault("reference_op", {})[str(n)] = _reference_op_us()
         for m in METHODS:
             est = make_estimator(m, tag_map, T_BC, cam)

@@ -72,6 +72,16 @@ def _pipeline_result() -> dict[str, Any]:
     }
 
 
+def test_estimator_bench_runs_every_method_with_an_odometry_prior() -> None:
+    """Every method updates on the bench's frames with the bench's EKF messages (the motion prior)."""
+    from bench import bench_estimator
+
+    res = bench_estimator.run(quick=True, sizes=(5,), count=2)
+    for m in bench_estimator.METHODS:
+        assert math.isfinite(res[m]["5"]) and res[m]["5"] > 0, m
+        assert math.isfinite(res[f"cpu:{m}"]["5"]), m
+
+
 def test_pipeline_table_formats_a_result() -> None:
     """The pipeline table prints every run, the CPU table, the hot path and the goals line."""
     lines = bench_pipeline.table(_pipeline_result())
