@@ -850,7 +850,7 @@ class Supervisor:
         if self.stack.until_exit == spec.name and code == 0:
             self.say(f"{spec.name} finished (exit code 0): until condition met")
             child.done = True
-            self._until_reached()
+            self.until_reached()
             return
         failed = code != 0
         if spec.restart == "never" or (spec.restart == "on-failure" and not failed):
@@ -929,8 +929,8 @@ class Supervisor:
 
     # -- stop requests ---------------------------------------------------------------------------
 
-    def _until_reached(self) -> None:
-        """Stop now, or after ``until.linger_s`` (the vehicle lands and disarms meanwhile)."""
+    def until_reached(self) -> None:
+        """The until condition holds: stop now, or after ``until.linger_s`` (the vehicle lands meanwhile)."""
         self.until_met = True
         linger = self.stack.until_linger_s
         if linger > 0.0:
@@ -1006,7 +1006,7 @@ class Supervisor:
                 self._phase_since = time.monotonic()
             elif time.monotonic() - self._phase_since >= self.stack.until_hold_s and not self.until_met:
                 self.say(f"setpoint phase {self.stack.until_phase!r}: until condition met")
-                self._until_reached()
+                self.until_reached()
         else:
             self._phase_since = None
 

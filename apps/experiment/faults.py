@@ -6,8 +6,10 @@ A scenario's optional ``faults`` list (live runs only; a lockstep run has no pro
       - {at_s: 9.0, kill: detector, restart_after_s: 0.5}   # seconds after the offboard start
       - {at_s: 14.0, kill: px4bridge}                       # restart_after_s: 0.5 by default
 
-``kill`` is one of the vision chain's services (camera, detector, estimator, px4bridge);
-``restart_after_s: null`` leaves it dead (the autopilot's own failsafes then decide). The
+``kill`` is one of the vision chain's services (camera, detector, estimator, px4bridge) or
+``offboard`` (the setpoint source: the bridge stops streaming and the autopilot's offboard-loss
+failsafe acts); ``restart_after_s: null`` leaves it dead (the autopilot's own failsafes then
+decide; an offboard killed for good ends the flight, after the landing linger). The
 flight's recording says what each fault did (:func:`outcomes`): how long vision was gone,
 how soon after the restart the first pose arrived, and the autopilot's position error
 against truth around the fault, next to the same error just before it.
@@ -28,8 +30,9 @@ from tagvio import keys
 from tagvio.errors import ConfigError
 
 F = list[float]
-KILLABLE = ("camera", "detector", "estimator", "px4bridge")
+KILLABLE = ("camera", "detector", "estimator", "px4bridge", "offboard")
 OUTPUT = {
+    "offboard": keys.setpoint(),
     "camera": keys.detections(),  # frames are not recorded: the first detections say they flow
     "detector": keys.detections(),
     "estimator": keys.vo(name="main"),
@@ -87,10 +90,12 @@ class Injector(threading.Thread):
         kill: Callable[[str], None],
         restart: Callable[[str], None],
         stop: threading.Event,
+        gone: Callable[[str], None] = lambda _name: None,
     ) -> None:
+        """``gone(name)`` is called after a kill that no restart follows."""
         super().__init__(name="fault-injector", daemon=True)
         self.faults = list(faults)
-        self._kill, self._restart, self._halt = kill, restart, stop
+        self._kill, self._restart, self._halt, self._gone = kill, restart, stop, gone
         self.events: list[dict[str, Any]] = []
 
     def run(self) -> None:
@@ -102,7 +107,10 @@ class Injector(threading.Thread):
             ev: dict[str, Any] = {"service": f.kill, "at_s": f.at_s, "kill_ns": time.time_ns()}
             self._kill(f.kill)
             self.events.append(ev)
-            if f.restart_after_s is None or self._halt.wait(f.restart_after_s):
+            if f.restart_after_s is None:
+                self._gone(f.kill)
+                continue
+            if self._halt.wait(f.restart_after_s):
                 continue
             ev["restart_ns"] = time.time_ns()
             self._restart(f.kill)

@@ -68,6 +68,13 @@ def _run(sup: Supervisor) -> None:
     sup.run(install_signals=threading.current_thread() is threading.main_thread())
 
 
+def _ended_by(sup: Supervisor, name: str) -> None:
+    """A flight whose until-service (offboard) was killed for good ends as if it had exited."""
+    if name == sup.stack.until_exit:
+        sup.say(f"{name} killed for good: the flight ends without it")
+        sup.until_reached()
+
+
 def _not_started(sup: Supervisor, name: str, out: Path) -> RuntimeError:
     """The error of a run whose ``name`` never started: who did not report Health."""
     silent = [c.spec.name for c in sup.children if c.first_health is None and c.spec.name != name]
@@ -159,7 +166,7 @@ def run_live(
 
     with open(out / "logs" / "up.log", "a") as up_log:
         sup = _supervisor(stack, out, up_log, on_start)
-        injector = Injector(scn.faults, sup.kill, sup.restart, stop_faults)
+        injector = Injector(scn.faults, sup.kill, sup.restart, stop_faults, gone=lambda n: _ended_by(sup, n))
         try:
             if backend is not None:
                 backend.start()

@@ -1,9 +1,9 @@
 """Against real PX4 v1.17 SITL (PX4_SITL_DIR, or ../shared/px4-sitl beside the clone); skipped without it.
 
-Two PX4 runs, about 1.5 min together: ``tagvio px4 params`` against PX4's own parameter
-protocol, and a short hover flight through the whole live stack (camera from SIH's truth,
-detector, multitag, px4bridge, offboard) with the estimator killed mid-flight, checked in
-PX4's own ULog.
+``tagvio px4 params`` against PX4's own parameter protocol; short hover flights through the
+whole live stack (camera from SIH's truth, detector, multitag, px4bridge, offboard) with the
+estimator, then the offboard service killed mid-flight; the bridge core alone against PX4 for
+reset_counter and restarts. Each checked in PX4's own ULog; about 1 min per PX4 run.
 """
 
 from __future__ import annotations
@@ -111,6 +111,53 @@ def test_hover_on_px4_then_vision_loss_failsafe(tmp_path: Path) -> None:
     after = [s for t, s in px4["nav_states"] if t >= lost]
     assert after and after[-1] in (NAV_DESCEND, NAV_LAND), px4["nav_states"]
     assert json.loads((out / "metrics.json").read_text())["px4"]["ev_pos"]["fused"] == px4["ev_pos"]["fused"]
+    assert not any(p.name().startswith("px4") for p in _children())
+
+
+def test_offboard_loss_on_px4_lands(tmp_path: Path) -> None:
+    """kill -9 of the offboard service mid-hover: the bridge stops streaming, PX4 fails safe to a landing.
+
+    Steps: the hover of configs/scenarios/qr01-px4-hover.yaml on PX4 SITL with one fault instead
+    of its own: offboard killed 10 s after it started, not restarted (the flight then ends
+    after the landing linger). Read PX4's ULog: offboard_control_mode (one per setpoint the
+    bridge sent), failsafe_flags, vehicle_status.
+    Result: the bridge stops within its setpoint_timeout_s (0.5 s) of the last Setpoint; PX4
+    raises offboard_control_signal_lost COM_OF_LOSS_T (1 s in qr01-sih.params) after the last
+    setpoint it got, and leaves OFFBOARD for AUTO_LAND (COM_OBL_RC_ACT 4; DESCEND if its
+    position is invalid at that moment) then: measured 1.09 s after the last setpoint, AUTO_LAND.
+    """
+    from dataclasses import replace
+
+    import numpy as np
+    from pyulog import ULog
+
+    from apps.experiment.faults import Fault
+    from apps.experiment.live import run_live
+    from apps.experiment.scenario import load_scenario
+
+    scn = load_scenario(REPO / "configs" / "scenarios" / "qr01-px4-hover.yaml")
+    m = run_live(
+        replace(scn, faults=(Fault(10.0, "offboard", None),)), tmp_path / "flight", autopilot="px4-sitl"
+    )
+    assert m["faults"][0]["service"] == "offboard" and not m["faults"][0]["restarted"]
+    ulog = ULog(
+        str(tmp_path / "flight" / "px4.ulg"), ["offboard_control_mode", "failsafe_flags", "vehicle_status"]
+    )
+    d = {x.name: x.data for x in ulog.data_list}
+    last_sp = d["offboard_control_mode"]["timestamp"][-1] / 1e6
+    ff = d["failsafe_flags"]
+    t_ff = ff["timestamp"] / 1e6
+    lost = t_ff[(t_ff > last_sp) & (ff["offboard_control_signal_lost"] == 1)]
+    assert len(lost), "PX4 never flagged the offboard signal as lost"
+    assert 0.5 < lost[0] - last_sp < 2.0, (last_sp, lost[0])
+    vs = d["vehicle_status"]
+    t_vs, nav = vs["timestamp"] / 1e6, vs["nav_state"]
+    assert nav[t_vs <= last_sp][-1] == NAV_OFFBOARD
+    after = nav[t_vs > last_sp]
+    changed = t_vs[t_vs > last_sp][after != NAV_OFFBOARD]
+    assert len(changed) and changed[0] - last_sp < 2.5, (last_sp, changed[:1])
+    assert after[after != NAV_OFFBOARD][0] in (NAV_LAND, NAV_DESCEND), after
+    assert np.all(after[: int(np.argmax(after != NAV_OFFBOARD))] == NAV_OFFBOARD)
     assert not any(p.name().startswith("px4") for p in _children())
 
 
