@@ -312,3 +312,89 @@ def test_px4bridge_restart_keeps_px4_fusing_correct_stamps(tmp_path: Path) -> No
     assert (np.abs(age) < 0.1).all(), (age.min(), age.max())
     gaps = np.diff(t[t > restart_hrt_s - 1.0])
     assert gaps.max() < 0.5, gaps.max()
+
+
+def test_px4_restart_the_bridge_rebinds_resyncs_and_px4_fuses_again(tmp_path: Path) -> None:
+    """PX4 itself restarts (a reboot after a parameter change, a brown-out) under a running bridge.
+
+    Steps: boot PX4 SITL (qr01-sih.params, TIMESYNC at 100 Hz); one BridgeCore feeds a
+    stationary VisionPose at 20 Hz for 8 s; PX4 is shut down and booted again in a fresh
+    working dir (its clock starts again near 0); the SAME core goes on for 20 s.
+    Result: the bridge sees the new boot (a timesync jump, or a link loss if the boot outlasts
+    the link timeout), restarts its timesync and
+    converges on the new clock (the offset moves by the seconds PX4 had been up, not by the
+    ~1.7e9 s of a UNIX stamp); the second PX4 fuses the vision (cs_ev_pos) with our capture
+    stamps (age within +-100 ms, not PX4's arrival stamping only). Measured: one timesync jump
+    (or one link loss when the boot took > 3 s), offset -10.9 s, PX4 stamping with our capture
+    times from 6.9 s after its boot (its 500 TIMESYNC answers at 100 Hz), 279 of 391 samples.
+    """
+    import socket
+
+    import numpy as np
+    from pyulog import ULog
+
+    from services.px4bridge.config import Config
+    from services.px4bridge.core import BridgeCore
+    from tagvio.clock import WallClock
+    from tagvio.px4params import load_params
+
+    def still(_t: float) -> tuple[list[float], int]:
+        return [1.0, 2.0, -0.3], 0
+
+    core = BridgeCore(Config(), WallClock())
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 14540))
+    sock.setblocking(False)
+    try:
+        first = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4-a")
+        first.start()
+        try:
+            first.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
+            _feed_px4(sock, core, 8.0, still)
+            before = core.status()
+        finally:
+            first.stop()
+        second = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4-b")
+        second.start()
+        try:
+            second.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
+            _feed_px4(sock, core, 20.0, still)
+            after = core.status()
+        finally:
+            second.stop()
+    finally:
+        sock.close()
+    assert before["timesync_converged"] and after["timesync_converged"], (before, after)
+    # PX4 rebooted within the link timeout, so its HEARTBEATs barely paused: the bridge sees the
+    # new boot as a clock jump (timesync restarts), or as a link loss when the boot takes longer
+    names = (
+        "timesync_jump",
+        "link_lost",
+        "link_up",
+        "vo_forwarded",
+        "timesync_answered",
+        "timesync_unanswered",
+    )
+    counts = {k: core.stats.counter(k) for k in names}
+    print(
+        "bridge counters:", counts, "offsets ms:", before["timesync_offset_ms"], after["timesync_offset_ms"]
+    )
+    assert counts["timesync_jump"] + counts["link_lost"] >= 1, counts
+    jump_s = (after["timesync_offset_ms"] - before["timesync_offset_ms"]) / 1e3
+    # offset = PX4's clock - ours: the new PX4 booted later, so its clock is behind by about that
+    assert -120.0 < jump_s < -1.0, jump_s
+    ulog = ULog(str(second.ulogs()[-1]), ["vehicle_visual_odometry", "estimator_status_flags"])
+    d = {x.name: x.data for x in ulog.data_list}
+    vo, flags = d["vehicle_visual_odometry"], d["estimator_status_flags"]
+    age = (vo["timestamp"].astype(np.int64) - vo["timestamp_sample"].astype(np.int64)) / 1e6
+    print(
+        "ages != 0:",
+        int((age != 0).sum()),
+        "of",
+        len(age),
+        "first stamped at",
+        vo["timestamp"][np.argmax(age != 0)] / 1e6,
+    )
+    assert (age != 0).sum() > 20, age[-5:]
+    assert (np.abs(age) < 0.1).all(), (age.min(), age.max())
+    assert flags["cs_ev_pos"].any()
