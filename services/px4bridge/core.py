@@ -43,7 +43,11 @@ Fast start (a bridge restarted mid-flight must feed EKF2 again within a fraction
   (``vo_dropped.unsynced`` / ``vo_dropped.jump_suspected``) for at most ``timesync_wait_s``
   from when it stopped being trusted (link up, first suspicious sample); after that poses go
   out UNIX-stamped (``vo_sent_unsynced``), for an autopilot that never answers TIMESYNC and
-  stamps by arrival. PX4's TIMESYNC requests are not answered meanwhile either.
+  stamps by arrival — but never to an autopilot this bridge has answered TIMESYNC before: its
+  filter holds our presented clock, so a UNIX stamp would be 1.7e9 s off (seen on PX4 SITL
+  over a lossy link: a watchdog trip, then UNIX-stamped poses, and EKF2 stopped fusing); those
+  poses stay held until the estimate is trusted again. PX4's TIMESYNC requests are not
+  answered meanwhile either.
 - A step of our own wall clock (an NTP/chrony step) is seen at once, as a change of
   wall - monotonic time (``clock_step``): timesync restarts right away instead of ~0.1 s
   later on the first answer that disagrees, so no pose goes out stamped in the stepped clock.
@@ -169,6 +173,7 @@ class BridgeCore:
         self._setpoint_at = -math.inf
         self._offboard = OffboardHandshake(config, self.stats)
         self._answered_on_link = 0
+        self._answered: set[tuple[int, int]] = set()  # autopilots whose TIMESYNC we ever answered
         self._last_attitude: tuple[int, list[float]] | None = None
         self._last_odometry_rx = -math.inf
         self._odom_seq = 0
@@ -243,9 +248,12 @@ class BridgeCore:
         """Why a pose must wait for timesync now (time_domain autopilot), None to send it."""
         if self.config.time_domain != "autopilot" or self._untrusted_since is None:
             return None
+        reason = "jump_suspected" if self.timesync.jump_suspected else "unsynced"
+        if self.autopilot in self._answered:
+            return reason  # it holds our presented clock: a UNIX stamp would be 1.7e9 s off
         if mono - self._untrusted_since >= self.config.timesync_wait_s:
             return None  # waited long enough: send UNIX-stamped (the autopilot stamps by arrival)
-        return "jump_suspected" if self.timesync.jump_suspected else "unsynced"
+        return reason
 
     # -- Zenoh side ----------------------------------------------------------------------
 
@@ -271,7 +279,9 @@ class BridgeCore:
             hold = self._hold_reason(self.clock.monotonic())
             if hold is not None:
                 raise PoseRejectedError(
-                    hold, f"timesync not trusted yet (held for at most {self.config.timesync_wait_s} s)"
+                    hold,
+                    "timesync not trusted yet (held until it is; an autopilot that never synchronised"
+                    f" with us gets UNIX stamps after {self.config.timesync_wait_s} s)",
                 )
         except PoseRejectedError as rej:
             self.stats.count("vo_dropped")
@@ -457,6 +467,8 @@ class BridgeCore:
             self._outbox.append(self._pack(self._mav.timesync_encode(now, ts1)))
             self.stats.count("timesync_answered")
             self._answered_on_link += 1
+            if self.autopilot is not None:
+                self._answered.add(self.autopilot)
             return
         if ts1 not in self._ts_pending:  # an answer to someone else's request (PX4 broadcasts)
             self.stats.count("timesync_not_ours")

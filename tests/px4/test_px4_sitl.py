@@ -168,11 +168,16 @@ def _children() -> list[Any]:
     return [p for p in psutil.Process().children(recursive=True) if p.is_running()]
 
 
-def _feed_px4(sock: Any, core: Any, seconds: float, pose_at: Any) -> None:
-    """Run the bridge core against PX4 over UDP for ``seconds``; VisionPose at 20 Hz from ``pose_at(t)``."""
+def _feed_px4(sock: Any, core: Any, seconds: float, pose_at: Any, loss: Any = None) -> None:
+    """Run the bridge core against PX4 over UDP for ``seconds``; VisionPose at 20 Hz from ``pose_at(t)``.
+
+    ``loss()``, when given, is asked once per datagram either way: True drops it (a lossy link).
+    """
     import time
 
     from apps.px4truth import vision_from_truth
+
+    drop = loss or (lambda: False)
 
     t0 = time.monotonic()
     next_vo = t0
@@ -180,7 +185,9 @@ def _feed_px4(sock: Any, core: Any, seconds: float, pose_at: Any) -> None:
     while (now := time.monotonic()) - t0 < seconds:
         try:
             while True:
-                core.receive(sock.recv(65536))
+                data = sock.recv(65536)
+                if not drop():
+                    core.receive(data)
         except (TimeoutError, BlockingIOError):
             pass
         out = core.tick()
@@ -191,7 +198,8 @@ def _feed_px4(sock: Any, core: Any, seconds: float, pose_at: Any) -> None:
             truth = {"stamp_ns": time.time_ns(), "p": p, "q": [1.0, 0.0, 0.0, 0.0], "v": [0.0, 0.0, 0.0]}
             out += core.on_vision_pose({**vision_from_truth(truth, seq, "test"), "reset_counter": rc})
         for pkt in out:
-            sock.sendto(pkt, ("127.0.0.1", 14580))
+            if not drop():
+                sock.sendto(pkt, ("127.0.0.1", 14580))
         time.sleep(0.005)
 
 
@@ -398,3 +406,66 @@ def test_px4_restart_the_bridge_rebinds_resyncs_and_px4_fuses_again(tmp_path: Pa
     assert (age != 0).sum() > 20, age[-5:]
     assert (np.abs(age) < 0.1).all(), (age.min(), age.max())
     assert flags["cs_ev_pos"].any()
+
+
+def test_lossy_link_to_px4_keeps_ev_fusion_and_the_watchdog_recovers(tmp_path: Path) -> None:
+    """20 % of the datagrams lost both ways between the bridge and PX4 (a marginal radio or UART).
+
+    Steps: boot PX4 SITL (qr01-sih.params, TIMESYNC at 100 Hz); one BridgeCore feeds a
+    stationary VisionPose at 20 Hz for 25 s through a link that drops each datagram with
+    probability 0.2 (seeded), both directions.
+    Result: the bridge's timesync converges and stays so; its HEARTBEAT watchdog (3 s) trips
+    only when three of PX4's 1 Hz HEARTBEATs in a row are lost (measured, not asserted) and every
+    loss recovers without a UNIX-stamped pose; over the last 15 s more than two thirds of the
+    poses reach vehicle_visual_odometry and EKF2 fuses vision (cs_ev_pos) > 95 % of the time.
+    Measured in three runs: 78-81 % of the poses, EV fusion on 100 %, longest gap 0.2-0.35 s.
+    Before the bridge stopped falling back to UNIX stamps for an autopilot it had synchronised
+    (core.py), a watchdog trip under this loss sent such poses and EV fusion was on 55 %.
+    """
+    import random
+    import socket
+
+    import numpy as np
+    from pyulog import ULog
+
+    from services.px4bridge.config import Config
+    from services.px4bridge.core import BridgeCore
+    from tagvio.clock import WallClock
+    from tagvio.px4params import load_params
+
+    def still(_t: float) -> tuple[list[float], int]:
+        return [1.0, 2.0, -0.3], 0
+
+    rng = random.Random(20)
+    core = BridgeCore(Config(), WallClock())
+    sitl = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4")
+    sitl.start()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sitl.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
+        sock.bind(("127.0.0.1", 14540))
+        sock.setblocking(False)
+        _feed_px4(sock, core, 25.0, still, loss=lambda: rng.random() < 0.2)
+    finally:
+        sock.close()
+        sitl.stop()
+    counts = core.stats.snapshot()["counters"]
+    print("bridge counters over the lossy link:", counts)
+    assert core.status()["timesync_converged"] and core.link_up
+    assert counts["link_up"] == counts.get("link_lost", 0) + 1, counts  # every loss recovered
+    assert counts.get("vo_sent_unsynced", 0) == 0, counts  # PX4 holds our clock: never a UNIX stamp
+    ulog = ULog(str(sitl.ulogs()[-1]), ["vehicle_visual_odometry", "estimator_status_flags"])
+    d = {x.name: x.data for x in ulog.data_list}
+    vo, flags = d["vehicle_visual_odometry"], d["estimator_status_flags"]
+    t_end = vo["timestamp"][-1] / 1e6
+    t0 = t_end - 15.0
+    got = int((vo["timestamp"] / 1e6 > t0).sum())
+    t_fl = flags["timestamp"] / 1e6
+    edges = np.clip(np.append(t_fl, t_end), t0, t_end)
+    on = float(np.sum(np.diff(edges) * flags["cs_ev_pos"])) / 15.0  # time-weighted: flags come on change
+    gap = float(np.diff(vo["timestamp"][vo["timestamp"] / 1e6 > t0] / 1e6).max())
+    print(
+        f"last 15 s at PX4: {got} vision samples of ~300 sent, EV fusion on {on:.0%}, longest gap {gap:.2f} s"
+    )
+    assert got > 200, got  # 20 % lost of 20 Hz, a few more while the link was down
+    assert on > 0.95, on

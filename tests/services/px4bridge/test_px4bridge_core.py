@@ -743,3 +743,62 @@ def test_after_landing_and_disarm_a_new_arm_request_starts_over() -> None:
     _fly(ls, 3.0, arm=True)
     cmds = [c.msg.command for c in ls.peer.of_type("COMMAND_LONG")]
     assert cmds == [176, 400, 21, 176, 400] and ls.core.offboard_state == "active"
+
+
+def test_an_autopilot_we_synchronised_never_gets_a_unix_stamp_after_a_link_loss() -> None:
+    """After a link loss, poses to an autopilot that had our TIMESYNC answers wait for timesync.
+
+    1. Bridge and a PX4-like peer exchange everything for 1 s: timesync converges and the
+       bridge answers the peer's own TIMESYNC requests (its filter now holds our clock).
+    2. The peer's HEARTBEATs stop for 4 s (the link watchdog trips at 3 s), then come back, but
+       our TIMESYNC requests no longer reach it (a lossy link), so timesync cannot converge.
+    3. A pose every 0.1 s for 2 s after the link is back (4 x timesync_wait_s), then the link
+       heals.
+    Result: during 3 nothing is sent (vo_dropped.unsynced; a UNIX stamp would be 1.7e9 s off
+    in the peer's filter), vo_sent_unsynced stays 0; once timesync converges again poses go
+    out stamped in the autopilot clock again, with the estimate of before the loss.
+    """
+    clock = SimClock()
+    core = BridgeCore(Config(), clock)
+    peer = FakePX4(clock)
+
+    def pump(seconds: float, *, to_peer: bool = True, poses: list[int] | None = None) -> list[bytes]:
+        sent: list[bytes] = []
+        for k in range(round(seconds / 0.01)):
+            clock.advance(0.01)
+            for pkt in peer.tick():
+                core.receive(pkt)
+            out = core.tick()
+            if poses is not None and k % 10 == 0:
+                stamp = clock.now_ns() - 10_000_000
+                poses.append(stamp)
+                odo = core.on_vision_pose(vision_pose(stamp, seq=len(poses)))
+                sent += odo
+                out += odo
+            if to_peer:
+                for pkt in out:
+                    peer.receive(pkt)
+        return sent
+
+    pump(1.0)
+    assert core.timesync.converged and core.stats.counter("timesync_answered") > 0
+    offset_before = core.timesync.offset_ns
+    assert offset_before is not None
+    peer.heartbeats = False
+    pump(4.0, to_peer=False)
+    assert core.stats.counter("link_lost") == 1
+    peer.heartbeats = True
+    stamps: list[int] = []
+    assert pump(2.0, to_peer=False, poses=stamps) == []
+    assert core.link_up and not core.timesync.converged
+    assert core.stats.counter("vo_dropped.unsynced") == len(stamps) == 20
+    assert core.stats.counter("vo_sent_unsynced") == 0
+    later: list[int] = []
+    pump(1.0, poses=later)
+    got = [r.msg for r in peer.of_type("ODOMETRY")][-5:]
+    assert core.timesync.converged and len(got) == 5
+    # the same estimate as before the loss (this zero-delay peer leaves the estimate at the
+    # edge of timesync_tolerance_s, 5 ms, both times), and the poses stamped with it
+    assert core.timesync.offset_ns is not None and abs(core.timesync.offset_ns - offset_before) < 1_000_000
+    truth = [peer.autopilot_time_of(s) // 1000 for s in later[-5:]]
+    assert max(abs(m.time_usec - t) for m, t in zip(got, truth, strict=True)) <= 5_000 + 1_000
