@@ -167,8 +167,9 @@ def estimates(
 ) -> Iterator[tuple[dict[str, Any], list[str], float]]:
     """(VisionPose, the estimator's flags, compute ms) per frame of a CSV or MCAP file, in order.
 
-    ``independent``: the estimator is reset before every frame, so nothing temporal (jump
-    gate, motion prior, quarantine, FIR, previous pose) links the frames: for unrelated views.
+    ``independent``: the estimator is reset before every frame and its jump gate is off, so
+    nothing temporal (jump gate, start-up consensus, motion prior, quarantine, FIR, previous
+    pose) links the frames: for unrelated views.
     """
     is_mcap = detections.suffix.lower() == ".mcap"
     events: list[tuple[str, dict[str, Any]]] = []
@@ -177,6 +178,11 @@ def estimates(
         camera = camera or cam_rec
     elif camera is None:
         raise InputError("a CSV of raw corners needs --camera (to undistort and solve each tag)")
+    if independent:  # (spec params win over params: the switch goes into both)
+        off = {"jump_gate_m": 0.0, "jump_gate_rad": 0.0}
+        params = {**(params or {}), **off}
+        if isinstance(estimator, dict):
+            estimator = {**estimator, "params": {**(estimator.get("params") or {}), **off}}
     est = make_estimator(estimator, tag_map, T_BC, camera, params)
     inner = getattr(est, "inner", est)
     ekf: dict[str, Any] | None = None
@@ -201,6 +207,7 @@ def estimates(
 _NO_POSE_FLAGS = (
     ("no_camera", "no camera model"),
     ("jump_held", "jump held"),
+    ("no_consensus", "no start-up consensus"),
     ("ambiguous_no_prior", "ambiguous lone tag"),
     ("no_consistent_tags", "rejected"),
 )

@@ -22,12 +22,21 @@ pose far from the motion prior is a jump:
   again drops the held jump (counted ``jump_rejected``).
 
 A held frame publishes no pose (flag ``jump_held``). After ``max_age_s`` without an
-accepted pose (and ``ekf_max_age_s`` with a trusted EKF) the next one re-initialises the track at once (there is nothing left to
-contradict it), which also bounds how long a true jump can be held.
+accepted pose (and ``ekf_max_age_s`` with a trusted EKF) there is no prior: a pose on
+``min_tags`` or more tags (re-)initialises the track at once, which also bounds how long a
+true jump can be held. With fewer tags and no prior (start-up, or after a gap) nothing says
+whether the one or two tags in view are where the map says, and a wrong first pose would
+initialise the autopilot metres off; so such a pose needs consensus (:meth:`JumpGate._start`):
+over consecutive frames that agree on it (each within the gate of the one before, within
+``max_age_s``), the distinct tags behind it must outnumber the tags in view that contradict
+it (``against``: all corners off the pose), and be two or more, or the same tags must have
+been seen on ``confirm`` frames. A drone on the ground seeing one tag waits one frame; a
+lone tag contradicted by another tag waits until more tags agree (held, ``"consensus"``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -38,7 +47,7 @@ from services.estimator.config import Params
 from tagvio.geometry import quat_angle
 
 F64 = NDArray[np.float64]
-Verdict = Literal["track", "reset", "held"]
+Verdict = Literal["track", "reset", "held", "consensus"]
 Pose = tuple[int, F64, F64]  # (stamp_ns, p, q [w, x, y, z])
 
 
@@ -66,6 +75,9 @@ class JumpGate:
     _vel: F64 | None = None  # m/s, from the last two accepted poses of the track
     _ekf_ok: bool = False  # the autopilot's odometry agreed with the last accepted pose
     _pending: list[Pose] = field(default_factory=list)
+    _start_poses: list[Pose] = field(default_factory=list)  # held without a prior (consensus)
+    _support: set[int] = field(default_factory=set)  # the tags behind them
+    _against: set[int] = field(default_factory=set)  # tags in view that contradicted them
     _had_pose: bool = False
 
     @property
@@ -79,6 +91,7 @@ class JumpGate:
         self._vel = None
         self._ekf_ok = False
         self._pending.clear()
+        self._start_poses.clear()
 
     def apart(self, a: Pose, p: F64, q: F64) -> bool:
         """Whether (p, q) is beyond the gate from pose ``a``."""
@@ -133,17 +146,29 @@ class JumpGate:
         return pose if np.all(np.isfinite(pose[1])) and np.all(np.isfinite(pose[2])) else None
 
     def check(
-        self, stamp_ns: int, p: F64, q: F64, *, n_tags: int | None = None, ekf: dict[str, Any] | None = None
+        self,
+        stamp_ns: int,
+        p: F64,
+        q: F64,
+        *,
+        tags: Collection[int] | None = None,
+        against: Collection[int] = (),
+        ekf: dict[str, Any] | None = None,
     ) -> Verdict:
         """Judge the pose (p, q [w, x, y, z]) of ``stamp_ns``; "track" and "reset" accept it.
 
-        ``n_tags``: inlier tags behind the pose (None: not counted, no min_tags rule);
-        ``ekf``: the latest Odometry/1, for the motion prior.
+        ``tags``: ids of the inlier tags behind the pose (None: not counted, no min_tags
+        rule and no consensus); ``against``: ids of tags in view that contradict it;
+        ``ekf``: the latest Odometry/1, for the motion prior. "held" and "consensus"
+        (no prior, too few tags agree yet) publish nothing.
         """
         pose = (stamp_ns, np.array(p, dtype=np.float64), np.array(q, dtype=np.float64))
         ref = self.prior(stamp_ns, ekf)
+        n_tags = None if tags is None else len(tags)
         if ref is None:
-            return self._accept(pose, ekf, reset=self._had_pose)
+            if n_tags is None or n_tags >= self.min_tags or not self.enabled:
+                return self._accept(pose, ekf, reset=self._had_pose)
+            return self._start(pose, set(tags or ()), set(against), ekf)
         if not self.far(ref, pose[1], pose[2]):
             if self._pending:
                 self.rejected += 1
@@ -159,6 +184,28 @@ class JumpGate:
             return self._accept(pose, ekf, reset=True)
         return "held"
 
+    def _start(self, pose: Pose, tags: set[int], against: set[int], ekf: dict[str, Any] | None) -> Verdict:
+        """No prior and fewer than min_tags tags: accept on consensus (module docstring), else hold."""
+        held = self._start_poses
+        last = held[-1] if held else None
+        if (
+            last is not None
+            and 0 <= pose[0] - last[0] <= self.max_age_s * 1e9
+            and not self.apart(last, *pose[1:])
+        ):
+            held.append(pose)
+            self._support |= tags
+            self._against |= against
+        else:
+            self._start_poses = [pose]
+            self._support, self._against = set(tags), set(against)
+        support = self._support - self._against  # (a tag on both sides is no support)
+        if len(support) > len(self._against) and (
+            len(support) >= 2 or len(self._start_poses) >= self.confirm
+        ):
+            return self._accept(pose, ekf, reset=self._had_pose)
+        return "consensus"
+
     def _accept(self, pose: Pose, ekf: dict[str, Any] | None, *, reset: bool) -> Verdict:
         last = self._last
         dt = 0.0 if last is None else (pose[0] - last[0]) * 1e-9
@@ -170,6 +217,7 @@ class JumpGate:
         self._ekf_ok = e is not None and not self.apart(e, pose[1], pose[2])
         self._last = pose
         self._pending.clear()
+        self._start_poses.clear()
         self._had_pose = True
         if reset:
             self.reset_counter += 1

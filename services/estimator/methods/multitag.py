@@ -18,8 +18,10 @@
 6. The motion prior and the jump gate (jumpgate.py): a pose beyond the gate from the prior
    (the EKF, else the track) on fewer than ``jump_min_tags`` inlier tags is solved again on
    the tags that agree with the prior; if none do it is held, and only a jump on enough tags
-   can be confirmed (reset_counter counts re-initialisations and confirmed jumps). Then the
-   optional temporal stage (``temporal: fir | cv``).
+   can be confirmed (reset_counter counts re-initialisations and confirmed jumps). Without a
+   prior (start-up, after a gap) a pose on fewer than ``jump_min_tags`` tags waits for
+   consensus: more distinct tags behind it, over the frames agreeing on it, than tags in view
+   against it (flag ``no_consensus``). Then the optional temporal stage (``temporal: fir | cv``).
 7. Per-tag consistency (quarantine.py): each accepted pose judges every tag in view; a tag
    whose corners all miss it ``quarantine_frames`` times in a row is left out of step 1 until
    it fits again (a tag that is not where the map says cannot move the drone later, when
@@ -57,6 +59,11 @@ from tagvio.tagpose import corner_poses
 
 F64 = NDArray[np.float64]
 NAME = "multitag"
+HELD = "multitag: jump held until the next frames confirm it"
+NO_CONSENSUS = (
+    "multitag: no track yet and {n} tag(s) behind this pose, {against} in view against it: "
+    "held until more tags or frames agree (start-up consensus)"
+)
 
 
 class Projector:
@@ -565,13 +572,12 @@ class MultiTagEstimator:
                 cand.inlier, cand.reason = False, "multitag: no camera model yet"
             flags.append("no_camera")
             return
-        if len(fr.usable) == 0:
-            return
         fr.prev = self._fresh_prev(fr.stamp)
-        res = self._pipeline(fr)
+        res = self._pipeline(fr) if len(fr.usable) else None
+        fr, res = self._fit_in(fr, res)
         if res is not None:
-            fr, res = self._fit_in(fr, res)
             fr, res = self._against_prior(fr, res)
+            fr, res = self._majority(fr, res)
             self._publish(fr, *res)
 
     def _pipeline(self, fr: _Frame) -> tuple[_Solution, int, bool] | None:
@@ -634,20 +640,55 @@ class MultiTagEstimator:
                 c.inlier, c.reason = False, why
         return sub, (res2[0], res2[1], True)
 
-    def _fit_in(
+    def _majority(
         self, fr: _Frame, res: tuple[_Solution, int, bool]
     ) -> tuple[_Frame, tuple[_Solution, int, bool]]:
-        """Step 7, in the solve: quarantined tags near the pose solved without them join the solve.
+        """Without a motion prior, a pose on few tags that more tags reject yields to theirs.
 
-        Near: one of its IPPE solutions puts the body within the jump gate of that pose (the
-        right print of a duplicated id, seen beside the wrong one); the joint solve's
-        rejection then judges it among the others as usual.
+        With fewer than jump_min_tags inlier tags and more tags in view rejected, the
+        rejected tags are solved alone, and their pose wins if more tags fit it (at
+        start-up one wrong tag that looks largest must not outvote the others; the gate's
+        consensus rule then judges the winner).
+        """
+        sol = res[0]
+        n_in = int(sol.inl.sum())
+        if n_in >= self.gate.min_tags or 2 * n_in >= len(sol.inl) or not self.gate.enabled:
+            return fr, res
+        if self.gate.prior(fr.stamp, fr.ekf) is not None:
+            return fr, res
+        sub = replace(fr, usable=fr.usable[~sol.inl])
+        res2 = self._pipeline(sub)
+        if res2 is None or int(res2[0].inl.sum()) <= n_in:
+            return fr, res
+        self.last_flags.append("majority_decided")
+        for i in np.nonzero(sol.inl)[0].tolist():
+            c = fr.by_id.get(fr.ids_u[i])
+            if c is not None:
+                c.inlier, c.reason = (
+                    False,
+                    "multitag: no motion prior yet, and more tags agree on another pose",
+                )
+        return sub, (res2[0], res2[1], True)
+
+    def _fit_in(
+        self, fr: _Frame, res: tuple[_Solution, int, bool] | None
+    ) -> tuple[_Frame, tuple[_Solution, int, bool] | None]:
+        """Step 7, in the solve: quarantined tags near the pose without them, or the prior, join in.
+
+        Near: one of its IPPE solutions puts the body within the jump gate of that pose or
+        of the prior (the right print of a duplicated id, seen beside the wrong one or with
+        only one other tag, or alone); the joint solve's rejection then judges it among the
+        others as usual.
         """
         if len(fr.finite) == len(fr.usable):  # (usable is finite minus the quarantined tags)
             return fr, res
         held = np.setdiff1d(fr.finite, fr.usable)
-        pos = self._covariance(res[0])[0]
-        fit = held[self._body_near(fr, held, [pos], self._gate_m())]
+        refs = [] if res is None else [self._covariance(res[0])[0]]
+        prior = self.gate.prior(fr.stamp, fr.ekf) if self.gate.enabled else None
+        refs += [] if prior is None else [a[1] for a in prior.poses]
+        if not refs:
+            return fr, res
+        fit = held[self._body_near(fr, held, refs, self._gate_m())]
         if len(fit) == 0:
             return fr, res
         sub = replace(fr, usable=np.union1d(fr.usable, fit))
@@ -920,18 +961,22 @@ class MultiTagEstimator:
         p, flags, out = self.params, self.last_flags, fr.out
         pos, q, cov = self._covariance(sol)
         n_in = int(sol.inl.sum())
-        verdict = self.gate.check(fr.stamp, pos, q, n_tags=n_in, ekf=fr.ekf)
-        if verdict == "held":
+        verdicts = self._verdicts(fr, sol)
+        inliers = {fr.ids_u[i] for i in np.nonzero(sol.inl)[0].tolist()}
+        against = {tid for tid, agrees in verdicts.items() if not agrees} - inliers
+        verdict = self.gate.check(fr.stamp, pos, q, tags=inliers, against=against, ekf=fr.ekf)
+        if verdict in ("held", "consensus"):
+            why = HELD if verdict == "held" else NO_CONSENSUS.format(n=n_in, against=len(against))
             for cand in out.candidates:
-                cand.inlier, cand.reason = False, "multitag: jump held until the next frames confirm it"
-            flags.append("jump_held")
+                cand.inlier, cand.reason = False, why
+            flags.append("jump_held" if verdict == "held" else "no_consensus")
             return
         if verdict == "reset":
             self.fir.reset()
             self.cv.reset()
             flags.append("reset")
         self.prev = (fr.stamp, sol.R.copy(), sol.t.copy())
-        self._judge(fr, sol)
+        self._judge(verdicts)
         if p.temporal == "fir":
             pos, q = self.fir.push(fr.stamp, pos, q)
         elif p.temporal == "cv":
@@ -954,14 +999,18 @@ class MultiTagEstimator:
             quality_cap = min(quality_cap, 30)
         out.quality = max(1, min(100, round(min(qual, quality_cap))))
 
-    def _judge(self, fr: _Frame, sol: _Solution) -> None:
-        """Step 7: every tag in view (quarantined ones too) against the accepted pose.
+    def _verdicts(self, fr: _Frame, sol: _Solution) -> dict[int, bool]:
+        """Every tag in view (quarantined ones too) against the pose: tag id -> agrees.
 
         A tag agrees when all its corners fit within reject_px and disagrees when none does
         (one corner off is an occlusion, no verdict); an id seen twice disagrees if either does.
         """
-        if self.consistency.after <= 0 or self.proj is None or len(fr.finite) == 0:
-            return
+        if (
+            self.proj is None
+            or len(fr.finite) == 0
+            or (self.consistency.after <= 0 and not self.gate.enabled)
+        ):
+            return {}
         s = self._corner_errors(fr, fr.finite, sol)
         thr = self.params.reject_px
         verdicts: dict[int, bool] = {}
@@ -972,6 +1021,10 @@ class MultiTagEstimator:
                 verdicts[tid] = False
             elif worst <= thr:
                 verdicts[tid] = verdicts.get(tid, True)
+        return verdicts
+
+    def _judge(self, verdicts: dict[int, bool]) -> None:
+        """Step 7: the accepted pose's verdicts feed the per-tag consistency (quarantine.py)."""
         for line in self.consistency.judge(verdicts):
             self.last_events.append(line)
             self.last_flags.append("tag_quarantined" if "quarantined" in line else "tag_rejoined")

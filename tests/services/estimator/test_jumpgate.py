@@ -9,6 +9,7 @@ from services.estimator.jumpgate import JumpGate
 
 Q0 = np.array([1.0, 0.0, 0.0, 0.0])
 MS = 1_000_000
+T1, T2, T3, T4, T5 = ({7}, {7, 8}, {7, 8, 9}, {7, 8, 9, 10}, {7, 8, 9, 10, 11})  # inlier tag ids
 
 
 def gate(confirm: int = 2) -> JumpGate:
@@ -92,10 +93,10 @@ def test_a_jump_on_too_few_tags_never_confirms_while_the_track_lives() -> None:
     """min_tags 3: a far pose seen on 1 or 2 tags is held for as long as the track is alive
     (2 frames would confirm it otherwise), one on 3 tags confirms on its second frame."""
     g = JumpGate(gate_m=0.3, gate_rad=0.5, max_age_s=0.5, confirm=2, min_tags=3)
-    assert g.check(0, p(0.0), Q0, n_tags=5) == "track"
-    assert [g.check(k * 33 * MS, p(25.0), Q0, n_tags=2) for k in (1, 2, 3, 4)] == ["held"] * 4
-    assert g.check(5 * 33 * MS, p(0.0), Q0, n_tags=5) == "track"
-    assert [g.check(k * 33 * MS, p(3.0), Q0, n_tags=3) for k in (6, 7)] == ["held", "reset"]
+    assert g.check(0, p(0.0), Q0, tags=T5) == "track"
+    assert [g.check(k * 33 * MS, p(25.0), Q0, tags=T2) for k in (1, 2, 3, 4)] == ["held"] * 4
+    assert g.check(5 * 33 * MS, p(0.0), Q0, tags=T5) == "track"
+    assert [g.check(k * 33 * MS, p(3.0), Q0, tags=T3) for k in (6, 7)] == ["held", "reset"]
 
 
 def _odom(stamp_ns: int, x: float, vx: float = 0.0) -> dict:
@@ -118,10 +119,46 @@ def test_the_ekf_is_the_prior_only_once_it_agreed_with_the_track() -> None:
 def test_a_trusted_ekf_outlives_the_track_as_the_prior() -> None:
     """Track and EKF agree at x = 0; then no accepted pose for 1 s (only a lone tag 25 m off):
     the EKF (fresh, x = 0) still holds it, and a pose on the EKF is accepted (a reset: the
-    track had expired). 3 s after the last accepted pose nothing holds a new one any more."""
+    track had expired). 3 s after the last accepted pose a lone tag starts the track again after one more frame that agrees."""
     g = JumpGate(gate_m=0.3, gate_rad=0.5, max_age_s=0.5, confirm=2, min_tags=3, ekf_max_age_s=3.0)
-    assert g.check(0, p(0.0), Q0, n_tags=4, ekf=_odom(0, 0.0)) == "track"
-    lone = [g.check(k * 100 * MS, p(25.0), Q0, n_tags=1, ekf=_odom(k * 100 * MS, 0.0)) for k in range(1, 11)]
+    assert g.check(0, p(0.0), Q0, tags=T4, ekf=_odom(0, 0.0)) == "track"
+    lone = [g.check(k * 100 * MS, p(25.0), Q0, tags=T1, ekf=_odom(k * 100 * MS, 0.0)) for k in range(1, 11)]
     assert lone == ["held"] * 10
-    assert g.check(1100 * MS, p(0.05), Q0, n_tags=1, ekf=_odom(1100 * MS, 0.0)) == "reset"
-    assert g.check(4200 * MS, p(25.0), Q0, n_tags=1, ekf=_odom(4200 * MS, 0.0)) == "reset"
+    assert g.check(1100 * MS, p(0.05), Q0, tags=T1, ekf=_odom(1100 * MS, 0.0)) == "reset"
+    # 3 s later there is no prior: the lone tag needs a second frame that agrees (consensus)
+    assert g.check(4200 * MS, p(25.0), Q0, tags=T1, ekf=_odom(4200 * MS, 0.0)) == "consensus"
+    assert g.check(4233 * MS, p(25.0), Q0, tags=T1, ekf=_odom(4233 * MS, 0.0)) == "reset"
+
+
+def test_start_up_needs_consensus_among_the_tags_in_view() -> None:
+    """No prior yet (min_tags 3): 3 tags start the track at once; 2 that agree with none
+    against start it too; a lone tag waits one more frame that agrees. A lone tag that
+    another tag contradicts (a moved tag beside a good one) starts nothing however long it
+    is seen; two tags against one win on their first frame (the moved tag is outvoted)."""
+
+    def fresh() -> JumpGate:
+        return JumpGate(gate_m=0.3, gate_rad=0.5, max_age_s=0.5, confirm=2, min_tags=3)
+
+    assert fresh().check(0, p(0.0), Q0, tags=T3) == "track"
+    assert fresh().check(0, p(0.0), Q0, tags=T2) == "track"
+    g = fresh()
+    assert [g.check(k * 33 * MS, p(0.0), Q0, tags=T1) for k in range(3)] == ["consensus", "track", "track"]
+    g = fresh()
+    wrong = [g.check(k * 33 * MS, p(25.0), Q0, tags={2}, against={0}) for k in range(10)]
+    assert wrong == ["consensus"] * 10 and g.reset_counter == 0
+    assert g.check(10 * 33 * MS, p(0.0), Q0, tags={0, 1}, against={2}) == "track"
+    g = fresh()  # the lone tag's own frames do not add up against another tag
+    assert g.check(0, p(25.0), Q0, tags={2}) == "consensus"
+    assert g.check(33 * MS, p(25.0), Q0, tags={2}, against={1}) == "consensus"
+    assert g.check(66 * MS, p(25.0), Q0, tags={2}) == "consensus"
+    # frames that do not agree (beyond the gate), or too far apart in time, do not add up
+    g = fresh()
+    assert [g.check(k * 33 * MS, p(k * 1.0), Q0, tags=T1) for k in range(3)] == ["consensus"] * 3
+    assert [g.check(k * 600 * MS, p(0.0), Q0, tags=T1) for k in range(3)] == ["consensus"] * 3
+
+
+def test_without_counted_tags_or_with_the_gate_off_there_is_no_start_up_rule() -> None:
+    """The thesis methods pass no tags; --independent turns the gate off: a lone pose is accepted."""
+    assert gate().check(0, p(0.0), Q0) == "track"
+    off = JumpGate(gate_m=0.0, gate_rad=0.0, max_age_s=0.5, confirm=2, min_tags=3)
+    assert off.check(0, p(0.0), Q0, tags={2}, against={0, 1}) == "track"

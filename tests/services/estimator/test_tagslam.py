@@ -4,7 +4,8 @@ Data: tests/data/tagslam (berndpfrommer/tagslam_test, Apache-2.0; see PROVENANCE
 reference is TagSLAM's own optimised camera trajectory; the map is TagSLAM's optimised tag
 poses. Steps: import the test folder (map, camera, corner CSV, reference), run the CLI's
 estimate path with multitag, compare by stamp. Result: p95 position error within 1 mm
-(16, 17) and 12 mm (1), a pose in every referenced frame.
+(16, 17) and 12 mm (1), a pose in every referenced frame but test 1's first (one tag alone
+at start-up: the start-up consensus waits for a second frame that agrees; jumpgate.py).
 """
 
 from __future__ import annotations
@@ -20,8 +21,10 @@ from tests.conftest import DATA
 TS = DATA / "tagslam"
 
 
-@pytest.mark.parametrize(("test", "p95_mm"), [("test_16", 1.0), ("test_17", 1.0), ("test_1", 12.0)])
-def test_multitag_matches_the_reference(tmp_path, test, p95_mm):
+@pytest.mark.parametrize(
+    ("test", "p95_mm", "lost"), [("test_16", 1.0, 0), ("test_17", 1.0, 0), ("test_1", 12.0, 1)]
+)
+def test_multitag_matches_the_reference(tmp_path, test, p95_mm, lost):
     """multitag p95 position error against TagSLAM's trajectory within the acceptance bound."""
     out = tmp_path / "imp"
     assert main(["import-tagslam", str(TS / test), str(out)]) == 0
@@ -42,7 +45,8 @@ def test_multitag_matches_the_reference(tmp_path, test, p95_mm):
     )
     assert rc == 0
     res = compare(poses, out / "reference.csv")
-    assert res["availability"] == 1.0
+    n_ref = len((out / "reference.csv").read_text().splitlines()) - 1
+    assert res["availability"] == pytest.approx(1.0 - lost / n_ref), res
     assert res["pos_mm"]["p95"] <= p95_mm, res
 
 
