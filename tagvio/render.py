@@ -53,7 +53,7 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from typing import Any
@@ -486,6 +486,9 @@ class Renderer:
         seed: seed of the per-frame noise and gain (frame ``index`` -> ``(seed, index)``).
         texel_m: texel of the finest texture level, m (1 mm; memory ~ area / texel^2 bytes).
         look: scene brightness.
+        extra: tags drawn beside the map's, ids may repeat (the world is not always the map:
+            a second print of an id, an unmapped tag); a print 1 mm above the floor lies on
+            it, covering what is under its paper. Not in :meth:`visible_corners` (the map's).
     """
 
     def __init__(
@@ -497,6 +500,7 @@ class Renderer:
         *,
         texel_m: float = 0.001,
         look: Photometry | None = None,
+        extra: Sequence[Tag] = (),
     ) -> None:
         if texel_m <= 0:
             raise ValueError("texel_m must be positive")
@@ -506,7 +510,7 @@ class Renderer:
         self.seed = int(seed)
         self.look = look or Photometry()
         self.index = 0
-        groups = _group_planes(tag_map)
+        groups = _group_planes([*tag_map, *extra])
         self._planes = [
             _build_plane(g, tag_map.family, texel_m, self.look, opaque=(i == 0)) for i, g in enumerate(groups)
         ]

@@ -176,7 +176,8 @@ def _finite_floats(value: Any, n: int, what: str) -> list[float]:
     return out
 
 
-def _tag_from_entry(entry: Any, index: int, source: str) -> Tag:
+def tag_from_entry(entry: Any, index: int, source: str) -> Tag:
+    """One native map entry {id, size, position, rotation [w, x, y, z]} as a Tag; MapError naming it."""
     where = f"{source}: tags[{index}]"
     if not isinstance(entry, dict):
         raise MapError(f"{where}: expected a mapping with id, size, position, rotation")
@@ -203,7 +204,7 @@ def _load_native(doc: dict[str, Any], source: str) -> TagMap:
     tags_doc = doc.get("tags")
     if not isinstance(tags_doc, list):
         raise MapError(f"{source}: 'tags' must be a list of tag entries")
-    tags = [_tag_from_entry(e, i, source) for i, e in enumerate(tags_doc)]
+    tags = [tag_from_entry(e, i, source) for i, e in enumerate(tags_doc)]
     return build_map(
         tags,
         family=str(doc.get("family", DEFAULT_FAMILY)),

@@ -102,8 +102,10 @@ def run_one(
     if live or autopilot != "sim":
         from apps.experiment.live import run_live
 
-        if scn.estimator_map:
-            raise ConfigError(f"{scn.path}: estimator_map is for lockstep runs (the live services load map)")
+        if scn.estimator_map or scn.extra_tags:
+            raise ConfigError(
+                f"{scn.path}: estimator_map and extra_tags are for lockstep runs (the live services load map)"
+            )
         return run_live(
             scn,
             out,

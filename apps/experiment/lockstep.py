@@ -129,7 +129,8 @@ class _Flight:
         self.ep = MavlinkEndpoint(self.ap)
         bridge_cfg = load_config(BridgeConfig, None, overrides={"offboard": True, **scn.px4bridge})
         self.bridge = BridgeCore(bridge_cfg, self.clock, source="px4bridge")
-        self.renderer = Renderer(self.tag_map, self.camera, scn.effects(), seed=scn.seed)
+        world = scn.world_tags(self.tag_map)  # drawn, but in no map the pipeline gets
+        self.renderer = Renderer(self.tag_map, self.camera, scn.effects(), seed=scn.seed, extra=world)
         det_cfg = load_config(DetectorConfig, None, overrides={"quad_decimate": 2.0, **scn.detector})
         believed = load_map(scn.estimator_map) if scn.estimator_map else self.tag_map  # a map may be wrong
         self.detector = DetectorCore(det_cfg, believed, self.camera, source="detector")

@@ -19,6 +19,10 @@ launch: [2.45, 1.675]                   # where the vehicle stands before take-o
 faults: [{at_s: 9.0, kill: detector, restart_after_s: 0.5}]  # live runs only (faults.py)
 estimator_map: wrong-map.yaml           # lockstep only: the map the detector and estimator are
                                         # given (default: map); the world is rendered from map
+extra_tags:                             # lockstep only: drawn in the world, in no map the
+  - {id: 149, position: [2.08, 1.72, -0.001]}  # detector or estimator gets (a second print of
+                                        # 149 lying on the mat, 1 mm up); size and rotation
+                                        # default to the map's tag of that id
 ```
 
 ``vehicle_overrides`` is deep-merged into the vehicle file (configs/vehicles/<name>.yaml);
@@ -45,7 +49,9 @@ from apps.experiment.faults import Fault, parse_faults
 from tagvio.camera_model import CameraModel
 from tagvio.config import load_config, read_yaml
 from tagvio.errors import ConfigError
+from tagvio.geometry import rot_to_quat
 from tagvio.render import Effects
+from tagvio.tagmap import Tag, TagMap, tag_from_entry
 from tagvio.trajectory import TrajectoryParams, load_trajectory
 
 REPO = Path(__file__).resolve().parents[2]
@@ -68,6 +74,7 @@ _KNOWN = {
     "launch",
     "faults",
     "estimator_map",
+    "extra_tags",
 }
 
 
@@ -113,6 +120,26 @@ class Scenario:
     launch: tuple[float, float] | None = None
     faults: tuple[Fault, ...] = ()
     estimator_map: Path | None = None  # what the detector and estimator believe (default map_path)
+    extra_tags: tuple[dict[str, Any], ...] = ()  # world-only tags (world_tags)
+
+    def world_tags(self, tag_map: TagMap) -> list[Tag]:
+        """The ``extra_tags`` as Tags (size and rotation default to ``tag_map``'s tag of that id).
+
+        The world the renderer draws is the map plus these; the detector and estimator are
+        never told about them (TagMap keeps one pose per id: a second print is not a map entry).
+        """
+        out = []
+        where = f"{self.path}: extra_tags"
+        for i, e in enumerate(self.extra_tags):
+            base = tag_map.get(e["id"])
+            entry = dict(e)
+            if base is not None:
+                entry.setdefault("size", base.size)
+                entry.setdefault("rotation", rot_to_quat(base.T_WA[:3, :3]).tolist())
+            if "size" not in entry:
+                raise ConfigError(f"{where}[{i}]: id {e['id']} is not in the map: give its size")
+            out.append(tag_from_entry(entry, i, where))
+        return out
 
     @property
     def estimator_name(self) -> str:
@@ -268,7 +295,20 @@ def scenario_from_dict(doc: dict[str, Any], path: Path | None = None) -> Scenari
         launch=_launch(doc.get("launch"), where),
         faults=parse_faults(doc.get("faults"), where),
         estimator_map=resolve_path(doc["estimator_map"], path) if doc.get("estimator_map") else None,
+        extra_tags=_extra_tags(doc.get("extra_tags"), where),
     )
+
+
+def _extra_tags(v: Any, where: str) -> tuple[dict[str, Any], ...]:
+    """``extra_tags`` checked for shape (each {id, position, [size], [rotation]}); Tags come later."""
+    if v is None:
+        return ()
+    ok = isinstance(v, list) and all(
+        isinstance(e, dict) and isinstance(e.get("id"), int) and "position" in e for e in v
+    )
+    if not ok:
+        raise ConfigError(f"{where}: extra_tags must be a list of {{id, position, [size], [rotation]}}")
+    return tuple(dict(e) for e in v)
 
 
 def _launch(v: Any, where: str) -> tuple[float, float] | None:

@@ -179,6 +179,31 @@ def test_tags_in_general_pose(seed_map, detector) -> None:
         assert np.abs(found[tid].corners - 0.5 - cam.project(c)).max() < 0.5
 
 
+def test_an_extra_print_of_an_id_is_drawn_over_the_mat(seed_map, detector) -> None:
+    """``extra``: a second print of tag 149 lying 1 mm above the mat over tag 148.
+
+    The map keeps one 149 (TagMap's contract); the frame shows both prints: the detector
+    finds 149 twice, each within 0.5 px of the OpenCV projection of its own corners, and
+    no longer finds 148 (covered by the print's paper).
+    """
+    real = seed_map.tags[149]
+    T = np.array(real.T_WA, dtype=np.float64)
+    T[:3, 3] = [2.081, 1.716, -0.001]
+    second = Tag(149, real.size, T)
+    cam = CameraModel.simple(720, 480, 600.0)
+    T_WC = _pose(0.8, 0.0, x=2.26, y=1.716)
+    frame = Renderer(seed_map, cam, extra=[second]).render(T_WC)
+    found = detector.detect(frame)
+    ids = [d.tag_id for d in found]
+    assert ids.count(149) == 2 and 148 not in ids, sorted(ids)
+    T_CW = invert(T_WC)
+    for tag in (real, second):
+        px = cam.project(tag.corners_world() @ T_CW[:3, :3].T + T_CW[:3, 3])
+        err = min(np.abs(d.corners - 0.5 - px).max() for d in found if d.tag_id == 149)
+        assert err < 0.5, err
+    assert len(seed_map) == 737 and seed_map.tags[149] is real
+
+
 def test_far_view_never_aliases(seed_map, sweep_base) -> None:
     """From 3.0 and 4.5 m the small tags blur away; nothing decodes as a tag that is not there."""
     r = sweep_base

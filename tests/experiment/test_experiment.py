@@ -52,6 +52,31 @@ def test_bad_scenario_names_the_key(tmp_path: Path) -> None:
         load_scenario(p)
 
 
+def test_extra_tags_default_to_the_maps_tag_and_need_a_lockstep_run(tmp_path: Path) -> None:
+    """extra_tags: a second print of 149 takes its size and rotation from the map; an id not
+    in the map needs its size; a bad entry is named; a live run refuses them."""
+    from tagvio.tagmap import load_map
+
+    doc = yaml.safe_load((REPO / "configs" / "scenarios" / "qr01-hover.yaml").read_text())
+    p = tmp_path / "x.yaml"
+    p.write_text(yaml.safe_dump({**doc, "extra_tags": [{"id": 149, "position": [1.0, 2.0, -0.001]}]}))
+    scn = load_scenario(p)
+    tag_map = load_map(scn.map_path)
+    (t,) = scn.world_tags(tag_map)
+    real = tag_map.tags[149]
+    assert t.id == 149 and t.size == real.size and t.position.tolist() == [1.0, 2.0, -0.001]
+    assert abs(t.T_WA[:3, :3] - real.T_WA[:3, :3]).max() < 1e-9
+    p.write_text(yaml.safe_dump({**doc, "extra_tags": [{"id": 99999, "position": [1.0, 2.0, 0.0]}]}))
+    with pytest.raises(ConfigError, match=r"extra_tags\[0\]: id 99999 is not in the map: give its size"):
+        load_scenario(p).world_tags(tag_map)
+    p.write_text(yaml.safe_dump({**doc, "extra_tags": [{"position": [1.0, 2.0, 0.0]}]}))
+    with pytest.raises(ConfigError, match="extra_tags must be a list"):
+        load_scenario(p)
+    p.write_text(yaml.safe_dump({**doc, "extra_tags": [{"id": 149, "position": [1.0, 2.0, 0.0]}]}))
+    with pytest.raises(ConfigError, match="extra_tags are for lockstep runs"):
+        experiment.run_one(load_scenario(p), tmp_path / "out", live=True)
+
+
 def test_faults_are_checked_and_need_a_live_run(tmp_path: Path) -> None:
     """A bad fault entry names the entry; a lockstep run of a scenario with faults is refused."""
     scn = load_scenario(REPO / "configs" / "scenarios" / "qr01-hover-faults.yaml")
