@@ -277,10 +277,14 @@ def quat_exp(rotvec: ArrayLike) -> F64:
 
 def quat_angle(a: ArrayLike, b: ArrayLike) -> float:
     """Angle in radians of the rotation between two quaternions, sign-safe (q ~ -q)."""
-    qa = np.asarray(a, dtype=np.float64)
-    qb = np.asarray(b, dtype=np.float64)
-    d = abs(float(np.dot(qa / np.linalg.norm(qa), qb / np.linalg.norm(qb))))
-    return 2.0 * float(np.arccos(min(1.0, d)))
+    a0, a1, a2, a3 = np.asarray(a, dtype=np.float64).tolist()  # plain floats: ~10x faster for one pair
+    b0, b1, b2, b3 = np.asarray(b, dtype=np.float64).tolist()
+    na = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
+    nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
+    if na == 0.0 or nb == 0.0:
+        return math.nan  # (as numpy's 0/0)
+    d = abs((a0 / na) * (b0 / nb) + (a1 / na) * (b1 / nb) + (a2 / na) * (b2 / nb) + (a3 / na) * (b3 / nb))
+    return 2.0 * math.acos(min(1.0, d))
 
 
 def quat_angle_batch(a: F64, b: F64) -> F64:

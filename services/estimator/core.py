@@ -167,38 +167,31 @@ def _empty_obs(n_tags: int) -> ObsSet:
     )  # fmt: skip
 
 
-def _map_tags(tags: list[Any], cache: MapCache) -> tuple[list[Any], NDArray[np.intp], NDArray[np.int64]]:
-    """(tags in the map, their MapCache rows, their ids), ids ascending (stable)."""
+def _gather(
+    tags: list[Any], cache: MapCache
+) -> tuple[NDArray[np.intp], NDArray[np.int64], F64, F64, list[Any]]:
+    """The map tags of a message in one pass: (MapCache rows, ids, flat (N, 24), size_m (N,), ambiguity ratios).
+
+    flat per tag: 2 x [p, q, reproj_err_px] (IPPE solutions) then 4 x [u, v] undistorted. One
+    Python pass gathers plain floats into flat lists (each converted to an array once; nested
+    lists convert slowly); a missing solution is ``_EMPTY_POSE`` (err inf), missing corners
+    NaN, a missing size 0, a missing ratio None. Rows come ids ascending (stable).
+    """
     row = cache.row.get
-    sel: list[Any] = []
     idx: list[int] = []
     id_l: list[int] = []
+    flat: list[float] = []
+    sd: list[float] = []
+    amb: list[Any] = []
+    empty = _EMPTY_POSE
+    nan8 = _NAN8
     for t in tags:
         tid = int(t["id"])
         i = row(tid)
-        if i is not None:
-            sel.append(t)
-            idx.append(i)
-            id_l.append(tid)
-    ids = np.array(id_l, dtype=np.int64)
-    if len(sel) > 1 and bool((ids[1:] < ids[:-1]).any()):
-        order = np.argsort(ids, kind="stable")
-        sel = [sel[k] for k in order]
-        idx = [idx[k] for k in order]
-        ids = ids[order]
-    return sel, np.array(idx, dtype=np.intp), ids
-
-
-def _flat_poses(sel: list[Any]) -> F64:
-    """(N, 24) per tag: 2 x [p, q, reproj_err_px] (IPPE solutions) then 4 x [u, v] undistorted.
-
-    One pass gathers plain floats into one flat list, converted once (nested lists convert
-    slowly); a missing solution is ``_EMPTY_POSE`` (err inf), missing corners NaN.
-    """
-    flat: list[float] = []
-    empty = _EMPTY_POSE
-    nan8 = _NAN8
-    for t in sel:
+        if i is None:
+            continue
+        idx.append(i)
+        id_l.append(tid)
         poses = t.get("poses") or ()
         np_ = len(poses)
         for j in (0, 1):
@@ -215,7 +208,18 @@ def _flat_poses(sel: list[Any]) -> F64:
         else:
             for uv in c:
                 flat += uv
-    return np.array(flat, dtype=np.float64).reshape(len(sel), 24)
+        sd.append(t.get("size_m") or 0.0)
+        amb.append(t.get("ambiguity_ratio"))
+    n = len(idx)
+    ids = np.array(id_l, dtype=np.int64)
+    rows = np.array(idx, dtype=np.intp)
+    arr = np.array(flat, dtype=np.float64).reshape(n, 24)
+    sizes_msg = np.array(sd, dtype=np.float64)
+    if n > 1 and bool((ids[1:] < ids[:-1]).any()):
+        order = np.argsort(ids, kind="stable")
+        ids, rows, arr, sizes_msg = ids[order], rows[order], arr[order], sizes_msg[order]
+        amb = [amb[k] for k in order.tolist()]
+    return rows, ids, arr, sizes_msg, amb
 
 
 def _ambiguity(amb_l: list[Any], errs: F64) -> F64:
@@ -236,27 +240,25 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
     differs from the map's has its IPPE translations rescaled to the map size (a planar
     square's pose scales linearly with its size).
 
-    One Python pass over the tags gathers plain floats into flat lists (each converted to
-    an array once); the map values come from the cache's stacked arrays by one index.
+    One Python pass over the tags (:func:`_gather`); the map values come from the cache's
+    stacked arrays by one index.
     """
     tags = det.get("tags") or []
-    sel, rows, ids = _map_tags(tags, cache)
-    n = len(sel)
+    rows, ids, arr, sd, amb_l = _gather(tags, cache)
+    n = len(rows)
     if n == 0:
         return _empty_obs(len(tags))
     sizes = cache.sizes[rows]
-    arr = _flat_poses(sel)
     sol = arr[:, :16].reshape(n, 2, 8)
     ps = sol[:, :, :3]
     qs = sol[:, :, 3:7]
     errs = np.ascontiguousarray(sol[:, :, 7])
     und = np.ascontiguousarray(arr[:, 16:]).reshape(n, 4, 2)
-    sd = np.array([t.get("size_m") or 0.0 for t in sel], dtype=np.float64)
     if bool(((sd > 0) & (sd != sizes)).any()):
         scale = np.where(sd > 0, sizes / np.where(sd > 0, sd, 1.0), 1.0)
         ps = ps * scale[:, None, None]
-    amb = _ambiguity([t.get("ambiguity_ratio") for t in sel], errs)
-    qs = qs / np.linalg.norm(qs, axis=2, keepdims=True)
+    amb = _ambiguity(amb_l, errs)
+    qs = qs / np.sqrt(np.add.reduce(qs * qs, axis=2, keepdims=True))  # (= np.linalg.norm, less overhead)
     T_CA = np.zeros((n, 2, 4, 4))
     T_CA[:, :, :3, :3] = unit_quat_to_rot_batch(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
     T_CA[:, :, :3, 3] = ps
@@ -341,21 +343,24 @@ def vision_pose(
 ) -> dict[str, Any]:
     """A VisionPose/1 dict stamped with the detections' capture time (seq/source set by the caller)."""
     msg = header(VP, stamp_ns=int(det.get("stamp_ns", 0)), seq=int(det.get("seq", 0)), source=estimator)
-    cov = np.asarray(out.cov, dtype=np.float64)
-    if out.valid and not (np.all(np.isfinite(out.p)) and np.all(np.isfinite(out.q))):
+    # plain floats for the checks: a handful of numbers, where numpy's per-call cost dominates
+    p = np.asarray(out.p, dtype=np.float64).tolist()
+    q = np.asarray(out.q, dtype=np.float64).tolist()
+    if out.valid and not (all(map(math.isfinite, p)) and all(map(math.isfinite, q))):
         out.valid = False  # a diverged solve never leaves as a pose
     if out.valid:
-        cov = 0.5 * (cov + cov.T)
-        if not np.all(np.isfinite(cov)):
-            cov = np.diag([1.0] * 6)
+        cov = np.asarray(out.cov, dtype=np.float64)
+        cov_l = (0.5 * (cov + cov.T)).reshape(-1).tolist()
+        if not all(map(math.isfinite, cov_l)):
+            cov_l = np.diag([1.0] * 6).reshape(-1).tolist()
     else:
-        cov = np.zeros((6, 6))
+        cov_l = [0.0] * 36
     msg.update(
         estimator=estimator[:64],
         valid=bool(out.valid),
-        p=np.asarray(out.p, dtype=np.float64).tolist() if out.valid else [0.0, 0.0, 0.0],
-        q=np.asarray(out.q, dtype=np.float64).tolist() if out.valid else [1.0, 0.0, 0.0, 0.0],
-        cov=cov.reshape(-1).tolist(),
+        p=p if out.valid else [0.0, 0.0, 0.0],
+        q=q if out.valid else [1.0, 0.0, 0.0, 0.0],
+        cov=cov_l,
         quality=int(out.quality if out.valid else -1),
         n_used=int(out.n_used),
         n_tags=int(out.n_tags),

@@ -28,6 +28,7 @@ contradict it), which also bounds how long a true jump can be held.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -81,10 +82,10 @@ class JumpGate:
         self._pending.clear()
 
     def apart(self, a: Pose, p: F64, q: F64) -> bool:
-        """Whether (p, q) is beyond the gate from pose ``a``."""
-        dp = float(np.linalg.norm(p - a[1]))
-        dr = quat_angle(q, a[2])
-        return (self.gate_m > 0 and dp > self.gate_m) or (self.gate_rad > 0 and dr > self.gate_rad)
+        """Whether (p, q) is beyond the gate from pose ``a`` (plain floats: 3- and 4-vectors)."""
+        if self.gate_m > 0 and math.dist(p.tolist(), a[1].tolist()) > self.gate_m:
+            return True
+        return self.gate_rad > 0 and quat_angle(q, a[2]) > self.gate_rad
 
     def far(self, prior: Prior, p: F64, q: F64) -> bool:
         """Whether (p, q) is beyond the gate from every pose of the prior."""
@@ -125,12 +126,14 @@ class JumpGate:
         dt = (stamp_ns - int(ekf.get("stamp_ns", 0))) * 1e-9
         if abs(dt) > self.max_age_s:
             return None
-        p = np.asarray(ekf["p"], dtype=np.float64)
-        v = np.asarray(ekf.get("v") or [0.0, 0.0, 0.0], dtype=np.float64)
-        if np.all(np.isfinite(v)):
-            p = p + v * dt
-        pose = (stamp_ns, p, np.asarray(ekf["q"], dtype=np.float64))
-        return pose if np.all(np.isfinite(pose[1])) and np.all(np.isfinite(pose[2])) else None
+        p = [float(x) for x in ekf["p"]]
+        v = [float(x) for x in ekf.get("v") or (0.0, 0.0, 0.0)]
+        if all(map(math.isfinite, v)):
+            p = [pi + vi * dt for pi, vi in zip(p, v, strict=True)]
+        q = [float(x) for x in ekf["q"]]
+        if not (all(map(math.isfinite, p)) and all(map(math.isfinite, q))):
+            return None
+        return (stamp_ns, np.array(p), np.array(q))
 
     def check(
         self, stamp_ns: int, p: F64, q: F64, *, n_tags: int | None = None, ekf: dict[str, Any] | None = None

@@ -46,6 +46,9 @@ class TagConsistency:
         """
         if self.after <= 0:
             return []
+        if not self.quarantined and all(verdicts.values()):  # the usual frame: every run back to 0
+            self._run.update(dict.fromkeys(verdicts, 0))
+            return []
         events = []
         for tid, agrees in verdicts.items():
             if tid in self.quarantined:

@@ -65,6 +65,8 @@ class Projector:
     def __init__(self, K: F64) -> None:
         self.fx, self.fy = float(K[0, 0]), float(K[1, 1])
         self.cx, self.cy = float(K[0, 2]), float(K[1, 2])
+        self.f2 = np.array([[self.fx], [self.fy]])  # (2, 1): (u, v) = f2 * (x, y) / z + c2
+        self.c2 = np.array([[self.cx], [self.cy]])
 
     def residuals(self, R: F64, t: F64, X: F64, U: F64, W: F64 | None = None) -> tuple[F64, F64]:
         """(r (M, 2) = projection - observation in px (whitened by W), X_C (M, 3))."""
@@ -192,8 +194,8 @@ class _LmProblem:
         M = len(X)
         self.fx, self.fy = proj.fx, proj.fy
         self.XT = np.ascontiguousarray(X.T)
-        self.f2c = np.array([[proj.fx], [proj.fy]])
-        self.c2u = np.array([[proj.cx], [proj.cy]]) - U.T  # r = f * (x, y) / z + c - u
+        self.f2c = proj.f2
+        self.c2u = proj.c2 - U.T  # r = f * (x, y) / z + c - u
         self.WT = None if W is None else np.ascontiguousarray(W.transpose(1, 2, 0))  # (2, 2, M)
         self.buf = np.empty((7, 2, M))  # J^T rows (dt, dθ) x (u, v) x corners, then r
         self.buf[1, 0] = 0.0
@@ -208,17 +210,17 @@ class _LmProblem:
         Xc = np.dot(R, self.XT)
         Xc += t[:, None]
         z = Xc[2]
-        front = z > 1e-6
-        all_front = bool(front.all())
+        all_front = bool(z.min() > 1e-6)  # (one reduction; NaN counts as not in front, as before)
         nrm = Xc[:2] / (z if all_front else np.where(z > 1e-9, z, 1e-9))
         r = nrm * self.f2c
         r += self.c2u
         WT = self.WT
         if WT is not None:
-            r = np.stack([WT[0, 0] * r[0] + WT[0, 1] * r[1], WT[1, 0] * r[0] + WT[1, 1] * r[1]])
+            r = np.einsum("ijm,jm->im", WT, r)  # W (2x2 per corner) @ r, one call
         if self.plain and all_front:  # the common case: no weights at all
             rf = r.reshape(-1)
             return r, Xc, nrm, None, 0.5 * float(np.dot(rf, rf))
+        front = z > 1e-6
         s = np.sqrt(r[0] * r[0] + r[1] * r[1])
         s = np.where(front, s, self.big)
         rho, w = _rho_w(s, self.loss, self.scale)
@@ -236,8 +238,7 @@ class _LmProblem:
             xn, yn = Xc[0] / z, Xc[1] / z
         _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, self.fx, self.fy)
         if Jw is not None and WT is not None:  # whitened: W (2x2 per corner) @ J
-            buf[:6, 0] = WT[0, 0] * Jw[:, 0] + WT[0, 1] * Jw[:, 1]
-            buf[:6, 1] = WT[1, 0] * Jw[:, 0] + WT[1, 1] * Jw[:, 1]
+            np.einsum("ijm,kjm->kim", WT, Jw, out=buf[:6])
         buf[6] = r
         Jr = buf.reshape(7, -1)
         HG = np.dot(Jr, Jr.T) if w is None else np.dot(Jr * np.concatenate([w, w]), Jr.T)
@@ -277,6 +278,11 @@ def _damped_step(
     return None
 
 
+NEXT_STEP_TOL = 1e-6
+"""m | rad: a least-squares solve stops when its next step is predicted below this (1 um, 1 urad;
+corner noise moves the pose by millimetres)."""
+
+
 def _lm(
     proj: Projector, R: F64, t: F64, X: F64, U: F64, loss: str, scale: float, max_iter: int, W: F64 | None
 ) -> tuple[F64, F64, F64, F64]:
@@ -289,6 +295,7 @@ def _lm(
     pb = _LmProblem(proj, X, U, loss, scale, W)
     r, Xc, nrm, w, cost = pb.evaluate(R, t)
     lam = 1e-6
+    s_prev = 0.0  # (no previous step: no prediction)
     for _ in range(max_iter):
         if w is not None and (w > 0).sum() < 3:
             break
@@ -297,7 +304,12 @@ def _lm(
         if step is None:
             break
         lam, d, R, t, (r, Xc, nrm, w, cost2) = step
-        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7
+        s = float(np.abs(d).max())
+        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or s < 1e-7
+        # least squares converges quadratically here (steps 1.5e-2, 1.1e-4, 1.3e-8 m | rad):
+        # the next step would be about s^3 / s_prev^2; below NEXT_STEP_TOL it is not worth taking
+        done = done or (pb.plain and s * s * s < NEXT_STEP_TOL * s_prev * s_prev)
+        s_prev = s
         cost = cost2
         lam = max(lam * 0.1, 1e-9)
         if done:
@@ -333,11 +345,8 @@ def normal_matrix(proj: Projector, Xc: F64, W: F64 | None = None) -> F64:
     J[1, 0] = 0.0
     J[0, 1] = 0.0
     _fill_jt(J, XcT[0] * iz, XcT[1] * iz, iz, proj.fx, proj.fy)
-    if W is not None:
-        WT = W.transpose(1, 2, 0)
-        J = np.stack(
-            [WT[0, 0] * J[:, 0] + WT[0, 1] * J[:, 1], WT[1, 0] * J[:, 0] + WT[1, 1] * J[:, 1]], axis=1
-        )
+    if W is not None:  # W (2x2 per corner) @ J, one einsum on the (2, 2, M) layout (fast there)
+        J = np.einsum("ijm,kjm->kim", np.ascontiguousarray(W.transpose(1, 2, 0)), J)
     Jf = J.reshape(6, -1)
     return np.dot(Jf, Jf.T)
 
@@ -406,7 +415,11 @@ class _Frame:
 
 @dataclass
 class _Solution:
-    """The joint solve on the inlier tags: mask, T_CW (R, t), residuals, inlier corners."""
+    """The joint solve on the inlier tags: mask, T_CW (R, t), residuals, inlier corners.
+
+    ``Xc``: the inlier corners in the camera frame at (R, t) when the solve left them (the
+    covariance and the per-tag verdicts reuse them), None when (R, t) changed since.
+    """
 
     inl: NDArray[np.bool_]
     R: F64
@@ -415,6 +428,7 @@ class _Solution:
     Xi: F64
     Ui: F64
     Wi: F64 | None
+    Xc: F64 | None = None
 
 
 class MultiTagEstimator:
@@ -438,6 +452,7 @@ class MultiTagEstimator:
         self.consistency = TagConsistency(params.quarantine_frames, params.quarantine_release_frames)
         self._metric_cam: tuple[CameraModel, bool] | None = None  # (camera, raw metric needed)
         self._skew_pCB = skew(self.T_CB[:3, 3])
+        self._cols: dict[int, NDArray[np.intp]] = {}  # _score_cols by tag count
 
     def set_camera(self, camera: CameraModel) -> None:
         """Use this camera (e.g. once CameraInfo arrives)."""
@@ -583,7 +598,10 @@ class MultiTagEstimator:
             return None
         score, best, d_best = self._score(fr, hyp)
         R, t, r, Xc_fin, ls_done = self._refine(fr, hyp[best], d_best)
-        inl, reasons, R, t, r = self._reject(fr, R, t, r, Xc_fin)
+        if ls_done and float(Xc_fin[:, 2].min()) > 1e-6:  # every corner fits, in front: nothing to reject
+            inl, reasons = np.ones(len(fr.usable), dtype=bool), dict[int, str]()
+        else:
+            inl, reasons, R, t, r = self._reject(fr, R, t, r, Xc_fin)
         for i, why in reasons.items():
             c = fr.by_id.get(fr.ids_u[i])
             if c is not None:
@@ -591,7 +609,8 @@ class MultiTagEstimator:
         if not inl.any():
             flags.append("no_consistent_tags")
             return None
-        sol = self._solve_inliers(fr, inl, R, t, r if ls_done and inl.all() else None)
+        done = ls_done and inl.all()
+        sol = self._solve_inliers(fr, inl, R, t, (r, Xc_fin) if done else None)
         quality_cap = self._disambiguate(fr, sol, hyp, score)
         if quality_cap is None:
             return None
@@ -660,10 +679,13 @@ class MultiTagEstimator:
         """Corner residuals (k, 4) px of ObsSet ``rows`` at the solution (inf behind the camera)."""
         assert self.proj is not None
         obs = fr.obs
-        U = obs.corners_undist[rows].reshape(-1, 2)
-        X = obs.corners_world[rows].reshape(-1, 3)
-        W = fr.Wt if len(rows) == len(fr.usable) and rows is fr.finite else self._raw_metric(U)
-        r, Xc = self.proj.residuals(sol.R, sol.t, X, U, W)
+        every = len(rows) == len(fr.usable) and rows is fr.finite  # (finite = usable: none quarantined)
+        if every and sol.Xc is not None and sol.Xi is fr.X:  # the solve's own residuals on all of them
+            r, Xc = sol.r, sol.Xc
+        else:
+            U = obs.corners_undist[rows].reshape(-1, 2)
+            X = obs.corners_world[rows].reshape(-1, 3)
+            r, Xc = self.proj.residuals(sol.R, sol.t, X, U, fr.Wt if every else self._raw_metric(U))
         s = np.sqrt((r * r).sum(axis=1)).reshape(-1, 4)
         return np.where((Xc[:, 2] > 1e-6).reshape(-1, 4), s, np.inf)
 
@@ -717,8 +739,7 @@ class MultiTagEstimator:
         n_u = len(fr.usable)
         c2 = p.reject_px**2
         if n_u > p.max_score_tags:
-            st = np.unique(np.linspace(0, n_u - 1, p.max_score_tags).round().astype(int))
-            cols = (st[:, None] * 4 + np.arange(4)).reshape(-1)
+            cols = self._score_cols(n_u)
             d_sub = self._sq_err(hyp, X[cols], U[cols], None if Wt is None else Wt[cols])
             score = np.minimum(d_sub, c2).sum(axis=1)
             best = int(np.argmin(score))
@@ -730,24 +751,33 @@ class MultiTagEstimator:
             d_best = d_all[best]
         return score, best, d_best
 
+    def _score_cols(self, n_u: int) -> NDArray[np.intp]:
+        """The corner columns of the max_score_tags tags spread over n_u (cached per n_u)."""
+        cols = self._cols.get(n_u)
+        if cols is None:
+            st = np.unique(np.linspace(0, n_u - 1, self.params.max_score_tags).round().astype(int))
+            cols = (st[:, None] * 4 + np.arange(4)).reshape(-1)
+            if len(self._cols) < 1024:
+                self._cols[n_u] = cols
+        return cols
+
     def _sq_err(self, hyp: F64, X: F64, U: F64, W: F64 | None) -> F64:
         """Squared reprojection errors (H, M) of each hypothesis, inf behind the camera."""
         proj = self.proj
         assert proj is not None
         Xc = np.matmul(hyp[:, :3, :3], X.T) + hyp[:, :3, 3:4]  # (H, 3, M)
         z = Xc[:, 2]
-        ok = z > 1e-9
-        all_ok = bool(ok.all())
-        zs = z if all_ok else np.where(ok, z, 1e-9)
+        all_ok = bool(z.min() > 1e-9)
+        zs = z if all_ok else np.where(z > 1e-9, z, 1e-9)
         P = Xc[:, :2] / zs[:, None]
-        P *= np.array([[proj.fx], [proj.fy]])
-        P += np.array([[proj.cx], [proj.cy]]) - U.T
+        P *= proj.f2
+        P += proj.c2 - U.T
         if W is not None:
-            du, dv = P[:, 0], P[:, 1]
-            P = np.stack([W[:, 0, 0] * du + W[:, 0, 1] * dv, W[:, 1, 0] * du + W[:, 1, 1] * dv], axis=1)
+            WT = np.ascontiguousarray(W.transpose(1, 2, 0))  # (2, 2, M): einsum is slow on (M, 2, 2)
+            P = np.einsum("ijm,hjm->him", WT, P)  # W (2x2 per corner) @ (du, dv)
         P *= P
         d = P[:, 0] + P[:, 1]
-        return d if all_ok else np.where(ok, d, np.inf)
+        return d if all_ok else np.where(z > 1e-9, d, np.inf)
 
     def _refine(self, fr: _Frame, T0: F64, d_best: F64) -> tuple[F64, F64, F64, F64, bool]:
         """Step 2: refinement on all usable corners from the best hypothesis T0.
@@ -820,9 +850,9 @@ class MultiTagEstimator:
         return inl, reasons, R, t, r
 
     def _solve_inliers(
-        self, fr: _Frame, inl: NDArray[np.bool_], R: F64, t: F64, r_done: F64 | None
+        self, fr: _Frame, inl: NDArray[np.bool_], R: F64, t: F64, r_done: tuple[F64, F64] | None
     ) -> _Solution:
-        """Step 3, end: the inliers re-solved with plain least squares (r_done: already so)."""
+        """Step 3, end: the inliers re-solved with plain least squares (r_done: already so, (r, X_C))."""
         if inl.all():
             Xi, Ui, Wi = fr.X, fr.U, fr.Wt
         else:
@@ -830,11 +860,11 @@ class MultiTagEstimator:
             Xi, Ui = fr.X[sel], fr.U[sel]
             Wi = None if fr.Wt is None else fr.Wt[sel]
         if r_done is not None:
-            r_in = r_done  # the fast path's least squares is already the final solution
+            r_in, Xc = r_done  # the fast path's least squares is already the final solution
         else:
             assert self.proj is not None
-            R, t, r_in = solve_pose(self.proj, R, t, Xi, Ui, loss="none", max_iter=self.params.max_iter, W=Wi)
-        return _Solution(inl, R, t, r_in, Xi, Ui, Wi)
+            R, t, r_in, Xc = _lm(self.proj, R, t, Xi, Ui, "none", 1.0, self.params.max_iter, Wi)
+        return _Solution(inl, R, t, r_in, Xi, Ui, Wi, Xc)
 
     def _disambiguate(self, fr: _Frame, sol: _Solution, hyp: F64, score: F64) -> int | None:
         """Step 5: ambiguity with one or two inlier tags; the quality cap, or None for no pose.
@@ -870,6 +900,7 @@ class MultiTagEstimator:
             sol.R, sol.t, sol.r = solve_pose(
                 proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
             )
+            sol.Xc = None
             alt = None
         if alt is not None and not ambiguous:
             Ra, ta, ra = solve_pose(
@@ -880,7 +911,7 @@ class MultiTagEstimator:
                 ambiguous = True
                 if prev is not None:
                     if rotation_angle(prev[1], Ra) < rotation_angle(prev[1], R):
-                        sol.R, sol.t, sol.r = Ra, ta, ra
+                        sol.R, sol.t, sol.r, sol.Xc = Ra, ta, ra, None
                     quality_cap = 30
                     self.last_flags.append("ambiguity_resolved_by_prior")
         if ambiguous and prev is None:
@@ -897,7 +928,8 @@ class MultiTagEstimator:
         """Step 4: (J^T J)^-1 sigma_px^2 of (dt, dθ) -> cov of (p_WB, φ_W); returns (p, q, cov) of T_WB."""
         assert self.proj is not None
         R, t = sol.R, sol.t
-        H = normal_matrix(self.proj, np.dot(sol.Xi, R.T) + t, sol.Wi)
+        Xc = np.dot(sol.Xi, R.T) + t if sol.Xc is None else sol.Xc
+        H = normal_matrix(self.proj, Xc, sol.Wi)
         ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
         cov_d = H_inv * self.params.sigma_px**2 if ok else np.eye(6)
         RT = R.T
@@ -905,15 +937,14 @@ class MultiTagEstimator:
         A[:3, :3] = -RT
         A[:3, 3:] = np.dot(RT, self._skew_pCB)
         A[3:, 3:] = -RT
-        cov = A @ cov_d @ A.T
+        cov = np.dot(np.dot(A, cov_d), A.T)
         if int(sol.inl.sum()) == 1:
             # a lone tag pins its rotation poorly and the linearisation is optimistic there
             # (errors of several linear sigmas seen in tests): report 3x the sigma
             cov *= 9.0
-        T_WC = np.eye(4)
-        T_WC[:3, :3], T_WC[:3, 3] = RT, -RT @ t
-        T_WB = T_WC @ self.T_CB
-        return T_WB[:3, 3].copy(), rot_to_quat(T_WB[:3, :3]), cov
+        # T_WB = T_WC T_CB with T_WC = (R^T, -R^T t)
+        p_WB = np.dot(RT, self.T_CB[:3, 3] - t)
+        return p_WB, rot_to_quat(np.dot(RT, self.T_CB[:3, :3])), cov
 
     def _publish(self, fr: _Frame, sol: _Solution, quality_cap: int, touched: bool) -> None:
         """Step 6: the jump gate, the temporal stage, quality; fills ``fr.out``."""
@@ -964,14 +995,17 @@ class MultiTagEstimator:
             return
         s = self._corner_errors(fr, fr.finite, sol)
         thr = self.params.reject_px
+        worst, best = s.max(axis=1), s.min(axis=1)
+        ids = fr.obs.ids[fr.finite]
         verdicts: dict[int, bool] = {}
-        for tid, worst, best in zip(
-            fr.obs.ids[fr.finite].tolist(), s.max(axis=1), s.min(axis=1), strict=True
-        ):
-            if best > thr:
-                verdicts[tid] = False
-            elif worst <= thr:
-                verdicts[tid] = verdicts.get(tid, True)
+        if not bool((best > thr).any()):  # the usual case: no tag disagrees
+            verdicts = dict.fromkeys(ids[worst <= thr].tolist(), True)
+        else:
+            for tid, w, b in zip(ids.tolist(), worst.tolist(), best.tolist(), strict=True):
+                if b > thr:
+                    verdicts[tid] = False
+                elif w <= thr:
+                    verdicts[tid] = verdicts.get(tid, True)
         for line in self.consistency.judge(verdicts):
             self.last_events.append(line)
             self.last_flags.append("tag_quarantined" if "quarantined" in line else "tag_rejoined")
