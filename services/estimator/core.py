@@ -277,29 +277,26 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
 
 @dataclass
 class Candidate:
-    """A per-tag body pose and its verdict, as published in VisionPose.candidates."""
+    """A per-tag body pose and its verdict, as published in VisionPose.candidates.
+
+    ``p`` (m) and ``q`` ([w, x, y, z]) of T_WB are the plain lists that go on the wire (made
+    by one ``tolist`` per frame; the thesis methods stack them with ``np.array``).
+    """
 
     id: int
     size: float
     weight: float
-    p: F64
-    q: F64
+    p: list[float]
+    q: list[float]
     inlier: bool = True
     reason: str = ""
-    # (p, q, p.tolist(), q.tolist()): the wire lists, valid while p and q are these objects
-    _wire: tuple[F64, F64, list[float], list[float]] | None = field(default=None, repr=False, compare=False)
 
     def to_msg(self) -> dict[str, Any]:
         """The wire form."""
-        w = self._wire
-        if w is not None and w[0] is self.p and w[1] is self.q:
-            p, q = w[2], w[3]  # plain lists made once per frame by candidates_of
-        else:
-            p, q = self.p.tolist(), self.q.tolist()
         return {
             "id": self.id,
-            "p": p,
-            "q": q,
+            "p": self.p,
+            "q": self.q,
             "inlier": bool(self.inlier),
             "reason": self.reason[:128],
             "size_m": float(self.size),
@@ -316,12 +313,7 @@ def candidates_of(obs: ObsSet) -> list[Candidate]:
     ids = obs.ids[keep].tolist()
     sizes = obs.sizes[keep].tolist()
     weights = obs.weights[keep].tolist()
-    pl, ql = p.tolist(), q.tolist()
-    out = []
-    for k in range(len(keep)):
-        pk, qk = p[k], q[k]
-        out.append(Candidate(ids[k], sizes[k], weights[k], pk, qk, _wire=(pk, qk, pl[k], ql[k])))
-    return out
+    return [Candidate(*c) for c in zip(ids, sizes, weights, p.tolist(), q.tolist(), strict=True)]
 
 
 @dataclass
