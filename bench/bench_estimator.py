@@ -16,6 +16,7 @@ import numpy as np
 from services.estimator.factory import make_estimator
 from services.estimator.synth import make_frame
 from tagvio.camera_model import CameraModel
+from tagvio.geometry import rot_to_quat
 from tagvio.tagmap import load_map
 from tagvio.vehicle import load_vehicle
 
@@ -69,7 +70,15 @@ def run(quick: bool = False) -> dict[str, dict[str, float]]:
             )
             if len(f.det["tags"]) == n:
                 frames.append(f)
-        ekf = [{"stamp_ns": f.det["stamp_ns"], "p": f.T_WB[:3, 3].tolist()} for f in frames]
+        # the motion prior's Odometry needs p and q (the jump gate reads both)
+        ekf = [
+            {
+                "stamp_ns": f.det["stamp_ns"],
+                "p": f.T_WB[:3, 3].tolist(),
+                "q": rot_to_quat(f.T_WB[:3, :3]).tolist(),
+            }
+            for f in frames
+        ]
         out.setdefault("reference_op", {})[str(n)] = _reference_op_us()
         for m in METHODS:
             est = make_estimator(m, tag_map, T_BC, cam)
