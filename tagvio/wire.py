@@ -12,6 +12,7 @@ from collections.abc import Iterable
 from typing import Any
 
 import msgpack
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -70,13 +71,22 @@ def _default(obj: Any) -> Any:
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_default)
+"""msgspec's untyped msgpack encoder: the same bytes as ``msgpack.packb(msg, use_bin_type=True)``
+(maps in insertion order, the smallest int encoding, float64, str as str and bytes as bin;
+tests/core/test_wire.py compares them message by message) in about a fifth of the time."""
+
+
 def encode(msg: dict[str, Any], *, check: bool = True) -> bytes:
     """Msgpack bytes of a message; with ``check`` the message is validated first.
 
     numpy arrays and scalars become lists and numbers. A message that would not decode
     on the other side raises WireError here instead.
     """
-    packed = msgpack.packb(msg, use_bin_type=True, default=_default)
+    try:
+        packed = _ENCODER.encode(msg)
+    except (TypeError, OverflowError) as err:  # what msgpack.packb raises for the same input
+        raise TypeError(f"cannot encode message: {err}") from err
     if check:
         validate(msgpack.unpackb(packed, raw=False))
     return packed

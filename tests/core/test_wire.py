@@ -36,6 +36,27 @@ def test_round_trip_every_message(name: str) -> None:
     assert same(back, msg)
 
 
+@pytest.mark.parametrize("name", list(schema.MESSAGES))
+def test_encoding_is_msgpack_python_byte_for_byte(name: str) -> None:
+    """wire.encode (msgspec's encoder) writes exactly what msgpack.packb(use_bin_type=True) writes.
+
+    Besides the samples: numpy arrays and scalars (through the same hook), the int, float and
+    bin edge cases, so receivers built on msgpack-python and old recordings see the same bytes.
+    """
+    msg = sample_messages()[name]
+    extra = {
+        "arr": np.arange(6.0).reshape(2, 3),
+        "np": [np.float32(1.5), np.int64(-3), np.bool_(True), np.float64(1e300)],
+        "ints": [0, -1, 127, 128, -33, 2**16, 2**32, 2**64 - 1, -(2**63)],
+        "floats": [0.0, -0.0, math.nan, math.inf, 1e-310],
+        "bin": [b"", b"x" * 300, bytearray(b"yz"), memoryview(b"mv")],
+        "str": ["", "é" * 40, "k" * 70000],
+        "none_bool": [None, True, False, (1, 2)],
+    }
+    for m in (msg, {**msg, "extra": extra}):
+        assert wire.encode(m, check=False) == msgpack.packb(m, use_bin_type=True, default=wire._default)
+
+
 def test_every_schema_has_a_sample() -> None:
     assert set(sample_messages()) == set(schema.MESSAGES)
 
