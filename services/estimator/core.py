@@ -167,15 +167,37 @@ def _empty_obs(n_tags: int) -> ObsSet:
     )  # fmt: skip
 
 
+def _tag_floats(t: dict[str, Any]) -> list[float]:
+    """The 24 floats of one tag (see :func:`_gather`), any of its optional parts missing."""
+    flat: list[float] = []
+    poses = t.get("poses") or ()
+    for j in (0, 1):
+        if j < len(poses):
+            pz = poses[j]
+            flat += pz["p"]
+            flat += pz["q"]
+            flat.append(pz["reproj_err_px"])
+        else:
+            flat += _EMPTY_POSE
+    c = t.get("corners_undist_px")
+    if c is None:
+        flat += _NAN8
+    else:
+        for uv in c:
+            flat += uv
+    return flat
+
+
 def _gather(
     tags: list[Any], cache: MapCache
 ) -> tuple[NDArray[np.intp], NDArray[np.int64], F64, F64, list[Any]]:
     """The map tags of a message in one pass: (MapCache rows, ids, flat (N, 24), size_m (N,), ambiguity ratios).
 
     flat per tag: 2 x [p, q, reproj_err_px] (IPPE solutions) then 4 x [u, v] undistorted. One
-    Python pass gathers plain floats into flat lists (each converted to an array once; nested
-    lists convert slowly); a missing solution is ``_EMPTY_POSE`` (err inf), missing corners
-    NaN, a missing size 0, a missing ratio None. Rows come ids ascending (stable).
+    Python pass gathers plain floats into one flat list (converted to an array once; nested
+    lists convert slowly), a tag with both poses and its corners in one ``extend``; a missing
+    solution is ``_EMPTY_POSE`` (err inf), missing corners NaN, a missing size 0, a missing
+    ratio None. Rows come ids ascending (stable).
     """
     row = cache.row.get
     idx: list[int] = []
@@ -183,8 +205,7 @@ def _gather(
     flat: list[float] = []
     sd: list[float] = []
     amb: list[Any] = []
-    empty = _EMPTY_POSE
-    nan8 = _NAN8
+    ext = flat.extend
     for t in tags:
         tid = int(t["id"])
         i = row(tid)
@@ -192,22 +213,25 @@ def _gather(
             continue
         idx.append(i)
         id_l.append(tid)
-        poses = t.get("poses") or ()
-        np_ = len(poses)
-        for j in (0, 1):
-            if j < np_:
-                pz = poses[j]
-                flat += pz["p"]
-                flat += pz["q"]
-                flat.append(pz["reproj_err_px"])
-            else:
-                flat += empty
-        c = t.get("corners_undist_px")
-        if c is None:
-            flat += nan8
-        else:
-            for uv in c:
-                flat += uv
+        try:  # the usual tag: both poses and the corners (the schema fixes their lengths)
+            a, b = t["poses"]
+            c0, c1, c2, c3 = t["corners_undist_px"]
+            ext(
+                (
+                    *a["p"],
+                    *a["q"],
+                    a["reproj_err_px"],
+                    *b["p"],
+                    *b["q"],
+                    b["reproj_err_px"],
+                    *c0,
+                    *c1,
+                    *c2,
+                    *c3,
+                )
+            )
+        except (KeyError, ValueError, TypeError):
+            ext(_tag_floats(t))
         sd.append(t.get("size_m") or 0.0)
         amb.append(t.get("ambiguity_ratio"))
     n = len(idx)
