@@ -37,8 +37,12 @@ def _reference_op_us() -> float:
     return round((time.process_time() - c0) / 5000 * 1e6, 2)
 
 
-def run(quick: bool = False) -> dict[str, dict[str, float]]:
+def run(
+    quick: bool = False, sizes: tuple[int, ...] = SIZES, count: int | None = None
+) -> dict[str, dict[str, float]]:
     """``{method: {"5": us, "30": us, "100": us}}`` medians per frame (wall, microseconds).
+
+    ``sizes`` and ``count`` (frames per size) shrink it for the smoke test.
 
     ``cpu:<method>`` entries hold the same medians in process CPU time: on a shared,
     overloaded machine the wall figure includes time the process was not running.
@@ -51,10 +55,10 @@ def run(quick: bool = False) -> dict[str, dict[str, float]]:
     cam = CameraModel.simple(1280, 960, 500)
     T_BC = load_vehicle("qr01").T_BC
     rng = np.random.default_rng(11)
-    count = 10 if quick else 40
+    count = count or (10 if quick else 40)
     reps = 1 if quick else 3
     out: dict[str, dict[str, float]] = {m: {} for m in METHODS}
-    for n in SIZES:
+    for n in sizes:
         frames = []
         while len(frames) < count:
             f = make_frame(
@@ -70,8 +74,7 @@ def run(quick: bool = False) -> dict[str, dict[str, float]]:
             )
             if len(f.det["tags"]) == n:
                 frames.append(f)
-        # the motion prior's Odometry needs p and q (the jump gate reads both)
-        ekf = [
+        ekf = [  # what an Odometry message carries (the estimator's motion prior)
             {
                 "stamp_ns": f.det["stamp_ns"],
                 "p": f.T_WB[:3, 3].tolist(),
