@@ -278,11 +278,6 @@ def _damped_step(
     return None
 
 
-NEXT_STEP_TOL = 1e-6
-"""m | rad: a least-squares solve stops when its next step is predicted below this (1 um, 1 urad;
-corner noise moves the pose by millimetres)."""
-
-
 def _lm(
     proj: Projector, R: F64, t: F64, X: F64, U: F64, loss: str, scale: float, max_iter: int, W: F64 | None
 ) -> tuple[F64, F64, F64, F64]:
@@ -295,7 +290,6 @@ def _lm(
     pb = _LmProblem(proj, X, U, loss, scale, W)
     r, Xc, nrm, w, cost = pb.evaluate(R, t)
     lam = 1e-6
-    s_prev = 0.0  # (no previous step: no prediction)
     for _ in range(max_iter):
         if w is not None and (w > 0).sum() < 3:
             break
@@ -304,12 +298,7 @@ def _lm(
         if step is None:
             break
         lam, d, R, t, (r, Xc, nrm, w, cost2) = step
-        s = float(np.abs(d).max())
-        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or s < 1e-7
-        # least squares converges quadratically here (steps 1.5e-2, 1.1e-4, 1.3e-8 m | rad):
-        # the next step would be about s^3 / s_prev^2; below NEXT_STEP_TOL it is not worth taking
-        done = done or (pb.plain and s * s * s < NEXT_STEP_TOL * s_prev * s_prev)
-        s_prev = s
+        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7
         cost = cost2
         lam = max(lam * 0.1, 1e-9)
         if done:
