@@ -71,12 +71,6 @@ def _default(obj: Any) -> Any:
     raise TypeError(f"cannot encode {type(obj).__name__}")
 
 
-_ENCODER = msgspec.msgpack.Encoder(enc_hook=_default)
-"""msgspec's untyped msgpack encoder: the same bytes as ``msgpack.packb(msg, use_bin_type=True)``
-(maps in insertion order, the smallest int encoding, float64, str as str and bytes as bin;
-tests/core/test_wire.py compares them message by message) in about a fifth of the time."""
-
-
 def encode(msg: dict[str, Any], *, check: bool = True) -> bytes:
     """Msgpack bytes of a message; with ``check`` the message is validated first.
 
@@ -84,7 +78,13 @@ def encode(msg: dict[str, Any], *, check: bool = True) -> bytes:
     on the other side raises WireError here instead.
     """
     try:
-        packed = _ENCODER.encode(msg)
+        # msgspec's untyped msgpack encoder: the same bytes as msgpack.packb(msg, use_bin_type=True)
+        # (maps in insertion order, the smallest int encoding, float64, str as str and bytes as bin;
+        # tests/core/test_wire.py compares them) in about a fifth of the time. The module function
+        # (its state per call), not a shared Encoder: an Encoder keeps its output buffer on itself
+        # (msgspec's _core.c), and the enc_hook (numpy) runs Python, where another thread may
+        # encode meanwhile. Measured the same speed (57 us for a 53-tag Detections).
+        packed = msgspec.msgpack.encode(msg, enc_hook=_default)
     except (TypeError, OverflowError) as err:  # what msgpack.packb raises for the same input
         raise TypeError(f"cannot encode message: {err}") from err
     if check:
