@@ -12,6 +12,7 @@ from collections.abc import Iterable
 from typing import Any
 
 import msgpack
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -76,7 +77,16 @@ def encode(msg: dict[str, Any], *, check: bool = True) -> bytes:
     numpy arrays and scalars become lists and numbers. A message that would not decode
     on the other side raises WireError here instead.
     """
-    packed = msgpack.packb(msg, use_bin_type=True, default=_default)
+    try:
+        # msgspec's untyped msgpack encoder: the same bytes as msgpack.packb(msg, use_bin_type=True)
+        # (maps in insertion order, the smallest int encoding, float64, str as str and bytes as bin;
+        # tests/core/test_wire.py compares them) in about a fifth of the time. The module function
+        # (its state per call), not a shared Encoder: an Encoder keeps its output buffer on itself
+        # (msgspec's _core.c), and the enc_hook (numpy) runs Python, where another thread may
+        # encode meanwhile. Measured the same speed (57 us for a 53-tag Detections).
+        packed = msgspec.msgpack.encode(msg, enc_hook=_default)
+    except (TypeError, OverflowError) as err:  # what msgpack.packb raises for the same input
+        raise TypeError(f"cannot encode message: {err}") from err
     if check:
         validate(msgpack.unpackb(packed, raw=False))
     return packed
