@@ -63,16 +63,9 @@ from typing import Any
 from pymavlink.dialects.v20 import common as mavlink
 
 from services.px4bridge.config import Config
-from services.px4bridge.convert import (
-    VARIANCE_INDICES,
-    PoseRejectedError,
-    body_velocity,
-    check_vision_pose,
-    map_velocity,
-    pose_covariance_urt,
-)
-from services.px4bridge.offboard import AutopilotView, Command, OffboardHandshake
-from services.px4bridge.timesync import TimesyncEstimator
+from services.px4bridge.convert import VARIANCE_INDICES, body_velocity, map_velocity, pose_covariance_urt
+from services.px4bridge.offboard import AutopilotView, Command
+from services.px4bridge.rules import BridgeRules
 from tagvio.clock import Clock
 from tagvio.health import HealthStats
 from tagvio.wire import header
@@ -128,8 +121,8 @@ class Component:
         return (self.custom_mode >> PX4_CUSTOM_MAIN_MODE_SHIFT) & 0xFF
 
 
-class BridgeCore:
-    """See the module docstring for the API; one instance per autopilot link."""
+class BridgeCore(BridgeRules):
+    """See the module docstring for the API; one instance per autopilot link (rules.py: the shared rules)."""
 
     def __init__(
         self,
@@ -139,54 +132,24 @@ class BridgeCore:
         stats: HealthStats | None = None,
         source: str = "px4bridge",
     ) -> None:
-        self.config = config
-        self.clock = clock
-        self.stats = stats or HealthStats("px4bridge", source)
-        self.source = source
+        super().__init__(config, clock, stats=stats, source=source)
         self._sysid = config.source_system or config.target_system or 1
         self._mav = mavlink.MAVLink(None, srcSystem=self._sysid, srcComponent=config.source_component)
         self._rx = mavlink.MAVLink(None, srcSystem=self._sysid, srcComponent=config.source_component)
         self._rx.robust_parsing = True
         self.components: dict[tuple[int, int], Component] = {}
         self.autopilot: tuple[int, int] | None = None
-        self.link_up = False
-        self.timesync = TimesyncEstimator(
-            window=config.timesync_window,
-            min_samples=config.timesync_min_samples,
-            max_rtt_ns=round(config.timesync_max_rtt_s * 1e9),
-            jump_ns=round(config.timesync_jump_s * 1e9),
-            tolerance_ns=round(config.timesync_tolerance_s * 1e9),
-        )
         self._ts_pending: OrderedDict[int, None] = OrderedDict()
         self._outbox: list[bytes] = []
         self._next_heartbeat = -math.inf
         self._timesync_due = -math.inf
         self._next_setpoint = -math.inf
-        self._last_vo_stamp = 0
-        self._vo_last_at = -math.inf
-        self._vo_streak_since = math.inf
-        self._setpoint: dict[str, Any] | None = None
-        self._setpoint_at = -math.inf
-        self._offboard = OffboardHandshake(config, self.stats)
-        self._answered_on_link = 0
         self._last_attitude: tuple[int, list[float]] | None = None
         self._last_odometry_rx = -math.inf
         self._odom_seq = 0
-        self._logged: set[str] = set()
-        self._was_converged = False
         self._link_since = -math.inf
-        self._untrusted_since: float | None = None  # monotonic s; None while timesync is trusted
-        self._wall_minus_mono: int | None = None
 
     # -- small helpers ----------------------------------------------------------------
-
-    def _once(self, kind: str, text: str, *args: object) -> None:
-        if kind not in self._logged:
-            self._logged.add(kind)
-            log.warning(text + " (logged once; counted in Health)", *args)
-
-    def _gauge(self, name: str, value: int) -> None:
-        self.stats.count(name, int(value) - self.stats.counter(name))
 
     def _pack(self, msg: Any) -> bytes:
         data = bytes(msg.pack(self._mav))
@@ -198,20 +161,6 @@ class BridgeCore:
         out, self._outbox = self._outbox, []
         return out
 
-    @property
-    def offboard_state(self) -> str:
-        """The handshake state: idle, streaming, mode, arm, active, land_pending, landing, refused."""
-        return self._offboard.state
-
-    def to_autopilot_ns(self, unix_ns: int) -> int | None:
-        """A local (UNIX) time in the autopilot's clock, None before timesync converged."""
-        return self.timesync.to_remote(unix_ns) if self.timesync.converged else None
-
-    @property
-    def timesync_trusted(self) -> bool:
-        """Converged and no clock jump suspected: stamps mapped into the autopilot clock are right."""
-        return self.timesync.converged and not self.timesync.jump_suspected
-
     def _presented_now_ns(self) -> int | None:
         """The clock we answer TIMESYNC with (see Config.time_domain)."""
         now = self.clock.now_ns()
@@ -219,76 +168,25 @@ class BridgeCore:
             return now
         return self.to_autopilot_ns(now) if self.timesync_trusted else None
 
-    def _check_wall_clock(self) -> None:
-        """Restart timesync when our wall clock stepped (wall - monotonic moved by > jump_ns)."""
-        m0 = self.clock.monotonic()
-        wall = self.clock.now_ns()
-        m1 = self.clock.monotonic()
-        if m1 - m0 > 0.001:  # preempted between the reads: this pair says nothing
-            return
-        diff = wall - round((m0 + m1) / 2 * 1e9)
-        prev, self._wall_minus_mono = self._wall_minus_mono, diff
-        if prev is None or abs(diff - prev) <= self.timesync.jump_ns:
-            return
-        self.stats.count("clock_step")
-        log.warning("px4bridge: our wall clock stepped by %.3f s: timesync restarts", (diff - prev) / 1e9)
-        self.timesync.reset()
-        self._ts_pending.clear()  # their ts1 are in the old clock: their answers would mislead
-        self._last_vo_stamp = 0  # as for a jump found by timesync (see _on_timesync)
-        self._was_converged = False
-        self._gauge("timesync_converged", 0)
-        self._untrusted_since = m1
+    @property
+    def linked(self) -> bool:
+        """Bound to an autopilot whose link is up."""
+        return self.autopilot is not None and self.link_up
 
-    def _hold_reason(self, mono: float) -> str | None:
-        """Why a pose must wait for timesync now (time_domain autopilot), None to send it."""
-        if self.config.time_domain != "autopilot" or self._untrusted_since is None:
-            return None
-        if mono - self._untrusted_since >= self.config.timesync_wait_s:
-            return None  # waited long enough: send UNIX-stamped (the autopilot stamps by arrival)
-        return "jump_suspected" if self.timesync.jump_suspected else "unsynced"
+    def _forget_probes(self) -> None:
+        self._ts_pending.clear()
 
     # -- Zenoh side ----------------------------------------------------------------------
 
     def on_vision_pose(self, msg: dict[str, Any]) -> list[bytes]:
         """One VisionPose -> one ODOMETRY packet, or [] when it is dropped (counted, logged once)."""
-        self.stats.tick("vo_in")
-        self._check_wall_clock()
-        try:
-            p, q, cov = check_vision_pose(msg)
-            stamp = int(msg["stamp_ns"])
-            now = self.clock.now_ns()
-            age = (now - stamp) / 1e9
-            if age > self.config.max_age_s:
-                raise PoseRejectedError(
-                    "stale", f"{age * 1e3:.0f} ms old (max_age_s {self.config.max_age_s})"
-                )
-            if -age > self.config.max_future_s:
-                raise PoseRejectedError("future", f"stamped {-age * 1e3:.0f} ms in the future")
-            if stamp <= self._last_vo_stamp:
-                raise PoseRejectedError("duplicate", "not newer than the last forwarded pose")
-            if self.autopilot is None or not self.link_up:
-                raise PoseRejectedError("no_autopilot", "no autopilot link")
-            hold = self._hold_reason(self.clock.monotonic())
-            if hold is not None:
-                raise PoseRejectedError(
-                    hold, f"timesync not trusted yet (held for at most {self.config.timesync_wait_s} s)"
-                )
-        except PoseRejectedError as rej:
-            self.stats.count("vo_dropped")
-            self.stats.count(f"vo_dropped.{rej.reason}")
-            self._once(f"vo.{rej.reason}", "px4bridge: VisionPose dropped, %s", rej)
+        pose = self._admit_pose(msg)
+        if pose is None:
             return []
-        self._last_vo_stamp = stamp
-        mono = self.clock.monotonic()
-        if mono - self._vo_last_at > 0.5:
-            self._vo_streak_since = mono
-        self._vo_last_at = mono
-        urt = pose_covariance_urt(cov, q)
+        p, q = pose.p, pose.q
+        urt = pose_covariance_urt(pose.cov, q)
         v_body = body_velocity(msg.get("v"), q) if self.config.send_velocity else None
-        mapped = self.to_autopilot_ns(stamp) if self.config.time_domain == "autopilot" else None
-        if self.config.time_domain == "autopilot" and mapped is None:
-            self.stats.count("vo_sent_unsynced")
-        time_usec = max(1, (mapped if mapped is not None else stamp) // 1000)
+        time_usec = self._sample_time_us(pose.stamp_ns)
         frame = mavlink.MAV_FRAME_LOCAL_NED if self.config.north_aligned else mavlink.MAV_FRAME_LOCAL_FRD
         vel = v_body if v_body is not None else [NAN, NAN, NAN]
         pkt = self._mav.odometry_encode(
@@ -312,29 +210,13 @@ class BridgeCore:
             int(msg["quality"]),
         )
         data = self._pack(pkt)
-        self.stats.count("vo_forwarded")
-        self.stats.tick("odometry_out")
-        self.stats.observe_ms("e2e", (now - stamp) / 1e6)
+        self._pose_sent(pose)
         return [data]
 
     def on_setpoint(self, msg: dict[str, Any]) -> list[bytes]:
         """Store the newest Setpoint; returns its SET_POSITION_TARGET_LOCAL_NED right away (if linked)."""
-        self.stats.tick("setpoint_in")
-        if not self.config.forward_setpoints:
+        if not self._accept_setpoint(msg):
             return []
-        try:
-            vals = [*msg["p"], *msg["v"], *msg["a"], msg["yaw"], msg["yaw_rate"]]
-            ok = len(vals) == 11 and all(
-                isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in vals
-            )
-        except (KeyError, TypeError):
-            ok = False
-        if not ok:
-            self.stats.count("setpoint_dropped.malformed")
-            self._once("setpoint.malformed", "px4bridge: malformed Setpoint dropped")
-            return []
-        self._setpoint = msg
-        self._setpoint_at = self.clock.monotonic()
         out = self._offboard_step(self.clock.monotonic())
         if self.autopilot is not None and self.link_up and self._streaming():
             out.append(self._setpoint_packet())
@@ -442,8 +324,7 @@ class BridgeCore:
     def _set_link_up(self, now: float) -> None:
         self.link_up = True
         self._link_since = now
-        if not self.timesync_trusted:
-            self._untrusted_since = now
+        self._link_came_up()
         self.stats.count("link_up")
         log.info("px4bridge: autopilot link up (sysid %d)", self._sysid)
 
@@ -462,32 +343,7 @@ class BridgeCore:
             self.stats.count("timesync_not_ours")
             return
         del self._ts_pending[ts1]
-        resets = self.timesync.resets
-        trusted = self.timesync_trusted
-        if self.timesync.add(ts1, tc1, self.clock.now_ns()):
-            self.stats.count("timesync_samples")
-            if self.timesync.best_rtt_ns is not None:
-                self.stats.observe_ms("timesync_rtt", (self.clock.now_ns() - ts1) / 1e6)
-        else:
-            self.stats.count("timesync_rejected")
-        if self.timesync.resets != resets:
-            # a clock stepped (NTP on our side, a reboot on the autopilot's): capture stamps from
-            # before the step say nothing about the order of those after it, so the duplicate
-            # check restarts (else a backward step drops every pose for the length of the step)
-            self.stats.count("timesync_jump")
-            self._last_vo_stamp = 0
-        if self.timesync.converged and not self._was_converged:
-            log.info(
-                "px4bridge: timesync converged, offset %.3f ms, best rtt %.3f ms",
-                (self.timesync.offset_ns or 0) / 1e6,
-                (self.timesync.best_rtt_ns or 0) / 1e6,
-            )
-        self._was_converged = self.timesync.converged
-        self._gauge("timesync_converged", int(self.timesync.converged))
-        if self.timesync_trusted:
-            self._untrusted_since = None
-        elif trusted:  # the first suspicious sample: the wait for a verdict starts now
-            self._untrusted_since = self.clock.monotonic()
+        self._timesync_sample(ts1, tc1, self.clock.now_ns())
 
     def _on_command_ack(self, m: Any) -> None:
         tgt_sys = getattr(m, "target_system", 0)
@@ -602,24 +458,9 @@ class BridgeCore:
 
     def _drop_link(self) -> None:
         """Link down: forget the timesync and the handshake (a new link starts from scratch)."""
-        self.link_up = False
-        self.timesync.reset()
-        self._ts_pending.clear()
-        self._was_converged = False
-        self._gauge("timesync_converged", 0)
-        self._offboard.reset()
-        self._answered_on_link = 0
+        self._reset_link_state()
 
     # -- setpoints and the offboard handshake ------------------------------------------------
-
-    def _streaming(self) -> bool:
-        fresh = self.clock.monotonic() - self._setpoint_at <= self.config.setpoint_timeout_s
-        return (
-            self.config.forward_setpoints
-            and self._setpoint is not None
-            and fresh
-            and self._offboard.state != "landing"
-        )
 
     def _setpoint_packet(self) -> bytes:
         sp = self._setpoint
@@ -658,26 +499,14 @@ class BridgeCore:
             self._mav.command_long_encode(self.autopilot[0], self.autopilot[1], c.command, c.confirmation, *p)
         )
 
-    def _vision_ready(self, now: float) -> bool:
-        """Vision has flowed for offboard_require_vision_s and the autopilot's timesync had its answers."""
-        if self._answered_on_link < self.config.offboard_require_timesync_answers:
-            return False
-        need = self.config.offboard_require_vision_s
-        if need <= 0:
-            return True
-        return now - self._vo_last_at <= 0.5 and now - self._vo_streak_since >= need
+    def _autopilot_view(self) -> AutopilotView:
+        assert self.autopilot is not None
+        comp = self.components[self.autopilot]
+        return AutopilotView(armed=comp.armed, px4_main_mode=comp.px4_main_mode)
 
     def _offboard_step(self, now: float) -> list[bytes]:
-        """Advance the handshake (offboard.py); only ever acts with Config.offboard and Setpoint.arm."""
-        sp = self._setpoint
-        if not self.config.offboard or sp is None or self.autopilot is None or not self.link_up:
-            return []
-        comp = self.components[self.autopilot]
-        view = AutopilotView(armed=comp.armed, px4_main_mode=comp.px4_main_mode)
-        cmds = self._offboard.step(
-            now, sp, view, streaming=self._streaming(), vision_ready=self._vision_ready(now)
-        )
-        return [self._command(c) for c in cmds]
+        """The handshake's commands (rules.py) as COMMAND_LONGs."""
+        return [self._command(c) for c in self._offboard_commands(now)]
 
     # -- status ------------------------------------------------------------------------------
 
