@@ -6,6 +6,7 @@
     tagvio experiment [SCENARIO.yaml ...] --matrix --out DIR [--estimators jbo,iqr+fir,...] [--jobs N]
     tagvio experiment SCENARIO.yaml --replay RECORDING --estimator NAME --out DIR [--rate R]
     tagvio experiment SCENARIO.yaml --autopilot px4-sitl --out DIR [--px4-params F] [--px4-set N=V ...]
+        [--transport mavlink|zenoh]
 
 writes into DIR: metrics.json (exactly the keys of DESIGN.md section 5), report.md (the
 thesis-style table and the truth metrics), plots/*.png, recording.mcap, timing.json (wall
@@ -63,6 +64,11 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         choices=("sim", "px4-sitl"),
         default="sim",
         help="sim: our simulator; px4-sitl: PX4 SITL from PX4_SITL_DIR (live only)",
+    )
+    ap.add_argument(
+        "--transport",
+        choices=("mavlink", "zenoh"),
+        help="px4bridge transport (overrides the scenario's px4bridge.transport; zenoh: PX4's own Zenoh)",
     )
     ap.add_argument("--px4-params", help="PX4 .params file (default configs/px4/<vehicle>-sih.params)")
     ap.add_argument(
@@ -224,6 +230,8 @@ def main(argv: Sequence[str]) -> int:
         scn = scn.with_(estimator=a.estimator)
     if a.seed is not None:
         scn = scn.with_(seed=a.seed)
+    if a.transport:
+        scn = scn.with_(px4bridge={**scn.px4bridge, "transport": a.transport})
     if a.replay:
         from apps.experiment.live import run_replay
 

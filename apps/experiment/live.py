@@ -91,6 +91,7 @@ def flight_stack(
         sets["sim"].update(mavlink_bind=f"127.0.0.1:{udp_sim}", mavlink_remote=f"127.0.0.1:{udp_bridge}")
         sets["px4bridge"]["connection"] = f"udpin:127.0.0.1:{udp_bridge}"
     else:
+        backend.router = endpoint
         sets["px4bridge"].update(backend.bridge_sets())
         skip = {"sim", *(VISION_CHAIN if backend.perfect else ())}
         names = tuple(n for n in names if n not in skip)

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from apps.px4sitl import ONBOARD_REMOTE_PORT, SIH_DISPLAY_LOCAL_PORT, SIH_DISPLAY_REMOTE_PORT, Px4Sitl
+from apps.px4zenoh import V117_PARAMS, ZENOH_PARAMS, write_zenoh_config
 from tagvio import keys
 from tagvio.errors import ConfigError
 from tagvio.px4params import Param, load_params
@@ -105,6 +106,13 @@ class Px4Backend:
     sets: list[str] = field(default_factory=list)
     sitl: Px4Sitl | None = None
     frame: SihFrame | None = None
+    router: str = ""
+    """the flight's Zenoh router (set by the stack): PX4 joins it with transport zenoh."""
+
+    @property
+    def transport(self) -> str:
+        """px4bridge's transport for this flight (the scenario's px4bridge.transport)."""
+        return str(self.scn.px4bridge.get("transport", "mavlink"))
 
     @property
     def perfect(self) -> bool:
@@ -119,6 +127,9 @@ class Px4Backend:
         """Our file + SIH's home + the --px4-set overrides."""
         f = self.params_file or default_params_file(self.scn.vehicle)
         home = [Param(k, v, 9) for k, v in SIH_HOME.items()]
+        if self.transport == "zenoh":
+            guard = self.scn.px4bridge.get("zenoh_payload_guard", "v1.17.0") == "v1.17.0"
+            home += [*ZENOH_PARAMS, *(V117_PARAMS if guard else ())]
         return merged(merged(load_params(f), home), parse_sets(self.sets))
 
     def sih_frame(self, vehicle_file: str, start_xy: tuple[float, float], yaw: float) -> SihFrame:
@@ -145,7 +156,15 @@ class Px4Backend:
         (self.out / "px4.params").write_text("\n".join(f"{p.name}\t{p.text()}" for p in self.params()) + "\n")
 
     def bridge_sets(self) -> dict[str, Any]:
-        """px4bridge settings: PX4's onboard link, and wait for PX4's own timesync before offboard."""
+        """px4bridge settings: PX4's onboard link, and wait for PX4's own timesync before offboard.
+
+        Transport zenoh: nothing to wait for (PX4 converts no stamp there; the bridge holds poses
+        until its own clock map is trusted) and no MAVLink link.
+        """
+        if self.transport == "zenoh":
+            # SITL's lockstep clock runs 0.5-5 % slow of ours under load: probe at 100 Hz so that
+            # the window (1 s) follows the drift (the MAVLink path has PX4's 100 Hz TIMESYNC)
+            return {"transport": "zenoh", "timesync_hz": 100.0}
         return {
             "connection": f"udpin:127.0.0.1:{ONBOARD_REMOTE_PORT}",
             "offboard_require_timesync_answers": PX4_TIMESYNC_CONVERGED,
@@ -176,6 +195,8 @@ class Px4Backend:
     def start(self) -> None:
         """Start PX4 with our parameters; raise its truth and TIMESYNC streams."""
         self.sitl = Px4Sitl(self.params())
+        if self.transport == "zenoh":
+            write_zenoh_config(self.sitl.workdir, self.router)
         self.sitl.start()
         u = str(SIH_DISPLAY_LOCAL_PORT)
         self.sitl.shell("mavlink", "stream", "-r", str(HIL_RATE_HZ), "-s", "HIL_STATE_QUATERNION", "-u", u)

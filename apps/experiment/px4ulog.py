@@ -158,6 +158,26 @@ def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame) -> dict[
     }
 
 
+def _ev_arrival(vo: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Capture -> PX4 uORB publication: vehicle_visual_odometry timestamp - timestamp_sample (ms).
+
+    Both in PX4's clock: ``timestamp`` is PX4's on arrival (MAVLink receiver or Zenoh subscriber),
+    ``timestamp_sample`` our capture stamp mapped into PX4's clock, so a negative value is a
+    mapping error (or the 4 ms ticks of SITL's lockstep clock). ``reset_changes``: samples whose
+    reset_counter differs from the one before (each makes EKF2 reset its EV fusion).
+    """
+    age = (vo["timestamp"].astype(np.int64) - vo["timestamp_sample"].astype(np.int64)) / 1e3
+    rc = vo["reset_counter"].astype(int)
+    return {
+        "samples": len(age),
+        "p5_ms": round(float(np.percentile(age, 5)), 2),
+        "p50_ms": round(float(np.percentile(age, 50)), 2),
+        "p95_ms": round(float(np.percentile(age, 95)), 2),
+        "negative": int(np.sum(age < 0)),
+        "reset_changes": int(np.sum(rc[1:] != rc[:-1])),
+    }
+
+
 def px4_view(path: Path, frame: SihFrame) -> dict[str, Any]:
     """PX4's own view of the flight (module docstring); times in s since PX4's boot."""
     t = _load(path)
@@ -197,6 +217,7 @@ def px4_view(path: Path, frame: SihFrame) -> dict[str, Any]:
             "last": round(float(tv[-1]), 2),
             "gaps": [[round(float(tv[i]), 2), round(float(tv[i + 1]), 2)] for i in gaps],
         }
+        out["ev_arrival"] = _ev_arrival(vo)
     if vs is not None and len(vs["timestamp"]):
         out["disarmed_s"] = _spans(vs["timestamp"] / 1e6, vs["arming_state"] != 2)
     ekf = _ekf_vs_truth(t, frame)

@@ -12,6 +12,8 @@ from typing import Literal
 ENV_PREFIX = "TAGVIO_PX4BRIDGE_"
 
 TimeDomain = Literal["autopilot", "companion"]
+Transport = Literal["mavlink", "zenoh"]
+PayloadGuard = Literal["v1.17.0", "none"]
 
 
 @dataclass(frozen=True)
@@ -19,6 +21,16 @@ class Config:
     """px4bridge settings (SI units; times in seconds unless the name says otherwise)."""
 
     # -- link ------------------------------------------------------------------------
+    transport: Transport = "mavlink"
+    """mavlink: ODOMETRY, SET_POSITION_TARGET_LOCAL_NED, COMMAND_LONG over ``connection``.
+    zenoh: PX4's own Zenoh module (ZENOH_ENABLE 1) on our Zenoh router: px4_msgs CDR on the
+    rmw_zenoh keys of /fmu/in and /fmu/out (zenohcore.py); ``connection`` is not used."""
+    zenoh_domain: int = 0
+    """transport zenoh: the ROS domain id of PX4's keys (PX4's ZENOH_DOMAIN_ID)."""
+    zenoh_payload_guard: PayloadGuard = "v1.17.0"
+    """transport zenoh: v1.17.0 cuts each payload to PX4 v1.17.0's subscriber limit (uORB size + 4;
+    a VehicleOdometry then loses reset_counter and quality, see tagvio/px4msgs.py); none: full
+    CDR, for a PX4 with the fix (PX4 pull request 27699)."""
     connection: str = "udpin:127.0.0.1:14540"
     """pymavlink connection string: udpin:HOST:PORT, udpout:HOST:PORT, serial:/dev/ttyACM0:921600
     or /dev/ttyACM0,921600. PX4 SITL sends to 14540 (offboard API port) from 14580."""
@@ -110,6 +122,8 @@ class Config:
     command_retries: int = 5
 
     def __post_init__(self) -> None:
+        if self.transport == "zenoh" and self.time_domain != "autopilot":
+            raise ValueError("transport zenoh needs time_domain autopilot (PX4 converts no stamp on Zenoh)")
         if not 1 <= self.source_component <= 255 or not 0 <= self.source_system <= 255:
             raise ValueError("source_system must be 0..255 and source_component 1..255")
         if not 0 <= self.target_system <= 255 or not 0 <= self.target_component <= 255:

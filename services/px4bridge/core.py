@@ -138,7 +138,6 @@ class BridgeCore(BridgeRules):
         self._rx = mavlink.MAVLink(None, srcSystem=self._sysid, srcComponent=config.source_component)
         self._rx.robust_parsing = True
         self.components: dict[tuple[int, int], Component] = {}
-        self.autopilot: tuple[int, int] | None = None
         self._ts_pending: OrderedDict[int, None] = OrderedDict()
         self._outbox: list[bytes] = []
         self._next_heartbeat = -math.inf
@@ -167,11 +166,6 @@ class BridgeCore(BridgeRules):
         if self.config.time_domain == "companion":
             return now
         return self.to_autopilot_ns(now) if self.timesync_trusted else None
-
-    @property
-    def linked(self) -> bool:
-        """Bound to an autopilot whose link is up."""
-        return self.autopilot is not None and self.link_up
 
     def _forget_probes(self) -> None:
         self._ts_pending.clear()
@@ -509,20 +503,6 @@ class BridgeCore(BridgeRules):
         return [self._command(c) for c in self._offboard_commands(now)]
 
     # -- status ------------------------------------------------------------------------------
-
-    def status(self) -> dict[str, Any]:
-        """A summary for Health's message and tests."""
-        ts = self.timesync
-        return {
-            "link_up": self.link_up,
-            "autopilot": self.autopilot,
-            "timesync_converged": ts.converged,
-            "timesync_offset_ms": None if ts.offset_ns is None else ts.offset_ns / 1e6,
-            "timesync_rtt_ms": None if ts.best_rtt_ns is None else ts.best_rtt_ns / 1e6,
-            "timesync_samples": ts.n_samples,
-            "offboard": self._offboard.state,
-            "offboard_reason": self._offboard.reason,
-        }
 
     def health_state(self) -> tuple[str, str]:
         """(state, message) for Health: ok only with a live link and a converged timesync."""

@@ -51,6 +51,7 @@ class BridgeRules:
         self.stats = stats or HealthStats("px4bridge", source)
         self.source = source
         self.link_up = False
+        self.autopilot: tuple[int, int] | None = None  # (system id, component id) once bound
         self.timesync = TimesyncEstimator(
             window=config.timesync_window,
             min_samples=config.timesync_min_samples,
@@ -75,7 +76,21 @@ class BridgeRules:
     @property
     def linked(self) -> bool:
         """An autopilot is bound and its link is up (the transport says how it knows)."""
-        return self.link_up
+        return self.autopilot is not None and self.link_up
+
+    def status(self) -> dict[str, Any]:
+        """A summary for Health's message and tests."""
+        ts = self.timesync
+        return {
+            "link_up": self.link_up,
+            "autopilot": self.autopilot,
+            "timesync_converged": ts.converged,
+            "timesync_offset_ms": None if ts.offset_ns is None else ts.offset_ns / 1e6,
+            "timesync_rtt_ms": None if ts.best_rtt_ns is None else ts.best_rtt_ns / 1e6,
+            "timesync_samples": ts.n_samples,
+            "offboard": self._offboard.state,
+            "offboard_reason": self._offboard.reason,
+        }
 
     def _once(self, kind: str, text: str, *args: object) -> None:
         if kind not in self._logged:

@@ -1,5 +1,7 @@
 """px4bridge service: a thin adapter around BridgeCore (see core.py and README.md).
 
+``transport: zenoh`` builds zenohservice.ZenohService instead (PX4's own Zenoh topics).
+
 Zenoh callbacks (VisionPose, Setpoint) and the MAVLink loop (receive, tick every 10 ms)
 share the core under one lock; packets go out through a pymavlink connection, which is
 reopened after an I/O error or a lost link (serial/TCP). SIGINT/SIGTERM exit cleanly (0);
@@ -18,6 +20,7 @@ from typing import Any
 from services.px4bridge.config import ENV_PREFIX, Config
 from services.px4bridge.core import BridgeCore
 from services.px4bridge.link import MavLink, parse_connection
+from services.px4bridge.zenohservice import ZenohService
 from tagvio import keys
 from tagvio.bus import Bus
 from tagvio.clock import WallClock
@@ -162,7 +165,14 @@ class Service:
                 log.warning("px4bridge: Odometry not published: %s", err)
 
 
-SERVICE = ServiceDef("px4bridge", parse_args_parser, setup, Service)
+def build(cfg: Config, bus: Bus) -> Service | ZenohService:
+    """The bridge of the configured transport (``transport: mavlink|zenoh``)."""
+    if cfg.transport == "zenoh":
+        return ZenohService(cfg, bus)
+    return Service(cfg, bus)
+
+
+SERVICE = ServiceDef("px4bridge", parse_args_parser, setup, build)
 
 
 def main(argv: Sequence[str]) -> int:
