@@ -1,5 +1,9 @@
 """``tagvio px4 params FILE --connection URL``: apply a QGC .params file to PX4 over MAVLink.
 
+``tagvio px4 zenoh ROOT [--router tcp/HOST:PORT] [--connection URL]``: PX4's Zenoh set-up for
+px4bridge's ``zenoh`` transport (apps/px4zenoh.py: zenoh/net.txt, sub.csv with the
+vehicle_visual_odometry line fixed, pub.csv; ZENOH_ENABLE 1 and EKF2_EV_QMIN 0).
+
 For each parameter of FILE (configs/px4/*.params): read the autopilot's value
 (PARAM_REQUEST_READ), send PARAM_SET where it differs (PX4's bytewise INT32 encoding), wait for
 the PARAM_VALUE echo (resent up to ``--retries`` times), then read every parameter back and
@@ -38,7 +42,32 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--retries", type=int, default=3, help="PARAM_SET/READ attempts per parameter")
     p.add_argument("--dry-run", action="store_true", help="read and diff only, set nothing")
     p.add_argument("--reboot", action="store_true", help="reboot the autopilot after setting")
+    z = sub.add_parser("zenoh", help="set PX4 up for px4bridge's zenoh transport (apps/px4zenoh.py)")
+    z.add_argument("root", help="PX4's root: the SITL working dir, or the SD card's root on a flight controller")
+    z.add_argument("--router", default="tcp/127.0.0.1:7447", help="the Zenoh router PX4 joins")
+    z.add_argument("--connection", help="also PARAM_SET ZENOH_ENABLE 1 and EKF2_EV_QMIN 0 over MAVLink")
+    z.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the autopilot")
     return ap.parse_args(list(argv))
+
+
+def zenoh_setup(a: argparse.Namespace) -> int:
+    """``tagvio px4 zenoh``: write PX4's zenoh/ files; with --connection set its parameters too."""
+    from apps.px4zenoh import V117_PARAMS, ZENOH_PARAMS, write_zenoh_config
+
+    for path in write_zenoh_config(a.root, a.router):
+        print(f"wrote {path}")
+    params = [*ZENOH_PARAMS, *V117_PARAMS]
+    if not a.connection:
+        print("set on PX4, then reboot: " + ", ".join(f"{p.name} {p.text()}" for p in params))
+        return 0
+    link = ParamLink(a.connection, a.timeout)
+    try:
+        rows = apply_params(link, params, retries=3, dry_run=False)
+    finally:
+        link.close()
+    print(table(rows))
+    print("reboot PX4: its Zenoh module starts at boot")
+    return 1 if any(r["status"] in ("MISMATCH", "missing") for r in rows) else 0
 
 
 class ParamLink:
@@ -140,6 +169,8 @@ def table(rows: list[dict[str, str]]) -> str:
 def main(argv: Sequence[str]) -> int:
     """Entry point of ``tagvio px4``."""
     a = parse_args(argv)
+    if a.cmd == "zenoh":
+        return zenoh_setup(a)
     params = load_params(a.file)
     link = ParamLink(a.connection, a.timeout)
     try:

@@ -38,16 +38,16 @@ CDR_HEADER = b"\x00\x01\x00\x00"
 
 V117_UORB_SIZE = {
     "VehicleOdometry": 112,
-    "OffboardControlMode": 16,
     "TrajectorySetpoint": 64,
-    "VehicleCommand": 64,
-    "OnboardComputerStatus": 176,
+    "VehicleCommand": 56,
+    "OffboardControlMode": 16,
+    "OnboardComputerStatus": 240,
 }
 """sizeof(the uORB struct) of the /fmu/in types we send, PX4 v1.17.0 SITL (x86_64).
 
-Measured, not derived: PX4's publisher sends 4 + o_size + 24 bytes (uorb_publisher.hpp), and
-its /fmu/out payloads were 140 bytes for VehicleOdometry (112), 44 for OffboardControlMode's
-echo... (tests/px4 checks each against what PX4 SITL publishes)."""
+PX4's publisher sends 4 + sizeof + 24 bytes (uorb_publisher.hpp): its /fmu/out payloads were
+140, 92 and 84 bytes for the first three; the last two are the struct layout PX4's generator
+makes (fields sorted by size, padded to 8). tests/px4 checks all five against PX4 SITL's echoes."""
 
 V117_TRUNCATED_FIELDS = {"VehicleOdometry": ("reset_counter", "quality")}
 """Fields PX4 v1.17.0 reads from beyond a payload cut to its limit (see the module docstring)."""
