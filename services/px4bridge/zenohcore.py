@@ -293,8 +293,9 @@ class ZenohCore(BridgeRules):
         mapped = self.to_autopilot_ns(sent) if sent is not None else None
         if mapped is not None:
             self.stats.observe_ms("px4_delivery", (int(m.timestamp) * 1000 - mapped) / 1e6)
-        self._gauge("px4_vo_quality", int(m.quality))
-        self._gauge("px4_vo_reset_counter", int(m.reset_counter))
+        # the two bytes PX4 v1.17.0 reads past a cut payload, as raw bytes (counters are >= 0)
+        self._gauge("px4_vo_quality", int(m.quality) & 0xFF)
+        self._gauge("px4_vo_reset_counter", int(m.reset_counter) & 0xFF)
 
     def _on_flags(self, m: Any) -> None:
         for name in ("cs_ev_pos", "cs_ev_hgt", "cs_ev_yaw"):
