@@ -18,7 +18,7 @@ from test_px4bridge_core import BAD_POSES, setpoint, vision_pose
 
 from services.px4bridge.config import Config
 from services.px4bridge.zenohcore import PX4_PUBLISHES, ZenohCore
-from tagvio import px4msgs
+from tagvio import px4msgs, wire
 from tagvio.clock import SimClock
 
 OFFSET_NS = 37_000_000_123
@@ -62,7 +62,8 @@ class FakePx4Zenoh:
             if limit is not None and len(payload) > limit:
                 self.dropped_by_guard += 1
                 continue
-            padded = payload + bytes(px4msgs.cdr_size(ty) - len(payload))  # what lies past: zeros here
+            # what PX4 v1.17.0 reads past a cut payload: other bytes of its buffer (measured: 0, 151, -63 ...)
+            padded = payload + b"\xc1" * (px4msgs.cdr_size(ty) - len(payload))
             m = px4msgs.decode(padded, ty)
             m.timestamp = self.px4_us()  # fix_timestamp
             self.received.setdefault(topic, []).append(m)
@@ -166,6 +167,8 @@ def test_v117_guard_cut_payloads_reach_px4_full_ones_do_not() -> None:
     assert px4.dropped_by_guard == 0 and len(px4.received["vehicle_visual_odometry"]) > 10
     assert core.stats.counter("px4_payload_cut.vehicle_visual_odometry") == core.stats.counter("vo_forwarded")
     m = px4.received["vehicle_visual_odometry"][-1]
+    assert m.quality == -63 and m.reset_counter == 0xC1  # not ours (80, 0): read past the payload
+    wire.validate(core.stats.snapshot())  # Health stays valid with PX4's garbage in its gauges
     assert list(m.position) == pytest.approx([1.0, 2.0, -1.0])
     assert list(m.position_variance) == pytest.approx([1e-4, 2e-4, 3e-4])
     core2, px4b = pair(zenoh_payload_guard="none")
