@@ -62,12 +62,9 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
-from services.px4bridge.config import Config
 from services.px4bridge.convert import VARIANCE_INDICES, body_velocity, map_velocity, pose_covariance_urt
 from services.px4bridge.offboard import AutopilotView, Command
 from services.px4bridge.rules import BridgeRules
-from tagvio.clock import Clock
-from tagvio.health import HealthStats
 from tagvio.wire import header
 
 log = logging.getLogger("tagvio.px4bridge")
@@ -124,15 +121,8 @@ class Component:
 class BridgeCore(BridgeRules):
     """See the module docstring for the API; one instance per autopilot link (rules.py: the shared rules)."""
 
-    def __init__(
-        self,
-        config: Config,
-        clock: Clock,
-        *,
-        stats: HealthStats | None = None,
-        source: str = "px4bridge",
-    ) -> None:
-        super().__init__(config, clock, stats=stats, source=source)
+    def _setup(self) -> None:
+        config = self.config
         self._sysid = config.source_system or config.target_system or 1
         self._mav = mavlink.MAVLink(None, srcSystem=self._sysid, srcComponent=config.source_component)
         self._rx = mavlink.MAVLink(None, srcSystem=self._sysid, srcComponent=config.source_component)

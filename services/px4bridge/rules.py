@@ -45,7 +45,14 @@ class AdmittedPose:
 class BridgeRules:
     """The transport-independent state and rules of the bridge (module docstring)."""
 
-    def __init__(self, config: Config, clock: Clock, *, stats: HealthStats | None, source: str) -> None:
+    def __init__(
+        self,
+        config: Config,
+        clock: Clock,
+        *,
+        stats: HealthStats | None = None,
+        source: str = "px4bridge",
+    ) -> None:
         self.config = config
         self.clock = clock
         self.stats = stats or HealthStats("px4bridge", source)
@@ -70,6 +77,10 @@ class BridgeRules:
         self._was_converged = False
         self._untrusted_since: float | None = None  # monotonic s; None while timesync is trusted
         self._wall_minus_mono: int | None = None
+        self._setup()
+
+    def _setup(self) -> None:
+        """The transport's own state (called at the end of __init__)."""
 
     # -- small helpers ----------------------------------------------------------------
 

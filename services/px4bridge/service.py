@@ -15,8 +15,8 @@ import logging
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any
 
+from services.px4bridge.callbacks import BridgeCallbacks
 from services.px4bridge.config import ENV_PREFIX, Config
 from services.px4bridge.core import BridgeCore
 from services.px4bridge.link import MavLink, parse_connection
@@ -54,7 +54,7 @@ def setup(args: argparse.Namespace) -> Config:
     return cfg
 
 
-class Service:
+class Service(BridgeCallbacks):
     """The running bridge: owns the MAVLink connection and the core, on one Bus.
 
     ``Service(cfg, bus)`` subscribes (the link opens at the first step, and reopens after a
@@ -109,16 +109,6 @@ class Service:
                 self._io_failed = True
                 return
 
-    def on_vision_pose(self, msg: dict[str, Any], _key: str) -> None:
-        """Zenoh callback: VisionPose -> ODOMETRY."""
-        with self.lock:
-            self.send(self.core.on_vision_pose(msg))
-
-    def on_setpoint(self, msg: dict[str, Any], _key: str) -> None:
-        """Zenoh callback: Setpoint -> SET_POSITION_TARGET_LOCAL_NED (+ handshake)."""
-        with self.lock:
-            self.send(self.core.on_setpoint(msg))
-
     def _ensure_link(self) -> None:
         now = time.monotonic()
         lost = self._was_up and not self.core.link_up and self.link.endpoint.kind != "udp"
@@ -156,13 +146,7 @@ class Service:
             state, message = self.core.health_state()
             self.bus.stats.set_state(state, message)
             self._was_up = self._was_up or self.core.link_up
-        for m in msgs:
-            m["seq"] = self.pub.next_seq()
-            try:
-                self.pub.put(m)
-            except TagvioError as err:  # never expected: the core builds valid messages
-                self.bus.stats.count("publish_error")
-                log.warning("px4bridge: Odometry not published: %s", err)
+        self.publish(msgs)
 
 
 def build(cfg: Config, bus: Bus) -> Service | ZenohService:

@@ -42,13 +42,10 @@ import math
 from collections import OrderedDict
 from typing import Any
 
-from services.px4bridge.config import Config
 from services.px4bridge.convert import VARIANCE_INDICES, body_velocity, map_velocity, pose_covariance_urt
 from services.px4bridge.offboard import PX4_MAIN_MODE_OFFBOARD, AutopilotView, Command
 from services.px4bridge.rules import BridgeRules
 from tagvio import px4msgs
-from tagvio.clock import Clock
-from tagvio.health import HealthStats
 from tagvio.wire import header
 
 log = logging.getLogger("tagvio.px4bridge")
@@ -79,15 +76,8 @@ _VELOCITY_FRAME_MAP = {1: "map", 2: "map", 3: "body"}  # NED, FRD, BODY_FRD
 class ZenohCore(BridgeRules):
     """See the module docstring; one instance per PX4."""
 
-    def __init__(
-        self,
-        config: Config,
-        clock: Clock,
-        *,
-        stats: HealthStats | None = None,
-        source: str = "px4bridge",
-    ) -> None:
-        super().__init__(config, clock, stats=stats, source=source)
+    def _setup(self) -> None:
+        config = self.config
         d = config.zenoh_domain
         self._out_keys = {t: px4msgs.topic_key(f"/fmu/in/{t}", ty, d) for t, ty in PX4_SUBSCRIBES.items()}
         self._in_keys = {px4msgs.topic_key(f"/fmu/out/{t}", ty, d): t for t, ty in PX4_PUBLISHES.items()}

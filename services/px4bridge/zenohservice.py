@@ -14,19 +14,19 @@ from typing import Any
 
 import zenoh
 
+from services.px4bridge.callbacks import BridgeCallbacks
 from services.px4bridge.config import Config
 from services.px4bridge.zenohcore import ZenohCore
 from tagvio import keys
 from tagvio.bus import Bus, Publisher
 from tagvio.clock import WallClock
-from tagvio.errors import TagvioError
 
 log = logging.getLogger("tagvio.px4bridge")
 
 TICK_S = 0.01
 
 
-class ZenohService:
+class ZenohService(BridgeCallbacks):
     """The running bridge on PX4's Zenoh topics (same interface as service.Service)."""
 
     def __init__(self, cfg: Config, bus: Bus) -> None:
@@ -53,36 +53,17 @@ class ZenohService:
         def on_sample(sample: zenoh.Sample) -> None:
             with self.lock:
                 msgs = self.core.receive(topic, bytes(sample.payload.to_bytes()))
-            self._publish(msgs)
+            self.publish(msgs)
 
         return on_sample
 
-    def send(self, puts: list[tuple[str, bytes]]) -> None:
+    def send(self, puts: list[Any]) -> None:
         """Put each payload on its PX4 key (publishers declared on first use)."""
         for key, payload in puts:
             pub = self._px4_pubs.get(key)
             if pub is None:
                 pub = self._px4_pubs[key] = self.bus.publisher(key)
             pub.put_bytes(payload)
-
-    def on_vision_pose(self, msg: dict[str, Any], _key: str) -> None:
-        """Zenoh callback: VisionPose -> vehicle_visual_odometry."""
-        with self.lock:
-            self.send(self.core.on_vision_pose(msg))
-
-    def on_setpoint(self, msg: dict[str, Any], _key: str) -> None:
-        """Zenoh callback: Setpoint -> offboard_control_mode + trajectory_setpoint (+ commands)."""
-        with self.lock:
-            self.send(self.core.on_setpoint(msg))
-
-    def _publish(self, msgs: list[dict[str, Any]]) -> None:
-        for m in msgs:
-            m["seq"] = self.pub.next_seq()
-            try:
-                self.pub.put(m)
-            except TagvioError as err:  # never expected: the core builds valid messages
-                self.bus.stats.count("publish_error")
-                log.warning("px4bridge: Odometry not published: %s", err)
 
     def step(self) -> None:
         """One loop iteration: tick the core, update Health."""
