@@ -1,9 +1,9 @@
 """Against real PX4 v1.17 SITL (PX4_SITL_DIR, or ../shared/px4-sitl beside the clone); skipped without it.
 
-Two PX4 runs, about 1.5 min together: ``tagvio px4 params`` against PX4's own parameter
-protocol, and a short hover flight through the whole live stack (camera from SIH's truth,
-detector, multitag, px4bridge, offboard) with the estimator killed mid-flight, checked in
-PX4's own ULog.
+``tagvio px4 params`` against PX4's own parameter protocol; short hover flights through the
+whole live stack (camera from SIH's truth, detector, multitag, px4bridge, offboard) with the
+estimator, then the offboard service killed mid-flight; the bridge core alone against PX4 for
+reset_counter and restarts. Each checked in PX4's own ULog; about 1 min per PX4 run.
 """
 
 from __future__ import annotations
@@ -111,6 +111,53 @@ def test_hover_on_px4_then_vision_loss_failsafe(tmp_path: Path) -> None:
     after = [s for t, s in px4["nav_states"] if t >= lost]
     assert after and after[-1] in (NAV_DESCEND, NAV_LAND), px4["nav_states"]
     assert json.loads((out / "metrics.json").read_text())["px4"]["ev_pos"]["fused"] == px4["ev_pos"]["fused"]
+    assert not any(p.name().startswith("px4") for p in _children())
+
+
+def test_offboard_loss_on_px4_lands(tmp_path: Path) -> None:
+    """kill -9 of the offboard service mid-hover: the bridge stops streaming, PX4 fails safe to a landing.
+
+    Steps: the hover of configs/scenarios/qr01-px4-hover.yaml on PX4 SITL with one fault instead
+    of its own: offboard killed 10 s after it started, not restarted (the flight then ends
+    after the landing linger). Read PX4's ULog: offboard_control_mode (one per setpoint the
+    bridge sent), failsafe_flags, vehicle_status.
+    Result: the bridge stops within its setpoint_timeout_s (0.5 s) of the last Setpoint; PX4
+    raises offboard_control_signal_lost COM_OF_LOSS_T (1 s in qr01-sih.params) after the last
+    setpoint it got, and leaves OFFBOARD for AUTO_LAND (COM_OBL_RC_ACT 4; DESCEND if its
+    position is invalid at that moment) then: measured 1.09 s after the last setpoint, AUTO_LAND.
+    """
+    from dataclasses import replace
+
+    import numpy as np
+    from pyulog import ULog
+
+    from apps.experiment.faults import Fault
+    from apps.experiment.live import run_live
+    from apps.experiment.scenario import load_scenario
+
+    scn = load_scenario(REPO / "configs" / "scenarios" / "qr01-px4-hover.yaml")
+    m = run_live(
+        replace(scn, faults=(Fault(10.0, "offboard", None),)), tmp_path / "flight", autopilot="px4-sitl"
+    )
+    assert m["faults"][0]["service"] == "offboard" and not m["faults"][0]["restarted"]
+    ulog = ULog(
+        str(tmp_path / "flight" / "px4.ulg"), ["offboard_control_mode", "failsafe_flags", "vehicle_status"]
+    )
+    d = {x.name: x.data for x in ulog.data_list}
+    last_sp = d["offboard_control_mode"]["timestamp"][-1] / 1e6
+    ff = d["failsafe_flags"]
+    t_ff = ff["timestamp"] / 1e6
+    lost = t_ff[(t_ff > last_sp) & (ff["offboard_control_signal_lost"] == 1)]
+    assert len(lost), "PX4 never flagged the offboard signal as lost"
+    assert 0.5 < lost[0] - last_sp < 2.0, (last_sp, lost[0])
+    vs = d["vehicle_status"]
+    t_vs, nav = vs["timestamp"] / 1e6, vs["nav_state"]
+    assert nav[t_vs <= last_sp][-1] == NAV_OFFBOARD
+    after = nav[t_vs > last_sp]
+    changed = t_vs[t_vs > last_sp][after != NAV_OFFBOARD]
+    assert len(changed) and changed[0] - last_sp < 2.5, (last_sp, changed[:1])
+    assert after[after != NAV_OFFBOARD][0] in (NAV_LAND, NAV_DESCEND), after
+    assert np.all(after[: int(np.argmax(after != NAV_OFFBOARD))] == NAV_OFFBOARD)
     assert not any(p.name().startswith("px4") for p in _children())
 
 
@@ -265,3 +312,89 @@ def test_px4bridge_restart_keeps_px4_fusing_correct_stamps(tmp_path: Path) -> No
     assert (np.abs(age) < 0.1).all(), (age.min(), age.max())
     gaps = np.diff(t[t > restart_hrt_s - 1.0])
     assert gaps.max() < 0.5, gaps.max()
+
+
+def test_px4_restart_the_bridge_rebinds_resyncs_and_px4_fuses_again(tmp_path: Path) -> None:
+    """PX4 itself restarts (a reboot after a parameter change, a brown-out) under a running bridge.
+
+    Steps: boot PX4 SITL (qr01-sih.params, TIMESYNC at 100 Hz); one BridgeCore feeds a
+    stationary VisionPose at 20 Hz for 8 s; PX4 is shut down and booted again in a fresh
+    working dir (its clock starts again near 0); the SAME core goes on for 20 s.
+    Result: the bridge sees the new boot (a timesync jump, or a link loss if the boot outlasts
+    the link timeout), restarts its timesync and
+    converges on the new clock (the offset moves by the seconds PX4 had been up, not by the
+    ~1.7e9 s of a UNIX stamp); the second PX4 fuses the vision (cs_ev_pos) with our capture
+    stamps (age within +-100 ms, not PX4's arrival stamping only). Measured: one timesync jump
+    (or one link loss when the boot took > 3 s), offset -10.9 s, PX4 stamping with our capture
+    times from 6.9 s after its boot (its 500 TIMESYNC answers at 100 Hz), 279 of 391 samples.
+    """
+    import socket
+
+    import numpy as np
+    from pyulog import ULog
+
+    from services.px4bridge.config import Config
+    from services.px4bridge.core import BridgeCore
+    from tagvio.clock import WallClock
+    from tagvio.px4params import load_params
+
+    def still(_t: float) -> tuple[list[float], int]:
+        return [1.0, 2.0, -0.3], 0
+
+    core = BridgeCore(Config(), WallClock())
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 14540))
+    sock.setblocking(False)
+    try:
+        first = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4-a")
+        first.start()
+        try:
+            first.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
+            _feed_px4(sock, core, 8.0, still)
+            before = core.status()
+        finally:
+            first.stop()
+        second = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4-b")
+        second.start()
+        try:
+            second.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
+            _feed_px4(sock, core, 20.0, still)
+            after = core.status()
+        finally:
+            second.stop()
+    finally:
+        sock.close()
+    assert before["timesync_converged"] and after["timesync_converged"], (before, after)
+    # PX4 rebooted within the link timeout, so its HEARTBEATs barely paused: the bridge sees the
+    # new boot as a clock jump (timesync restarts), or as a link loss when the boot takes longer
+    names = (
+        "timesync_jump",
+        "link_lost",
+        "link_up",
+        "vo_forwarded",
+        "timesync_answered",
+        "timesync_unanswered",
+    )
+    counts = {k: core.stats.counter(k) for k in names}
+    print(
+        "bridge counters:", counts, "offsets ms:", before["timesync_offset_ms"], after["timesync_offset_ms"]
+    )
+    assert counts["timesync_jump"] + counts["link_lost"] >= 1, counts
+    jump_s = (after["timesync_offset_ms"] - before["timesync_offset_ms"]) / 1e3
+    # offset = PX4's clock - ours: the new PX4 booted later, so its clock is behind by about that
+    assert -120.0 < jump_s < -1.0, jump_s
+    ulog = ULog(str(second.ulogs()[-1]), ["vehicle_visual_odometry", "estimator_status_flags"])
+    d = {x.name: x.data for x in ulog.data_list}
+    vo, flags = d["vehicle_visual_odometry"], d["estimator_status_flags"]
+    age = (vo["timestamp"].astype(np.int64) - vo["timestamp_sample"].astype(np.int64)) / 1e6
+    print(
+        "ages != 0:",
+        int((age != 0).sum()),
+        "of",
+        len(age),
+        "first stamped at",
+        vo["timestamp"][np.argmax(age != 0)] / 1e6,
+    )
+    assert (age != 0).sum() > 20, age[-5:]
+    assert (np.abs(age) < 0.1).all(), (age.min(), age.max())
+    assert flags["cs_ev_pos"].any()
