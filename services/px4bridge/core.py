@@ -43,7 +43,11 @@ Fast start (a bridge restarted mid-flight must feed EKF2 again within a fraction
   (``vo_dropped.unsynced`` / ``vo_dropped.jump_suspected``) for at most ``timesync_wait_s``
   from when it stopped being trusted (link up, first suspicious sample); after that poses go
   out UNIX-stamped (``vo_sent_unsynced``), for an autopilot that never answers TIMESYNC and
-  stamps by arrival. PX4's TIMESYNC requests are not answered meanwhile either.
+  stamps by arrival — but never to an autopilot this bridge has answered TIMESYNC before: its
+  filter holds our presented clock, so a UNIX stamp would be 1.7e9 s off (seen on PX4 SITL
+  over a lossy link: a watchdog trip, then UNIX-stamped poses, and EKF2 stopped fusing); those
+  poses stay held until the estimate is trusted again. PX4's TIMESYNC requests are not
+  answered meanwhile either.
 - A step of our own wall clock (an NTP/chrony step) is seen at once, as a change of
   wall - monotonic time (``clock_step``): timesync restarts right away instead of ~0.1 s
   later on the first answer that disagrees, so no pose goes out stamped in the stepped clock.
@@ -322,6 +326,8 @@ class BridgeCore(BridgeRules):
             self._outbox.append(self._pack(self._mav.timesync_encode(now, ts1)))
             self.stats.count("timesync_answered")
             self._answered_on_link += 1
+            if self.autopilot is not None:
+                self._answered.add(self.autopilot)
             return
         if ts1 not in self._ts_pending:  # an answer to someone else's request (PX4 broadcasts)
             self.stats.count("timesync_not_ours")

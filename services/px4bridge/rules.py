@@ -73,6 +73,7 @@ class BridgeRules:
         self._setpoint_at = -math.inf
         self._offboard = OffboardHandshake(config, self.stats)
         self._answered_on_link = 0
+        self._answered: set[tuple[int, int]] = set()  # autopilots whose TIMESYNC we ever answered
         self._logged: set[str] = set()
         self._was_converged = False
         self._untrusted_since: float | None = None  # monotonic s; None while timesync is trusted
@@ -154,9 +155,12 @@ class BridgeRules:
         """Why a pose must wait for timesync now (time_domain autopilot), None to send it."""
         if self.config.time_domain != "autopilot" or self._untrusted_since is None:
             return None
+        reason = "jump_suspected" if self.timesync.jump_suspected else "unsynced"
+        if self.autopilot in self._answered:
+            return reason  # it holds our presented clock: a UNIX stamp would be 1.7e9 s off
         if mono - self._untrusted_since >= self.config.timesync_wait_s:
             return None  # waited long enough: send UNIX-stamped (the autopilot stamps by arrival)
-        return "jump_suspected" if self.timesync.jump_suspected else "unsynced"
+        return reason
 
     def _timesync_sample(self, ts1: int, tc1: int, t3: int) -> None:
         """One round trip (our send, the autopilot's clock, our receipt; ns) into the estimator."""
@@ -226,7 +230,9 @@ class BridgeRules:
             hold = self._hold_reason(self.clock.monotonic())
             if hold is not None:
                 raise PoseRejectedError(
-                    hold, f"timesync not trusted yet (held for at most {self.config.timesync_wait_s} s)"
+                    hold,
+                    "timesync not trusted yet (held until it is; an autopilot that never synchronised"
+                    f" with us gets UNIX stamps after {self.config.timesync_wait_s} s)",
                 )
         except PoseRejectedError as rej:
             self.stats.count("vo_dropped")
