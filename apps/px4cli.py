@@ -43,7 +43,9 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--dry-run", action="store_true", help="read and diff only, set nothing")
     p.add_argument("--reboot", action="store_true", help="reboot the autopilot after setting")
     z = sub.add_parser("zenoh", help="set PX4 up for px4bridge's zenoh transport (apps/px4zenoh.py)")
-    z.add_argument("root", help="PX4's root: the SITL working dir, or the SD card's root on a flight controller")
+    z.add_argument(
+        "root", help="PX4's root: the SITL working dir, or the SD card's root on a flight controller"
+    )
     z.add_argument("--router", default="tcp/127.0.0.1:7447", help="the Zenoh router PX4 joins")
     z.add_argument("--connection", help="also PARAM_SET ZENOH_ENABLE 1 and EKF2_EV_QMIN 0 over MAVLink")
     z.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the autopilot")

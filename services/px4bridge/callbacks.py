@@ -10,6 +10,7 @@ import logging
 import threading
 from typing import Any
 
+from tagvio import keys
 from tagvio.bus import Bus, Publisher
 from tagvio.errors import TagvioError
 
@@ -27,6 +28,12 @@ class BridgeCallbacks:
     def send(self, out: list[Any]) -> None:
         """Write what the core returned to the autopilot (the transport's own)."""
         raise NotImplementedError
+
+    def subscribe_inputs(self, estimator_name: str) -> None:
+        """Subscribe the VisionPose of ``estimator_name`` and the Setpoint of this vehicle."""
+        v = self.bus.vehicle
+        self.bus.subscribe(keys.vo(v, estimator_name), self.on_vision_pose, expect="tagvio.VisionPose/1")
+        self.bus.subscribe(keys.setpoint(v), self.on_setpoint, expect="tagvio.Setpoint/1")
 
     def on_vision_pose(self, msg: dict[str, Any], _key: str) -> None:
         """Zenoh callback: VisionPose -> the transport's pose message."""

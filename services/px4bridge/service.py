@@ -77,8 +77,7 @@ class Service(BridgeCallbacks):
         self._opened_at = -1e9
         self._was_up = False
         v = bus.vehicle
-        bus.subscribe(keys.vo(v, cfg.estimator_name), self.on_vision_pose, expect="tagvio.VisionPose/1")
-        bus.subscribe(keys.setpoint(v), self.on_setpoint, expect="tagvio.Setpoint/1")
+        self.subscribe_inputs(cfg.estimator_name)
         log.info(
             "px4bridge: %s <-> %s (vo/%s, offboard %s)",
             keys.root(v),

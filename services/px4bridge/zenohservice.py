@@ -39,14 +39,10 @@ class ZenohService(BridgeCallbacks):
         for key, topic in self.core.subscriptions().items():
             bus.declare_subscriber(key, self._handler(topic))
         v = bus.vehicle
-        bus.subscribe(keys.vo(v, cfg.estimator_name), self.on_vision_pose, expect="tagvio.VisionPose/1")
-        bus.subscribe(keys.setpoint(v), self.on_setpoint, expect="tagvio.Setpoint/1")
+        self.subscribe_inputs(cfg.estimator_name)
+        offboard = "ENABLED" if cfg.offboard else "off"
         log.info(
-            "px4bridge: %s <-> PX4 on Zenoh (domain %d, vo/%s, offboard %s)",
-            keys.root(v),
-            cfg.zenoh_domain,
-            cfg.estimator_name,
-            "ENABLED" if cfg.offboard else "off",
+            "px4bridge: %s <-> PX4 on Zenoh, domain %d; offboard %s", keys.root(v), cfg.zenoh_domain, offboard
         )
 
     def _handler(self, topic: str) -> Any:

@@ -16,14 +16,13 @@ import pytest
 
 from apps.px4sitl import Px4Sitl, find_sitl_dir
 
-if find_sitl_dir() is None:
-    pytest.skip(
-        "PX4 SITL tests skipped: set PX4_SITL_DIR (a dir with bin/px4 and etc/) or put it at ../shared/px4-sitl",
-        allow_module_level=True,
-    )
-
 REPO = Path(__file__).resolve().parents[2]
 PARAMS = REPO / "configs" / "px4" / "qr01-sih.params"
+if find_sitl_dir() is None:
+    pytest.skip(
+        "PX4 SITL tests (zenoh transport) skipped: set PX4_SITL_DIR (bin/px4 and etc/) or put it at ../shared/px4-sitl",
+        allow_module_level=True,
+    )
 pytestmark = pytest.mark.slow
 NAV_OFFBOARD = 14
 
