@@ -278,6 +278,7 @@ class ZenohCore(BridgeRules):
         self._answered_on_link += 1  # PX4 has no timesync of its own here: an echo is its "answer"
 
     def _on_vo_echo(self, m: Any) -> None:
+        self.stats.count("vo_echoed")
         sent = self._sent.pop(int(m.timestamp_sample), None)
         self.stats.observe_ms("e2e_px4", (int(m.timestamp) - int(m.timestamp_sample)) / 1e3)
         mapped = self.to_autopilot_ns(sent) if sent is not None else None

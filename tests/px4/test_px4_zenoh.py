@@ -115,9 +115,9 @@ def test_to_px4_vision_over_zenoh_reaches_ekf2_and_is_fused(tmp_path: Path) -> N
     vo = d["vehicle_visual_odometry"]
     full_max_us = max(full._sent) if full._sent else 0
     assert int(np.sum(vo["timestamp_sample"] <= full_max_us)) == 0  # none of the full-size ones
-    # every cut pose reached uORB (PX4 echoed it); the ULog misses the last ~2 s (shutdown) at load
-    echoed = cut.stats.snapshot()["latency_ms"]["e2e_px4"]["n"] + cut.stats.counter("e2e_px4.invalid")
-    assert echoed >= 0.95 * cut.stats.counter("vo_forwarded"), echoed
+    # PX4's Zenoh publisher sends the newest uORB sample when it polls (uorb_publisher.hpp), so
+    # under load it echoes fewer than it received (measured 38 %-100 %); the ULog is the count
+    assert cut.stats.counter("vo_echoed") > 0.3 * cut.stats.counter("vo_forwarded")
     assert len(vo["timestamp"]) >= 0.7 * cut.stats.counter("vo_forwarded")
     age_ms = (vo["timestamp"].astype(np.int64) - vo["timestamp_sample"].astype(np.int64)) / 1e3
     assert -10 < float(np.median(age_ms)) < 40, np.percentile(age_ms, [5, 50, 95])
