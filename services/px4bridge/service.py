@@ -1,5 +1,7 @@
 """px4bridge service: a thin adapter around BridgeCore (see core.py and README.md).
 
+``transport: zenoh`` builds zenohservice.ZenohService instead (PX4's own Zenoh topics).
+
 Zenoh callbacks (VisionPose, Setpoint) and the MAVLink loop (receive, tick every 10 ms)
 share the core under one lock; packets go out through a pymavlink connection, which is
 reopened after an I/O error or a lost link (serial/TCP). SIGINT/SIGTERM exit cleanly (0);
@@ -13,11 +15,12 @@ import logging
 import threading
 import time
 from collections.abc import Sequence
-from typing import Any
 
+from services.px4bridge.callbacks import BridgeCallbacks
 from services.px4bridge.config import ENV_PREFIX, Config
 from services.px4bridge.core import BridgeCore
 from services.px4bridge.link import MavLink, parse_connection
+from services.px4bridge.zenohservice import ZenohService
 from tagvio import keys
 from tagvio.bus import Bus
 from tagvio.clock import WallClock
@@ -51,7 +54,7 @@ def setup(args: argparse.Namespace) -> Config:
     return cfg
 
 
-class Service:
+class Service(BridgeCallbacks):
     """The running bridge: owns the MAVLink connection and the core, on one Bus.
 
     ``Service(cfg, bus)`` subscribes (the link opens at the first step, and reopens after a
@@ -74,8 +77,7 @@ class Service:
         self._opened_at = -1e9
         self._was_up = False
         v = bus.vehicle
-        bus.subscribe(keys.vo(v, cfg.estimator_name), self.on_vision_pose, expect="tagvio.VisionPose/1")
-        bus.subscribe(keys.setpoint(v), self.on_setpoint, expect="tagvio.Setpoint/1")
+        self.subscribe_inputs(cfg.estimator_name)
         log.info(
             "px4bridge: %s <-> %s (vo/%s, offboard %s)",
             keys.root(v),
@@ -105,16 +107,6 @@ class Service:
                     log.warning("px4bridge: MAVLink write failed: %s", err)
                 self._io_failed = True
                 return
-
-    def on_vision_pose(self, msg: dict[str, Any], _key: str) -> None:
-        """Zenoh callback: VisionPose -> ODOMETRY."""
-        with self.lock:
-            self.send(self.core.on_vision_pose(msg))
-
-    def on_setpoint(self, msg: dict[str, Any], _key: str) -> None:
-        """Zenoh callback: Setpoint -> SET_POSITION_TARGET_LOCAL_NED (+ handshake)."""
-        with self.lock:
-            self.send(self.core.on_setpoint(msg))
 
     def _ensure_link(self) -> None:
         now = time.monotonic()
@@ -153,16 +145,17 @@ class Service:
             state, message = self.core.health_state()
             self.bus.stats.set_state(state, message)
             self._was_up = self._was_up or self.core.link_up
-        for m in msgs:
-            m["seq"] = self.pub.next_seq()
-            try:
-                self.pub.put(m)
-            except TagvioError as err:  # never expected: the core builds valid messages
-                self.bus.stats.count("publish_error")
-                log.warning("px4bridge: Odometry not published: %s", err)
+        self.publish(msgs)
 
 
-SERVICE = ServiceDef("px4bridge", parse_args_parser, setup, Service)
+def build(cfg: Config, bus: Bus) -> Service | ZenohService:
+    """The bridge of the configured transport (``transport: mavlink|zenoh``)."""
+    if cfg.transport == "zenoh":
+        return ZenohService(cfg, bus)
+    return Service(cfg, bus)
+
+
+SERVICE = ServiceDef("px4bridge", parse_args_parser, setup, build)
 
 
 def main(argv: Sequence[str]) -> int:
