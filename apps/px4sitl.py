@@ -77,6 +77,7 @@ class Px4Sitl:
         airframe: int = AIRFRAME_SIH_QUADX,
         workdir: Path | None = None,
         extra_env: dict[str, str] | None = None,
+        simulator: str = "sihsim",
     ) -> None:
         self.sitl_dir = sitl_dir or require_sitl_dir()
         self.params = params
@@ -84,6 +85,7 @@ class Px4Sitl:
         self._own_dir = workdir is None
         self.workdir = Path(workdir or tempfile.mkdtemp(prefix="tagvio-px4-"))
         self.extra_env = extra_env or {}
+        self.simulator = simulator
         self.proc: subprocess.Popen[bytes] | None = None
         self._log: IO[bytes] | None = None
 
@@ -111,14 +113,18 @@ class Px4Sitl:
             **os.environ,
             "PATH": f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}",
             "PX4_SYS_AUTOSTART": str(self.airframe),
-            "PX4_SIMULATOR": "sihsim",
+            "PX4_SIMULATOR": self.simulator,
             "HEADLESS": "1",
             **sitl_env(self.params),
             **self.extra_env,
         }
 
-    def start(self, timeout: float = 60.0) -> None:
-        """Start PX4 and wait until its startup script has run."""
+    def start(self, timeout: float = 60.0, *, wait: bool = True) -> None:
+        """Start PX4 and wait until its startup script has run (``wait=False``: poll :meth:`ready`).
+
+        simulator_mavlink airframes (10016) need ``wait=False``: their startup waits for the
+        simulator, which must then step PX4's lockstep clock until :meth:`ready`.
+        """
         bin_dir = self._populate_bin()
         self._log = open(self.workdir / "px4.log", "ab")  # noqa: SIM115 - closed in stop()
         self.proc = subprocess.Popen(
@@ -130,17 +136,29 @@ class Px4Sitl:
             stderr=subprocess.STDOUT,
             start_new_session=True,
         )
+        if not wait:
+            return
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            text = self.output()
-            if READY_LINE in text:
+            if self.ready():
                 return
-            if self.proc.poll() is not None or "Startup script returned with return value" in text:
-                self.stop()
-                raise Px4Error(f"PX4 SITL failed to start:\n{self.tail()}")
             time.sleep(0.1)
         self.stop()
         raise Px4Error(f"PX4 SITL not up within {timeout} s:\n{self.tail()}")
+
+    def ready(self) -> bool:
+        """True once PX4's startup script has run; Px4Error (PX4 stopped) if it failed or exited."""
+        text = self.output()
+        if READY_LINE in text:
+            return True
+        if (
+            self.proc is None
+            or self.proc.poll() is not None
+            or "Startup script returned with return value" in text
+        ):
+            self.stop()
+            raise Px4Error(f"PX4 SITL failed to start:\n{self.tail()}")
+        return False
 
     def stop(self) -> int | None:
         """px4-shutdown, then SIGKILL what is left after 5 s; returns PX4's exit code."""

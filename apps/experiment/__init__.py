@@ -6,6 +6,7 @@
     tagvio experiment [SCENARIO.yaml ...] --matrix --out DIR [--estimators jbo,iqr+fir,...] [--jobs N]
     tagvio experiment SCENARIO.yaml --replay RECORDING --estimator NAME --out DIR [--rate R]
     tagvio experiment SCENARIO.yaml --autopilot px4-sitl --out DIR [--px4-params F] [--px4-set N=V ...]
+    tagvio experiment SCENARIO.yaml --autopilot px4-hil --out DIR [--px4-params F] [--px4-set N=V ...]
 
 writes into DIR: metrics.json (exactly the keys of DESIGN.md section 5), report.md (the
 thesis-style table and the truth metrics), plots/*.png, recording.mcap, timing.json (wall
@@ -60,11 +61,14 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     mode.add_argument("--live", action="store_true", help="real processes over Zenoh and MAVLink, real time")
     ap.add_argument(
         "--autopilot",
-        choices=("sim", "px4-sitl"),
+        choices=("sim", "px4-sitl", "px4-hil"),
         default="sim",
-        help="sim: our simulator; px4-sitl: PX4 SITL from PX4_SITL_DIR (live only)",
+        help="sim: our simulator; px4-sitl: PX4 SITL's SIH from PX4_SITL_DIR (live only); "
+        "px4-hil: PX4 SITL flying our simulated vehicle (simulator_mavlink, lockstep only)",
     )
-    ap.add_argument("--px4-params", help="PX4 .params file (default configs/px4/<vehicle>-sih.params)")
+    ap.add_argument(
+        "--px4-params", help="PX4 .params file (default configs/px4/<vehicle>-sih.params, -hil for px4-hil)"
+    )
     ap.add_argument(
         "--px4-set", action="append", default=[], metavar="NAME=VALUE", help="PX4 parameter override"
     )
@@ -98,8 +102,10 @@ def run_one(
     px4_params: str | None = None,
     px4_set: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Fly one scenario (lockstep or live; px4-sitl is always live) into ``out``; return its metrics."""
-    if live or autopilot != "sim":
+    """Fly one scenario (lockstep or live; px4-sitl is always live, px4-hil lockstep) into ``out``; its metrics."""
+    if live and autopilot == "px4-hil":
+        raise ConfigError("--autopilot px4-hil runs in lockstep only (drop --live; px4-sitl is the live PX4)")
+    if live or autopilot == "px4-sitl":
         from apps.experiment.live import run_live
 
         if scn.estimator_map:
@@ -117,7 +123,14 @@ def run_one(
         raise ConfigError(f"{scn.path}: faults kill processes: run it with --live (lockstep has none)")
     from apps.experiment.lockstep import run_lockstep
 
-    res = run_lockstep(scn, out, rrd=rrd, record_images=record_images, progress=progress)
+    flight_cls = None
+    if autopilot == "px4-hil":
+        from apps.experiment.px4hil import hil_flight
+
+        flight_cls = hil_flight(Path(px4_params) if px4_params else None, tuple(px4_set))
+    res = run_lockstep(
+        scn, out, rrd=rrd, record_images=record_images, progress=progress, flight_cls=flight_cls
+    )
     log.info(
         "%s / %s: sigma_e %s cm, VO RMSE %s m, %.1f s sim in %.1f s wall",
         scn.name,

@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -99,9 +99,7 @@ class _Flight:
         from services.px4bridge.config import Config as BridgeConfig
         from services.px4bridge.core import BridgeCore
         from services.recorder.mcapio import McapRecorder
-        from services.sim.autopilot import Autopilot
         from services.sim.config import Config as SimConfig
-        from services.sim.mavlink_endpoint import MavlinkEndpoint
         from tagvio.config import load_config
         from tagvio.render import Renderer
         from tagvio.tagmap import load_map
@@ -109,6 +107,7 @@ class _Flight:
         from tagvio.vehicle import load_vehicle
 
         self.scn = scn
+        self.out = out
         self.timing = scn.lockstep
         self.record_images = record_images
         self.tag_map = load_map(scn.map_path)
@@ -125,9 +124,10 @@ class _Flight:
             "start_yaw_deg": float(np.degrees(self.traj.params.yaw)),
             **scn.sim,
         }
-        self.ap = Autopilot(load_config(SimConfig, None, overrides=sim_over), clock=self.clock)
-        self.ep = MavlinkEndpoint(self.ap)
-        bridge_cfg = load_config(BridgeConfig, None, overrides={"offboard": True, **scn.px4bridge})
+        self.sim_cfg = load_config(SimConfig, None, overrides=sim_over)
+        self.ap, self.ep = self.make_autopilot()
+        bridge_over = {"offboard": True, **self.bridge_extra, **scn.px4bridge}
+        bridge_cfg = load_config(BridgeConfig, None, overrides=bridge_over)
         self.bridge = BridgeCore(bridge_cfg, self.clock, source="px4bridge")
         self.renderer = Renderer(self.tag_map, self.camera, scn.effects(), seed=scn.seed)
         det_cfg = load_config(DetectorConfig, None, overrides={"quad_decimate": 2.0, **scn.detector})
@@ -145,6 +145,26 @@ class _Flight:
         self.wall: dict[str, list[float]] = {"render": [], "detector": [], "estimator": []}
         self.seqs = {"frame": 0, "det": 0, "truth": 0}
         self.frames = FrameEncoder(self.camera.name)
+
+    bridge_extra: ClassVar[dict[str, Any]] = {}
+    """px4bridge settings of this kind of flight (the scenario's px4bridge section overrides them)."""
+
+    def make_autopilot(self) -> tuple[Any, Any]:
+        """(autopilot, its MAVLink endpoint): our simulated vehicle and autopilot (px4hil.py: PX4)."""
+        from services.sim.autopilot import Autopilot
+        from services.sim.mavlink_endpoint import MavlinkEndpoint
+
+        ap = Autopilot(self.sim_cfg, clock=self.clock)
+        return ap, MavlinkEndpoint(ap)
+
+    def before_fly(self) -> None:
+        """Work before the trajectory starts (nothing here; PX4 boots and converges in px4hil.py)."""
+
+    def close(self) -> None:
+        """Release what the flight holds (nothing here; PX4 in px4hil.py); called even on errors."""
+
+    def add_metrics(self, data: Any, metrics: dict[str, Any], notes: list[str]) -> None:
+        """Extra metrics and report notes of this kind of flight (none here)."""
 
     def publish(self, key: str, msg: dict[str, Any], t_ns: int | None = None) -> None:
         """Keep a message (flight log and MCAP) as arriving at ``t_ns`` (default now)."""
@@ -257,9 +277,9 @@ class _Flight:
         self.rec.close()
         return (clock.now_ns() - sim_t0) / 1e9
 
-    def _tick(self, now: int, due: dict[str, int], periods: dict[str, int]) -> None:
+    def _tick(self, now: int, due: dict[str, int], periods: dict[str, int], setpoints: bool = True) -> None:
         """One step's work before the clock advances: setpoint, truth, frame, due events, MAVLink out."""
-        if now >= due["sp"]:
+        if setpoints and now >= due["sp"]:
             due["sp"] += periods["sp"]
             sp = self.offboard.tick()
             self.publish(keys.setpoint(), sp)
@@ -309,16 +329,25 @@ def run_lockstep(
     rrd: bool = False,
     record_images: bool = False,
     progress: bool = False,
+    flight_cls: Callable[..., _Flight] | None = None,
 ) -> LockstepResult:
-    """Fly the scenario in lockstep; write metrics.json, report.md, plots/, recording.mcap (+ viz.rrd)."""
+    """Fly the scenario in lockstep; write metrics.json, report.md, plots/, recording.mcap (+ viz.rrd).
+
+    ``flight_cls``: another kind of flight (apps/experiment/px4hil.py: PX4 SITL instead of our
+    autopilot); default our simulator.
+    """
     from apps import analysis
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     wall0 = time.perf_counter()
-    flight = _Flight(scn, out, record_images=record_images)
-    flight.publish_camera_info()
-    sim_s = flight.fly(progress, wall0)
+    flight = (flight_cls or _Flight)(scn, out, record_images=record_images)
+    try:
+        flight.publish_camera_info()
+        flight.before_fly()
+        sim_s = flight.fly(progress, wall0)
+    finally:
+        flight.close()
     wall_s = time.perf_counter() - wall0
     timing = flight.timing_report(wall_s, sim_s)
     modelled = timing["modelled_ms"]
@@ -333,6 +362,7 @@ def run_lockstep(
         f"{timing['measured_ms']}.",
         f"Simulated {sim_s:.1f} s in {wall_s:.1f} s of wall time.",
     ]
+    flight.add_metrics(data, metrics, notes)
     analysis.write_outputs(data, metrics, out, notes=notes)
     if rrd:
         from services.viz.core import write_rrd

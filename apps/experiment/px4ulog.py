@@ -128,12 +128,12 @@ def _aid_summary(d: dict[str, np.ndarray] | None, n: int) -> dict[str, Any] | No
     }
 
 
-def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame) -> dict[str, Any] | None:
+def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame | None) -> dict[str, Any] | None:
     """EKF2's vehicle_local_position (map frame) minus SIH's truth (put in the map), PX4's clock, in offboard."""
     lp, gt, st = (
         t.get(k) for k in ("vehicle_local_position", "vehicle_local_position_groundtruth", "vehicle_status")
     )
-    if lp is None or gt is None:
+    if lp is None or gt is None or frame is None:
         return None
     te = lp["timestamp_sample"].astype(np.int64)
     tg = gt["timestamp_sample"].astype(np.int64)
@@ -158,8 +158,11 @@ def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame) -> dict[
     }
 
 
-def px4_view(path: Path, frame: SihFrame) -> dict[str, Any]:
-    """PX4's own view of the flight (module docstring); times in s since PX4's boot."""
+def px4_view(path: Path, frame: SihFrame | None) -> dict[str, Any]:
+    """PX4's own view of the flight (module docstring); times in s since PX4's boot.
+
+    ``frame`` None (px4-hil: the truth is ours, not in PX4's ULog): no ``ekf_vs_truth``.
+    """
     t = _load(path)
     out: dict[str, Any] = {"ulog": path.name}
     fl = t.get("estimator_status_flags")
