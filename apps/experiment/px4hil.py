@@ -308,7 +308,14 @@ class HilFlight(_Flight):
         out = self.out
         ulog = out / "px4.ulg"
         view = px4_view(ulog, None) if ulog.exists() else {}
-        metrics["px4"] = {"hover_p2p_cm": hover_peak_to_peak(data), "mode": "hil", **view}
+        metrics["px4"] = {
+            "hover_p2p_cm": hover_peak_to_peak(data),
+            # the 8 s window above holds the tail of PX4's take-off (it climbs from ~3.5 s);
+            # the last 4 s before the first leg are the settled hover
+            "hover_p2p_last4s_cm": hover_peak_to_peak(data, 4.0),
+            "mode": "hil",
+            **view,
+        }
         notes.append(px4_view_markdown(metrics["px4"]))
         notes.append(
             "PX4 SITL in the loop (simulator_mavlink, airframe 10016): our vehicle's physics and IMU "
