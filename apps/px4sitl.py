@@ -175,6 +175,15 @@ class Px4Sitl:
             self._log = None
         return None if p is None else p.returncode
 
+    def finish(self, out: Path) -> None:
+        """Stop PX4, keep its newest ULog (``px4.ulg``) and console (``px4.log``) in ``out``, clean up."""
+        self.stop()
+        logs = self.ulogs()
+        if logs:
+            shutil.copy(logs[-1], out / "px4.ulg")
+        shutil.copy(self.workdir / "px4.log", out / "px4.log")
+        self.cleanup()
+
     def cleanup(self) -> None:
         """Remove the working directory if we made it (call after copying the logs out)."""
         if self._own_dir:

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import logging
 import select
-import shutil
 import socket
 import threading
 import time
@@ -193,14 +192,9 @@ class HilAutopilot:
 
     def truth(self) -> dict[str, Any]:
         """Our exact state, as Autopilot.truth()."""
-        s = self.vehicle.body.state
         t = self.vehicle.t_sim_ns
         return {
-            "p": s.p.copy(),
-            "q": s.q.copy(),
-            "v": s.v.copy(),
-            "w": s.w.copy(),
-            "on_ground": s.on_ground,
+            **self.vehicle.body.state.snapshot(),
             "armed": self.armed,
             "t_sim_ns": t,
             "stamp_ns": self.boot_unix_ns + t,
@@ -292,12 +286,7 @@ class HilFlight(_Flight):
 
     def close(self) -> None:
         """Stop PX4, keep its ULog and console in the output directory, close the sockets."""
-        self.sitl.stop()
-        logs = self.sitl.ulogs()
-        if logs:
-            shutil.copy(logs[-1], self.out / "px4.ulg")
-        shutil.copy(self.sitl.workdir / "px4.log", self.out / "px4.log")
-        self.sitl.cleanup()
+        self.sitl.finish(self.out)
         self.link.close()
         self.udp.close()
 

@@ -21,18 +21,17 @@ px4bridge, offboard, recorder) against PX4 SITL started from ``PX4_SITL_DIR``:
   ``ekf/odometry`` carries PX4's time_usec and its UNIX stamp), and adds PX4's own view
   (apps/experiment/px4ulog.py) to report.md and ``metrics.json["px4"]``.
 
-Why SIH and not simulator_mavlink (our physics as HIL_SENSOR, lockstep): SIH is PX4's own
-code end to end (sensors, noise, physics) and needs nothing from us but the truth relay;
-simulator_mavlink would need our sim to emit PX4-grade HIL_SENSOR/HIL_GPS streams and obey
-PX4's lockstep on TCP 4560, which is a project of its own. SIH's costs: real time only and a
-1 cm truth on MAVLink (the camera renders from it: about 3 mm of VO noise), while the ULog's
-truth is exact for the analysis.
+SIH is PX4's own code end to end (sensors, noise, physics) and needs nothing from us but the
+truth relay; its costs: real time only (this machine's load reaches the flight), a 1 cm truth
+on MAVLink (the camera renders from it: about 3 mm of VO noise) and SIH's IMU, 5-10x noisier
+than a real vehicle's (services/px4bridge/README.md). The other PX4 backend,
+``--autopilot px4-hil`` (px4hil.py), flies PX4 on OUR vehicle and IMU through
+simulator_mavlink in lockstep: exact truth, load-independent, the acceptance flights.
 """
 
 from __future__ import annotations
 
 import math
-import shutil
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -187,12 +186,7 @@ class Px4Backend:
         """Shut PX4 down (px4-shutdown, then kill) and keep its ULog and console in ``out``."""
         if self.sitl is None:
             return
-        self.sitl.stop()
-        logs = self.sitl.ulogs()
-        if logs:
-            shutil.copy(logs[-1], self.out / "px4.ulg")
-        shutil.copy(self.sitl.workdir / "px4.log", self.out / "px4.log")
-        self.sitl.cleanup()
+        self.sitl.finish(self.out)
 
     # -- analysis -------------------------------------------------------------------------------
 

@@ -479,13 +479,8 @@ class Autopilot:
 
     def truth(self) -> dict[str, Any]:
         """Ground truth now: p, q (T_WB), v (world), w (body), armed, times."""
-        s = self.body.state
         return {
-            "p": s.p.copy(),
-            "q": s.q.copy(),
-            "v": s.v.copy(),
-            "w": s.w.copy(),
-            "on_ground": s.on_ground,
+            **self.body.state.snapshot(),
             "armed": self.armed,
             "t_sim_ns": self.t_sim_ns,
             "stamp_ns": self.unix_ns(),

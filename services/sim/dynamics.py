@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -38,6 +39,16 @@ class RigidState:
     w: F64 = field(default_factory=lambda: np.zeros(3))
     a: F64 = field(default_factory=lambda: np.zeros(3))  # last true acceleration (world)
     on_ground: bool = True
+
+    def snapshot(self) -> dict[str, Any]:
+        """p, q (T_WB), v (world), w (body) as copies, and on_ground: the truth an autopilot reports."""
+        return {
+            "p": self.p.copy(),
+            "q": self.q.copy(),
+            "v": self.v.copy(),
+            "w": self.w.copy(),
+            "on_ground": self.on_ground,
+        }
 
 
 class Multirotor:
