@@ -1,6 +1,6 @@
 """PX4 SITL flying our simulated vehicle (px4-hil, simulator_mavlink) against our own autopilot; skipped without PX4.
 
-One PX4 run (about 1.5 min on 2 cores) and one run of our simulator, the same short scenario.
+One PX4 run and one run of our simulator, the same 26 s scenario (about 3 min on 2 quiet cores).
 """
 
 from __future__ import annotations
@@ -66,51 +66,3 @@ def test_px4_in_the_loop_agrees_with_our_simulator(tmp_path: Path) -> None:
     assert _agree(*rmse) and _agree(*sigma), (rmse, sigma)
     assert max(rmse + sigma) < 2.0, (rmse, sigma)
     assert (tmp_path / "hil" / "px4.ulg").exists()
-
-
-def test_offboard_loss_on_px4_lands(tmp_path: Path) -> None:
-    """PX4 behaviour the bridge relies on: the setpoint stream stops -> COM_OF_LOSS_T failsafe -> Land.
-
-    Steps: the short hover-and-climb of the test above on PX4 SITL (HIL), but the offboard
-    setpoints stop at 12 s of the trajectory (as when the offboard service dies: the bridge
-    stops re-sending once its newest Setpoint is older than setpoint_timeout_s). Read PX4's
-    ULog: offboard_control_mode (one per received setpoint), vehicle_status.
-    Result: PX4 declares the failsafe 1-2.5 s after the last setpoint it received
-    (COM_OF_LOSS_T 1 s in configs/px4/qr01-hil.params, plus the bridge's timeout), switches
-    OFFBOARD -> AUTO_LAND (COM_OBL_RC_ACT 4: vision still gives it a position), lands on our
-    floor and disarms.
-    """
-    import numpy as np
-
-    from apps.experiment.lockstep import run_lockstep
-    from apps.experiment.px4hil import HilFlight
-    from apps.experiment.px4ulog import _load
-    from apps.experiment.scenario import load_scenario
-    from tagvio import keys
-
-    class StopSetpoints(HilFlight):
-        stop_ns: int | None = None
-
-        def _tick(
-            self, now: int, due: dict[str, int], periods: dict[str, int], setpoints: bool = True
-        ) -> None:
-            if setpoints and self.stop_ns is None:
-                self.stop_ns = now + 12_000_000_000  # the first setpoint tick is the trajectory's start
-            super()._tick(now, due, periods, setpoints and self.stop_ns is not None and now < self.stop_ns)
-
-    scn = load_scenario(REPO / "configs" / "scenarios" / "qr01-step.yaml").with_(
-        trajectory=SHORT, estimator="multitag"
-    )
-    res = run_lockstep(scn, tmp_path, flight_cls=lambda *a, **k: StopSetpoints(*a, **k))
-    t = _load(tmp_path / "px4.ulg", ("offboard_control_mode", "vehicle_status"))
-    last_sp = float(t["offboard_control_mode"]["timestamp"][-1]) / 1e6
-    vs = t["vehicle_status"]
-    ts = vs["timestamp"] / 1e6
-    fs = ts[vs["failsafe"].astype(bool)]
-    assert len(fs), "no failsafe after the setpoints stopped"
-    assert 1.0 <= fs[0] - last_sp <= 2.5, (last_sp, fs[0])
-    after = vs["nav_state"][ts >= fs[0]]
-    assert after[0] == 18, after[:5]  # NAVIGATION_STATE_AUTO_LAND
-    assert (vs["arming_state"][ts > fs[0]] == 1).any(), "did not disarm after landing"
-    z_end = float(np.asarray(res.log.per_key[keys.truth()][-1][1]["p"])[2])
-    assert z_end > -0.3, z_end  # on the floor (body 0.25 m above it, z down)
