@@ -170,7 +170,6 @@ class HilAutopilot:
         self.boot_unix_ns = boot_unix_ns
         self.motor_cmd = np.zeros(vehicle.body.n)
         self.armed = False
-        self.lockstep_waits = 0
 
     def step(self, dt: float) -> None:
         """Advance ``dt`` (a whole number of IMU periods) with PX4 in the loop."""
@@ -231,7 +230,14 @@ class HilFlight(_Flight):
         self.udp = UdpEndpoint()
         self.sitl = Px4Sitl(self.px4_params(), airframe=AIRFRAME_NONE_IRIS, simulator="")
         self.sitl.start(wait=False)
-        self.link.accept(60.0, self.sitl.ready)
+        try:
+            self.link.accept(60.0, self.sitl.ready)
+        except BaseException:  # the flight never starts: close() will not run, so clean up here
+            self.sitl.stop()
+            self.sitl.cleanup()
+            self.link.close()
+            self.udp.close()
+            raise
         return HilAutopilot(self.vehicle, self.link, self.udp, self.clock.now_ns()), self.udp
 
     def px4_params(self) -> list[Param]:
@@ -248,7 +254,11 @@ class HilFlight(_Flight):
         self.bridge_in(self.ep.poll_outgoing())
 
     def before_fly(self) -> None:
-        """Boot PX4 in lockstep, raise its TIMESYNC stream, wait for its timesync and EKF2's vision."""
+        """Boot PX4 in lockstep, raise its TIMESYNC stream to 100 Hz, wait for 550 answers (~6 s sim).
+
+        Camera, vision and bridge run meanwhile, so EKF2 is fusing when the trajectory starts;
+        the bridge's offboard handshake then also waits for offboard_require_vision_s of vision.
+        """
         periods = {"cam": round(1e9 / self.scn.rate_hz), "sp": 1, "truth": round(1e9 / 50.0)}
         now = self.clock.now_ns()
         due = {"cam": now + periods["cam"], "sp": now, "truth": now}
