@@ -111,6 +111,11 @@ def run_one(
     """Fly one scenario (lockstep or live; px4-sitl is always live, px4-hil lockstep) into ``out``; its metrics."""
     if live and autopilot == "px4-hil":
         raise ConfigError("--autopilot px4-hil runs in lockstep only (drop --live; px4-sitl is the live PX4)")
+    if autopilot != "px4-sitl" and scn.px4bridge.get("transport", "mavlink") != "mavlink":
+        raise ConfigError(
+            f"{scn.path}: px4bridge transport {scn.px4bridge['transport']!r} needs --autopilot px4-sitl"
+            " (PX4's own Zenoh module); our sim and px4-hil speak MAVLink"
+        )
     if live or autopilot == "px4-sitl":
         from apps.experiment.live import run_live
 

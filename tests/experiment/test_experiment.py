@@ -104,6 +104,15 @@ def test_faults_are_checked_and_need_a_live_run(tmp_path: Path) -> None:
         experiment.run_one(load_scenario(p), tmp_path / "out")
 
 
+def test_zenoh_transport_needs_px4_sitl(tmp_path: Path) -> None:
+    """transport zenoh is PX4's own Zenoh module: our sim and px4-hil refuse it, naming why."""
+    scn = load_scenario(REPO / "configs" / "scenarios" / "qr01-hover.yaml")
+    scn = scn.with_(px4bridge={**scn.px4bridge, "transport": "zenoh"})
+    for autopilot in ("sim", "px4-hil"):
+        with pytest.raises(ConfigError, match="transport 'zenoh' needs --autopilot px4-sitl"):
+            experiment.run_one(scn, tmp_path / autopilot, autopilot=autopilot)
+
+
 @pytest.fixture(scope="module")
 def short_flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     """A 8 s take-off / step / land flown in lockstep (seed 3): (scenario file, output dir)."""
