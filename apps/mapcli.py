@@ -53,7 +53,12 @@ def _parser() -> argparse.ArgumentParser:
     ref.add_argument(
         "--camera", type=Path, help="camera file (required for a CSV; default: the MCAP's CameraInfo)"
     )
-    ref.add_argument("--max-frames", type=int, default=300, help="frames used, evenly subsampled (0 = all)")
+    ref.add_argument("--max-frames", type=int, default=300, help="frames used at most (0 = no limit)")
+    ref.add_argument(
+        "--all-frames",
+        action="store_true",
+        help="spread --max-frames evenly in time instead of choosing keyframes (frames with new views)",
+    )
     ref.add_argument("--loss", choices=("huber", "cauchy"), default="huber")
     ref.add_argument(
         "--moved-sigmas", type=float, default=5.0, help="a tag this many prior sigmas off is moved"
@@ -114,7 +119,13 @@ def _run(a: argparse.Namespace) -> int:
         from apps.maprefine import run
         from services.estimator.maprefine import RefineOptions
 
-        opts = RefineOptions(max_frames=a.max_frames, loss=a.loss, moved_sigmas=a.moved_sigmas)
+        opts = RefineOptions(
+            max_frames=a.max_frames,
+            keyframes=not a.all_frames,
+            min_interval_s=0.0 if a.all_frames else 0.1,
+            loss=a.loss,
+            moved_sigmas=a.moved_sigmas,
+        )
         run(a.recording, a.map, a.out, a.camera, opts)
         return 0
     if a.cmd == "misprint":

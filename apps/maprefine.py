@@ -36,11 +36,16 @@ from tagvio.tagmap import TagMap, load_map_doc, save_map
 
 
 def read_recording(
-    path: Path, tag_map: TagMap, camera: CameraModel | None
+    path: Path, tag_map: TagMap, camera: CameraModel | None, interval_s: float = 0.0
 ) -> tuple[Frames, list[dict[str, Any]], CameraModel]:
-    """(raw corners per frame, the frames as Detections, the camera) of an MCAP or corner CSV."""
+    """(raw corners per frame, the frames as Detections, the camera) of an MCAP or corner CSV.
+
+    ``interval_s``: frames closer in time than this to the previous frame kept are skipped
+    (an MCAP's undecoded): the keyframe choice needs no two frames 50 ms apart.
+    """
+    gap = int(interval_s * 1e9)
     if path.suffix.lower() == ".mcap":
-        events, cam_rec = read_mcap(path)
+        events, cam_rec = read_mcap(path, gap)
         camera = camera or cam_rec
         if camera is None:
             raise InputError(f"{path}: no CameraInfo in the recording; give --camera")
@@ -55,7 +60,11 @@ def read_recording(
         return frames, dets, camera
     if camera is None:
         raise InputError("a CSV of raw corners needs --camera")
-    frames = list(read_corner_csv(path))
+    frames, last = [], -(2**63)
+    for s, tags in read_corner_csv(path):
+        if s - last >= gap:
+            frames.append((s, tags))
+            last = s
     assemble = make_assembler(tag_map, camera)
     return frames, [assemble(s, tags, i) for i, (s, tags) in enumerate(frames)], camera
 
@@ -161,7 +170,7 @@ def run(
     prior: MapPrior = prior_from_doc(extra, nominal, str(map_path))
     camera = load_camera(camera_path) if camera_path else None
     say(f"reading {recording}")
-    frames, dets, camera = read_recording(recording, nominal, camera)
+    frames, dets, camera = read_recording(recording, nominal, camera, opts.min_interval_s)
     res = refine(nominal, camera, frames, dets, prior, opts, say)
     blocks: dict[str, Any] = {"prior": prior_to_doc(prior), "provenance": provenance(res, recording)}
     if "sheets" in extra:

@@ -23,7 +23,9 @@ switch for unrelated views, such as a benchmark set, which the jump gate would m
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import gc
 import json
 import sys
 from collections import Counter
@@ -97,8 +99,32 @@ def read_corner_csv(path: Path) -> Iterator[tuple[int, list[tuple[int, np.ndarra
             yield cur, tags
 
 
-def read_mcap(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], CameraModel | None]:
-    """(("det" | "ekf", message) in log-time order, first CameraInfo camera) of a recording."""
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """The cyclic garbage collector off for the block, then the objects it made frozen.
+
+    Frozen: moved out of the collector's generations, so that re-enabling it does not run
+    one full collection over them all (5 s for 6000 messages); reference counting still
+    frees them.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.freeze()
+        if was:
+            gc.enable()
+
+
+def read_mcap(
+    path: Path, det_interval_ns: int = 0
+) -> tuple[list[tuple[str, dict[str, Any]]], CameraModel | None]:
+    """(("det" | "ekf", message) in log-time order, first CameraInfo camera) of a recording.
+
+    ``det_interval_ns``: a Detections logged sooner than this after the last one kept is
+    skipped undecoded (decoding is most of the read: ~1.5 ms for a 35-tag message).
+    """
     from mcap.exceptions import McapError
     from mcap.reader import NonSeekingReader
 
@@ -107,11 +133,15 @@ def read_mcap(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], CameraModel
 
     events: list[tuple[int, str, dict[str, Any]]] = []
     camera = None
+    last_det = -(2**63)
     try:
         f = path.open("rb")
     except OSError as err:
         raise InputError(f"{path}: cannot read: {err.strerror}") from err
-    with f:
+    # the decoded messages are many small lists (a 35-tag Detections is ~2k objects): the
+    # cyclic collector rescanning them all made decoding 3x slower (4.5 s against 1.5 s for
+    # 1200 messages, measured); they hold no cycles, so it pauses while they are read
+    with f, _gc_paused():
         # linear read: a recording without footer (recorder killed) is fine up to its torn tail
         it = NonSeekingReader(f, validate_crcs=True).iter_messages(log_time_order=False)
         n = 0
@@ -127,6 +157,8 @@ def read_mcap(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], CameraModel
             n += 1
             topic = channel.topic
             if topic.endswith("/detections"):
+                if message.log_time - last_det < det_interval_ns:
+                    continue
                 kind, expect = "det", "tagvio.Detections/1"
             elif topic.endswith("/ekf/odometry"):
                 kind, expect = "ekf", "tagvio.Odometry/1"
@@ -141,6 +173,8 @@ def read_mcap(path: Path) -> tuple[list[tuple[str, dict[str, Any]]], CameraModel
             if kind == "info":
                 camera = CameraModel.from_message(msg)
                 continue
+            if kind == "det":
+                last_det = message.log_time
             events.append((message.log_time, kind, msg))
     events.sort(key=lambda e: e[0])
     return [(k, m) for _, k, m in events], camera

@@ -111,6 +111,13 @@ class RefineOptions:
     moved_sigmas: a tag this many sigmas from its prior (or off its sheet) is named moved.
     inconsistent_px: a tag whose median RMS corner residual stays above this is inconsistent.
     max_frames: frames used at most (evenly subsampled in time); 0 = all.
+    keyframes, views_per_tag, min_motion_px: choose the frames that bring new views (see
+        ``keyframes``) instead of spreading ``max_frames`` evenly in time.
+    min_interval_s: frames read at most this often (the reader skips the others undecoded).
+    first_round_iterations: LM iterations of the first round at most: its corner sigma is a
+        guess, so it only needs to get near the solution for the residuals to measure the
+        noise (two iterations do: the cost is then within 0.1 % of its minimum).
+    step_tol_m, relative_tol: convergence (see ``_solve``).
     """
 
     sigma_px: float = 0.5
@@ -119,7 +126,14 @@ class RefineOptions:
     moved_sigmas: float = 5.0
     inconsistent_px: float = 2.0
     max_frames: int = 300
+    keyframes: bool = True
+    views_per_tag: int = 40
+    min_motion_px: float = 20.0
+    min_interval_s: float = 0.1
     max_iterations: int = 50
+    first_round_iterations: int = 2
+    step_tol_m: float = 1e-5
+    relative_tol: float = 1e-6
     rounds: int = 4
 
 
@@ -260,81 +274,56 @@ def build_problem(
     )
 
 
-def _robust(r: F64, k: float, loss: str) -> tuple[F64, F64]:
-    """Per tag observation (rows of r, (n, 8)): residuals e with 0.5 |e|^2 = rho(|r|) and M = de/dr (n, 8, 8).
-
-    e = g(s) r / s with g = sqrt(2 rho(s)), s = |r|; exactly r (and M = I) below the threshold
-    k, so inliers are plain least squares and an outlying tag pulls with a bounded force.
-    """
-    s = np.sqrt((r * r).sum(axis=1))
-    ss = np.maximum(s, 1e-12)
-    if loss == "huber":
-        rho = np.where(s <= k, 0.5 * s * s, k * s - 0.5 * k * k)
-        drho = np.where(s <= k, s, k)
-    else:  # cauchy
-        rho = 0.5 * k * k * np.log1p((s / k) ** 2)
-        drho = s / (1.0 + (s / k) ** 2)
-    g = np.sqrt(2.0 * rho)
-    a = np.where(ss > 1e-9, g / ss, 1.0)
-    dg = np.where(g > 1e-12, drho / np.maximum(g, 1e-12), 1.0)
-    u = r / ss[:, None]
-    M = a[:, None, None] * np.eye(r.shape[1]) + (dg - a)[:, None, None] * (u[:, :, None] * u[:, None, :])
-    return a[:, None] * r, M
+def _skew4(v: F64) -> F64:
+    """[v]x of each row of v (n, 3): (n, 3, 3)."""
+    S = np.zeros((len(v), 3, 3))
+    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return S
 
 
-def _frame_factor(
-    proj: Projector,
-    U: F64,
-    W: F64 | None,
-    local: F64,
-    inv_sigma: float,
-    loss: tuple[float, str],
-    keys: list[int],
-    sheet_col: NDArray[np.int64],
+def _obs_factor(
+    proj: Projector, U: F64, W: F64 | None, local: F64, noise: Any, keys: list[int]
 ) -> gtsam.CustomFactor:
-    """The whitened corner residuals of all n tags of one frame.
+    """The raw-pixel corner residuals W (proj(T_CW T_WA (1 + kappa) x_k) - u_k) of one tag in one frame.
 
-    Keys: T_WC, T_WA of each tag, then the print scale (1 + kappa) of each sheet among them;
-    ``sheet_col[j]``: the index (among those scale keys) of tag j's sheet, -1 for none. One
-    factor per frame keeps the Python callbacks few; each tag observation (8 residuals)
-    carries its own robust loss. GTSAM's right perturbations xi = (w, v): T_WC exp(xi) moves
-    X_C by [X_C]x w - v, T_WA exp(xi) by R_CA (v - [x]x w), kappa by R_CA x; all chained
-    through multitag's d r / d X_C.
+    Keys: T_WC, T_WA and, for a tag on a printed sheet, the sheet's print scale 1 + kappa.
+    One factor per observation keeps the linear system block-sparse (a factor per frame
+    made GTSAM eliminate a dense 8n x 6(n+1) block per frame: 4.2 s against 0.4 s per
+    elimination on 300 frames of the seed map); ``noise`` carries the corner sigma and the
+    robust loss on the tag's 8 residuals. GTSAM's right perturbations xi = (w, v):
+    T_WC exp(xi) moves X_C by [X_C]x w - v, T_WA exp(xi) by R_CA (v - [x]x w), kappa by R_CA x;
+    all chained through d proj / d X_C.
     """
-    n = len(sheet_col)
-    Uf, Wf = U.reshape(-1, 2), None if W is None else W.reshape(-1, 2, 2)
-    on = sheet_col >= 0
+    fx, fy, cx, cy = proj.fx, proj.fy, proj.cx, proj.cy
+    sk_local = _skew4(local)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[F64] | None) -> F64:
         k = this.keys()
         P = values.atPose3(k[0]).matrix()
-        T = np.array([values.atPose3(key).matrix() for key in k[1 : n + 1]])
-        kap = np.array([float(values.atVector(key)[0]) for key in k[n + 1 :]] + [0.0])
-        x = local * (1.0 + np.where(on, kap[sheet_col], 0.0))[:, None, None]
-        R_CA = np.einsum("ji,njk->nik", P[:3, :3], T[:, :3, :3])
-        t_CA = (T[:, :3, 3] - P[:3, 3]) @ P[:3, :3]
-        Xc = (np.einsum("nij,ncj->nci", R_CA, x) + t_CA[:, None, :]).reshape(-1, 3)
-        r, _ = proj.residuals(np.eye(3), np.zeros(3), Xc, Uf, Wf)
-        e, M = _robust(r.reshape(n, 8) * inv_sigma, *loss)
+        T = values.atPose3(k[1]).matrix()
+        scale = 1.0 + float(values.atVector(k[2])[0]) if len(k) == 3 else 1.0
+        R_CA = P[:3, :3].T @ T[:3, :3]
+        Xc = (scale * local) @ R_CA.T + (T[:3, 3] - P[:3, 3]) @ P[:3, :3]
+        iz = 1.0 / Xc[:, 2]
+        xn, yn = Xc[:, 0] * iz, Xc[:, 1] * iz
+        r = np.stack([fx * xn + cx, fy * yn + cy], axis=1) - U
+        if W is not None:
+            r = (W @ r[:, :, None])[:, :, 0]
         if H is not None:
-            J = proj.jacobian(Xc, Wf)[:, :, :3] * inv_sigma  # d r / d X_C (4n, 2, 3)
-            JR = np.einsum("mri,mij->mrj", J, np.repeat(R_CA, 4, axis=0))
-            HP = np.concatenate([np.cross(J, Xc[:, None, :]), -J], axis=2).reshape(n, 8, 6)
-            HA = np.concatenate([np.cross(x.reshape(-1, 3)[:, None, :], JR), JR], axis=2).reshape(n, 8, 6)
-            HK = np.einsum("nij,nj->ni", M, np.einsum("mri,mi->mr", JR, local.reshape(-1, 3)).reshape(n, 8))
-            H[0] = np.einsum("nij,njk->nik", M, HP).reshape(8 * n, 6)
-            MA = np.einsum("nij,njk->nik", M, HA)
-            for j in range(n):
-                Hj = np.zeros((8 * n, 6))
-                Hj[8 * j : 8 * j + 8] = MA[j]
-                H[j + 1] = Hj
-            for c in range(len(k) - n - 1):
-                Hc = np.zeros((n, 8))
-                Hc[sheet_col == c] = HK[sheet_col == c]
-                H[n + 1 + c] = Hc.reshape(8 * n, 1)
-        return np.asarray(e.reshape(-1))
+            J = np.zeros((4, 2, 3))
+            J[:, 0, 0], J[:, 0, 2] = fx * iz, -fx * xn * iz
+            J[:, 1, 1], J[:, 1, 2] = fy * iz, -fy * yn * iz
+            if W is not None:
+                J = W @ J
+            JR = J @ R_CA
+            H[0] = np.concatenate([J @ _skew4(Xc), -J], axis=2).reshape(8, 6)
+            H[1] = np.concatenate([-scale * (JR @ sk_local), JR], axis=2).reshape(8, 6)
+            if len(k) == 3:
+                H[2] = (JR @ local[:, :, None]).reshape(8, 1)
+        return np.asarray(r.reshape(8))
 
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(8 * n), keys, error)
+    return gtsam.CustomFactor(noise, keys, error)
 
 
 def _right_jacobian_inv(e: F64) -> F64:
@@ -411,51 +400,51 @@ def _graph(
     sigma_px: float,
     opts: RefineOptions,
     released: F64,
-) -> gtsam.NonlinearFactorGraph:
-    """All factors of one round (see the module docstring)."""
+) -> tuple[gtsam.NonlinearFactorGraph, Callable[[gtsam.Values], float]]:
+    """All factors of one round (see the module docstring), and the graph's cost function.
+
+    The cost is ``graph.error`` with the observations' part vectorised: the same number
+    (tested), 0.05 s instead of 0.9 s for 10k observations called one by one.
+    """
     g = gtsam.NonlinearFactorGraph()
-    loss = (
-        2.0 * opts.loss_px / sigma_px,
-        opts.loss,
-    )  # a tag's residual norm at an RMS corner error of loss_px
-    W = pb.W
-    order = np.argsort(pb.frame_of, kind="stable")
-    bounds = np.searchsorted(pb.frame_of[order], np.arange(len(pb.stamps) + 1))
-    for f in range(len(pb.stamps)):
-        rows = order[bounds[f] : bounds[f + 1]]
-        if not len(rows):
-            continue
-        keys = [X(f)] + [A(int(i)) for i in pb.tag_of[rows]]
-        sh = lay.sheet_of[pb.tag_of[rows]]
-        distinct = sorted({int(v) for v in sh if v >= 0})
-        col = np.array([distinct.index(int(v)) if v >= 0 else -1 for v in sh], dtype=np.int64)
-        Wr = None if W is None else W[rows]
-        g.add(
-            _frame_factor(
-                proj,
-                pb.U[rows],
-                Wr,
-                pb.local[rows],
-                1.0 / sigma_px,
-                loss,
-                keys + [K(v) for v in distinct],
-                col,
-            )
-        )
+    k = 2.0 * opts.loss_px / sigma_px  # a tag's whitened residual norm at an RMS corner error of loss_px
+    m = gtsam.noiseModel.mEstimator
+    robust = m.Huber.Create(k) if opts.loss == "huber" else m.Cauchy.Create(k)
+    noise = gtsam.noiseModel.Robust.Create(robust, gtsam.noiseModel.Isotropic.Sigma(8, sigma_px))
+    for j in range(len(pb.frame_of)):
+        i = int(pb.tag_of[j])
+        s = int(lay.sheet_of[i])
+        keys = [X(int(pb.frame_of[j])), A(i)] + ([K(s)] if s >= 0 else [])
+        W = None if pb.W is None else pb.W[j]
+        g.add(_obs_factor(proj, pb.U[j], W, pb.local[j], noise, keys))
+    rest = gtsam.NonlinearFactorGraph()
     tie = _pose_noise(prior.tie)
     for i, T0 in enumerate(lay.T_WA0):
         if released[i]:
             continue
         s = int(lay.sheet_of[i])
         if s < 0:
-            g.add(gtsam.PriorFactorPose3(A(i), gtsam.Pose3(T0), _pose_noise(lay.sigmas[i])))
+            rest.add(gtsam.PriorFactorPose3(A(i), gtsam.Pose3(T0), _pose_noise(lay.sigmas[i])))
         else:
-            g.add(_tie_factor(invert(lay.T_WS0[s]) @ T0, tie, [S(s), A(i), K(s)]))
+            rest.add(_tie_factor(invert(lay.T_WS0[s]) @ T0, tie, [S(s), A(i), K(s)]))
     scale = gtsam.noiseModel.Isotropic.Sigma(1, prior.scale_sigma)
     for s, T0 in enumerate(lay.T_WS0):
-        g.add(gtsam.PriorFactorPose3(S(s), gtsam.Pose3(T0), _pose_noise(prior.default)))
-        g.add(gtsam.PriorFactorVector(K(s), np.zeros(1), scale))
-    return g
+        rest.add(gtsam.PriorFactorPose3(S(s), gtsam.Pose3(T0), _pose_noise(prior.default)))
+        rest.add(gtsam.PriorFactorVector(K(s), np.zeros(1), scale))
+    g.push_back(rest)
+    F, N, Sn = len(pb.stamps), len(pb.tag_ids), len(lay.T_WS0)
+
+    def cost(values: gtsam.Values) -> float:
+        T_WC, T_WA = _poses(values, X, F), _poses(values, A, N)
+        r = _obs_residuals(pb, proj, T_WC, T_WA, lay, _kappas(values, Sn)) / sigma_px
+        n = np.sqrt((r * r).sum(axis=(1, 2)))
+        if opts.loss == "huber":
+            rho = np.where(n <= k, 0.5 * n * n, k * n - 0.5 * k * k)
+        else:
+            rho = 0.5 * k * k * np.log1p((n / k) ** 2)
+        return float(rho.sum()) + rest.error(values)
+
+    return g, cost
 
 
 def _initial_values(pb: Problem, lay: _Layout) -> gtsam.Values:
@@ -526,15 +515,62 @@ def _estimate_sigma(r: F64) -> float:
     return max(0.02, float(np.sqrt(np.mean(r[inl] ** 2))))
 
 
+def _damping(values: gtsam.Values, lam: float) -> gtsam.GaussianFactorGraph:
+    """Levenberg-Marquardt's isotropic damping: sqrt(lam) I on every unknown (as GTSAM's LM)."""
+    g = gtsam.GaussianFactorGraph()
+    zero, keys = values.zeroVectors(), values.keys()  # a KeyVector: Values itself does not iterate
+    for key in keys:
+        d = len(zero.at(key))
+        g.add(
+            gtsam.JacobianFactor(
+                key, math.sqrt(lam) * np.eye(d), np.zeros(d), gtsam.noiseModel.Unit.Create(d)
+            )
+        )
+    return g
+
+
 def _solve(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, opts: RefineOptions
-) -> tuple[gtsam.Values, int]:
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-7)  # the cost's relative change: 1e-7 moves no tag by 1 um here
-    params.setAbsoluteErrorTol(1e-9)
-    params.setMaxIterations(opts.max_iterations)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    return opt.optimize(), int(opt.iterations())
+    problem: tuple[gtsam.NonlinearFactorGraph, Callable[[gtsam.Values], float]],
+    values: gtsam.Values,
+    opts: RefineOptions,
+    cap: int,
+    n_tags: int,
+) -> tuple[gtsam.Values, int, bool]:
+    """Levenberg-Marquardt on GTSAM's linearisation and sparse elimination: (values, iterations, converged).
+
+    The loop is here rather than in gtsam.LevenbergMarquardtOptimizer because GTSAM hands a
+    Python factor a copy of all the values when its optimizer calls it (a few thousand
+    poses copied per observation: 8 of a round's 10 CPU seconds on the seed map), and the
+    values object itself when the call comes from Python. Same steps: isotropic damping
+    (initial 1e-5, x10 on a rejected step, /10 on an accepted one), COLAMD ordering.
+
+    Converged: no tag moved more than ``step_tol_m`` in the last step, the cost fell by
+    less than ``relative_tol`` of itself, or no damping finds a lower cost. The map is the
+    result, so its step is the criterion: on the seed map the third iteration changes the
+    cost by 1e-3 but the tags by 0.01 mm, the fourth by 1e-8 (measured).
+    """
+    graph, cost = problem
+    lam, err = 1e-5, cost(values)
+    lin = graph.linearize(values)
+    order = gtsam.Ordering.ColamdGaussianFactorGraph(lin)
+    for it in range(1, cap + 1):
+        while True:
+            damped = lin.clone()
+            damped.push_back(_damping(values, lam))
+            new = values.retract(damped.optimize(order))
+            new_err = cost(new)
+            if new_err < err:
+                lam = max(lam / 10.0, 1e-12)
+                break
+            lam *= 10.0
+            if lam > 1e8:
+                return values, it, True
+        step = float(np.abs(_poses(new, A, n_tags)[:, :3, 3] - _poses(values, A, n_tags)[:, :3, 3]).max())
+        values, fell, err = new, err - new_err, new_err
+        if step < opts.step_tol_m or fell <= opts.relative_tol * (err + fell):
+            return values, it, True
+        lin = graph.linearize(values)
+    return values, cap, False
 
 
 def subsample(frames: Frames, max_frames: int) -> list[int]:
@@ -543,6 +579,35 @@ def subsample(frames: Frames, max_frames: int) -> list[int]:
     if max_frames <= 0 or n <= max_frames:
         return list(range(n))
     return sorted({int(v) for v in np.linspace(0, n - 1, max_frames).round()})
+
+
+def keyframes(frames: Frames, opts: RefineOptions) -> list[int]:
+    """Indices of the frames that bring new views, at most ``max_frames`` (evenly thinned).
+
+    A frame is kept when the tags it shares with the last frame kept have moved by
+    ``min_motion_px`` (median of their centres) or it shares fewer than half of its tags,
+    and one of its tags has fewer than ``views_per_tag`` kept views. A hovering or slow
+    camera adds nothing; a tag seen only at the map's edge keeps every view of it.
+    """
+    count: dict[int, int] = {}
+    last: dict[int, F64] = {}
+    kept: list[int] = []
+    for i, (_s, tags) in enumerate(frames):
+        centres = {int(t): np.asarray(c, dtype=np.float64).reshape(4, 2).mean(axis=0) for t, c in tags}
+        if not centres or all(count.get(t, 0) >= opts.views_per_tag for t in centres):
+            continue
+        common = [t for t in centres if t in last]
+        if 2 * len(common) >= len(centres):
+            motion = float(np.median([np.linalg.norm(centres[t] - last[t]) for t in common]))
+            if motion < opts.min_motion_px:
+                continue
+        kept.append(i)
+        last = centres
+        for t in centres:
+            count[t] = count.get(t, 0) + 1
+    if opts.max_frames <= 0 or len(kept) <= opts.max_frames:
+        return kept
+    return [kept[j] for j in subsample([frames[k] for k in kept], opts.max_frames)]
 
 
 def refine(
@@ -572,9 +637,12 @@ def refine(
     opts = opts or RefineOptions()
     say = progress or (lambda _s: None)
     wall = time.perf_counter()
-    keep = subsample(frames, opts.max_frames)
+    keep = keyframes(frames, opts) if opts.keyframes else subsample(frames, opts.max_frames)
     frames = [frames[i] for i in keep]
-    say(f"initialising {len(keep)} of {len(detections)} frames with multitag on the nominal map")
+    say(
+        f"initialising {len(keep)} of {len(detections)} frames "
+        f"({'keyframes' if opts.keyframes else 'evenly spread'}) with multitag on the nominal map"
+    )
     T_CW, est = initial_cameras(tag_map, camera, [detections[i] for i in keep])
     if not T_CW:
         raise RefineError("multitag found no pose in any frame: wrong camera, map or recording?")
@@ -593,24 +661,66 @@ def refine(
     sigma = min(opts.sigma_px, _estimate_sigma(r0))
     for rnd in range(1, opts.rounds + 1):
         t0 = time.perf_counter()
-        graph = _graph(pb, lay, prior, proj, sigma, opts, released)
-        values, iters = _solve(graph, values, opts)
+        graph, cost = _graph(pb, lay, prior, proj, sigma, opts, released)
+        cap = opts.first_round_iterations if rnd == 1 else opts.max_iterations
+        values, iters, converged = _solve((graph, cost), values, opts, cap, N)
         T_WA, T_WS, kap = _poses(values, A, N), _poses(values, S, Sn), _kappas(values, Sn)
         r = _obs_residuals(pb, proj, _poses(values, X, F), T_WA, lay, kap)
         new_sigma = _estimate_sigma(r)
         new = (_excess(lay, prior, T_WA, T_WS, kap) > opts.moved_sigmas) & ~released
         say(
-            f"round {rnd}: sigma {sigma:.3f} px, {iters} iterations, {time.perf_counter() - t0:.1f} s, "
-            f"corner RMS {float(np.sqrt((r * r).sum(axis=2).mean())):.3f} px"
+            f"round {rnd}: sigma {sigma:.3f} px, {iters} iterations{'' if converged else ' (capped)'}, "
+            f"{time.perf_counter() - t0:.1f} s, corner RMS {float(np.sqrt((r * r).sum(axis=2).mean())):.3f} px"
             + (f"; moved: {', '.join(str(pb.tag_ids[i]) for i in np.nonzero(new)[0])}" if new.any() else "")
         )
-        if (not new.any() and abs(new_sigma / sigma - 1.0) < 0.2) or rnd == opts.rounds:
+        changed = bool(new.any()) or abs(new_sigma / sigma - 1.0) >= 0.2
+        if (converged and not changed) or rnd == opts.rounds:
             break
         released |= new
-        sigma = new_sigma
+        sigma = new_sigma if changed else sigma
     res = _result(pb, lay, proj, graph, values, tag_map, opts, released | new)
     res.rounds, res.sigma_px, res.seconds = rnd, sigma, time.perf_counter() - wall
     return res
+
+
+def _marginals(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_tags: int, n_sheets: int
+) -> tuple[F64, F64]:
+    """Marginal covariances (GTSAM's local rotation, translation) of every tag and sheet: (N, 6, 6), (S, 6, 6).
+
+    The same numbers as gtsam.Marginals (tested to 1e-12), computed on the reduced system:
+    the cameras (each in its own factors only) are eliminated block by block (Schur
+    complement), the tag and sheet information S is factored densely (S = L L^T) and the
+    diagonal blocks of S^-1 = L^-T L^-1 are the column blocks of L^-1 dotted with
+    themselves. gtsam.Marginals eliminated the ~4k-unknown root clique once per tag
+    (0.12 s a tag, 76 s for the 664 tags of the seed map; this: 15 s, load 8).
+    Columns of GTSAM's sparse Jacobian come in key order: tags A, scales K, sheets S, cameras X.
+    """
+    from scipy import linalg, sparse
+
+    ij = graph.linearize(values).sparseJacobian_()
+    J = sparse.csc_matrix((ij[2], (ij[0].astype(np.int64) - 1, ij[1].astype(np.int64) - 1)))
+    nL = 6 * n_tags + 7 * n_sheets
+    n = J.shape[1] - 1  # the last column is the right-hand side
+    J = J[:, :n]
+    H = (J.T @ J).tocsr()
+    F = (n - nL) // 6
+    Hcc = H[nL:, nL:].toarray().reshape(F, 6, F, 6)[np.arange(F), :, np.arange(F), :]
+    B = H[:nL, nL:]
+    Sm = (
+        H[:nL, :nL].toarray()
+        - (B @ sparse.block_diag(list(np.linalg.inv(Hcc)), format="csr") @ B.T).toarray()
+    )
+    L, info = linalg.lapack.dpotrf(Sm, lower=1, clean=1, overwrite_a=1)
+    if info != 0:
+        raise RefineError("the refined map is not determined (a tag or sheet without enough views or prior)")
+    Li, info = linalg.lapack.dtrtri(L, lower=1, overwrite_c=1)
+
+    def blocks(start: int, count: int) -> F64:
+        C = Li[:, start : start + 6 * count].reshape(nL, count, 6)
+        return np.einsum("kna,knb->nab", C, C)
+
+    return blocks(0, n_tags), blocks(6 * n_tags + n_sheets, n_sheets)
 
 
 def _world_cov(C_local: F64, R: F64) -> F64:
@@ -640,8 +750,8 @@ def _result(
     kap = _kappas(values, Sn)
     r = _obs_residuals(pb, proj, T_WC, T_WA, lay, kap)
     rms_obs = np.sqrt((r * r).sum(axis=2).mean(axis=1))
-    marg = gtsam.Marginals(graph, values)
-    cov = np.array([_world_cov(marg.marginalCovariance(A(i)), T_WA[i, :3, :3]) for i in range(N)])
+    C_tags, C_sheets = _marginals(graph, values, N, Sn)
+    cov = np.array([_world_cov(C_tags[i], T_WA[i, :3, :3]) for i in range(N)])
     n_obs = np.bincount(pb.tag_of, minlength=N)
     new_tags: dict[int, Tag] = {t.id: t for t in tag_map}
     tags: dict[int, TagResult] = {}
@@ -663,7 +773,7 @@ def _result(
             moved=bool(moved[i]),
             inconsistent=bool(len(obs) and np.median(obs) > opts.inconsistent_px),
         )
-    sheets = _sheet_results(lay, pb, (T_WS, kap), n_obs, marg, new_tags, tag_map)
+    sheets = _sheet_results(lay, pb, (T_WS, kap), n_obs, C_sheets, new_tags, tag_map)
     return RefineResult(
         tag_map=build_map(new_tags.values(), family=tag_map.family, frame=tag_map.frame, source="refined"),
         tags=tags,
@@ -682,7 +792,7 @@ def _sheet_results(
     pb: Problem,
     sheet_state: tuple[F64, F64],
     n_obs: NDArray[np.int64],
-    marg: gtsam.Marginals,
+    C_sheets: F64,
     new_tags: dict[int, Tag],
     tag_map: TagMap,
 ) -> dict[str, SheetResult]:
@@ -697,7 +807,7 @@ def _sheet_results(
                 T = _on_sheet(T_WS[k], float(kap[k]), lay.T_WS0[k], t0.T_WA)
                 new_tags[tid] = Tag(id=tid, size=t0.size * (1.0 + float(kap[k])), T_WA=T)
         members = lay.sheet_of == k
-        C = _world_cov(marg.marginalCovariance(S(k)), T_WS[k, :3, :3])
+        C = _world_cov(C_sheets[k], T_WS[k, :3, :3])
         out[sh.name] = SheetResult(
             name=sh.name,
             tags=int(members.sum()),

@@ -53,22 +53,30 @@ def random_camera_pose(
 def visible_corners(
     tag_map: TagMap, camera: CameraModel, T_WC: F64, margin_px: float = 4.0, min_side_px: float = 8.0
 ) -> dict[int, F64]:
-    """Noise-free raw pixels (4, 2) of every tag fully in view."""
+    """Noise-free raw pixels (4, 2) of every tag fully in view.
+
+    In view means inside the image and inside the lens model's monotonic range: a polynomial
+    distortion folds points far outside the field of view back into the image (the seed
+    camera maps a tag 0.6 m off-axis to a skewed quad in the middle of the frame), so a
+    corner whose pixel does not undistort back to its own ray is not seen.
+    """
     T_CW = invert(T_WC)
     ids = tag_map.ids()
     out: dict[int, F64] = {}
     C = np.array([tag_map.tags[i].corners_world() for i in ids])  # (N, 4, 3)
     Xc = apply(T_CW, C.reshape(-1, 3)).reshape(-1, 4, 3)
-    front = (Xc[:, :, 2] > 0.05).all(axis=1)
-    for k in np.nonzero(front)[0]:
-        px = camera.project(Xc[k])
-        if (px < margin_px).any() or (px[:, 0] > camera.width - 1 - margin_px).any():
-            continue
-        if (px[:, 1] > camera.height - 1 - margin_px).any():
-            continue
-        if np.linalg.norm(px[0] - px[1]) < min_side_px:
-            continue
-        out[ids[k]] = px
+    front = np.nonzero((Xc[:, :, 2] > 0.05).all(axis=1))[0]
+    if not len(front):
+        return out
+    pts = Xc[front].reshape(-1, 3)
+    px = camera.project(pts).reshape(-1, 4, 2)
+    back = (camera.normalize(px.reshape(-1, 2)) - pts[:, :2] / pts[:, 2:]).reshape(-1, 4, 2)
+    ray_ok = (np.abs(back) * np.array([camera.fx, camera.fy]) < 0.5).all(axis=(1, 2))
+    lo, hi = margin_px, np.array([camera.width, camera.height]) - 1 - margin_px
+    inside = ((px >= lo) & (px <= hi)).all(axis=(1, 2))
+    big = np.linalg.norm(px[:, 0] - px[:, 1], axis=1) >= min_side_px
+    for j in np.nonzero(ray_ok & inside & big)[0]:
+        out[ids[front[j]]] = px[j]
     return out
 
 
