@@ -55,9 +55,15 @@ def _parser() -> argparse.ArgumentParser:
     )
     ref.add_argument("--max-frames", type=int, default=300, help="frames used at most (0 = no limit)")
     ref.add_argument(
-        "--all-frames",
+        "--keyframes",
         action="store_true",
-        help="spread --max-frames evenly in time instead of choosing keyframes (frames with new views)",
+        help="choose the frames with new views instead of spreading --max-frames evenly in time",
+    )
+    ref.add_argument(
+        "--min-interval",
+        type=float,
+        default=0.0,
+        help="read a frame at most every S seconds, skipping the others undecoded (default 0: all)",
     )
     ref.add_argument("--loss", choices=("huber", "cauchy"), default="huber")
     ref.add_argument(
@@ -121,8 +127,8 @@ def _run(a: argparse.Namespace) -> int:
 
         opts = RefineOptions(
             max_frames=a.max_frames,
-            keyframes=not a.all_frames,
-            min_interval_s=0.0 if a.all_frames else 0.1,
+            keyframes=a.keyframes,
+            min_interval_s=a.min_interval,
             loss=a.loss,
             moved_sigmas=a.moved_sigmas,
         )

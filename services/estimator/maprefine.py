@@ -4,10 +4,10 @@ Unknowns (GTSAM Pose3): T_WC per frame, T_WA per tag and, when the map records p
 sheets, T_WS per sheet. Factors:
 
 1. corner reprojection, one factor per (frame, tag): the 4 corners' residuals
-   W (proj(T_CW T_WA x_k) - u_k) / sigma_px in the undistorted K (multitag's Projector and
-   its Jacobian), whitened by W = d(raw px)/d(undistorted px) so that the noise is measured
-   in raw pixels (multitag's raw-pixel metric; a fisheye needs it), under a Huber loss on
-   the tag's residual norm (a misdecoded or displaced tag is bounded, not averaged in);
+   W (proj(T_CW T_WA x_k) - u_k) / sigma_px in the undistorted K, whitened by
+   W = d(raw px)/d(undistorted px) so that the noise is measured in raw pixels (multitag's
+   raw-pixel metric; a fisheye needs it), under GTSAM's robust noise model (Huber) on the
+   tag's residual norm (a misdecoded or displaced tag is bounded, not averaged in);
 2. prior: a free tag's nominal pose with (sigma_position, sigma_rotation) per axis (the
    map's ``prior`` block; an anchor tag may carry tight sigmas); a sheet's nominal pose with
    the same default sigmas (the sheet is what a person lays by hand);
@@ -25,14 +25,17 @@ prior (a re-stuck tag must pull neither the gauge nor its sheet); solve again un
 nothing changes. A tag whose residuals stay large is named inconsistent (moved during the
 flight, or a misdecoded id).
 
-Solver: GTSAM Levenberg-Marquardt (exact sparse elimination); posterior covariances from
-gtsam.Marginals. scipy.optimize.least_squares (trf, LSMR, the same analytic sparse Jacobian)
+Solver: Levenberg-Marquardt on GTSAM's linearisation, sparse elimination (COLAMD,
+multifrontal Cholesky) and Pose3 retraction, the loop itself in Python (``_solve`` says why);
+posterior covariances by the Schur complement of the cameras (``_marginals``, equal to
+gtsam.Marginals). scipy.optimize.least_squares (trf, LSMR, the same analytic sparse Jacobian)
 was measured on the same data and discarded: on TagSLAM test_16 it needed 100 evaluations
 (23.6 s, still short of tolerance) where GTSAM converged in 5 iterations (3.8 s) to the
 same tag poses within 1 um (bench/README.md has the figures).
 
-Large recordings: frames are subsampled evenly to ``max_frames`` (consecutive frames at
-20 Hz see nearly the same view; TagSLAM and MarkerMapper work on keyframes too).
+Large recordings: at most ``max_frames`` frames, evenly spread in time or (``keyframes``)
+the frames that bring new views (consecutive frames at 20 Hz see nearly the same view);
+``bench/bench_refine.py`` times a 5-minute recording of the seed map both ways.
 """
 
 from __future__ import annotations
@@ -112,8 +115,13 @@ class RefineOptions:
     inconsistent_px: a tag whose median RMS corner residual stays above this is inconsistent.
     max_frames: frames used at most (evenly subsampled in time); 0 = all.
     keyframes, views_per_tag, min_motion_px: choose the frames that bring new views (see
-        ``keyframes``) instead of spreading ``max_frames`` evenly in time.
-    min_interval_s: frames read at most this often (the reader skips the others undecoded).
+        ``keyframes``) instead of spreading ``max_frames`` evenly in time. Off by default:
+        measured no better (bench_refine: 5-min seed-map recording, map error RMS 0.32 mm
+        against 0.34 mm; TagSLAM test_17, largest tag error 0.58 mm against 0.37 mm).
+    min_interval_s: frames read at most this often (the reader skips the others undecoded;
+        0: every frame. A 20 Hz recording read at 10 Hz loses nothing for the map, a
+        slow real recording does: TagSLAM test_17 at 0.1 s kept 289 of 458 frames and its
+        largest tag error went from 0.37 to 0.68 mm).
     first_round_iterations: LM iterations of the first round at most: its corner sigma is a
         guess, so it only needs to get near the solution for the residuals to measure the
         noise (two iterations do: the cost is then within 0.1 % of its minimum).
@@ -126,10 +134,10 @@ class RefineOptions:
     moved_sigmas: float = 5.0
     inconsistent_px: float = 2.0
     max_frames: int = 300
-    keyframes: bool = True
+    keyframes: bool = False
     views_per_tag: int = 40
     min_motion_px: float = 20.0
-    min_interval_s: float = 0.1
+    min_interval_s: float = 0.0
     max_iterations: int = 50
     first_round_iterations: int = 2
     step_tol_m: float = 1e-5
@@ -196,6 +204,7 @@ class RefineResult:
     observations: int
     unknowns: int
     dropped_frames: int
+    factors: int = 0
     rounds: int = 0
     sigma_px: float = 0.0
     seconds: float = 0.0
@@ -584,11 +593,17 @@ def subsample(frames: Frames, max_frames: int) -> list[int]:
 def keyframes(frames: Frames, opts: RefineOptions) -> list[int]:
     """Indices of the frames that bring new views, at most ``max_frames`` (evenly thinned).
 
+    All frames when there are no more than ``max_frames``.
+
     A frame is kept when the tags it shares with the last frame kept have moved by
     ``min_motion_px`` (median of their centres) or it shares fewer than half of its tags,
     and one of its tags has fewer than ``views_per_tag`` kept views. A hovering or slow
-    camera adds nothing; a tag seen only at the map's edge keeps every view of it.
+    camera adds nothing; a tag seen only at the map's edge keeps every view of it. When
+    fewer frames than ``max_frames`` qualify (a small map: TagSLAM test_17's 3 tags have 40
+    views each after 40 frames), the budget is filled with the others, evenly spread.
     """
+    if opts.max_frames <= 0 or len(frames) <= opts.max_frames:
+        return list(range(len(frames)))  # within the budget: every frame is a view
     count: dict[int, int] = {}
     last: dict[int, F64] = {}
     kept: list[int] = []
@@ -605,8 +620,11 @@ def keyframes(frames: Frames, opts: RefineOptions) -> list[int]:
         last = centres
         for t in centres:
             count[t] = count.get(t, 0) + 1
-    if opts.max_frames <= 0 or len(kept) <= opts.max_frames:
-        return kept
+    if len(kept) <= opts.max_frames:  # budget left: the other frames, evenly spread, fill it
+        chosen = set(kept)
+        rest = [i for i in range(len(frames)) if i not in chosen]
+        fill = subsample([frames[i] for i in rest], opts.max_frames - len(kept))
+        return sorted(kept + [rest[j] for j in fill])
     return [kept[j] for j in subsample([frames[k] for k in kept], opts.max_frames)]
 
 
@@ -652,7 +670,7 @@ def refine(
     F, N, Sn = len(pb.stamps), len(pb.tag_ids), len(lay.sheets)
     say(
         f"{F} frames ({pb.dropped_frames} without an initial pose), {len(pb.frame_of)} tag observations, "
-        f"{N} tags, {Sn} sheets: {6 * (F + N + Sn)} unknowns"
+        f"{N} tags, {Sn} sheets: {6 * (F + N + Sn) + Sn} unknowns"
     )
     values = _initial_values(pb, lay)
     released = np.zeros(N, dtype=bool)
@@ -782,7 +800,8 @@ def _result(
         rms_px=float(np.sqrt(np.mean(rms_obs**2))),
         frames=F,
         observations=len(pb.frame_of),
-        unknowns=6 * (F + N + Sn),
+        unknowns=6 * (F + N + Sn) + Sn,
+        factors=int(graph.size()),
         dropped_frames=pb.dropped_frames,
     )
 

@@ -144,3 +144,47 @@ def test_refine_bad_input_exits_nonzero(tmp_path, capsys):
     assert map_main(["refine", det, "--map", str(bad), *cam, "--out", str(tmp_path / "r.yaml")]) == 1
     assert "sigma_position_m must be a positive number" in capsys.readouterr().err
     assert not (tmp_path / "r.yaml").exists()
+
+
+def test_schur_marginals_and_vectorised_cost_match_gtsam(tmp_path):
+    """On TagSLAM test_16 (with a sheet): the Schur-complement marginals equal gtsam.Marginals, the cost graph.error.
+
+    Both are independent constructions of the same numbers: GTSAM eliminates the whole
+    graph (cameras included) in its own order; ours eliminates the cameras block by block
+    and inverts the rest densely. The cost sums the observations vectorised.
+    """
+    import gtsam
+    from gtsam.symbol_shorthand import A, S
+
+    from apps.maprefine import read_recording
+    from services.estimator import maprefine as mr
+    from tagvio.camera_model import load_camera
+    from tagvio.mapsheets import Sheet
+
+    imp = tmp_path / "imp"
+    estimate_main(["import-tagslam", str(TS / "test_16"), str(imp)])
+    nominal = tmp_path / "nominal.yaml"
+    _disturbed(imp / "map.yaml", nominal, anchor=2, moved=-1)
+    m = load_map(nominal)
+    cam = load_camera(imp / "camera.yaml")
+    frames, dets, cam = read_recording(imp / "detections.csv", m, cam)
+    ids = sorted(m.ids())
+    sheet = Sheet(name="s", origin=(0.0, 0.0), size=(1.0, 1.0), tags=tuple(ids[:3]))
+    prior = mr.MapPrior(sheets=(sheet,))
+    T_CW, est = mr.initial_cameras(m, cam, dets)
+    pb = mr.build_problem(m, cam, frames, T_CW, est)
+    lay = mr._layout(pb, m, prior)
+    proj = mr.Projector(cam.K)
+    opts = mr.RefineOptions()
+    graph, cost = mr._graph(pb, lay, prior, proj, 0.3, opts, np.zeros(len(pb.tag_ids), bool))
+    values = mr._initial_values(pb, lay)
+    assert cost(values) == pytest.approx(graph.error(values), rel=1e-12)
+    values, _, _ = mr._solve((graph, cost), values, opts, 3, len(pb.tag_ids))
+    assert cost(values) == pytest.approx(graph.error(values), rel=1e-12)
+    C_tags, C_sheets = mr._marginals(graph, values, len(pb.tag_ids), len(lay.sheets))
+    marg = gtsam.Marginals(graph, values)
+    for i in range(len(pb.tag_ids)):
+        ref = marg.marginalCovariance(A(i))
+        assert np.abs(C_tags[i] - ref).max() <= 1e-9 * np.abs(ref).max()
+    ref = marg.marginalCovariance(S(0))
+    assert np.abs(C_sheets[0] - ref).max() <= 1e-9 * np.abs(ref).max()

@@ -1,26 +1,21 @@
 """``tagvio map refine`` on a 5-minute recording of the seed 737-tag map (goal: under a minute).
 
-NOT YET IN ``make bench`` (named so that bench/__main__.py does not find it; rename to
-bench_refine.py once it runs): on this synthetic whole-map recording the refinement does not
-converge in reasonable time. Measured 2026-12-17 (load 7-9): 300 frames written, 150 used,
-12225 observations (81 tags per frame), 731 tags, 5286 unknowns: round 1 took 322 s and
-made 0 LM iterations with an initial corner RMS of 618 px, i.e. some multitag
-initialisations on this recording are wrong (to be found) and every rejected LM step costs
-a full elimination whose last clique holds all co-visible tags (~4.4k unknowns). The real
-flight of configs/maps/README.md (269 tags, 300 frames) refines in 41 s.
-
-The recording: 6000 frames at 20 Hz (5 min) along a lawnmower path over the whole map at
-0.8-1.2 m with a slowly turning yaw, every tag fully in view projected through the
-seed camera with 0.3 px corner noise, written as our MCAP (CameraInfo + Detections, as the
-recorder writes them). The nominal map: the true one with every tag off by 3 mm / 0.5 deg
-(seeded). Timed: the whole command (read the MCAP, multitag on the nominal map, the solve,
-marginals, the map, reports and PNG), wall and process CPU; with the problem's size and
-the refined map's error against the truth.
+The recording: 6000 frames at 20 Hz (5 min; ``--quick``: 1200, 1 min) along a lawnmower
+path over the whole map at 0.8-1.2 m with a slowly turning yaw, every tag fully in view
+projected through the seed camera with 0.3 px corner noise, written as our MCAP
+(CameraInfo + Detections, as the recorder writes them). The nominal map: the true one with
+every tag off by 3 mm / 0.5 deg (seeded). Timed: the whole command (read the MCAP,
+keyframes, multitag on the nominal map, the solve, marginals, the map, reports and PNG),
+wall and process CPU, with the problem's size (frames, tags, factors, unknowns) and the
+refined map's error against the truth. Two runs side by side on the same recording: the
+default (300 frames spread evenly in time) and ``--keyframes`` (at most 300 frames with
+new views).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -93,33 +88,41 @@ def write_recording(path: Path, tag_map: TagMap, n: int, rng: np.random.Generato
 
 
 def run(quick: bool) -> dict[str, Any]:
-    """Time one refine of a 5-minute (quick: 1-minute) recording."""
-    from apps.mapdiff import diff_rows
-    from apps.maprefine import run as refine_run
-    from services.estimator.maprefine import RefineOptions
-
+    """Time the refinement of a 5-minute (quick: 1-minute) recording, keyframes and evenly spread frames."""
     truth = load_map(REPO / "configs" / "maps" / "seed-737.yaml")
     rng = np.random.default_rng(7)
     n = 1200 if quick else 6000
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         obs = write_recording(d / "rec.mcap", truth, n, rng)
-        nominal = _disturbed(truth, rng)
-        save_map(nominal, d / "nominal.yaml")
-        lines: list[str] = []
-        t0, c0 = time.perf_counter(), time.process_time()
-        res = refine_run(
-            d / "rec.mcap", d / "nominal.yaml", d / "refined.yaml", None, RefineOptions(), lines.append
-        )
-        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        save_map(_disturbed(truth, rng), d / "nominal.yaml")
+        runs = {name: _one(d, truth, keyframes) for name, keyframes in (("even", False), ("keyframes", True))}
+    out: dict[str, Any] = {"recording_s": n / 20.0, "recording_frames": n, "recording_observations": obs}
+    return out | runs["even"] | {"keyframes": runs["keyframes"], "nominal_error_mm": 3.0, "goal_s": 60.0}
+
+
+def _one(d: Path, truth: TagMap, keyframes: bool) -> dict[str, Any]:
+    """One ``tagvio map refine`` of d/rec.mcap from d/nominal.yaml: time, size and map error."""
+    from apps.mapdiff import diff_rows
+    from apps.maprefine import run as refine_run
+    from services.estimator.maprefine import RefineOptions
+
+    load = os.getloadavg()[0]
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = refine_run(
+        d / "rec.mcap",
+        d / "nominal.yaml",
+        d / "refined.yaml",
+        None,
+        RefineOptions(keyframes=keyframes),
+        lambda _s: None,
+    )
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     seen = [t for t, r in res.tags.items() if r.frames >= 20]
     err = {r["id"]: r for r in diff_rows(truth, res.tag_map)}
     e = np.array([err[t]["d_mm"] for t in seen])
     rot = np.array([err[t]["rot_deg"] for t in seen])
     return {
-        "recording_s": n / 20.0,
-        "recording_frames": n,
-        "recording_observations": obs,
         "frames_used": res.frames,
         "observations_used": res.observations,
         "tags": len(res.tags),
@@ -132,21 +135,29 @@ def run(quick: bool) -> dict[str, Any]:
         "map_error_rms_mm": round(float(np.sqrt(np.mean(e**2))), 4),
         "map_error_max_mm": round(float(e.max()), 4),
         "map_rot_rms_deg": round(float(np.sqrt(np.mean(rot**2))), 4),
-        "nominal_error_mm": 3.0,
-        "goal_s": 60.0,
+        "factors": res.factors,
+        "loadavg_1min_start": round(load, 2),
     }
 
 
 def table(r: dict[str, Any]) -> list[str]:
     """Printed lines."""
-    return [
+    head = [
         f"map refine, {r['recording_s']:.0f} s recording ({r['recording_frames']} frames, "
-        f"{r['recording_observations']} tag observations), {r['frames_used']} frames used, "
-        f"{r['observations_used']} observations, {r['tags']} tags, {r['unknowns']} unknowns",
-        f"  wall {r['wall_s']:.1f} s (CPU {r['cpu_s']:.1f} s; solve {r['solve_s']:.1f} s), goal < {r['goal_s']:.0f} s",
-        f"  map error of {r['tags_seen_20']} tags seen >= 20 frames: RMS {r['map_error_rms_mm']:.3f} mm, "
-        f"max {r['map_error_max_mm']:.3f} mm, rotation RMS {r['map_rot_rms_deg']:.4f} deg (nominal off by 3 mm)",
+        f"{r['recording_observations']} tag observations), nominal map off by 3 mm / 0.5 deg per tag; "
+        f"goal < {r['goal_s']:.0f} s",
+        "| frames | used | observations | tags | factors | unknowns | wall s | CPU s | solve s | load "
+        "| tags >= 20 views | error RMS mm | max mm | rot RMS deg |",
     ]
+    rows = []
+    for name, x in (("even (default)", r), ("--keyframes", r["keyframes"])):
+        rows.append(
+            f"| {name} | {x['frames_used']} | {x['observations_used']} | {x['tags']} | {x['factors']} | "
+            f"{x['unknowns']} | {x['wall_s']:.1f} | {x['cpu_s']:.1f} | {x['solve_s']:.1f} | "
+            f"{x['loadavg_1min_start']:.1f} | {x['tags_seen_20']} | {x['map_error_rms_mm']:.3f} | "
+            f"{x['map_error_max_mm']:.3f} | {x['map_rot_rms_deg']:.4f} |"
+        )
+    return head + rows
 
 
 if __name__ == "__main__":
