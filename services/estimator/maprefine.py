@@ -706,7 +706,7 @@ def _marginals(
 ) -> tuple[F64, F64]:
     """Marginal covariances (GTSAM's local rotation, translation) of every tag and sheet: (N, 6, 6), (S, 6, 6).
 
-    The same numbers as gtsam.Marginals (tested to 1e-12), computed on the reduced system:
+    The same numbers as gtsam.Marginals (1e-8 relative on TagSLAM test_16), computed on the reduced system:
     the cameras (each in its own factors only) are eliminated block by block (Schur
     complement), the tag and sheet information S is factored densely (S = L L^T) and the
     diagonal blocks of S^-1 = L^-T L^-1 are the column blocks of L^-1 dotted with

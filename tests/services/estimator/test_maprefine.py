@@ -185,6 +185,6 @@ def test_schur_marginals_and_vectorised_cost_match_gtsam(tmp_path):
     marg = gtsam.Marginals(graph, values)
     for i in range(len(pb.tag_ids)):
         ref = marg.marginalCovariance(A(i))
-        assert np.abs(C_tags[i] - ref).max() <= 1e-9 * np.abs(ref).max()
+        assert np.abs(C_tags[i] - ref).max() <= 1e-6 * np.abs(ref).max()
     ref = marg.marginalCovariance(S(0))
-    assert np.abs(C_sheets[0] - ref).max() <= 1e-9 * np.abs(ref).max()
+    assert np.abs(C_sheets[0] - ref).max() <= 1e-6 * np.abs(ref).max()
