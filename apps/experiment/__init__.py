@@ -6,6 +6,8 @@
     tagvio experiment [SCENARIO.yaml ...] --matrix --out DIR [--estimators jbo,iqr+fir,...] [--jobs N]
     tagvio experiment SCENARIO.yaml --replay RECORDING --estimator NAME --out DIR [--rate R]
     tagvio experiment SCENARIO.yaml --autopilot px4-sitl --out DIR [--px4-params F] [--px4-set N=V ...]
+        [--transport mavlink|zenoh]
+    tagvio experiment SCENARIO.yaml --autopilot px4-hil --out DIR [--px4-params F] [--px4-set N=V ...]
 
 writes into DIR: metrics.json (exactly the keys of DESIGN.md section 5), report.md (the
 thesis-style table and the truth metrics), plots/*.png, recording.mcap, timing.json (wall
@@ -60,11 +62,19 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     mode.add_argument("--live", action="store_true", help="real processes over Zenoh and MAVLink, real time")
     ap.add_argument(
         "--autopilot",
-        choices=("sim", "px4-sitl"),
+        choices=("sim", "px4-sitl", "px4-hil"),
         default="sim",
-        help="sim: our simulator; px4-sitl: PX4 SITL from PX4_SITL_DIR (live only)",
+        help="sim: our simulator; px4-sitl: PX4 SITL's SIH from PX4_SITL_DIR (live only); "
+        "px4-hil: PX4 SITL flying our simulated vehicle (simulator_mavlink, lockstep only)",
     )
-    ap.add_argument("--px4-params", help="PX4 .params file (default configs/px4/<vehicle>-sih.params)")
+    ap.add_argument(
+        "--px4-params", help="PX4 .params file (default configs/px4/<vehicle>-sih.params, -hil for px4-hil)"
+    )
+    ap.add_argument(
+        "--transport",
+        choices=("mavlink", "zenoh"),
+        help="px4bridge transport (overrides the scenario's px4bridge.transport; zenoh: PX4's own Zenoh)",
+    )
     ap.add_argument(
         "--px4-set", action="append", default=[], metavar="NAME=VALUE", help="PX4 parameter override"
     )
@@ -98,12 +108,21 @@ def run_one(
     px4_params: str | None = None,
     px4_set: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Fly one scenario (lockstep or live; px4-sitl is always live) into ``out``; return its metrics."""
-    if live or autopilot != "sim":
+    """Fly one scenario (lockstep or live; px4-sitl is always live, px4-hil lockstep) into ``out``; its metrics."""
+    if live and autopilot == "px4-hil":
+        raise ConfigError("--autopilot px4-hil runs in lockstep only (drop --live; px4-sitl is the live PX4)")
+    if autopilot != "px4-sitl" and scn.px4bridge.get("transport", "mavlink") != "mavlink":
+        raise ConfigError(
+            f"{scn.path}: px4bridge transport {scn.px4bridge['transport']!r} needs --autopilot px4-sitl"
+            " (PX4's own Zenoh module); our sim and px4-hil speak MAVLink"
+        )
+    if live or autopilot == "px4-sitl":
         from apps.experiment.live import run_live
 
-        if scn.estimator_map:
-            raise ConfigError(f"{scn.path}: estimator_map is for lockstep runs (the live services load map)")
+        if scn.estimator_map or scn.extra_tags:
+            raise ConfigError(
+                f"{scn.path}: estimator_map and extra_tags are for lockstep runs (the live services load map)"
+            )
         return run_live(
             scn,
             out,
@@ -117,7 +136,14 @@ def run_one(
         raise ConfigError(f"{scn.path}: faults kill processes: run it with --live (lockstep has none)")
     from apps.experiment.lockstep import run_lockstep
 
-    res = run_lockstep(scn, out, rrd=rrd, record_images=record_images, progress=progress)
+    flight_cls = None
+    if autopilot == "px4-hil":
+        from apps.experiment.px4hil import hil_flight
+
+        flight_cls = hil_flight(Path(px4_params) if px4_params else None, tuple(px4_set))
+    res = run_lockstep(
+        scn, out, rrd=rrd, record_images=record_images, progress=progress, flight_cls=flight_cls
+    )
     log.info(
         "%s / %s: sigma_e %s cm, VO RMSE %s m, %.1f s sim in %.1f s wall",
         scn.name,
@@ -224,6 +250,8 @@ def main(argv: Sequence[str]) -> int:
         scn = scn.with_(estimator=a.estimator)
     if a.seed is not None:
         scn = scn.with_(seed=a.seed)
+    if a.transport:
+        scn = scn.with_(px4bridge={**scn.px4bridge, "transport": a.transport})
     if a.replay:
         from apps.experiment.live import run_replay
 

@@ -128,12 +128,12 @@ def _aid_summary(d: dict[str, np.ndarray] | None, n: int) -> dict[str, Any] | No
     }
 
 
-def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame) -> dict[str, Any] | None:
+def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame | None) -> dict[str, Any] | None:
     """EKF2's vehicle_local_position (map frame) minus SIH's truth (put in the map), PX4's clock, in offboard."""
     lp, gt, st = (
         t.get(k) for k in ("vehicle_local_position", "vehicle_local_position_groundtruth", "vehicle_status")
     )
-    if lp is None or gt is None:
+    if lp is None or gt is None or frame is None:
         return None
     te = lp["timestamp_sample"].astype(np.int64)
     tg = gt["timestamp_sample"].astype(np.int64)
@@ -158,8 +158,31 @@ def _ekf_vs_truth(t: dict[str, dict[str, np.ndarray]], frame: SihFrame) -> dict[
     }
 
 
-def px4_view(path: Path, frame: SihFrame) -> dict[str, Any]:
-    """PX4's own view of the flight (module docstring); times in s since PX4's boot."""
+def _ev_arrival(vo: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Capture -> PX4 uORB publication: vehicle_visual_odometry timestamp - timestamp_sample (ms).
+
+    Both in PX4's clock: ``timestamp`` is PX4's on arrival (MAVLink receiver or Zenoh subscriber),
+    ``timestamp_sample`` our capture stamp mapped into PX4's clock, so a negative value is a
+    mapping error (or the 4 ms ticks of SITL's lockstep clock). ``reset_changes``: samples whose
+    reset_counter differs from the one before (each makes EKF2 reset its EV fusion).
+    """
+    age = (vo["timestamp"].astype(np.int64) - vo["timestamp_sample"].astype(np.int64)) / 1e3
+    rc = vo["reset_counter"].astype(int)
+    return {
+        "samples": len(age),
+        "p5_ms": round(float(np.percentile(age, 5)), 2),
+        "p50_ms": round(float(np.percentile(age, 50)), 2),
+        "p95_ms": round(float(np.percentile(age, 95)), 2),
+        "negative": int(np.sum(age < 0)),
+        "reset_changes": int(np.sum(rc[1:] != rc[:-1])),
+    }
+
+
+def px4_view(path: Path, frame: SihFrame | None) -> dict[str, Any]:
+    """PX4's own view of the flight (module docstring); times in s since PX4's boot.
+
+    ``frame`` None (px4-hil: the truth is ours, not in PX4's ULog): no ``ekf_vs_truth``.
+    """
     t = _load(path)
     out: dict[str, Any] = {"ulog": path.name}
     fl = t.get("estimator_status_flags")
@@ -197,6 +220,7 @@ def px4_view(path: Path, frame: SihFrame) -> dict[str, Any]:
             "last": round(float(tv[-1]), 2),
             "gaps": [[round(float(tv[i]), 2), round(float(tv[i + 1]), 2)] for i in gaps],
         }
+        out["ev_arrival"] = _ev_arrival(vo)
     if vs is not None and len(vs["timestamp"]):
         out["disarmed_s"] = _spans(vs["timestamp"] / 1e6, vs["arming_state"] != 2)
     ekf = _ekf_vs_truth(t, frame)
