@@ -53,7 +53,18 @@ def _parser() -> argparse.ArgumentParser:
     ref.add_argument(
         "--camera", type=Path, help="camera file (required for a CSV; default: the MCAP's CameraInfo)"
     )
-    ref.add_argument("--max-frames", type=int, default=300, help="frames used, evenly subsampled (0 = all)")
+    ref.add_argument("--max-frames", type=int, default=300, help="frames used at most (0 = no limit)")
+    ref.add_argument(
+        "--keyframes",
+        action="store_true",
+        help="choose the frames with new views instead of spreading --max-frames evenly in time",
+    )
+    ref.add_argument(
+        "--min-interval",
+        type=float,
+        default=0.0,
+        help="read a frame at most every S seconds, skipping the others undecoded (default 0: all)",
+    )
     ref.add_argument("--loss", choices=("huber", "cauchy"), default="huber")
     ref.add_argument(
         "--moved-sigmas", type=float, default=5.0, help="a tag this many prior sigmas off is moved"
@@ -114,7 +125,13 @@ def _run(a: argparse.Namespace) -> int:
         from apps.maprefine import run
         from services.estimator.maprefine import RefineOptions
 
-        opts = RefineOptions(max_frames=a.max_frames, loss=a.loss, moved_sigmas=a.moved_sigmas)
+        opts = RefineOptions(
+            max_frames=a.max_frames,
+            keyframes=a.keyframes,
+            min_interval_s=a.min_interval,
+            loss=a.loss,
+            moved_sigmas=a.moved_sigmas,
+        )
         run(a.recording, a.map, a.out, a.camera, opts)
         return 0
     if a.cmd == "misprint":
