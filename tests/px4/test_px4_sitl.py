@@ -203,6 +203,25 @@ def _feed_px4(sock: Any, core: Any, seconds: float, pose_at: Any, loss: Any = No
         time.sleep(0.005)
 
 
+def _boot_and_feed(
+    workdir: Path, sock: Any, core: Any, seconds: float, pose_at: Any, loss: Any = None
+) -> tuple[Px4Sitl, dict[str, Any]]:
+    """Boot PX4 SITL (qr01-sih.params, TIMESYNC at 100 Hz), feed it with ``core``, shut it down.
+
+    Returns the stopped PX4 (for its ULog) and the bridge's status at the end of the feed.
+    """
+    from tagvio.px4params import load_params
+
+    sitl = Px4Sitl(load_params(PARAMS), workdir=workdir)
+    sitl.start()
+    try:
+        sitl.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
+        _feed_px4(sock, core, seconds, pose_at, loss)
+        return sitl, core.status()
+    finally:
+        sitl.stop()
+
+
 def test_reset_counter_change_resets_ekf2_ev_fusion(tmp_path: Path) -> None:
     """PX4 behaviour the estimators rely on: a reset_counter change makes EKF2 reset to the vision.
 
@@ -344,7 +363,6 @@ def test_px4_restart_the_bridge_rebinds_resyncs_and_px4_fuses_again(tmp_path: Pa
     from services.px4bridge.config import Config
     from services.px4bridge.core import BridgeCore
     from tagvio.clock import WallClock
-    from tagvio.px4params import load_params
 
     def still(_t: float) -> tuple[list[float], int]:
         return [1.0, 2.0, -0.3], 0
@@ -354,22 +372,8 @@ def test_px4_restart_the_bridge_rebinds_resyncs_and_px4_fuses_again(tmp_path: Pa
     sock.bind(("127.0.0.1", 14540))
     sock.setblocking(False)
     try:
-        first = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4-a")
-        first.start()
-        try:
-            first.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
-            _feed_px4(sock, core, 8.0, still)
-            before = core.status()
-        finally:
-            first.stop()
-        second = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4-b")
-        second.start()
-        try:
-            second.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
-            _feed_px4(sock, core, 20.0, still)
-            after = core.status()
-        finally:
-            second.stop()
+        _, before = _boot_and_feed(tmp_path / "px4-a", sock, core, 8.0, still)
+        second, after = _boot_and_feed(tmp_path / "px4-b", sock, core, 20.0, still)
     finally:
         sock.close()
     assert before["timesync_converged"] and after["timesync_converged"], (before, after)
@@ -413,7 +417,8 @@ def test_lossy_link_to_px4_keeps_ev_fusion_and_the_watchdog_recovers(tmp_path: P
 
     Steps: boot PX4 SITL (qr01-sih.params, TIMESYNC at 100 Hz); one BridgeCore feeds a
     stationary VisionPose at 20 Hz for 25 s through a link that drops each datagram with
-    probability 0.2 (seeded), both directions.
+    probability 0.2 (seeded), both directions; then 4 s on a clean link (the watchdog may have
+    just tripped when the loss ends: the link must come back).
     Result: the bridge's timesync converges and stays so; its HEARTBEAT watchdog (3 s) trips
     only when three of PX4's 1 Hz HEARTBEATs in a row are lost (measured, not asserted) and every
     loss recovers without a UNIX-stamped pose; over the last 15 s more than two thirds of the
@@ -431,24 +436,25 @@ def test_lossy_link_to_px4_keeps_ev_fusion_and_the_watchdog_recovers(tmp_path: P
     from services.px4bridge.config import Config
     from services.px4bridge.core import BridgeCore
     from tagvio.clock import WallClock
-    from tagvio.px4params import load_params
-
-    def still(_t: float) -> tuple[list[float], int]:
-        return [1.0, 2.0, -0.3], 0
 
     rng = random.Random(20)
+    fed_s = [0.0]  # seconds since the feed started (PX4 up), as pose_at last saw them
+
+    def still(t: float) -> tuple[list[float], int]:
+        fed_s[0] = t
+        return [1.0, 2.0, -0.3], 0
+
+    def loss() -> bool:  # 25 s lossy, then a clean link
+        return fed_s[0] < 25.0 and rng.random() < 0.2
+
     core = BridgeCore(Config(), WallClock())
-    sitl = Px4Sitl(load_params(PARAMS), workdir=tmp_path / "px4")
-    sitl.start()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 14540))
+    sock.setblocking(False)
     try:
-        sitl.shell("mavlink", "stream", "-r", "100", "-s", "TIMESYNC", "-u", "14580")
-        sock.bind(("127.0.0.1", 14540))
-        sock.setblocking(False)
-        _feed_px4(sock, core, 25.0, still, loss=lambda: rng.random() < 0.2)
+        sitl, _ = _boot_and_feed(tmp_path / "px4", sock, core, 29.0, still, loss=loss)
     finally:
         sock.close()
-        sitl.stop()
     counts = core.stats.snapshot()["counters"]
     print("bridge counters over the lossy link:", counts)
     assert core.status()["timesync_converged"] and core.link_up
@@ -457,15 +463,16 @@ def test_lossy_link_to_px4_keeps_ev_fusion_and_the_watchdog_recovers(tmp_path: P
     ulog = ULog(str(sitl.ulogs()[-1]), ["vehicle_visual_odometry", "estimator_status_flags"])
     d = {x.name: x.data for x in ulog.data_list}
     vo, flags = d["vehicle_visual_odometry"], d["estimator_status_flags"]
-    t_end = vo["timestamp"][-1] / 1e6
+    t_end = vo["timestamp"][-1] / 1e6 - 4.0  # the lossy part's end: the link healed for the last 4 s
     t0 = t_end - 15.0
-    got = int((vo["timestamp"] / 1e6 > t0).sum())
+    window = (vo["timestamp"] / 1e6 > t0) & (vo["timestamp"] / 1e6 <= t_end)
+    got = int(window.sum())
     t_fl = flags["timestamp"] / 1e6
     edges = np.clip(np.append(t_fl, t_end), t0, t_end)
     on = float(np.sum(np.diff(edges) * flags["cs_ev_pos"])) / 15.0  # time-weighted: flags come on change
-    gap = float(np.diff(vo["timestamp"][vo["timestamp"] / 1e6 > t0] / 1e6).max())
+    gap = float(np.diff(vo["timestamp"][window] / 1e6).max())
     print(
-        f"last 15 s at PX4: {got} vision samples of ~300 sent, EV fusion on {on:.0%}, longest gap {gap:.2f} s"
+        f"last 15 lossy s at PX4: {got} vision samples of ~300 sent, EV fusion on {on:.0%}, longest gap {gap:.2f} s"
     )
     assert got > 200, got  # 20 % lost of 20 Hz, a few more while the link was down
     assert on > 0.95, on
