@@ -185,6 +185,14 @@ _STACK_KEYS = {
     "until",
     "timeout_s",
 }
+_TIMING_KEYS = {
+    "backoff_s",
+    "backoff_max_s",
+    "stable_s",
+    "stop_timeout_s",
+    "max_restarts",
+    "crash_loop_tries",
+}  # restart/stop timing, for services and groups alike (_timing)
 _SERVICE_KEYS = {
     "cpus",
     "service",
@@ -195,26 +203,14 @@ _SERVICE_KEYS = {
     "restart",
     "optional",
     "command",
-    "backoff_s",
-    "backoff_max_s",
-    "stable_s",
-    "stop_timeout_s",
-    "max_restarts",
-    "crash_loop_tries",
     "enabled",
     "after",
-}
+} | _TIMING_KEYS
 _GROUP_KEYS = {
     "services",
     "delivery",
     "restart",
-    "backoff_s",
-    "backoff_max_s",
-    "stable_s",
-    "stop_timeout_s",
-    "max_restarts",
-    "crash_loop_tries",
-}
+} | _TIMING_KEYS
 
 
 def load_stack(
