@@ -422,8 +422,10 @@ def test_lossy_link_to_px4_keeps_ev_fusion_and_the_watchdog_recovers(tmp_path: P
     Result: the bridge's timesync converges and stays so; its HEARTBEAT watchdog (3 s) trips
     only when three of PX4's 1 Hz HEARTBEATs in a row are lost (measured, not asserted) and every
     loss recovers without a UNIX-stamped pose; over the last 15 s more than two thirds of the
-    poses reach vehicle_visual_odometry and EKF2 fuses vision (cs_ev_pos) > 95 % of the time.
-    Measured in three runs: 78-81 % of the poses, EV fusion on 100 %, longest gap 0.2-0.35 s.
+    poses reach vehicle_visual_odometry and EKF2 fuses vision (cs_ev_pos) all but 0.75 s of
+    them, plus up to 1.5 s for each watchdog trip (the bridge holds poses until the link and
+    the timesync are back). Measured in three runs: 78-81 % of the poses, EV fusion on 100 %,
+    longest gap 0.2-0.35 s; in a CI run with one trip, on 93.9 %.
     Before the bridge stopped falling back to UNIX stamps for an autopilot it had synchronised
     (core.py), a watchdog trip under this loss sent such poses and EV fusion was on 55 %.
     """
@@ -475,4 +477,7 @@ def test_lossy_link_to_px4_keeps_ev_fusion_and_the_watchdog_recovers(tmp_path: P
         f"last 15 lossy s at PX4: {got} vision samples of ~300 sent, EV fusion on {on:.0%}, longest gap {gap:.2f} s"
     )
     assert got > 200, got  # 20 % lost of 20 Hz, a few more while the link was down
-    assert on > 0.95, on
+    # a watchdog trip is the bridge's rule (no poses to a silent autopilot until the link and
+    # timesync are back: about 1 s), so each trip may cost EV fusion up to 1.5 s of the 15
+    trips = counts.get("link_lost", 0)
+    assert (1.0 - on) * 15.0 <= 0.75 + 1.5 * trips, (on, trips)

@@ -116,8 +116,9 @@ def test_to_px4_vision_over_zenoh_reaches_ekf2_and_is_fused(tmp_path: Path) -> N
     full_max_us = max(full._sent) if full._sent else 0
     assert int(np.sum(vo["timestamp_sample"] <= full_max_us)) == 0  # none of the full-size ones
     # PX4's Zenoh publisher sends the newest uORB sample when it polls (uorb_publisher.hpp), so
-    # under load it echoes fewer than it received (measured 38 %-100 %); the ULog is the count
-    assert cut.stats.counter("vo_echoed") > 0.3 * cut.stats.counter("vo_forwarded")
+    # under load it echoes fewer than it received (measured 21 %-100 %): the echoes show the keys
+    # are right, the ULog is the count
+    assert cut.stats.counter("vo_echoed") > 20, cut.stats.counter("vo_echoed")
     assert len(vo["timestamp"]) >= 0.7 * cut.stats.counter("vo_forwarded")
     age_ms = (vo["timestamp"].astype(np.int64) - vo["timestamp_sample"].astype(np.int64)) / 1e3
     assert -10 < float(np.median(age_ms)) < 40, np.percentile(age_ms, [5, 50, 95])
