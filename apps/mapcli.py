@@ -79,6 +79,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     mis.add_argument("--scaled-sheet", help="this sheet is also printed --scale times too large")
     mis.add_argument("--scale", type=float, default=1.005)
+    mis.epilog = (
+        "A sheet with its own sigmas in SRC's prior block (a measured anchor, tagvio mapgen "
+        "--anchor-sheet) is laid at its place up to those sigmas (normal per axis) instead."
+    )
     diff = sub.add_parser("diff", help="per-tag differences B - A as a table and a picture")
     diff.add_argument("a", type=Path)
     diff.add_argument("b", type=Path)
@@ -140,14 +144,19 @@ def _run(a: argparse.Namespace) -> int:
 
 
 def _misprint(a: argparse.Namespace) -> int:
+    import math
+
     import numpy as np
 
-    from tagvio.mapsheets import misprint, sheets_from_doc
+    from services.estimator.maprefine import prior_from_doc
+    from tagvio.mapsheets import misprint
 
     m, extra = load_map_doc(a.src)
-    sheets = sheets_from_doc(extra.get("sheets"), str(a.src), m.ids())
+    prior = prior_from_doc(extra, m, str(a.src))
+    sheets = prior.sheets
     if not sheets:
         raise TagvioError(f"{a.src}: no sheets block (make the map with tagvio mapgen --sheet)")
+    anchors = {n: (s.position_m, math.degrees(s.rotation_rad)) for n, s in prior.sheet_sigmas.items()}
     lo, hi = (float(v) * 1e-3 for v in a.shift_mm.split(","))
     laid, applied = misprint(
         m,
@@ -157,11 +166,18 @@ def _misprint(a: argparse.Namespace) -> int:
         rotation_deg=a.rotation_deg,
         scaled=a.scaled_sheet,
         scale=a.scale,
+        anchors=anchors,
     )
     save_map(laid, a.dst, {"sheets": extra["sheets"]})
     a.dst.with_suffix(".sheets.json").write_text(json.dumps(applied, indent=1) + "\n")
+    told = "".join(
+        f"; {n} anchored: laid {applied[n]['dx_m'] * 1e3:+.3f}, {applied[n]['dy_m'] * 1e3:+.3f} mm, "
+        f"{applied[n]['rot_deg']:+.4f} deg off (measurement sigma {sp * 1e3:g} mm / {sr:g} deg)"
+        for n, (sp, sr) in sorted(anchors.items())
+    )
     print(
         f"wrote {a.dst} ({len(sheets)} sheets moved; the errors applied in {a.dst.with_suffix('.sheets.json')})"
+        + told
     )
     return 0
 

@@ -95,6 +95,7 @@ def provenance(res: RefineResult, recording: Path) -> dict[str, Any]:
             "shift_mm": [_r(v * 1e3, 4) for v in s.shift_m],
             "rotation_deg": _r(s.rotation_deg, 5),
             "scale": _r(s.scale, 7),
+            "sigma_position_mm": [_r(v * 1e3, 4) for v in s.sigma_position_m],
         }
         for n, s in res.sheets.items()
     }

@@ -210,6 +210,22 @@ def write_pages(
     return sheets
 
 
+def _anchors(names: list[str], sigma: str, sheets: Sequence[Sheet]) -> dict[str, dict[str, float]]:
+    """The prior block's ``sheets`` entries of the measured anchor sheets (tagvio map refine's gauge)."""
+    try:
+        mm, deg = (float(v) for v in sigma.split(","))
+    except ValueError as err:
+        raise TagvioError(f"--anchor-sigma {sigma!r}: expected MM,DEG (e.g. 0.2,0.02)") from err
+    if not (mm > 0 and deg > 0):
+        raise TagvioError(f"--anchor-sigma {sigma!r}: both must be positive")
+    known = {s.name: s for s in sheets}
+    for n in names:
+        if n not in known or not known[n].tags:
+            raise TagvioError(f"--anchor-sheet {n}: no sheet of that name with a tag wholly on it")
+    entry = {"sigma_position_m": mm * 1e-3, "sigma_rotation_deg": deg, "sigma_tilt_deg": deg}
+    return {n: dict(entry) for n in names}
+
+
 def main(argv: Sequence[str]) -> int:
     """CLI: tagvio mapgen --width W --height H --out DIR [--dpm N]."""
     ap = argparse.ArgumentParser(prog="tagvio mapgen", description=__doc__.split("\n\n")[0])
@@ -227,7 +243,23 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument(
         "--margin", type=float, default=0.01, help="unprinted page margin per side, m (default 0.01)"
     )
+    ap.add_argument(
+        "--anchor-sheet",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a sheet whose pose you measure after laying it (e.g. r7c12): it fixes the map frame "
+        "(its --anchor-sigma in map.yaml's prior block); repeatable",
+    )
+    ap.add_argument(
+        "--anchor-sigma",
+        default="0.2,0.02",
+        metavar="MM,DEG",
+        help="how well the anchor sheets are measured: position mm, rotation deg (default 0.2,0.02)",
+    )
     a = ap.parse_args(list(argv))
+    if a.anchor_sheet and not a.sheet:
+        raise TagvioError("--anchor-sheet needs --sheet (the anchor is one of the printed sheets)")
     if a.dpm <= 0:
         raise TagvioError("--dpm must be positive")
     page = page_size(a.sheet) if a.sheet else None
@@ -241,7 +273,9 @@ def main(argv: Sequence[str]) -> int:
         sheets = write_pages(tag_map, Path(a.out), a.width, a.height, a.dpm, page, a.margin)
         # laid by hand: 5 mm / 1 deg per sheet; paper on a floor lies flat (0.02 deg tilt; measured:
         # tags tilted by corner biases otherwise cost the VO, configs/maps/README.md)
-        prior = {"sigma_position_m": 0.005, "sigma_rotation_deg": 1.0, "sigma_tilt_deg": 0.02}
+        prior: dict[str, Any] = {"sigma_position_m": 0.005, "sigma_rotation_deg": 1.0, "sigma_tilt_deg": 0.02}
+        if a.anchor_sheet:
+            prior["sheets"] = _anchors(a.anchor_sheet, a.anchor_sigma, sheets)
         save_map(tag_map, Path(a.out) / "map.yaml", {"prior": prior, "sheets": [s.to_doc() for s in sheets]})
         cut = len(tag_map) - sum(len(s.tags) for s in sheets)
         print(

@@ -175,6 +175,7 @@ def misprint(
     rotation_deg: float = 0.5,
     scaled: str | None = None,
     scale: float = 1.005,
+    anchors: dict[str, tuple[float, float]] | None = None,
 ) -> tuple[TagMap, dict[str, dict[str, float]]]:
     """The map as a person lays its printed sheets: each sheet shifted and rotated, one scaled.
 
@@ -182,29 +183,30 @@ def misprint(
     uniform direction on the floor, a rotation about the floor normal uniform in
     +-``rotation_deg``; sheet ``scaled`` is also printed ``scale`` times too large about its
     centre. A tag on no sheet (cut by an edge) moves with the sheet its centre lies on.
+    ``anchors``: sheets whose pose the person measured, name -> (position sigma m, rotation
+    sigma deg): such a sheet lies where the map says up to that measurement error (normal,
+    per axis) instead; the other sheets get the same errors as without anchors.
     Returns the laid map and, per sheet, the error applied (dx, dy m; rot deg; scale).
     """
     sheets = list(sheets)
+    anchors = anchors or {}
     applied: dict[str, dict[str, float]] = {}
     moves: list[tuple[Sheet, NDArray[np.float64]]] = []
-    for s in sheets:
-        d = rng.uniform(*shift_m)
-        a = rng.uniform(0, 2 * math.pi)
-        th = math.radians(rng.uniform(-rotation_deg, rotation_deg))
+    draws = [(rng.uniform(*shift_m), rng.uniform(0, 2 * math.pi), rng.uniform(-1, 1)) for _ in sheets]
+    for s, (d, a, u) in zip(sheets, draws, strict=True):
+        dx, dy, th = d * math.cos(a), d * math.sin(a), math.radians(u * rotation_deg)
+        if s.name in anchors:  # drawn after the others': their errors do not depend on the anchors
+            sp, sr = anchors[s.name]
+            dx, dy, th = float(rng.normal(0, sp)), float(rng.normal(0, sp)), math.radians(rng.normal(0, sr))
         k = scale if s.name == scaled else 1.0
         c = np.array([s.origin[0] + s.size[0] / 2, s.origin[1] + s.size[1] / 2, 0.0])
         R = np.array([[math.cos(th), -math.sin(th), 0.0], [math.sin(th), math.cos(th), 0.0], [0.0, 0.0, 1.0]])
         T = np.eye(4)
         T[:3, :3] = R
-        T[:3, 3] = c + np.array([d * math.cos(a), d * math.sin(a), 0.0]) - k * (R @ c)
+        T[:3, 3] = c + np.array([dx, dy, 0.0]) - k * (R @ c)
         T[:3, :3] *= k  # similarity; positions only (a tag's rotation takes R)
         moves.append((s, T))
-        applied[s.name] = {
-            "dx_m": d * math.cos(a),
-            "dy_m": d * math.sin(a),
-            "rot_deg": math.degrees(th),
-            "scale": k,
-        }
+        applied[s.name] = {"dx_m": dx, "dy_m": dy, "rot_deg": math.degrees(th), "scale": k}
     owner = {t: (s, T) for s, T in moves for t in s.tags}
     tags = []
     for tag in tag_map:

@@ -88,11 +88,17 @@ class Sigma:
 
 @dataclass(frozen=True)
 class MapPrior:
-    """How well the nominal map is laid: default and per-tag sigmas, printed sheets."""
+    """How well the nominal map is laid: default, per-tag and per-sheet sigmas, printed sheets.
+
+    A tag or sheet whose pose was measured (an anchor) carries tight sigmas of its own: it
+    then fixes the gauge (where the map frame lies), which images cannot.
+    """
 
     default: Sigma = Sigma(0.005, math.radians(1.0))
     tags: dict[int, Sigma] = field(default_factory=dict)
     sheets: tuple[Sheet, ...] = ()
+    sheet_sigmas: dict[str, Sigma] = field(default_factory=dict)
+    """a sheet's own prior (by name), the default's when absent"""
     tie: Sigma = Sigma(0.0005, math.radians(0.1), math.radians(0.02))
     """a tag on its sheet: the print's accuracy; paper lies flat on its sheet (tilt)"""
     scale_sigma: float = 0.01
@@ -101,6 +107,10 @@ class MapPrior:
     def of(self, tag_id: int) -> Sigma:
         """The prior sigma of one tag."""
         return self.tags.get(tag_id, self.default)
+
+    def of_sheet(self, name: str) -> Sigma:
+        """The prior sigma of one sheet's pose."""
+        return self.sheet_sigmas.get(name, self.default)
 
 
 @dataclass(frozen=True)
@@ -438,7 +448,8 @@ def _graph(
             rest.add(_tie_factor(invert(lay.T_WS0[s]) @ T0, tie, [S(s), A(i), K(s)]))
     scale = gtsam.noiseModel.Isotropic.Sigma(1, prior.scale_sigma)
     for s, T0 in enumerate(lay.T_WS0):
-        rest.add(gtsam.PriorFactorPose3(S(s), gtsam.Pose3(T0), _pose_noise(prior.default)))
+        sig = _pose_noise(prior.of_sheet(lay.sheets[s].name))
+        rest.add(gtsam.PriorFactorPose3(S(s), gtsam.Pose3(T0), sig))
         rest.add(gtsam.PriorFactorVector(K(s), np.zeros(1), scale))
     g.push_back(rest)
     F, N, Sn = len(pb.stamps), len(pb.tag_ids), len(lay.T_WS0)
@@ -859,7 +870,9 @@ def prior_from_doc(extra: dict[str, Any], tag_map: TagMap, source: str = "<map>"
     """A MapPrior from a map file's ``prior`` and ``sheets`` blocks (defaults when absent).
 
     ``prior: {sigma_position_m: 0.005, sigma_rotation_deg: 1.0, tie_position_m: 0.0005,
-    tie_rotation_deg: 0.1, tags: {ID: {sigma_position_m: ..., sigma_rotation_deg: ...}}}``
+    tie_rotation_deg: 0.1, tags: {ID: {sigma_position_m: ..., sigma_rotation_deg: ...}},
+    sheets: {NAME: {sigma_position_m: ..., sigma_rotation_deg: ...}}}`` (``tags`` and
+    ``sheets``: measured anchors, or any tag or sheet laid better or worse than the default)
     """
     doc = extra.get("prior") or {}
     where = f"{source}: prior"
@@ -875,7 +888,13 @@ def prior_from_doc(extra: dict[str, Any], tag_map: TagMap, source: str = "<map>"
             raise MapError(f"{where}: tags: {tid!r} is not a tag of the map with a mapping of sigmas")
         tags[tid] = _sigma(entry, default, f"{where}: tags: {tid}", keys)
     sheets = sheets_from_doc(extra.get("sheets"), source, tag_map.ids())
-    return MapPrior(default=default, tags=tags, sheets=sheets, tie=tie)
+    names = {s.name for s in sheets}
+    sheet_sigmas: dict[str, Sigma] = {}
+    for name, entry in (doc.get("sheets") or {}).items():
+        if name not in names or not isinstance(entry, dict):
+            raise MapError(f"{where}: sheets: {name!r} is not a sheet of the map with a mapping of sigmas")
+        sheet_sigmas[name] = _sigma(entry, default, f"{where}: sheets: {name}", keys)
+    return MapPrior(default=default, tags=tags, sheets=sheets, tie=tie, sheet_sigmas=sheet_sigmas)
 
 
 def prior_to_doc(prior: MapPrior) -> dict[str, Any]:
@@ -891,4 +910,5 @@ def prior_to_doc(prior: MapPrior) -> dict[str, Any]:
         **sig(prior.default),
         **sig(prior.tie, "tie_"),
         "tags": {t: sig(s) for t, s in sorted(prior.tags.items())},
+        "sheets": {n: sig(s) for n, s in sorted(prior.sheet_sigmas.items())},
     }

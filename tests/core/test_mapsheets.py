@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 
 import numpy as np
 import pytest
 
 from tagvio import mapgen
-from tagvio.errors import MapError
+from tagvio.errors import MapError, TagvioError
 from tagvio.mapsheets import best_offset, misprint, page_size, sheets_from_doc, tile
 from tagvio.tagmap import load_map_doc
 
@@ -74,3 +75,27 @@ def test_misprint_moves_each_sheet_rigidly_and_scales_one(tmp_path):
             d1 = np.linalg.norm(laid.tags[a].position - laid.tags[b].position)
             assert d1 == pytest.approx(k * d0, abs=1e-9)
         assert laid.tags[s.tags[0]].size == pytest.approx(k * m.tags[s.tags[0]].size)
+
+
+def test_mapgen_anchor_sheet_and_misprint_lays_it_at_its_measured_place(tmp_path, capsys):
+    """mapgen --anchor-sheet writes the sheet's measurement sigmas into the prior block; misprint lays
+    that sheet within them (4 sigma) while every other sheet gets the errors it gets without the anchor."""
+    from apps.mapcli import main as map_main
+
+    argv = ["--width", "1.46", "--height", "1.46", "--sheet", "A4"]
+    with pytest.raises(TagvioError, match="--anchor-sheet r9c9: no sheet"):
+        mapgen.main([*argv, "--out", str(tmp_path / "x"), "--anchor-sheet", "r9c9"])
+    assert mapgen.main([*argv, "--out", str(tmp_path / "plain")]) == 0
+    m, extra = load_map_doc(tmp_path / "plain" / "map.yaml")
+    name = next(s.name for s in sheets_from_doc(extra["sheets"], "map", m.ids()) if len(s.tags) >= 2)
+    assert mapgen.main([*argv, "--out", str(tmp_path / "anch"), "--anchor-sheet", name]) == 0
+    doc = load_map_doc(tmp_path / "anch" / "map.yaml")[1]["prior"]["sheets"]
+    assert doc == {name: {"sigma_position_m": 0.0002, "sigma_rotation_deg": 0.02, "sigma_tilt_deg": 0.02}}
+    for d in ("plain", "anch"):
+        assert map_main(["misprint", str(tmp_path / d / "map.yaml"), str(tmp_path / f"{d}.yaml")]) == 0
+    assert f"{name} anchored" in capsys.readouterr().out
+    plain, anch = (json.loads((tmp_path / f"{d}.sheets.json").read_text()) for d in ("plain", "anch"))
+    assert math.hypot(plain[name]["dx_m"], plain[name]["dy_m"]) >= 0.002
+    assert max(abs(anch[name]["dx_m"]), abs(anch[name]["dy_m"])) <= 4 * 0.0002
+    assert 0 < abs(anch[name]["rot_deg"]) <= 4 * 0.02
+    assert {k: v for k, v in anch.items() if k != name} == {k: v for k, v in plain.items() if k != name}

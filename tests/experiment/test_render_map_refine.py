@@ -56,14 +56,21 @@ def test_refine_from_a_flight_over_a_laid_map(tmp_path: Path) -> None:
         "sigma_rotation_deg": 1.0,
         "sigma_tilt_deg": 0.02,
     }  # as mapgen --sheet
+
+    def at(x: float, y: float) -> str:
+        return next(s.name for s in sheets if s.tags and s.origin[0] <= x < s.origin[0] + s.size[0]
+                    and s.origin[1] <= y < s.origin[1] + s.size[1])  # fmt: skip
+
+    # the sheet under the square's first corner is the one printed too large; the one beside it
+    # (-x, under the square's first leg) is measured: the anchor, as tagvio mapgen --anchor-sheet writes it
+    under, anchor = at(2.65, 1.925), at(2.3, 1.7)
+    assert anchor != under
+    prior["sheets"] = {anchor: {"sigma_position_m": 0.0002, "sigma_rotation_deg": 0.02}}
     save_map(m, nominal, {"prior": prior, "sheets": [s.to_doc() for s in sheets]})
-    # the sheet under the square's first corner is the one printed too large
-    under = next(s for s in sheets if s.tags and s.origin[0] <= 2.65 < s.origin[0] + s.size[0]
-                 and s.origin[1] <= 1.925 < s.origin[1] + s.size[1])  # fmt: skip
     laid = tmp_path / "laid.yaml"
-    assert map_main(["misprint", str(nominal), str(laid), "--seed", "3", "--scaled-sheet", under.name]) == 0
+    assert map_main(["misprint", str(nominal), str(laid), "--seed", "3", "--scaled-sheet", under]) == 0
     applied = json.loads(laid.with_suffix(".sheets.json").read_text())
-    assert applied[under.name]["scale"] == 1.005
+    assert applied[under]["scale"] == 1.005
 
     doc = yaml.safe_load((REPO / "configs" / "scenarios" / "qr01-hover.yaml").read_text())
     doc.update(
@@ -87,7 +94,9 @@ def test_refine_from_a_flight_over_a_laid_map(tmp_path: Path) -> None:
     after = _rms_mm(truth, ref, seen, gauge(truth, ref, seen))
     assert before > 3.0, before
     assert after <= 1.5 and after < before / 4, (after, before)  # 13 s; the 75 s flight: 0.35-0.40 mm
-    assert _rms_mm(truth, ref, seen) < _rms_mm(truth, nom, seen)  # the frame too, without the best fit
+    framed = _rms_mm(truth, ref, seen)  # in the map frame, without the best fit: the anchor fixes it
+    assert framed <= 2.5 and framed < _rms_mm(truth, nom, seen) / 3, framed  # measured 1.78 mm
+    assert prov["sheets"][anchor]["sigma_position_mm"][0] < 0.3
     assert prov["moved"] == []
     # a tag the refinement never saw on a seen sheet moved with its sheet
     sheet_of = {t: s["name"] for s in load_map_doc(refined)[1]["sheets"] for t in s["tags"]}
