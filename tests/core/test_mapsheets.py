@@ -89,8 +89,17 @@ def test_mapgen_anchor_sheet_and_misprint_lays_it_at_its_measured_place(tmp_path
     m, extra = load_map_doc(tmp_path / "plain" / "map.yaml")
     name = next(s.name for s in sheets_from_doc(extra["sheets"], "map", m.ids()) if len(s.tags) >= 2)
     assert mapgen.main([*argv, "--out", str(tmp_path / "anch"), "--anchor-sheet", name]) == 0
-    doc = load_map_doc(tmp_path / "anch" / "map.yaml")[1]["prior"]["sheets"]
-    assert doc == {name: {"sigma_position_m": 0.0002, "sigma_rotation_deg": 0.02, "sigma_tilt_deg": 0.02}}
+    from services.estimator.maprefine import prior_from_doc
+
+    am, extra = load_map_doc(tmp_path / "anch" / "map.yaml")
+    assert extra["prior"]["sheets"] == {
+        name: {"sigma_position_m": 0.0002, "sigma_rotation_deg": 0.02, "sigma_tilt_deg": 0.02}
+    }
+    prior = prior_from_doc(extra, am)
+    assert prior.of_sheet(name).position_m == 0.0002 and prior.of_sheet("r1c1") == prior.default
+    extra["prior"]["sheets"] = {"r9c9": {"sigma_position_m": 0.0002}}
+    with pytest.raises(MapError, match="sheets: 'r9c9' is not a sheet of the map"):
+        prior_from_doc(extra, am)
     for d in ("plain", "anch"):
         assert map_main(["misprint", str(tmp_path / d / "map.yaml"), str(tmp_path / f"{d}.yaml")]) == 0
     assert f"{name} anchored" in capsys.readouterr().out

@@ -1,14 +1,17 @@
 """A flight over a misprinted map: render from the laid map, estimate with the nominal one, refine.
 
-Steps: the seed 737-tag layout tiled on A3 sheets (mapgen's tiling); the map as laid: every
-sheet shifted 2-10 mm and rotated up to 0.5 deg, one sheet under the flight printed 0.5 %
-too large (tagvio map misprint); a 13 s lockstep flight (a 0.4 m square at 0.8 m) whose
-camera renders the laid map (scenario ``map``) while detector and estimator use
-the nominal one (``estimator_map``); ``tagvio map refine`` on its recording. Result: the shape of the refined
-map (after the rigid best fit that images cannot fix, the gauge) matches the laid map
-within 1.5 mm RMS and 4x better than the nominal one over the tags seen in >= 20 frames
-(measured 1.04 mm against 7.0 mm; the 75 s flight of configs/maps/README.md gives
-0.35-0.40 mm); the frame itself is nearer than the nominal map's (the sheets' prior fixes it).
+Steps: the seed 737-tag layout tiled on A3 sheets (mapgen's tiling), one sheet beside the
+square's start measured (an anchor with 0.2 mm / 0.02 deg sigmas, as ``tagvio mapgen
+--anchor-sheet`` writes it); the map as laid: every other sheet shifted 2-10 mm and rotated
+up to 0.5 deg, one sheet under the flight printed 0.5 % too large, the anchor within its
+sigmas (tagvio map misprint); a 13 s lockstep flight (a 0.4 m square at 0.8 m) whose camera
+renders the laid map (scenario ``map``) while detector and estimator use the nominal one
+(``estimator_map``); ``tagvio map refine`` on its recording. Result over the tags seen in
+>= 20 frames: the shape of the refined map (after the rigid best fit that images cannot
+fix) matches the laid map within 1.5 mm RMS and 4x better than the nominal one (measured
+1.01 mm against 6.07 mm; the 75 s flight of configs/maps/README.md gives 0.40 mm), and,
+held by the anchor, the map frame too: within 2.5 mm RMS without any fit (measured 1.78 mm;
+the 75 s flight: 0.65 mm).
 """
 
 from __future__ import annotations
