@@ -70,6 +70,10 @@ class Params:
             about it) is left out of the solve (0 disables);
             quarantine_release_frames: it rejoins after this many consecutive frames in
             which it fits the pose solved without it.
+        relearn_frames (multitag): a quarantined tag seen beside relearn_min_tags or more
+            inlier tags in this many consecutive frames that agree on where it is (each
+            sample within Mahalanobis^2 relearn_chi2 of their fused position, relearn.py)
+            is re-admitted at that re-learned pose, in memory (0 disables).
     """
 
     frame_weight: tuple[float, float, float, float] = (1.0, 4.0, 16.0, 64.0)
@@ -104,6 +108,9 @@ class Params:
     prior_ekf_max_age_s: float = 3.0
     quarantine_frames: int = 3
     quarantine_release_frames: int = 5
+    relearn_frames: int = 20
+    relearn_min_tags: int = 2
+    relearn_chi2: float = 16.0
     temporal: str = "none"
     cv_accel_sigma: float = 2.0
 
@@ -120,6 +127,8 @@ class Params:
             raise ValueError(
                 "jump_min_tags and quarantine_release_frames must be >= 1, quarantine_frames >= 0"
             )
+        if self.relearn_frames < 0 or self.relearn_min_tags < 1 or self.relearn_chi2 <= 0:
+            raise ValueError("relearn_frames must be >= 0, relearn_min_tags >= 1, relearn_chi2 > 0")
         if self.jump_confirm_frames < 1:
             raise ValueError(f"jump_confirm_frames must be >= 1, got {self.jump_confirm_frames}")
         if self.temporal not in ("none", "fir", "cv"):

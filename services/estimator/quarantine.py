@@ -38,6 +38,11 @@ class TagConsistency:
         """The candidate reason of a quarantined tag."""
         return QUARANTINED.format(n=self.after, m=self.release)
 
+    def readmit(self, tid: int) -> None:
+        """Take tag ``tid`` out of quarantine at once (its place was re-learned, relearn.py)."""
+        self.quarantined.discard(tid)
+        self._run[tid] = 0
+
     def judge(self, verdicts: dict[int, bool]) -> list[str]:
         """Record one accepted frame's verdicts (tag id -> agrees); returns log lines of changes.
 

@@ -52,6 +52,7 @@ from services.estimator.core import (
 from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
 from services.estimator.quarantine import TagConsistency
+from services.estimator.relearn import Learned, Sample, TagRelearner
 from tagvio.camera_model import CameraModel
 from tagvio.geometry import exp_so3, invert, rot_to_quat, rotation_angle, skew
 from tagvio.tagmap import TagMap
@@ -400,6 +401,7 @@ class _Frame:
     by_id: dict[int, Candidate]
     usable: NDArray[np.intp]
     finite: NDArray[np.intp]  # usable + the quarantined tags with corners (all are judged)
+    T_AW_all: F64  # (N, 4, 4) inverse tag poses of the ObsSet rows (re-learned places applied)
     ekf: dict[str, Any] | None = None
     X: F64 = field(default_factory=lambda: np.zeros((0, 3)))
     U: F64 = field(default_factory=lambda: np.zeros((0, 2)))
@@ -446,6 +448,8 @@ class MultiTagEstimator:
         self.last_flags: list[str] = []
         self.last_events: list[str] = []  # log lines (a tag quarantined or back)
         self.consistency = TagConsistency(params.quarantine_frames, params.quarantine_release_frames)
+        self.relearner = TagRelearner(params.relearn_frames, params.relearn_chi2, params.relearn_min_tags)
+        self.places: dict[int, F64] = {}  # tag id -> re-learned T_WA (in memory, this run)
         self._metric_cam: tuple[CameraModel, bool] | None = None  # (camera, raw metric needed)
         self._skew_pCB = skew(self.T_CB[:3, 3])
         self._cols: dict[int, NDArray[np.intp]] = {}  # _score_cols by tag count
@@ -462,6 +466,8 @@ class MultiTagEstimator:
         self.fir.reset()
         self.cv.reset()
         self.consistency.reset()
+        self.relearner.reset()
+        self.places.clear()
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -553,7 +559,25 @@ class MultiTagEstimator:
                     if c is not None:
                         c.inlier, c.reason = False, self.consistency.reason()
         pose_out = PoseOut(n_tags=obs.n_tags, candidates=cands)
-        return _Frame(det, stamp, obs, pose_out, by_id, usable, finite, ekf)
+        return _Frame(det, stamp, obs, pose_out, by_id, usable, finite, self._apply_places(obs), ekf)
+
+    def _apply_places(self, obs: ObsSet) -> F64:
+        """Move the re-learned tags of ``obs`` to their learned places; returns T_AW of every row.
+
+        Only the solve's inputs move (T_WA, world corners): the candidates keep the body
+        pose the map gives (so ``tagvio map check`` still measures against the map).
+        """
+        T_AW = self.cache.T_AW[obs.rows]
+        if not self.places:
+            return T_AW
+        for i, tid in enumerate(obs.ids.tolist()):
+            T_new = self.places.get(tid)
+            if T_new is not None:
+                move = T_new @ T_AW[i]  # map place -> learned place
+                obs.T_WA[i] = T_new
+                obs.corners_world[i] = obs.corners_world[i] @ move[:3, :3].T + move[:3, 3]
+                T_AW[i] = invert(T_new)
+        return T_AW
 
     def _gather(self, fr: _Frame) -> None:
         """World points X, undistorted pixels U, the raw-pixel metric and ids of the usable tags."""
@@ -566,7 +590,7 @@ class MultiTagEstimator:
             fr.U = obs.corners_undist[usable].reshape(-1, 2)
         fr.ids_u = obs.ids[usable].tolist()
         fr.Wt = self._raw_metric(fr.U)
-        fr.T_AW = self.cache.T_AW[obs.rows[usable]]
+        fr.T_AW = fr.T_AW_all[usable]
 
     def _estimate(self, fr: _Frame) -> None:
         """Steps 1-6 of the module docstring; fills ``fr.out`` (left invalid when no pose)."""
@@ -727,7 +751,7 @@ class MultiTagEstimator:
     ) -> NDArray[np.bool_]:
         """Per ObsSet row: whether one of its IPPE solutions puts the body within ``radius`` of a ref position."""
         obs = fr.obs
-        T_CW = obs.T_CA[rows] @ self.cache.T_AW[obs.rows[rows]][:, None]  # (n, 2, 4, 4)
+        T_CW = obs.T_CA[rows] @ fr.T_AW_all[rows][:, None]  # (n, 2, 4, 4)
         R_WC = np.swapaxes(T_CW[..., :3, :3], -1, -2)
         p_WC = -np.einsum("...ij,...j->...i", R_WC, T_CW[..., :3, 3])
         p_WB = np.einsum("...ij,j->...i", R_WC, self.T_CB[:3, 3]) + p_WC
@@ -997,6 +1021,7 @@ class MultiTagEstimator:
             flags.append("reset")
         self.prev = (fr.stamp, sol.R.copy(), sol.t.copy())
         self._judge(verdicts)
+        self._relearn(fr, sol, verdicts, pos, cov)
         if p.temporal == "fir":
             pos, q = self.fir.push(fr.stamp, pos, q)
         elif p.temporal == "cv":
@@ -1012,6 +1037,10 @@ class MultiTagEstimator:
                 c = fr.by_id.get(fr.ids_u[i])
                 if c is not None:
                     c.inlier, c.reason = True, ""
+        for tid in inliers & self.places.keys():
+            c = fr.by_id.get(tid)
+            if c is not None:
+                c.reason = self._relearned_reason(tid)
         out.valid = True
         out.p, out.q, out.cov = pos, q, cov
         out.n_used = n_in
@@ -1046,6 +1075,67 @@ class MultiTagEstimator:
                     verdicts[tid] = verdicts.get(tid, True)
         return verdicts
 
+    def _relearn(self, fr: _Frame, sol: _Solution, verdicts: dict[int, bool], p_WB: F64, cov: F64) -> None:
+        """Step 8: each quarantined tag seen beside enough trusted tags is a sample of where it is.
+
+        A tag that fits its place, or is seen twice in the frame (two prints: which one is
+        where is not known), gets no sample and its run restarts (relearn.py).
+        """
+        rl = self.relearner
+        held = self.consistency.quarantined
+        if not (rl.enabled and held) or int(sol.inl.sum()) < rl.min_tags:
+            return
+        ids = fr.obs.ids[fr.finite].tolist()
+        for row, tid in zip(fr.finite.tolist(), ids, strict=True):
+            if tid not in held:
+                continue
+            if verdicts.get(tid) is not False or ids.count(tid) > 1:
+                rl.forget(tid)
+                continue
+            X_A = (fr.obs.corners_world[row] @ fr.T_AW_all[row][:3, :3].T) + fr.T_AW_all[row][:3, 3]
+            assert self.proj is not None
+            learned = rl.add(tid, self._sample(fr, row, sol, p_WB, cov), self.proj, X_A)
+            if learned is not None:
+                self._readmit(tid, learned, fr.obs.T_WA[row])
+
+    def _sample(self, fr: _Frame, row: int, sol: _Solution, p_WB: F64, cov: F64) -> Sample:
+        """T_WA seen = T_WC · T_CA and its position covariance (the pose's + the tag's own, relearn.py)."""
+        assert self.proj is not None
+        T_CA = fr.obs.T_CA[row, 0]
+        R_WC = sol.R.T
+        T_WC = np.eye(4)
+        T_WC[:3, :3], T_WC[:3, 3] = R_WC, -R_WC @ sol.t
+        T_WA = T_WC @ T_CA
+        A = np.hstack([np.eye(3), -skew(T_WA[:3, 3] - p_WB)])  # lever arm of the pose's rotation
+        cov_pose = A @ cov @ A.T
+        T_CA_place = T_CA @ fr.T_AW_all[row]  # corners: current place -> tag frame -> camera at T_CA
+        Xc = fr.obs.corners_world[row] @ T_CA_place[:3, :3].T + T_CA_place[:3, 3]
+        U = fr.obs.corners_undist[row]
+        W = self._raw_metric(U)
+        H = normal_matrix(self.proj, Xc, W)
+        ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
+        cov_d = H_inv * self.params.sigma_px**2 if ok else np.eye(6)
+        B = np.hstack([np.eye(3), -skew(T_CA[:3, 3])])
+        cov_tag = R_WC @ (B @ cov_d @ B.T) @ R_WC.T
+        return Sample(T_WA, cov_pose + cov_tag, sol.R.copy(), sol.t.copy(), U.copy(), W)
+
+    def _readmit(self, tid: int, learned: Learned, old: F64) -> None:
+        """Re-admit ``tid`` at its learned place: flag, one log line naming the old and new place."""
+        self.places[tid] = learned.T_WA
+        self.consistency.readmit(tid)
+        self.last_flags.append("tag_relearned")
+        a, b = old[:3, 3], learned.T_WA[:3, 3]
+        self.last_events.append(
+            f"tag {tid} re-learned: at {_xyz(b)} instead of {_xyz(a)} ({float(np.linalg.norm(b - a)):.2f} m away), "
+            f"from {learned.n} frames that agree (sigma {learned.sigma_m * 100:.1f} cm, worst Mahalanobis^2 "
+            f"{learned.worst_chi2:.1f}); rejoins there"
+        )
+
+    def _relearned_reason(self, tid: int) -> str:
+        """The candidate reason of a tag used at its re-learned place."""
+        a, b = self.cache.T_WA[self.cache.row[tid]][:3, 3], self.places[tid][:3, 3]
+        return f"multitag: re-learned at {_xyz(b)} ({float(np.linalg.norm(b - a)):.2f} m from the map)"
+
     def _judge(self, verdicts: dict[int, bool]) -> None:
         """Step 7: the accepted pose's verdicts feed the per-tag consistency (quarantine.py)."""
         for line in self.consistency.judge(verdicts):
@@ -1059,6 +1149,10 @@ class MultiTagEstimator:
             k = int(np.argmax(s))
             return f"multitag: corner {k} off by {s[k]:.1f} px (> {thr:g}): occluded or displaced corner"
         return f"multitag: corners {s.mean():.1f} px from the joint pose (> {thr:g}): misdecoded id or wrong map entry"
+
+
+def _xyz(p: F64) -> str:
+    return f"[{p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}]"
 
 
 ESTIMATOR = MultiTagEstimator
