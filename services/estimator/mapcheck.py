@@ -19,6 +19,9 @@ position, by how much, and where it was seen instead. Verdicts:
 - ``inconsistent``: it disagrees repeatedly but not at one place (a repeated misdecode, a
   tag that is not flat or not rigid);
 - ``ok`` otherwise.
+
+A tag the estimator re-learned (relearn.py: its candidate says ``re-learned at ...``) adds
+to its evidence where it was seen while used at the learned place, and in how many frames.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from services.estimator.relearn import RELEARNED
 from tagvio.geometry import invert, transform_from_pq
 from tagvio.tagmap import TagMap
 
@@ -47,6 +51,7 @@ class TagCheck:
     twice: int = 0  # frames in which the id was seen twice
     offsets: list[float] = field(default_factory=list)  # per frame: |seen - map|
     seen: list[F64] = field(default_factory=list)  # per frame: where it was seen
+    relearned: list[F64] = field(default_factory=list)  # where it was seen while used at a re-learned place
     verdict: Verdict = "ok"
     evidence: str = ""
 
@@ -65,6 +70,7 @@ class TagCheck:
             "disagree_median_m": round(float(np.median(off[bad])), 3) if bad.any() else 0.0,
             "disagree_max_m": round(float(off[bad].max()), 3) if bad.any() else 0.0,
             "twice_in_a_frame": self.twice,
+            "relearned_frames": len(self.relearned),
             "verdict": self.verdict,
             "evidence": self.evidence,
         }
@@ -94,6 +100,8 @@ def record(checks: dict[int, TagCheck], vp: dict[str, Any], tag_map: TagMap) -> 
         chk.frames += 1
         chk.offsets.append(float(np.linalg.norm(seen - chk.map_p)))
         chk.seen.append(seen)
+        if c.get("inlier") and str(c.get("reason", "")).startswith(RELEARNED):
+            chk.relearned.append(seen)
     for tid, n in counts.items():
         if n > 1 and tid in checks:
             checks[tid].twice += 1
@@ -125,6 +133,12 @@ def judge(chk: TagCheck, *, dist_m: float, min_frames: int) -> None:
     else:
         chk.verdict = "moved"
         chk.evidence = f"seen {off:.2f} m from its map position in {n_bad} of {chk.frames} frames, {at}"
+    if chk.relearned:
+        p = np.median(np.asarray(chk.relearned), axis=0)
+        chk.evidence += (
+            f"; re-learned by the estimator at [{p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}] and used there in "
+            f"{len(chk.relearned)} frames"
+        )
 
 
 def check_map(

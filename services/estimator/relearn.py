@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from tagvio.geometry import exp_so3, markley_mean, rot_to_quat, skew, unit_quat_to_rot
 
 F64 = NDArray[np.float64]
+RELEARNED = "multitag: re-learned at"  # how the candidate reason of a tag used at its learned place starts
 
 
 class Projection(Protocol):

@@ -52,7 +52,7 @@ from services.estimator.core import (
 from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
 from services.estimator.quarantine import TagConsistency
-from services.estimator.relearn import Learned, Sample, TagRelearner
+from services.estimator.relearn import RELEARNED, Learned, Sample, TagRelearner
 from tagvio.camera_model import CameraModel
 from tagvio.geometry import exp_so3, invert, rot_to_quat, rotation_angle, skew
 from tagvio.tagmap import TagMap
@@ -1134,7 +1134,7 @@ class MultiTagEstimator:
     def _relearned_reason(self, tid: int) -> str:
         """The candidate reason of a tag used at its re-learned place."""
         a, b = self.cache.T_WA[self.cache.row[tid]][:3, 3], self.places[tid][:3, 3]
-        return f"multitag: re-learned at {_xyz(b)} ({float(np.linalg.norm(b - a)):.2f} m from the map)"
+        return f"{RELEARNED} {_xyz(b)} ({float(np.linalg.norm(b - a)):.2f} m from the map)"
 
     def _judge(self, verdicts: dict[int, bool]) -> None:
         """Step 7: the accepted pose's verdicts feed the per-tag consistency (quarantine.py)."""

@@ -6,17 +6,34 @@ Steps: run ``tagvio estimate`` with the true map, then with one tag moved in the
 and 25 m (or with the detections of one tag relabelled as another id: a second print of that
 id elsewhere); compare the poses by stamp; run ``tagvio map check`` on the wrong case.
 
-The independent reference is the ORACLE run: the same recording with the wrong tag's
-detections deleted, on the true map (what a perfect rejection of that tag gives). Result:
-every pose of the wrong case equals the oracle's (within 1 mm, no frame lost), so the wrong
-tag moves nothing; and no pose is more than 5 cm from the unmodified run where the oracle
-itself is within 5 cm (16, 17). Where the wrong tag carries the pose in the unmodified run
-no estimator that leaves it out can stay within 5 cm; the bound is then the oracle's
-(measured): test 1, tag 2 (the best-seen of 4 fisheye tags, alone in 3 of the first frames)
-30.9 cm; test 1 with tag 1 printed as 2 13.9 cm; test 17 with the moved tag beside one good
-tag (tag 4 dropped in every other block of 40 frames: a lone good tag's pose against the
-two-tag one) 7.8 cm. Before the motion prior, the quarantine and the start-up consensus the
-moved tag took the pose 25 m away (test 1: from its first frame on).
+Independent references: the unmodified run (true map), and the ORACLE run: the same
+recording with the wrong tag's detections deleted, on the true map (what a perfect
+rejection of that tag gives).
+
+Moved tag (measured 2026-12-17, identical for 5, 10 and 25 m): the tag is quarantined, then
+re-learned where the images put it (relearn.py: 20 agreeing frames beside >= 2 trusted tags)
+and used there. Up to the frame it is re-learned in, every pose is the oracle's (within
+1 mm, no frame lost); every later frame has a pose within 5 cm of the unmodified run:
+
+| case | re-learned in frame | after it, worst vs unmodified | whole run (oracle's own) |
+|---|---:|---:|---:|
+| test 17, tag 0 | 21 | 1.2 cm | 1.8 cm (3.5) |
+| test 16, tag 2 | 21 | 0.09 cm | 0.6 cm (1.0) |
+| test 1, tag 2 | 29 | 3.7 cm | 14.6 cm (30.9) |
+| test 17, tag 2 beside one good tag | 21 | 0.9 cm | 3.1 cm (7.8) |
+
+Test 1 is the one no method can bound at 5 cm from its first frame: tag 2 is the best-seen
+of 4 fisheye tags and, moved, cannot be used until the images have said where it is; the
+frames over 5 cm (3-5, 8-13, 15-18, up to 14.6 cm) and the 5 frames without a pose (1, 2,
+19-21: tag 2 alone or beside one tag, no start-up consensus / held) all lie before frame 29,
+where the oracle is the best there is. Frame 194, the oracle's 30.9 cm (tags 0 and 2 only),
+is within 3.7 cm now.
+
+Duplicated id (tag ``fake``'s detections carry id ``as_id``): not re-learned (one id, two
+places: a tag seen twice in a frame gives no sample); every pose is the oracle's, within 5 cm
+of the unmodified run on tests 16 and 17, and within the oracle's 13.9 cm on test 1 (tag 1
+printed as 2: 35 frames over 5 cm spread over the whole run, 1 to 227, the worst frames
+220-224; wherever tag 1 helped carry the pose).
 """
 
 from __future__ import annotations
@@ -30,7 +47,9 @@ import pytest
 import yaml
 
 from apps.mapcli import main as map_main
-from services.estimator.cli import main, read_poses
+from services.estimator.cli import estimates, main, read_poses
+from tagvio.camera_model import load_camera
+from tagvio.tagmap import load_map
 from tests.conftest import DATA
 
 TS = DATA / "tagslam"
@@ -94,13 +113,52 @@ def _oracle(folder: Path, detections: Path, tag: int, out: Path) -> dict[int, np
     return _estimate(folder, folder / "map.yaml", kept, out)
 
 
+def _wrong_run(folder: Path, tag_map: Path, detections: Path) -> tuple[dict[int, np.ndarray], list[int], int]:
+    """(poses by stamp, every frame's stamp, index of the frame the wrong tag was re-learned in).
+
+    Through ``estimates`` (the generator behind ``tagvio estimate``), for its flags.
+    """
+    poses, stamps, relearned = {}, [], []
+    stream = estimates(
+        tag_map=load_map(tag_map), camera=load_camera(folder / "camera.yaml"), detections=detections,
+        estimator="multitag",
+    )  # fmt: skip
+    for k, (vp, flags, _) in enumerate(stream):
+        stamps.append(vp["stamp_ns"])
+        if vp["valid"]:
+            poses[vp["stamp_ns"]] = np.array(vp["p"])
+        relearned += [k] * flags.count("tag_relearned")
+    assert len(relearned) == 1, relearned  # re-learned once, and never quarantined again
+    return poses, stamps, relearned[0]
+
+
+def _relearned(oracle, wrong, base, stamps: list[int], k: int, bound_m: float) -> float:
+    """Up to frame k (re-learned there) the oracle's poses; after it every pose within bound_m of base.
+
+    Returns the largest difference from base after frame k.
+    """
+    early = set(stamps[: k + 1])
+    _no_influence(
+        {s: p for s, p in oracle.items() if s in early},
+        {s: p for s, p in wrong.items() if s in early},
+        {},
+        0.0,
+    )
+    late = [s for s in stamps[k + 1 :] if s in base]
+    assert all(s in wrong for s in late), "a frame after re-learning without a pose"
+    worst = max(float(np.linalg.norm(base[s][:3] - wrong[s][:3])) for s in late)
+    assert worst <= bound_m, ("after re-learning, vs the unmodified run", worst)
+    return worst
+
+
 def _no_influence(oracle, wrong, base, bound_m: float) -> None:
     """The wrong case equals the oracle (within 1 mm, no frame lost) and stays within bound_m of base."""
     worst, lost = _worst(oracle, wrong)
     assert worst <= 0.001 and lost == 0, ("vs the oracle", worst, lost)
     assert len(set(wrong) - set(oracle)) == 0, "a pose where the oracle has none"
-    worst, _ = _worst(base, wrong)
-    assert worst <= bound_m, ("vs the unmodified run", worst)
+    if base:
+        worst, _ = _worst(base, wrong)
+        assert worst <= bound_m, ("vs the unmodified run", worst)
 
 
 def _check(folder: Path, tag_map: Path, detections: Path, capsys: pytest.CaptureFixture[str]) -> str:
@@ -112,25 +170,28 @@ def _check(folder: Path, tag_map: Path, detections: Path, capsys: pytest.Capture
 
 
 @pytest.mark.parametrize(
-    ("test", "tag", "bound_m"), [("test_17", 0, 0.05), ("test_16", 2, 0.05), ("test_1", 2, 0.31)]
+    ("test", "tag", "relearned_in", "oracle_m"),
+    [("test_17", 0, 21, 0.05), ("test_16", 2, 21, 0.05), ("test_1", 2, 29, 0.146)],
 )
 @pytest.mark.parametrize("offset_m", [5.0, 10.0, 25.0])
-def test_a_moved_tag_does_not_move_the_pose_and_is_named(
-    imported, tmp_path, capsys, test, tag, bound_m, offset_m
+def test_a_moved_tag_does_not_move_the_pose_is_relearned_and_named(
+    imported, tmp_path, capsys, test, tag, relearned_in, oracle_m, offset_m
 ):
-    """One tag moved in the map: every pose the oracle's, within bound_m of the true map's, the tag named."""
+    """One tag moved in the map: the oracle's poses until it is re-learned (oracle_m from the
+    true map's), every later pose within 5 cm of the true map's; ``map check`` names it."""
     folder = imported[test]
     det = folder / "detections.csv"
     base = read_poses(folder / "base.csv")
     wrong = _moved_map(folder, tag, offset_m, tmp_path / "moved.yaml")
-    moved = _estimate(folder, wrong, det, tmp_path / "moved.csv")
-    _no_influence(_oracle(folder, det, tag, tmp_path / "oracle.csv"), moved, base, bound_m)
-    if bound_m <= 0.05:
-        assert _worst(base, moved)[1] == 0  # (the oracle loses no frame here)
+    moved, stamps, k = _wrong_run(folder, wrong, det)
+    assert k <= relearned_in
+    _relearned(_oracle(folder, det, tag, tmp_path / "oracle.csv"), moved, base, stamps, k, 0.05)
+    assert _worst(base, moved)[0] <= oracle_m
     out = _check(folder, wrong, det, capsys)
     seen = re.search(rf"tag {tag} moved: seen (\d+\.\d+) m from its map position", out)
     assert seen and abs(float(seen.group(1)) - offset_m) <= 0.02, out  # (test 1: 24.99 for 25)
     assert out.count(" moved: ") == 1 and "duplicate" not in out, out
+    assert "; re-learned by the estimator at [" in out, out
 
 
 @pytest.mark.parametrize(
@@ -160,9 +221,10 @@ def test_a_duplicated_id_does_not_move_the_pose_and_is_named(
 def test_a_moved_tag_beside_one_good_tag_does_not_teleport(imported, tmp_path):
     """test_17, tag 2 moved 25 m, tag 4 dropped in every other block of 40 frames (moved + one good tag).
 
-    Result: every frame keeps its pose, each the oracle's (tag 2 deleted), within 7.8 cm of
-    the true map's run on the same detections (the oracle's own difference: a lone good
-    tag's pose against the two-tag one).
+    Result: re-learned in frame 21 (the first block: tags 0 and 4 fix the pose); every frame
+    keeps its pose, the oracle's (tag 2 deleted) before that, and all within 3.1 cm of the
+    true map's run on the same detections (the oracle alone: 7.8 cm, a lone good tag's pose
+    against the two-tag one in the blocks without tag 4).
     """
     folder = imported["test_17"]
     det = _rewrite(
@@ -172,9 +234,11 @@ def test_a_moved_tag_beside_one_good_tag_does_not_teleport(imported, tmp_path):
     )
     base = _estimate(folder, folder / "map.yaml", det, tmp_path / "base.csv")
     wrong = _moved_map(folder, 2, 25.0, tmp_path / "moved.yaml")
-    moved = _estimate(folder, wrong, det, tmp_path / "moved.csv")
-    _no_influence(_oracle(folder, det, 2, tmp_path / "oracle.csv"), moved, base, 0.078)
-    assert _worst(base, moved)[1] == 0
+    moved, stamps, k = _wrong_run(folder, wrong, det)
+    assert k <= 21  # (within the first block, where tags 0 and 4 fix the pose)
+    _relearned(_oracle(folder, det, 2, tmp_path / "oracle.csv"), moved, base, stamps, k, 0.05)
+    worst, lost = _worst(base, moved)
+    assert worst <= 0.05 and lost == 0, (worst, lost)
 
 
 def test_map_check_bad_input_exits_1_with_a_message(tmp_path, capsys):
