@@ -108,7 +108,7 @@ class Params:
     prior_ekf_max_age_s: float = 3.0
     quarantine_frames: int = 3
     quarantine_release_frames: int = 5
-    relearn_frames: int = 20
+    relearn_frames: int = 30
     relearn_min_tags: int = 2
     relearn_chi2: float = 16.0
     temporal: str = "none"

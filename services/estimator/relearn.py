@@ -20,44 +20,22 @@ learned pose (in memory, for this run).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from tagvio.geometry import exp_so3, markley_mean, rot_to_quat, skew, unit_quat_to_rot
+from tagvio.geometry import markley_mean, rot_to_quat, unit_quat_to_rot
 
 F64 = NDArray[np.float64]
 RELEARNED = "multitag: re-learned at"  # how the candidate reason of a tag used at its learned place starts
 
 
-class Projection(Protocol):
-    """What :func:`refine` needs of multitag's Projector."""
-
-    def residuals(self, R: F64, t: F64, X: F64, U: F64, W: F64 | None = None) -> tuple[F64, F64]:
-        """(r (M, 2) px, X_C (M, 3)) of world points X at T_CW (R, t) against pixels U."""
-        ...
-
-    def jacobian(self, Xc: F64, W: F64 | None = None) -> F64:
-        """D r / d (dt, dθ) (M, 2, 6) at camera-frame points Xc."""
-        ...
-
-
 @dataclass
 class Sample:
-    """One frame's view of a tag.
-
-    T_WA seen (4x4), the covariance of its position (3x3), and what :func:`refine` needs:
-    the frame's T_CW (R, t) from the trusted tags, the tag's undistorted corners U (4, 2)
-    and their raw-pixel metric W (4, 2, 2) or None.
-    """
+    """One frame's view of a tag: T_WA seen (4x4) and the covariance of its position (3x3)."""
 
     T_WA: F64
     cov_p: F64
-    R_CW: F64
-    t_CW: F64
-    U: F64
-    W: F64 | None
 
 
 @dataclass
@@ -102,11 +80,8 @@ class TagRelearner:
         """Drop the tag's run (it fit its place again, was seen twice in a frame, or was re-admitted)."""
         self._runs.pop(tid, None)
 
-    def add(self, tid: int, sample: Sample, proj: Projection, X_A: F64) -> Learned | None:
-        """Add one frame's sample of tag ``tid``; the learned place once ``frames`` samples agree.
-
-        ``X_A`` (4, 3): the tag's corners in its own frame (for :func:`refine`).
-        """
+    def add(self, tid: int, sample: Sample) -> Learned | None:
+        """Add one frame's sample of tag ``tid``; the learned place once ``frames`` samples agree."""
         run = self._runs.setdefault(tid, [])
         run.append(sample)
         _, _, d2 = fuse(run)
@@ -117,47 +92,10 @@ class TagRelearner:
         if len(run) < self.frames:
             return None
         p, cov, d2 = fuse(run)
-        q = _mean_rotation(run)
         T = np.eye(4)
-        T[:3, :3], T[:3, 3] = unit_quat_to_rot(q), p
+        T[:3, :3], T[:3, 3] = unit_quat_to_rot(_mean_rotation(run)), p
         self._runs.pop(tid)
-        T = refine(proj, run, X_A, T)
         return Learned(T, len(run), float(np.sqrt(np.trace(cov) / 3.0)), float(d2.max()))
-
-
-def refine(proj: Projection, run: list[Sample], X_A: F64, T0: F64, iters: int = 10) -> F64:
-    """T0 with the rotation that best reprojects the tag's corners into every frame of ``run``.
-
-    Gauss-Newton on the rotation about the tag's centre c (X_W' = exp(dφ)(X_W - c) + c), the
-    frames' camera poses and c held. One tag's IPPE rotation is poorly determined (a
-    degree or more for a small or far tag, and the Markley mean of them keeps a bias), the
-    same corners seen from many viewpoints pin it; the re-admitted tag's corners, not only
-    its centre, enter every later solve. The centre stays the fused position, whose
-    covariances include the camera poses' uncertainty that this fit ignores (measured on
-    TagSLAM test 1: refining the centre too made the poses after re-admission worse,
-    4.1 against 2.9 cm).
-    """
-    T = T0.copy()
-    c = T[:3, 3]
-    for _ in range(iters):
-        X_W = X_A @ T[:3, :3].T + c
-        A = -skew_rows(X_W - c)  # (4, 3, 3): d X_W / d dφ
-        H, g = np.zeros((3, 3)), np.zeros(3)
-        for s in run:
-            r, Xc = proj.residuals(s.R_CW, s.t_CW, X_W, s.U, s.W)
-            J = np.einsum("mij,jk,mkl->mil", proj.jacobian(Xc, s.W)[:, :, :3], s.R_CW, A).reshape(-1, 3)
-            H += J.T @ J
-            g += J.T @ r.reshape(-1)
-        d = -np.linalg.solve(H + 1e-9 * np.eye(3), g)
-        T[:3, :3] = exp_so3(d) @ T[:3, :3]
-        if float(np.abs(d).max()) < 1e-9:
-            break
-    return T
-
-
-def skew_rows(v: F64) -> F64:
-    """[v_i]x for each row of v (n, 3): (n, 3, 3)."""
-    return np.array([skew(x) for x in v])
 
 
 def _mean_rotation(run: list[Sample]) -> F64:

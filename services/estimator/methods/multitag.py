@@ -1092,9 +1092,7 @@ class MultiTagEstimator:
             if verdicts.get(tid) is not False or ids.count(tid) > 1:
                 rl.forget(tid)
                 continue
-            X_A = (fr.obs.corners_world[row] @ fr.T_AW_all[row][:3, :3].T) + fr.T_AW_all[row][:3, 3]
-            assert self.proj is not None
-            learned = rl.add(tid, self._sample(fr, row, sol, p_WB, cov), self.proj, X_A)
+            learned = rl.add(tid, self._sample(fr, row, sol, p_WB, cov))
             if learned is not None:
                 self._readmit(tid, learned, fr.obs.T_WA[row])
 
@@ -1110,14 +1108,12 @@ class MultiTagEstimator:
         cov_pose = A @ cov @ A.T
         T_CA_place = T_CA @ fr.T_AW_all[row]  # corners: current place -> tag frame -> camera at T_CA
         Xc = fr.obs.corners_world[row] @ T_CA_place[:3, :3].T + T_CA_place[:3, 3]
-        U = fr.obs.corners_undist[row]
-        W = self._raw_metric(U)
-        H = normal_matrix(self.proj, Xc, W)
+        H = normal_matrix(self.proj, Xc, self._raw_metric(fr.obs.corners_undist[row]))
         ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
         cov_d = H_inv * self.params.sigma_px**2 if ok else np.eye(6)
         B = np.hstack([np.eye(3), -skew(T_CA[:3, 3])])
         cov_tag = R_WC @ (B @ cov_d @ B.T) @ R_WC.T
-        return Sample(T_WA, cov_pose + cov_tag, sol.R.copy(), sol.t.copy(), U.copy(), W)
+        return Sample(T_WA, cov_pose + cov_tag)
 
     def _readmit(self, tid: int, learned: Learned, old: F64) -> None:
         """Re-admit ``tid`` at its learned place: flag, one log line naming the old and new place."""

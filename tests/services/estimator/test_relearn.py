@@ -45,7 +45,7 @@ def _view(k: int) -> np.ndarray:
 def _sample(p: np.ndarray, sigma: float) -> Sample:
     T = np.eye(4)
     T[:3, 3] = p
-    return Sample(T, np.eye(3) * sigma**2, np.eye(3), np.zeros(3), np.zeros((4, 2)), None)
+    return Sample(T, np.eye(3) * sigma**2)
 
 
 def test_fuse_is_the_information_weighted_mean_and_a_disagreeing_sample_restarts_the_run() -> None:
@@ -58,8 +58,8 @@ def test_fuse_is_the_information_weighted_mean_and_a_disagreeing_sample_restarts
     rl = TagRelearner(frames=3, chi2=16.0, min_tags=2)
     run = rl._runs
     for _ in range(2):
-        assert rl.add(7, _sample(a, 0.01), None, np.zeros((4, 3))) is None  # type: ignore[arg-type]
-    assert rl.add(7, _sample(a + [0.1, 0, 0], 0.01), None, np.zeros((4, 3))) is None  # type: ignore[arg-type]
+        assert rl.add(7, _sample(a, 0.01)) is None
+    assert rl.add(7, _sample(a + [0.1, 0, 0], 0.01)) is None
     assert len(run[7]) == 1  # the run restarted from the disagreeing sample
 
 
@@ -84,22 +84,22 @@ def _xyz(line: str, word: str) -> np.ndarray:
 
 def test_a_moved_tag_is_relearned_readmitted_and_quarantined_again_when_it_moves_again() -> None:
     """Steps: the map says tag 3 is at (0.3, 0.3); the world has it 0.5 m further along x
-    (30 frames), then 0.4 m further still (40 frames).
-    Result: quarantined at frame 3, re-learned at frame 22 (20 samples, the first from the
+    (40 frames), then 0.4 m further still (40 frames).
+    Result: quarantined at frame 3, re-learned at frame 32 (30 samples, the first from the
     quarantining frame) within 5 mm
     of where the world has it (flag, a log line naming the tag and both places), then an
     inlier whose candidate says "re-learned"; after the second move it is quarantined again
-    within 3 frames and re-learned at the new place 19 frames later. Every pose within 2 cm
+    within 3 frames and re-learned at the new place 29 frames later. Every pose within 2 cm
     of the camera's (checked in _fly)."""
     wrong = _moved(TRUE, 3, 0.0)
     world1, world2 = _moved(TRUE, 3, 0.5), _moved(TRUE, 3, 0.9)
     est = make_estimator("multitag", wrong, np.eye(4), CAM)
     rng = np.random.default_rng(11)
-    first = _fly(est, world1, range(30), rng)
+    first = _fly(est, world1, range(40), rng)
     events = [(k, e) for k, _, _, ev in first for e in ev]
     assert [e.split(":")[0] for _, e in events] == ["tag 3 quarantined", "tag 3 re-learned"], events
     (kq, _), (kr, line) = events
-    assert kq == 2 and kr == kq + 19  # (the quarantining frame is the first sample)
+    assert kq == 2 and kr == kq + 29  # (the quarantining frame is the first sample)
     assert np.linalg.norm(_xyz(line, "at") - world1.tags[3].T_WA[:3, 3]) < 0.005, line
     assert np.allclose(_xyz(line, "instead of"), wrong.tags[3].T_WA[:3, 3], atol=1e-3), line
     assert [k for k, _, fl, _ in first if "tag_relearned" in fl] == [kr]
@@ -107,17 +107,17 @@ def test_a_moved_tag_is_relearned_readmitted_and_quarantined_again_when_it_moves
         c3 = next(c for c in vp["candidates"] if c["id"] == 3)
         assert c3["inlier"] and c3["reason"].startswith("multitag: re-learned at"), c3
         assert vp["n_used"] == 4
-    second = _fly(est, world2, range(30, 70), rng)
+    second = _fly(est, world2, range(40, 80), rng)
     events = [(k, e) for k, _, _, ev in second for e in ev]
     assert [e.split(":")[0] for _, e in events] == ["tag 3 quarantined", "tag 3 re-learned"], events
     (kq, _), (kr, line) = events
-    assert kq <= 32 and kr == kq + 19
+    assert kq <= 42 and kr == kq + 29
     assert np.linalg.norm(_xyz(line, "at") - world2.tags[3].T_WA[:3, 3]) < 0.005, line
     assert np.linalg.norm(_xyz(line, "instead of") - world1.tags[3].T_WA[:3, 3]) < 0.005, line
 
 
 def test_relearn_frames_0_disables_it() -> None:
-    """relearn_frames: 0 keeps the PR-18 behaviour: the tag stays quarantined (left out) for good."""
+    """relearn_frames: 0 turns it off: the tag stays quarantined (left out) for good."""
     est = make_estimator("multitag", TRUE, np.eye(4), CAM, {"relearn_frames": 0})
     out = _fly(est, _moved(TRUE, 3, 0.5), range(40), np.random.default_rng(2))
     assert [e.split(":")[0] for _, _, _, ev in out for e in ev] == ["tag 3 quarantined"]
@@ -153,7 +153,7 @@ def test_the_service_logs_the_relearned_tag_and_counts_it_in_health(caplog: pyte
         caplog.at_level(logging.WARNING, "tagvio.estimator"),
     ):
         svc = EstimatorService(Config(), make_estimator("multitag", TRUE, np.eye(4), CAM), bus)
-        for k in range(30):
+        for k in range(40):
             det = det_from_pose(
                 world, _view(k), [0, 1, 2, 3], stamp_ns=10**18 + k * 50_000_000, noise=0.2, rng=rng
             )

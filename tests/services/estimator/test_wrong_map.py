@@ -11,23 +11,23 @@ recording with the wrong tag's detections deleted, on the true map (what a perfe
 rejection of that tag gives).
 
 Moved tag (measured 2026-12-17, identical for 5, 10 and 25 m): the tag is quarantined, then
-re-learned where the images put it (relearn.py: 20 agreeing frames beside >= 2 trusted tags)
+re-learned where the images put it (relearn.py: 30 agreeing frames beside >= 2 trusted tags)
 and used there. Up to the frame it is re-learned in, every pose is the oracle's (within
 1 mm, no frame lost); every later frame has a pose within 5 cm of the unmodified run:
 
 | case | re-learned in frame | after it, worst vs unmodified | whole run (oracle's own) |
 |---|---:|---:|---:|
-| test 17, tag 0 | 21 | 1.2 cm | 1.8 cm (3.5) |
-| test 16, tag 2 | 21 | 0.09 cm | 0.6 cm (1.0) |
-| test 1, tag 2 | 29 | 3.7 cm | 14.6 cm (30.9) |
-| test 17, tag 2 beside one good tag | 21 | 0.9 cm | 3.1 cm (7.8) |
+| test 17, tag 0 | 31 | 0.9 cm | 2.0 cm (3.5) |
+| test 16, tag 2 | 31 | 0.05 cm | 0.6 cm (1.0) |
+| test 1, tag 2 | 39 | 3.0 cm | 14.6 cm (30.9) |
+| test 17, tag 2 beside one good tag | 31 | 0.7 cm | 3.1 cm (7.8) |
 
 Test 1 is the one no method can bound at 5 cm from its first frame: tag 2 is the best-seen
 of 4 fisheye tags and, moved, cannot be used until the images have said where it is; the
 frames over 5 cm (3-5, 8-13, 15-18, up to 14.6 cm) and the 5 frames without a pose (1, 2,
-19-21: tag 2 alone or beside one tag, no start-up consensus / held) all lie before frame 29,
+19-21: tag 2 alone or beside one tag, no start-up consensus / held) all lie before frame 39,
 where the oracle is the best there is. Frame 194, the oracle's 30.9 cm (tags 0 and 2 only),
-is within 3.7 cm now.
+is within 3.0 cm now.
 
 Duplicated id (tag ``fake``'s detections carry id ``as_id``): not re-learned (one id, two
 places: a tag seen twice in a frame gives no sample); every pose is the oracle's, within 5 cm
@@ -171,7 +171,7 @@ def _check(folder: Path, tag_map: Path, detections: Path, capsys: pytest.Capture
 
 @pytest.mark.parametrize(
     ("test", "tag", "relearned_in", "oracle_m"),
-    [("test_17", 0, 21, 0.05), ("test_16", 2, 21, 0.05), ("test_1", 2, 29, 0.146)],
+    [("test_17", 0, 31, 0.05), ("test_16", 2, 31, 0.05), ("test_1", 2, 39, 0.146)],
 )
 @pytest.mark.parametrize("offset_m", [5.0, 10.0, 25.0])
 def test_a_moved_tag_does_not_move_the_pose_is_relearned_and_named(
@@ -221,7 +221,7 @@ def test_a_duplicated_id_does_not_move_the_pose_and_is_named(
 def test_a_moved_tag_beside_one_good_tag_does_not_teleport(imported, tmp_path):
     """test_17, tag 2 moved 25 m, tag 4 dropped in every other block of 40 frames (moved + one good tag).
 
-    Result: re-learned in frame 21 (the first block: tags 0 and 4 fix the pose); every frame
+    Result: re-learned in frame 31 (the first block: tags 0 and 4 fix the pose); every frame
     keeps its pose, the oracle's (tag 2 deleted) before that, and all within 3.1 cm of the
     true map's run on the same detections (the oracle alone: 7.8 cm, a lone good tag's pose
     against the two-tag one in the blocks without tag 4).
@@ -235,7 +235,7 @@ def test_a_moved_tag_beside_one_good_tag_does_not_teleport(imported, tmp_path):
     base = _estimate(folder, folder / "map.yaml", det, tmp_path / "base.csv")
     wrong = _moved_map(folder, 2, 25.0, tmp_path / "moved.yaml")
     moved, stamps, k = _wrong_run(folder, wrong, det)
-    assert k <= 21  # (within the first block, where tags 0 and 4 fix the pose)
+    assert k <= 31  # (within the first block, where tags 0 and 4 fix the pose)
     _relearned(_oracle(folder, det, 2, tmp_path / "oracle.csv"), moved, base, stamps, k, 0.05)
     worst, lost = _worst(base, moved)
     assert worst <= 0.05 and lost == 0, (worst, lost)
