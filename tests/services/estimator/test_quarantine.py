@@ -75,7 +75,9 @@ def _shift(dx: float) -> np.ndarray:
 def test_the_service_logs_the_tag_and_counts_it_in_health(caplog) -> None:
     """Through the service adapter on a real (loopback) Bus: the quarantine is one warning log
     line naming the tag, and Health counters ``tag_quarantined`` (once) and
-    ``quarantined_tag_left_out`` (each frame after)."""
+    ``quarantined_tag_left_out`` (each frame after, until it is re-learned: relearn.py); the
+    re-learning is one warning log line naming the tag and its old and new place, Health
+    counter ``tag_relearned`` (once)."""
     import logging
 
     from services.estimator.config import Config
@@ -93,7 +95,7 @@ def test_the_service_logs_the_tag_and_counts_it_in_health(caplog) -> None:
         caplog.at_level(logging.WARNING, "tagvio.estimator"),
     ):
         svc = EstimatorService(Config(), make_estimator("multitag", wrong, np.eye(4), CAM), bus)
-        for k in range(6):
+        for k in range(40):
             det = det_from_pose(
                 true_map, T_WC, [0, 1, 2, 3], stamp_ns=10**18 + k * 50_000_000, noise=0.2, rng=rng
             )
@@ -101,4 +103,8 @@ def test_the_service_logs_the_tag_and_counts_it_in_health(caplog) -> None:
         lines = [r.getMessage() for r in caplog.records if "quarantined" in r.getMessage()]
         assert len(lines) == 1 and lines[0].startswith("tag 3 quarantined"), lines
         assert bus.stats.counter("tag_quarantined") == 1
-        assert bus.stats.counter("quarantined_tag_left_out") == 3
+        assert bus.stats.counter("quarantined_tag_left_out") == 29  # frames 4-32: re-learned in 32
+        lines = [r.getMessage() for r in caplog.records if "re-learned" in r.getMessage()]
+        assert len(lines) == 1 and lines[0].startswith("tag 3 re-learned: at [0.3"), lines
+        assert "instead of [0.800, 0.300, 0.000] (0.50 m away)" in lines[0], lines
+        assert bus.stats.counter("tag_relearned") == 1

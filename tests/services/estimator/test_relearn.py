@@ -8,17 +8,12 @@ true tag pose the frames are rendered from, and the camera pose they are rendere
 
 from __future__ import annotations
 
-import logging
 import re
 
 import numpy as np
-import pytest
 
-from services.estimator.config import Config
 from services.estimator.factory import make_estimator
 from services.estimator.relearn import Sample, TagRelearner, fuse
-from services.estimator.service import EstimatorService
-from tagvio.bus import Bus
 from tagvio.tagmap import Tag, TagMap, build_map
 from tests.services.estimator.helpers import CAM, det_from_pose, floor_map, looking_down
 
@@ -141,24 +136,3 @@ def test_a_tag_seen_twice_is_not_relearned() -> None:
         assert vp["valid"] and np.linalg.norm(np.array(vp["p"]) - _view(k)[:3, 3]) < 0.01
         flags += est.last_flags
     assert "tag_relearned" not in flags
-
-
-def test_the_service_logs_the_relearned_tag_and_counts_it_in_health(caplog: pytest.LogCaptureFixture) -> None:
-    """Through the service adapter on a real (loopback) Bus: one warning log line naming the tag
-    and its old and new place, Health counter ``tag_relearned`` 1."""
-    rng = np.random.default_rng(5)
-    world = _moved(TRUE, 3, 0.5)
-    with (
-        Bus("estimator", instance="estimator-test") as bus,
-        caplog.at_level(logging.WARNING, "tagvio.estimator"),
-    ):
-        svc = EstimatorService(Config(), make_estimator("multitag", TRUE, np.eye(4), CAM), bus)
-        for k in range(40):
-            det = det_from_pose(
-                world, _view(k), [0, 1, 2, 3], stamp_ns=10**18 + k * 50_000_000, noise=0.2, rng=rng
-            )
-            assert svc.handle(det)["valid"]
-        lines = [r.getMessage() for r in caplog.records if "re-learned" in r.getMessage()]
-        assert len(lines) == 1 and lines[0].startswith("tag 3 re-learned: at [0.8"), lines
-        assert "instead of [0.300, 0.300, 0.000]" in lines[0], lines
-        assert bus.stats.counter("tag_relearned") == 1
