@@ -402,6 +402,7 @@ class _Frame:
     usable: NDArray[np.intp]
     finite: NDArray[np.intp]  # usable + the quarantined tags with corners (all are judged)
     T_AW_all: F64  # (N, 4, 4) inverse tag poses of the ObsSet rows (re-learned places applied)
+    learned: dict[int, F64]  # ObsSet row -> the re-learned T_WA it is solved at
     ekf: dict[str, Any] | None = None
     X: F64 = field(default_factory=lambda: np.zeros((0, 3)))
     U: F64 = field(default_factory=lambda: np.zeros((0, 2)))
@@ -449,7 +450,8 @@ class MultiTagEstimator:
         self.last_events: list[str] = []  # log lines (a tag quarantined or back)
         self.consistency = TagConsistency(params.quarantine_frames, params.quarantine_release_frames)
         self.relearner = TagRelearner(params.relearn_frames, params.relearn_chi2, params.relearn_min_tags)
-        self.places: dict[int, F64] = {}  # tag id -> re-learned T_WA (in memory, this run)
+        self.places: dict[int, list[F64]] = {}  # tag id -> re-learned T_WA (two: two prints; in memory)
+        self._twice: set[int] = set()  # quarantined ids whose current run saw a second print fit its place
         self._metric_cam: tuple[CameraModel, bool] | None = None  # (camera, raw metric needed)
         self._skew_pCB = skew(self.T_CB[:3, 3])
         self._cols: dict[int, NDArray[np.intp]] = {}  # _score_cols by tag count
@@ -468,6 +470,7 @@ class MultiTagEstimator:
         self.consistency.reset()
         self.relearner.reset()
         self.places.clear()
+        self._twice.clear()
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -559,25 +562,43 @@ class MultiTagEstimator:
                     if c is not None:
                         c.inlier, c.reason = False, self.consistency.reason()
         pose_out = PoseOut(n_tags=obs.n_tags, candidates=cands)
-        return _Frame(det, stamp, obs, pose_out, by_id, usable, finite, self._apply_places(obs), ekf)
+        return _Frame(det, stamp, obs, pose_out, by_id, usable, finite, *self._apply_places(obs, stamp), ekf)
 
-    def _apply_places(self, obs: ObsSet) -> F64:
-        """Move the re-learned tags of ``obs`` to their learned places; returns T_AW of every row.
+    def _apply_places(self, obs: ObsSet, stamp: int) -> tuple[F64, dict[int, F64]]:
+        """Move the re-learned tags of ``obs`` to their learned places: (T_AW of every row, row -> learned T_WA).
 
         Only the solve's inputs move (T_WA, world corners): the candidates keep the body
         pose the map gives (so ``tagvio map check`` still measures against the map).
         """
         T_AW = self.cache.T_AW[obs.rows]
+        learned: dict[int, F64] = {}
         if not self.places:
-            return T_AW
+            return T_AW, learned
+        prev = self._fresh_prev(stamp)
         for i, tid in enumerate(obs.ids.tolist()):
-            T_new = self.places.get(tid)
-            if T_new is not None:
+            T_new = self._place_of(obs, i, self.places.get(tid), prev)
+            if T_new is not None and not np.array_equal(T_new, obs.T_WA[i]):
+                learned[i] = T_new
                 move = T_new @ T_AW[i]  # map place -> learned place
                 obs.T_WA[i] = T_new
                 obs.corners_world[i] = obs.corners_world[i] @ move[:3, :3].T + move[:3, 3]
                 T_AW[i] = invert(T_new)
-        return T_AW
+        return T_AW, learned
+
+    def _place_of(
+        self, obs: ObsSet, i: int, places: list[F64] | None, prev: tuple[int, F64, F64] | None
+    ) -> F64 | None:
+        """The place of ObsSet row ``i`` among its id's learned ones.
+
+        With two (two prints of the id) the one that puts the camera nearest the previous
+        pose (without one: the first).
+        """
+        if not places or len(places) == 1 or prev is None:
+            return places[0] if places else None
+        p_prev = -prev[1].T @ prev[2]
+        T_AC = invert(obs.T_CA[i, 0])
+        d = [float(np.linalg.norm((T @ T_AC)[:3, 3] - p_prev)) for T in places]
+        return places[int(np.argmin(d))]
 
     def _gather(self, fr: _Frame) -> None:
         """World points X, undistorted pixels U, the raw-pixel metric and ids of the usable tags."""
@@ -1037,10 +1058,8 @@ class MultiTagEstimator:
                 c = fr.by_id.get(fr.ids_u[i])
                 if c is not None:
                     c.inlier, c.reason = True, ""
-        for tid in inliers & self.places.keys():
-            c = fr.by_id.get(tid)
-            if c is not None:
-                c.reason = self._relearned_reason(tid)
+        if fr.learned:
+            self._relearned_reasons(fr, sol)
         out.valid = True
         out.p, out.q, out.cov = pos, q, cov
         out.n_used = n_in
@@ -1078,19 +1097,29 @@ class MultiTagEstimator:
     def _relearn(self, fr: _Frame, sol: _Solution, verdicts: dict[int, bool], p_WB: F64, cov: F64) -> None:
         """Step 8: each quarantined tag seen beside enough trusted tags is a sample of where it is.
 
-        A tag that fits its place, or is seen twice in the frame (two prints: which one is
-        where is not known), gets no sample and its run restarts (relearn.py).
+        A tag that fits its place gets no sample and its run restarts (relearn.py). An id
+        seen twice (two prints) gives a sample of the print that misses when the other one
+        fits; its learned place is then a second place of the id (:meth:`_place_of`).
         """
         rl = self.relearner
         held = self.consistency.quarantined
         if not (rl.enabled and held) or int(sol.inl.sum()) < rl.min_tags:
             return
         ids = fr.obs.ids[fr.finite].tolist()
-        for row, tid in zip(fr.finite.tolist(), ids, strict=True):
+        s = self._corner_errors(fr, fr.finite, sol)
+        thr = self.params.reject_px
+        for j, (row, tid) in enumerate(zip(fr.finite.tolist(), ids, strict=True)):
             if tid not in held:
                 continue
-            if verdicts.get(tid) is not False or ids.count(tid) > 1:
+            if ids.count(tid) > 1:  # two prints: sample the one that misses, if the other fits
+                mine = [k for k, t in enumerate(ids) if t == tid]
+                fits = [k for k in mine if s[k].max() <= thr]
+                if not (len(fits) == len(mine) - 1 and j not in fits and s[j].min() > thr):
+                    continue
+                self._twice.add(tid)
+            elif verdicts.get(tid) is not False:
                 rl.forget(tid)
+                self._twice.discard(tid)
                 continue
             learned = rl.add(tid, self._sample(fr, row, sol, p_WB, cov))
             if learned is not None:
@@ -1117,20 +1146,29 @@ class MultiTagEstimator:
 
     def _readmit(self, tid: int, learned: Learned, old: F64) -> None:
         """Re-admit ``tid`` at its learned place: flag, one log line naming the old and new place."""
-        self.places[tid] = learned.T_WA
+        second = tid in self._twice
+        self.places[tid] = [old, learned.T_WA] if second else [learned.T_WA]
+        self._twice.discard(tid)
         self.consistency.readmit(tid)
         self.last_flags.append("tag_relearned")
         a, b = old[:3, 3], learned.T_WA[:3, 3]
+        where = "a second print at {} besides {}" if second else "at {} instead of {}"
         self.last_events.append(
-            f"tag {tid} re-learned: at {_xyz(b)} instead of {_xyz(a)} ({float(np.linalg.norm(b - a)):.2f} m away), "
+            f"tag {tid} re-learned: {where.format(_xyz(b), _xyz(a))} ({float(np.linalg.norm(b - a)):.2f} m away), "
             f"from {learned.n} frames that agree (sigma {learned.sigma_m * 100:.1f} cm, worst Mahalanobis^2 "
             f"{learned.worst_chi2:.1f}); rejoins there"
         )
 
-    def _relearned_reason(self, tid: int) -> str:
-        """The candidate reason of a tag used at its re-learned place."""
-        a, b = self.cache.T_WA[self.cache.row[tid]][:3, 3], self.places[tid][:3, 3]
-        return f"{RELEARNED} {_xyz(b)} ({float(np.linalg.norm(b - a)):.2f} m from the map)"
+    def _relearned_reasons(self, fr: _Frame, sol: _Solution) -> None:
+        """The candidate reason of each inlier detection solved at a re-learned place."""
+        with_pose = np.nonzero(fr.obs.has_pose)[0].tolist()  # (candidates: one per row with a pose)
+        inlier_rows = set(fr.usable[sol.inl].tolist())
+        for row, T in fr.learned.items():
+            if row in inlier_rows and row in with_pose:
+                a = self.cache.T_WA[fr.obs.rows[row]][:3, 3]
+                b = T[:3, 3]
+                c = fr.out.candidates[with_pose.index(row)]
+                c.reason = f"{RELEARNED} {_xyz(b)} ({float(np.linalg.norm(b - a)):.2f} m from the map)"
 
     def _judge(self, verdicts: dict[int, bool]) -> None:
         """Step 7: the accepted pose's verdicts feed the per-tag consistency (quarantine.py)."""

@@ -119,20 +119,33 @@ def test_relearn_frames_0_disables_it() -> None:
     assert all(vp["n_used"] == 3 for _, vp, _, _ in out[3:])
 
 
-def test_a_tag_seen_twice_is_not_relearned() -> None:
-    """Two prints of tag 3 (the second at the 0.5 m-off place) in every frame: which is which is
-    not known, so no sample is taken and nothing is re-learned (no 'two places for one id')."""
+def test_a_second_print_of_an_id_is_learned_as_a_second_place_and_both_are_used() -> None:
+    """Two prints of tag 3 in every frame, the second 0.5 m further along x. Result: the id is
+    quarantined (one print misses the pose), the second print's place is learned from the
+    frames where the first fits (log line "a second print at ... besides ..."), within 5 mm
+    of where it is; after that both detections are inliers (5 tags used), poses within 2 cm."""
     est = make_estimator("multitag", TRUE, np.eye(4), CAM)
     rng = np.random.default_rng(4)
     other = _moved(TRUE, 3, 0.5)
-    flags = []
-    for k in range(40):
+    flags, events, used = [], [], []
+    for k in range(50):
         det = det_from_pose(
             TRUE, _view(k), [0, 1, 2, 3], stamp_ns=10**18 + k * 50_000_000, noise=0.2, rng=rng
         )
         extra = det_from_pose(other, _view(k), [3], stamp_ns=10**18 + k * 50_000_000, noise=0.2, rng=rng)
         det["tags"] = det["tags"] + extra["tags"]
         vp = est.update(det, None)
-        assert vp["valid"] and np.linalg.norm(np.array(vp["p"]) - _view(k)[:3, 3]) < 0.01
+        assert vp["valid"] and np.linalg.norm(np.array(vp["p"]) - _view(k)[:3, 3]) < 0.02
         flags += est.last_flags
-    assert "tag_relearned" not in flags
+        events += [(k, e) for e in est.last_events]
+        used.append(vp["n_used"])
+    assert flags.count("tag_relearned") == 1 and [e.split(":")[0] for _, e in events] == [
+        "tag 3 quarantined",
+        "tag 3 re-learned",
+    ], events
+    kr, line = events[1]
+    assert (
+        "a second print at" in line and np.linalg.norm(_xyz(line, "at") - other.tags[3].T_WA[:3, 3]) < 0.005
+    )
+    assert np.allclose(_xyz(line, "besides"), TRUE.tags[3].T_WA[:3, 3], atol=1e-3), line
+    assert set(used[kr + 1 :]) == {5}, used

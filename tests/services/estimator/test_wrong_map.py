@@ -29,11 +29,20 @@ frames over 5 cm (3-5, 8-13, 15-18, up to 14.6 cm) and the 5 frames without a po
 where the oracle is the best there is. Frame 194, the oracle's 30.9 cm (tags 0 and 2 only),
 is within 3.0 cm now.
 
-Duplicated id (tag ``fake``'s detections carry id ``as_id``): not re-learned (one id, two
-places: a tag seen twice in a frame gives no sample); every pose is the oracle's, within 5 cm
-of the unmodified run on tests 16 and 17, and within the oracle's 13.9 cm on test 1 (tag 1
-printed as 2: 35 frames over 5 cm spread over the whole run, 1 to 227, the worst frames
-220-224; wherever tag 1 helped carry the pose).
+Duplicated id (tag ``fake``'s detections carry id ``as_id``, a second print of that id at
+tag ``fake``'s place): the second print's place is learned from the frames where the first
+print fits the map and it does not (one id, two places; each detection is then solved at the
+place that puts the camera nearest the previous pose). Up to then every pose is the
+oracle's (tag ``fake`` deleted), every later one within 5 cm of the unmodified run:
+
+| case | learned in frame | after it, worst vs unmodified | whole run (oracle's own) |
+|---|---:|---:|---:|
+| test 17, tag 0 printed as 2 | 31 | 0.9 cm | 2.0 cm (3.5) |
+| test 16, tag 4 printed as 0 | 31 | 0.2 cm | 1.1 cm (2.0) |
+| test 1, tag 1 printed as 2 | 51 | 1.2 cm | 9.5 cm (13.9) |
+
+Test 1's two frames over 5 cm (1: 9.5 cm, tags 1 and 2 only; 4: 5.2 cm) come before the
+second place is learned; the oracle's 13.9 cm (frames 220-224) is now 1.2 cm at most.
 """
 
 from __future__ import annotations
@@ -195,13 +204,14 @@ def test_a_moved_tag_does_not_move_the_pose_is_relearned_and_named(
 
 
 @pytest.mark.parametrize(
-    ("test", "fake", "as_id", "bound_m"),
-    [("test_17", 0, 2, 0.05), ("test_16", 4, 0, 0.05), ("test_1", 1, 2, 0.14)],
+    ("test", "fake", "as_id", "relearned_in", "bound_m"),
+    [("test_17", 0, 2, 31, 0.05), ("test_16", 4, 0, 31, 0.05), ("test_1", 1, 2, 51, 0.096)],
 )
-def test_a_duplicated_id_does_not_move_the_pose_and_is_named(
-    imported, tmp_path, capsys, test, fake, as_id, bound_m
+def test_a_duplicated_id_does_not_move_the_pose_its_second_place_is_learned_and_named(
+    imported, tmp_path, capsys, test, fake, as_id, relearned_in, bound_m
 ):
-    """Tag ``fake``'s detections carry id ``as_id`` (a second print of it): the oracle's poses, named duplicate."""
+    """Tag ``fake``'s detections carry id ``as_id`` (a second print of it): the oracle's poses until
+    the second print's place is learned, within 5 cm of the unmodified run after; named duplicate."""
     folder = imported[test]
     base = read_poses(folder / "base.csv")
     det = _rewrite(
@@ -209,13 +219,15 @@ def test_a_duplicated_id_does_not_move_the_pose_and_is_named(
         tmp_path / "dup.csv",
         lambda _k, row: [row[0], str(as_id), *row[2:]] if int(row[1]) == fake else row,
     )
-    dup = _estimate(folder, folder / "map.yaml", det, tmp_path / "dup_poses.csv")
-    _no_influence(
-        _oracle(folder, folder / "detections.csv", fake, tmp_path / "oracle.csv"), dup, base, bound_m
-    )
-    assert _worst(base, dup)[1] == 0
+    dup, stamps, k = _wrong_run(folder, folder / "map.yaml", det)
+    assert k <= relearned_in
+    oracle = _oracle(folder, folder / "detections.csv", fake, tmp_path / "oracle.csv")
+    _relearned(oracle, dup, base, stamps, k, 0.05)
+    worst, lost = _worst(base, dup)
+    assert worst <= bound_m and lost == 0, (worst, lost)
     out = _check(folder, folder / "map.yaml", det, capsys)
     assert f"tag {as_id} duplicate: fits its map position in" in out and "seen twice in one frame" in out, out
+    assert "; re-learned by the estimator at [" in out, out
 
 
 def test_a_moved_tag_beside_one_good_tag_does_not_teleport(imported, tmp_path):
