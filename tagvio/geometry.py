@@ -210,7 +210,8 @@ def rot_to_quat_batch(R: F64) -> F64:
     k = np.argmax(np.diagonal(Cf, axis1=1, axis2=2), axis=1)
     q = Cf[rows, k] * (0.5 / np.sqrt(Cf[rows, k, k]))[:, None]
     q = q.reshape(*shape, 4)
-    return q * np.where(q[..., :1] < 0.0, -1.0, 1.0)
+    np.negative(q, out=q, where=q[..., :1] < 0.0)  # w >= 0 (q is ours: in place)
+    return q
 
 
 def quat_multiply(a: Sequence[float] | F64, b: Sequence[float] | F64) -> F64:

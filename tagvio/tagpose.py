@@ -134,7 +134,7 @@ def ippe_square(xn: F64) -> tuple[F64, F64, NDArray[np.bool_]]:
         r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
         b0 = np.sqrt(np.maximum(0.0, 1.0 - r00 * r00 - r10 * r10))
         b1 = np.sqrt(np.maximum(0.0, 1.0 - r01 * r01 - r11 * r11))
-        b1 = np.where(r00 * r01 + r10 * r11 > 0.0, -b1, b1)
+        np.negative(b1, out=b1, where=r00 * r01 + r10 * r11 > 0.0)
         M = np.empty((n, 3, 3))
         M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = r00, r01, r10 * b1 - b0 * r11
         M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = r10, r11, b0 * r01 - r00 * b1
@@ -155,7 +155,10 @@ def ippe_square(xn: F64) -> tuple[F64, F64, NDArray[np.bool_]]:
         suv = (xn * xn).sum(axis=(1, 2))[:, None]
         # normal equations [[4, 0, -su], [0, 4, -sv], [-su, -sv, suv]] t = (bx, by, bz), by elimination
         tz = (bz + (su * bx + sv * by) / 4.0) / (suv - (su * su + sv * sv) / 4.0)
-        t = np.stack([(bx + su * tz) / 4.0, (by + sv * tz) / 4.0, tz], axis=2)
+        t = np.empty((n, 2, 3))  # (filled in place: np.stack costs several elementwise ops)
+        t[:, :, 0] = (bx + su * tz) / 4.0
+        t[:, :, 1] = (by + sv * tz) / 4.0
+        t[:, :, 2] = tz
         ok = np.isfinite(R).all(axis=(1, 2, 3)) & np.isfinite(t).all(axis=(1, 2)) & (gamma > 1e-12)
         ok &= (t[:, :, 2] > 0.0).all(axis=1)
     return R, t, ok
@@ -190,13 +193,15 @@ def refine_poses(R: F64, t: F64, obj: F64, obs: F64, K: F64, iters: int = 2) -> 
         iz = 1.0 / P[:, :, 2]
         x = P[:, :, 0] * iz
         y = P[:, :, 1] * iz
-        ru = fx * x + s * y + cx - ou
-        rv = fy * y + cy - ov
+        fxy = fx * x + s * y
+        fyy = fy * y
+        ru = fxy + cx - ou
+        rv = fyy + cy - ov
         if it == iters:
             return R, t, np.sqrt((ru * ru + rv * rv).mean(axis=1))
         # gradients of u and v w.r.t. P; w.r.t. the rotation (left perturbation) a x g
-        gu0, gu1, gu2 = fx * iz, s * iz, -(fx * x + s * y) * iz
-        gv1, gv2 = fy * iz, -fy * y * iz
+        gu0, gu1, gu2 = fx * iz, s * iz, -fxy * iz
+        gv1, gv2 = fy * iz, -fyy * iz
         a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
         J4: F64 = np.empty((m, 4, 2, 6))
         J4[:, :, 0, 0] = a1 * gu2 - a2 * gu1
@@ -212,10 +217,14 @@ def refine_poses(R: F64, t: F64, obj: F64, obs: F64, K: F64, iters: int = 2) -> 
         J4[:, :, 1, 4] = gv1
         J4[:, :, 1, 5] = gv2
         J = J4.reshape(m, 8, 6)
-        r = np.stack([ru, rv], axis=2).reshape(m, 8, 1)
+        r4 = np.empty((m, 4, 2))
+        r4[:, :, 0] = ru
+        r4[:, :, 1] = rv
+        r = r4.reshape(m, 8, 1)
         Jt = J.transpose(0, 2, 1)
         JtJ = Jt @ J
-        JtJ += np.eye(6) * (1e-9 * np.trace(JtJ, axis1=1, axis2=2))[:, None, None]
+        diag = JtJ.reshape(m, 36)[:, ::7]  # (a view: the damping touches the diagonal only)
+        diag += 1e-9 * np.trace(JtJ, axis1=1, axis2=2)[:, None]
         delta = -np.linalg.solve(JtJ, Jt @ r)[:, :, 0]
         R = exp_so3_batch(delta[:, :3]) @ R
         t = t + delta[:, 3:]

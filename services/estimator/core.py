@@ -292,7 +292,7 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
     T_WB = T_WA @ invert_many(T_CA[:, 0]) @ T_CB
     # body quaternions q_WB = q_WA ⊗ conj(q_CA) ⊗ q_CB without matrix -> quaternion conversions
     q_WB = np.matmul(cache.q_map(T_CB)[rows], qs[:, 0, :, None])[:, :, 0]
-    q_WB *= np.where(q_WB[:, :1] < 0, -1.0, 1.0)
+    np.negative(q_WB, out=q_WB, where=q_WB[:, :1] < 0)  # w >= 0 (in place: cheaper than np.where)
     return ObsSet(
         ids, sizes, cache.weights[rows], T_WA, cache.corners[rows], und, T_CA, errs, T_WB, has_pose, amb,
         len(tags), q_WB, rows,
