@@ -12,6 +12,7 @@ Everything here is pure (no Zenoh, no clocks read): an estimator takes a decoded
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -194,8 +195,8 @@ def _gather(
     """The map tags of a message in one pass: (MapCache rows, ids, flat (N, 24), size_m (N,), ambiguity ratios).
 
     flat per tag: 2 x [p, q, reproj_err_px] (IPPE solutions) then 4 x [u, v] undistorted. One
-    Python pass gathers plain floats into one flat list (converted to an array once; nested
-    lists convert slowly), a tag with both poses and its corners in one ``extend``; a missing
+    Python pass gathers plain floats into one flat list (packed into an array once; nested
+    lists convert slowly, np.array of a flat one 3x slower than struct), a tag with both poses and its corners in one ``extend``; a missing
     solution is ``_EMPTY_POSE`` (err inf), missing corners NaN, a missing size 0, a missing
     ratio None. Rows come ids ascending (stable).
     """
@@ -237,7 +238,11 @@ def _gather(
     n = len(idx)
     ids = np.array(id_l, dtype=np.int64)
     rows = np.array(idx, dtype=np.intp)
-    arr = np.array(flat, dtype=np.float64).reshape(n, 24)
+    arr = np.empty((n, 24))
+    try:  # (a third of np.array's instructions for a list of floats)
+        struct.pack_into(f"{24 * n}d", arr, 0, *flat)
+    except struct.error:  # a value that is not a number (an unvalidated dict): numpy's conversion
+        arr = np.array(flat, dtype=np.float64).reshape(n, 24)
     sizes_msg = np.array(sd, dtype=np.float64)
     if n > 1 and bool((ids[1:] < ids[:-1]).any()):
         order = np.argsort(ids, kind="stable")
@@ -315,18 +320,6 @@ class Candidate:
     inlier: bool = True
     reason: str = ""
 
-    def to_msg(self) -> dict[str, Any]:
-        """The wire form."""
-        return {
-            "id": self.id,
-            "p": self.p,
-            "q": self.q,
-            "inlier": bool(self.inlier),
-            "reason": self.reason[:128],
-            "size_m": float(self.size),
-            "weight": float(self.weight),
-        }
-
 
 def candidates_of(obs: ObsSet) -> list[Candidate]:
     """One Candidate (inlier, no reason yet) per observation with a pose."""
@@ -382,7 +375,18 @@ def vision_pose(
         n_tags=int(out.n_tags),
         reset_counter=int(reset_counter) % 256,
         compute_ms=float(max(0.0, compute_ms)),
-        candidates=[c.to_msg() for c in out.candidates],
+        candidates=[  # the wire form of each Candidate (inline: a method call per candidate costs more)
+            {
+                "id": c.id,
+                "p": c.p,
+                "q": c.q,
+                "inlier": bool(c.inlier),
+                "reason": c.reason[:128],
+                "size_m": float(c.size),
+                "weight": float(c.weight),
+            }
+            for c in out.candidates
+        ],
     )
     return msg
 

@@ -74,6 +74,9 @@ class Projector:
         self.cx, self.cy = float(K[0, 2]), float(K[1, 2])
         self.f2 = np.array([[self.fx], [self.fy]])  # (2, 1): (u, v) = f2 * (x, y) / z + c2
         self.c2 = np.array([[self.cx], [self.cy]])
+        # (fx, fy, -fx, -fy) as 0-d arrays for _fill_jt: a ufunc converts a Python float operand
+        # each call (a third more instructions than with an array operand)
+        self.jt = (np.array(self.fx), np.array(self.fy), np.array(-self.fx), np.array(-self.fy))
 
     def residuals(self, R: F64, t: F64, X: F64, U: F64, W: F64 | None = None) -> tuple[F64, F64]:
         """(r (M, 2) = projection - observation in px (whitened by W), X_C (M, 3))."""
@@ -199,7 +202,7 @@ class _LmProblem:
         self.plain = loss == "none"
         self.loss, self.scale = loss, scale
         M = len(X)
-        self.fx, self.fy = proj.fx, proj.fy
+        self.jt = proj.jt
         self.XT = np.ascontiguousarray(X.T)
         self.f2c = proj.f2
         self.c2u = proj.c2 - U.T  # r = f * (x, y) / z + c - u
@@ -243,7 +246,7 @@ class _LmProblem:
         else:
             z = np.where(z > 1e-6, z, 1.0)  # points behind: weight 0, any finite row will do
             xn, yn = Xc[0] / z, Xc[1] / z
-        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, self.fx, self.fy)
+        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, self.jt)
         if Jw is not None and WT is not None:  # whitened: W (2x2 per corner) @ J
             np.einsum("ijm,kjm->kim", WT, Jw, out=buf[:6])
         buf[6] = r
@@ -266,7 +269,8 @@ def _damped_step(
     """
     dH = H.diagonal() + 1e-12
     for _attempt in range(4):
-        A = H + np.diag(lam * dH)
+        A = H.copy()
+        A.reshape(36)[::7] += lam * dH  # H + diag(lam dH), touching the diagonal only
         ok, d = cv2.solve(A, g)
         if not ok:
             lam *= 10
@@ -313,18 +317,22 @@ def _lm(
     return R, t, r.T, Xc.T
 
 
-def _fill_jt(J: F64, xn: F64, yn: F64, iz: F64, fx: float, fy: float) -> None:
-    """Rows J[k, 0 | 1] (k = dt, dθ) of the pinhole Jacobian, written in place (J[1, 0] = J[0, 1] = 0 preset)."""
+def _fill_jt(J: F64, xn: F64, yn: F64, iz: F64, jt: tuple[F64, F64, F64, F64]) -> None:
+    """Rows J[k, 0 | 1] (k = dt, dθ) of the pinhole Jacobian, written in place (J[1, 0] = J[0, 1] = 0 preset).
+
+    ``jt``: :attr:`Projector.jt`, (fx, fy, -fx, -fy).
+    """
+    fx, fy, nfx, nfy = jt
     mul = np.multiply
     mul(iz, fx, out=J[0, 0])
     mul(iz, fy, out=J[1, 1])
-    u = xn * -fx
+    u = xn * nfx
     mul(u, iz, out=J[2, 0])
     mul(u, yn, out=J[3, 0])
     mul(u, xn, out=J[4, 0])
     np.subtract(fx, J[4, 0], out=J[4, 0])
-    mul(yn, -fx, out=J[5, 0])
-    v = yn * -fy
+    mul(yn, nfx, out=J[5, 0])
+    v = yn * nfy
     mul(v, iz, out=J[2, 1])
     mul(v, yn, out=J[3, 1])
     np.subtract(J[3, 1], fy, out=J[3, 1])
@@ -340,7 +348,7 @@ def normal_matrix(proj: Projector, Xc: F64, W: F64 | None = None) -> F64:
     J = np.empty((6, 2, M))
     J[1, 0] = 0.0
     J[0, 1] = 0.0
-    _fill_jt(J, XcT[0] * iz, XcT[1] * iz, iz, proj.fx, proj.fy)
+    _fill_jt(J, XcT[0] * iz, XcT[1] * iz, iz, proj.jt)
     if W is not None:  # W (2x2 per corner) @ J, one einsum on the (2, 2, M) layout (fast there)
         J = np.einsum("ijm,kjm->kim", np.ascontiguousarray(W.transpose(1, 2, 0)), J)
     Jf = J.reshape(6, -1)
