@@ -90,10 +90,36 @@ class CameraModel:
         return np.asarray(px, dtype=np.float64).reshape(-1, 2)
 
     def distort_normalized(self, xy: ArrayLike) -> NDArray[np.float64]:
-        """Distorted pixels (N, 2) of ideal normalized coordinates (N, 2) = (x/z, y/z)."""
+        """Distorted pixels (N, 2) of ideal normalized coordinates (N, 2) = (x/z, y/z).
+
+        plumb_bob is evaluated here in numpy with the operations of OpenCV's projectPoints
+        (cvProjectPoints2: the same products and sums in the same order, so the same
+        doubles; tests/core/test_camera_model.py checks it bit for bit), at about a tenth
+        of its instructions for the few hundred points multitag's raw-pixel metric asks
+        per frame. Like projectPoints it ignores the skew K[0, 1]. equidistant: cv2.fisheye.
+        """
         a = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        pts = np.concatenate([a, np.ones((len(a), 1))], axis=1)
-        return self.project(pts)
+        if self.model == "equidistant":
+            return self.project(np.concatenate([a, np.ones((len(a), 1))], axis=1))
+        k0, k1, p1, p2, k2 = self.D.tolist()
+        x, y = np.ascontiguousarray(a.T)
+        with np.errstate(all="ignore"):  # (overflow: NaN out, as from OpenCV, without a warning)
+            r2 = x * x + y * y
+            r4 = r2 * r2
+            r6 = r4 * r2
+            a1 = 2.0 * x * y
+            cdist = 1.0 + k0 * r2 + k1 * r4 + k2 * r6
+            xd = x * cdist + p1 * a1 + p2 * (r2 + 2.0 * x * x)
+            yd = y * cdist + p1 * (r2 + 2.0 * y * y) + p2 * a1
+            # (OpenCV also divides by 1 + 0 r2 + 0 r4 + 0 r6, adds 0 r2 + 0 r4 and applies the
+            # identity tilt: exact, except that a non-finite xd or yd makes both NaN there)
+            out = np.empty((len(a), 2))
+            out[:, 0] = xd * self.K[0, 0] + self.K[0, 2]
+            out[:, 1] = yd * self.K[1, 1] + self.K[1, 2]
+        bad = ~(np.isfinite(xd) & np.isfinite(yd))
+        if bad.any():
+            out[bad] = np.nan
+        return out
 
     def normalize(self, pixels: ArrayLike) -> NDArray[np.float64]:
         """Ideal normalized coordinates (N, 2) of distorted pixels (N, 2): distortion undone."""

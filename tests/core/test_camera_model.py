@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import yaml
@@ -37,3 +38,32 @@ def test_round_trip_both_models(tmp_path: Path, model: str, dist: list[float]) -
     P = np.array(doc["projection_matrix"]["data"]).reshape(3, 4)
     assert np.array_equal(P[:, :3], cam.K) and np.array_equal(P[:, 3], np.zeros(3))
     assert doc["distortion_coefficients"]["cols"] == len(dist)
+
+
+@pytest.mark.parametrize(
+    "dist",
+    [[0.15, -0.3, 0.0, 0.0, 0.0], [0.1, -0.2, 0.001, -0.002, 0.05], [-0.4, 0.3, -0.01, 0.02, -0.1], [0.0] * 5],
+)
+def test_plumb_bob_distortion_is_opencvs_bit_for_bit(dist: list[float]) -> None:
+    """distort_normalized (numpy) against cv2.projectPoints of the rays (x, y, 1): the same doubles.
+
+    50,000 points of the field and beyond (|x|, |y| up to ~3), signed zeros, points whose
+    distortion overflows (OpenCV: NaN in both coordinates), inf and NaN input. Measured: equal in
+    every bit of every point, NaN where OpenCV gives NaN.
+    """
+    cam = CameraModel.simple(640, 400, 512.5, 510.25, 321.0, 198.5, dist, name="down")
+    rng = np.random.default_rng(7)
+    xy = np.concatenate(
+        [
+            rng.normal(size=(50_000, 2)) * 0.6,
+            rng.normal(size=(500, 2)) * 10 ** rng.uniform(-300, 300, size=(500, 2)),
+            [[0.0, 0.0], [-0.0, 0.0], [0.0, -0.0], [np.inf, 0.0], [np.nan, 1.0], [1e60, 1.0], [-np.inf, -np.inf]],
+        ]
+    )
+    rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1).reshape(-1, 1, 3)
+    want = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cam.K, cam.D)[0].reshape(-1, 2)
+    got = cam.distort_normalized(xy)
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    assert int(np.isnan(want).any(axis=1).sum()) > 10  # the overflow cases are exercised
+    fin = ~np.isnan(want)
+    assert np.array_equal(got[fin].view(np.int64), want[fin].view(np.int64))
