@@ -283,7 +283,7 @@ def _damped_step(
         if ev[4] <= cost:
             return lam, d, R2, t2, ev
         pred = -(float(np.dot(g[:, 0], d)) + 0.5 * float(d @ H @ d))
-        if pred <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7:
+        if pred <= 1e-8 * max(cost, 1e-30) or _max_abs(d) < 1e-7:
             return None
         lam *= 10
     return None
@@ -309,12 +309,18 @@ def _lm(
         if step is None:
             break
         lam, d, R, t, (r, Xc, nrm, w, cost2) = step
-        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7
+        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or _max_abs(d) < 1e-7
         cost = cost2
         lam = max(lam * 0.1, 1e-9)
         if done:
             break
     return R, t, r.T, Xc.T
+
+
+def _max_abs(d: F64) -> float:
+    """max |d_i| of the 6-vector step, NaN if one is (plain floats: a third of numpy's abs + max)."""
+    v = d.tolist()
+    return math.nan if math.isnan(sum(v)) else max(map(abs, v))
 
 
 def _fill_jt(J: F64, xn: F64, yn: F64, iz: F64, jt: tuple[F64, F64, F64, F64]) -> None:
