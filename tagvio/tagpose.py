@@ -313,24 +313,25 @@ def tag_poses(
     t = tr.reshape(mm, 2, 3) * (sizes[idx] / 2.0)[:, None, None]
     err = err.reshape(mm, 2)
     ok &= (t[:, :, 2] > 0.0).all(axis=1) & np.isfinite(err).all(axis=1)
-    t_l = t.tolist()
-    e_l = err.tolist()
     floor = ambiguity_floor_px
     failed = 0
-    for j, i in enumerate(idx.tolist()):
-        if not ok[j]:
+    # one pass over plain lists (zip, no per-tag numpy indexing)
+    for i, ok_j, (t0, t1), (q0, q1), (e0, e1) in zip(
+        idx.tolist(), ok.tolist(), t.tolist(), q_l, err.tolist(), strict=True
+    ):
+        if not ok_j:
             failed += 1
             continue
-        b, a = (1, 0) if e_l[j][1] < e_l[j][0] else (0, 1)  # best first
-        eb, ea = e_l[j][b], e_l[j][a]
-        fb, fa = max(eb, floor), max(ea, floor)
-        out[i] = (
-            [
-                {"p": t_l[j][b], "q": q_l[j][b], "reproj_err_px": eb},
-                {"p": t_l[j][a], "q": q_l[j][a], "reproj_err_px": ea},
-            ],
-            fb / fa if fa > 0.0 else 1.0,
-        )
+        if e1 < e0:  # best first
+            best = {"p": t1, "q": q1, "reproj_err_px": e1}
+            alt = {"p": t0, "q": q0, "reproj_err_px": e0}
+            eb, ea = e1, e0
+        else:
+            best = {"p": t0, "q": q0, "reproj_err_px": e0}
+            alt = {"p": t1, "q": q1, "reproj_err_px": e1}
+            eb, ea = e0, e1
+        fa = max(ea, floor)
+        out[i] = ([best, alt], max(eb, floor) / fa if fa > 0.0 else 1.0)
     return TagPoses(out, failed)
 
 

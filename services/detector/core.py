@@ -482,29 +482,31 @@ class DetectorCore:
         sizes: F64,
         poses: list[tuple[list[dict[str, Any]], float] | None],
     ) -> list[dict[str, Any]]:
-        """The ``tags`` list of the message (plain lists: one conversion per array)."""
-        ids_l = raw.ids.tolist()
-        ham_l = raw.hamming.tolist()
-        dm_l = raw.decision_margin.tolist()
-        cen_l = raw.centers.tolist()
-        cor_l = raw.corners.tolist()
-        und_l = undist.tolist()
-        size_l = sizes.tolist()
+        """The ``tags`` list of the message (plain lists: one conversion per array, one zip over them)."""
         fam = self.family
         tags = []
-        for i in range(len(ids_l)):
+        for tid, ham, dm, cen, cor, und, size, entry in zip(
+            raw.ids.tolist(),
+            raw.hamming.tolist(),
+            raw.decision_margin.tolist(),
+            raw.centers.tolist(),
+            raw.corners.tolist(),
+            undist.tolist(),
+            sizes.tolist(),
+            poses,
+            strict=True,
+        ):
             tag: dict[str, Any] = {
-                "id": ids_l[i],
-                "hamming": ham_l[i],
-                "decision_margin": dm_l[i],
-                "center_px": cen_l[i],
-                "corners_px": cor_l[i],
-                "corners_undist_px": und_l[i],
+                "id": tid,
+                "hamming": ham,
+                "decision_margin": dm,
+                "center_px": cen,
+                "corners_px": cor,
+                "corners_undist_px": und,
                 "family": fam,
             }
-            if size_l[i] > 0.0:
-                tag["size_m"] = size_l[i]
-            entry = poses[i]
+            if size > 0.0:
+                tag["size_m"] = size
             if entry is not None:
                 tag["poses"], tag["ambiguity_ratio"] = entry
             tags.append(tag)
