@@ -25,7 +25,7 @@ exactly the order SOLVEPNP_IPPE_SQUARE requires; the tests compare with
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -225,7 +225,7 @@ def refine_poses(R: F64, t: F64, obj: F64, obs: F64, K: F64, iters: int = 2) -> 
         JtJ = Jt @ J
         diag = JtJ.reshape(m, 36)[:, ::7]  # (a view: the damping touches the diagonal only)
         diag += 1e-9 * np.trace(JtJ, axis1=1, axis2=2)[:, None]
-        delta = -np.linalg.solve(JtJ, Jt @ r)[:, :, 0]
+        delta = cast(F64, -np.linalg.solve(JtJ, Jt @ r)[:, :, 0])
         R = exp_so3_batch(delta[:, :3]) @ R
         t = t + delta[:, 3:]
     raise AssertionError("unreachable")

@@ -42,7 +42,12 @@ def test_round_trip_both_models(tmp_path: Path, model: str, dist: list[float]) -
 
 @pytest.mark.parametrize(
     "dist",
-    [[0.15, -0.3, 0.0, 0.0, 0.0], [0.1, -0.2, 0.001, -0.002, 0.05], [-0.4, 0.3, -0.01, 0.02, -0.1], [0.0] * 5],
+    [
+        [0.15, -0.3, 0.0, 0.0, 0.0],
+        [0.1, -0.2, 0.001, -0.002, 0.05],
+        [-0.4, 0.3, -0.01, 0.02, -0.1],
+        [0.0] * 5,
+    ],
 )
 def test_plumb_bob_distortion_is_opencvs_bit_for_bit(dist: list[float]) -> None:
     """distort_normalized (numpy) against cv2.projectPoints of the rays (x, y, 1): the same doubles.
@@ -57,7 +62,15 @@ def test_plumb_bob_distortion_is_opencvs_bit_for_bit(dist: list[float]) -> None:
         [
             rng.normal(size=(50_000, 2)) * 0.6,
             rng.normal(size=(500, 2)) * 10 ** rng.uniform(-300, 300, size=(500, 2)),
-            [[0.0, 0.0], [-0.0, 0.0], [0.0, -0.0], [np.inf, 0.0], [np.nan, 1.0], [1e60, 1.0], [-np.inf, -np.inf]],
+            [
+                [0.0, 0.0],
+                [-0.0, 0.0],
+                [0.0, -0.0],
+                [np.inf, 0.0],
+                [np.nan, 1.0],
+                [1e60, 1.0],
+                [-np.inf, -np.inf],
+            ],
         ]
     )
     rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1).reshape(-1, 1, 3)

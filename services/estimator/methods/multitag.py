@@ -318,7 +318,7 @@ def _lm(
 
 
 def _max_abs(d: F64) -> float:
-    """max |d_i| of the 6-vector step, NaN if one is (plain floats: a third of numpy's abs + max)."""
+    """The largest |d_i| of the 6-vector step, NaN if one is (plain floats: a third of numpy's abs + max)."""
     v = d.tolist()
     return math.nan if math.isnan(sum(v)) else max(map(abs, v))
 
