@@ -156,9 +156,7 @@ def ippe_square(xn: F64) -> tuple[F64, F64, NDArray[np.bool_]]:
         # normal equations [[4, 0, -su], [0, 4, -sv], [-su, -sv, suv]] t = (bx, by, bz), by elimination
         tz = (bz + (su * bx + sv * by) / 4.0) / (suv - (su * su + sv * sv) / 4.0)
         t = np.empty((n, 2, 3))  # (filled in place: np.stack costs several elementwise ops)
-        t[:, :, 0] = (bx + su * tz) / 4.0
-        t[:, :, 1] = (by + sv * tz) / 4.0
-        t[:, :, 2] = tz
+        t[:, :, 0], t[:, :, 1], t[:, :, 2] = (bx + su * tz) / 4.0, (by + sv * tz) / 4.0, tz
         ok = np.isfinite(R).all(axis=(1, 2, 3)) & np.isfinite(t).all(axis=(1, 2)) & (gamma > 1e-12)
         ok &= (t[:, :, 2] > 0.0).all(axis=1)
     return R, t, ok
