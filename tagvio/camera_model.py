@@ -94,9 +94,9 @@ class CameraModel:
 
         plumb_bob is evaluated here in numpy with the operations of OpenCV's projectPoints
         (cvProjectPoints2: the same products and sums in the same order, so the same
-        doubles; tests/core/test_camera_model.py checks it bit for bit), at about a tenth
-        of its instructions for the few hundred points multitag's raw-pixel metric asks
-        per frame. Like projectPoints it ignores the skew K[0, 1]. equidistant: cv2.fisheye.
+        doubles; tests/core/test_camera_model.py checks it bit for bit), at a quarter of
+        its instructions for the 636 points multitag's raw-pixel metric asks of a 53-tag
+        frame (0.27 M against 1.0 M, callgrind). Like projectPoints it ignores the skew K[0, 1]. equidistant: cv2.fisheye.
         """
         a = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         if self.model == "equidistant":
