@@ -25,7 +25,7 @@ exactly the order SOLVEPNP_IPPE_SQUARE requires; the tests compare with
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -134,7 +134,7 @@ def ippe_square(xn: F64) -> tuple[F64, F64, NDArray[np.bool_]]:
         r00, r01, r10, r11 = a00 / gamma, a01 / gamma, a10 / gamma, a11 / gamma
         b0 = np.sqrt(np.maximum(0.0, 1.0 - r00 * r00 - r10 * r10))
         b1 = np.sqrt(np.maximum(0.0, 1.0 - r01 * r01 - r11 * r11))
-        b1 = np.where(r00 * r01 + r10 * r11 > 0.0, -b1, b1)
+        np.negative(b1, out=b1, where=r00 * r01 + r10 * r11 > 0.0)
         M = np.empty((n, 3, 3))
         M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = r00, r01, r10 * b1 - b0 * r11
         M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = r10, r11, b0 * r01 - r00 * b1
@@ -155,7 +155,8 @@ def ippe_square(xn: F64) -> tuple[F64, F64, NDArray[np.bool_]]:
         suv = (xn * xn).sum(axis=(1, 2))[:, None]
         # normal equations [[4, 0, -su], [0, 4, -sv], [-su, -sv, suv]] t = (bx, by, bz), by elimination
         tz = (bz + (su * bx + sv * by) / 4.0) / (suv - (su * su + sv * sv) / 4.0)
-        t = np.stack([(bx + su * tz) / 4.0, (by + sv * tz) / 4.0, tz], axis=2)
+        t = np.empty((n, 2, 3))  # (filled in place: np.stack costs several elementwise ops)
+        t[:, :, 0], t[:, :, 1], t[:, :, 2] = (bx + su * tz) / 4.0, (by + sv * tz) / 4.0, tz
         ok = np.isfinite(R).all(axis=(1, 2, 3)) & np.isfinite(t).all(axis=(1, 2)) & (gamma > 1e-12)
         ok &= (t[:, :, 2] > 0.0).all(axis=1)
     return R, t, ok
@@ -190,13 +191,15 @@ def refine_poses(R: F64, t: F64, obj: F64, obs: F64, K: F64, iters: int = 2) -> 
         iz = 1.0 / P[:, :, 2]
         x = P[:, :, 0] * iz
         y = P[:, :, 1] * iz
-        ru = fx * x + s * y + cx - ou
-        rv = fy * y + cy - ov
+        fxy = fx * x + s * y
+        fyy = fy * y
+        ru = fxy + cx - ou
+        rv = fyy + cy - ov
         if it == iters:
             return R, t, np.sqrt((ru * ru + rv * rv).mean(axis=1))
         # gradients of u and v w.r.t. P; w.r.t. the rotation (left perturbation) a x g
-        gu0, gu1, gu2 = fx * iz, s * iz, -(fx * x + s * y) * iz
-        gv1, gv2 = fy * iz, -fy * y * iz
+        gu0, gu1, gu2 = fx * iz, s * iz, -fxy * iz
+        gv1, gv2 = fy * iz, -fyy * iz
         a0, a1, a2 = a[:, :, 0], a[:, :, 1], a[:, :, 2]
         J4: F64 = np.empty((m, 4, 2, 6))
         J4[:, :, 0, 0] = a1 * gu2 - a2 * gu1
@@ -212,11 +215,15 @@ def refine_poses(R: F64, t: F64, obj: F64, obs: F64, K: F64, iters: int = 2) -> 
         J4[:, :, 1, 4] = gv1
         J4[:, :, 1, 5] = gv2
         J = J4.reshape(m, 8, 6)
-        r = np.stack([ru, rv], axis=2).reshape(m, 8, 1)
+        r4 = np.empty((m, 4, 2))
+        r4[:, :, 0] = ru
+        r4[:, :, 1] = rv
+        r = r4.reshape(m, 8, 1)
         Jt = J.transpose(0, 2, 1)
         JtJ = Jt @ J
-        JtJ += np.eye(6) * (1e-9 * np.trace(JtJ, axis1=1, axis2=2))[:, None, None]
-        delta = -np.linalg.solve(JtJ, Jt @ r)[:, :, 0]
+        diag = JtJ.reshape(m, 36)[:, ::7]  # (a view: the damping touches the diagonal only)
+        diag += 1e-9 * np.trace(JtJ, axis1=1, axis2=2)[:, None]
+        delta = cast(F64, -np.linalg.solve(JtJ, Jt @ r)[:, :, 0])
         R = exp_so3_batch(delta[:, :3]) @ R
         t = t + delta[:, 3:]
     raise AssertionError("unreachable")
@@ -304,24 +311,25 @@ def tag_poses(
     t = tr.reshape(mm, 2, 3) * (sizes[idx] / 2.0)[:, None, None]
     err = err.reshape(mm, 2)
     ok &= (t[:, :, 2] > 0.0).all(axis=1) & np.isfinite(err).all(axis=1)
-    t_l = t.tolist()
-    e_l = err.tolist()
     floor = ambiguity_floor_px
     failed = 0
-    for j, i in enumerate(idx.tolist()):
-        if not ok[j]:
+    # one pass over plain lists (zip, no per-tag numpy indexing)
+    for i, ok_j, (t0, t1), (q0, q1), (e0, e1) in zip(
+        idx.tolist(), ok.tolist(), t.tolist(), q_l, err.tolist(), strict=True
+    ):
+        if not ok_j:
             failed += 1
             continue
-        b, a = (1, 0) if e_l[j][1] < e_l[j][0] else (0, 1)  # best first
-        eb, ea = e_l[j][b], e_l[j][a]
-        fb, fa = max(eb, floor), max(ea, floor)
-        out[i] = (
-            [
-                {"p": t_l[j][b], "q": q_l[j][b], "reproj_err_px": eb},
-                {"p": t_l[j][a], "q": q_l[j][a], "reproj_err_px": ea},
-            ],
-            fb / fa if fa > 0.0 else 1.0,
-        )
+        if e1 < e0:  # best first
+            best = {"p": t1, "q": q1, "reproj_err_px": e1}
+            alt = {"p": t0, "q": q0, "reproj_err_px": e0}
+            eb, ea = e1, e0
+        else:
+            best = {"p": t0, "q": q0, "reproj_err_px": e0}
+            alt = {"p": t1, "q": q1, "reproj_err_px": e1}
+            eb, ea = e0, e1
+        fa = max(ea, floor)
+        out[i] = ([best, alt], max(eb, floor) / fa if fa > 0.0 else 1.0)
     return TagPoses(out, failed)
 
 
