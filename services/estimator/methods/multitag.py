@@ -52,6 +52,7 @@ from services.estimator.core import (
 from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
 from services.estimator.quarantine import TagConsistency
+from services.estimator.relearn import RELEARNED, Learned, Sample, TagRelearner
 from tagvio.camera_model import CameraModel
 from tagvio.geometry import exp_so3, invert, rot_to_quat, rotation_angle, skew
 from tagvio.tagmap import TagMap
@@ -74,6 +75,9 @@ class Projector:
         self.cx, self.cy = float(K[0, 2]), float(K[1, 2])
         self.f2 = np.array([[self.fx], [self.fy]])  # (2, 1): (u, v) = f2 * (x, y) / z + c2
         self.c2 = np.array([[self.cx], [self.cy]])
+        # (fx, fy, -fx, -fy) as 0-d arrays for _fill_jt: a ufunc converts a Python float operand
+        # each call (a third more instructions than with an array operand)
+        self.jt = (np.array(self.fx), np.array(self.fy), np.array(-self.fx), np.array(-self.fy))
 
     def residuals(self, R: F64, t: F64, X: F64, U: F64, W: F64 | None = None) -> tuple[F64, F64]:
         """(r (M, 2) = projection - observation in px (whitened by W), X_C (M, 3))."""
@@ -199,7 +203,7 @@ class _LmProblem:
         self.plain = loss == "none"
         self.loss, self.scale = loss, scale
         M = len(X)
-        self.fx, self.fy = proj.fx, proj.fy
+        self.jt = proj.jt
         self.XT = np.ascontiguousarray(X.T)
         self.f2c = proj.f2
         self.c2u = proj.c2 - U.T  # r = f * (x, y) / z + c - u
@@ -243,7 +247,7 @@ class _LmProblem:
         else:
             z = np.where(z > 1e-6, z, 1.0)  # points behind: weight 0, any finite row will do
             xn, yn = Xc[0] / z, Xc[1] / z
-        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, self.fx, self.fy)
+        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, self.jt)
         if Jw is not None and WT is not None:  # whitened: W (2x2 per corner) @ J
             np.einsum("ijm,kjm->kim", WT, Jw, out=buf[:6])
         buf[6] = r
@@ -266,7 +270,8 @@ def _damped_step(
     """
     dH = H.diagonal() + 1e-12
     for _attempt in range(4):
-        A = H + np.diag(lam * dH)
+        A = H.copy()
+        A.reshape(36)[::7] += lam * dH  # H + diag(lam dH), touching the diagonal only
         ok, d = cv2.solve(A, g)
         if not ok:
             lam *= 10
@@ -279,7 +284,7 @@ def _damped_step(
         if ev[4] <= cost:
             return lam, d, R2, t2, ev
         pred = -(float(np.dot(g[:, 0], d)) + 0.5 * float(d @ H @ d))
-        if pred <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7:
+        if pred <= 1e-8 * max(cost, 1e-30) or _max_abs(d) < 1e-7:
             return None
         lam *= 10
     return None
@@ -305,7 +310,7 @@ def _lm(
         if step is None:
             break
         lam, d, R, t, (r, Xc, nrm, w, cost2) = step
-        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or float(np.abs(d).max()) < 1e-7
+        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or _max_abs(d) < 1e-7
         cost = cost2
         lam = max(lam * 0.1, 1e-9)
         if done:
@@ -313,18 +318,28 @@ def _lm(
     return R, t, r.T, Xc.T
 
 
-def _fill_jt(J: F64, xn: F64, yn: F64, iz: F64, fx: float, fy: float) -> None:
-    """Rows J[k, 0 | 1] (k = dt, dθ) of the pinhole Jacobian, written in place (J[1, 0] = J[0, 1] = 0 preset)."""
+def _max_abs(d: F64) -> float:
+    """The largest |d_i| of the 6-vector step, NaN if one is (plain floats: a third of numpy's abs + max)."""
+    v = d.tolist()
+    return math.nan if math.isnan(sum(v)) else max(map(abs, v))
+
+
+def _fill_jt(J: F64, xn: F64, yn: F64, iz: F64, jt: tuple[F64, F64, F64, F64]) -> None:
+    """Rows J[k, 0 | 1] (k = dt, dθ) of the pinhole Jacobian, written in place (J[1, 0] = J[0, 1] = 0 preset).
+
+    ``jt``: :attr:`Projector.jt`, (fx, fy, -fx, -fy).
+    """
+    fx, fy, nfx, nfy = jt
     mul = np.multiply
     mul(iz, fx, out=J[0, 0])
     mul(iz, fy, out=J[1, 1])
-    u = xn * -fx
+    u = xn * nfx
     mul(u, iz, out=J[2, 0])
     mul(u, yn, out=J[3, 0])
     mul(u, xn, out=J[4, 0])
     np.subtract(fx, J[4, 0], out=J[4, 0])
-    mul(yn, -fx, out=J[5, 0])
-    v = yn * -fy
+    mul(yn, nfx, out=J[5, 0])
+    v = yn * nfy
     mul(v, iz, out=J[2, 1])
     mul(v, yn, out=J[3, 1])
     np.subtract(J[3, 1], fy, out=J[3, 1])
@@ -340,7 +355,7 @@ def normal_matrix(proj: Projector, Xc: F64, W: F64 | None = None) -> F64:
     J = np.empty((6, 2, M))
     J[1, 0] = 0.0
     J[0, 1] = 0.0
-    _fill_jt(J, XcT[0] * iz, XcT[1] * iz, iz, proj.fx, proj.fy)
+    _fill_jt(J, XcT[0] * iz, XcT[1] * iz, iz, proj.jt)
     if W is not None:  # W (2x2 per corner) @ J, one einsum on the (2, 2, M) layout (fast there)
         J = np.einsum("ijm,kjm->kim", np.ascontiguousarray(W.transpose(1, 2, 0)), J)
     Jf = J.reshape(6, -1)
@@ -400,6 +415,8 @@ class _Frame:
     by_id: dict[int, Candidate]
     usable: NDArray[np.intp]
     finite: NDArray[np.intp]  # usable + the quarantined tags with corners (all are judged)
+    T_AW_all: F64  # (N, 4, 4) inverse tag poses of the ObsSet rows (re-learned places applied)
+    learned: dict[int, F64]  # ObsSet row -> the re-learned T_WA it is solved at
     ekf: dict[str, Any] | None = None
     X: F64 = field(default_factory=lambda: np.zeros((0, 3)))
     U: F64 = field(default_factory=lambda: np.zeros((0, 2)))
@@ -446,6 +463,9 @@ class MultiTagEstimator:
         self.last_flags: list[str] = []
         self.last_events: list[str] = []  # log lines (a tag quarantined or back)
         self.consistency = TagConsistency(params.quarantine_frames, params.quarantine_release_frames)
+        self.relearner = TagRelearner(params.relearn_frames, params.relearn_chi2, params.relearn_min_tags)
+        self.places: dict[int, list[F64]] = {}  # tag id -> re-learned T_WA (two: two prints; in memory)
+        self._twice: set[int] = set()  # quarantined ids whose current run saw a second print fit its place
         self._metric_cam: tuple[CameraModel, bool] | None = None  # (camera, raw metric needed)
         self._skew_pCB = skew(self.T_CB[:3, 3])
         self._cols: dict[int, NDArray[np.intp]] = {}  # _score_cols by tag count
@@ -462,6 +482,9 @@ class MultiTagEstimator:
         self.fir.reset()
         self.cv.reset()
         self.consistency.reset()
+        self.relearner.reset()
+        self.places.clear()
+        self._twice.clear()
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -553,7 +576,43 @@ class MultiTagEstimator:
                     if c is not None:
                         c.inlier, c.reason = False, self.consistency.reason()
         pose_out = PoseOut(n_tags=obs.n_tags, candidates=cands)
-        return _Frame(det, stamp, obs, pose_out, by_id, usable, finite, ekf)
+        return _Frame(det, stamp, obs, pose_out, by_id, usable, finite, *self._apply_places(obs, stamp), ekf)
+
+    def _apply_places(self, obs: ObsSet, stamp: int) -> tuple[F64, dict[int, F64]]:
+        """Move the re-learned tags of ``obs`` to their learned places: (T_AW of every row, row -> learned T_WA).
+
+        Only the solve's inputs move (T_WA, world corners): the candidates keep the body
+        pose the map gives (so ``tagvio map check`` still measures against the map).
+        """
+        T_AW = self.cache.T_AW[obs.rows]
+        learned: dict[int, F64] = {}
+        if not self.places:
+            return T_AW, learned
+        prev = self._fresh_prev(stamp)
+        for i, tid in enumerate(obs.ids.tolist()):
+            T_new = self._place_of(obs, i, self.places.get(tid), prev)
+            if T_new is not None and not np.array_equal(T_new, obs.T_WA[i]):
+                learned[i] = T_new
+                move = T_new @ T_AW[i]  # map place -> learned place
+                obs.T_WA[i] = T_new
+                obs.corners_world[i] = obs.corners_world[i] @ move[:3, :3].T + move[:3, 3]
+                T_AW[i] = invert(T_new)
+        return T_AW, learned
+
+    def _place_of(
+        self, obs: ObsSet, i: int, places: list[F64] | None, prev: tuple[int, F64, F64] | None
+    ) -> F64 | None:
+        """The place of ObsSet row ``i`` among its id's learned ones.
+
+        With two (two prints of the id) the one that puts the camera nearest the previous
+        pose (without one: the first).
+        """
+        if not places or len(places) == 1 or prev is None:
+            return places[0] if places else None
+        p_prev = -prev[1].T @ prev[2]
+        T_AC = invert(obs.T_CA[i, 0])
+        d = [float(np.linalg.norm((T @ T_AC)[:3, 3] - p_prev)) for T in places]
+        return places[int(np.argmin(d))]
 
     def _gather(self, fr: _Frame) -> None:
         """World points X, undistorted pixels U, the raw-pixel metric and ids of the usable tags."""
@@ -566,7 +625,7 @@ class MultiTagEstimator:
             fr.U = obs.corners_undist[usable].reshape(-1, 2)
         fr.ids_u = obs.ids[usable].tolist()
         fr.Wt = self._raw_metric(fr.U)
-        fr.T_AW = self.cache.T_AW[obs.rows[usable]]
+        fr.T_AW = fr.T_AW_all[usable]
 
     def _estimate(self, fr: _Frame) -> None:
         """Steps 1-6 of the module docstring; fills ``fr.out`` (left invalid when no pose)."""
@@ -727,7 +786,7 @@ class MultiTagEstimator:
     ) -> NDArray[np.bool_]:
         """Per ObsSet row: whether one of its IPPE solutions puts the body within ``radius`` of a ref position."""
         obs = fr.obs
-        T_CW = obs.T_CA[rows] @ self.cache.T_AW[obs.rows[rows]][:, None]  # (n, 2, 4, 4)
+        T_CW = obs.T_CA[rows] @ fr.T_AW_all[rows][:, None]  # (n, 2, 4, 4)
         R_WC = np.swapaxes(T_CW[..., :3, :3], -1, -2)
         p_WC = -np.einsum("...ij,...j->...i", R_WC, T_CW[..., :3, 3])
         p_WB = np.einsum("...ij,j->...i", R_WC, self.T_CB[:3, 3]) + p_WC
@@ -997,6 +1056,7 @@ class MultiTagEstimator:
             flags.append("reset")
         self.prev = (fr.stamp, sol.R.copy(), sol.t.copy())
         self._judge(verdicts)
+        self._relearn(fr, sol, verdicts, pos, cov)
         if p.temporal == "fir":
             pos, q = self.fir.push(fr.stamp, pos, q)
         elif p.temporal == "cv":
@@ -1012,6 +1072,8 @@ class MultiTagEstimator:
                 c = fr.by_id.get(fr.ids_u[i])
                 if c is not None:
                     c.inlier, c.reason = True, ""
+        if fr.learned:
+            self._relearned_reasons(fr, sol)
         out.valid = True
         out.p, out.q, out.cov = pos, q, cov
         out.n_used = n_in
@@ -1046,6 +1108,82 @@ class MultiTagEstimator:
                     verdicts[tid] = verdicts.get(tid, True)
         return verdicts
 
+    def _relearn(self, fr: _Frame, sol: _Solution, verdicts: dict[int, bool], p_WB: F64, cov: F64) -> None:
+        """Step 8: each quarantined tag seen beside enough trusted tags is a sample of where it is.
+
+        A tag that fits its place gets no sample and its run restarts (relearn.py). An id
+        seen twice (two prints) gives a sample of the print that misses when the other one
+        fits; its learned place is then a second place of the id (:meth:`_place_of`).
+        """
+        rl = self.relearner
+        held = self.consistency.quarantined
+        if not (rl.enabled and held) or int(sol.inl.sum()) < rl.min_tags:
+            return
+        ids = fr.obs.ids[fr.finite].tolist()
+        s = self._corner_errors(fr, fr.finite, sol)
+        thr = self.params.reject_px
+        for j, (row, tid) in enumerate(zip(fr.finite.tolist(), ids, strict=True)):
+            if tid not in held:
+                continue
+            if ids.count(tid) > 1:  # two prints: sample the one that misses, if the other fits
+                mine = [k for k, t in enumerate(ids) if t == tid]
+                fits = [k for k in mine if s[k].max() <= thr]
+                if not (len(fits) == len(mine) - 1 and j not in fits and s[j].min() > thr):
+                    continue
+                self._twice.add(tid)
+            elif verdicts.get(tid) is not False:
+                rl.forget(tid)
+                self._twice.discard(tid)
+                continue
+            learned = rl.add(tid, self._sample(fr, row, sol, p_WB, cov))
+            if learned is not None:
+                self._readmit(tid, learned, fr.obs.T_WA[row])
+
+    def _sample(self, fr: _Frame, row: int, sol: _Solution, p_WB: F64, cov: F64) -> Sample:
+        """T_WA seen = T_WC · T_CA and its position covariance (the pose's + the tag's own, relearn.py)."""
+        assert self.proj is not None
+        T_CA = fr.obs.T_CA[row, 0]
+        R_WC = sol.R.T
+        T_WC = np.eye(4)
+        T_WC[:3, :3], T_WC[:3, 3] = R_WC, -R_WC @ sol.t
+        T_WA = T_WC @ T_CA
+        A = np.hstack([np.eye(3), -skew(T_WA[:3, 3] - p_WB)])  # lever arm of the pose's rotation
+        cov_pose = A @ cov @ A.T
+        T_CA_place = T_CA @ fr.T_AW_all[row]  # corners: current place -> tag frame -> camera at T_CA
+        Xc = fr.obs.corners_world[row] @ T_CA_place[:3, :3].T + T_CA_place[:3, 3]
+        H = normal_matrix(self.proj, Xc, self._raw_metric(fr.obs.corners_undist[row]))
+        ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
+        cov_d = H_inv * self.params.sigma_px**2 if ok else np.eye(6)
+        B = np.hstack([np.eye(3), -skew(T_CA[:3, 3])])
+        cov_tag = R_WC @ (B @ cov_d @ B.T) @ R_WC.T
+        return Sample(T_WA, cov_pose + cov_tag)
+
+    def _readmit(self, tid: int, learned: Learned, old: F64) -> None:
+        """Re-admit ``tid`` at its learned place: flag, one log line naming the old and new place."""
+        second = tid in self._twice
+        self.places[tid] = [old, learned.T_WA] if second else [learned.T_WA]
+        self._twice.discard(tid)
+        self.consistency.readmit(tid)
+        self.last_flags.append("tag_relearned")
+        a, b = old[:3, 3], learned.T_WA[:3, 3]
+        where = "a second print at {} besides {}" if second else "at {} instead of {}"
+        self.last_events.append(
+            f"tag {tid} re-learned: {where.format(_xyz(b), _xyz(a))} ({float(np.linalg.norm(b - a)):.2f} m away), "
+            f"from {learned.n} frames that agree (sigma {learned.sigma_m * 100:.1f} cm, worst Mahalanobis^2 "
+            f"{learned.worst_chi2:.1f}); rejoins there"
+        )
+
+    def _relearned_reasons(self, fr: _Frame, sol: _Solution) -> None:
+        """The candidate reason of each inlier detection solved at a re-learned place."""
+        with_pose = np.nonzero(fr.obs.has_pose)[0].tolist()  # (candidates: one per row with a pose)
+        inlier_rows = set(fr.usable[sol.inl].tolist())
+        for row, T in fr.learned.items():
+            if row in inlier_rows and row in with_pose:
+                a = self.cache.T_WA[fr.obs.rows[row]][:3, 3]
+                b = T[:3, 3]
+                c = fr.out.candidates[with_pose.index(row)]
+                c.reason = f"{RELEARNED} {_xyz(b)} ({float(np.linalg.norm(b - a)):.2f} m from the map)"
+
     def _judge(self, verdicts: dict[int, bool]) -> None:
         """Step 7: the accepted pose's verdicts feed the per-tag consistency (quarantine.py)."""
         for line in self.consistency.judge(verdicts):
@@ -1059,6 +1197,10 @@ class MultiTagEstimator:
             k = int(np.argmax(s))
             return f"multitag: corner {k} off by {s[k]:.1f} px (> {thr:g}): occluded or displaced corner"
         return f"multitag: corners {s.mean():.1f} px from the joint pose (> {thr:g}): misdecoded id or wrong map entry"
+
+
+def _xyz(p: F64) -> str:
+    return f"[{p[0]:.3f}, {p[1]:.3f}, {p[2]:.3f}]"
 
 
 ESTIMATOR = MultiTagEstimator
