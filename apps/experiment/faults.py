@@ -141,7 +141,9 @@ def outcomes(
     just do not reach the autopilot), ``first_output_s`` (restart to the restarted service's
     first recorded output, OUTPUT), ``first_pose_after_restart_s`` (restart to the arrival of
     the first valid VisionPose captured after the kill), ``ekf_err_max_m`` (the autopilot's
-    position error against truth from the kill to AFTER_S after the restart or the kill)
+    position error against truth from the kill to AFTER_S after the restarted service is back,
+    its first output, or else after the restart or the kill: px4bridge is the only path of
+    ekf/odometry, so a window that ended before it was back would hold no EKF sample at all)
     next to ``ekf_err_max_before_m`` (the same length of time just before the kill), and the
     sim's failsafes in that window.
     """
@@ -155,7 +157,9 @@ def outcomes(
     for ev in events:
         k = int(ev["kill_ns"])
         r = ev.get("restart_ns")
-        end = (int(r) if r is not None else k) + round(AFTER_S * 1e9)
+        back_s = _first_after(rec.get(OUTPUT[ev["service"]], []), r)
+        back = (int(r) if r is not None else k) + round((back_s or 0.0) * 1e9)
+        end = back + round(AFTER_S * 1e9)
         before = max((s for s, _ in vo if s <= k), default=None)
         after = min(((s, t) for s, t in vo if s > k), default=None)
         res: dict[str, Any] = {
@@ -165,7 +169,7 @@ def outcomes(
             "kill_ns": k,
             "restart_ns": None if r is None else int(r),
             "vo_gap_s": round((after[0] - before) / 1e9, 3) if after and before else None,
-            "first_output_s": _first_after(rec.get(OUTPUT[ev["service"]], []), r),
+            "first_output_s": back_s,
             "first_pose_after_restart_s": (
                 round((after[1] - int(r)) / 1e9, 3) if after and r is not None and after[1] > int(r) else None
             ),
