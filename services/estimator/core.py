@@ -195,10 +195,10 @@ def _gather(
     """The map tags of a message in one pass: (MapCache rows, ids, flat (N, 24), size_m (N,), ambiguity ratios).
 
     flat per tag: 2 x [p, q, reproj_err_px] (IPPE solutions) then 4 x [u, v] undistorted. One
-    Python pass gathers plain floats into one flat list (packed into an array once; nested
-    lists convert slowly, np.array of a flat one 3x slower than struct), a tag with both poses and its corners in one ``extend``; a missing
-    solution is ``_EMPTY_POSE`` (err inf), missing corners NaN, a missing size 0, a missing
-    ratio None. Rows come ids ascending (stable).
+    Python pass gathers plain floats into one flat list (packed into an array once: nested
+    lists convert slowly, and np.array of a flat one costs 3x struct's), a tag with both poses
+    and its corners in one ``extend``; a missing solution is ``_EMPTY_POSE`` (err inf), missing
+    corners NaN, a missing size 0, a missing ratio None. Rows come ids ascending (stable).
     """
     row = cache.row.get
     idx: list[int] = []

@@ -84,14 +84,13 @@ class TagRelearner:
         """Add one frame's sample of tag ``tid``; the learned place once ``frames`` samples agree."""
         run = self._runs.setdefault(tid, [])
         run.append(sample)
-        _, _, d2 = fuse(run)
+        p, cov, d2 = fuse(run)
         if float(d2.max()) > self.chi2:
             # the run no longer agrees: a new run from the newest (moved again, or the other print)
             run[:] = [sample]
             return None
         if len(run) < self.frames:
             return None
-        p, cov, d2 = fuse(run)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = unit_quat_to_rot(_mean_rotation(run)), p
         self._runs.pop(tid)
