@@ -69,6 +69,11 @@ def _parser() -> argparse.ArgumentParser:
     ref.add_argument(
         "--moved-sigmas", type=float, default=5.0, help="a tag this many prior sigmas off is moved"
     )
+    ref.add_argument(
+        "--corner-bias",
+        action="store_true",
+        help="also estimate the detector's outward corner bias (px; needs several tag sizes in view)",
+    )
     mis = sub.add_parser("misprint", help="simulate laying a sheeted map: shift/rotate each sheet, scale one")
     mis.add_argument("src", type=Path, help="a map with a sheets block (tagvio mapgen --sheet)")
     mis.add_argument("dst", type=Path)
@@ -135,6 +140,7 @@ def _run(a: argparse.Namespace) -> int:
             min_interval_s=a.min_interval,
             loss=a.loss,
             moved_sigmas=a.moved_sigmas,
+            corner_bias=a.corner_bias,
         )
         run(a.recording, a.map, a.out, a.camera, opts)
         return 0

@@ -107,12 +107,23 @@ def provenance(res: RefineResult, recording: Path) -> dict[str, Any]:
         "observations": res.observations,
         "corner_rms_px": _r(res.rms_px, 4),
         "sigma_px": _r(res.sigma_px, 4),
+        # the detector's outward corner offset estimated with the map (px; None: not estimated)
+        "corner_bias_px": None if res.corner_bias_px is None else _r(res.corner_bias_px, 5),
+        "corner_bias_sigma_px": None if res.corner_bias_sigma_px is None else _r(res.corner_bias_sigma_px, 5),
         "rounds": res.rounds,
         "moved": res.moved,
         "inconsistent": res.inconsistent,
         "tags": tags,
         "sheets": sheets,
     }
+
+
+def _bias_text(res: RefineResult) -> str:
+    """The text ", detector corner bias +0.0071 +- 0.0004 px (outward)" when b was estimated, else empty."""
+    if res.corner_bias_px is None or res.corner_bias_sigma_px is None:
+        return ""
+    way = "outward" if res.corner_bias_px >= 0 else "inward"
+    return f", detector corner bias {res.corner_bias_px:+.4f} +- {res.corner_bias_sigma_px:.4f} px ({way})"
 
 
 def report_md(res: RefineResult, nominal: TagMap, recording: Path) -> str:
@@ -125,7 +136,7 @@ def report_md(res: RefineResult, nominal: TagMap, recording: Path) -> str:
         "",
         f"Recording {recording}: {res.frames} frames ({res.dropped_frames} without a first pose), "
         f"{res.observations} tag observations, {res.unknowns} unknowns; {res.rounds} rounds, {res.seconds:.1f} s; "
-        f"corner RMS {res.rms_px:.3f} px, corner noise {res.sigma_px:.3f} px per axis.",
+        f"corner RMS {res.rms_px:.3f} px, corner noise {res.sigma_px:.3f} px per axis{_bias_text(res)}.",
         f"Moved (prior released): {res.moved or 'none'}; inconsistent (residuals stay large): "
         f"{res.inconsistent or 'none'}.",
         "",
@@ -195,8 +206,8 @@ def run(
     if len(rows) > 15:
         say(f"... {len(rows) - 15} more in {stem}.report.md")
     say(
-        f"moved: {res.moved or 'none'}; inconsistent: {res.inconsistent or 'none'}; corner RMS {res.rms_px:.3f} px; "
-        f"{res.seconds:.1f} s"
+        f"moved: {res.moved or 'none'}; inconsistent: {res.inconsistent or 'none'}; corner RMS {res.rms_px:.3f} px"
+        f"{_bias_text(res)}; {res.seconds:.1f} s"
     )
     say(f"wrote {out}, {stem}.report.md, {stem}.report.json, {stem}.png")
     return res

@@ -43,6 +43,13 @@ class Sheet:
             "tags": list(self.tags),
         }
 
+    def contains(self, x: float, y: float) -> bool:
+        """Whether the floor point (x, y) lies on this page (a tag cut by its edge: its centre)."""
+        return (
+            self.origin[0] <= x < self.origin[0] + self.size[0]
+            and self.origin[1] <= y < self.origin[1] + self.size[1]
+        )
+
 
 def _pair(v: Any, what: str) -> tuple[float, float]:
     if v is None:
@@ -211,7 +218,7 @@ def misprint(
     tags = []
     for tag in tag_map:
         s_T = owner.get(tag.id) or next(
-            ((s, T) for s, T in moves if _inside(s, tag.position[0], tag.position[1])), None
+            ((s, T) for s, T in moves if s.contains(tag.position[0], tag.position[1])), None
         )
         if s_T is None:
             tags.append(tag)
@@ -224,7 +231,3 @@ def misprint(
         pose[:3, 3] = T[:3, :3] @ tag.position + T[:3, 3]
         tags.append(Tag(id=tag.id, size=tag.size * k, T_WA=pose))
     return build_map(tags, family=tag_map.family, frame=tag_map.frame, source="misprint"), applied
-
-
-def _inside(s: Sheet, x: float, y: float) -> bool:
-    return s.origin[0] <= x < s.origin[0] + s.size[0] and s.origin[1] <= y < s.origin[1] + s.size[1]

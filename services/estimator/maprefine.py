@@ -1,10 +1,13 @@
 """Refine a tag map from a recorded flight: tag poses and camera poses jointly (bundle adjustment).
 
 Unknowns (GTSAM Pose3): T_WC per frame, T_WA per tag and, when the map records printed
-sheets, T_WS per sheet. Factors:
+sheets, T_WS per sheet and its print scale 1 + kappa; one number b, the detector's outward
+corner bias (``RefineOptions.corner_bias``). Factors:
 
 1. corner reprojection, one factor per (frame, tag): the 4 corners' residuals
-   W (proj(T_CW T_WA x_k) - u_k) / sigma_px in the undistorted K, whitened by
+   (W (proj(T_CW T_WA (1 + kappa) x_k) - u_k) + b d_k) / sigma_px in the undistorted K
+   (d_k: the unit direction of corner k away from its tag's centre; kappa: the print scale
+   of the tag's sheet, or for a tag cut by a page edge of the page its centre is on), whitened by
    W = d(raw px)/d(undistorted px) so that the noise is measured in raw pixels (multitag's
    raw-pixel metric; a fisheye needs it), under GTSAM's robust noise model (Huber) on the
    tag's residual norm (a misdecoded or displaced tag is bounded, not averaged in);
@@ -48,7 +51,7 @@ from typing import Any, Literal
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import A, K, S, X
+from gtsam.symbol_shorthand import A, B, K, S, X
 from numpy.typing import NDArray
 
 from services.estimator.factory import make_estimator
@@ -71,19 +74,27 @@ class RefineError(TagvioError):
 
 @dataclass(frozen=True)
 class Sigma:
-    """A pose sigma per axis: position (m), rotation (rad) and tilt (rad).
+    """A pose sigma per axis: position (m), rotation (rad), tilt (rad) and height (m).
 
     Tilt: about the tag's own x and y axes (out of its plane); the rotation's when None.
+    Height: along the tag's own z axis (out of its plane: above or below a floor); the
+    position's when None.
     """
 
     position_m: float
     rotation_rad: float
     tilt_rad: float | None = None
+    height_m: float | None = None
 
     @property
     def tilt(self) -> float:
         """The tilt sigma (rad)."""
         return self.rotation_rad if self.tilt_rad is None else self.tilt_rad
+
+    @property
+    def height(self) -> float:
+        """The height sigma (m)."""
+        return self.position_m if self.height_m is None else self.height_m
 
 
 @dataclass(frozen=True)
@@ -136,6 +147,18 @@ class RefineOptions:
         guess, so it only needs to get near the solution for the residuals to measure the
         noise (two iterations do: the cost is then within 0.1 % of its minimum).
     step_tol_m, relative_tol: convergence (see ``_solve``).
+    corner_bias: also estimate the detector's corner bias b (px, raw image) with the map:
+        every detected corner sits b outward (b < 0: inward) from where the tag's edges are,
+        along its tag's diagonal. A bundle adjustment takes its metric scale from the tag
+        sizes, so an unmodelled b scales the map (a tag seen at s px looks 1 + 1.4 b / s
+        times its size); b is one number for all tag sizes, hence separable from the map's
+        scale only when tags of several sizes (or one size from several heights) are seen.
+        Off by default, measured: on the seed map's 75 s laid flight AprilTag's bias is of
+        mixed sign by tag size (-0.003, +0.008, -0.006 px on 24, 48, 96 px tags) and b comes
+        out -0.0016 +- 0.0018 px, changing nothing; on TagSLAM test_16 (one tag size, few
+        tags) b absorbs other model errors (+0.47 px) and moves a tag by 8 mm. The synthetic
+        test (tests/services/estimator/test_maprefine_bias.py) shows what it is for.
+    corner_bias_sigma_px: prior sigma of b (about 0).
     """
 
     sigma_px: float = 0.5
@@ -153,6 +176,8 @@ class RefineOptions:
     step_tol_m: float = 1e-5
     relative_tol: float = 1e-6
     rounds: int = 4
+    corner_bias: bool = False
+    corner_bias_sigma_px: float = 0.1
 
 
 @dataclass
@@ -166,6 +191,7 @@ class Problem:
     U: F64  # (K, 4, 2) undistorted corners
     W: F64 | None  # (K, 4, 2, 2) raw-pixel metric
     local: F64  # (K, 4, 3) corners in the tag frame
+    D: F64  # (K, 4, 2) unit direction of each raw corner away from its tag's centre (raw image)
     T_CW0: F64  # (F, 4, 4) initial cameras
     dropped_frames: int = 0
     unknown_ids: int = 0
@@ -218,6 +244,9 @@ class RefineResult:
     rounds: int = 0
     sigma_px: float = 0.0
     seconds: float = 0.0
+    corner_bias_px: float | None = None
+    """the detector's outward corner bias estimated with the map (None: not estimated)"""
+    corner_bias_sigma_px: float | None = None
 
     @property
     def moved(self) -> list[int]:
@@ -277,6 +306,7 @@ def build_problem(
     if not f_of:
         raise RefineError("no frame with an initial pose observes a tag of the map")
     R = np.array(raw)
+    out = R - R.mean(axis=1, keepdims=True)
     U = camera.undistort_pixels(R.reshape(-1, 2))
     W = est._raw_metric(U)  # the estimator's own raw-pixel metric (None without distortion)
     return Problem(
@@ -287,6 +317,7 @@ def build_problem(
         U=U.reshape(-1, 4, 2),
         W=None if W is None else W.reshape(-1, 4, 2, 2),
         local=np.array(local),
+        D=out / np.linalg.norm(out, axis=2, keepdims=True),
         T_CW0=np.array([T_CW[s] for s in stamps]),
         dropped_frames=len(frames) - len(stamps),
         unknown_ids=unknown,
@@ -302,26 +333,30 @@ def _skew4(v: F64) -> F64:
 
 
 def _obs_factor(
-    proj: Projector, U: F64, W: F64 | None, local: F64, noise: Any, keys: list[int]
+    proj: Projector, obs: tuple[F64, F64 | None, F64, F64], noise: Any, keys: list[int], scaled: bool
 ) -> gtsam.CustomFactor:
-    """The raw-pixel corner residuals W (proj(T_CW T_WA (1 + kappa) x_k) - u_k) of one tag in one frame.
+    """The raw-pixel corner residuals W (proj(T_CW T_WA (1 + kappa) x_k) - u_k) + b d_k of one tag in one frame.
 
-    Keys: T_WC, T_WA and, for a tag on a printed sheet, the sheet's print scale 1 + kappa.
+    ``obs``: (U, W, local, D) of the observation (see Problem). Keys: T_WC, T_WA, then for a
+    tag on a printed sheet (``scaled``) the sheet's print scale 1 + kappa, then, when
+    estimated, the detector's outward corner bias b (px along the unit directions d_k).
     One factor per observation keeps the linear system block-sparse (a factor per frame
     made GTSAM eliminate a dense 8n x 6(n+1) block per frame: 4.2 s against 0.4 s per
     elimination on 300 frames of the seed map); ``noise`` carries the corner sigma and the
     robust loss on the tag's 8 residuals. GTSAM's right perturbations xi = (w, v):
     T_WC exp(xi) moves X_C by [X_C]x w - v, T_WA exp(xi) by R_CA (v - [x]x w), kappa by R_CA x;
-    all chained through d proj / d X_C.
+    all chained through d proj / d X_C; b enters linearly (d_k, from the observed corners).
     """
     fx, fy, cx, cy = proj.fx, proj.fy, proj.cx, proj.cy
+    U, W, local, D = obs
     sk_local = _skew4(local)
+    biased = len(keys) == 3 + scaled
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[F64] | None) -> F64:
         k = this.keys()
         P = values.atPose3(k[0]).matrix()
         T = values.atPose3(k[1]).matrix()
-        scale = 1.0 + float(values.atVector(k[2])[0]) if len(k) == 3 else 1.0
+        scale = 1.0 + float(values.atVector(k[2])[0]) if scaled else 1.0
         R_CA = P[:3, :3].T @ T[:3, :3]
         Xc = (scale * local) @ R_CA.T + (T[:3, 3] - P[:3, 3]) @ P[:3, :3]
         iz = 1.0 / Xc[:, 2]
@@ -329,6 +364,8 @@ def _obs_factor(
         r = np.stack([fx * xn + cx, fy * yn + cy], axis=1) - U
         if W is not None:
             r = (W @ r[:, :, None])[:, :, 0]
+        if biased:
+            r = r + float(values.atVector(k[-1])[0]) * D
         if H is not None:
             J = np.zeros((4, 2, 3))
             J[:, 0, 0], J[:, 0, 2] = fx * iz, -fx * xn * iz
@@ -338,8 +375,10 @@ def _obs_factor(
             JR = J @ R_CA
             H[0] = np.concatenate([J @ _skew4(Xc), -J], axis=2).reshape(8, 6)
             H[1] = np.concatenate([-scale * (JR @ sk_local), JR], axis=2).reshape(8, 6)
-            if len(k) == 3:
+            if scaled:
                 H[2] = (JR @ local[:, :, None]).reshape(8, 1)
+            if biased:
+                H[-1] = D.reshape(8, 1)
         return np.asarray(r.reshape(8))
 
     return gtsam.CustomFactor(noise, keys, error)
@@ -389,11 +428,13 @@ class _Layout:
     T_WA0: F64  # (N, 4, 4) nominal tags
     sheets: list[Sheet]
     sheet_of: NDArray[np.int64]  # (N,) sheet index or -1
+    scale_of: NDArray[np.int64]  # (N,) the sheet whose print scale the tag's size takes, or -1
     T_WS0: F64  # (S, 4, 4) nominal sheets: centroid of their tags, the first tag's rotation
     sigmas: list[Sigma]  # (N,) prior per tag
+    biased: bool = False  # the detector's corner bias B(0) is an unknown
 
 
-def _layout(pb: Problem, tag_map: TagMap, prior: MapPrior) -> _Layout:
+def _layout(pb: Problem, tag_map: TagMap, prior: MapPrior, biased: bool = False) -> _Layout:
     index = {t: i for i, t in enumerate(pb.tag_ids)}
     T_WA0 = np.array([tag_map.tags[t].T_WA for t in pb.tag_ids])
     sheets = [s for s in prior.sheets if any(t in index for t in s.tags)]
@@ -403,12 +444,21 @@ def _layout(pb: Problem, tag_map: TagMap, prior: MapPrior) -> _Layout:
         members = [index[t] for t in s.tags if t in index]
         sheet_of[members] = k
         T_WS0[k] = transform(T_WA0[members[0], :3, :3], T_WA0[members, :3, 3].mean(axis=0))
-    return _Layout(T_WA0, sheets, sheet_of, T_WS0, [prior.of(t) for t in pb.tag_ids])
+    # a tag cut by a page edge lies on no sheet (its pose is free) but was printed by the same
+    # printer: its size takes the print scale of the page its centre is on, as misprint lays it
+    scale_of = sheet_of.copy()
+    for i in np.nonzero(sheet_of < 0)[0]:
+        x, y = T_WA0[i, :2, 3]
+        scale_of[i] = next((k for k, s in enumerate(sheets) if s.contains(float(x), float(y))), -1)
+    sigmas = [prior.of(t) for t in pb.tag_ids]
+    return _Layout(T_WA0, sheets, sheet_of, scale_of, T_WS0, sigmas, biased)
 
 
 def _pose_noise(s: Sigma) -> Any:
-    """GTSAM Pose3 sigmas (rotation about the tag's x, y, z, then position): tilt, tilt, rotation."""
-    return gtsam.noiseModel.Diagonal.Sigmas(np.array([s.tilt, s.tilt, s.rotation_rad] + [s.position_m] * 3))
+    """GTSAM Pose3 sigmas, about and along the tag's own x, y, z: tilt, tilt, rotation; position, position, height."""
+    return gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([s.tilt, s.tilt, s.rotation_rad, s.position_m, s.position_m, s.height])
+    )
 
 
 def _graph(
@@ -432,11 +482,14 @@ def _graph(
     noise = gtsam.noiseModel.Robust.Create(robust, gtsam.noiseModel.Isotropic.Sigma(8, sigma_px))
     for j in range(len(pb.frame_of)):
         i = int(pb.tag_of[j])
-        s = int(lay.sheet_of[i])
-        keys = [X(int(pb.frame_of[j])), A(i)] + ([K(s)] if s >= 0 else [])
-        W = None if pb.W is None else pb.W[j]
-        g.add(_obs_factor(proj, pb.U[j], W, pb.local[j], noise, keys))
+        s = int(lay.scale_of[i])
+        keys = [X(int(pb.frame_of[j])), A(i)] + ([K(s)] if s >= 0 else []) + ([B(0)] if lay.biased else [])
+        obs = (pb.U[j], None if pb.W is None else pb.W[j], pb.local[j], pb.D[j])
+        g.add(_obs_factor(proj, obs, noise, keys, s >= 0))
     rest = gtsam.NonlinearFactorGraph()
+    if lay.biased:
+        bias = gtsam.noiseModel.Isotropic.Sigma(1, opts.corner_bias_sigma_px)
+        rest.add(gtsam.PriorFactorVector(B(0), np.zeros(1), bias))
     tie = _pose_noise(prior.tie)
     for i, T0 in enumerate(lay.T_WA0):
         if released[i]:
@@ -456,7 +509,7 @@ def _graph(
 
     def cost(values: gtsam.Values) -> float:
         T_WC, T_WA = _poses(values, X, F), _poses(values, A, N)
-        r = _obs_residuals(pb, proj, T_WC, T_WA, lay, _kappas(values, Sn)) / sigma_px
+        r = _obs_residuals(pb, proj, T_WC, T_WA, lay, _kappas(values, Sn), _bias(values, lay)) / sigma_px
         n = np.sqrt((r * r).sum(axis=(1, 2)))
         if opts.loss == "huber":
             rho = np.where(n <= k, 0.5 * n * n, k * n - 0.5 * k * k)
@@ -476,6 +529,8 @@ def _initial_values(pb: Problem, lay: _Layout) -> gtsam.Values:
     for s, T in enumerate(lay.T_WS0):
         v.insert(S(s), gtsam.Pose3(T))
         v.insert(K(s), np.zeros(1))
+    if lay.biased:
+        v.insert(B(0), np.zeros(1))
     return v
 
 
@@ -484,19 +539,25 @@ def _poses(values: gtsam.Values, key: Callable[[int], int], n: int) -> F64:
 
 
 def _obs_residuals(
-    pb: Problem, proj: Projector, T_WC: F64, T_WA: F64, lay: _Layout | None = None, kappa: F64 | None = None
+    pb: Problem,
+    proj: Projector,
+    T_WC: F64,
+    T_WA: F64,
+    lay: _Layout | None = None,
+    kappa: F64 | None = None,
+    bias_px: float = 0.0,
 ) -> F64:
-    """Raw-pixel corner residuals (K, 4, 2) of every observation at these poses (and sheet scales)."""
+    """Raw-pixel corner residuals (K, 4, 2) of every observation at these poses (sheet scales, corner bias)."""
     T_CW = np.array([invert(T) for T in T_WC])
     T_CA = T_CW[pb.frame_of] @ T_WA[pb.tag_of]
     local = pb.local
     if lay is not None and kappa is not None and len(kappa):
-        s = lay.sheet_of[pb.tag_of]
+        s = lay.scale_of[pb.tag_of]
         local = local * (1.0 + np.where(s >= 0, kappa[np.maximum(s, 0)], 0.0))[:, None, None]
     Xc = np.einsum("kij,kcj->kci", T_CA[:, :3, :3], local) + T_CA[:, None, :3, 3]
     W = None if pb.W is None else pb.W.reshape(-1, 2, 2)
     r, _ = proj.residuals(np.eye(3), np.zeros(3), Xc.reshape(-1, 3), pb.U.reshape(-1, 2), W)
-    return r.reshape(-1, 4, 2)
+    return r.reshape(-1, 4, 2) + bias_px * pb.D
 
 
 def _on_sheet(T_WS: F64, kappa: float, T_WS0: F64, T_WA0: F64) -> F64:
@@ -526,6 +587,11 @@ def _excess(lay: _Layout, prior: MapPrior, T_WA: F64, T_WS: F64, kappa: F64) -> 
 
 def _kappas(values: gtsam.Values, n: int) -> F64:
     return np.array([float(values.atVector(K(s))[0]) for s in range(n)])
+
+
+def _bias(values: gtsam.Values, lay: _Layout) -> float:
+    """The detector's outward corner bias (px) in ``values`` (0 when it is not estimated)."""
+    return float(values.atVector(B(0))[0]) if lay.biased else 0.0
 
 
 def _estimate_sigma(r: F64) -> float:
@@ -676,12 +742,12 @@ def refine(
     if not T_CW:
         raise RefineError("multitag found no pose in any frame: wrong camera, map or recording?")
     pb = build_problem(tag_map, camera, frames, T_CW, est)
-    lay = _layout(pb, tag_map, prior)
+    lay = _layout(pb, tag_map, prior, opts.corner_bias)
     proj = Projector(camera.K)
     F, N, Sn = len(pb.stamps), len(pb.tag_ids), len(lay.sheets)
     say(
         f"{F} frames ({pb.dropped_frames} without an initial pose), {len(pb.frame_of)} tag observations, "
-        f"{N} tags, {Sn} sheets: {6 * (F + N + Sn) + Sn} unknowns"
+        f"{N} tags, {Sn} sheets: {6 * (F + N + Sn) + Sn + lay.biased} unknowns"
     )
     values = _initial_values(pb, lay)
     released = np.zeros(N, dtype=bool)
@@ -694,12 +760,13 @@ def refine(
         cap = opts.first_round_iterations if rnd == 1 else opts.max_iterations
         values, iters, converged = _solve((graph, cost), values, opts, cap, N)
         T_WA, T_WS, kap = _poses(values, A, N), _poses(values, S, Sn), _kappas(values, Sn)
-        r = _obs_residuals(pb, proj, _poses(values, X, F), T_WA, lay, kap)
+        r = _obs_residuals(pb, proj, _poses(values, X, F), T_WA, lay, kap, _bias(values, lay))
         new_sigma = _estimate_sigma(r)
         new = (_excess(lay, prior, T_WA, T_WS, kap) > opts.moved_sigmas) & ~released
         say(
             f"round {rnd}: sigma {sigma:.3f} px, {iters} iterations{'' if converged else ' (capped)'}, "
             f"{time.perf_counter() - t0:.1f} s, corner RMS {float(np.sqrt((r * r).sum(axis=2).mean())):.3f} px"
+            + (f", corner bias {_bias(values, lay):+.4f} px" if lay.biased else "")
             + (f"; moved: {', '.join(str(pb.tag_ids[i]) for i in np.nonzero(new)[0])}" if new.any() else "")
         )
         changed = bool(new.any()) or abs(new_sigma / sigma - 1.0) >= 0.2
@@ -713,9 +780,11 @@ def refine(
 
 
 def _marginals(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_tags: int, n_sheets: int
-) -> tuple[F64, F64]:
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_tags: int, n_sheets: int, biased: bool = False
+) -> tuple[F64, F64, float]:
     """Marginal covariances (GTSAM's local rotation, translation) of every tag and sheet: (N, 6, 6), (S, 6, 6).
+
+    Third: the variance of the corner bias (px^2; NaN when ``biased`` is False: not estimated).
 
     The same numbers as gtsam.Marginals (1e-8 relative on TagSLAM test_16), computed on the reduced system:
     the cameras (each in its own factors only) are eliminated block by block (Schur
@@ -723,22 +792,24 @@ def _marginals(
     diagonal blocks of S^-1 = L^-T L^-1 are the column blocks of L^-1 dotted with
     themselves. gtsam.Marginals eliminated the ~4k-unknown root clique once per tag
     (0.12 s a tag, 76 s for the 664 tags of the seed map; this: 15 s, load 8).
-    Columns of GTSAM's sparse Jacobian come in key order: tags A, scales K, sheets S, cameras X.
+    Columns of GTSAM's sparse Jacobian come in key order: tags A, the bias B, scales K, sheets S,
+    cameras X.
     """
     from scipy import linalg, sparse
 
     ij = graph.linearize(values).sparseJacobian_()
     J = sparse.csc_matrix((ij[2], (ij[0].astype(np.int64) - 1, ij[1].astype(np.int64) - 1)))
-    nL = 6 * n_tags + 7 * n_sheets
+    nb = int(biased)
+    nL = 6 * n_tags + nb + 7 * n_sheets
     n = J.shape[1] - 1  # the last column is the right-hand side
     J = J[:, :n]
     H = (J.T @ J).tocsr()
     F = (n - nL) // 6
     Hcc = H[nL:, nL:].toarray().reshape(F, 6, F, 6)[np.arange(F), :, np.arange(F), :]
-    B = H[:nL, nL:]
+    Hlc = H[:nL, nL:]
     Sm = (
         H[:nL, :nL].toarray()
-        - (B @ sparse.block_diag(list(np.linalg.inv(Hcc)), format="csr") @ B.T).toarray()
+        - (Hlc @ sparse.block_diag(list(np.linalg.inv(Hcc)), format="csr") @ Hlc.T).toarray()
     )
     L, info = linalg.lapack.dpotrf(Sm, lower=1, clean=1, overwrite_a=1)
     if info != 0:
@@ -749,7 +820,8 @@ def _marginals(
         C = Li[:, start : start + 6 * count].reshape(nL, count, 6)
         return np.einsum("kna,knb->nab", C, C)
 
-    return blocks(0, n_tags), blocks(6 * n_tags + n_sheets, n_sheets)
+    var_b = float(Li[:, 6 * n_tags] @ Li[:, 6 * n_tags]) if biased else math.nan
+    return blocks(0, n_tags), blocks(6 * n_tags + nb + n_sheets, n_sheets), var_b
 
 
 def _world_cov(C_local: F64, R: F64) -> F64:
@@ -777,16 +849,16 @@ def _result(
     F, N, Sn = len(pb.stamps), len(pb.tag_ids), len(lay.sheets)
     T_WC, T_WA, T_WS = _poses(values, X, F), _poses(values, A, N), _poses(values, S, Sn)
     kap = _kappas(values, Sn)
-    r = _obs_residuals(pb, proj, T_WC, T_WA, lay, kap)
+    r = _obs_residuals(pb, proj, T_WC, T_WA, lay, kap, _bias(values, lay))
     rms_obs = np.sqrt((r * r).sum(axis=2).mean(axis=1))
-    C_tags, C_sheets = _marginals(graph, values, N, Sn)
+    C_tags, C_sheets, var_b = _marginals(graph, values, N, Sn, lay.biased)
     cov = np.array([_world_cov(C_tags[i], T_WA[i, :3, :3]) for i in range(N)])
     n_obs = np.bincount(pb.tag_of, minlength=N)
     new_tags: dict[int, Tag] = {t.id: t for t in tag_map}
     tags: dict[int, TagResult] = {}
     for i, tid in enumerate(pb.tag_ids):
-        s = int(lay.sheet_of[i])
-        size = tag_map.tags[tid].size * (1.0 + (kap[s] if s >= 0 else 0.0))  # the print scale, measured
+        s, k = int(lay.sheet_of[i]), int(lay.scale_of[i])
+        size = tag_map.tags[tid].size * (1.0 + (kap[k] if k >= 0 else 0.0))  # the print scale, measured
         new_tags[tid] = Tag(id=tid, size=float(size), T_WA=T_WA[i])
         obs = rms_obs[pb.tag_of == i]
         tags[tid] = TagResult(
@@ -814,6 +886,8 @@ def _result(
         unknowns=6 * (F + N + Sn) + Sn,
         factors=int(graph.size()),
         dropped_frames=pb.dropped_frames,
+        corner_bias_px=_bias(values, lay) if lay.biased else None,
+        corner_bias_sigma_px=math.sqrt(var_b) if lay.biased else None,
     )
 
 
@@ -857,20 +931,24 @@ def _positive(doc: dict[str, Any], key: str, default: float, where: str) -> floa
     return float(v)
 
 
-def _sigma(doc: dict[str, Any], base: Sigma, where: str, keys: tuple[str, str, str]) -> Sigma:
-    tilt = doc.get(keys[2], None if base.tilt_rad is None else math.degrees(base.tilt_rad))
+def _sigma(doc: dict[str, Any], base: Sigma, where: str, prefix: str = "sigma_") -> Sigma:
+    """The Sigma of ``{PREFIXposition_m, PREFIXrotation_deg, PREFIXtilt_deg, PREFIXheight_m}``, ``base``'s where absent."""
+    p = prefix
+    tilt = doc.get(f"{p}tilt_deg", None if base.tilt_rad is None else math.degrees(base.tilt_rad))
+    height = doc.get(f"{p}height_m", base.height_m)
     return Sigma(
-        _positive(doc, keys[0], base.position_m, where),
-        math.radians(_positive(doc, keys[1], math.degrees(base.rotation_rad), where)),
-        None if tilt is None else math.radians(_positive({keys[2]: tilt}, keys[2], 1.0, where)),
+        _positive(doc, f"{p}position_m", base.position_m, where),
+        math.radians(_positive(doc, f"{p}rotation_deg", math.degrees(base.rotation_rad), where)),
+        None if tilt is None else math.radians(_positive({f"{p}tilt_deg": tilt}, f"{p}tilt_deg", 1.0, where)),
+        None if height is None else _positive({f"{p}height_m": height}, f"{p}height_m", 1.0, where),
     )
 
 
 def prior_from_doc(extra: dict[str, Any], tag_map: TagMap, source: str = "<map>") -> MapPrior:
     """A MapPrior from a map file's ``prior`` and ``sheets`` blocks (defaults when absent).
 
-    ``prior: {sigma_position_m: 0.005, sigma_rotation_deg: 1.0, tie_position_m: 0.0005,
-    tie_rotation_deg: 0.1, tags: {ID: {sigma_position_m: ..., sigma_rotation_deg: ...}},
+    ``prior: {sigma_position_m: 0.005, sigma_rotation_deg: 1.0, sigma_tilt_deg: 0.02,
+    sigma_height_m: 0.0005, tie_position_m: 0.0005, tie_rotation_deg: 0.1, tags: {ID: {sigma_position_m: ..., sigma_rotation_deg: ...}},
     sheets: {NAME: {sigma_position_m: ..., sigma_rotation_deg: ...}}}`` (``tags`` and
     ``sheets``: measured anchors, or any tag or sheet laid better or worse than the default)
     """
@@ -879,21 +957,20 @@ def prior_from_doc(extra: dict[str, Any], tag_map: TagMap, source: str = "<map>"
     if not isinstance(doc, dict):
         raise MapError(f"{where}: expected a mapping")
     base = MapPrior()
-    keys = ("sigma_position_m", "sigma_rotation_deg", "sigma_tilt_deg")
-    default = _sigma(doc, base.default, where, keys)
-    tie = _sigma(doc, base.tie, where, ("tie_position_m", "tie_rotation_deg", "tie_tilt_deg"))
+    default = _sigma(doc, base.default, where)
+    tie = _sigma(doc, base.tie, where, "tie_")
     tags: dict[int, Sigma] = {}
     for tid, entry in (doc.get("tags") or {}).items():
         if not isinstance(tid, int) or tid not in tag_map or not isinstance(entry, dict):
             raise MapError(f"{where}: tags: {tid!r} is not a tag of the map with a mapping of sigmas")
-        tags[tid] = _sigma(entry, default, f"{where}: tags: {tid}", keys)
+        tags[tid] = _sigma(entry, default, f"{where}: tags: {tid}")
     sheets = sheets_from_doc(extra.get("sheets"), source, tag_map.ids())
     names = {s.name for s in sheets}
     sheet_sigmas: dict[str, Sigma] = {}
     for name, entry in (doc.get("sheets") or {}).items():
         if name not in names or not isinstance(entry, dict):
             raise MapError(f"{where}: sheets: {name!r} is not a sheet of the map with a mapping of sigmas")
-        sheet_sigmas[name] = _sigma(entry, default, f"{where}: sheets: {name}", keys)
+        sheet_sigmas[name] = _sigma(entry, default, f"{where}: sheets: {name}")
     return MapPrior(default=default, tags=tags, sheets=sheets, tie=tie, sheet_sigmas=sheet_sigmas)
 
 
@@ -904,6 +981,8 @@ def prior_to_doc(prior: MapPrior) -> dict[str, Any]:
         out = {f"{p}position_m": s.position_m, f"{p}rotation_deg": round(math.degrees(s.rotation_rad), 9)}
         if s.tilt_rad is not None:
             out[f"{p}tilt_deg"] = round(math.degrees(s.tilt_rad), 9)
+        if s.height_m is not None:
+            out[f"{p}height_m"] = s.height_m
         return out
 
     return {

@@ -147,14 +147,15 @@ def test_refine_bad_input_exits_nonzero(tmp_path, capsys):
 
 
 def test_schur_marginals_and_vectorised_cost_match_gtsam(tmp_path):
-    """On TagSLAM test_16 (with a sheet): the Schur-complement marginals equal gtsam.Marginals, the cost graph.error.
+    """On TagSLAM test_16 (with a sheet): the Schur-complement marginals (tags, sheet, corner bias) equal
+    gtsam.Marginals, the cost graph.error.
 
     Both are independent constructions of the same numbers: GTSAM eliminates the whole
     graph (cameras included) in its own order; ours eliminates the cameras block by block
     and inverts the rest densely. The cost sums the observations vectorised.
     """
     import gtsam
-    from gtsam.symbol_shorthand import A, S
+    from gtsam.symbol_shorthand import A, B, S
 
     from apps.maprefine import read_recording
     from services.estimator import maprefine as mr
@@ -173,7 +174,7 @@ def test_schur_marginals_and_vectorised_cost_match_gtsam(tmp_path):
     prior = mr.MapPrior(sheets=(sheet,))
     T_CW, est = mr.initial_cameras(m, cam, dets)
     pb = mr.build_problem(m, cam, frames, T_CW, est)
-    lay = mr._layout(pb, m, prior)
+    lay = mr._layout(pb, m, prior, biased=True)
     proj = mr.Projector(cam.K)
     opts = mr.RefineOptions()
     graph, cost = mr._graph(pb, lay, prior, proj, 0.3, opts, np.zeros(len(pb.tag_ids), bool))
@@ -181,10 +182,11 @@ def test_schur_marginals_and_vectorised_cost_match_gtsam(tmp_path):
     assert cost(values) == pytest.approx(graph.error(values), rel=1e-12)
     values, _, _ = mr._solve((graph, cost), values, opts, 3, len(pb.tag_ids))
     assert cost(values) == pytest.approx(graph.error(values), rel=1e-12)
-    C_tags, C_sheets = mr._marginals(graph, values, len(pb.tag_ids), len(lay.sheets))
+    C_tags, C_sheets, var_b = mr._marginals(graph, values, len(pb.tag_ids), len(lay.sheets), lay.biased)
     marg = gtsam.Marginals(graph, values)
     for i in range(len(pb.tag_ids)):
         ref = marg.marginalCovariance(A(i))
         assert np.abs(C_tags[i] - ref).max() <= 1e-6 * np.abs(ref).max()
     ref = marg.marginalCovariance(S(0))
     assert np.abs(C_sheets[0] - ref).max() <= 1e-6 * np.abs(ref).max()
+    assert lay.biased and var_b == pytest.approx(marg.marginalCovariance(B(0))[0, 0], rel=1e-6)
