@@ -222,7 +222,12 @@ def _anchors(names: list[str], sigma: str, sheets: Sequence[Sheet]) -> dict[str,
     for n in names:
         if n not in known or not known[n].tags:
             raise TagvioError(f"--anchor-sheet {n}: no sheet of that name with a tag wholly on it")
-    entry = {"sigma_position_m": mm * 1e-3, "sigma_rotation_deg": deg, "sigma_tilt_deg": deg}
+    entry = {
+        "sigma_position_m": mm * 1e-3,
+        "sigma_rotation_deg": deg,
+        "sigma_tilt_deg": deg,
+        "sigma_height_m": mm * 1e-3,
+    }
     return {n: dict(entry) for n in names}
 
 
@@ -271,9 +276,15 @@ def main(argv: Sequence[str]) -> int:
     info = write_outputs(tag_map, Path(a.out), a.width, a.height, a.dpm)
     if page is not None:
         sheets = write_pages(tag_map, Path(a.out), a.width, a.height, a.dpm, page, a.margin)
-        # laid by hand: 5 mm / 1 deg per sheet; paper on a floor lies flat (0.02 deg tilt; measured:
-        # tags tilted by corner biases otherwise cost the VO, configs/maps/README.md)
-        prior: dict[str, Any] = {"sigma_position_m": 0.005, "sigma_rotation_deg": 1.0, "sigma_tilt_deg": 0.02}
+        # laid by hand: 5 mm / 1 deg per sheet; paper on a floor lies flat (0.02 deg tilt) and on
+        # it (0.5 mm height; measured: tags tilted or lifted by corner biases otherwise cost the
+        # VO, configs/maps/README.md)
+        prior: dict[str, Any] = {
+            "sigma_position_m": 0.005,
+            "sigma_rotation_deg": 1.0,
+            "sigma_tilt_deg": 0.02,
+            "sigma_height_m": 0.0005,
+        }
         if a.anchor_sheet:
             prior["sheets"] = _anchors(a.anchor_sheet, a.anchor_sigma, sheets)
         save_map(tag_map, Path(a.out) / "map.yaml", {"prior": prior, "sheets": [s.to_doc() for s in sheets]})

@@ -14,10 +14,9 @@ corner bias (``RefineOptions.corner_bias``). Factors:
 2. prior: a free tag's nominal pose with (sigma_position, sigma_rotation) per axis (the
    map's ``prior`` block; an anchor tag may carry tight sigmas); a sheet's nominal pose with
    the same default sigmas (the sheet is what a person lays by hand);
-3. sheet tie: tag on a sheet = sheet pose . nominal offset, with the print's accuracy as
-   sigma (default 0.5 mm / 0.1 deg). A small per-tag term rather than a pure rigid sheet:
-   a printer scales (0.5 % is 0.7 mm at 15 cm from a sheet's centre), which a rigid sheet
-   cannot absorb, while a tag seen in few frames still follows its sheet.
+3. sheet tie: tag on a sheet = sheet pose . (1 + kappa) nominal offset, with the print's
+   placement accuracy as sigma (default 0.1 mm / 0.1 deg; the print scale is kappa's): a
+   tag seen in few frames follows its sheet.
 
 The priors fix the gauge: the map frame stays where the nominal map (or its anchor) puts it.
 
@@ -110,8 +109,10 @@ class MapPrior:
     sheets: tuple[Sheet, ...] = ()
     sheet_sigmas: dict[str, Sigma] = field(default_factory=dict)
     """a sheet's own prior (by name), the default's when absent"""
-    tie: Sigma = Sigma(0.0005, math.radians(0.1), math.radians(0.02))
-    """a tag on its sheet: the print's accuracy; paper lies flat on its sheet (tilt)"""
+    tie: Sigma = Sigma(0.0001, math.radians(0.1), math.radians(0.02))
+    """a tag on its sheet: where the printer puts it on the page (its scale is the sheet's kappa:
+    0.1 mm, measured on the laid seed-map flight: second-flight VO 0.83 mm against 0.90 mm at
+    the former 0.5 mm, which had to absorb the print scale); paper lies flat on its sheet (tilt)"""
     scale_sigma: float = 0.01
     """prior sigma of a sheet's print scale - 1 (a printer is off by well under 1 %)."""
 

@@ -35,7 +35,7 @@ def test_mapgen_sheet_writes_pages_and_the_sheets_block(tmp_path):
     assert mapgen.main(["--width", "1.46", "--height", "1.46", "--out", str(tmp_path), "--sheet", "A4"]) == 0
     m, extra = load_map_doc(tmp_path / "map.yaml")
     sheets = sheets_from_doc(extra["sheets"], "map", m.ids())
-    assert extra["prior"]["sigma_tilt_deg"] == 0.02
+    assert extra["prior"]["sigma_tilt_deg"] == 0.02 and extra["prior"]["sigma_height_m"] == 0.0005
     pdf = (tmp_path / "map-pages.pdf").read_bytes()
     assert (
         pdf.count(b"/Type /Page\n") + pdf.count(b"/Type /Page ") + pdf.count(b"/Type /Page/")
@@ -93,10 +93,20 @@ def test_mapgen_anchor_sheet_and_misprint_lays_it_at_its_measured_place(tmp_path
 
     am, extra = load_map_doc(tmp_path / "anch" / "map.yaml")
     assert extra["prior"]["sheets"] == {
-        name: {"sigma_position_m": 0.0002, "sigma_rotation_deg": 0.02, "sigma_tilt_deg": 0.02}
+        name: {
+            "sigma_position_m": 0.0002,
+            "sigma_rotation_deg": 0.02,
+            "sigma_tilt_deg": 0.02,
+            "sigma_height_m": 0.0002,
+        }
     }
     prior = prior_from_doc(extra, am)
     assert prior.of_sheet(name).position_m == 0.0002 and prior.of_sheet("r1c1") == prior.default
+    assert prior.default.height == 0.0005 and prior.of_sheet(name).height == 0.0002
+    extra["prior"]["sigma_height_m"] = 0.0
+    with pytest.raises(MapError, match="sigma_height_m must be a positive number"):
+        prior_from_doc(extra, am)
+    extra["prior"]["sigma_height_m"] = 0.0005
     extra["prior"]["sheets"] = {"r9c9": {"sigma_position_m": 0.0002}}
     with pytest.raises(MapError, match="sheets: 'r9c9' is not a sheet of the map"):
         prior_from_doc(extra, am)

@@ -58,6 +58,7 @@ def test_refine_from_a_flight_over_a_laid_map(tmp_path: Path) -> None:
         "sigma_position_m": 0.005,
         "sigma_rotation_deg": 1.0,
         "sigma_tilt_deg": 0.02,
+        "sigma_height_m": 0.0005,
     }  # as mapgen --sheet
 
     def at(x: float, y: float) -> str:
