@@ -11,9 +11,10 @@ corner bias (``RefineOptions.corner_bias``). Factors:
    W = d(raw px)/d(undistorted px) so that the noise is measured in raw pixels (multitag's
    raw-pixel metric; a fisheye needs it), under GTSAM's robust noise model (Huber) on the
    tag's residual norm (a misdecoded or displaced tag is bounded, not averaged in);
-2. prior: a free tag's nominal pose with (sigma_position, sigma_rotation) per axis (the
-   map's ``prior`` block; an anchor tag may carry tight sigmas); a sheet's nominal pose with
-   the same default sigmas (the sheet is what a person lays by hand);
+2. prior: a free tag's nominal pose with (sigma_position, sigma_rotation) per axis and,
+   out of its plane, sigma_tilt and sigma_height (the map's ``prior`` block: a floor holds
+   paper flat and at its height; an anchor tag may carry tight sigmas); a sheet's nominal
+   pose with the same default sigmas (the sheet is what a person lays by hand);
 3. sheet tie: tag on a sheet = sheet pose . (1 + kappa) nominal offset, with the print's
    placement accuracy as sigma (default 0.1 mm / 0.1 deg; the print scale is kappa's): a
    tag seen in few frames follows its sheet.

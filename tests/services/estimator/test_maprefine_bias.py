@@ -64,7 +64,10 @@ def flight():
     """(nominal map, prior, laid map, frames, dets, camera, the page printed large)."""
     nominal = seed_layout(W, H)
     sheets = sheets_for(nominal, W, H, page_size("A3"), 0.01)
-    big = max((s for s in sheets if s.tags), key=lambda s: len(s.tags)).name
+    on_sheet = {t for s in sheets for t in s.tags}
+    cut = [t for t in nominal if t.id not in on_sheet]
+    # the page printed large: the one with the most cut tags centred on it (and a tag of its own)
+    big = max((s for s in sheets if s.tags), key=lambda s: sum(s.contains(*t.position[:2]) for t in cut)).name
     laid, _ = misprint(nominal, sheets, np.random.default_rng(4), scaled=big, scale=1.005)
     cam = CameraModel.simple(720, 480, 600.0)
     frames, dets = _views(laid, cam, np.random.default_rng(5))
