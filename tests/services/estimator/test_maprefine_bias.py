@@ -5,11 +5,11 @@ every corner b px outward (AprilTag's edge refinement does, by 0.01-0.02 px on 4
 tags when the edges are aligned with the pixel grid; configs/maps/README.md) makes the
 refined map too small. Steps: the seed tile (four tag sizes) on A3 sheets, laid with sheet
 errors (tagvio map misprint, one sheet printed 0.5 % large); 150 synthetic downward views
-at 0.4-1.0 m of the laid map, their exact corners plus 0.1 px noise plus b = 0.03 px along
+at 0.4-1.0 m of the laid map, their exact corners plus 0.05 px noise plus b = 0.03 px along
 each tag's diagonals; the refinement from the nominal map, with and without the bias
 unknown. Result: estimated, b comes back within 0.004 px (and its sigma) and the map's
 scale within 1e-4 of the laid map's; not estimated, the map is > 2.5e-4 too small
-(measured: b 0.0305 +- 0.0011 px, scale error 0.1e-4; without: 5.3e-4 too small).
+(measured: b 0.0296 +- 0.0011 px, scale error 0.5e-4; without: 4.1e-4 too small).
 A tag cut by a page edge (on no sheet) takes the print scale of the page its centre is on.
 """
 
@@ -33,7 +33,7 @@ W, H = 1.6, 1.3
 
 
 def _views(laid, cam, rng, n=150):
-    """Raw corners and Detections of n downward views of ``laid`` (noise 0.1 px, corners BIAS_PX outward)."""
+    """Raw corners and Detections of n downward views of ``laid`` (noise 0.05 px, corners BIAS_PX outward)."""
     frames, dets = [], []
     lo, hi = laid.extent()
     for k in range(n):
