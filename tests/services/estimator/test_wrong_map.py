@@ -27,7 +27,14 @@ of 4 fisheye tags and, moved, cannot be used until the images have said where it
 frames over 5 cm (3-5, 8-13, 15-18, up to 14.6 cm) and the 5 frames without a pose (1, 2,
 19-21: tag 2 alone or beside one tag, no start-up consensus / held) all lie before frame 39,
 where the oracle is the best there is. Frame 194, the oracle's 30.9 cm (tags 0 and 2 only),
-is within 3.0 cm now.
+is within 3.0 cm now. Holding those frames instead is no gain (tried 2026-12-17, evening): a
+rule "beside a contradicting tag, publish only a pose whose largest position sigma is <= 1.5
+cm" holds test 1's frames 3-18 (sigma 2.4-97 cm, 4.6-14.6 cm off) but also every frame of
+test 17 and test 16 before re-learning (sigma 5.7 and 4.0 cm while 2.0 and 0.6 cm off at most:
+32 frames, 3.2 s at 10 Hz), and the ratio of the sigma without and with the wrong tag's
+information does not separate them either (2.1-2.3 in test 1, 2.8-3.4 in test 17). An
+autopilot coasting 3-5 s on its IMU drifts further than these poses are off, and their
+covariance says how far they may be (test 1: within 2.5 sigma).
 
 Duplicated id (tag ``fake``'s detections carry id ``as_id``, a second print of that id at
 tag ``fake``'s place): the second print's place is learned from the frames where the first
