@@ -117,10 +117,19 @@ class VizService:
         if done:
             self.bus.stats.tick("logged")
 
-    def step(self) -> int:
-        """Log everything queued; returns the number of messages handled."""
+    def step(self, budget_s: float = 0.05) -> int:
+        """Log what was queued when called, for at most ``budget_s``; the number handled.
+
+        Not "until the queue is empty": when messages arrive as fast as they are logged (a
+        starved core), that loop never ended, and the run loop's segment rotation, images
+        and Health gauges never came (a kill_viz test on one loaded core: a 2 s segment
+        closed after 27 s). What is left waits for the next call.
+        """
         n = 0
-        while self.queue and not self.stop.is_set():
+        end = time.perf_counter() + budget_s
+        for _ in range(len(self.queue)):
+            if self.stop.is_set() or not self.queue or (n and time.perf_counter() > end):
+                break
             key, msg, recv_ns = self.queue.popleft()
             self._log_one(key, msg, recv_ns, msg.get("schema", "?"))
             n += 1
@@ -168,8 +177,10 @@ class VizService:
             if now >= next_frame and self.take_frame():
                 next_frame = now + 1.0 / self.cfg.image_rate_hz
             if next_rotate is not None and now >= next_rotate:
-                next_rotate = now + seg_s
+                # the next segment counts from the end of this rotation: re-logging the map
+                # into the new file took 6-10 s on a loaded core, and rotations came back to back
                 self.rotate()
+                next_rotate = time.monotonic() + seg_s
             if now >= next_gauge:
                 next_gauge = now + 1.0
                 depth = len(self.queue)

@@ -263,9 +263,14 @@ def test_kill_viz(procs: Procs, tmp_path: Path) -> None:
     rerun = shutil.which("rerun", path=str(Path(sys.executable).parent)) or "rerun"
     st, obs = up(procs, tmp_path, extra=("viz",))
     try:
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline and len(sorted(tmp_path.glob("viz*.rrd"))) < 3:
-            time.sleep(0.2)  # two finished segments and the open one
+        # two finished segments and the open one: viz logs "continuing in" once it has closed
+        # the previous file (a file that exists may still be waiting for its predecessor's
+        # footer); generous, a loaded core slows the stack's start
+        log = tmp_path / "logs" / "viz.log"
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and _text(log).count("viz: continuing in ") < 2:
+            time.sleep(0.2)
+        assert _text(log).count("viz: continuing in ") >= 2, "viz closed fewer than 2 segments in 120 s"
         time.sleep(1.0)  # mid-segment: the previous one is closed (its footer written) by now
         t_kill = st.kill9("viz")
         time.sleep(1.0)
@@ -290,6 +295,10 @@ def test_kill_viz(procs: Procs, tmp_path: Path) -> None:
     assert after > 5
     assert all(verified[:-1])
     assert torn.returncode == 0 and chunks > 0
+
+
+def _text(path: Path) -> str:
+    return path.read_text(errors="replace") if path.exists() else ""
 
 
 @pytest.mark.slow
