@@ -8,10 +8,11 @@ sigmas (tagvio map misprint); a 13 s lockstep flight (a 0.4 m square at 0.8 m) w
 renders the laid map (scenario ``map``) while detector and estimator use the nominal one
 (``estimator_map``); ``tagvio map refine`` on its recording. Result over the tags seen in
 >= 20 frames: the shape of the refined map (after the rigid best fit that images cannot
-fix) matches the laid map within 1.5 mm RMS and 4x better than the nominal one (measured
-1.01 mm against 6.07 mm; the 75 s flight of configs/maps/README.md gives 0.40 mm), and,
-held by the anchor, the map frame too: within 2.5 mm RMS without any fit (measured 1.78 mm;
-the 75 s flight: 0.65 mm).
+fix) matches the laid map within 0.6 mm RMS and 10x better than the nominal one (measured
+0.239 mm against 6.07 mm, 2026-12-17 branch refine4; 1.01 mm before cut tags took their
+page's print scale, ties were 0.1 mm and heights had a floor prior; the 75 s flight of
+configs/maps/README.md gives 0.28 mm), and, held by the anchor, the map frame too: within
+1.2 mm RMS without any fit (measured 0.796 mm, before 1.78 mm; the 75 s flight: 0.60 mm).
 """
 
 from __future__ import annotations
@@ -97,9 +98,9 @@ def test_refine_from_a_flight_over_a_laid_map(tmp_path: Path) -> None:
     before = _rms_mm(truth, nom, seen, gauge(truth, nom, seen))
     after = _rms_mm(truth, ref, seen, gauge(truth, ref, seen))
     assert before > 3.0, before
-    assert after <= 1.5 and after < before / 4, (after, before)  # 13 s; the 75 s flight: 0.35-0.40 mm
+    assert after <= 0.6 and after < before / 10, (after, before)  # 13 s; the 75 s flight: 0.28 mm
     framed = _rms_mm(truth, ref, seen)  # in the map frame, without the best fit: the anchor fixes it
-    assert framed <= 2.5 and framed < _rms_mm(truth, nom, seen) / 3, framed  # measured 1.78 mm
+    assert framed <= 1.2 and framed < _rms_mm(truth, nom, seen) / 3, framed  # measured 0.796 mm
     assert prov["sheets"][anchor]["sigma_position_mm"][0] < 0.3
     assert prov["moved"] == []
     # a tag the refinement never saw on a seen sheet moved with its sheet
