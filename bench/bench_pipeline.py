@@ -147,32 +147,58 @@ class MiniPX4:
         self.sock.close()
 
 
-def loop_poses(n: int) -> list[np.ndarray]:
+def loop_poses(n: int, scale: float = 1.0) -> list[np.ndarray]:
     """T_WC of ``n`` views along a closed loop over the seed map (1.2 m up, 0.35 m radius, 10 deg
-    tilt, yaw swinging): consecutive views, the last one included, are ~10 cm apart, as a
-    camera moving at 2 m/s at 20 Hz sees them. The estimators' jump gate holds a pose that
-    jumps further than 0.3 m, so a stream of unrelated views would publish almost nothing."""
+    tilt, yaw swinging 0.4 rad): consecutive views, the last one included, are ~9 cm apart, as a
+    camera moving at 1.8 m/s at 20 Hz sees them. The estimators' jump gate holds a pose that
+    jumps further than 0.3 m, so a stream of unrelated views would publish almost nothing.
+
+    ``scale`` shrinks the radius and the yaw swing: at ``scale`` = 20 / rate the views played at
+    ``rate`` Hz show the same speeds as the unscaled ones at 20 Hz (:data:`LOOP_RATE_HZ`).
+    """
     poses = []
     for k in range(n):
         a = 2.0 * np.pi * k / n
-        yaw = 0.4 * np.sin(a)
+        yaw = 0.4 * scale * np.sin(a)
         R = cv2.Rodrigues(np.array([0.0, 0.0, yaw]))[0] @ cv2.Rodrigues(np.radians([10.0, 0.0, 0.0]))[0]
-        poses.append(transform(R, [2.45 + 0.35 * np.cos(a), 1.7 + 0.35 * np.sin(a), -1.2]))
+        r = 0.35 * scale
+        poses.append(transform(R, [2.45 + r * np.cos(a), 1.7 + r * np.sin(a), -1.2]))
     return poses
 
 
-def prepare_frames(folder: Path, n: int) -> list[np.ndarray]:
+def prepare_frames(folder: Path, n: int, scale: float = 1.0) -> list[np.ndarray]:
     """Render ``n`` 720x480 frames of the seed map along :func:`loop_poses` as PGM files."""
     from tagvio.camera_model import load_camera
     from tagvio.render import Effects, Renderer
     from tagvio.tagmap import load_map
 
     r = Renderer(load_map(MAP), load_camera(CAM720), Effects(noise_sigma=2.0), seed=5)
-    frames = [r.render(T) for T in loop_poses(n)]
+    frames = [r.render(T) for T in loop_poses(n, scale)]
     folder.mkdir(parents=True, exist_ok=True)
     for i, img in enumerate(frames):
         cv2.imwrite(str(folder / f"f{i:03d}.pgm"), img)
     return frames
+
+
+LOOP_RATE_HZ = 20.0
+"""The rate at which :func:`loop_poses` (unscaled) shows a plausible flight (1.8 m/s, 2 rad/s yaw)."""
+
+
+def frames_for_rate(work: Path, n: int, rate_hz: float) -> Path:
+    """The folder of frames the camera plays at ``rate_hz``: the same motion per second at any rate.
+
+    Up to :data:`LOOP_RATE_HZ`, the loop rendered for the whole bench (``work/frames``). Faster,
+    a loop shrunk by LOOP_RATE_HZ / rate (rendered once per rate): played at 169 Hz the
+    unscaled loop would be a camera circling at 16 m/s, and a detector that can take only
+    every 4th frame then sees 37 cm jumps, which the estimator's 0.3 m jump gate holds (no
+    pose, so no ODOMETRY): the saturation runs would measure the gate, not the throughput.
+    """
+    if rate_hz <= LOOP_RATE_HZ:
+        return work / "frames"
+    folder = work / f"frames-{rate_hz:g}hz"
+    if not folder.is_dir():
+        prepare_frames(folder, n, LOOP_RATE_HZ / rate_hz)
+    return folder
 
 
 def bare_ms(
@@ -517,22 +543,23 @@ PIPELINE = ("detector", "estimator", "px4bridge", "camera")
 CORE0 = {0}
 
 
-def _member_args(work: Path, stack: BenchStack, spec: RunSpec, offered: float) -> dict[str, list[str]]:
-    """Each service's ``tagvio run`` arguments in one run (the same alone and in a group)."""
+def _member_args(stack: BenchStack, spec: RunSpec, offered: float, frames: Path) -> dict[str, list[str]]:
+    """Each service's ``tagvio run`` arguments in one run (the same alone and in a group); the
+    camera plays the images of ``frames``."""
     return {
         "detector": ["detector", "--map", str(MAP)],
         "estimator": ["estimator", "--map", str(MAP), "--estimator", spec.estimator],
         "px4bridge": ["px4bridge", "--connection", f"udpin:127.0.0.1:{stack.bridge_port}"],
         "camera": [
-            *("camera", "--source", "images", "--path", str(work / "frames")),
+            *("camera", "--source", "images", "--path", str(frames)),
             *("--set", f"rate_hz={offered}", "--set", "on_end=loop"),
         ],
     }
 
 
-def _start_run(work: Path, stack: BenchStack, lis: Listener, spec: RunSpec, offered: float) -> list[str]:
-    """Start the run's processes (camera last when separate); their names."""
-    args = _member_args(work, stack, spec, offered)
+def _start_run(stack: BenchStack, lis: Listener, spec: RunSpec, offered: float, frames: Path) -> list[str]:
+    """Start the run's processes (camera last when separate; playing ``frames``); their names."""
+    args = _member_args(stack, spec, offered, frames)
     cpus = CORE0 if spec.pin else None
     env = {} if spec.shm else {"TAGVIO_ZENOH_SHM": "0"}
     if spec.mode == "separate":
@@ -607,9 +634,10 @@ def one_run(
     bare_p50, bare_cpu_p50 = float(np.median(bare)), float(np.median(bare_cpu))
     bare_hz = 1e3 / bare_p50
     offered = spec.rate_hz if spec.rate_hz > 0 else round(1.5 * bare_hz)
+    folder = frames_for_rate(work, len(frames), offered)
     stack.pin_router(CORE0 if spec.pin else None)
     px4.take()  # the previous run's last ODOMETRY must not count as this run's first
-    names = _start_run(work, stack, lis, spec, offered)
+    names = _start_run(stack, lis, spec, offered, folder)
     try:
         ok = _wait(lambda: bool(px4.odometry), 40.0)  # first pose through
         time.sleep(warm_s)
