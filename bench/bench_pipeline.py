@@ -525,9 +525,15 @@ def _wait(pred: Any, timeout: float) -> bool:
 class RunSpec:
     """One measured run: offered rate (0: 1.5 x the bare rate), estimator, how it is deployed.
 
+    ``rate_of``: offer the rate at which the run of that label handled frames (its Detections
+    per second; a run before this one): a stack pinned to one core and offered 1.5 x the bare
+    rate spends part of the core on the camera's frames it then skips (3 of 4), so that run's
+    delivered rate is a saturated throughput, and this one's, offered what the stack took,
+    the rate it sustains.
+
     ``mode``: ``separate`` (camera, detector, estimator, px4bridge: four processes), ``direct``
     or ``zenoh`` (the four in one ``tagvio run group`` process with that delivery).
-    ``pin``: every process of the run (and the router) on core 0, the bare detector too.
+    ``pin``: every process of the run (and the router) on core 0 (:data:`PINNED`), the bare detector too.
     ``shm``: frames from Zenoh shared memory (the default); False: copied (TAGVIO_ZENOH_SHM=0).
     """
 
@@ -537,10 +543,12 @@ class RunSpec:
     mode: str = "separate"
     pin: bool = False
     shm: bool = True
+    rate_of: str = ""
 
 
 PIPELINE = ("detector", "estimator", "px4bridge", "camera")
-CORE0 = {0}
+PINNED = {0}
+"""The core of the pinned runs (``--core``)."""
 
 
 def _member_args(stack: BenchStack, spec: RunSpec, offered: float, frames: Path) -> dict[str, list[str]]:
@@ -560,7 +568,7 @@ def _member_args(stack: BenchStack, spec: RunSpec, offered: float, frames: Path)
 def _start_run(stack: BenchStack, lis: Listener, spec: RunSpec, offered: float, frames: Path) -> list[str]:
     """Start the run's processes (camera last when separate; playing ``frames``); their names."""
     args = _member_args(stack, spec, offered, frames)
-    cpus = CORE0 if spec.pin else None
+    cpus = PINNED if spec.pin else None
     env = {} if spec.shm else {"TAGVIO_ZENOH_SHM": "0"}
     if spec.mode == "separate":
         since = time.time_ns()
@@ -628,14 +636,19 @@ def one_run(
     spec: RunSpec,
     seconds: float,
     warm_s: float,
+    handled_hz: float = 0.0,
 ) -> dict[str, Any]:
-    """Start a run's processes, measure one window, stop them; the run's figures."""
-    bare, bare_cpu = bare_ms(frames, 2.0, cpus=CORE0 if spec.pin else None)
+    """Start a run's processes, measure one window, stop them; the run's figures.
+
+    ``handled_hz``: the rate to offer when ``spec.rate_of`` names a run (the frames it handled
+    per second).
+    """
+    bare, bare_cpu = bare_ms(frames, 2.0, cpus=PINNED if spec.pin else None)
     bare_p50, bare_cpu_p50 = float(np.median(bare)), float(np.median(bare_cpu))
     bare_hz = 1e3 / bare_p50
-    offered = spec.rate_hz if spec.rate_hz > 0 else round(1.5 * bare_hz)
+    offered = spec.rate_hz if spec.rate_hz > 0 else round(handled_hz or 1.5 * bare_hz)
     folder = frames_for_rate(work, len(frames), offered)
-    stack.pin_router(CORE0 if spec.pin else None)
+    stack.pin_router(PINNED if spec.pin else None)
     px4.take()  # the previous run's last ODOMETRY must not count as this run's first
     names = _start_run(stack, lis, spec, offered, folder)
     try:
@@ -719,7 +732,10 @@ def run_pipeline(
                 lis = Listener(bus)
                 idle_cpu_pct = _idle_cpu(stack, lis)
                 for spec in runs:
-                    out.append(one_run(work, frames, stack, lis, px4, spec, seconds, warm_s))
+                    took = next(
+                        (r["detections"] / r["seconds"] for r in out if r["label"] == spec.rate_of), 0.0
+                    )
+                    out.append(one_run(work, frames, stack, lis, px4, spec, seconds, warm_s, took))
         finally:
             stack.close()
             if old is None:
@@ -736,7 +752,9 @@ QUICK_RUNS = [
     RunSpec("20 Hz composed zenoh", 20.0, mode="zenoh"),
     RunSpec("max composed", 0.0, mode="direct"),
     RunSpec("max 1 core", 0.0, pin=True),
+    RunSpec("sustained 1 core", 0.0, pin=True, rate_of="max 1 core"),
     RunSpec("max 1 core composed", 0.0, mode="direct", pin=True),
+    RunSpec("sustained 1 core composed", 0.0, mode="direct", pin=True, rate_of="max 1 core composed"),
 ]
 FULL_RUNS = [
     RunSpec("20 Hz", 20.0),
@@ -748,7 +766,9 @@ FULL_RUNS = [
     RunSpec("20 Hz composed zenoh", 20.0, mode="zenoh"),
     RunSpec("max composed", 0.0, mode="direct"),
     RunSpec("max 1 core", 0.0, pin=True),
+    RunSpec("sustained 1 core", 0.0, pin=True, rate_of="max 1 core"),
     RunSpec("max 1 core composed", 0.0, mode="direct", pin=True),
+    RunSpec("sustained 1 core composed", 0.0, mode="direct", pin=True, rate_of="max 1 core composed"),
 ]
 
 
@@ -780,6 +800,10 @@ def summary(out: dict[str, Any]) -> None:
         "one_core_rate_over_bare": ("max 1 core", "saturated_ratio"),
         "copy_cpu_over_bare_cpu": ("20 Hz copy", "onboard_cpu_over_bare_cpu"),
         "composed_one_core_rate_over_bare": ("max 1 core composed", "saturated_ratio"),
+        "one_core_sustained_rate_over_bare": ("sustained 1 core", "saturated_ratio"),
+        "one_core_sustained_dropped_frac": ("sustained 1 core", "dropped_frac"),
+        "composed_one_core_sustained_rate_over_bare": ("sustained 1 core composed", "saturated_ratio"),
+        "composed_one_core_sustained_dropped_frac": ("sustained 1 core composed", "dropped_frac"),
     }
     for key, (label, field_name) in pairs.items():
         r = _first(runs, label)
@@ -814,7 +838,7 @@ def _run_lines(runs: list[dict[str, Any]]) -> list[str]:
     for r in runs:
         mode = (
             r.get("mode", "separate")
-            + (", core 0" if r.get("pinned") else "")
+            + (", one core" if r.get("pinned") else "")
             + ("" if r.get("shm", True) else ", copy")
         )
         lines.append(
@@ -886,8 +910,18 @@ def _goal_lines(res: dict[str, Any]) -> list[str]:
         ("composed_saturated_throughput_ratio", "the same, composed", ">= 0.9"),
         ("separate_cpu_over_bare_cpu", "onboard CPU per frame / bare, separate", "<= 1.3"),
         ("composed_cpu_over_bare_cpu", "onboard CPU per frame / bare, composed", "<= 1.3"),
-        ("one_core_rate_over_bare", "sustained rate on one core / bare's, separate", ">= 0.8"),
-        ("composed_one_core_rate_over_bare", "sustained rate on one core / bare's, composed", ">= 0.8"),
+        (
+            "one_core_rate_over_bare",
+            "one core, offered 1.5 x bare: delivered / bare's rate, separate",
+            ">= 0.8",
+        ),
+        ("composed_one_core_rate_over_bare", "the same, composed", ">= 0.8"),
+        (
+            "one_core_sustained_rate_over_bare",
+            "one core, offered what it took: delivered / bare, separate",
+            ">= 0.8",
+        ),
+        ("composed_one_core_sustained_rate_over_bare", "the same, composed", ">= 0.8"),
     )
     for key, what, goal in goals:
         if key in res:
@@ -927,8 +961,20 @@ if __name__ == "__main__":
     ap.add_argument("--profile", help="folder for cProfile output of each service (one 20 Hz run)")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument(
+        "--run", action="append", help="only the full runs of this label (repeat; --seconds each)"
+    )
+    ap.add_argument("--core", type=int, default=0, help="the core of the pinned runs (default 0)")
     a = ap.parse_args()
-    if a.profile:
+    PINNED = {a.core}
+    if a.run:
+        unknown = set(a.run) - {s.label for s in FULL_RUNS}
+        if unknown:
+            ap.error(f"no run {sorted(unknown)}; runs: {[s.label for s in FULL_RUNS]}")
+        r = run_pipeline([s for s in FULL_RUNS if s.label in a.run], a.seconds, 3.0, 24)
+        summary(r)
+        print("\n".join(table(r)))
+    elif a.profile:
         pdir = Path(a.profile).resolve()
         pdir.mkdir(parents=True, exist_ok=True)
         r = run_pipeline([RunSpec("20 Hz", 20.0)], a.seconds, 3.0, 24, profile_dir=pdir)
