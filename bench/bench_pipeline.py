@@ -525,11 +525,12 @@ def _wait(pred: Any, timeout: float) -> bool:
 class RunSpec:
     """One measured run: offered rate (0: 1.5 x the bare rate), estimator, how it is deployed.
 
-    ``rate_of``: offer the rate at which the run of that label handled frames (its Detections
-    per second; a run before this one): a stack pinned to one core and offered 1.5 x the bare
-    rate spends part of the core on the camera's frames it then skips (3 of 4), so that run's
-    delivered rate is a saturated throughput, and this one's, offered what the stack took,
-    the rate it sustains.
+    ``rate_of``: offer 1.5 x the rate at which the run of that label (a run before this one)
+    handled frames (its Detections per second), not 1.5 x the bare rate: a stack pinned to one
+    core handles about a third of the bare rate, and a camera offering 1.5 x the bare rate
+    spends up to a fifth of that core on frames the detector then skips (measured: 0.93 ms x
+    169 Hz), so that run measures the camera's surplus too; this one, the rate the stack
+    sustains when offered a little more than it takes.
 
     ``mode``: ``separate`` (camera, detector, estimator, px4bridge: four processes), ``direct``
     or ``zenoh`` (the four in one ``tagvio run group`` process with that delivery).
@@ -601,6 +602,8 @@ def _measure(stack: BenchStack, lis: Listener, px4: MiniPX4, seconds: float) -> 
     det, vo = lis.take()
     res = analyse(det, vo, px4.take(), t0, t1)
     cpu_s = {n: cpu1[n] - cpu0[n] for n in cpu1 if n in cpu0}
+    # cores the run's processes and the router kept busy: 1.0 pinned = CPU-bound, nothing waits
+    res["cpu_cores_used"] = sum(cpu_s.values()) / ((t1 - t0) / 1e9)
     with lis.lock:
         res["health"] = _health_summary(lis.health, health0)
     res["loadavg"] = [round(x, 2) for x in load]
@@ -640,13 +643,13 @@ def one_run(
 ) -> dict[str, Any]:
     """Start a run's processes, measure one window, stop them; the run's figures.
 
-    ``handled_hz``: the rate to offer when ``spec.rate_of`` names a run (the frames it handled
-    per second).
+    ``handled_hz``: the frames per second the run named by ``spec.rate_of`` handled (1.5 x that
+    is offered).
     """
     bare, bare_cpu = bare_ms(frames, 2.0, cpus=PINNED if spec.pin else None)
     bare_p50, bare_cpu_p50 = float(np.median(bare)), float(np.median(bare_cpu))
     bare_hz = 1e3 / bare_p50
-    offered = spec.rate_hz if spec.rate_hz > 0 else round(handled_hz or 1.5 * bare_hz)
+    offered = spec.rate_hz if spec.rate_hz > 0 else round(1.5 * (handled_hz or bare_hz))
     folder = frames_for_rate(work, len(frames), offered)
     stack.pin_router(PINNED if spec.pin else None)
     px4.take()  # the previous run's last ODOMETRY must not count as this run's first
@@ -752,9 +755,9 @@ QUICK_RUNS = [
     RunSpec("20 Hz composed zenoh", 20.0, mode="zenoh"),
     RunSpec("max composed", 0.0, mode="direct"),
     RunSpec("max 1 core", 0.0, pin=True),
-    RunSpec("sustained 1 core", 0.0, pin=True, rate_of="max 1 core"),
+    RunSpec("1 core, 1.5 x its rate", 0.0, pin=True, rate_of="max 1 core"),
     RunSpec("max 1 core composed", 0.0, mode="direct", pin=True),
-    RunSpec("sustained 1 core composed", 0.0, mode="direct", pin=True, rate_of="max 1 core composed"),
+    RunSpec("1 core, 1.5 x its rate, composed", 0.0, mode="direct", pin=True, rate_of="max 1 core composed"),
 ]
 FULL_RUNS = [
     RunSpec("20 Hz", 20.0),
@@ -766,9 +769,9 @@ FULL_RUNS = [
     RunSpec("20 Hz composed zenoh", 20.0, mode="zenoh"),
     RunSpec("max composed", 0.0, mode="direct"),
     RunSpec("max 1 core", 0.0, pin=True),
-    RunSpec("sustained 1 core", 0.0, pin=True, rate_of="max 1 core"),
+    RunSpec("1 core, 1.5 x its rate", 0.0, pin=True, rate_of="max 1 core"),
     RunSpec("max 1 core composed", 0.0, mode="direct", pin=True),
-    RunSpec("sustained 1 core composed", 0.0, mode="direct", pin=True, rate_of="max 1 core composed"),
+    RunSpec("1 core, 1.5 x its rate, composed", 0.0, mode="direct", pin=True, rate_of="max 1 core composed"),
 ]
 
 
@@ -800,10 +803,8 @@ def summary(out: dict[str, Any]) -> None:
         "one_core_rate_over_bare": ("max 1 core", "saturated_ratio"),
         "copy_cpu_over_bare_cpu": ("20 Hz copy", "onboard_cpu_over_bare_cpu"),
         "composed_one_core_rate_over_bare": ("max 1 core composed", "saturated_ratio"),
-        "one_core_sustained_rate_over_bare": ("sustained 1 core", "saturated_ratio"),
-        "one_core_sustained_dropped_frac": ("sustained 1 core", "dropped_frac"),
-        "composed_one_core_sustained_rate_over_bare": ("sustained 1 core composed", "saturated_ratio"),
-        "composed_one_core_sustained_dropped_frac": ("sustained 1 core composed", "dropped_frac"),
+        "one_core_sustained_rate_over_bare": ("1 core, 1.5 x its rate", "saturated_ratio"),
+        "composed_one_core_sustained_rate_over_bare": ("1 core, 1.5 x its rate, composed", "saturated_ratio"),
     }
     for key, (label, field_name) in pairs.items():
         r = _first(runs, label)
@@ -856,8 +857,8 @@ def _cpu_lines(runs: list[dict[str, Any]]) -> list[str]:
         "",
         "CPU ms per frame (all threads of each process, over the window) vs bare pupil-apriltags thread CPU;",
         "'onboard' = the group process; 'sum' = camera + detector + estimator + px4bridge (or the group):",
-        "| run | bare | " + " | ".join(names) + " | sum | sum / bare |",
-        "|---|---:|" + "---:|" * (len(names) + 2),
+        "| run | bare | " + " | ".join(names) + " | sum | sum / bare | cores used |",
+        "|---|---:|" + "---:|" * (len(names) + 3),
     ]
     nan = float("nan")
     for r in runs:
@@ -865,7 +866,8 @@ def _cpu_lines(runs: list[dict[str, Any]]) -> list[str]:
         lines.append(
             f"| {r['label']} | {r.get('bare_cpu_ms_p50', nan):.2f} | "
             + " | ".join(f"{c[n]:.2f}" if n in c else "" for n in names)
-            + f" | {r.get('onboard_cpu_ms_per_frame', nan):.2f} | {r.get('onboard_cpu_over_bare_cpu', nan):.3f} |"
+            + f" | {r.get('onboard_cpu_ms_per_frame', nan):.2f} | {r.get('onboard_cpu_over_bare_cpu', nan):.3f}"
+            + f" | {r.get('cpu_cores_used', nan):.2f} |"
         )
     return lines
 
@@ -918,7 +920,7 @@ def _goal_lines(res: dict[str, Any]) -> list[str]:
         ("composed_one_core_rate_over_bare", "the same, composed", ">= 0.8"),
         (
             "one_core_sustained_rate_over_bare",
-            "one core, offered what it took: delivered / bare, separate",
+            "one core, offered 1.5 x what it took: delivered / bare, separate",
             ">= 0.8",
         ),
         ("composed_one_core_sustained_rate_over_bare", "the same, composed", ">= 0.8"),
