@@ -144,8 +144,11 @@ def outcomes(
     position error against truth from the kill to AFTER_S after the restarted service is back,
     its first output, or else after the restart or the kill: px4bridge is the only path of
     ekf/odometry, so a window that ended before it was back would hold no EKF sample at all)
-    next to ``ekf_err_max_before_m`` (the same length of time just before the kill), and the
-    sim's failsafes in that window.
+    next to ``ekf_err_max_before_m`` (the same length of time just before the kill), the
+    sim's failsafes in that window, and for px4bridge ``vision_back_s`` (restart to its first
+    recorded Health with a rate of ODOMETRY sent: vision reaches the autopilot again, up to a
+    Health period late; a restarted bridge first finds the link and its clock, so this comes
+    after its first output).
     """
     vo = [(m["stamp_ns"], t) for t, m in rec.get(keys.vo(name="main"), []) if m.get("valid")]
     ekf = [(int(m["stamp_ns"]), [float(x) for x in m["p"]]) for _, m in rec.get(keys.ekf_odometry(), [])]
@@ -173,6 +176,7 @@ def outcomes(
             "first_pose_after_restart_s": (
                 round((after[1] - int(r)) / 1e9, 3) if after and r is not None and after[1] > int(r) else None
             ),
+            "vision_back_s": _vision_back(rec, r) if ev["service"] == "px4bridge" else None,
             "ekf_err_max_m": _r(_err_max(ekf, truth_t, truth_p, k, end)),
             "ekf_err_max_before_m": _r(_err_max(ekf, truth_t, truth_p, k - (end - k), k)),
             "failsafes": sorted(
@@ -185,6 +189,18 @@ def outcomes(
         }
         out.append(res)
     return out
+
+
+def _vision_back(rec: Mapping[str, list[tuple[int, dict[str, Any]]]], restart_ns: int | None) -> float | None:
+    """Restart to the first px4bridge Health after it with ODOMETRY going out (None: none)."""
+    if restart_ns is None:
+        return None
+    sent = [
+        t
+        for t, m in rec.get(keys.health(service="px4bridge"), [])
+        if t > int(restart_ns) and (m.get("rates_hz") or {}).get("odometry_out", 0) > 0
+    ]
+    return round((min(sent) - int(restart_ns)) / 1e9, 3) if sent else None
 
 
 def _first_after(msgs: Sequence[tuple[int, dict[str, Any]]], restart_ns: int | None) -> float | None:
@@ -203,7 +219,9 @@ def describe(res: Mapping[str, Any]) -> str:
     again = "restarted" if res["restarted"] else "not restarted"
     return (
         f"Fault: kill -9 {res['service']} at {res['at_s']:.1f} s, {again}: its first output "
-        f"{res['first_output_s']} s after the restart; poses gone for {res['vo_gap_s']} s; "
+        f"{res['first_output_s']} s after the restart"
+        + (f", vision to the autopilot {res['vision_back_s']} s after it" if res.get("vision_back_s") else "")
+        + f"; poses gone for {res['vo_gap_s']} s; "
         f"EKF error max {res['ekf_err_max_m']} m around the fault ({res['ekf_err_max_before_m']} m "
         f"before it); sim failsafes: {', '.join(res['failsafes']) or 'none'}."
     )

@@ -46,6 +46,23 @@ def test_a_slow_bridge_restart_still_measures_the_ekf_error_after_it_is_back() -
     assert res["failsafes"] == []
 
 
+def test_vision_back_is_the_restarted_bridges_first_health_with_odometry_going_out() -> None:
+    """The bridge restarted at 5.5 s: Health at 6.5 s (link up, no ODOMETRY yet) and 7.5 s (ODOMETRY
+    going out): vision reached the autopilot again 2.0 s after the restart; the killed
+    process's own Health (before the kill, ODOMETRY going out) does not count."""
+    rec = _recording(int(6.0 * S))
+
+    def health(t: float, rate: float) -> tuple[int, dict[str, Any]]:
+        return int(t * S), {"service": "px4bridge", "rates_hz": {"odometry_out": rate, "ekf_out": 20.0}}
+
+    rec[keys.health(service="px4bridge")] = [health(4.5, 20.0), health(6.5, 0.0), health(7.5, 12.0)]
+    event = {"service": "px4bridge", "at_s": 5.0, "kill_ns": 5 * S, "restart_ns": int(5.5 * S)}
+    (res,) = outcomes(rec, [event])
+    assert res["vision_back_s"] == pytest.approx(2.0)
+    rec[keys.health(service="px4bridge")] = [health(4.5, 20.0), health(6.5, 0.0)]
+    assert outcomes(rec, [event])[0]["vision_back_s"] is None  # never back in the recording
+
+
 def test_a_service_never_restarted_is_measured_from_its_kill() -> None:
     event = {"service": "px4bridge", "at_s": 5.0, "kill_ns": 5 * S}
     (res,) = outcomes(_recording(int(30 * S)), [event])  # the bridge never came back

@@ -325,14 +325,17 @@ def test_kills_mid_flight(tmp_path: Path) -> None:
     for f in faults:
         assert f["restarted"] and f["first_output_s"] is not None, f
         outage_s = (f["restart_ns"] - f["kill_ns"]) / 1e9 + f["first_output_s"]
+        # a restarted bridge sends vision only once it has the link and the clock again: the
+        # EKF dead-reckons until then (vision_back_s, up to a Health period late)
+        blind_s = (f["restart_ns"] - f["kill_ns"]) / 1e9 + max(f["first_output_s"], f["vision_back_s"] or 0.0)
         # px4bridge carries the setpoints too: the autopilot's offboard-loss failsafe is right
         # when its restart (slow on a busy machine) kept them away longer than COM_OF_LOSS_T
         allowed = ["offboard_loss"] if f["service"] == "px4bridge" and outage_s > com_of_loss_t else []
         assert f["failsafes"] in ([], allowed), (outage_s, f)
         # the EKF dead-reckons while vision is gone: from the error it had before the fault
         # (same span length), it may grow as a t^2 / 2 for an accelerometer bias a (0.08 m/s^2
-        # allowed); the outage is measured (kill -> restart -> first output), so a busy machine
-        # that restarts a service slowly, or flies worse already, gets the bound it earns
-        bound = max(0.03, f["ekf_err_max_before_m"]) + 0.04 * outage_s**2
-        assert f["ekf_err_max_m"] < bound, (outage_s, bound, f)
+        # allowed); the blind time is measured (kill -> restart -> vision back), so a busy
+        # machine that restarts a service slowly, or flies worse already, gets the bound it earns
+        bound = max(0.03, f["ekf_err_max_before_m"]) + 0.04 * blind_s**2
+        assert f["ekf_err_max_m"] < bound, (blind_s, bound, f)
     assert faults[0]["vo_gap_s"] > 0.5  # the detector was down: no pose for the outage
