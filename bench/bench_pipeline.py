@@ -147,32 +147,58 @@ class MiniPX4:
         self.sock.close()
 
 
-def loop_poses(n: int) -> list[np.ndarray]:
+def loop_poses(n: int, scale: float = 1.0) -> list[np.ndarray]:
     """T_WC of ``n`` views along a closed loop over the seed map (1.2 m up, 0.35 m radius, 10 deg
-    tilt, yaw swinging): consecutive views, the last one included, are ~10 cm apart, as a
-    camera moving at 2 m/s at 20 Hz sees them. The estimators' jump gate holds a pose that
-    jumps further than 0.3 m, so a stream of unrelated views would publish almost nothing."""
+    tilt, yaw swinging 0.4 rad): consecutive views, the last one included, are ~9 cm apart, as a
+    camera moving at 1.8 m/s at 20 Hz sees them. The estimators' jump gate holds a pose that
+    jumps further than 0.3 m, so a stream of unrelated views would publish almost nothing.
+
+    ``scale`` shrinks the radius and the yaw swing: at ``scale`` = 20 / rate the views played at
+    ``rate`` Hz show the same speeds as the unscaled ones at 20 Hz (:data:`LOOP_RATE_HZ`).
+    """
     poses = []
     for k in range(n):
         a = 2.0 * np.pi * k / n
-        yaw = 0.4 * np.sin(a)
+        yaw = 0.4 * scale * np.sin(a)
         R = cv2.Rodrigues(np.array([0.0, 0.0, yaw]))[0] @ cv2.Rodrigues(np.radians([10.0, 0.0, 0.0]))[0]
-        poses.append(transform(R, [2.45 + 0.35 * np.cos(a), 1.7 + 0.35 * np.sin(a), -1.2]))
+        r = 0.35 * scale
+        poses.append(transform(R, [2.45 + r * np.cos(a), 1.7 + r * np.sin(a), -1.2]))
     return poses
 
 
-def prepare_frames(folder: Path, n: int) -> list[np.ndarray]:
+def prepare_frames(folder: Path, n: int, scale: float = 1.0) -> list[np.ndarray]:
     """Render ``n`` 720x480 frames of the seed map along :func:`loop_poses` as PGM files."""
     from tagvio.camera_model import load_camera
     from tagvio.render import Effects, Renderer
     from tagvio.tagmap import load_map
 
     r = Renderer(load_map(MAP), load_camera(CAM720), Effects(noise_sigma=2.0), seed=5)
-    frames = [r.render(T) for T in loop_poses(n)]
+    frames = [r.render(T) for T in loop_poses(n, scale)]
     folder.mkdir(parents=True, exist_ok=True)
     for i, img in enumerate(frames):
         cv2.imwrite(str(folder / f"f{i:03d}.pgm"), img)
     return frames
+
+
+LOOP_RATE_HZ = 20.0
+"""The rate at which :func:`loop_poses` (unscaled) shows a plausible flight (1.8 m/s, 2 rad/s yaw)."""
+
+
+def frames_for_rate(work: Path, n: int, rate_hz: float) -> Path:
+    """The folder of frames the camera plays at ``rate_hz``: the same motion per second at any rate.
+
+    Up to :data:`LOOP_RATE_HZ`, the loop rendered for the whole bench (``work/frames``). Faster,
+    a loop shrunk by LOOP_RATE_HZ / rate (rendered once per rate): played at 169 Hz the
+    unscaled loop would be a camera circling at 16 m/s, and a detector that can take only
+    every 4th frame then sees 37 cm jumps, which the estimator's 0.3 m jump gate holds (no
+    pose, so no ODOMETRY): the saturation runs would measure the gate, not the throughput.
+    """
+    if rate_hz <= LOOP_RATE_HZ:
+        return work / "frames"
+    folder = work / f"frames-{rate_hz:g}hz"
+    if not folder.is_dir():
+        prepare_frames(folder, n, LOOP_RATE_HZ / rate_hz)
+    return folder
 
 
 def bare_ms(
@@ -499,9 +525,16 @@ def _wait(pred: Any, timeout: float) -> bool:
 class RunSpec:
     """One measured run: offered rate (0: 1.5 x the bare rate), estimator, how it is deployed.
 
+    ``rate_of``: offer 1.5 x the rate at which the run of that label (a run before this one)
+    handled frames (its Detections per second), not 1.5 x the bare rate: a stack pinned to one
+    core handles about a third of the bare rate, and a camera offering 1.5 x the bare rate
+    spends up to a fifth of that core on frames the detector then skips (measured: 0.93 ms x
+    169 Hz), so that run measures the camera's surplus too; this one, the rate the stack
+    sustains when offered a little more than it takes.
+
     ``mode``: ``separate`` (camera, detector, estimator, px4bridge: four processes), ``direct``
     or ``zenoh`` (the four in one ``tagvio run group`` process with that delivery).
-    ``pin``: every process of the run (and the router) on core 0, the bare detector too.
+    ``pin``: every process of the run (and the router) on core 0 (:data:`PINNED`), the bare detector too.
     ``shm``: frames from Zenoh shared memory (the default); False: copied (TAGVIO_ZENOH_SHM=0).
     """
 
@@ -511,29 +544,32 @@ class RunSpec:
     mode: str = "separate"
     pin: bool = False
     shm: bool = True
+    rate_of: str = ""
 
 
 PIPELINE = ("detector", "estimator", "px4bridge", "camera")
-CORE0 = {0}
+PINNED = {0}
+"""The core of the pinned runs (``--core``)."""
 
 
-def _member_args(work: Path, stack: BenchStack, spec: RunSpec, offered: float) -> dict[str, list[str]]:
-    """Each service's ``tagvio run`` arguments in one run (the same alone and in a group)."""
+def _member_args(stack: BenchStack, spec: RunSpec, offered: float, frames: Path) -> dict[str, list[str]]:
+    """Each service's ``tagvio run`` arguments in one run (the same alone and in a group); the
+    camera plays the images of ``frames``."""
     return {
         "detector": ["detector", "--map", str(MAP)],
         "estimator": ["estimator", "--map", str(MAP), "--estimator", spec.estimator],
         "px4bridge": ["px4bridge", "--connection", f"udpin:127.0.0.1:{stack.bridge_port}"],
         "camera": [
-            *("camera", "--source", "images", "--path", str(work / "frames")),
+            *("camera", "--source", "images", "--path", str(frames)),
             *("--set", f"rate_hz={offered}", "--set", "on_end=loop"),
         ],
     }
 
 
-def _start_run(work: Path, stack: BenchStack, lis: Listener, spec: RunSpec, offered: float) -> list[str]:
-    """Start the run's processes (camera last when separate); their names."""
-    args = _member_args(work, stack, spec, offered)
-    cpus = CORE0 if spec.pin else None
+def _start_run(stack: BenchStack, lis: Listener, spec: RunSpec, offered: float, frames: Path) -> list[str]:
+    """Start the run's processes (camera last when separate; playing ``frames``); their names."""
+    args = _member_args(stack, spec, offered, frames)
+    cpus = PINNED if spec.pin else None
     env = {} if spec.shm else {"TAGVIO_ZENOH_SHM": "0"}
     if spec.mode == "separate":
         since = time.time_ns()
@@ -566,6 +602,8 @@ def _measure(stack: BenchStack, lis: Listener, px4: MiniPX4, seconds: float) -> 
     det, vo = lis.take()
     res = analyse(det, vo, px4.take(), t0, t1)
     cpu_s = {n: cpu1[n] - cpu0[n] for n in cpu1 if n in cpu0}
+    # cores the run's processes and the router kept busy: 1.0 pinned = CPU-bound, nothing waits
+    res["cpu_cores_used"] = sum(cpu_s.values()) / ((t1 - t0) / 1e9)
     with lis.lock:
         res["health"] = _health_summary(lis.health, health0)
     res["loadavg"] = [round(x, 2) for x in load]
@@ -601,15 +639,21 @@ def one_run(
     spec: RunSpec,
     seconds: float,
     warm_s: float,
+    handled_hz: float = 0.0,
 ) -> dict[str, Any]:
-    """Start a run's processes, measure one window, stop them; the run's figures."""
-    bare, bare_cpu = bare_ms(frames, 2.0, cpus=CORE0 if spec.pin else None)
+    """Start a run's processes, measure one window, stop them; the run's figures.
+
+    ``handled_hz``: the frames per second the run named by ``spec.rate_of`` handled (1.5 x that
+    is offered).
+    """
+    bare, bare_cpu = bare_ms(frames, 2.0, cpus=PINNED if spec.pin else None)
     bare_p50, bare_cpu_p50 = float(np.median(bare)), float(np.median(bare_cpu))
     bare_hz = 1e3 / bare_p50
-    offered = spec.rate_hz if spec.rate_hz > 0 else round(1.5 * bare_hz)
-    stack.pin_router(CORE0 if spec.pin else None)
+    offered = spec.rate_hz if spec.rate_hz > 0 else round(1.5 * (handled_hz or bare_hz))
+    folder = frames_for_rate(work, len(frames), offered)
+    stack.pin_router(PINNED if spec.pin else None)
     px4.take()  # the previous run's last ODOMETRY must not count as this run's first
-    names = _start_run(work, stack, lis, spec, offered)
+    names = _start_run(stack, lis, spec, offered, folder)
     try:
         ok = _wait(lambda: bool(px4.odometry), 40.0)  # first pose through
         time.sleep(warm_s)
@@ -691,7 +735,10 @@ def run_pipeline(
                 lis = Listener(bus)
                 idle_cpu_pct = _idle_cpu(stack, lis)
                 for spec in runs:
-                    out.append(one_run(work, frames, stack, lis, px4, spec, seconds, warm_s))
+                    took = next(
+                        (r["detections"] / r["seconds"] for r in out if r["label"] == spec.rate_of), 0.0
+                    )
+                    out.append(one_run(work, frames, stack, lis, px4, spec, seconds, warm_s, took))
         finally:
             stack.close()
             if old is None:
@@ -708,7 +755,9 @@ QUICK_RUNS = [
     RunSpec("20 Hz composed zenoh", 20.0, mode="zenoh"),
     RunSpec("max composed", 0.0, mode="direct"),
     RunSpec("max 1 core", 0.0, pin=True),
+    RunSpec("1 core, 1.5 x its rate", 0.0, pin=True, rate_of="max 1 core"),
     RunSpec("max 1 core composed", 0.0, mode="direct", pin=True),
+    RunSpec("1 core, 1.5 x its rate, composed", 0.0, mode="direct", pin=True, rate_of="max 1 core composed"),
 ]
 FULL_RUNS = [
     RunSpec("20 Hz", 20.0),
@@ -720,7 +769,9 @@ FULL_RUNS = [
     RunSpec("20 Hz composed zenoh", 20.0, mode="zenoh"),
     RunSpec("max composed", 0.0, mode="direct"),
     RunSpec("max 1 core", 0.0, pin=True),
+    RunSpec("1 core, 1.5 x its rate", 0.0, pin=True, rate_of="max 1 core"),
     RunSpec("max 1 core composed", 0.0, mode="direct", pin=True),
+    RunSpec("1 core, 1.5 x its rate, composed", 0.0, mode="direct", pin=True, rate_of="max 1 core composed"),
 ]
 
 
@@ -752,6 +803,8 @@ def summary(out: dict[str, Any]) -> None:
         "one_core_rate_over_bare": ("max 1 core", "saturated_ratio"),
         "copy_cpu_over_bare_cpu": ("20 Hz copy", "onboard_cpu_over_bare_cpu"),
         "composed_one_core_rate_over_bare": ("max 1 core composed", "saturated_ratio"),
+        "one_core_sustained_rate_over_bare": ("1 core, 1.5 x its rate", "saturated_ratio"),
+        "composed_one_core_sustained_rate_over_bare": ("1 core, 1.5 x its rate, composed", "saturated_ratio"),
     }
     for key, (label, field_name) in pairs.items():
         r = _first(runs, label)
@@ -786,7 +839,7 @@ def _run_lines(runs: list[dict[str, Any]]) -> list[str]:
     for r in runs:
         mode = (
             r.get("mode", "separate")
-            + (", core 0" if r.get("pinned") else "")
+            + (", one core" if r.get("pinned") else "")
             + ("" if r.get("shm", True) else ", copy")
         )
         lines.append(
@@ -804,8 +857,8 @@ def _cpu_lines(runs: list[dict[str, Any]]) -> list[str]:
         "",
         "CPU ms per frame (all threads of each process, over the window) vs bare pupil-apriltags thread CPU;",
         "'onboard' = the group process; 'sum' = camera + detector + estimator + px4bridge (or the group):",
-        "| run | bare | " + " | ".join(names) + " | sum | sum / bare |",
-        "|---|---:|" + "---:|" * (len(names) + 2),
+        "| run | bare | " + " | ".join(names) + " | sum | sum / bare | cores used |",
+        "|---|---:|" + "---:|" * (len(names) + 3),
     ]
     nan = float("nan")
     for r in runs:
@@ -813,7 +866,8 @@ def _cpu_lines(runs: list[dict[str, Any]]) -> list[str]:
         lines.append(
             f"| {r['label']} | {r.get('bare_cpu_ms_p50', nan):.2f} | "
             + " | ".join(f"{c[n]:.2f}" if n in c else "" for n in names)
-            + f" | {r.get('onboard_cpu_ms_per_frame', nan):.2f} | {r.get('onboard_cpu_over_bare_cpu', nan):.3f} |"
+            + f" | {r.get('onboard_cpu_ms_per_frame', nan):.2f} | {r.get('onboard_cpu_over_bare_cpu', nan):.3f}"
+            + f" | {r.get('cpu_cores_used', nan):.2f} |"
         )
     return lines
 
@@ -858,8 +912,18 @@ def _goal_lines(res: dict[str, Any]) -> list[str]:
         ("composed_saturated_throughput_ratio", "the same, composed", ">= 0.9"),
         ("separate_cpu_over_bare_cpu", "onboard CPU per frame / bare, separate", "<= 1.3"),
         ("composed_cpu_over_bare_cpu", "onboard CPU per frame / bare, composed", "<= 1.3"),
-        ("one_core_rate_over_bare", "sustained rate on one core / bare's, separate", ">= 0.8"),
-        ("composed_one_core_rate_over_bare", "sustained rate on one core / bare's, composed", ">= 0.8"),
+        (
+            "one_core_rate_over_bare",
+            "one core, offered 1.5 x bare: delivered / bare's rate, separate",
+            ">= 0.8",
+        ),
+        ("composed_one_core_rate_over_bare", "the same, composed", ">= 0.8"),
+        (
+            "one_core_sustained_rate_over_bare",
+            "one core, offered 1.5 x what it took: delivered / bare, separate",
+            ">= 0.8",
+        ),
+        ("composed_one_core_sustained_rate_over_bare", "the same, composed", ">= 0.8"),
     )
     for key, what, goal in goals:
         if key in res:
@@ -899,8 +963,20 @@ if __name__ == "__main__":
     ap.add_argument("--profile", help="folder for cProfile output of each service (one 20 Hz run)")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument(
+        "--run", action="append", help="only the full runs of this label (repeat; --seconds each)"
+    )
+    ap.add_argument("--core", type=int, default=0, help="the core of the pinned runs (default 0)")
     a = ap.parse_args()
-    if a.profile:
+    PINNED = {a.core}
+    if a.run:
+        unknown = set(a.run) - {s.label for s in FULL_RUNS}
+        if unknown:
+            ap.error(f"no run {sorted(unknown)}; runs: {[s.label for s in FULL_RUNS]}")
+        r = run_pipeline([s for s in FULL_RUNS if s.label in a.run], a.seconds, 3.0, 24)
+        summary(r)
+        print("\n".join(table(r)))
+    elif a.profile:
         pdir = Path(a.profile).resolve()
         pdir.mkdir(parents=True, exist_ok=True)
         r = run_pipeline([RunSpec("20 Hz", 20.0)], a.seconds, 3.0, 24, profile_dir=pdir)
