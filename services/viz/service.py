@@ -170,7 +170,8 @@ class VizService:
         while not self.stop.is_set():
             if t_end is not None and time.monotonic() >= t_end:
                 break
-            self.wake.wait(0.02)
+            if not self.queue:  # (a backlog left by step()'s budget goes on at once)
+                self.wake.wait(0.02)
             self.wake.clear()
             self.step()
             now = time.monotonic()
