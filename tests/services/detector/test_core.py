@@ -1,4 +1,7 @@
-"""Detector core against independent constructions: OpenCV's IPPE, rendered tags with known poses."""
+"""Detector core against independent constructions: OpenCV's IPPE, rendered tags with known poses.
+
+The pose kernel itself is compared with OpenCV in tests/core/test_tagpose_kernel.py.
+"""
 
 from __future__ import annotations
 
@@ -22,7 +25,6 @@ from tagvio.camera_model import CameraModel
 from tagvio.errors import ConfigError
 from tagvio.geometry import quat_to_rot, rotation_angle, transform
 from tagvio.tagmap import Tag, build_map, tag_corners_local
-from tagvio.tagpose import ippe_square
 
 FAM = "tagStandard41h12"
 K = np.array([[600.0, 0.0, 360.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
@@ -50,31 +52,6 @@ def _rot(rx: float, ry: float, rz: float) -> np.ndarray:
 def _project(T_CA: np.ndarray, size: float, cam: CameraModel = PINHOLE) -> np.ndarray:
     pts = tag_corners_local(size) @ T_CA[:3, :3].T + T_CA[:3, 3]
     return cam.project(pts)
-
-
-def test_ippe_square_matches_opencv_both_solutions() -> None:
-    """ippe_square vs cv2.solvePnPGeneric(SOLVEPNP_IPPE_SQUARE) on the same corners.
-
-    Object points = tag_corners_local(2) (our det->p order) handed to OpenCV as they are;
-    random poses, noisy normalized corners. Result: the two solutions agree to 1e-9.
-    """
-    rng = np.random.default_rng(1)
-    obj = tag_corners_local(2.0)
-    xs, cv_sols = [], []
-    for _ in range(50):
-        rv = rng.normal(size=3) * 0.5
-        tv = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(4, 20)])
-        img, _ = cv2.projectPoints(obj, rv, tv, np.eye(3), None)
-        img = img.reshape(4, 2) + rng.normal(size=(4, 2)) * 0.003
-        _, rvs, tvs, _ = cv2.solvePnPGeneric(obj, img, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-        xs.append(img)
-        cv_sols.append([(cv2.Rodrigues(r)[0], t.ravel()) for r, t in zip(rvs, tvs, strict=True)])
-    R, t, ok = ippe_square(np.array(xs))
-    assert ok.all()
-    for i, sols in enumerate(cv_sols):
-        for k in range(2):
-            d = min(np.abs(R[i, k] - Rc).max() + np.abs(t[i, k] - tc).max() for Rc, tc in sols)
-            assert d < 1e-9
 
 
 def test_corner_order_is_the_one_ippe_square_requires() -> None:
