@@ -4,7 +4,7 @@
 FROM python:3.11-slim-bookworm
 
 # libgl/libglib: OpenCV's and pupil-apriltags' shared-library needs on a slim base;
-# gcc/libc6-dev: pip compiles tagvio's Cython kernel (setup.py) at install
+# gcc/libc6-dev: pip compiles tagvio's Cython kernels (setup.py) at install
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libglib2.0-0 libgl1 gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*
@@ -16,7 +16,7 @@ ENV PYTHONUNBUFFERED=1 \
 WORKDIR /app
 # dependencies first (cached layer), then the code
 COPY pyproject.toml setup.py README.md ./
-COPY tagvio/tagpose_kernel.pyx tagvio/
+COPY tagvio/*.pyx tagvio/
 RUN mkdir -p tagvio services apps \
     && touch tagvio/__init__.py services/__init__.py apps/__init__.py \
     && pip install . \

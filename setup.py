@@ -1,9 +1,14 @@
-"""The compiled kernel of tagvio (everything else is declared in pyproject.toml).
+"""The compiled kernels of tagvio (everything else is declared in pyproject.toml).
 
-pip builds it (Cython, then the C compiler) on install; tagvio/tagpose_kernel.pyx's
-docstring says why it is compiled.
+pip builds them (Cython, then the C compiler) on install; each .pyx's docstring says why
+it is compiled.
 """
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("tagvio.tagpose_kernel", ["tagvio/tagpose_kernel.pyx"])])
+setup(
+    ext_modules=[
+        Extension("tagvio.tagpose_kernel", ["tagvio/tagpose_kernel.pyx"]),
+        Extension("tagvio.pnp_kernel", ["tagvio/pnp_kernel.pyx"]),
+    ]
+)

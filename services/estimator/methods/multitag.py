@@ -53,8 +53,9 @@ from services.estimator.fir import Fir
 from services.estimator.jumpgate import jump_gate
 from services.estimator.quarantine import TagConsistency
 from services.estimator.relearn import RELEARNED, Learned, Sample, TagRelearner
+from tagvio import pnp_kernel
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import exp_so3, invert, rot_to_quat, rotation_angle, skew
+from tagvio.geometry import invert, rot_to_quat, rotation_angle, skew
 from tagvio.tagmap import TagMap
 from tagvio.tagpose import corner_poses
 
@@ -68,31 +69,22 @@ NO_CONSENSUS = (
 
 
 class Projector:
-    """Pinhole projection in the (undistorted) K, residuals and the analytic Jacobian."""
+    """Pinhole projection in the (undistorted) K: residuals (tagvio.pnp_kernel) and the analytic Jacobian."""
 
     def __init__(self, K: F64) -> None:
         self.fx, self.fy = float(K[0, 0]), float(K[1, 1])
         self.cx, self.cy = float(K[0, 2]), float(K[1, 2])
-        self.f2 = np.array([[self.fx], [self.fy]])  # (2, 1): (u, v) = f2 * (x, y) / z + c2
-        self.c2 = np.array([[self.cx], [self.cy]])
-        # (fx, fy, -fx, -fy) as 0-d arrays for _fill_jt: a ufunc converts a Python float operand
-        # each call (a third more instructions than with an array operand)
-        self.jt = (np.array(self.fx), np.array(self.fy), np.array(-self.fx), np.array(-self.fy))
 
     def residuals(self, R: F64, t: F64, X: F64, U: F64, W: F64 | None = None) -> tuple[F64, F64]:
         """(r (M, 2) = projection - observation in px (whitened by W), X_C (M, 3))."""
-        Xc = X @ R.T + t
-        z = Xc[:, 2]
-        zs = np.where(z > 1e-9, z, 1e-9)
-        r = np.empty((len(X), 2))
-        r[:, 0] = self.fx * Xc[:, 0] / zs + self.cx - U[:, 0]
-        r[:, 1] = self.fy * Xc[:, 1] / zs + self.cy - U[:, 1]
-        if W is not None:
-            r = np.einsum("mij,mj->mi", W, r)
-        return r, Xc
+        return pnp_kernel.residuals(R, t, X, U, W, self.fx, self.fy, self.cx, self.cy)
 
     def jacobian(self, Xc: F64, W: F64 | None = None) -> F64:
-        """D r / d (dt, dθ): (M, 2, 6)."""
+        """D r / d (dt, dθ): (M, 2, 6).
+
+        numpy, apart from the solver's compiled one: synth.crb_body_position builds the
+        Cramer-Rao bound the estimator's covariance is tested against from it.
+        """
         x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
         iz = 1.0 / z
         iz2 = iz * iz
@@ -115,54 +107,6 @@ class Projector:
             J = np.einsum("mij,mjk->mik", W, J)
         return J
 
-    def jacobian_into(self, Xc: F64, out: F64, W: F64 | None = None) -> None:
-        """:meth:`jacobian` written into ``out[:, :, :6]`` (``out`` (M, 2, >=6), reused by the caller).
-
-        Same entries in normalised coordinates (xn = x/z, yn = y/z), each written in place:
-        u row (fx/z, 0, -fx xn/z, -fx xn yn, fx (1 + xn^2), -fx yn), v row
-        (0, fy/z, -fy yn/z, -fy (1 + yn^2), fy xn yn, fy xn).
-        """
-        J = out if W is None else np.empty((len(Xc), 2, 6))
-        x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
-        fx, fy = self.fx, self.fy
-        mul = np.multiply
-        iz = 1.0 / z
-        xn = x * iz
-        yn = y * iz
-        J[:, 0, 1] = 0.0
-        J[:, 1, 0] = 0.0
-        mul(iz, fx, out=J[:, 0, 0])
-        mul(iz, fy, out=J[:, 1, 1])
-        u = xn * -fx
-        mul(u, iz, out=J[:, 0, 2])
-        mul(u, yn, out=J[:, 0, 3])
-        mul(u, xn, out=J[:, 0, 4])
-        np.subtract(fx, J[:, 0, 4], out=J[:, 0, 4])
-        mul(yn, -fx, out=J[:, 0, 5])
-        v = yn * -fy
-        mul(v, iz, out=J[:, 1, 2])
-        mul(v, yn, out=J[:, 1, 3])
-        np.subtract(J[:, 1, 3], fy, out=J[:, 1, 3])
-        mul(xn, fy, out=J[:, 1, 5])
-        mul(J[:, 1, 5], yn, out=J[:, 1, 4])
-        if W is not None:
-            out[:, :, :6] = np.einsum("mij,mjk->mik", W, J)
-
-
-def _rho_w(s: F64, loss: str, k: float) -> tuple[F64, F64]:
-    """Robust cost rho(s) and IRLS weight w(s) of corner residual norms s."""
-    if loss == "huber":
-        quad = s <= k
-        rho = np.where(quad, 0.5 * s * s, k * (s - 0.5 * k))
-        w = np.where(quad, 1.0, k / np.maximum(s, 1e-12))
-    elif loss == "cauchy":
-        u = (s / k) ** 2
-        rho = 0.5 * k * k * np.log1p(u)
-        w = 1.0 / (1.0 + u)
-    else:
-        rho, w = 0.5 * s * s, np.ones_like(s)
-    return rho, w
-
 
 def solve_pose(
     proj: Projector,
@@ -175,191 +119,23 @@ def solve_pose(
     scale: float = 1.0,
     max_iter: int = 10,
     W: F64 | None = None,
-) -> tuple[F64, F64, F64]:
+) -> tuple[F64, F64, F64, F64]:
     """Levenberg-Marquardt refinement of T_CW (R, t) on world points X and pixels U.
 
     ``W`` (M, 2, 2), optional: per-corner d(raw px)/d(undistorted px), so that residuals and
     the loss are measured in raw image pixels, where the corner noise lives.
 
     Points behind the camera get zero weight and a constant penalty (they cannot pull the
-    solution, and a step that moves more points behind costs more). Returns (R, t, r)
-    with r the final residuals (M, 2).
+    solution, and a step that moves more points behind costs more). Returns (R, t, r, X_C)
+    with r the final residuals (M, 2) and X_C (M, 3) the camera-frame points there. The
+    loop is compiled (tagvio/pnp_kernel.pyx: the cost, the damping schedule and the stops).
     """
-    R, t, r, _ = _lm(proj, R, t, X, U, loss, scale, max_iter, W)
-    return R, t, r
-
-
-class _LmProblem:
-    """The residuals and normal equations of one :func:`_lm` solve, component-major.
-
-    X_C as (3, M), residuals (2, M), the Jacobian with the residuals as one (7, 2M) buffer
-    reused across iterations: every elementwise op runs on contiguous rows, one matrix
-    product gives both J^T J and J^T r, the normalised coordinates of the evaluation are
-    reused by the Jacobian.
-    """
-
-    def __init__(self, proj: Projector, X: F64, U: F64, loss: str, scale: float, W: F64 | None) -> None:
-        self.big = 1e4 * scale
-        self.plain = loss == "none"
-        self.loss, self.scale = loss, scale
-        M = len(X)
-        self.jt = proj.jt
-        self.XT = np.ascontiguousarray(X.T)
-        self.f2c = proj.f2
-        self.c2u = proj.c2 - U.T  # r = f * (x, y) / z + c - u
-        self.WT = None if W is None else np.ascontiguousarray(W.transpose(1, 2, 0))  # (2, 2, M)
-        self.buf = np.empty((7, 2, M))  # J^T rows (dt, dθ) x (u, v) x corners, then r
-        self.buf[1, 0] = 0.0
-        self.buf[0, 1] = 0.0
-        self.Jw = None if W is None else np.empty((6, 2, M))
-        if self.Jw is not None:
-            self.Jw[1, 0] = 0.0
-            self.Jw[0, 1] = 0.0
-
-    def evaluate(self, R: F64, t: F64) -> tuple[F64, F64, F64, F64 | None, float]:
-        """(r (2, M), X_C (3, M), normalised (x, y) (2, M), IRLS weights or None, cost)."""
-        Xc = np.dot(R, self.XT)
-        Xc += t[:, None]
-        z = Xc[2]
-        all_front = bool(z.min() > 1e-6)  # (one reduction; NaN counts as not in front, as before)
-        nrm = Xc[:2] / (z if all_front else np.where(z > 1e-9, z, 1e-9))
-        r = nrm * self.f2c
-        r += self.c2u
-        WT = self.WT
-        if WT is not None:
-            r = np.einsum("ijm,jm->im", WT, r)  # W (2x2 per corner) @ r, one call
-        if self.plain and all_front:  # the common case: no weights at all
-            rf = r.reshape(-1)
-            return r, Xc, nrm, None, 0.5 * float(np.dot(rf, rf))
-        front = z > 1e-6
-        s = np.sqrt(r[0] * r[0] + r[1] * r[1])
-        s = np.where(front, s, self.big)
-        rho, w = _rho_w(s, self.loss, self.scale)
-        w = np.where(front, w, 0.0)
-        return r, Xc, nrm, w, float(rho.sum())
-
-    def normal_equations(self, r: F64, Xc: F64, nrm: F64, w: F64 | None) -> tuple[F64, F64]:
-        """(J^T W J (6, 6), J^T W r (6, 1)) at an evaluation (Jacobian: see Projector.jacobian)."""
-        buf, Jw, WT = self.buf, self.Jw, self.WT
-        z = Xc[2]
-        if w is None:
-            xn, yn = nrm[0], nrm[1]
-        else:
-            z = np.where(z > 1e-6, z, 1.0)  # points behind: weight 0, any finite row will do
-            xn, yn = Xc[0] / z, Xc[1] / z
-        _fill_jt(buf if Jw is None else Jw, xn, yn, 1.0 / z, self.jt)
-        if Jw is not None and WT is not None:  # whitened: W (2x2 per corner) @ J
-            np.einsum("ijm,kjm->kim", WT, Jw, out=buf[:6])
-        buf[6] = r
-        Jr = buf.reshape(7, -1)
-        HG = np.dot(Jr, Jr.T) if w is None else np.dot(Jr * np.concatenate([w, w]), Jr.T)
-        return HG[:6, :6], HG[:6, 6:7]
-
-
-_Evaluation = tuple[F64, F64, F64, F64 | None, float]
-
-
-def _damped_step(
-    pb: _LmProblem, H: F64, g: F64, R: F64, t: F64, cost: float, lam: float
-) -> tuple[float, F64, F64, F64, _Evaluation] | None:
-    """The first of up to four damped steps that does not raise the cost: (lam, d, R, t, evaluation).
-
-    None when none does, or at the optimum: when the model promises less than the
-    convergence tolerance, or the step is below the step tolerance, rounding makes every
-    step "fail", and retries with larger damping cannot move the pose.
-    """
-    dH = H.diagonal() + 1e-12
-    for _attempt in range(4):
-        A = H.copy()
-        A.reshape(36)[::7] += lam * dH  # H + diag(lam dH), touching the diagonal only
-        ok, d = cv2.solve(A, g)
-        if not ok:
-            lam *= 10
-            continue
-        d = -d.reshape(6)
-        dR = exp_so3(d[3:])
-        R2 = np.dot(dR, R)
-        t2 = np.dot(dR, t) + d[:3]
-        ev = pb.evaluate(R2, t2)
-        if ev[4] <= cost:
-            return lam, d, R2, t2, ev
-        pred = -(float(np.dot(g[:, 0], d)) + 0.5 * float(d @ H @ d))
-        if pred <= 1e-8 * max(cost, 1e-30) or _max_abs(d) < 1e-7:
-            return None
-        lam *= 10
-    return None
-
-
-def _lm(
-    proj: Projector, R: F64, t: F64, X: F64, U: F64, loss: str, scale: float, max_iter: int, W: F64 | None
-) -> tuple[F64, F64, F64, F64]:
-    """:func:`solve_pose`, also returning X_C (M, 3) at the solution.
-
-    Levenberg-Marquardt on :class:`_LmProblem` (its layout is what makes it fast); 6x6 solve
-    by OpenCV's LU (no LAPACK dispatch), exp map by cv2.Rodrigues (geometry.exp_so3).
-    Returned r (M, 2) and X_C (M, 3) are views.
-    """
-    pb = _LmProblem(proj, X, U, loss, scale, W)
-    r, Xc, nrm, w, cost = pb.evaluate(R, t)
-    lam = 1e-6
-    for _ in range(max_iter):
-        if w is not None and (w > 0).sum() < 3:
-            break
-        H, g = pb.normal_equations(r, Xc, nrm, w)
-        step = _damped_step(pb, H, g, R, t, cost, lam)
-        if step is None:
-            break
-        lam, d, R, t, (r, Xc, nrm, w, cost2) = step
-        done = cost - cost2 <= 1e-8 * max(cost, 1e-30) or _max_abs(d) < 1e-7
-        cost = cost2
-        lam = max(lam * 0.1, 1e-9)
-        if done:
-            break
-    return R, t, r.T, Xc.T
-
-
-def _max_abs(d: F64) -> float:
-    """The largest |d_i| of the 6-vector step, NaN if one is (plain floats: a third of numpy's abs + max)."""
-    v = d.tolist()
-    return math.nan if math.isnan(sum(v)) else max(map(abs, v))
-
-
-def _fill_jt(J: F64, xn: F64, yn: F64, iz: F64, jt: tuple[F64, F64, F64, F64]) -> None:
-    """Rows J[k, 0 | 1] (k = dt, dθ) of the pinhole Jacobian, written in place (J[1, 0] = J[0, 1] = 0 preset).
-
-    ``jt``: :attr:`Projector.jt`, (fx, fy, -fx, -fy).
-    """
-    fx, fy, nfx, nfy = jt
-    mul = np.multiply
-    mul(iz, fx, out=J[0, 0])
-    mul(iz, fy, out=J[1, 1])
-    u = xn * nfx
-    mul(u, iz, out=J[2, 0])
-    mul(u, yn, out=J[3, 0])
-    mul(u, xn, out=J[4, 0])
-    np.subtract(fx, J[4, 0], out=J[4, 0])
-    mul(yn, nfx, out=J[5, 0])
-    v = yn * nfy
-    mul(v, iz, out=J[2, 1])
-    mul(v, yn, out=J[3, 1])
-    np.subtract(J[3, 1], fy, out=J[3, 1])
-    mul(xn, fy, out=J[5, 1])
-    mul(J[5, 1], yn, out=J[4, 1])
+    return pnp_kernel.lm_pose(R, t, X, U, W, loss, scale, max_iter, proj.fx, proj.fy, proj.cx, proj.cy)
 
 
 def normal_matrix(proj: Projector, Xc: F64, W: F64 | None = None) -> F64:
     """J^T J (6, 6) of the residuals at camera-frame points Xc (M, 3) (J as :meth:`Projector.jacobian`)."""
-    XcT = np.ascontiguousarray(Xc.T)
-    M = len(Xc)
-    iz = 1.0 / XcT[2]
-    J = np.empty((6, 2, M))
-    J[1, 0] = 0.0
-    J[0, 1] = 0.0
-    _fill_jt(J, XcT[0] * iz, XcT[1] * iz, iz, proj.jt)
-    if W is not None:  # W (2x2 per corner) @ J, one einsum on the (2, 2, M) layout (fast there)
-        J = np.einsum("ijm,kjm->kim", np.ascontiguousarray(W.transpose(1, 2, 0)), J)
-    Jf = J.reshape(6, -1)
-    return np.dot(Jf, Jf.T)
+    return pnp_kernel.normal_matrix(Xc, W, proj.fx, proj.fy)
 
 
 class ConstantVelocity:
@@ -430,8 +206,8 @@ class _Frame:
 class _Solution:
     """The joint solve on the inlier tags: mask, T_CW (R, t), residuals, inlier corners.
 
-    ``Xc``: the inlier corners in the camera frame at (R, t) when the solve left them (the
-    covariance and the per-tag verdicts reuse them), None when (R, t) changed since.
+    ``Xc``: the inlier corners in the camera frame at (R, t), as the solve left them (the
+    covariance and the per-tag verdicts reuse them).
     """
 
     inl: NDArray[np.bool_]
@@ -441,7 +217,7 @@ class _Solution:
     Xi: F64
     Ui: F64
     Wi: F64 | None
-    Xc: F64 | None = None
+    Xc: F64
 
 
 class MultiTagEstimator:
@@ -769,7 +545,7 @@ class MultiTagEstimator:
         assert self.proj is not None
         obs = fr.obs
         every = len(rows) == len(fr.usable) and rows is fr.finite  # (finite = usable: none quarantined)
-        if every and sol.Xc is not None and sol.Xi is fr.X:  # the solve's own residuals on all of them
+        if every and sol.Xi is fr.X:  # the solve's own residuals on all of them
             r, Xc = sol.r, sol.Xc
         else:
             U = obs.corners_undist[rows].reshape(-1, 2)
@@ -851,22 +627,10 @@ class MultiTagEstimator:
         return cols
 
     def _sq_err(self, hyp: F64, X: F64, U: F64, W: F64 | None) -> F64:
-        """Squared reprojection errors (H, M) of each hypothesis, inf behind the camera."""
+        """Squared reprojection errors (H, M) of each hypothesis, inf behind the camera (compiled loop)."""
         proj = self.proj
         assert proj is not None
-        Xc = np.matmul(hyp[:, :3, :3], X.T) + hyp[:, :3, 3:4]  # (H, 3, M)
-        z = Xc[:, 2]
-        all_ok = bool(z.min() > 1e-9)
-        zs = z if all_ok else np.where(z > 1e-9, z, 1e-9)
-        P = Xc[:, :2] / zs[:, None]
-        P *= proj.f2
-        P += proj.c2 - U.T
-        if W is not None:
-            WT = np.ascontiguousarray(W.transpose(1, 2, 0))  # (2, 2, M): einsum is slow on (M, 2, 2)
-            P = np.einsum("ijm,hjm->him", WT, P)  # W (2x2 per corner) @ (du, dv)
-        P *= P
-        d = P[:, 0] + P[:, 1]
-        return d if all_ok else np.where(z > 1e-9, d, np.inf)
+        return pnp_kernel.sq_errors(hyp, X, U, W, proj.fx, proj.fy, proj.cx, proj.cy)
 
     def _refine(self, fr: _Frame, T0: F64, d_best: F64) -> tuple[F64, F64, F64, F64, bool]:
         """Step 2: refinement on all usable corners from the best hypothesis T0.
@@ -885,13 +649,21 @@ class MultiTagEstimator:
         gross2 = (10.0 * p.reject_px) ** 2
         e2_full = e2_best if float(e2_best.max()) < c2 else np.minimum(d_best, gross2)
         if float(e2_full.max()) < gross2:
-            R, t, r, Xc_fin = _lm(proj, R0, t0v, X, U, "none", 1.0, p.max_iter, Wt)
+            R, t, r, Xc_fin = solve_pose(proj, R0, t0v, X, U, max_iter=p.max_iter, W=Wt)
             ls_done = float((r * r).sum(axis=1).max()) < c2
             if not ls_done:
                 r = None
         if r is None:
-            R, t, r, Xc_fin = _lm(
-                proj, R0, t0v, X, U, p.robust_loss, p.robust_scale_px, min(4, p.max_iter), Wt
+            R, t, r, Xc_fin = solve_pose(
+                proj,
+                R0,
+                t0v,
+                X,
+                U,
+                loss=p.robust_loss,
+                scale=p.robust_scale_px,
+                max_iter=min(4, p.max_iter),
+                W=Wt,
             )
         return R, t, r, Xc_fin, ls_done
 
@@ -930,7 +702,7 @@ class MultiTagEstimator:
                 reasons[int(i)] = self._reason(s[i], p.reject_px)
                 inl[i] = False
             sel = np.repeat(inl, 4)
-            R, t, _ = solve_pose(
+            R, t, _, _ = solve_pose(
                 proj, R, t, X[sel], U[sel], loss=p.robust_loss, scale=p.robust_scale_px,
                 max_iter=p.max_iter, W=None if Wt is None else Wt[sel],
             )  # fmt: skip
@@ -952,7 +724,7 @@ class MultiTagEstimator:
             r_in, Xc = r_done  # the fast path's least squares is already the final solution
         else:
             assert self.proj is not None
-            R, t, r_in, Xc = _lm(self.proj, R, t, Xi, Ui, "none", 1.0, self.params.max_iter, Wi)
+            R, t, r_in, Xc = solve_pose(self.proj, R, t, Xi, Ui, max_iter=self.params.max_iter, W=Wi)
         return _Solution(inl, R, t, r_in, Xi, Ui, Wi, Xc)
 
     def _disambiguate(self, fr: _Frame, sol: _Solution, hyp: F64, score: F64) -> int | None:
@@ -986,13 +758,12 @@ class MultiTagEstimator:
             # both solutions of the lone tag, the one nearer the previous rotation wins
             sols = fr.obs.T_CA[fr.usable[lone]] @ fr.T_AW[lone]
             k = int(np.argmin([rotation_angle(prev[1], T[:3, :3]) for T in sols]))
-            sol.R, sol.t, sol.r = solve_pose(
+            sol.R, sol.t, sol.r, sol.Xc = solve_pose(
                 proj, sols[k, :3, :3], sols[k, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
             )
-            sol.Xc = None
             alt = None
         if alt is not None and not ambiguous:
-            Ra, ta, ra = solve_pose(
+            Ra, ta, ra, Xca = solve_pose(
                 proj, hyp[alt, :3, :3], hyp[alt, :3, 3], Xi, Ui, loss="none", max_iter=p.max_iter, W=Wi
             )
             rms_a = float(np.sqrt(np.mean((ra * ra).sum(axis=1))))
@@ -1000,7 +771,7 @@ class MultiTagEstimator:
                 ambiguous = True
                 if prev is not None:
                     if rotation_angle(prev[1], Ra) < rotation_angle(prev[1], R):
-                        sol.R, sol.t, sol.r, sol.Xc = Ra, ta, ra, None
+                        sol.R, sol.t, sol.r, sol.Xc = Ra, ta, ra, Xca
                     quality_cap = 30
                     self.last_flags.append("ambiguity_resolved_by_prior")
         if ambiguous and prev is None:
@@ -1017,8 +788,7 @@ class MultiTagEstimator:
         """Step 4: (J^T J)^-1 sigma_px^2 of (dt, dθ) -> cov of (p_WB, φ_W); returns (p, q, cov) of T_WB."""
         assert self.proj is not None
         R, t = sol.R, sol.t
-        Xc = np.dot(sol.Xi, R.T) + t if sol.Xc is None else sol.Xc
-        H = normal_matrix(self.proj, Xc, sol.Wi)
+        H = normal_matrix(self.proj, sol.Xc, sol.Wi)
         ok, H_inv = cv2.invert(H, flags=cv2.DECOMP_LU)
         cov_d = H_inv * self.params.sigma_px**2 if ok else np.eye(6)
         RT = R.T
