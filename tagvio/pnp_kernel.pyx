@@ -159,29 +159,37 @@ cdef inline void _jac(const double* xc, const double* W, Py_ssize_t m, const Pin
 
 cdef void _normal(const double* xc, const double* r, const double* w, const double* W, Py_ssize_t M,
                   const Pin* c, bint clamp, double* H, double* g) noexcept nogil:
-    """H = J^T w J (6x6, row-major, symmetric) and, with r, g = J^T w r; w NULL: unit weights."""
+    """H = J^T w J (6x6, row-major, symmetric) and, with r, g = J^T w r; w NULL: unit weights.
+
+    The sums run in local arrays over full rows (fixed bounds: the compiler keeps them out
+    of reach of the input pointers and vectorises the rows).
+    """
     cdef double Ju[6]
     cdef double Jv[6]
-    cdef double wm, au, av
+    cdef double A[36]
+    cdef double b[6]
+    cdef double wm, au, av, ru, rv
     cdef Py_ssize_t m
     cdef int i, j
     for i in range(36):
-        H[i] = 0.0
+        A[i] = 0.0
     for i in range(6):
-        g[i] = 0.0
+        b[i] = 0.0
     for m in range(M):
         _jac(&xc[3 * m], W, m, c, clamp, Ju, Jv)
         wm = 1.0 if w == NULL else w[m]
+        ru = 0.0 if r == NULL else r[2 * m]
+        rv = 0.0 if r == NULL else r[2 * m + 1]
         for i in range(6):
             au = Ju[i] * wm
             av = Jv[i] * wm
-            for j in range(i, 6):
-                H[6 * i + j] += au * Ju[j] + av * Jv[j]
-            if r != NULL:
-                g[i] += au * r[2 * m] + av * r[2 * m + 1]
+            for j in range(6):
+                A[6 * i + j] += au * Ju[j] + av * Jv[j]
+            b[i] += au * ru + av * rv
     for i in range(6):
-        for j in range(i):
-            H[6 * i + j] = H[6 * j + i]
+        g[i] = b[i]
+        for j in range(6):
+            H[6 * i + j] = A[6 * i + j] if j >= i else A[6 * j + i]
 
 
 cdef bint _lu_solve(double* A, double* b) noexcept nogil:
