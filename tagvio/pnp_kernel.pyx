@@ -429,10 +429,12 @@ def lm_pose(const double[:, :] R, const double[:] t, X, U, W, str loss, double s
         The module docstring gives the cost, the schedule and the stops.
 
     Raises:
-        ValueError: on an unknown loss or shapes that do not fit.
+        ValueError: on an unknown loss, a scale that is not positive, or shapes that do not fit.
     """
     cdef Problem pb
     cdef list keep = []
+    if not scale > 0.0:
+        raise ValueError(f"lm_pose: scale must be positive, got {scale}")
     pb.loss, pb.k = _loss_code(loss), scale
     _problem(&pb, X, U, W, fx, fy, cx, cy, keep)
     cdef Py_ssize_t M = pb.M

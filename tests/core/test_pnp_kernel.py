@@ -241,6 +241,8 @@ def test_bad_arguments_raise() -> None:
     X, U, R0, t0 = _scene(15)
     with pytest.raises(ValueError, match="loss"):
         lm_pose(R0, t0, X, U, None, "tukey", 1.0, 10, *PIN)
+    with pytest.raises(ValueError, match="scale"):
+        lm_pose(R0, t0, X, U, None, "cauchy", 0.0, 10, *PIN)
     with pytest.raises(ValueError, match="as many points"):
         lm_pose(R0, t0, X, U[:-1], None, "none", 1.0, 10, *PIN)
     with pytest.raises(ValueError, match="W"):

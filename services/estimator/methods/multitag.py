@@ -5,7 +5,8 @@
    reprojection error over the corners of ALL tags (min(r^2, reject_px^2)), so a wrong
    hypothesis or a misdecoded tag cannot win by being consistent with itself alone.
 2. Refinement: Levenberg-Marquardt on the 6 parameters of T_CW (left perturbation
-   X_C' = exp([dθ]) X_C + dt), analytic Jacobian, robust loss (Huber or Cauchy, IRLS).
+   X_C' = exp([dθ]) X_C + dt), analytic Jacobian, robust loss (Huber or Cauchy, IRLS);
+   a compiled loop (tagvio/pnp_kernel.pyx), as are the scoring of step 1 and J^T J of step 4.
 3. Rejection: a tag whose worst corner stays more than ``reject_px`` from the joint
    solution is rejected with a reason (one corner off: occluded or displaced corner;
    all corners off: misdecoded id or wrong map entry); the inliers are re-solved with
