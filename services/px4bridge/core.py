@@ -398,7 +398,7 @@ class BridgeCore(BridgeRules):
     # -- periodic ------------------------------------------------------------------------
 
     def tick(self) -> list[bytes]:
-        """Periodic work; returns the packets to send now (call it at >= 50 Hz)."""
+        """Periodic work; returns the packets to send now (call it after receive() and by next_due())."""
         now = self.clock.monotonic()
         out = self.take_outgoing()
         self._check_wall_clock()
@@ -434,6 +434,28 @@ class BridgeCore(BridgeRules):
             out.append(self._setpoint_packet())
             self._offboard.streamed_one()
         return out
+
+    def next_due(self, now: float) -> float:
+        """The monotonic time by which tick() has work: its earliest timer (``now`` when offboard acts).
+
+        Heartbeat, timesync probe and the link watchdog are timers; a setpoint stream and the
+        offboard handshake (its command retries) ask for ``now``, i.e. the loop's plain tick.
+        The service sleeps on the link until then, so an EV-only bridge wakes ~20 times a
+        second (timesync and its answers, heartbeats) instead of 100 (measured on this VM:
+        each wake-up costs ~0.13 ms of CPU, a 100 Hz loop idles at 1.3 % of a core).
+        """
+        due = self._next_heartbeat
+        if self.autopilot is None:
+            return due
+        last = max(self.components[self.autopilot].last_heartbeat, self._link_since)
+        due = min(due, last + self.config.link_timeout_s)
+        if not self.link_up:
+            return due
+        period = 1.0 / (self.config.timesync_hz if self.timesync_trusted else self.config.timesync_burst_hz)
+        due = min(due, self._timesync_due + period)
+        if self._setpoint is not None and (self._streaming() or self.config.offboard):
+            return now
+        return due
 
     def _watchdog(self, now: float) -> None:
         if self.autopilot is None:

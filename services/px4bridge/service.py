@@ -2,8 +2,9 @@
 
 ``transport: zenoh`` builds zenohservice.ZenohService instead (PX4's own Zenoh topics).
 
-Zenoh callbacks (VisionPose, Setpoint) and the MAVLink loop (receive, tick every 10 ms)
-share the core under one lock; packets go out through a pymavlink connection, which is
+Zenoh callbacks (VisionPose, Setpoint) and the MAVLink loop (receive as data arrives, tick
+when the core's next timer is due: BridgeCore.next_due, every 10 ms while offboard setpoints
+flow, at least every 100 ms) share the core under one lock; packets go out through a pymavlink connection, which is
 reopened after an I/O error or a lost link (serial/TCP). SIGINT/SIGTERM exit cleanly (0);
 a bad config or connection string exits 2 (tagvio/service.py).
 """
@@ -31,6 +32,9 @@ from tagvio.service import ServiceDef, service_main
 log = logging.getLogger("tagvio.px4bridge")
 
 TICK_S = 0.01
+"""The loop's step while offboard setpoints flow (and the longest read when the link is closed)."""
+IDLE_MAX_S = 0.1
+"""The longest read between steps when no timer is due sooner (BridgeCore.next_due)."""
 
 
 def parse_args_parser() -> argparse.ArgumentParser:
@@ -58,7 +62,7 @@ class Service(BridgeCallbacks):
     """The running bridge: owns the MAVLink connection and the core, on one Bus.
 
     ``Service(cfg, bus)`` subscribes (the link opens at the first step, and reopens after a
-    loss); ``run(stop)`` steps it every TICK_S; ``close()`` closes the link. (``link``: a
+    loss); ``run(stop)`` steps it (:meth:`step`); ``close()`` closes the link. (``link``: a
     MavLink of the caller's, for tests.)
     """
 
@@ -127,10 +131,13 @@ class Service(BridgeCallbacks):
                 log.warning("px4bridge: cannot open %s: %s (retrying)", self.link.endpoint.device, err)
 
     def step(self) -> None:
-        """One loop iteration: read (<= TICK_S), feed the core, tick, publish."""
+        """One loop iteration: read (until data or the core's next timer), feed the core, tick, publish."""
         self._ensure_link()
+        with self.lock:
+            now = self.core.clock.monotonic()
+            wait = min(IDLE_MAX_S, max(0.0, self.core.next_due(now) - now))
         try:
-            data = self.link.recv(TICK_S) if self.link.is_open else b""
+            data = self.link.recv(wait) if self.link.is_open else b""
         except OSError as err:
             data = b""
             self.bus.stats.count("link_io_error")

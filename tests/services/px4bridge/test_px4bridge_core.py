@@ -802,3 +802,65 @@ def test_an_autopilot_we_synchronised_never_gets_a_unix_stamp_after_a_link_loss(
     assert core.timesync.offset_ns is not None and abs(core.timesync.offset_ns - offset_before) < 1_000_000
     truth = [peer.autopilot_time_of(s) // 1000 for s in later[-5:]]
     assert max(abs(m.time_usec - t) for m, t in zip(got, truth, strict=True)) <= 5_000 + 1_000
+
+
+def _step_when_due(ls: Any, dt_s: float) -> bool:
+    """Lockstep.step as the service loop runs it: tick after a delivery or once next_due has come.
+
+    Returns whether the core ticked.
+    """
+    target = ls.clock.now_ns() + round(dt_s * 1e9)
+    got = False
+    while (nxt := min(ls.up.next_due(), ls.down.next_due())) <= target:
+        ls.clock.set_ns(max(nxt, ls.clock.now_ns()))
+        for pkt in ls.down.due():
+            ls.published.extend(ls.core.receive(pkt))
+            ls.up.send(ls.core.take_outgoing())
+            got = True
+        for pkt in ls.up.due():
+            ls.peer.receive(pkt)
+            ls.down.send(ls.peer.take())
+    ls.clock.set_ns(target)
+    now = ls.clock.monotonic()
+    ticked = got or now >= ls.core.next_due(now)
+    if ticked:
+        ls.up.send(ls.core.tick())
+    ls.down.send(ls.peer.tick())
+    return ticked
+
+
+def test_ticking_only_when_due_keeps_every_timer() -> None:
+    """A loop that ticks only on data or at next_due sends what a 200 Hz loop sends, with 4x fewer ticks.
+
+    1. Two linked lockstep pairs (no telemetry), 10 s: one ticked every 5 ms, one by _step_when_due.
+    Result: the same HEARTBEATs (+-1) and TIMESYNC probes (+-5 %), timesync converged in both
+    with offsets within 0.1 ms, under a quarter of the ticks. 2. The peer's heartbeats stop:
+    the link is lost after link_timeout_s, as in the 200 Hz loop. 3. A Setpoint: next_due is
+    now (the 10 ms stream), and setpoints go out at setpoint_hz.
+    """
+    every, when_due = linked(telemetry_hz=0.0), linked(telemetry_hz=0.0)
+    sent = [len(x.peer.of_type(k)) for x in (every, when_due) for k in ("HEARTBEAT", "TIMESYNC")]
+    every.run(10.0, dt_s=0.005)
+    ticks = sum(_step_when_due(when_due, 0.005) for _ in range(2000))
+    hb = [len(x.peer.of_type("HEARTBEAT")) for x in (every, when_due)]
+    ts = [len(x.peer.of_type("TIMESYNC")) for x in (every, when_due)]
+    assert abs((hb[0] - sent[0]) - (hb[1] - sent[2])) <= 1 and hb[1] - sent[2] >= 9
+    assert (ts[1] - sent[3]) == pytest.approx(ts[0] - sent[1], rel=0.05) and ts[1] - sent[3] >= 90
+    s0, s1 = every.core.status(), when_due.core.status()
+    assert s0["timesync_converged"] and s1["timesync_converged"]
+    assert abs(s0["timesync_offset_ms"] - s1["timesync_offset_ms"]) < 0.1
+    assert ticks < 500
+    when_due.peer.heartbeats = False
+    lost_after = next(
+        (k * 0.005 for k in range(1000) if (_step_when_due(when_due, 0.005), not when_due.core.link_up)[1]),
+        None,
+    )
+    assert lost_after is not None and 2.0 <= lost_after <= when_due.core.config.link_timeout_s + 1.05
+    stream = linked(telemetry_hz=0.0)
+    stream.send_to_autopilot(stream.core.on_setpoint(setpoint(stream.clock.now_ns())))
+    now = stream.clock.monotonic()
+    assert stream.core.next_due(now) == now
+    n0 = len(stream.peer.of_type("SET_POSITION_TARGET_LOCAL_NED"))
+    for _ in range(100):  # 0.5 s
+        _step_when_due(stream, 0.005)
+    assert len(stream.peer.of_type("SET_POSITION_TARGET_LOCAL_NED")) - n0 >= 9
