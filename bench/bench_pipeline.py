@@ -202,11 +202,13 @@ def frames_for_rate(work: Path, n: int, rate_hz: float) -> Path:
 
 
 def bare_ms(
-    frames: list[np.ndarray], seconds: float, cpus: set[int] | None = None
+    frames: list[np.ndarray], seconds: float, cpus: set[int] | None = None, wait: Any = None
 ) -> tuple[list[float], list[float]]:
     """Bare pupil-apriltags per-frame wall and thread-CPU ms (default detector config) for ~``seconds``.
 
     ``cpus``: this thread runs on those cores meanwhile (the one-core runs' reference).
+    ``wait``: called before each frame (None: back to back); :func:`paced` makes it a live
+    camera's rate, see :func:`bare_pacing` for why that is another reference.
     """
     from bench.bench_detector import _bare, _dispose_pupil
     from services.detector.config import Config
@@ -223,6 +225,8 @@ def bare_ms(
         end = time.monotonic() + seconds
         while time.monotonic() < end or len(out) < len(frames):
             for img in frames:
+                if wait is not None:
+                    wait()
                 c0 = time.thread_time()
                 t0 = time.perf_counter()
                 det.detect(img)
@@ -232,6 +236,46 @@ def bare_ms(
         os.sched_setaffinity(0, before)
         _dispose_pupil(det)
     return out, cpu
+
+
+def paced(rate_hz: float) -> Any:
+    """A ``wait`` for :func:`bare_ms` that sleeps until the next slot of a ``rate_hz`` clock."""
+    period = 1.0 / rate_hz
+    slot = [time.monotonic()]
+
+    def wait() -> None:
+        slot[0] = max(slot[0] + period, time.monotonic())
+        time.sleep(max(0.0, slot[0] - time.monotonic()))
+
+    return wait
+
+
+def _spin(seconds: float) -> Any:
+    def wait() -> None:
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            pass
+
+    return wait
+
+
+def bare_pacing(frames: list[np.ndarray]) -> dict[str, float]:
+    """Bare detect thread-CPU ms p50: back to back, at 20 Hz (sleeping between), after a 40 ms spin.
+
+    Why: on this VM a core that slept 10-40 ms runs the next detection ~1.5x slower than one
+    kept busy (measured 2026-12-17: 6.0-6.7 ms back to back, 9.4-9.8 ms after a 10 or 40 ms
+    sleep, 6.3 ms after a 40 ms busy spin, 6.9 ms after 40 ms of cache-thrashing numpy: the
+    idle state, not the caches). Every service of a live 20 Hz pipeline wakes from such a
+    sleep per frame, so a ratio against the back-to-back bare counts the platform's
+    wake-up as tagvio's cost; the 20 Hz bare is the like-for-like reference for the paced
+    runs (``bare_paced_*`` keys). A Raspberry Pi's ondemand governor does the same.
+    """
+    out = {}
+    for name, wait in (("back_to_back", None), ("paced_20hz", paced(20.0)), ("spin_40ms", _spin(0.04))):
+        _, cpu = bare_ms(frames, 1.0, wait=wait)
+        out[name] = float(np.median(cpu))
+    out["paced_over_back_to_back"] = out["paced_20hz"] / out["back_to_back"]
+    return out
 
 
 def _med_us(fn: Any, n: int) -> dict[str, float]:
@@ -630,6 +674,21 @@ def _cpu_per_frame(res: dict[str, Any], names: list[str]) -> None:
     )
 
 
+def _bare_refs(frames: list[np.ndarray], spec: RunSpec) -> tuple[float, float, dict[str, float]]:
+    """The run's references, measured just before it: bare wall and CPU ms p50 back to back, and
+    for a paced run the same at its rate (``bare_paced_*``; :func:`bare_pacing` says why)."""
+    cpus = PINNED if spec.pin else None
+    bare, bare_cpu = bare_ms(frames, 2.0, cpus=cpus)
+    if spec.rate_hz <= 0:
+        return float(np.median(bare)), float(np.median(bare_cpu)), {}
+    pb, pb_cpu = bare_ms(frames, 3.0, cpus=cpus, wait=paced(spec.rate_hz))
+    return (
+        float(np.median(bare)),
+        float(np.median(bare_cpu)),
+        {"bare_paced_ms_p50": float(np.median(pb)), "bare_paced_cpu_ms_p50": float(np.median(pb_cpu))},
+    )
+
+
 def one_run(
     work: Path,
     frames: list[np.ndarray],
@@ -646,8 +705,7 @@ def one_run(
     ``handled_hz``: the frames per second the run named by ``spec.rate_of`` handled (1.5 x that
     is offered).
     """
-    bare, bare_cpu = bare_ms(frames, 2.0, cpus=PINNED if spec.pin else None)
-    bare_p50, bare_cpu_p50 = float(np.median(bare)), float(np.median(bare_cpu))
+    bare_p50, bare_cpu_p50, res_paced = _bare_refs(frames, spec)
     bare_hz = 1e3 / bare_p50
     offered = spec.rate_hz if spec.rate_hz > 0 else round(1.5 * (handled_hz or bare_hz))
     folder = frames_for_rate(work, len(frames), offered)
@@ -684,7 +742,13 @@ def one_run(
         e2e_p50_over_bare=res["e2e_ms"]["p50"] / bare_p50,
         detector_cpu_over_bare_cpu=det_cpu / bare_cpu_p50,
         onboard_cpu_over_bare_cpu=res["onboard_cpu_ms_per_frame"] / bare_cpu_p50,
+        **res_paced,
     )
+    if res_paced:
+        res["e2e_p50_over_bare_paced"] = res["e2e_ms"]["p50"] / res["bare_paced_ms_p50"]
+        res["onboard_cpu_over_bare_paced_cpu"] = (
+            res["onboard_cpu_ms_per_frame"] / res["bare_paced_cpu_ms_p50"]
+        )
     print(
         f"   {spec.label}: e2e p50 {res['e2e_ms']['p50']:.1f} ms, delivered {res['delivered_hz']:.1f} Hz, "
         f"dropped {res['dropped_frac']:.3f}, load {res['loadavg'][0]:.1f}",
@@ -727,6 +791,7 @@ def run_pipeline(
         work = Path(tmp)
         frames = prepare_frames(work / "frames", n_frames)
         hot = hot_path(frames, 50 if n_frames < 20 else 200)
+        pacing = bare_pacing(frames)
         stack = BenchStack(work, profile_dir)
         old = os.environ.get("TAGVIO_ZENOH_CONNECT")
         os.environ["TAGVIO_ZENOH_CONNECT"] = stack.endpoint
@@ -745,7 +810,7 @@ def run_pipeline(
                 os.environ.pop("TAGVIO_ZENOH_CONNECT", None)
             else:
                 os.environ["TAGVIO_ZENOH_CONNECT"] = old
-    return {"runs": out, "idle_cpu_pct": idle_cpu_pct, "hot_path": hot}
+    return {"runs": out, "idle_cpu_pct": idle_cpu_pct, "hot_path": hot, "bare_pacing": pacing}
 
 
 QUICK_RUNS = [
@@ -796,10 +861,17 @@ def summary(out: dict[str, Any]) -> None:
         detector_cpu_over_bare_cpu=head["detector_cpu_over_bare_cpu"],
         separate_cpu_over_bare_cpu=head["onboard_cpu_over_bare_cpu"],
     )
+    if "bare_paced_ms_p50" in head:
+        out.update(
+            bare_paced_ms_p50=head["bare_paced_ms_p50"],
+            separate_cpu_over_bare_paced_cpu=head["onboard_cpu_over_bare_paced_cpu"],
+        )
     pairs = {
         "saturated_throughput_ratio": ("max", "saturated_ratio"),
         "composed_saturated_throughput_ratio": ("max composed", "saturated_ratio"),
         "composed_cpu_over_bare_cpu": ("20 Hz composed", "onboard_cpu_over_bare_cpu"),
+        "composed_cpu_over_bare_paced_cpu": ("20 Hz composed", "onboard_cpu_over_bare_paced_cpu"),
+        "composed_bare_paced_ms_p50": ("20 Hz composed", "bare_paced_ms_p50"),
         "one_core_rate_over_bare": ("max 1 core", "saturated_ratio"),
         "copy_cpu_over_bare_cpu": ("20 Hz copy", "onboard_cpu_over_bare_cpu"),
         "composed_one_core_rate_over_bare": ("max 1 core composed", "saturated_ratio"),
@@ -907,11 +979,32 @@ def _goal_lines(res: dict[str, Any]) -> list[str]:
             f"composed: e2e p50 {ce['p50']:.2f} ms vs 1.15 x bare + 2 = {1.15 * b + 2:.2f} ms; "
             f"p99 {ce['p99']:.2f} vs 2 x p50 = {2 * ce['p50']:.2f} ms"
         )
+    bp, cbp = res.get("bare_paced_ms_p50"), res.get("composed_bare_paced_ms_p50")
+    if bp:
+        lines.append(
+            f"against the bare detector at {res['rate_hz']:g} Hz ({bp:.2f} ms; bare_pacing): separate p50 "
+            f"{p50:.2f} vs 1.5 x + 2 = {1.5 * bp + 2:.2f} ms"
+            + (
+                f"; composed p50 {ce['p50']:.2f} vs 1.15 x + 2 = {1.15 * cbp + 2:.2f} ms"
+                if ce and cbp
+                else ""
+            )
+        )
     goals = (
         ("saturated_throughput_ratio", "saturated pipeline throughput / bare detector throughput", ">= 0.8"),
         ("composed_saturated_throughput_ratio", "the same, composed", ">= 0.9"),
         ("separate_cpu_over_bare_cpu", "onboard CPU per frame / bare, separate", "<= 1.3"),
         ("composed_cpu_over_bare_cpu", "onboard CPU per frame / bare, composed", "<= 1.3"),
+        (
+            "separate_cpu_over_bare_paced_cpu",
+            "onboard CPU per frame / bare at the same rate, separate",
+            "<= 1.3",
+        ),
+        (
+            "composed_cpu_over_bare_paced_cpu",
+            "onboard CPU per frame / bare at the same rate, composed",
+            "<= 1.3",
+        ),
         (
             "one_core_rate_over_bare",
             "one core, offered 1.5 x bare: delivered / bare's rate, separate",
@@ -936,6 +1029,12 @@ def table(res: dict[str, Any]) -> list[str]:
     lines = _run_lines(res["runs"]) + _cpu_lines(res["runs"])
     if res.get("hot_path"):
         lines += _hot_lines(res["hot_path"])
+    if "bare_pacing" in res:
+        bp = res["bare_pacing"]
+        lines.append(
+            f"bare detect CPU ms p50: back to back {bp['back_to_back']:.2f}, at 20 Hz {bp['paced_20hz']:.2f} "
+            f"({bp['paced_over_back_to_back']:.2f} x), after a 40 ms spin {bp['spin_40ms']:.2f}"
+        )
     if "idle_cpu_pct" in res:
         lines.append(
             "idle CPU % (no frames flowing): "

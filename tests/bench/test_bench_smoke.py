@@ -69,6 +69,13 @@ def _pipeline_result() -> dict[str, Any]:
             "core_detect": {"cpu_us": 8000.0, "wall_us": 8100.0},
         },
         "saturated_throughput_ratio": 0.9,
+        "bare_paced_ms_p50": 10.0,
+        "bare_pacing": {
+            "back_to_back": 7.0,
+            "paced_20hz": 10.5,
+            "spin_40ms": 7.2,
+            "paced_over_back_to_back": 1.5,
+        },
     }
 
 
@@ -90,6 +97,8 @@ def test_pipeline_table_formats_a_result() -> None:
     assert "12.00" in text and "core/bare CPU 1.143" in text
     assert "1.5 x bare + 2 = 14.00 ms" in text and "1.15 x bare + 2 = 11.20 ms" in text
     assert "saturated pipeline throughput / bare detector throughput: 0.90" in text
+    assert "at 20 Hz (10.00 ms; bare_pacing): separate p50 12.00 vs 1.5 x + 2 = 17.00 ms" in text
+    assert "back to back 7.00, at 20 Hz 10.50 (1.50 x), after a 40 ms spin 7.20" in text
 
 
 def test_scale_table_formats_a_result() -> None:
