@@ -35,6 +35,7 @@ from tagvio.service import (
     ServiceDef,
     open_service,
     prepare,
+    settle_heap,
     stop_on_signals,
 )
 
@@ -168,6 +169,7 @@ def main(argv: Sequence[str]) -> int:
         log.error("%s", err)
         return EXIT_CONFIG
     log.info("group of %s, delivery %s", ", ".join(names), a.delivery)
+    settle_heap()  # every member is built: freeze what they built (tagvio.service.settle_heap)
     try:
         return group.run(stop)
     finally:

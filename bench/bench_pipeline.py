@@ -785,6 +785,7 @@ def run_pipeline(
 ) -> dict[str, Any]:
     """Run the live pipeline once per RunSpec, each with its processes started afresh."""
     from tagvio.bus import Bus
+    from tagvio.service import settle_heap
 
     out: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="tagvio-bench-") as tmp:
@@ -792,6 +793,8 @@ def run_pipeline(
         frames = prepare_frames(work / "frames", n_frames)
         hot = hot_path(frames, 50 if n_frames < 20 else 200)
         pacing = bare_pacing(frames)
+        # the bench's own full collections (26-37 ms with the GIL held) would stamp arrivals late
+        settle_heap()
         stack = BenchStack(work, profile_dir)
         old = os.environ.get("TAGVIO_ZENOH_CONNECT")
         os.environ["TAGVIO_ZENOH_CONNECT"] = stack.endpoint

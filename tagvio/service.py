@@ -19,6 +19,7 @@ Exit codes of every ``tagvio run SERVICE`` (one rule, tested in tests/core/test_
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import threading
@@ -122,6 +123,24 @@ def open_service(prepared: Prepared, bus: Bus) -> Running:
     return svc
 
 
+def settle_heap() -> None:
+    """Collect once, then move every object alive after start-up out of the collector's reach.
+
+    Why: what a service builds at start-up (the map, the detector's decode table, pymavlink's
+    message classes, numpy, Zenoh) lives for the whole run, and every full (generation 2)
+    collection traversed all of it with the GIL held: 26-37 ms every ~6 s in a composed
+    group at 20 Hz (measured 2026-12-17 with gc.callbacks), so a frame in flight then was
+    late by as much. ``gc.freeze()`` (CPython >= 3.7) puts those objects in a permanent
+    generation; collections then scan only what the run itself allocates. Called once, after
+    the service (or every member of a group) is built and before its loop starts, by a
+    process that is the service (it is global: a test that runs a service in its own process
+    keeps its collector as it is).
+    """
+    gc.collect()
+    gc.freeze()
+    log.debug("start-up heap settled: %d objects frozen out of the collector", gc.get_freeze_count())
+
+
 def stop_on_signals(stop: threading.Event) -> None:
     """SIGINT and SIGTERM set ``stop`` (the loops end, sessions close, exit code 0)."""
 
@@ -139,18 +158,20 @@ def service_main(definition: ServiceDef, argv: Sequence[str], stop: threading.Ev
     A bad config (at setup, a Zenoh profile that does not open, or while building) is one
     log line and exit code 2.
     ``stop``: an event the caller sets to stop the service (tests); default: a new one that
-    SIGINT/SIGTERM set.
+    SIGINT/SIGTERM set, and the process is the service's: its start-up heap is frozen
+    (:func:`settle_heap`) before the loop starts.
     """
     try:
         prepared = prepare(definition, argv)
     except TagvioError as err:
         log.error("%s: %s", definition.service, err)
         return EXIT_CONFIG
+    own_process = stop is None
     if stop is None:
         stop = threading.Event()
         stop_on_signals(stop)
     if not definition.uses_bus(prepared.config):
-        return _run(definition.build(prepared.config, None), stop)
+        return _run(definition.build(prepared.config, None), stop, own_process)
     from tagvio.bus import Bus  # after setup: the detector builds its decode table meanwhile
 
     try:
@@ -164,10 +185,12 @@ def service_main(definition: ServiceDef, argv: Sequence[str], stop: threading.Ev
         except TagvioError as err:
             log.error("%s: %s", prepared.name, err)
             return EXIT_CONFIG
-        return _run(svc, stop)
+        return _run(svc, stop, own_process)
 
 
-def _run(svc: Running, stop: threading.Event) -> int:
+def _run(svc: Running, stop: threading.Event, settle: bool) -> int:
+    if settle:
+        settle_heap()
     try:
         return svc.run(stop)
     finally:

@@ -69,3 +69,44 @@ def test_service_main_runs_until_stop_and_closes(zenoh_router: str) -> None:
     threading.Timer(0.5, stop.set).start()
     traj = str(Path(__file__).resolve().parents[2] / "configs" / "trajectories" / "square.yaml")
     assert service_main(SERVICE, ["--trajectory", traj], stop=stop) == 0
+
+
+def test_a_service_process_freezes_its_start_up_heap(zenoh_router: str, tmp_path: Path) -> None:
+    """Steps: ``tagvio run offboard`` as a process (TAGVIO_LOG=DEBUG), SIGTERM once it logs.
+
+    Result: before its loop it froze its start-up objects out of the collector (tens of
+    thousands: settle_heap; full collections of that heap cost 26-37 ms with the GIL held),
+    and it exits 0. In-process callers (the test above) keep their collector: the freeze is
+    for a process that is the service.
+    """
+    import os
+    import re
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    traj = str(Path(__file__).resolve().parents[2] / "configs" / "trajectories" / "square.yaml")
+    env = {
+        **os.environ,
+        "TAGVIO_LOG": "DEBUG",
+        "TAGVIO_ZENOH_CONNECT": zenoh_router,
+        "TAGVIO_ZENOH_MODE": "client",
+    }
+    log = tmp_path / "offboard.log"
+    with log.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "apps.cli", "run", "offboard", "--trajectory", traj], stderr=err, env=env
+        )
+        try:
+            deadline = time.monotonic() + 120.0
+            while "start-up heap settled" not in log.read_text() and time.monotonic() < deadline:
+                assert proc.poll() is None, log.read_text()[-2000:]
+                time.sleep(0.1)
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=60) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    m = re.search(r"start-up heap settled: (\d+) objects frozen", log.read_text())
+    assert m is not None and int(m.group(1)) > 10_000
