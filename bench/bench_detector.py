@@ -148,8 +148,14 @@ def _time_pair(cfg: Config, camera: CameraModel, frames: list[np.ndarray], reps:
     }
 
 
-def _round_trips(bus: Any, frames: list[np.ndarray], n: int) -> list[float]:
-    """Publish frames one at a time and time each until its Detections arrive, ms (5 warm-up)."""
+def _round_trips(bus: Any, frames: list[np.ndarray], n: int, bare: Any) -> tuple[list[float], list[float]]:
+    """Publish frames one at a time and time each until its Detections arrive, ms (5 warm-up).
+
+    Before each, the bare detector ``bare`` runs once on the same frame here: (round trips,
+    bare ms interleaved with them). This VM's speed moves by 1.4x within seconds (a bare
+    p50 of 10.7 ms just before a 100-frame round trip run, 7.5 ms just after it, 2026-12-17),
+    so only a reference taken between the round trips makes their ratio mean something.
+    """
     from services.camera.core import FrameEncoder
     from tagvio import keys
 
@@ -165,6 +171,7 @@ def _round_trips(bus: Any, frames: list[np.ndarray], n: int) -> list[float]:
     pub = bus.publisher(keys.image("uav0", "down"), heavy=True)
     enc = FrameEncoder("down")
     rtt: list[float] = []
+    ref: list[float] = []
     stamp = 1_700_000_000_000_000_000
     deadline = time.monotonic() + 30.0
     warm = 0
@@ -172,6 +179,9 @@ def _round_trips(bus: Any, frames: list[np.ndarray], n: int) -> list[float]:
         img = frames[(len(rtt) + warm) % len(frames)]
         stamp += 1
         msg = enc.encode(img, stamp_ns=stamp, seq=pub.next_seq(), source="bench-camera")
+        tb = time.perf_counter()
+        bare.detect(img)
+        t_bare = (time.perf_counter() - tb) * 1e3
         t0 = time.perf_counter()
         pub.put(msg)
         with cv:
@@ -181,9 +191,10 @@ def _round_trips(bus: Any, frames: list[np.ndarray], n: int) -> list[float]:
                 warm += 1
             else:
                 rtt.append((got[stamp] - t0) * 1e3)
+                ref.append(t_bare)
         elif time.monotonic() > deadline:
             break
-    return rtt
+    return rtt, ref
 
 
 def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -> dict[str, Any]:
@@ -203,7 +214,11 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
         with Bus("bench-camera") as bus:
             bus.serve(keys.camera_info("uav0", "down"), lambda: info_bytes)
             bus.subscribe(keys.health("uav0", "detector"), lambda m, _k: health.append(m))
-            rtt = _round_trips(bus, frames, n)
+            bare = _bare(Config())
+            try:
+                rtt, ref = _round_trips(bus, frames, n, bare)
+            finally:
+                _dispose_pupil(bare)
             time.sleep(1.2)
         proc = [h["latency_ms"]["process"]["p50"] for h in health if "process" in h["latency_ms"]]
         det = [h["latency_ms"]["detect"]["p50"] for h in health if "detect" in h["latency_ms"]]
@@ -213,6 +228,8 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
             "service_process_ms_p50": proc[-1] if proc else float("nan"),
             "service_detect_ms_p50": det[-1] if det else float("nan"),
             "service_n": len(rtt),
+            "service_bare_interleaved_ms_p50": float(np.median(ref)) if ref else float("nan"),
+            "service_ratio_interleaved": float(np.median(rtt) / np.median(ref)) if rtt else float("nan"),
         }
     finally:
         if old is None:
@@ -388,7 +405,9 @@ def table(res: dict[str, Any]) -> list[str]:
         f"{res['bare_cpu_ms_p50']:.2f} ms, core {res['core_cpu_ms_p50']:.2f} ms, ratio {res['ratio_cpu']:.3f}",
         f"service round trip p50 {res['service_ms_p50']:.2f} ms (p99 {res['service_ms_p99']:.2f}), "
         f"in-service p50 {res['service_process_ms_p50']:.2f} ms (detect {res['service_detect_ms_p50']:.2f}), "
-        f"round trip / bare {res['service_ratio']:.2f}, n={res['service_n']}",
+        f"round trip / bare {res['service_ratio']:.2f}, n={res['service_n']}; "
+        f"/ the bare detect run between the round trips ({res.get('service_bare_interleaved_ms_p50', float('nan')):.2f} ms) "
+        f"{res.get('service_ratio_interleaved', float('nan')):.2f} (goal <= 1.10)",
         "",
         f"{'size':>14} {'dec':>4} {'thr':>3} {'tags':>5} {'bare ms':>8} {'core ms':>8} {'ratio':>6} "
         f"{'bare cpu':>8} {'core cpu':>8} {'ratio':>6}",
