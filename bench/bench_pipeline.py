@@ -689,6 +689,18 @@ def _bare_refs(frames: list[np.ndarray], spec: RunSpec) -> tuple[float, float, d
     )
 
 
+def _mean_refs(
+    before: tuple[float, float, dict[str, float]], after: tuple[float, float, dict[str, float]]
+) -> tuple[float, float, dict[str, float]]:
+    """The mean of the references measured before and after a run (the VM's speed drifts by up
+    to 1.4x within seconds: one taken before a 20 s run alone can be off by that much)."""
+    return (
+        (before[0] + after[0]) / 2.0,
+        (before[1] + after[1]) / 2.0,
+        {k: (v + after[2][k]) / 2.0 for k, v in before[2].items()},
+    )
+
+
 def one_run(
     work: Path,
     frames: list[np.ndarray],
@@ -705,9 +717,8 @@ def one_run(
     ``handled_hz``: the frames per second the run named by ``spec.rate_of`` handled (1.5 x that
     is offered).
     """
-    bare_p50, bare_cpu_p50, res_paced = _bare_refs(frames, spec)
-    bare_hz = 1e3 / bare_p50
-    offered = spec.rate_hz if spec.rate_hz > 0 else round(1.5 * (handled_hz or bare_hz))
+    before = _bare_refs(frames, spec)
+    offered = spec.rate_hz if spec.rate_hz > 0 else round(1.5 * (handled_hz or 1e3 / before[0]))
     folder = frames_for_rate(work, len(frames), offered)
     stack.pin_router(PINNED if spec.pin else None)
     px4.take()  # the previous run's last ODOMETRY must not count as this run's first
@@ -724,8 +735,13 @@ def one_run(
             stack.stop(name)
         stack.pin_router(None)
     _cpu_per_frame(res, names)
+    after = _bare_refs(frames, spec)
+    bare_p50, bare_cpu_p50, res_paced = _mean_refs(before, after)
+    bare_hz = 1e3 / bare_p50
     det_cpu = res["cpu_ms_per_frame"].get("detector", np.nan)
     res.update(
+        bare_ms_p50_before=before[0],
+        bare_ms_p50_after=after[0],
         label=spec.label,
         mode=spec.mode,
         pinned=spec.pin,
