@@ -83,11 +83,12 @@ def test_compose_is_the_sim_stack_with_a_zenohd_router() -> None:
 
 
 def test_dockerfile_copies_what_exists_and_runs_tagvio() -> None:
-    """Result: every COPY source exists, the base Python satisfies requires-python, CMD is tagvio."""
+    """Result: every COPY source exists (a wildcard matches a file), the base Python satisfies
+    requires-python, CMD is tagvio."""
     text = (REPO / "Dockerfile").read_text()
     for m in re.finditer(r"^COPY (.+) \S+$", text, re.M):
         for src in m.group(1).split():
-            assert (REPO / src).exists(), src
+            assert (REPO / src).exists() or any(REPO.glob(src)), src
     base = re.search(r"^FROM python:(\d+)\.(\d+)", text, re.M)
     assert base and (int(base.group(1)), int(base.group(2))) >= (3, 11)
     assert re.search(r'^CMD \["tagvio"', text, re.M)
