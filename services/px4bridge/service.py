@@ -32,9 +32,18 @@ from tagvio.service import ServiceDef, service_main
 log = logging.getLogger("tagvio.px4bridge")
 
 TICK_S = 0.01
-"""The loop's step while offboard setpoints flow (and the longest read when the link is closed)."""
+"""The shortest read between steps (the loop's step while setpoints flow or a timer is due)."""
 IDLE_MAX_S = 0.1
 """The longest read between steps when no timer is due sooner (BridgeCore.next_due)."""
+
+
+def read_timeout(due: float, now: float) -> float:
+    """How long a step may read the link before it ticks: until ``due``, within [TICK_S, IDLE_MAX_S].
+
+    Never 0: a timer already due (or a setpoint stream, whose next_due is now) gets the
+    10 ms step the loop always had, not a read that returns at once and spins the loop.
+    """
+    return min(IDLE_MAX_S, max(TICK_S, due - now))
 
 
 def parse_args_parser() -> argparse.ArgumentParser:
@@ -135,7 +144,7 @@ class Service(BridgeCallbacks):
         self._ensure_link()
         with self.lock:
             now = self.core.clock.monotonic()
-            wait = min(IDLE_MAX_S, max(0.0, self.core.next_due(now) - now))
+            wait = read_timeout(self.core.next_due(now), now)
         try:
             data = self.link.recv(wait) if self.link.is_open else b""
         except OSError as err:

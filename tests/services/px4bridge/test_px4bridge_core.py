@@ -864,3 +864,18 @@ def test_ticking_only_when_due_keeps_every_timer() -> None:
     for _ in range(100):  # 0.5 s
         _step_when_due(stream, 0.005)
     assert len(stream.peer.of_type("SET_POSITION_TARGET_LOCAL_NED")) - n0 >= 9
+
+
+def test_the_service_loop_reads_at_least_one_step_and_at_most_100_ms() -> None:
+    """read_timeout (service.py): a timer due now or past, as a setpoint stream's next_due is,
+    gives the 10 ms step (a read of 0 s would spin the loop at a full core); a timer 30 ms
+    ahead 30 ms; none for seconds 100 ms."""
+    from services.px4bridge.service import IDLE_MAX_S, TICK_S, read_timeout
+
+    stream = linked(telemetry_hz=0.0)
+    stream.send_to_autopilot(stream.core.on_setpoint(setpoint(stream.clock.now_ns())))
+    now = stream.clock.monotonic()
+    assert read_timeout(stream.core.next_due(now), now) == TICK_S == 0.01
+    assert read_timeout(now - 5.0, now) == TICK_S
+    assert read_timeout(now + 0.03, now) == pytest.approx(0.03)
+    assert read_timeout(now + 7.0, now) == IDLE_MAX_S == 0.1
