@@ -41,7 +41,6 @@ from tagvio.tagpose_kernel import ippe_poses
 __all__ = [
     "TagPoses",
     "corner_poses",
-    "ippe_poses",
     "tag_poses",
     "undistort_corners",
 ]

@@ -418,7 +418,7 @@ class BridgeCore(BridgeRules):
             )
         if self.autopilot is None or not self.link_up:
             return out
-        period = 1.0 / (self.config.timesync_hz if self.timesync_trusted else self.config.timesync_burst_hz)
+        period = self._timesync_period()
         due = self._timesync_due + period
         if now >= due:
             # keep the average rate whatever the tick granularity; a late tick does not catch up
@@ -451,8 +451,7 @@ class BridgeCore(BridgeRules):
         due = min(due, last + self.config.link_timeout_s)
         if not self.link_up:
             return due
-        period = 1.0 / (self.config.timesync_hz if self.timesync_trusted else self.config.timesync_burst_hz)
-        due = min(due, self._timesync_due + period)
+        due = min(due, self._timesync_due + self._timesync_period())
         if self._setpoint is not None and (self._streaming() or self.config.offboard):
             return now
         return due

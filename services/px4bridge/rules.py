@@ -126,6 +126,10 @@ class BridgeRules:
         """Converged and no clock jump suspected: stamps mapped into the autopilot clock are right."""
         return self.timesync.converged and not self.timesync.jump_suspected
 
+    def _timesync_period(self) -> float:
+        """Seconds between TIMESYNC probes: timesync_hz once trusted, timesync_burst_hz before."""
+        return 1.0 / (self.config.timesync_hz if self.timesync_trusted else self.config.timesync_burst_hz)
+
     # -- time ----------------------------------------------------------------------------
 
     def _check_wall_clock(self) -> None:

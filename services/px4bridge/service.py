@@ -4,8 +4,8 @@
 
 Zenoh callbacks (VisionPose, Setpoint) and the MAVLink loop (receive as data arrives, tick
 when the core's next timer is due: BridgeCore.next_due, every 10 ms while offboard setpoints
-flow, at least every 100 ms) share the core under one lock; packets go out through a pymavlink connection, which is
-reopened after an I/O error or a lost link (serial/TCP). SIGINT/SIGTERM exit cleanly (0);
+flow, at least every 100 ms) share the core under one lock; packets go out through a
+pymavlink connection, which is reopened after an I/O error or a lost link (serial/TCP). SIGINT/SIGTERM exit cleanly (0);
 a bad config or connection string exits 2 (tagvio/service.py).
 """
 

@@ -344,7 +344,7 @@ class ZenohCore(BridgeRules):
         out: list[tuple[str, bytes]] = []
         if not self.linked:
             return out
-        period = 1.0 / (self.config.timesync_hz if self.timesync_trusted else self.config.timesync_burst_hz)
+        period = self._timesync_period()
         due = self._timesync_due + period
         if now >= due:
             self._timesync_due = due if now - due < period else now
