@@ -10,5 +10,6 @@ setup(
     ext_modules=[
         Extension("tagvio.tagpose_kernel", ["tagvio/tagpose_kernel.pyx"]),
         Extension("tagvio.pnp_kernel", ["tagvio/pnp_kernel.pyx"]),
+        Extension("tagvio.obs_kernel", ["tagvio/obs_kernel.pyx"]),
     ]
 )

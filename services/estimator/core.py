@@ -12,7 +12,6 @@ Everything here is pure (no Zenoh, no clocks read): an estimator takes a decoded
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -24,8 +23,8 @@ from tagvio.geometry import (
     QUAT_CONJUGATE_SIGNS,
     rot_to_quat,
     rot_to_quat_batch,
-    unit_quat_to_rot_batch,
 )
+from tagvio.obs_kernel import body_poses, gather
 from tagvio.tagmap import SEED_CLASSES, TagMap
 from tagvio.wire import header
 
@@ -155,10 +154,6 @@ class MapCache:
         return self._q_CB[1]
 
 
-_EMPTY_POSE = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, float("inf")]  # p, q, reproj_err_px
-_NAN8 = [float("nan")] * 8  # no undistorted corners
-
-
 def _empty_obs(n_tags: int) -> ObsSet:
     """The ObsSet of a message with no map tag (``n_tags`` tags outside the map)."""
     z = np.zeros
@@ -166,89 +161,6 @@ def _empty_obs(n_tags: int) -> ObsSet:
         z(0, np.int64), z(0), z(0), z((0, 4, 4)), z((0, 4, 3)), z((0, 4, 2)), z((0, 2, 4, 4)),
         z((0, 2)), z((0, 4, 4)), z(0, bool), z(0), n_tags, z((0, 4)),
     )  # fmt: skip
-
-
-def _tag_floats(t: dict[str, Any]) -> list[float]:
-    """The 24 floats of one tag (see :func:`_gather`), any of its optional parts missing."""
-    flat: list[float] = []
-    poses = t.get("poses") or ()
-    for j in (0, 1):
-        if j < len(poses):
-            pz = poses[j]
-            flat += pz["p"]
-            flat += pz["q"]
-            flat.append(pz["reproj_err_px"])
-        else:
-            flat += _EMPTY_POSE
-    c = t.get("corners_undist_px")
-    if c is None:
-        flat += _NAN8
-    else:
-        for uv in c:
-            flat += uv
-    return flat
-
-
-def _gather(
-    tags: list[Any], cache: MapCache
-) -> tuple[NDArray[np.intp], NDArray[np.int64], F64, F64, list[Any]]:
-    """The map tags of a message in one pass: (MapCache rows, ids, flat (N, 24), size_m (N,), ambiguity ratios).
-
-    flat per tag: 2 x [p, q, reproj_err_px] (IPPE solutions) then 4 x [u, v] undistorted. One
-    Python pass gathers plain floats into one flat list (packed into an array once: nested
-    lists convert slowly, and np.array of a flat one costs 3x struct's), a tag with both poses
-    and its corners in one ``extend``; a missing solution is ``_EMPTY_POSE`` (err inf), missing
-    corners NaN, a missing size 0, a missing ratio None. Rows come ids ascending (stable).
-    """
-    row = cache.row.get
-    idx: list[int] = []
-    id_l: list[int] = []
-    flat: list[float] = []
-    sd: list[float] = []
-    amb: list[Any] = []
-    ext = flat.extend
-    for t in tags:
-        tid = int(t["id"])
-        i = row(tid)
-        if i is None:
-            continue
-        idx.append(i)
-        id_l.append(tid)
-        try:  # the usual tag: both poses and the corners (the schema fixes their lengths)
-            a, b = t["poses"]
-            c0, c1, c2, c3 = t["corners_undist_px"]
-            ext(
-                (
-                    *a["p"],
-                    *a["q"],
-                    a["reproj_err_px"],
-                    *b["p"],
-                    *b["q"],
-                    b["reproj_err_px"],
-                    *c0,
-                    *c1,
-                    *c2,
-                    *c3,
-                )
-            )
-        except (KeyError, ValueError, TypeError):
-            ext(_tag_floats(t))
-        sd.append(t.get("size_m") or 0.0)
-        amb.append(t.get("ambiguity_ratio"))
-    n = len(idx)
-    ids = np.array(id_l, dtype=np.int64)
-    rows = np.array(idx, dtype=np.intp)
-    arr = np.empty((n, 24))
-    try:  # (a third of np.array's instructions for a list of floats)
-        struct.pack_into(f"{24 * n}d", arr, 0, *flat)
-    except struct.error:  # a value that is not a number (an unvalidated dict): numpy's conversion
-        arr = np.array(flat, dtype=np.float64).reshape(n, 24)
-    sizes_msg = np.array(sd, dtype=np.float64)
-    if n > 1 and bool((ids[1:] < ids[:-1]).any()):
-        order = np.argsort(ids, kind="stable")
-        ids, rows, arr, sizes_msg = ids[order], rows[order], arr[order], sizes_msg[order]
-        amb = [amb[k] for k in order.tolist()]
-    return rows, ids, arr, sizes_msg, amb
 
 
 def _ambiguity(amb_l: list[Any], errs: F64) -> F64:
@@ -269,38 +181,22 @@ def observations(det: dict[str, Any], cache: MapCache, T_CB: F64) -> ObsSet:
     differs from the map's has its IPPE translations rescaled to the map size (a planar
     square's pose scales linearly with its size).
 
-    One Python pass over the tags (:func:`_gather`); the map values come from the cache's
-    stacked arrays by one index.
+    The message is read and the poses composed by the compiled tagvio.obs_kernel (its
+    docstring says why); the map values come from the cache's stacked arrays by one index.
     """
     tags = det.get("tags") or []
-    rows, ids, arr, sd, amb_l = _gather(tags, cache)
+    rows, ids, arr, sd, amb_l = gather(tags, cache.row)
     n = len(rows)
     if n == 0:
         return _empty_obs(len(tags))
     sizes = cache.sizes[rows]
-    sol = arr[:, :16].reshape(n, 2, 8)
-    ps = sol[:, :, :3]
-    qs = sol[:, :, 3:7]
-    errs = np.ascontiguousarray(sol[:, :, 7])
+    errs = np.ascontiguousarray(arr[:, 7::8][:, :2])
     und = np.ascontiguousarray(arr[:, 16:]).reshape(n, 4, 2)
-    if bool(((sd > 0) & (sd != sizes)).any()):
-        scale = np.where(sd > 0, sizes / np.where(sd > 0, sd, 1.0), 1.0)
-        ps = ps * scale[:, None, None]
-    amb = _ambiguity(amb_l, errs)
-    qs = qs / np.sqrt(np.add.reduce(qs * qs, axis=2, keepdims=True))  # (= np.linalg.norm, less overhead)
-    T_CA = np.zeros((n, 2, 4, 4))
-    T_CA[:, :, :3, :3] = unit_quat_to_rot_batch(qs.reshape(-1, 4)).reshape(n, 2, 3, 3)
-    T_CA[:, :, :3, 3] = ps
-    T_CA[:, :, 3, 3] = 1.0
-    has_pose = np.isfinite(errs[:, 0])
-    T_WA = cache.T_WA[rows]
-    T_WB = T_WA @ invert_many(T_CA[:, 0]) @ T_CB
-    # body quaternions q_WB = q_WA ⊗ conj(q_CA) ⊗ q_CB without matrix -> quaternion conversions
-    q_WB = np.matmul(cache.q_map(T_CB)[rows], qs[:, 0, :, None])[:, :, 0]
-    np.negative(q_WB, out=q_WB, where=q_WB[:, :1] < 0)  # w >= 0 (in place: cheaper than np.where)
+    scale = np.where((sd > 0) & (sd != sizes), sizes / np.where(sd > 0, sd, 1.0), 1.0)
+    T_CA, T_WB, q_WB = body_poses(arr, scale, rows, cache.T_WA, T_CB, cache.q_map(T_CB))
     return ObsSet(
-        ids, sizes, cache.weights[rows], T_WA, cache.corners[rows], und, T_CA, errs, T_WB, has_pose, amb,
-        len(tags), q_WB, rows,
+        ids, sizes, cache.weights[rows], cache.T_WA[rows], cache.corners[rows], und, T_CA, errs, T_WB,
+        np.isfinite(errs[:, 0]), _ambiguity(amb_l, errs), len(tags), q_WB, rows,
     )  # fmt: skip
 
 

@@ -57,6 +57,7 @@ from services.estimator.relearn import RELEARNED, Learned, Sample, TagRelearner
 from tagvio import pnp_kernel
 from tagvio.camera_model import CameraModel
 from tagvio.geometry import invert, rot_to_quat, rotation_angle, skew
+from tagvio.obs_kernel import raw_metric_plumb_bob
 from tagvio.tagmap import TagMap
 from tagvio.tagpose import corner_poses
 
@@ -298,6 +299,8 @@ class MultiTagEstimator:
         if not self._metric_cam[1]:
             return None
         h = 0.05  # px
+        if cam.model == "plumb_bob":  # compiled: the same doubles as below, without numpy's dispatch
+            return raw_metric_plumb_bob(np.ascontiguousarray(U), cam.fx, cam.fy, cam.cx, cam.cy, cam.D, h)
         xn = (U - cam.K[:2, 2]) / np.array([cam.fx, cam.fy])
         dx = np.array([h / cam.fx, 0.0])
         dy = np.array([0.0, h / cam.fy])
