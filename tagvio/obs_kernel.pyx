@@ -5,13 +5,16 @@ Why compiled: every estimator starts a frame by reading its tags out of the mess
 (ids, both IPPE poses, undistorted corners: 24 floats a tag) and turning each tag's best
 pose into a body pose T_WB = T_WA · inv(T_CA) · T_CB with its quaternion. In Python that
 was a loop of dict lookups and tuple unpacking, then a dozen numpy calls on (N, 4, 4)
-arrays: ~0.45 ms of a 55-tag frame, a third of multitag's whole update on the live
-camera, nearly all of it interpreter dispatch. Here it is one loop over the dicts and one
-over the tags (tests/core/test_obs_kernel.py checks both against an independent numpy
-construction and against cv2.Rodrigues).
+arrays: ~0.36 ms of a 53-tag frame, a quarter of multitag's whole update on the live
+camera, nearly all of it interpreter dispatch (0.12 ms here). multitag's raw-pixel metric
+(the lens Jacobian at every corner, by forward differences) was ~15 numpy calls on (636, 2)
+arrays, ~0.18 ms; here ~0.01 ms, the same doubles.
 
-:func:`gather` reads the message (services/estimator/core.py's ``observations`` calls it);
-:func:`body_poses` does the pose algebra.
+:func:`gather` reads the message and :func:`body_poses` does the pose algebra
+(services/estimator/core.py's ``observations`` calls both); :func:`raw_metric_plumb_bob` is
+multitag's metric for the plumb_bob lens. tests/core/test_obs_kernel.py checks them against
+scipy's Rotation, numpy's inverse and products, the message read field by field, and
+CameraModel.distort_normalized and cv2.projectPoints.
 """
 
 from libc.math cimport INFINITY, NAN, sqrt
