@@ -76,7 +76,6 @@ def gather(list tags, dict row_of):
     length, raises ValueError or TypeError (a message of a wrong shape, counted by the caller).
     """
     cdef Py_ssize_t n_in = len(tags), n = 0, k
-    cdef long tid
     ids = np.empty(n_in, dtype=np.int64)
     rows = np.empty(n_in, dtype=np.intp)
     flat = np.empty((n_in, 24))
@@ -90,7 +89,7 @@ def gather(list tags, dict row_of):
     cdef bint sorted_ = True
     for k in range(n_in):
         t = tags[k]
-        tid = int(t["id"])
+        tid = int(t["id"])  # a Python int: an id of any size that is not in the map is skipped
         r = row_of.get(tid)
         if r is None:
             continue

@@ -51,7 +51,7 @@ def _expected_row(t: dict) -> list[float]:
 
 def test_gather_reads_map_tags_in_id_order_and_fills_missing_parts():
     rng = np.random.default_rng(3)
-    tags = [_tag(rng, tid) for tid in (40, 7, 999, 12, 7)]  # 999 not in the map; 7 twice
+    tags = [_tag(rng, tid) for tid in (40, 7, 999, 12, 7, 2**70)]  # 999, 2**70 not in the map; 7 twice
     del tags[3]["poses"][1]  # one solution only
     del tags[1]["corners_undist_px"]
     del tags[1]["size_m"]
