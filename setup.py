@@ -11,5 +11,7 @@ setup(
         Extension("tagvio.tagpose_kernel", ["tagvio/tagpose_kernel.pyx"]),
         Extension("tagvio.pnp_kernel", ["tagvio/pnp_kernel.pyx"]),
         Extension("tagvio.obs_kernel", ["tagvio/obs_kernel.pyx"]),
+        Extension("tagvio.camera_kernel", ["tagvio/camera_kernel.pyx"]),
+        Extension("tagvio.apriltag_kernel", ["tagvio/apriltag_kernel.pyx"]),
     ]
 )

@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 from numpy.typing import ArrayLike, NDArray
 
+from tagvio.camera_kernel import undistort_plumb_bob
 from tagvio.errors import CameraError
 
 DistortionModel = Literal["plumb_bob", "equidistant"]
@@ -127,9 +128,10 @@ class CameraModel:
         if self.model == "equidistant":
             out = cv2.fisheye.undistortPoints(px, self.K, self.D)
         elif self.has_distortion:
-            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-            # OpenCV 5 dropped undistortPointsIter; undistortPoints takes the criteria
-            out = cv2.undistortPoints(px, self.K, self.D, criteria=crit)
+            # cv2.undistortPoints' iteration (40 steps or 1e-10 px), compiled: the same doubles
+            return undistort_plumb_bob(
+                np.ascontiguousarray(px.reshape(-1, 2)), self.fx, self.fy, self.cx, self.cy, self.D
+            )
         else:
             out = (px - self.K[:2, 2]) / np.array([self.fx, self.fy])
             return out.reshape(-1, 2)

@@ -9,10 +9,10 @@ The same object runs in the live service and in lockstep experiments::
 
 Pipeline per frame (one C call, then a handful of numpy calls for ALL tags at once):
 
-1. ``apriltag_detector_detect`` on the grey image through a lean ctypes loop
-   (:class:`LibDetector`: the same library and detector struct pupil-apriltags builds, read
-   in one pass instead of pupil's per-detection Python objects, so the core costs about
-   what a bare ``pupil_apriltags.Detector.detect`` costs).
+1. ``apriltag_detector_detect`` on the grey image through ctypes (:class:`LibDetector`: the
+   same library and detector struct pupil-apriltags builds), its detection structs read in
+   one compiled pass (:mod:`tagvio.apriltag_kernel`) instead of pupil's per-detection Python
+   objects, so the core costs about what a bare ``pupil_apriltags.Detector.detect`` costs.
 2. Pixel convention: the C library reports coordinates 0.5 px larger than OpenCV's (its
    pixel centres are at +0.5). Every pixel this core returns is OpenCV-convention: the
    centre of the top-left pixel is (0, 0); 0.5 is subtracted here, once.
@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 from services.detector.config import Config
 from services.detector.libapriltag import CDetector, DetectorKnobs, ZArray
 from tagvio.apriltag_c import ImageU8
+from tagvio.apriltag_kernel import read_detections
 from tagvio.camera_model import CameraModel
 from tagvio.errors import TagvioError
 from tagvio.tagfamily import DEFAULT_FAMILY, FAMILIES
@@ -59,17 +60,6 @@ PIXEL_OFFSET = 0.5
 """C library pixel coordinate minus OpenCV pixel coordinate of the same point."""
 
 F64 = NDArray[np.float64]
-
-# apriltag_detection_t of libapriltag 3 (apriltag.h), x86-64 / aarch64 layout:
-# family*, int id, int hamming, float decision_margin, (pad), matd_t* H, double c[2], double p[4][2]
-_DET_DTYPE = np.dtype(
-    {
-        "names": ["id", "hamming", "decision_margin", "c", "p"],
-        "formats": ["<i4", "<i4", "<f4", ("<f8", (2,)), ("<f8", (4, 2))],
-        "offsets": [8, 12, 16, 32, 48],
-        "itemsize": 112,
-    }
-)
 
 
 class FrameError(TagvioError):
@@ -238,17 +228,9 @@ class LibDetector:
             n = int(za.contents.size)
             if n == 0:
                 return _empty_raw()
-            ptrs = (ctypes.c_void_p * n).from_address(za.contents.data)
-            rec = np.frombuffer(b"".join([ctypes.string_at(p, 112) for p in ptrs]), _DET_DTYPE)
+            return RawDetections(*read_detections(za.contents.data, n, PIXEL_OFFSET))
         finally:
             self._destroy(za)
-        return RawDetections(
-            rec["id"].astype(np.int64),
-            rec["hamming"].astype(np.int64),
-            rec["decision_margin"].astype(np.float64),
-            rec["c"] - PIXEL_OFFSET,
-            rec["p"] - PIXEL_OFFSET,
-        )
 
 
 def make_detector(config: Config, family: str, built: CDetector | None = None) -> LibDetector:
