@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -214,8 +215,12 @@ class LibDetector:
         with contextlib.suppress(Exception):  # interpreter shutdown: the library may be gone
             self.close()
 
-    def detect(self, gray: NDArray[np.uint8]) -> RawDetections:
-        """Detect tags in a 2-D uint8 image; coordinates OpenCV-convention (library - 0.5)."""
+    @contextlib.contextmanager
+    def zarray(self, gray: NDArray[np.uint8]) -> Iterator[ZArray]:
+        """The library's zarray of the detections in a 2-D uint8 image, destroyed on exit.
+
+        Raw C results (library pixel convention); :meth:`detect` reads them into arrays.
+        """
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(f"expected a 2-D uint8 image, got {gray.dtype} of shape {gray.shape}")
         if self._ptr is None:
@@ -225,12 +230,17 @@ class LibDetector:
         buf[:, :w] = gray
         za = self._detect(self._ptr, self._img)
         try:
-            n = int(za.contents.size)
-            if n == 0:
-                return _empty_raw()
-            return RawDetections(*read_detections(za.contents.data, n, PIXEL_OFFSET))
+            yield za.contents
         finally:
             self._destroy(za)
+
+    def detect(self, gray: NDArray[np.uint8]) -> RawDetections:
+        """Detect tags in a 2-D uint8 image; coordinates OpenCV-convention (library - 0.5)."""
+        with self.zarray(gray) as za:
+            n = int(za.size)
+            if n == 0:
+                return _empty_raw()
+            return RawDetections(*read_detections(za.data, n, PIXEL_OFFSET))
 
 
 def make_detector(config: Config, family: str, built: CDetector | None = None) -> LibDetector:

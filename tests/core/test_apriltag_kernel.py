@@ -57,7 +57,7 @@ def test_struct_size_is_the_librarys() -> None:
 
 
 def test_the_same_numbers_as_ctypes_and_as_pupil_apriltags() -> None:
-    """1. Detect six rendered tags with the core's C detector; keep its zarray.
+    """1. Detect six rendered tags with the core's C detector (LibDetector.zarray).
     2. Read it with the kernel and, independently, with ctypes and a structured dtype.
     3. Detect the same image with pupil_apriltags.Detector, the same knobs (sharpening 1.0:
        pupil passes the knob as an int).
@@ -67,17 +67,11 @@ def test_the_same_numbers_as_ctypes_and_as_pupil_apriltags() -> None:
     cfg = Config(decode_sharpening=1.0)  # pupil's Detector truncates the knob to an int (0.25 -> 0)
     det = make_detector(cfg, DEFAULT_FAMILY)
     img = _image()
-    h, w = img.shape
-    buf = det._image(w, h)
-    buf[:, :w] = img
-    za = det._detect(det._ptr, det._img)
-    try:
-        n = int(za.contents.size)
-        ids, ham, margin, centers, corners = read_detections(za.contents.data, n, PIXEL_OFFSET)
-        ptrs = (ctypes.c_void_p * n).from_address(za.contents.data)
+    with det.zarray(img) as za:
+        n = int(za.size)
+        ids, ham, margin, centers, corners = read_detections(za.data, n, PIXEL_OFFSET)
+        ptrs = (ctypes.c_void_p * n).from_address(za.data)
         rec = np.frombuffer(b"".join(ctypes.string_at(p, 112) for p in ptrs), STRUCT)
-    finally:
-        det._destroy(za)
     assert n == 6
     assert ids.dtype == np.int64 and ham.dtype == np.int64 and margin.dtype == np.float64
     np.testing.assert_array_equal(ids, rec["id"])
