@@ -6,7 +6,7 @@ Why compiled: after each ``apriltag_detector_detect`` the detector copied every
 joined the bytes and split them by a structured dtype: ~70 us of a 55-tag frame, nearly
 all of it ctypes and numpy call overhead (here ~5 us). The struct is declared as in
 apriltag.h, so the C compiler lays it out as the library does (112 bytes on 64-bit
-platforms, checked at import); the numbers are the library's, minus the pixel offset.
+platforms, checked by the test); the numbers are the library's, minus the pixel offset.
 tests/core/test_apriltag_kernel.py compares it with the struct read through ctypes.
 """
 

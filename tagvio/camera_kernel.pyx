@@ -3,15 +3,17 @@
 
 Why compiled: the detector undoes the lens on every corner of every tag (~220 points a
 frame), and cv2.undistortPoints with the criteria tagvio uses (40 iterations or a 1e-10 px
-reprojection error) spends ~67 us a frame there, ~40 us of it in the call's own set-up and
-the error test OpenCV's loop does in a generic form. This is that loop
+reprojection error) spends ~67 us a frame there; this loop takes ~26 us, the rest being the
+binding's conversions and OpenCV's general form (14 coefficients, the tilt matrices, R and
+P applied as identities). This is that loop
 (OpenCV 5's modules/3d/src/undistort.dispatch.cpp, ``undistortPointsInternal``, no R, no
 P, no tilt, k4..k6 = s1..s4 = 0) written out in the same operation order, so it returns
 the same doubles: tests/core/test_camera_kernel.py compares it with cv2.undistortPoints
 bit for bit on random lenses and pixels and on every shipped camera. Past a strong lens's
 fold (where r (1 + k1 r^2 + k2 r^4 + k3 r^6) stops growing: no unique inverse, often in no
 image) the iteration has no good answer and OpenCV 5.1's binary returns other numbers than
-this loop of its source; neither distorts back onto the pixel. Like OpenCV, it ignores the
+this loop of its source (there a pixel has two preimages or none, and the test compares
+them only inside the fold). Like OpenCV, it ignores the
 skew K[0, 1] (CameraModel.normalize only calls it for plumb_bob with distortion).
 """
 
