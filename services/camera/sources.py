@@ -19,6 +19,8 @@ from numpy.typing import NDArray
 from tagvio.errors import TagvioError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".pgm", ".ppm", ".tif", ".tiff")
+# the most decoded pixels a looping ImageSource keeps (~1500 frames of 720x480 mono8)
+LOOP_CACHE_BYTES = 512 * 2**20
 
 
 class SourceError(TagvioError):
@@ -51,7 +53,14 @@ def list_images(path: str) -> list[Path]:
 
 
 class ImageSource:
-    """Images of a folder or glob, decoded by OpenCV (mono8: IMREAD_GRAYSCALE, else IMREAD_COLOR)."""
+    """Images of a folder or glob, decoded by OpenCV (mono8: IMREAD_GRAYSCALE, else IMREAD_COLOR).
+
+    Looping, the images decoded in the first pass are kept (while they fit in
+    :data:`LOOP_CACHE_BYTES`) and later passes play them from memory: a live camera hands
+    over pixels, it does not decode files, and decoding the same PGM again each pass cost
+    ~0.12 ms of CPU a frame (cv2.imread of a 720x480 PGM, warm), more than the pixel copy
+    every Frame makes. A file that cannot be read is read (and fails) each pass as before.
+    """
 
     def __init__(self, path: str, encoding: str = "mono8", loop: bool = False) -> None:
         self.path = path
@@ -59,6 +68,8 @@ class ImageSource:
         self.loop = loop
         self.files: list[Path] = []
         self._i = 0
+        self._cache: dict[int, NDArray[np.uint8]] = {}
+        self._cached_bytes = 0
 
     def open(self) -> None:
         """List the files; SourceError when there are none."""
@@ -66,6 +77,8 @@ class ImageSource:
         if not self.files:
             raise SourceError(f"no images at {self.path!r} (a folder, file or glob of {IMAGE_SUFFIXES})")
         self._i = 0
+        self._cache.clear()
+        self._cached_bytes = 0
 
     def read(self) -> Captured | None:
         """The next image, or None after the last one (unless looping)."""
@@ -73,15 +86,28 @@ class ImageSource:
             if not self.loop:
                 return None
             self._i = 0
-        f = self.files[self._i]
+        i = self._i
+        f = self.files[i]
         self._i += 1
+        img = self._cache.get(i)
+        if img is None:
+            img = self._decode(f)
+            if self.loop and self._cached_bytes + img.nbytes <= LOOP_CACHE_BYTES:
+                img.setflags(write=False)  # shared by every pass: nobody may draw on it
+                self._cache[i] = img
+                self._cached_bytes += img.nbytes
+        return Captured(img, None, f.name)
+
+    def _decode(self, f: Path) -> NDArray[np.uint8]:
         img = cv2.imread(str(f), _imread_flag(self.encoding))
         if img is None:
             raise SourceError(f"{f}: not a readable image")
-        return Captured(np.asarray(img, dtype=np.uint8), None, f.name)
+        return np.asarray(img, dtype=np.uint8)
 
     def close(self) -> None:
-        """Nothing to release."""
+        """Drop the loop's decoded images."""
+        self._cache.clear()
+        self._cached_bytes = 0
 
 
 class CaptureSource:

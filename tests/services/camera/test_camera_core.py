@@ -19,6 +19,7 @@ from services.camera.core import (
     decode_frame,
     scaled_camera,
 )
+from services.camera import sources
 from services.camera.sources import CaptureSource, ImageSource, SourceError, list_images
 from tagvio import wire
 from tagvio.camera_model import CameraModel, load_camera
@@ -185,6 +186,32 @@ def test_image_source_loops() -> None:
     labels = [src.read().label for _ in range(4)]
     assert labels[3] == labels[0]
     assert src.read().image.shape == (533, 799, 3)
+
+
+def test_image_source_loop_plays_the_first_pass_from_memory(tmp_path, monkeypatch) -> None:
+    """Looping, later passes give the first pass's pixels without reading the files again;
+    past the cache budget the rest is read from disk each pass."""
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"f{k}.pgm"), np.full((4, 6), 10 * k + 1, np.uint8))
+    src = ImageSource(str(tmp_path), "mono8", loop=True)
+    src.open()
+    first = [src.read().image for _ in range(3)]
+    for f in tmp_path.glob("*.pgm"):  # gone from disk: a second pass must not need them
+        f.unlink()
+    again = [src.read() for _ in range(3)]
+    assert [c.label for c in again] == ["f0.pgm", "f1.pgm", "f2.pgm"]
+    assert all(np.array_equal(a.image, b) for a, b in zip(again, first, strict=True))
+    assert not again[0].image.flags.writeable  # shared by every pass
+    # a budget of two frames: the third is decoded again each pass (and fails once deleted)
+    monkeypatch.setattr(sources, "LOOP_CACHE_BYTES", 2 * 24)
+    for k in range(3):
+        cv2.imwrite(str(tmp_path / f"f{k}.pgm"), np.full((4, 6), k, np.uint8))
+    src.open()
+    assert [src.read().image[0, 0] for _ in range(3)] == [0, 1, 2]
+    (tmp_path / "f2.pgm").unlink()
+    assert [src.read().image[0, 0] for _ in range(2)] == [0, 1]
+    with pytest.raises(SourceError, match="f2.pgm"):
+        src.read()
 
 
 def test_capture_source_missing_file_and_device() -> None:
