@@ -123,6 +123,10 @@ def open_service(prepared: Prepared, bus: Bus) -> Running:
     return svc
 
 
+# allocations net of frees before a young collection (CPython's default: 700); see settle_heap
+YOUNG_GC_THRESHOLD = 10_000
+
+
 def settle_heap() -> None:
     """Collect once, then move every object alive after start-up out of the collector's reach.
 
@@ -135,10 +139,22 @@ def settle_heap() -> None:
     the service (or every member of a group) is built and before its loop starts, by a
     process that is the service (it is global: a test that runs a service in its own process
     keeps its collector as it is).
+
+    The youngest generation's threshold is raised from 700 to :data:`YOUNG_GC_THRESHOLD`:
+    a frame's messages (Detections of ~50 tags, the estimator's candidates) hold more than
+    700 container objects at their peak, so at 700 a young collection ran in 0.91 of the
+    frames and traversed that frame's live messages (~40 us a frame in-process; 2026-12-18,
+    detector core + multitag on 720 frames). Those objects are freed by reference counting a
+    moment later; above their peak the young collections only meet what outlives the frame.
     """
     gc.collect()
     gc.freeze()
-    log.debug("start-up heap settled: %d objects frozen out of the collector", gc.get_freeze_count())
+    gc.set_threshold(YOUNG_GC_THRESHOLD, *gc.get_threshold()[1:])
+    log.debug(
+        "start-up heap settled: %d objects frozen out of the collector, young threshold %d",
+        gc.get_freeze_count(),
+        gc.get_threshold()[0],
+    )
 
 
 def stop_on_signals(stop: threading.Event) -> None:

@@ -75,8 +75,8 @@ def test_a_service_process_freezes_its_start_up_heap(zenoh_router: str, tmp_path
     """Steps: ``tagvio run offboard`` as a process (TAGVIO_LOG=DEBUG), SIGTERM once it logs.
 
     Result: before its loop it froze its start-up objects out of the collector (tens of
-    thousands: settle_heap; full collections of that heap cost 26-37 ms with the GIL held),
-    and it exits 0. In-process callers (the test above) keep their collector: the freeze is
+    thousands: settle_heap; full collections of that heap cost 26-37 ms with the GIL held)
+    and raised the young generation's threshold above a frame's messages, and it exits 0. In-process callers (the test above) keep their collector: the freeze is
     for a process that is the service.
     """
     import os
@@ -85,6 +85,8 @@ def test_a_service_process_freezes_its_start_up_heap(zenoh_router: str, tmp_path
     import subprocess
     import sys
     import time
+
+    from tagvio.service import YOUNG_GC_THRESHOLD
 
     traj = str(Path(__file__).resolve().parents[2] / "configs" / "trajectories" / "square.yaml")
     env = {
@@ -108,5 +110,6 @@ def test_a_service_process_freezes_its_start_up_heap(zenoh_router: str, tmp_path
         finally:
             if proc.poll() is None:
                 proc.kill()
-    m = re.search(r"start-up heap settled: (\d+) objects frozen", log.read_text())
+    m = re.search(r"start-up heap settled: (\d+) objects frozen .* young threshold (\d+)", log.read_text())
     assert m is not None and int(m.group(1)) > 10_000
+    assert int(m.group(2)) == YOUNG_GC_THRESHOLD
