@@ -293,21 +293,16 @@ class Publisher:
 
         With a LocalHub: validated as the dict itself (no encoding), encoded only for a
         matching remote subscriber (before the local hand-over, so that a receiver here cannot
-        change what leaves), handed to the local subscribers, then put for the remote ones:
-        the next stage of the group (the bridge's ODOMETRY behind the VisionPose) does not
-        wait for Zenoh's put, which on one core is mostly waiting for the core.
+        change what leaves), then handed to the local subscribers.
         """
         if self._hub is None:
             self.put_bytes(wire.encode(msg, check=check))
         else:
             if check:
                 wire.validate(msg)
-            payload = wire.encode(msg, check=False) if self._remote else None
-            try:
-                self._hub.deliver(self.key, msg)
-            finally:
-                if payload is not None:  # what leaves does not depend on a local receiver
-                    self.put_bytes(payload)
+            if self._remote:
+                self.put_bytes(wire.encode(msg, check=False))
+            self._hub.deliver(self.key, msg)
         self._bus.stats.tick(self._tick)
 
     def put_bytes(self, payload: bytes) -> None:
