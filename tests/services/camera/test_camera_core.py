@@ -8,6 +8,7 @@ import pytest
 from conftest import DATA, REPO
 from scipy.spatial.transform import Rotation
 
+from services.camera import sources
 from services.camera.config import Config
 from services.camera.core import (
     DueTruth,
@@ -19,7 +20,6 @@ from services.camera.core import (
     decode_frame,
     scaled_camera,
 )
-from services.camera import sources
 from services.camera.sources import CaptureSource, ImageSource, SourceError, list_images
 from tagvio import wire
 from tagvio.camera_model import CameraModel, load_camera
