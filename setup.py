@@ -13,5 +13,6 @@ setup(
         Extension("tagvio.obs_kernel", ["tagvio/obs_kernel.pyx"]),
         Extension("tagvio.camera_kernel", ["tagvio/camera_kernel.pyx"]),
         Extension("tagvio.apriltag_kernel", ["tagvio/apriltag_kernel.pyx"]),
+        Extension("tagvio.schema_fast", ["tagvio/schema_fast.pyx"]),  # generated: tagvio/schema.py
     ]
 )

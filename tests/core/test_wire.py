@@ -68,6 +68,19 @@ def test_schema_files_match_the_specs(name: str) -> None:
     assert json.loads(path.read_text()) == schema.json_schema(name)
 
 
+def test_compiled_fast_path_is_built_from_the_specs(monkeypatch: pytest.MonkeyPatch) -> None:
+    """tagvio/schema_fast.pyx is fast_source()'s text (generated, never edited), FAST holds
+    its compiled functions, and a compiled module of other specs is refused with the fix."""
+    from tagvio import schema_fast
+
+    assert schema.FAST_SOURCE.read_text() == schema.fast_source()
+    assert set(schema.FAST) == set(schema.MESSAGES)
+    assert all(type(f).__name__ == "cython_function_or_method" for f in schema.FAST.values())
+    monkeypatch.setattr(schema_fast, "SOURCE_SHA256", "0" * 64)
+    with pytest.raises(ImportError, match=r"python -m tagvio.schema schemas/.*make venv"):
+        schema._compiled_fast()
+
+
 @pytest.mark.parametrize("name", list(schema.MESSAGES))
 def test_json_schema_agrees_with_the_validator(name: str) -> None:
     """The published JSON Schema accepts the sample (bytes shown as a string, NaN as null)."""
