@@ -76,8 +76,9 @@ def test_a_service_process_freezes_its_start_up_heap(zenoh_router: str, tmp_path
 
     Result: before its loop it froze its start-up objects out of the collector (tens of
     thousands: settle_heap; full collections of that heap cost 26-37 ms with the GIL held)
-    and raised the young generation's threshold above a frame's messages, and it exits 0. In-process callers (the test above) keep their collector: the freeze is
-    for a process that is the service.
+    and raised the young generation's threshold above a frame's messages, and it exits 0.
+    In-process callers (the test above) keep their collector: the freeze is for a process
+    that is the service.
     """
     import os
     import re
