@@ -242,6 +242,7 @@ _NO_POSE_FLAGS = (
     ("no_camera", "no camera model"),
     ("jump_held", "jump held"),
     ("no_consensus", "no start-up consensus"),
+    ("contested_start", "contested start-up"),
     ("ambiguous_no_prior", "ambiguous lone tag"),
     ("no_consistent_tags", "rejected"),
 )

@@ -74,6 +74,11 @@ class Params:
             inlier tags in this many consecutive frames that agree on where it is (each
             sample within Mahalanobis^2 relearn_chi2 of their fused position, relearn.py)
             is re-admitted at that re-learned pose, in memory (0 disables).
+        contested_start_sigma_m (multitag): a track started without a motion prior while a
+            tag in view contradicts it publishes no pose (flag ``contested_start``) until a
+            frame's largest position sigma is at most this, or two or more tags agree and no
+            tag in view contradicts them (0 disables; off with the jump gate, as with
+            ``--independent``).
     """
 
     frame_weight: tuple[float, float, float, float] = (1.0, 4.0, 16.0, 64.0)
@@ -111,6 +116,7 @@ class Params:
     relearn_frames: int = 30
     relearn_min_tags: int = 2
     relearn_chi2: float = 16.0
+    contested_start_sigma_m: float = 0.015
     temporal: str = "none"
     cv_accel_sigma: float = 2.0
 
@@ -129,6 +135,8 @@ class Params:
             )
         if self.relearn_frames < 0 or self.relearn_min_tags < 1 or self.relearn_chi2 <= 0:
             raise ValueError("relearn_frames must be >= 0, relearn_min_tags >= 1, relearn_chi2 > 0")
+        if self.contested_start_sigma_m < 0:
+            raise ValueError(f"contested_start_sigma_m must be >= 0, got {self.contested_start_sigma_m}")
         if self.jump_confirm_frames < 1:
             raise ValueError(f"jump_confirm_frames must be >= 1, got {self.jump_confirm_frames}")
         if self.temporal not in ("none", "fir", "cv"):

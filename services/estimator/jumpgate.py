@@ -80,6 +80,7 @@ class JumpGate:
     _support: set[int] = field(default_factory=set)  # the tags behind them
     _against: set[int] = field(default_factory=set)  # tags in view that contradicted them
     _had_pose: bool = False
+    started: bool = False  # check()'s last pose had no prior (accepted: it began a track)
 
     @property
     def enabled(self) -> bool:
@@ -168,6 +169,7 @@ class JumpGate:
         pose = (stamp_ns, np.array(p, dtype=np.float64), np.array(q, dtype=np.float64))
         ref = self.prior(stamp_ns, ekf)
         n_tags = None if tags is None else len(tags)
+        self.started = ref is None
         if ref is None:
             if n_tags is None or n_tags >= self.min_tags or not self.enabled:
                 return self._accept(pose, ekf, reset=self._had_pose)

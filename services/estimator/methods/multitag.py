@@ -22,7 +22,10 @@
    can be confirmed (reset_counter counts re-initialisations and confirmed jumps). Without a
    prior (start-up, after a gap) a pose on fewer than ``jump_min_tags`` tags waits for
    consensus: more distinct tags behind it, over the frames agreeing on it, than tags in view
-   against it (flag ``no_consensus``). Then the optional temporal stage (``temporal: fir | cv``).
+   against it (flag ``no_consensus``). A track so begun while a tag in view contradicts it
+   publishes nothing until a frame's position sigma is <= ``contested_start_sigma_m`` or two
+   or more tags agree and none contradicts them (flag ``contested_start``). Then the optional
+   temporal stage (``temporal: fir | cv``).
 7. Per-tag consistency (quarantine.py): each accepted pose judges every tag in view; a tag
    whose corners all miss it ``quarantine_frames`` times in a row is left out of step 1 until
    it fits again (a tag that is not where the map says cannot move the drone later, when
@@ -67,6 +70,10 @@ HELD = "multitag: jump held until the next frames confirm it"
 NO_CONSENSUS = (
     "multitag: no track yet and {n} tag(s) behind this pose, {against} in view against it: "
     "held until more tags or frames agree (start-up consensus)"
+)
+CONTESTED = (
+    "multitag: contested start (no motion prior, a tag in view contradicts the pose): "
+    "position sigma {sigma:.1f} cm > {limit:.1f} cm"
 )
 
 
@@ -244,6 +251,8 @@ class MultiTagEstimator:
         self.relearner = TagRelearner(params.relearn_frames, params.relearn_chi2, params.relearn_min_tags)
         self.places: dict[int, list[F64]] = {}  # tag id -> re-learned T_WA (two: two prints; in memory)
         self._twice: set[int] = set()  # quarantined ids whose current run saw a second print fit its place
+        self._contested = False  # the track began beside a contradicting tag and has not published yet
+        self._contested_logged = False  # its first held frame has logged the line
         self._metric_cam: tuple[CameraModel, bool] | None = None  # (camera, raw metric needed)
         self._skew_pCB = skew(self.T_CB[:3, 3])
         self._cols: dict[int, NDArray[np.intp]] = {}  # _score_cols by tag count
@@ -263,6 +272,8 @@ class MultiTagEstimator:
         self.relearner.reset()
         self.places.clear()
         self._twice.clear()
+        self._contested = False
+        self._contested_logged = False
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -828,6 +839,7 @@ class MultiTagEstimator:
             self.fir.reset()
             self.cv.reset()
             flags.append("reset")
+        contested = self._contested_start({tid for tid, agrees in verdicts.items() if not agrees}, n_in, cov)
         self.prev = (fr.stamp, sol.R.copy(), sol.t.copy())
         self._judge(verdicts)
         self._relearn(fr, sol, verdicts, pos, cov)
@@ -848,12 +860,50 @@ class MultiTagEstimator:
                     c.inlier, c.reason = True, ""
         if fr.learned:
             self._relearned_reasons(fr, sol)
+        if contested is not None:
+            why = CONTESTED.format(sigma=contested * 100, limit=p.contested_start_sigma_m * 100)
+            for cand in out.candidates:
+                cand.inlier, cand.reason = False, why
+            flags.append("contested_start")
+            return
         out.valid = True
         out.p, out.q, out.cov = pos, q, cov
         out.n_used = n_in
         if n_in == 1:
             quality_cap = min(quality_cap, 30)
         out.quality = max(1, min(100, round(min(qual, quality_cap))))
+
+    def _contested_start(self, against: set[int], n_in: int, cov: F64) -> float | None:
+        """Step 6, end: the position sigma (m) of an accepted frame to hold as a contested start, or None.
+
+        Without a motion prior the start-up consensus lets the majority of the tags in view
+        begin the track, but a tag that contradicts them may be the one that carried the pose
+        (TagSLAM test 1: the best-seen fisheye tag, moved; the others alone are 5-15 cm off
+        where their sigma is 2-97 cm). Nothing flies on the pose at start-up, so such a track
+        publishes nothing until one frame is precise (largest position sigma <= the limit) or
+        two or more tags agree and none contradicts them; the track, the quarantine and the
+        re-learning run on meanwhile. A track begun without a contradicting tag, or one that
+        has published, is never held here: mid-flight a held pose costs more than a pose its
+        covariance describes.
+        """
+        limit = self.params.contested_start_sigma_m
+        if self.gate.started:
+            self._contested = bool(against) and limit > 0 and self.gate.enabled
+            self._contested_logged = False
+        if not self._contested:
+            return None
+        sigma = math.sqrt(max(0.0, float(np.linalg.eigvalsh(cov[:3, :3])[-1])))
+        if sigma > limit and (against or n_in < 2):
+            if not self._contested_logged:
+                self.last_events.append(
+                    f"multitag: track started beside tag(s) {sorted(against)} that contradict it, "
+                    f"position sigma {sigma * 100:.1f} cm: no pose until a frame's is <= {limit * 100:.1f} cm "
+                    "or two or more tags agree and none contradicts them"
+                )
+            self._contested_logged = True
+            return sigma
+        self._contested = False
+        return None
 
     def _verdicts(self, fr: _Frame, sol: _Solution) -> dict[int, bool]:
         """Every tag in view (quarantined ones too) against the pose: tag id -> agrees.
