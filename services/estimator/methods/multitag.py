@@ -839,7 +839,7 @@ class MultiTagEstimator:
             self.fir.reset()
             self.cv.reset()
             flags.append("reset")
-        contested = self._contested_start({tid for tid, agrees in verdicts.items() if not agrees}, n_in, cov)
+        contested = self._contested_start(verdicts, n_in, cov)
         self.prev = (fr.stamp, sol.R.copy(), sol.t.copy())
         self._judge(verdicts)
         self._relearn(fr, sol, verdicts, pos, cov)
@@ -873,7 +873,7 @@ class MultiTagEstimator:
             quality_cap = min(quality_cap, 30)
         out.quality = max(1, min(100, round(min(qual, quality_cap))))
 
-    def _contested_start(self, against: set[int], n_in: int, cov: F64) -> float | None:
+    def _contested_start(self, verdicts: dict[int, bool], n_in: int, cov: F64) -> float | None:
         """Step 6, end: the position sigma (m) of an accepted frame to hold as a contested start, or None.
 
         Without a motion prior the start-up consensus lets the majority of the tags in view
@@ -886,7 +886,10 @@ class MultiTagEstimator:
         has published, is never held here: mid-flight a held pose costs more than a pose its
         covariance describes.
         """
+        if not (self.gate.started or self._contested):  # the usual frame: a track that has published
+            return None
         limit = self.params.contested_start_sigma_m
+        against = {tid for tid, agrees in verdicts.items() if not agrees}  # (a print of a duplicated id too)
         if self.gate.started:
             self._contested = bool(against) and limit > 0 and self.gate.enabled
             self._contested_logged = False
