@@ -9,8 +9,9 @@ Native format (DESIGN.md section 6)::
       - {id: 0, size: 0.256, position: [0.256, 0.256, 0.0], rotation: [1, 0, 0, 0]}
 
 Optional blocks after the tags (MAP_EXTRA_KEYS: ``prior``, ``sheets``, ``provenance``; see
-configs/maps/README.md) say how the map is laid, printed and was refined; load_map ignores
-them, load_map_doc returns them and save_map writes them.
+configs/maps/README.md) say how the map is laid, printed and was refined; load_map_doc
+returns them and save_map writes them. Of them, the loaders take one thing into the tags: a
+refined map's per-tag position sigma (``Tag.sigma_m``, from ``provenance``; see map_sigmas).
 
 The seed's ``apriltag_virtual_map.yaml`` (a ROS 2 parameter file with ``tag_ids`` and
 ``tags_locations_XL/L/M/S``) is detected by its ``ros__parameters`` key. Its tags lie on
@@ -21,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Final, Literal
 
@@ -80,11 +81,19 @@ def tag_corners_local(size: float) -> NDArray[np.float64]:
 
 @dataclass(frozen=True)
 class Tag:
-    """One tag of a map: id, size (black border edge, m) and its pose T_WA in the map frame."""
+    """One tag of a map: id, size (black border edge, m) and its pose T_WA in the map frame.
+
+    ``sigma_m``: how far off its place the tag may lie beside the map's best-known tags
+    (1-sigma, m), or None when the map does not say (every tag is then as good as the next).
+    A refined map says it (map_sigmas), and multitag weighs each tag's corners by it: there a
+    tag the refining flight never saw keeps its nominal place, millimetres off, beside tags
+    known to 0.2 mm.
+    """
 
     id: int
     size: float
     T_WA: NDArray[np.float64] = field(repr=False)
+    sigma_m: float | None = None
 
     @property
     def position(self) -> NDArray[np.float64]:
@@ -287,7 +296,73 @@ def load_map_doc(path: str | Path) -> tuple[TagMap, dict[str, Any]]:
     except yaml.YAMLError as err:
         raise MapError(f"{p}: not valid YAML: {err}") from err
     tag_map = parse_map(doc, str(p))
-    return tag_map, {k: doc[k] for k in MAP_EXTRA_KEYS if k in doc}
+    extra = {k: doc[k] for k in MAP_EXTRA_KEYS if k in doc}
+    sigmas = map_sigmas(tag_map, extra, str(p))
+    if sigmas:
+        tags = {tid: replace(t, sigma_m=sigmas[tid]) for tid, t in tag_map.tags.items()}
+        tag_map = replace(tag_map, tags=tags)
+    return tag_map, extra
+
+
+# the prior's default position sigma (per axis, m) of a tag as laid: what services.estimator.maprefine assumes
+DEFAULT_PRIOR_SIGMA_M: Final = 0.005
+
+
+def _sigma(v: Any, where: str) -> float:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        x = math.nan
+    if not (math.isfinite(x) and x >= 0):
+        raise MapError(f"{where}: sigma_position_m must be a number of metres >= 0, got {v!r}")
+    return x
+
+
+def map_sigmas(tag_map: TagMap, extra: Mapping[str, Any], source: str = "<memory>") -> dict[int, float]:
+    """How far off each tag of a refined map may lie (m, 1-sigma), from its blocks; {} if not refined.
+
+    A map with a ``provenance`` block (``tagvio map refine``) knows two kinds of tags:
+    - 0 for those it solved (``provenance.tags``) and for the unseen tags of the sheets it
+      solved (``provenance.sheets``: they are printed on them). Their posterior sigmas
+      (0.1-0.5 mm) are mostly the map frame's uncertainty, which all of them share and which
+      no weighting of the tags in view removes; counted, they shifted the weight onto the
+      tags nearest the anchor (TagSLAM test_17: the anchor 0.1 mm, the two others 0.46 mm).
+    - Its prior sigma for a tag it never saw: the refinement left it at its nominal place
+      (``prior.tags[id]``, else ``prior.sheets[its sheet]``, else ``prior.sigma_position_m``).
+    """
+    prov = extra.get("provenance")
+    if not isinstance(prov, Mapping) or not isinstance(prov.get("tags"), Mapping):
+        return {}
+    solved = {int(k) for k in prov["tags"]}
+    solved_sheets = {str(k) for k in (prov.get("sheets") or {})}
+    got = extra.get("prior")
+    prior: Mapping[str, Any] = got if isinstance(got, Mapping) else {}
+    sheet_of: dict[int, str] = {}
+    for sh in extra.get("sheets") or []:
+        if isinstance(sh, Mapping):
+            for tid in sh.get("tags") or []:
+                sheet_of[int(tid)] = str(sh.get("name"))
+    where = f"{source}: prior"
+    default = _sigma(prior.get("sigma_position_m", DEFAULT_PRIOR_SIGMA_M), where)
+    tag_prior = prior.get("tags") or {}
+    sheet_prior = prior.get("sheets") or {}
+    out: dict[int, float] = {}
+    for tid in tag_map.tags:
+        sheet = sheet_of.get(tid)
+        own = tag_prior.get(tid, tag_prior.get(str(tid)))
+        if tid in solved or sheet in solved_sheets:
+            out[tid] = 0.0
+        elif isinstance(own, Mapping) and "sigma_position_m" in own:
+            out[tid] = _sigma(own["sigma_position_m"], f"{where}.tags.{tid}")
+        elif (
+            sheet is not None
+            and isinstance(sheet_prior.get(sheet), Mapping)
+            and "sigma_position_m" in sheet_prior[sheet]
+        ):
+            out[tid] = _sigma(sheet_prior[sheet]["sigma_position_m"], f"{where}.sheets.{sheet}")
+        else:
+            out[tid] = default
+    return out
 
 
 def map_to_doc(tag_map: TagMap) -> dict[str, Any]:

@@ -126,6 +126,13 @@ class MapCache:
         self.corners = np.array([tag.corners_world() for tag in tags], dtype=np.float64).reshape(m, 4, 3)
         self.q_WA = rot_to_quat_batch(self.T_WA[:, :3, :3]) if m else np.zeros((0, 4))
         self.T_AW = invert_many(self.T_WA)
+        # the map's position sigma per tag (m; 0 where it does not say), None for a map without any
+        sig = [tag.sigma_m for tag in tags]
+        self.sigma: F64 | None = (
+            None
+            if all(v is None for v in sig)
+            else np.array([v or 0.0 for v in sig], dtype=np.float64).reshape(m)
+        )
         self._q_CB: tuple[bytes, F64] | None = None
         self._q_map: tuple[bytes, F64] | None = None
 

@@ -60,7 +60,7 @@ from tagvio.camera_model import CameraModel
 from tagvio.errors import MapError, TagvioError
 from tagvio.geometry import invert, quat_to_rot, skew, transform
 from tagvio.mapsheets import Sheet, sheets_from_doc
-from tagvio.tagmap import Tag, TagMap, build_map, tag_corners_local
+from tagvio.tagmap import DEFAULT_PRIOR_SIGMA_M, Tag, TagMap, build_map, tag_corners_local
 
 F64 = NDArray[np.float64]
 Frames = Sequence[tuple[int, Sequence[tuple[int, F64]]]]
@@ -105,7 +105,7 @@ class MapPrior:
     then fixes the gauge (where the map frame lies), which images cannot.
     """
 
-    default: Sigma = Sigma(0.005, math.radians(1.0))
+    default: Sigma = Sigma(DEFAULT_PRIOR_SIGMA_M, math.radians(1.0))
     tags: dict[int, Sigma] = field(default_factory=dict)
     sheets: tuple[Sheet, ...] = ()
     sheet_sigmas: dict[str, Sigma] = field(default_factory=dict)

@@ -415,8 +415,32 @@ class MultiTagEstimator:
             fr.X = obs.corners_world[usable].reshape(-1, 3)
             fr.U = obs.corners_undist[usable].reshape(-1, 2)
         fr.ids_u = obs.ids[usable].tolist()
-        fr.Wt = self._raw_metric(fr.U)
+        fr.Wt = self._metric(fr, usable, fr.U)
         fr.T_AW = fr.T_AW_all[usable]
+
+    def _metric(self, fr: _Frame, rows: NDArray[np.intp], U: F64) -> F64 | None:
+        """The residual metric of ObsSet ``rows`` (corners U): the raw-pixel metric, times the map's weight.
+
+        A map that gives its tags' position sigmas (a refined one: ``Tag.sigma_m``) makes a
+        corner's error the detector's plus the map's. A tag sigma_m off moves its four
+        corners together by f sigma_m / z px at depth z, which averages over no corners, so
+        each corner's variance is taken as sigma_px^2 + 4 (f sigma_m / z)^2 and its residual
+        scaled by sigma_px over that sigma. Tags of equal sigma at equal depth keep their
+        relative weights (the solve's pose is the same, its covariance wider); a tag left at its
+        nominal place, 5 mm off, counts 1/600 of one refined to 0.15 mm at 0.8 m.
+        """
+        W = self._raw_metric(U)
+        sigma = self.cache.sigma
+        if sigma is None or self.proj is None or not len(rows):
+            return W
+        obs = fr.obs
+        z = obs.T_CA[rows, 0, 2, 3]
+        z = np.where(np.isfinite(z) & (z > 1e-3), z, 1.0)  # no IPPE pose: 1 m
+        s_px = 0.5 * (self.proj.fx + self.proj.fy) * sigma[obs.rows[rows]] / z
+        k = np.repeat(1.0 / np.sqrt(1.0 + 4.0 * (s_px / self.params.sigma_px) ** 2), 4)
+        if W is None:
+            return k[:, None, None] * np.eye(2)
+        return W * k[:, None, None]
 
     def _estimate(self, fr: _Frame) -> None:
         """Steps 1-6 of the module docstring; fills ``fr.out`` (left invalid when no pose)."""
@@ -565,7 +589,7 @@ class MultiTagEstimator:
         else:
             U = obs.corners_undist[rows].reshape(-1, 2)
             X = obs.corners_world[rows].reshape(-1, 3)
-            r, Xc = self.proj.residuals(sol.R, sol.t, X, U, fr.Wt if every else self._raw_metric(U))
+            r, Xc = self.proj.residuals(sol.R, sol.t, X, U, fr.Wt if every else self._metric(fr, rows, U))
         s = np.sqrt((r * r).sum(axis=1)).reshape(-1, 4)
         return np.where((Xc[:, 2] > 1e-6).reshape(-1, 4), s, np.inf)
 
