@@ -92,6 +92,8 @@ def test_refined_map_is_a_normal_map(tmp_path):
     doc = yaml.safe_load(out.read_text())
     assert set(doc) == {"tagvio_map", "family", "frame", "tags", "prior", "provenance"}
     assert len(doc["provenance"]["tags"][0]["cov"]) == 21
+    # every tag was solved: none is down-weighted against the others (tagvio.tagmap.map_sigmas)
+    assert [t.sigma_m for t in load_map(out)] == [0.0] * len(doc["tags"])
     poses = tmp_path / "poses.csv"
     est_args = [
         "--map",
