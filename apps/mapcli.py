@@ -74,6 +74,12 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="also estimate the detector's outward corner bias (px; needs several tag sizes in view)",
     )
+    ref.add_argument(
+        "--border-margin-px",
+        type=float,
+        default=12.0,
+        help="leave out tags with a corner this close to the image border (default 12; 0: none)",
+    )
     mis = sub.add_parser("misprint", help="simulate laying a sheeted map: shift/rotate each sheet, scale one")
     mis.add_argument("src", type=Path, help="a map with a sheets block (tagvio mapgen --sheet)")
     mis.add_argument("dst", type=Path)
@@ -141,6 +147,7 @@ def _run(a: argparse.Namespace) -> int:
             loss=a.loss,
             moved_sigmas=a.moved_sigmas,
             corner_bias=a.corner_bias,
+            border_margin_px=a.border_margin_px,
         )
         run(a.recording, a.map, a.out, a.camera, opts)
         return 0

@@ -105,6 +105,7 @@ def provenance(res: RefineResult, recording: Path) -> dict[str, Any]:
         "refined_utc": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "frames": res.frames,
         "observations": res.observations,
+        "border_left_out": res.border_left_out,
         "corner_rms_px": _r(res.rms_px, 4),
         "sigma_px": _r(res.sigma_px, 4),
         # the detector's outward corner offset estimated with the map (px; None: not estimated)
@@ -135,7 +136,8 @@ def report_md(res: RefineResult, nominal: TagMap, recording: Path) -> str:
         f"# Map refinement of {nominal.source}",
         "",
         f"Recording {recording}: {res.frames} frames ({res.dropped_frames} without a first pose), "
-        f"{res.observations} tag observations, {res.unknowns} unknowns; {res.rounds} rounds, {res.seconds:.1f} s; "
+        f"{res.observations} tag observations ({res.border_left_out} left out at the image border), "
+        f"{res.unknowns} unknowns; {res.rounds} rounds, {res.seconds:.1f} s; "
         f"corner RMS {res.rms_px:.3f} px, corner noise {res.sigma_px:.3f} px per axis{_bias_text(res)}.",
         f"Moved (prior released): {res.moved or 'none'}; inconsistent (residuals stay large): "
         f"{res.inconsistent or 'none'}.",

@@ -161,6 +161,13 @@ class RefineOptions:
         tags) b absorbs other model errors (+0.47 px) and moves a tag by 8 mm. The synthetic
         test (tests/services/estimator/test_maprefine_bias.py) shows what it is for.
     corner_bias_sigma_px: prior sigma of b (about 0).
+    border_margin_px: observations with a corner closer than this to the image border are
+        left out (0: none). AprilTag still decodes a tag whose white margin the border cuts,
+        but fits its quad to the border: measured on the laid flights' 26800 observations
+        against the projected truth, 13-24 % of those with a corner within 12 px have a corner
+        1-17 px off, none further in (worst 0.85 px). Held by the frame at take-off or
+        landing, such a tag is seen hundreds of times so and was named moved (misprint seeds
+        2 and 5).
     """
 
     sigma_px: float = 0.5
@@ -180,6 +187,7 @@ class RefineOptions:
     rounds: int = 4
     corner_bias: bool = False
     corner_bias_sigma_px: float = 0.1
+    border_margin_px: float = 12.0
 
 
 @dataclass
@@ -249,6 +257,8 @@ class RefineResult:
     corner_bias_px: float | None = None
     """the detector's outward corner bias estimated with the map (None: not estimated)"""
     corner_bias_sigma_px: float | None = None
+    border_left_out: int = 0
+    """tag observations left out for a corner within ``border_margin_px`` of the image border"""
 
     @property
     def moved(self) -> list[int]:
@@ -661,6 +671,24 @@ def _solve(
     return values, cap, False
 
 
+def off_border(frames: Frames, width: int, height: int, margin_px: float) -> tuple[Frames, int]:
+    """``frames`` without the tags that have a corner within ``margin_px`` of the image border; (frames, tags left out)."""
+    if margin_px <= 0:
+        return frames, 0
+    lo, hx, hy = margin_px, width - 1 - margin_px, height - 1 - margin_px
+    out: Frames = []
+    left = 0
+    for stamp, tags in frames:
+        kept = [
+            (tid, c)
+            for tid, c in tags
+            if c[:, 0].min() >= lo and c[:, 1].min() >= lo and c[:, 0].max() <= hx and c[:, 1].max() <= hy
+        ]
+        left += len(tags) - len(kept)
+        out.append((stamp, kept))
+    return out, left
+
+
 def subsample(frames: Frames, max_frames: int) -> list[int]:
     """Indices of at most ``max_frames`` frames evenly spread in order (all when 0)."""
     n = len(frames)
@@ -740,6 +768,11 @@ def refine(
         f"initialising {len(keep)} of {len(detections)} frames "
         f"({'keyframes' if opts.keyframes else 'evenly spread'}) with multitag on the nominal map"
     )
+    frames, border_left = off_border(frames, camera.width, camera.height, opts.border_margin_px)
+    if border_left:
+        say(
+            f"left out {border_left} tag observations with a corner within {opts.border_margin_px:g} px of the image border"
+        )
     T_CW, est = initial_cameras(tag_map, camera, [detections[i] for i in keep])
     if not T_CW:
         raise RefineError("multitag found no pose in any frame: wrong camera, map or recording?")
@@ -778,6 +811,7 @@ def refine(
         sigma = new_sigma if changed else sigma
     res = _result(pb, lay, proj, graph, values, tag_map, opts, released | new)
     res.rounds, res.sigma_px, res.seconds = rnd, sigma, time.perf_counter() - wall
+    res.border_left_out = border_left
     return res
 
 
