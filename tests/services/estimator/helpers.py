@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from services.estimator.detections import detections_from_corners
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import apply, invert, transform
+from tagvio.geometry import apply, exp_so3, invert, transform
 from tagvio.tagmap import Tag, TagMap, build_map
 from tagvio.wire import header
 
@@ -75,3 +77,30 @@ def det_with_body_positions(
         )
     msg.update(camera="down", family="tagStandard41h12", tags=tags, detector_ms=0.0)
     return msg, tm
+
+
+def floor_views(
+    tag_map: TagMap,
+    cam: CameraModel,
+    rng: np.random.Generator,
+    n: int,
+    corners: Callable[[int, int, np.ndarray], np.ndarray],
+) -> tuple[list[tuple[int, list[tuple[int, np.ndarray]]]], list[dict[str, Any]]]:
+    """Raw corners and Detections of n random downward views of a floor map, 0.4-1.0 m up.
+
+    ``corners(k, tag_id, exact_px)`` makes frame k's detected corners of a tag from its
+    exact projection (noise, a bias, a detector's mistake), drawing from ``rng`` if it needs.
+    """
+    from services.estimator.synth import visible_corners
+
+    frames, dets = [], []
+    lo, hi = tag_map.extent()
+    for k in range(n):
+        x, y = rng.uniform(lo[0] + 0.2, hi[0] - 0.2), rng.uniform(lo[1] + 0.2, hi[1] - 0.2)
+        R = exp_so3([rng.normal(0, 0.03), rng.normal(0, 0.03), math.pi + rng.normal(0, 0.3)])
+        T_WC = transform(R, [x, y, -rng.uniform(0.4, 1.0)])
+        tags = [(tid, corners(k, tid, px)) for tid, px in sorted(visible_corners(tag_map, cam, T_WC).items())]
+        stamp = 10**9 + k * 50_000_000
+        frames.append((stamp, tags))
+        dets.append(detections_from_corners(stamp, tags, cam, tag_map, seq=k))
+    return frames, dets

@@ -20,13 +20,11 @@ import math
 import numpy as np
 import pytest
 
-from services.estimator.detections import detections_from_corners
 from services.estimator.maprefine import MapPrior, RefineOptions, Sigma, refine
-from services.estimator.synth import visible_corners
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import exp_so3, transform
 from tagvio.mapgen import seed_layout, sheets_for
 from tagvio.mapsheets import misprint, page_size
+from tests.services.estimator.helpers import floor_views
 
 BIAS_PX = 0.03
 W, H = 1.6, 1.3
@@ -34,21 +32,13 @@ W, H = 1.6, 1.3
 
 def _views(laid, cam, rng, n=150):
     """Raw corners and Detections of n downward views of ``laid`` (noise 0.05 px, corners BIAS_PX outward)."""
-    frames, dets = [], []
-    lo, hi = laid.extent()
-    for k in range(n):
-        x, y = rng.uniform(lo[0] + 0.2, hi[0] - 0.2), rng.uniform(lo[1] + 0.2, hi[1] - 0.2)
-        R = exp_so3([rng.normal(0, 0.03), rng.normal(0, 0.03), math.pi + rng.normal(0, 0.3)])
-        T_WC = transform(R, [x, y, -rng.uniform(0.4, 1.0)])
-        tags = []
-        for tid, px in sorted(visible_corners(laid, cam, T_WC).items()):
-            out = px - px.mean(axis=0)
-            out /= np.linalg.norm(out, axis=1, keepdims=True)
-            tags.append((tid, px + BIAS_PX * out + rng.normal(0.0, 0.05, (4, 2))))
-        stamp = 10**9 + k * 50_000_000
-        frames.append((stamp, tags))
-        dets.append(detections_from_corners(stamp, tags, cam, laid, seq=k))
-    return frames, dets
+
+    def biased(_k: int, _tid: int, px: np.ndarray) -> np.ndarray:
+        out = px - px.mean(axis=0)
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
+        return px + BIAS_PX * out + rng.normal(0.0, 0.05, (4, 2))
+
+    return floor_views(laid, cam, rng, n, biased)
 
 
 def _scale(truth, refined, ids):

@@ -17,13 +17,11 @@ import math
 import numpy as np
 import pytest
 
-from services.estimator.detections import detections_from_corners
 from services.estimator.maprefine import MapPrior, RefineOptions, Sigma, off_border, refine
-from services.estimator.synth import visible_corners
 from tagvio.camera_model import CameraModel
-from tagvio.geometry import exp_so3, transform
 from tagvio.mapgen import seed_layout, sheets_for
 from tagvio.mapsheets import misprint, page_size
+from tests.services.estimator.helpers import floor_views
 
 W, H = 1.6, 1.3
 MARGIN = 12.0
@@ -38,26 +36,20 @@ def _near(px: np.ndarray) -> np.ndarray:
 
 def _views(laid, rng, n=150):
     """Raw corners, Detections and the (frame, id) spoiled of n views (corners within 6 px moved 5 px in)."""
-    frames, dets, spoiled = [], [], set()
-    lo, hi = laid.extent()
+    spoiled: set[tuple[int, int]] = set()
     centre = np.array([CAM.width - 1, CAM.height - 1]) / 2
-    for k in range(n):
-        x, y = rng.uniform(lo[0] + 0.2, hi[0] - 0.2), rng.uniform(lo[1] + 0.2, hi[1] - 0.2)
-        R = exp_so3([rng.normal(0, 0.03), rng.normal(0, 0.03), math.pi + rng.normal(0, 0.3)])
-        T_WC = transform(R, [x, y, -rng.uniform(0.4, 1.0)])
-        tags = []
-        for tid, px in sorted(visible_corners(laid, CAM, T_WC).items()):
-            px = px + rng.normal(0.0, 0.05, (4, 2))
-            x, y = px[:, 0], px[:, 1]
-            near = (x < 6) | (y < 6) | (x > CAM.width - 7) | (y > CAM.height - 7)
-            if near.any():
-                spoiled.add((k, tid))
-                inward = (centre - px) / np.linalg.norm(centre - px, axis=1, keepdims=True)
-                px = px + 5.0 * near[:, None] * inward
-            tags.append((tid, px))
-        stamp = 10**9 + k * 50_000_000
-        frames.append((stamp, tags))
-        dets.append(detections_from_corners(stamp, tags, CAM, laid, seq=k))
+
+    def detected(k: int, tid: int, px: np.ndarray) -> np.ndarray:
+        px = px + rng.normal(0.0, 0.05, (4, 2))
+        x, y = px[:, 0], px[:, 1]
+        near = (x < 6) | (y < 6) | (x > CAM.width - 7) | (y > CAM.height - 7)
+        if not near.any():
+            return px
+        spoiled.add((k, tid))
+        inward = (centre - px) / np.linalg.norm(centre - px, axis=1, keepdims=True)
+        return px + 5.0 * near[:, None] * inward
+
+    frames, dets = floor_views(laid, CAM, rng, n, detected)
     return frames, dets, spoiled
 
 
