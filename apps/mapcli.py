@@ -21,28 +21,8 @@ from tagvio.errors import TagvioError
 from tagvio.tagmap import Tag, build_map, load_map, load_map_doc, map_info, save_map
 
 
-def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
-        prog="tagvio map", description="inspect, convert, refine or compare tag maps"
-    )
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    info = sub.add_parser("info", help="count, sizes and extent of a map")
-    info.add_argument("file")
-    info.add_argument("--json", action="store_true", help="print JSON")
-    conv = sub.add_parser("convert", help="write any readable map (seed or native) as a native map")
-    conv.add_argument("src")
-    conv.add_argument("dst")
-    chk = sub.add_parser("check", help="per tag, how often and by how much it disagrees with the rest")
-    chk.add_argument("recording", help="MCAP recording or CSV of raw corners (tagvio estimate's input)")
-    chk.add_argument("--map", required=True, help="the tag map to check")
-    chk.add_argument("--camera", help="camera file (a CSV needs it; an MCAP has its CameraInfo)")
-    chk.add_argument("--vehicle", help="vehicle preset or file for T_BC (default: body = camera)")
-    chk.add_argument("--estimator", default="multitag", help="method spec (default multitag)")
-    chk.add_argument("--dist", type=float, default=0.25, help="disagreement distance, m (default 0.25)")
-    chk.add_argument("--json", action="store_true", help="print JSON")
-    ref = sub.add_parser(
-        "refine", help="refine a map's tag poses from a recorded flight (MCAP or corner CSV)"
-    )
+def _refine_args(ref: argparse.ArgumentParser) -> None:
+    """The arguments of ``tagvio map refine``."""
     ref.add_argument("recording", type=Path)
     ref.add_argument(
         "--map", type=Path, required=True, help="the nominal map (its prior and sheets blocks are used)"
@@ -75,10 +55,34 @@ def _parser() -> argparse.ArgumentParser:
         help="also estimate the detector's outward corner bias (px; needs several tag sizes in view)",
     )
     ref.add_argument(
-        "--border-margin-px",
+        "--border-margin",
         type=float,
-        default=12.0,
-        help="leave out tags with a corner this close to the image border (default 12; 0: none)",
+        default=0.2,
+        help="leave out tags with a corner nearer the image border than this many tag widths (default 0.2; 0: none)",
+    )
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="tagvio map", description="inspect, convert, refine or compare tag maps"
+    )
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    info = sub.add_parser("info", help="count, sizes and extent of a map")
+    info.add_argument("file")
+    info.add_argument("--json", action="store_true", help="print JSON")
+    conv = sub.add_parser("convert", help="write any readable map (seed or native) as a native map")
+    conv.add_argument("src")
+    conv.add_argument("dst")
+    chk = sub.add_parser("check", help="per tag, how often and by how much it disagrees with the rest")
+    chk.add_argument("recording", help="MCAP recording or CSV of raw corners (tagvio estimate's input)")
+    chk.add_argument("--map", required=True, help="the tag map to check")
+    chk.add_argument("--camera", help="camera file (a CSV needs it; an MCAP has its CameraInfo)")
+    chk.add_argument("--vehicle", help="vehicle preset or file for T_BC (default: body = camera)")
+    chk.add_argument("--estimator", default="multitag", help="method spec (default multitag)")
+    chk.add_argument("--dist", type=float, default=0.25, help="disagreement distance, m (default 0.25)")
+    chk.add_argument("--json", action="store_true", help="print JSON")
+    _refine_args(
+        sub.add_parser("refine", help="refine a map's tag poses from a recorded flight (MCAP or corner CSV)")
     )
     mis = sub.add_parser("misprint", help="simulate laying a sheeted map: shift/rotate each sheet, scale one")
     mis.add_argument("src", type=Path, help="a map with a sheets block (tagvio mapgen --sheet)")
@@ -147,7 +151,7 @@ def _run(a: argparse.Namespace) -> int:
             loss=a.loss,
             moved_sigmas=a.moved_sigmas,
             corner_bias=a.corner_bias,
-            border_margin_px=a.border_margin_px,
+            border_margin=a.border_margin,
         )
         run(a.recording, a.map, a.out, a.camera, opts)
         return 0

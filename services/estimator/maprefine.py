@@ -47,7 +47,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Final, Literal
 
 import gtsam
 import numpy as np
@@ -161,13 +161,14 @@ class RefineOptions:
         tags) b absorbs other model errors (+0.47 px) and moves a tag by 8 mm. The synthetic
         test (tests/services/estimator/test_maprefine_bias.py) shows what it is for.
     corner_bias_sigma_px: prior sigma of b (about 0).
-    border_margin_px: observations with a corner closer than this to the image border are
-        left out (0: none). AprilTag still decodes a tag whose white margin the border cuts,
-        but fits its quad to the border: measured on the laid flights' 26800 observations
-        against the projected truth, 13-24 % of those with a corner within 12 px have a corner
-        1-17 px off, none further in (worst 0.85 px). Held by the frame at take-off or
-        landing, such a tag is seen hundreds of times so and was named moved (misprint seeds
-        2 and 5).
+    border_margin: observations with a corner closer to the image border than this fraction
+        of the tag's width in the image (at least BORDER_MIN_PX) are left out (0: none).
+        AprilTag still decodes a tag that the border cuts but fits its quad to the border,
+        and its detected corners then lie within about a tenth of its width of the border:
+        on the laid flights (26 800 observations against the projected truth) every corner
+        1-17 px off lay within 0.12 widths, and 0.2 leaves out 1.2 % of the observations.
+        A tag at the edge of the landed vehicle's view is seen hundreds of times so; it
+        named the scaled sheet's tags moved (misprint seeds 2 and 5).
     """
 
     sigma_px: float = 0.5
@@ -187,7 +188,7 @@ class RefineOptions:
     rounds: int = 4
     corner_bias: bool = False
     corner_bias_sigma_px: float = 0.1
-    border_margin_px: float = 12.0
+    border_margin: float = 0.2
 
 
 @dataclass
@@ -258,7 +259,7 @@ class RefineResult:
     """the detector's outward corner bias estimated with the map (None: not estimated)"""
     corner_bias_sigma_px: float | None = None
     border_left_out: int = 0
-    """tag observations left out for a corner within ``border_margin_px`` of the image border"""
+    """tag observations left out for a corner near the image border (``border_margin``)"""
 
     @property
     def moved(self) -> list[int]:
@@ -671,19 +672,27 @@ def _solve(
     return values, cap, False
 
 
-def off_border(frames: Frames, width: int, height: int, margin_px: float) -> tuple[Frames, int]:
-    """``frames`` without the tags that have a corner within ``margin_px`` of the image border; (frames, tags left out)."""
-    if margin_px <= 0:
+# the least margin (px) ``border_margin`` leaves at the image border, for the smallest tags
+BORDER_MIN_PX: Final = 2.0
+
+
+def off_border(frames: Frames, width: int, height: int, margin: float) -> tuple[Frames, int]:
+    """``frames`` without the tags that have a corner near the image border; (frames, tags left out).
+
+    Near: closer than ``margin`` times the tag's width in the image (the larger span of its
+    corners in x and y), and at least BORDER_MIN_PX. ``margin`` 0 keeps every tag.
+    """
+    if margin <= 0:
         return frames, 0
-    lo, hx, hy = margin_px, width - 1 - margin_px, height - 1 - margin_px
     out: Frames = []
     left = 0
     for stamp, tags in frames:
-        kept = [
-            (tid, c)
-            for tid, c in tags
-            if c[:, 0].min() >= lo and c[:, 1].min() >= lo and c[:, 0].max() <= hx and c[:, 1].max() <= hy
-        ]
+        kept = []
+        for tid, c in tags:
+            lo, hi = c.min(axis=0), c.max(axis=0)
+            m = max(BORDER_MIN_PX, margin * float((hi - lo).max()))
+            if lo[0] >= m and lo[1] >= m and hi[0] <= width - 1 - m and hi[1] <= height - 1 - m:
+                kept.append((tid, c))
         left += len(tags) - len(kept)
         out.append((stamp, kept))
     return out, left
@@ -768,11 +777,9 @@ def refine(
         f"initialising {len(keep)} of {len(detections)} frames "
         f"({'keyframes' if opts.keyframes else 'evenly spread'}) with multitag on the nominal map"
     )
-    frames, border_left = off_border(frames, camera.width, camera.height, opts.border_margin_px)
+    frames, border_left = off_border(frames, camera.width, camera.height, opts.border_margin)
     if border_left:
-        say(
-            f"left out {border_left} tag observations with a corner within {opts.border_margin_px:g} px of the image border"
-        )
+        say(f"left out {border_left} tag observations with a corner near the image border")
     T_CW, est = initial_cameras(tag_map, camera, [detections[i] for i in keep])
     if not T_CW:
         raise RefineError("multitag found no pose in any frame: wrong camera, map or recording?")
