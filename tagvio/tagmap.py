@@ -309,6 +309,7 @@ DEFAULT_PRIOR_SIGMA_M: Final = 0.005
 
 
 def _sigma(v: Any, where: str) -> float:
+    """A prior's sigma_position_m as metres; MapError naming ``where`` if it is none."""
     try:
         x = float(v)
     except (TypeError, ValueError):
@@ -333,15 +334,18 @@ def map_sigmas(tag_map: TagMap, extra: Mapping[str, Any], source: str = "<memory
     prov = extra.get("provenance")
     if not isinstance(prov, Mapping) or not isinstance(prov.get("tags"), Mapping):
         return {}
-    solved = {int(k) for k in prov["tags"]}
-    solved_sheets = {str(k) for k in (prov.get("sheets") or {})}
     got = extra.get("prior")
     prior: Mapping[str, Any] = got if isinstance(got, Mapping) else {}
     sheet_of: dict[int, str] = {}
-    for sh in extra.get("sheets") or []:
-        if isinstance(sh, Mapping):
-            for tid in sh.get("tags") or []:
-                sheet_of[int(tid)] = str(sh.get("name"))
+    try:
+        solved = {int(k) for k in prov["tags"]}
+        for sh in extra.get("sheets") or []:
+            if isinstance(sh, Mapping):
+                for tid in sh.get("tags") or []:
+                    sheet_of[int(tid)] = str(sh.get("name"))
+    except (TypeError, ValueError) as err:
+        raise MapError(f"{source}: provenance.tags and sheets must list integer tag ids: {err}") from err
+    solved_sheets = {str(k) for k in (prov.get("sheets") or {})}
     where = f"{source}: prior"
     default = _sigma(prior.get("sigma_position_m", DEFAULT_PRIOR_SIGMA_M), where)
     tag_prior = prior.get("tags") or {}

@@ -427,7 +427,7 @@ class MultiTagEstimator:
         each corner's variance is taken as sigma_px^2 + 4 (f sigma_m / z)^2 and its residual
         scaled by sigma_px over that sigma. Tags of equal sigma at equal depth keep their
         relative weights (the solve's pose is the same, its covariance wider); a tag left at its
-        nominal place, 5 mm off, counts 1/600 of one refined to 0.15 mm at 0.8 m.
+        nominal place, 5 mm off, counts 1/600 of a solved one (sigma 0) at 0.8 m.
         """
         W = self._raw_metric(U)
         sigma = self.cache.sigma

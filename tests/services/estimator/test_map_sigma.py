@@ -101,3 +101,5 @@ def test_map_sigmas_from_provenance_prior_and_sheets(tmp_path) -> None:
     bad = dict(extra, prior={"tags": {3: {"sigma_position_m": "five"}}})
     with pytest.raises(MapError, match="x.yaml: prior.tags.3"):
         map_sigmas(m, bad, "x.yaml")
+    with pytest.raises(MapError, match="x.yaml: provenance.tags"):
+        map_sigmas(m, dict(extra, provenance={"tags": {"one": {}}}), "x.yaml")
