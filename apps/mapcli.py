@@ -33,11 +33,11 @@ def _refine_args(ref: argparse.ArgumentParser) -> None:
     ref.add_argument(
         "--camera", type=Path, help="camera file (required for a CSV; default: the MCAP's CameraInfo)"
     )
-    ref.add_argument("--max-frames", type=int, default=300, help="frames used at most (0 = no limit)")
+    ref.add_argument("--max-frames", type=int, default=600, help="frames used at most (0 = no limit)")
     ref.add_argument(
-        "--keyframes",
+        "--even",
         action="store_true",
-        help="choose the frames with new views instead of spreading --max-frames evenly in time",
+        help="spread --max-frames evenly in time instead of choosing the frames with new views",
     )
     ref.add_argument(
         "--min-interval",
@@ -146,7 +146,7 @@ def _run(a: argparse.Namespace) -> int:
 
         opts = RefineOptions(
             max_frames=a.max_frames,
-            keyframes=a.keyframes,
+            keyframes=not a.even,
             min_interval_s=a.min_interval,
             loss=a.loss,
             moved_sigmas=a.moved_sigmas,

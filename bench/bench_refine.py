@@ -7,9 +7,9 @@ projected through the seed camera with 0.3 px corner noise, written as our MCAP
 every tag off by 3 mm / 0.5 deg (seeded). Timed: the whole command (read the MCAP,
 keyframes, multitag on the nominal map, the solve, marginals, the map, reports and PNG),
 wall and process CPU, with the problem's size (frames, tags, factors, unknowns) and the
-refined map's error against the truth. Two runs side by side on the same recording: the
-default (300 frames spread evenly in time) and ``--keyframes`` (at most 300 frames with
-new views).
+refined map's error against the truth. Two runs side by side on the same recording:
+``--even --max-frames 300`` (300 frames spread evenly in time; the results' top-level keys,
+as before) and the default (at most 600 frames with new views; the ``keyframes`` keys).
 """
 
 from __future__ import annotations
@@ -114,7 +114,7 @@ def _one(d: Path, truth: TagMap, keyframes: bool) -> dict[str, Any]:
         d / "nominal.yaml",
         d / "refined.yaml",
         None,
-        RefineOptions(keyframes=keyframes),
+        RefineOptions(keyframes=True) if keyframes else RefineOptions(keyframes=False, max_frames=300),
         lambda _s: None,
     )
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -150,7 +150,7 @@ def table(r: dict[str, Any]) -> list[str]:
         "| tags >= 20 views | error RMS mm | max mm | rot RMS deg |",
     ]
     rows = []
-    for name, x in (("even (default)", r), ("--keyframes", r["keyframes"])):
+    for name, x in (("--even --max-frames 300", r), ("keyframes, 600 (default)", r["keyframes"])):
         rows.append(
             f"| {name} | {x['frames_used']} | {x['observations_used']} | {x['tags']} | {x['factors']} | "
             f"{x['unknowns']} | {x['wall_s']:.1f} | {x['cpu_s']:.1f} | {x['solve_s']:.1f} | "

@@ -136,11 +136,14 @@ class RefineOptions:
         RMS corner residual (px) beyond which the observation is down-weighted.
     moved_sigmas: a tag this many sigmas from its prior (or off its sheet) is named moved.
     inconsistent_px: a tag whose median RMS corner residual stays above this is inconsistent.
-    max_frames: frames used at most (evenly subsampled in time); 0 = all.
+    max_frames: frames used at most; 0 = all.
     keyframes, views_per_tag, min_motion_px: choose the frames that bring new views (see
-        ``keyframes``) instead of spreading ``max_frames`` evenly in time. Off by default:
-        measured no better (bench_refine: 5-min seed-map recording, map error RMS 0.32 mm
-        against 0.34 mm; TagSLAM test_17, largest tag error 0.58 mm against 0.37 mm).
+        ``keyframes``; False: spread ``max_frames`` evenly in time). A vehicle that stands
+        landed or hovers gives hundreds of frames of one view, whose detector errors repeat
+        instead of averaging. Measured, at most 600 keyframes against 300 even frames:
+        TagSLAM test_17 (458 frames, so all used) largest tag error 0.025 mm against 0.42 mm;
+        the five laid misprint flights' second-flight VO 0.95-1.22x the true map's against
+        1.02-1.46x with all 1499 frames; bench_refine (5-min recording) see bench/README.md.
     min_interval_s: frames read at most this often (the reader skips the others undecoded;
         0: every frame. A 20 Hz recording read at 10 Hz loses nothing for the map, a
         slow real recording does: TagSLAM test_17 at 0.1 s kept 289 of 458 frames and its
@@ -176,8 +179,8 @@ class RefineOptions:
     loss_px: float = 1.5
     moved_sigmas: float = 5.0
     inconsistent_px: float = 2.0
-    max_frames: int = 300
-    keyframes: bool = False
+    max_frames: int = 600
+    keyframes: bool = True
     views_per_tag: int = 40
     min_motion_px: float = 20.0
     min_interval_s: float = 0.0
