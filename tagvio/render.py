@@ -19,7 +19,9 @@ How a frame is made (each output pixel is traced, distortion is exact):
    :func:`tagvio.raster.draw_tag` through their own homography onto white paper at
    ``texel_m`` per texel (1 mm), plus box-filtered mip levels (2, 4, 8, ... mm). Tags
    axis-aligned in their plane (every tag of a seed map) skip the warp: the same texels
-   from :func:`tagvio.raster.separable_weights`, computed once per size and phase.
+   from :func:`tagvio.raster.separable_weights`, computed once per size and phase. A
+   turned tag (a misprinted map's) is drawn 4 x 4 times finer and averaged per texel
+   (``_draw_supersampled`` says why).
 2. Once per camera, every output pixel centre (OpenCV convention: pixel (row i, column
    j) is at (j, i)) is turned into its ideal ray by :func:`pixel_rays`: the rays of
    ``CameraModel.normalize``, the function the detector uses to undo distortion
@@ -80,6 +82,8 @@ _MAX_LEVELS = 7
 _EPS_W = 1e-9
 _MAX_TEXELS = 1 << 26
 """Largest finest-level texture of one plane (64 MB); a larger map gets coarser texels."""
+_SUPERSAMPLE = 4
+"""Sub-texels per texel side when a rotated tag is drawn into a plane texture (_draw_supersampled)."""
 _BLUR_STEP_PX = 1.0
 _NEWTON_ITERATIONS = 12
 """Enough for the ray table of any lens within its monotonic range (quadratic convergence
@@ -275,14 +279,38 @@ def _draw_tags(canvas: U8, tags: list[Tag], family: str, H: F64, px: F64, look: 
         if aligned[i]:
             groups.setdefault((y1 - y0, x1 - x0, *key), []).append(i)
             continue
-        patch = np.ones((y1 - y0, x1 - x0), dtype=np.float32)
-        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
-        draw_tag(patch, family, tags[i].id, shift @ H[i])
+        patch = _draw_supersampled(family, tags[i].id, H[i], (x0, y0, x1, y1))
         region = canvas[y0:y1, x0:x1]
         # tags never overlap in a valid map; min() keeps the darker ink if they touch
         np.minimum(region, _ink(patch, look), out=region)
     for members in groups.values():
         _draw_aligned(canvas, [tags[i].id for i in members], family, H[members], box[members], look)
+
+
+def _draw_supersampled(family: str, tag_id: int, H: F64, box: tuple[int, int, int, int]) -> F32:
+    """One rotated tag's patch of texels (box x0, y0, x1, y1), each the mean over its area.
+
+    Why: draw_tag samples its bitmap at texel centres (bilinear), so an edge that crosses a
+    texel at a slant lands up to ~0.25 texel off, fixed in the texture (the same error in
+    every frame, which a map refinement then takes for the map). Drawing _SUPERSAMPLE times
+    finer and averaging each block gives each texel its area coverage. Measured on a
+    misprinted seed map (tags turned up to 0.5 deg), detector corners against the projection
+    of the same tags, RMS: 0.171 -> 0.148 px at 0.8 m, 0.215 -> 0.138 px at 0.45 m (0.25 mm
+    texels: 0.141 / 0.135), 0.68 -> 0.53 px at 0.2 m, where what is left is the 1 mm texel
+    magnified (0.13 px with 0.25 mm texels, which the seed map's 64 MB cap does not allow).
+    Axis-aligned tags keep the faster separable path (draw_tag's sampling): on the half-mm
+    grid where mapgen puts them their corners come back as from this one (seed map, 0.45 /
+    0.8 m: 0.081 / 0.151 px either way); an aligned tag off that grid (+0.25 mm) does not
+    (0.233 against 0.142 px at 0.45 m). Area weights there would change every nominal
+    render (up to 34 DN on edge texels), so they are left for a change of their own.
+    """
+    x0, y0, x1, y1 = box
+    f = _SUPERSAMPLE
+    # fine texel (OpenCV centres) u_f = f (u - x0 + 0.5) - 0.5: a coarse texel is f x f fine ones
+    fine = np.array([[f, 0.0, f * (0.5 - x0) - 0.5], [0.0, f, f * (0.5 - y0) - 0.5], [0.0, 0.0, 1.0]])
+    patch = np.ones(((y1 - y0) * f, (x1 - x0) * f), dtype=np.float32)
+    draw_tag(patch, family, tag_id, fine @ H)
+    return np.asarray(cv2.resize(patch, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA), dtype=np.float32)
 
 
 def _pyramid(canvas: U8) -> list[U8]:

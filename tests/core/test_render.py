@@ -396,10 +396,13 @@ def test_paper_without_warps_equals_the_warped_paper(seed_map, monkeypatch) -> N
     The map: the seed floor (737 axis-aligned tags in 4 sizes and 2 half-mm phases), a
     floor tag turned 30 deg (always warped), and a tilted plane of two tags (the second one
     axis-aligned in that plane up to rounding). Every mip level of every plane is within
-    1 DN of the reference (measured: identical).
+    1 DN of the reference (measured: identical). Both draw the turned tag without
+    supersampling, as draw_tag alone does (the separable path reproduces draw_tag, not the
+    supersampled warp of test_slightly_turned_tags_are_drawn_by_area).
     """
     import tagvio.render as render
 
+    monkeypatch.setattr(render, "_SUPERSAMPLE", 1)
     tags = dict(seed_map.tags)
     for tid, dx in ((2000, 0.0), (2001, 0.2)):
         T = np.eye(4)
@@ -418,6 +421,50 @@ def test_paper_without_warps_equals_the_warped_paper(seed_map, monkeypatch) -> N
         for a, b in zip(p_fast.levels, p_ref.levels, strict=True):
             diff = np.abs(a.astype(int) - b.astype(int))
             assert diff.max() <= 1, f"{np.count_nonzero(diff)} texels differ, by up to {diff.max()} DN"
+
+
+def _turned_tags_corner_error(detector, monkeypatch, supersample: int) -> float:
+    """Median RMS corner error (px) of 16 floor tags turned 0.1-0.5 deg, seen from 0.4-0.8 m."""
+    import tagvio.render as render
+
+    monkeypatch.setattr(render, "_SUPERSAMPLE", supersample)
+    rng = np.random.default_rng(0)
+    tags = {}
+    for k in range(16):
+        a = np.radians(rng.uniform(0.1, 0.5)) * rng.choice([-1, 1])
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+        T[:3, 3] = [
+            0.5 + 0.12 * (k % 4) + rng.uniform(0, 1e-3),
+            0.5 + 0.12 * (k // 4) + rng.uniform(0, 1e-3),
+            0,
+        ]
+        tags[400 + k] = Tag(400 + k, 0.064, T)
+    m = TagMap(FAMILY, "map", tags)
+    cam = CameraModel.simple(720, 480, 600.0)
+    r = Renderer(m, cam)
+    errors = []
+    for h, d in ((0.45, 0.0), (0.5, 0.013), (0.4, -0.021), (0.8, 0.007)):
+        T = _pose(h, 0.0, 0.68 + d, 0.68 - d)
+        T_CW = invert(T)
+        for det in detector.detect(r.render(T)):
+            c = m.corners_world(det.tag_id) @ T_CW[:3, :3].T + T_CW[:3, 3]
+            errors.append(np.sqrt(((det.corners - 0.5 - cam.project(c)) ** 2).sum(axis=1).mean()))
+    assert len(errors) >= 30
+    return float(np.median(errors))
+
+
+def test_slightly_turned_tags_are_drawn_by_area(detector, monkeypatch) -> None:
+    """A misprinted map's tags (turned a fraction of a degree) are drawn by area, not point-sampled.
+
+    draw_tag samples the bitmap at texel centres: an edge nearly along a texel row crosses
+    the texels at one phase for its whole length, and lands up to a quarter texel off, the
+    same in every frame. Supersampled 4 x 4 per texel, the corners come back nearer the
+    projection of the map's corners (measured median 0.173 px against 0.230 px).
+    """
+    area = _turned_tags_corner_error(detector, monkeypatch, 4)
+    point = _turned_tags_corner_error(detector, monkeypatch, 1)
+    assert area < 0.85 * point, (area, point)
 
 
 @pytest.mark.parametrize(
