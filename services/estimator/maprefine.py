@@ -284,8 +284,16 @@ def _rotvec(R: F64) -> F64:
 def initial_cameras(
     tag_map: TagMap, camera: CameraModel, detections: Sequence[dict[str, Any]]
 ) -> tuple[dict[int, F64], MultiTagEstimator]:
-    """T_CW per frame stamp from the multitag solve on the nominal map (frames without one skipped)."""
-    est = make_estimator("multitag", tag_map, None, camera, {"jump_gate_m": 0.0, "jump_gate_rad": 0.0})
+    """T_CW per frame stamp from the multitag solve on the nominal map (frames without one skipped).
+
+    Each frame is solved on its own: the frames are keyframes, not consecutive, and the
+    nominal map is off by millimetres where the refinement is needed, so neither the jump
+    gate nor the per-tag quarantine may carry a verdict from one to the next. (With the
+    quarantine on, a landed camera that sees two tags 5 mm apart on the nominal map
+    quarantined both after three keyframes and lost its last 55 frames.)
+    """
+    stateless = {"jump_gate_m": 0.0, "jump_gate_rad": 0.0, "quarantine_frames": 0, "relearn_frames": 0}
+    est = make_estimator("multitag", tag_map, None, camera, stateless)
     assert isinstance(est, MultiTagEstimator)
     out: dict[int, F64] = {}
     for det in detections:
