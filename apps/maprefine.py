@@ -73,6 +73,47 @@ def _r(v: float, n: int = 6) -> float:
     return round(float(v), n)
 
 
+TIED_MIN_FRAMES = 20
+"""Tags seen in at least this many frames make the position-sigma summary (the acceptance's count)."""
+
+
+def position_sigma(res: RefineResult, min_frames: int = TIED_MIN_FRAMES) -> dict[str, Any] | None:
+    """How well the refined map is tied down: median and largest tag position sigma (mm).
+
+    Over the tags seen in >= ``min_frames`` frames, each tag's sigma the norm over x, y, z.
+    Why a summary: most of a well-observed tag's sigma is the map frame's (how far the
+    anchors and the nominal prior leave the whole map free to shift and turn), which every
+    tag shares, so no flight with the map averages it away. On the laid seed-map flights
+    it predicts the error found (x / y RMS over the tags, anchors laid exactly): one anchor
+    sheet 0.35 / 0.32 mm predicted, 0.38 / 0.30 mm found; four anchor sheets 0.14 / 0.14 mm
+    predicted, 0.14 / 0.13 mm found (configs/maps/README.md). None when no tag was seen
+    that often.
+    """
+    sig = [
+        float(np.linalg.norm(t.sigma_position_m)) * 1e3 for t in res.tags.values() if t.frames >= min_frames
+    ]
+    if not sig:
+        return None
+    return {
+        "tags": len(sig),
+        "min_frames": min_frames,
+        "median": _r(np.median(sig), 4),
+        "max": _r(max(sig), 4),
+    }
+
+
+def _sigma_text(res: RefineResult) -> str:
+    """The report's sentence on position_sigma."""
+    ps = position_sigma(res)
+    if ps is None:
+        return f"No tag was seen in {TIED_MIN_FRAMES} frames or more."
+    return (
+        f"Position sigma of the {ps['tags']} tags seen in >= {ps['min_frames']} frames: median "
+        f"{ps['median']:.3f} mm, largest {ps['max']:.3f} mm (mostly the map frame's, shared by all: "
+        "more anchors, measured far apart, shrink it)."
+    )
+
+
 def provenance(res: RefineResult, recording: Path) -> dict[str, Any]:
     """The refined map's ``provenance`` block: source, fit, per-tag and per-sheet corrections."""
     tags = {}
@@ -112,6 +153,7 @@ def provenance(res: RefineResult, recording: Path) -> dict[str, Any]:
         "corner_bias_px": None if res.corner_bias_px is None else _r(res.corner_bias_px, 5),
         "corner_bias_sigma_px": None if res.corner_bias_sigma_px is None else _r(res.corner_bias_sigma_px, 5),
         "rounds": res.rounds,
+        "position_sigma_mm": position_sigma(res),
         "moved": res.moved,
         "inconsistent": res.inconsistent,
         "tags": tags,
@@ -141,6 +183,7 @@ def report_md(res: RefineResult, nominal: TagMap, recording: Path) -> str:
         f"corner RMS {res.rms_px:.3f} px, corner noise {res.sigma_px:.3f} px per axis{_bias_text(res)}.",
         f"Moved (prior released): {res.moved or 'none'}; inconsistent (residuals stay large): "
         f"{res.inconsistent or 'none'}.",
+        _sigma_text(res),
         "",
         "| tag | sheet | frames | shift x, y, z (mm) | shift (mm) | rotation (deg) | sigma pos (mm) | "
         "sigma rot (deg) | RMS (px) | note |",
@@ -211,5 +254,6 @@ def run(
         f"moved: {res.moved or 'none'}; inconsistent: {res.inconsistent or 'none'}; corner RMS {res.rms_px:.3f} px"
         f"{_bias_text(res)}; {res.seconds:.1f} s"
     )
+    say(_sigma_text(res))
     say(f"wrote {out}, {stem}.report.md, {stem}.report.json, {stem}.png")
     return res
