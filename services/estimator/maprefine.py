@@ -143,7 +143,9 @@ class RefineOptions:
         instead of averaging. Measured, at most 600 keyframes against 300 even frames:
         TagSLAM test_17 (458 frames, so all used) largest tag error 0.025 mm against 0.42 mm;
         the five laid misprint flights' second-flight VO 0.95-1.22x the true map's against
-        1.02-1.46x with all 1499 frames; bench_refine (5-min recording) see bench/README.md.
+        1.02-1.46x with all 1499 frames (rendered before turned tags were drawn by area; since,
+        seed 4: 1.26x against 1.40x with all frames); bench_refine (5-min recording) see
+        bench/README.md.
     min_interval_s: frames read at most this often (the reader skips the others undecoded;
         0: every frame. A 20 Hz recording read at 10 Hz loses nothing for the map, a
         slow real recording does: TagSLAM test_17 at 0.1 s kept 289 of 458 frames and its
