@@ -288,22 +288,32 @@ def initial_cameras(
 ) -> tuple[dict[int, F64], MultiTagEstimator]:
     """T_CW per frame stamp from the multitag solve on the nominal map (frames without one skipped).
 
-    Each frame is solved on its own: the frames are keyframes, not consecutive, and the
-    nominal map is off by millimetres where the refinement is needed, so neither the jump
-    gate nor the per-tag quarantine may carry a verdict from one to the next. (With the
-    quarantine on, a landed camera that sees two tags 5 mm apart on the nominal map
-    quarantined both after three keyframes and lost its last 55 frames.)
+    The frames are keyframes, not consecutive, so the jump gate is off. The per-tag
+    quarantine stays on: a tag re-stuck centimetres from its nominal place is left out once
+    its corners have missed three frames in a row, and the cameras start from the others
+    (TagSLAM test_1, its tag 3 moved by 5 cm: largest tag error 0.63 mm with it, 0.81 mm
+    without). A keyframe the tracked solve gives no pose, because every tag in view is
+    quarantined, is solved on its own: the landed camera of a laid flight sees only two
+    tags, 10 mm apart on the nominal map, and lost its last 55 keyframes so.
     """
-    stateless = {"jump_gate_m": 0.0, "jump_gate_rad": 0.0, "quarantine_frames": 0, "relearn_frames": 0}
-    est = make_estimator("multitag", tag_map, None, camera, stateless)
-    assert isinstance(est, MultiTagEstimator)
+    tracked = make_estimator("multitag", tag_map, None, camera, {"jump_gate_m": 0.0, "jump_gate_rad": 0.0})
+    alone = make_estimator(
+        "multitag",
+        tag_map,
+        None,
+        camera,
+        {"jump_gate_m": 0.0, "jump_gate_rad": 0.0, "quarantine_frames": 0, "relearn_frames": 0},
+    )
+    assert isinstance(tracked, MultiTagEstimator)
     out: dict[int, F64] = {}
     for det in detections:
-        res = est.update(det, None)
+        res = tracked.update(det, None)
+        if not res["valid"]:
+            res = alone.update(det, None)
         if res["valid"]:
             T_WC = transform(quat_to_rot(res["q"]), res["p"])
             out[int(det["stamp_ns"])] = invert(T_WC)
-    return out, est
+    return out, tracked
 
 
 def build_problem(
