@@ -296,13 +296,10 @@ def initial_cameras(
     quarantined, is solved on its own: the landed camera of a laid flight sees only two
     tags, 10 mm apart on the nominal map, and lost its last 55 keyframes so.
     """
-    tracked = make_estimator("multitag", tag_map, None, camera, {"jump_gate_m": 0.0, "jump_gate_rad": 0.0})
+    no_gate = {"jump_gate_m": 0.0, "jump_gate_rad": 0.0}
+    tracked = make_estimator("multitag", tag_map, None, camera, no_gate)
     alone = make_estimator(
-        "multitag",
-        tag_map,
-        None,
-        camera,
-        {"jump_gate_m": 0.0, "jump_gate_rad": 0.0, "quarantine_frames": 0, "relearn_frames": 0},
+        "multitag", tag_map, None, camera, {**no_gate, "quarantine_frames": 0, "relearn_frames": 0}
     )
     assert isinstance(tracked, MultiTagEstimator)
     out: dict[int, F64] = {}

@@ -17,7 +17,7 @@ import pytest
 from conftest import REPO
 
 from tagvio.camera_model import CameraModel, load_camera
-from tagvio.geometry import invert, rotation_angle
+from tagvio.geometry import exp_so3, invert, rotation_angle
 from tagvio.render import Effects, Renderer, pixel_rays, pose_at
 from tagvio.tagmap import Tag, TagMap, load_map
 
@@ -433,7 +433,7 @@ def _turned_tags_corner_error(detector, monkeypatch, supersample: int) -> float:
     for k in range(16):
         a = np.radians(rng.uniform(0.1, 0.5)) * rng.choice([-1, 1])
         T = np.eye(4)
-        T[:3, :3] = [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]
+        T[:3, :3] = exp_so3([0.0, 0.0, a])
         T[:3, 3] = [
             0.5 + 0.12 * (k % 4) + rng.uniform(0, 1e-3),
             0.5 + 0.12 * (k // 4) + rng.uniform(0, 1e-3),

@@ -1,7 +1,8 @@
 """The refinement's initial camera poses (services/estimator/maprefine.py ``initial_cameras``).
 
-Its frames are keyframes of a flight over a map that is millimetres off, so each frame is
-solved on its own. Independent construction: four tags of a nominal map, one laid 10 mm
+Its frames are keyframes of a flight over a map that is millimetres off: a keyframe the
+tracked solve gives no pose (every tag in view quarantined) is solved on its own.
+Independent construction: four tags of a nominal map, one laid 10 mm
 from where the map says; five frames see all four (the live estimator's quarantine leaves
 the odd one out after three of them), then five frames from 0.2 m see that tag alone, as a
 landed camera does. Every frame must get a pose, each within 15 mm of the truth.
