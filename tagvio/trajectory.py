@@ -1,8 +1,9 @@
 """The seed's trajectory generator (offboard_control_quintic), as a pure function of time.
 
 Reads the seed's ``trajectoryParameters.yaml`` as it is (ROS 2 parameter file; ``test`` 0 =
-square, 1 = step, 2 = hover) and samples the reference at any time ``t`` (seconds since the
-generator started), with its velocity and acceleration (the original left them zero).
+square, 1 = step, 2 = hover; 3 = survey is tagvio's, for mapping flights) and samples the
+reference at any time ``t`` (seconds since the generator started), with its velocity and
+acceleration (the original left them zero).
 
 Waypoints (ORIGINAL-CODE.md section 7.3), A = StartingPoint, Land = (A.x, A.y, 0):
 - square, ``square_order: working`` (the seed's working branch, default):
@@ -13,6 +14,12 @@ Waypoints (ORIGINAL-CODE.md section 7.3), A = StartingPoint, Land = (A.x, A.y, 0
 - step: up = (0, 0, -dZ), B = A + up, C = B + up, D = C + up,
   sequence [A, B, B, C, C, D, D, C, C, B, B, A, A, Land, Land];
 - hover: [A, A + up, A + up, Land, Land].
+- survey (tagvio's, not the seed's): a lawnmower of ``survey_lines`` lines along -x over the
+  deltaX x deltaY rectangle whose +x, +y corner is A, lines deltaY / (survey_lines - 1)
+  apart in -y, alternately -x and +x, then straight back to A:
+  [A, L1e, L1e, L2s, L2s, L2e, L2e, ..., A, A, Land, Land]. Why: a map refinement needs
+  every tag seen from several places; the square sees a ring of the map, and the ring's
+  scale and warp are what its refined map gets wrong (configs/maps/README.md).
 
 Timing (section 7.4): t_0 = MotionStart, then alternately + Tmotion and + Trest; segment j
 goes wp_j -> wp_{j+1} over [t_j, t_{j+1}); before t_0 the reference is A (the take-off is
@@ -40,7 +47,7 @@ from tagvio.config import load_config
 from tagvio.errors import ConfigError
 
 Phase = Literal["takeoff", "motion", "rest", "land", "done"]
-TEST_NAMES = {0: "square", 1: "step", 2: "hover"}
+TEST_NAMES = {0: "square", 1: "step", 2: "hover", 3: "survey"}
 
 # Seed parameters with no meaning here (debug printing).
 _IGNORED = frozenset({"debug"})
@@ -51,7 +58,7 @@ class TrajectoryParams:
     """The seed's parameters (names as in trajectoryParameters.yaml), seed code defaults.
 
     Attributes:
-        test: 0 square, 1 step, 2 hover.
+        test: 0 square, 1 step, 2 hover, 3 survey.
         MotionStart: seconds from start to the first motion (take-off time), s.
         Tmotion: duration of each motion, s.
         Trest: hover time between motions, s.
@@ -62,6 +69,7 @@ class TrajectoryParams:
         yaw: heading, rad. The seed's working branch hard-codes 1.5 pi; other branches -pi.
         square_order: ``working`` (A -> -y -> +x -> +y -> A) or ``humble`` (A -> -x -> -y -> +x).
         land_z: z of the landing point (0 = the floor of the seed maps), m.
+        survey_lines: lines of the survey (>= 2).
     """
 
     test: int = 0
@@ -75,16 +83,19 @@ class TrajectoryParams:
     yaw: float = 1.5 * math.pi
     square_order: Literal["working", "humble"] = "working"
     land_z: float = 0.0
+    survey_lines: int = 5
 
     def __post_init__(self) -> None:
         if self.test not in TEST_NAMES:
-            raise ValueError(f"test must be 0 (square), 1 (step) or 2 (hover), got {self.test}")
+            raise ValueError(f"test must be 0 (square), 1 (step), 2 (hover) or 3 (survey), got {self.test}")
+        if self.survey_lines < 2:
+            raise ValueError(f"survey_lines must be >= 2, got {self.survey_lines}")
         if self.Tmotion <= 0 or self.Trest < 0 or self.MotionStart < 0:
             raise ValueError("Tmotion must be > 0, Trest and MotionStart >= 0")
 
     @property
     def name(self) -> str:
-        """``square``, ``step`` or ``hover``."""
+        """``square``, ``step``, ``hover`` or ``survey``."""
         return TEST_NAMES[self.test]
 
 
@@ -145,9 +156,19 @@ class Trajectory:
             B, C = A + up, A + 2 * up
             D = C + up
             wps = [A, B, B, C, C, D, D, C, C, B, B, A, A, land, land]
-        else:
+        elif pr.test == 2:
             B = A + np.array([0.0, 0.0, -pr.deltaZ])
             wps = [A, B, B, land, land]
+        else:
+            wps = [A]
+            gap = pr.deltaY / (pr.survey_lines - 1)
+            for i in range(pr.survey_lines):
+                y = A[1] - i * gap
+                x_from, x_to = (A[0], A[0] - pr.deltaX) if i % 2 == 0 else (A[0] - pr.deltaX, A[0])
+                if i > 0:  # the step over from the last line's end to this line's start
+                    wps += [np.array([x_from, y, A[2]])] * 2
+                wps += [np.array([x_to, y, A[2]])] * 2
+            wps += [A, A, land, land]
         self.waypoints = np.array(wps, dtype=np.float64)
         times = [pr.MotionStart]
         for i in range(1, len(wps)):

@@ -52,7 +52,7 @@ from tagvio.errors import ConfigError
 from tagvio.geometry import rot_to_quat
 from tagvio.render import Effects
 from tagvio.tagmap import Tag, TagMap, tag_from_entry
-from tagvio.trajectory import TrajectoryParams, load_trajectory
+from tagvio.trajectory import TEST_NAMES, TrajectoryParams, load_trajectory
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -153,7 +153,7 @@ class Scenario:
         """``square``, ``step``, ... (the file stem, or the inline test's name)."""
         if isinstance(self.trajectory, str):
             return Path(self.trajectory).stem
-        return {0: "square", 1: "step", 2: "hover"}.get(int(self.trajectory.get("test", 0)), "inline")
+        return TEST_NAMES.get(int(self.trajectory.get("test", 0)), "inline")
 
     @property
     def rate_hz(self) -> float:

@@ -47,7 +47,7 @@ def test_quintic_boundary_conditions() -> None:
     assert quintic(0.5)[1] == pytest.approx(1.875)
 
 
-@pytest.mark.parametrize("test", [0, 1, 2])
+@pytest.mark.parametrize("test", [0, 1, 2, 3])
 def test_derivatives_match_finite_differences(test: int) -> None:
     """v and a of every sample equal central differences of p (an independent construction)."""
     traj = Trajectory(TrajectoryParams(test=test, MotionStart=2.0, Tmotion=3.0, Trest=1.0, deltaZ=0.3))
@@ -100,7 +100,7 @@ def test_square_windows_reference_is_constant() -> None:
         assert b - a >= 11.0
 
 
-@pytest.mark.parametrize("name", ["square.yaml", "step.yaml"])
+@pytest.mark.parametrize("name", ["square.yaml", "step.yaml", "survey.yaml"])
 def test_trajectories_fit_the_seed_map(name: str) -> None:
     """Every waypoint and the camera footprint (720x480, f=600) stay on the 737-tag mat."""
     tm = load_map(REPO / "configs" / "maps" / "seed-737.yaml")
@@ -111,6 +111,36 @@ def test_trajectories_fit_the_seed_map(name: str) -> None:
         alt = -wp[2]
         half = np.array([360, 240]) / 600 * max(alt, 0.0) + 0.105
         assert np.all(wp[:2] - half >= lo) and np.all(wp[:2] + half <= hi), (wp, lo, hi)
+
+
+def test_survey_mows_the_rectangle_and_returns() -> None:
+    """The survey: lines along x, alternating, evenly apart, that cover its rectangle; back to A, land.
+
+    Checked against the definition (not the generator's loop): line i lies at y = A.y - i gap
+    and runs -x for even i, +x for odd; every point of the rectangle is within gap / 2 of
+    the flown path; the vehicle rests at each corner of the path.
+    """
+    p = load_trajectory(TRAJ / "survey.yaml")
+    assert p.test == 3 and p.name == "survey"
+    traj = Trajectory(p)
+    A = np.array(p.StartingPoint)
+    n, gap = p.survey_lines, p.deltaY / (p.survey_lines - 1)
+    rests = traj.waypoints[1::2]  # each motion's end point, where the vehicle rests
+    corners = []
+    for i in range(n):
+        x0, x1 = (A[0], A[0] - p.deltaX) if i % 2 == 0 else (A[0] - p.deltaX, A[0])
+        corners += ([] if i == 0 else [(x0, A[1] - i * gap)]) + [(x1, A[1] - i * gap)]
+    assert rests[:-2, :2] == pytest.approx(np.array(corners))
+    assert rests[-2] == pytest.approx(A) and rests[-1] == pytest.approx([A[0], A[1], 0.0])
+    assert np.all(traj.waypoints[:-2, 2] == A[2])
+    assert traj.duration == pytest.approx(p.MotionStart + (2 * n + 1) * (p.Tmotion + p.Trest))
+    path = np.array([traj.sample(t).p[:2] for t in np.arange(p.MotionStart, traj.analysis_end, 0.05)])
+    gx, gy = np.meshgrid(np.linspace(A[0] - p.deltaX, A[0], 34), np.linspace(A[1] - p.deltaY, A[1], 21))
+    grid = np.c_[gx.ravel(), gy.ravel()]
+    nearest = np.min(np.linalg.norm(grid[:, None, :] - path[None, :, :], axis=2), axis=1)
+    assert nearest.max() <= gap / 2 + 1e-3
+    with pytest.raises(ValueError, match="survey_lines"):
+        TrajectoryParams(test=3, survey_lines=1)
 
 
 def test_core_messages_validate_and_arm() -> None:
