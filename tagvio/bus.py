@@ -296,27 +296,52 @@ class Publisher:
         change what leaves), then handed to the local subscribers.
         """
         if self._hub is None:
-            self.put_bytes(wire.encode(msg, check=check))
+            self._send(msg, check)
         else:
             if check:
                 wire.validate(msg)
             if self._remote:
-                self.put_bytes(wire.encode(msg, check=False))
+                self._send(msg, False)
             self._hub.deliver(self.key, msg)
         self._bus.stats.tick(self._tick)
 
+    def _send(self, msg: Message, check: bool) -> None:
+        """Encode and put on Zenoh.
+
+        Unchecked on a shared-memory publisher, the message is encoded straight into the
+        buffer (wire.encode_parts: a Frame's pixels copied once).
+        """
+        if self._shm is None or check:
+            self.put_bytes(wire.encode(msg, check=check))
+            return
+        head, tail = wire.encode_parts(msg)
+        if not self._put_shm(head, tail):
+            self._pub.put(head + tail)
+
     def put_bytes(self, payload: bytes) -> None:
         """Publish pre-encoded bytes (already validated by the caller); heavy ones from shared memory."""
-        if self._shm is not None and len(payload) >= SHM_MIN_BYTES:
-            try:
-                buf = self._shm.alloc(len(payload), zenoh.shm.GarbageCollect())
-            except Exception:  # the pool is full (slow subscribers hold buffers): copy this one
-                self._bus.stats.count("shm_full")
-            else:
-                buf[0 : len(payload)] = payload
-                self._pub.put(zenoh.ZBytes(buf))
-                return
-        self._pub.put(payload)
+        if not self._put_shm(payload, b""):
+            self._pub.put(payload)
+
+    def _put_shm(self, head: bytes, tail: bytes | bytearray) -> bool:
+        """Put ``head + tail`` from a shared-memory buffer; False when it was not.
+
+        Not: no pool, or smaller than SHM_MIN_BYTES; cannot: the pool is full (counted
+        ``shm_full``). The caller then puts the bytes itself.
+        """
+        n_head, n = len(head), len(head) + len(tail)
+        if self._shm is None or n < SHM_MIN_BYTES:
+            return False
+        try:
+            buf = self._shm.alloc(n, zenoh.shm.GarbageCollect())
+        except Exception:  # the pool is full (slow subscribers hold buffers): copy this one
+            self._bus.stats.count("shm_full")
+            return False
+        buf[0:n_head] = head
+        if n > n_head:
+            buf[n_head:n] = tail
+        self._pub.put(zenoh.ZBytes(buf))
+        return True
 
     def close(self) -> None:
         """Undeclare the publisher."""

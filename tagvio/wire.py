@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from tagvio.errors import WireError
 from tagvio.schema import FAST, MESSAGES, schema_family
 
-__all__ = ["decode", "encode", "header", "now_ns", "pack_array", "unpack_array", "validate"]
+__all__ = ["decode", "encode", "encode_parts", "header", "now_ns", "pack_array", "unpack_array", "validate"]
 
 _MAX_BYTES = 64 * 1024 * 1024
 _CHANNELS = {"mono8": 1, "bgr8": 3}
@@ -90,6 +90,34 @@ def encode(msg: dict[str, Any], *, check: bool = True) -> bytes:
     if check:
         validate(msgpack.unpackb(packed, raw=False))
     return packed
+
+
+def _bin_header(n: int) -> bytes:
+    """Msgpack's header of an n-byte bin, in its smallest form (as msgspec and msgpack write it)."""
+    if n < 1 << 8:
+        return b"\xc4" + n.to_bytes(1, "big")
+    if n < 1 << 16:
+        return b"\xc5" + n.to_bytes(2, "big")
+    return b"\xc6" + n.to_bytes(4, "big")
+
+
+def encode_parts(msg: dict[str, Any]) -> tuple[bytes, bytes | bytearray]:
+    """(head, tail) with ``head + tail == encode(msg, check=False)``, the tail not copied.
+
+    tail is the message's last field's binary value itself (b"" when that field is not
+    binary). A Frame's pixels are its last field: a publisher writes head and tail straight into a
+    shared-memory buffer, one copy of the pixels instead of encode's copy and then that one.
+    """
+    last = next(reversed(msg)) if msg else None
+    tail = msg[last] if last is not None else None
+    if not isinstance(tail, bytes | bytearray):
+        return encode(msg, check=False), b""
+    try:
+        # the same map with an empty bin last: its header (0xc4 0x00) ends the bytes
+        head = msgspec.msgpack.encode({**msg, last: b""}, enc_hook=_default)
+    except (TypeError, OverflowError) as err:
+        raise TypeError(f"cannot encode message: {err}") from err
+    return head[:-2] + _bin_header(len(tail)), tail
 
 
 def validate(msg: Any, expect: str | Iterable[str] | None = None) -> dict[str, Any]:

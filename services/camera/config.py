@@ -25,6 +25,7 @@ class Config:
     jpeg_quality: int = 90  # 1..100
     rate_hz: float = 20.0  # sim/images/video frame rate; 0 = as fast as subscribers keep up
     info_period_s: float = 1.0  # CameraInfo republished this often (also served as a queryable)
+    validate_output: bool = False  # schema-check each Frame before publishing (receivers validate anyway)
     # sim source
     map: str = "configs/maps/seed-737.yaml"
     exposure_s: float = 0.008

@@ -62,10 +62,10 @@ class FrameEncoder:
             "width": int(px.shape[1]),
             "height": int(px.shape[0]),
             "encoding": enc,
-            "data": data,
         }
         if exposure_s is not None:
             msg["exposure_s"] = float(exposure_s)
+        msg["data"] = data  # last: a shared-memory publisher writes it once (wire.encode_parts)
         return msg
 
 

@@ -191,7 +191,7 @@ class CameraService:
             source=self.bus.source,
             exposure_s=exposure_s,
         )
-        self.frame_pub.put(msg)
+        self.frame_pub.put(msg, check=self.cfg.validate_output)
         self.bus.stats.observe_ms("encode_publish", (time.perf_counter() - t0) * 1e3)
 
     def wait_for_subscriber(self) -> bool:

@@ -7,6 +7,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import Procs
 from samples import sample_messages
@@ -157,6 +158,43 @@ def test_shared_session_direct_hand_over_and_remote_copy(zenoh_router: str) -> N
         assert not session.is_closed()
     finally:
         session.close()
+
+
+def test_heavy_frames_travel_in_shared_memory_checked_or_not(zenoh_router: str) -> None:
+    """Steps: a heavy publisher puts a 720x480 Frame unchecked (encoded straight into its
+    shared-memory buffer, wire.encode_parts) and checked (encoded, then copied in), and a
+    small Frame; another session subscribes. Result: each sample's bytes are what
+    wire.encode writes for it; the two big ones arrive as shared memory, the small one not."""
+    from services.camera.core import FrameEncoder
+    from tagvio.bus import SHM_MIN_BYTES, shm_provider
+
+    if shm_provider() is None:
+        pytest.skip("no POSIX shared memory here: frames are copied")
+    rng = np.random.default_rng(3)
+    enc = FrameEncoder("down")
+    big = enc.encode(rng.integers(0, 256, (480, 720), dtype=np.uint8), stamp_ns=1, seq=1, source="cam")
+    small = enc.encode(rng.integers(0, 256, (8, 8), dtype=np.uint8), stamp_ns=2, seq=2, source="cam")
+    got: list[tuple[bytes, bool]] = []
+    with Bus("camera") as a, Bus("detector") as b:
+        b.declare_subscriber(
+            keys.image(), lambda smp: got.append((smp.payload.to_bytes(), smp.payload.as_shm() is not None))
+        )
+        pub = a.publisher(keys.image(), heavy=True)
+        deadline = time.monotonic() + 5.0
+        while not pub._pub.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.02)
+        pub.put(big, check=False)
+        pub.put({**big, "seq": 3}, check=True)
+        pub.put(small, check=False)
+        deadline = time.monotonic() + 5.0
+        while len(got) < 3 and time.monotonic() < deadline:
+            time.sleep(0.02)
+    assert len(wire.encode(big)) >= SHM_MIN_BYTES > len(wire.encode(small))
+    assert got == [
+        (wire.encode(big), True),
+        (wire.encode({**big, "seq": 3}), True),
+        (wire.encode(small), False),
+    ]
 
 
 # --- key filters: Zenoh's own matching -------------------------------------------------------

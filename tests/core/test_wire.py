@@ -57,6 +57,29 @@ def test_encoding_is_msgpack_python_byte_for_byte(name: str) -> None:
         assert wire.encode(m, check=False) == msgpack.packb(m, use_bin_type=True, default=wire._default)
 
 
+@pytest.mark.parametrize("n", [0, 1, 255, 256, 65535, 65536, 480 * 720])
+def test_encode_parts_joined_are_the_encoded_bytes(n: int) -> None:
+    """head + tail == msgpack.packb of the message for a binary last field of every bin size
+    (bin8, bin16, bin32 at their edges), the tail the message's own bytes object (not a copy)."""
+    data = bytes(range(256)) * (n // 256) + bytes(n % 256)
+    frame = {**sample_messages()["tagvio.Frame/1"], "exposure_s": 0.008}
+    frame.pop("data")
+    frame["data"] = data
+    head, tail = wire.encode_parts(frame)
+    assert tail is data
+    assert head + tail == msgpack.packb(frame, use_bin_type=True)
+
+
+def test_encode_parts_of_a_message_without_a_binary_tail() -> None:
+    """A last field that is not binary (or a binary one elsewhere) leaves the tail empty."""
+    det = sample_messages()["tagvio.Detections/1"]
+    moved = {"data": b"xy", **det}
+    for msg in (det, moved):
+        head, tail = wire.encode_parts(msg)
+        assert tail == b""
+        assert head == msgpack.packb(msg, use_bin_type=True)
+
+
 def test_every_schema_has_a_sample() -> None:
     assert set(sample_messages()) == set(schema.MESSAGES)
 
