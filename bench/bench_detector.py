@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import pupil_apriltags
 
+from bench.bare_process import BareProcess
 from bench.stack import BenchStack
 from services.detector.config import Config
 from services.detector.core import DetectorCore
@@ -148,13 +149,17 @@ def _time_pair(cfg: Config, camera: CameraModel, frames: list[np.ndarray], reps:
     }
 
 
-def _round_trips(bus: Any, frames: list[np.ndarray], n: int, bare: Any) -> tuple[list[float], list[float]]:
+def _round_trips(
+    bus: Any, frames: list[np.ndarray], n: int, bare: Any, bare_proc: BareProcess
+) -> tuple[list[float], list[float], list[float]]:
     """Publish frames one at a time and time each until its Detections arrive, ms (5 warm-up).
 
-    Before each, the bare detector ``bare`` runs once on the same frame here: (round trips,
-    bare ms interleaved with them). This VM's speed moves by 1.4x within seconds (a bare
-    p50 of 10.7 ms just before a 100-frame round trip run, 7.5 ms just after it, 2026-12-17),
-    so only a reference taken between the round trips makes their ratio mean something.
+    Before each, the bare detector ``bare`` runs once on the same frame here, then
+    ``bare_proc`` (the bare detector in a child process, bench/bare_process.py) once:
+    (round trips, bare ms, bare-process round trips, all interleaved). This VM's speed moves
+    by 1.4x within seconds (a bare p50 of 10.7 ms just before a 100-frame round trip run,
+    7.5 ms just after it, 2026-12-17), so only references taken between the round trips
+    make their ratios mean something.
     """
     from services.camera.core import FrameEncoder
     from tagvio import keys
@@ -172,6 +177,7 @@ def _round_trips(bus: Any, frames: list[np.ndarray], n: int, bare: Any) -> tuple
     enc = FrameEncoder("down")
     rtt: list[float] = []
     ref: list[float] = []
+    proc: list[float] = []
     stamp = 1_700_000_000_000_000_000
     deadline = time.monotonic() + 30.0
     warm = 0
@@ -182,8 +188,9 @@ def _round_trips(bus: Any, frames: list[np.ndarray], n: int, bare: Any) -> tuple
         tb = time.perf_counter()
         bare.detect(img)
         t_bare = (time.perf_counter() - tb) * 1e3
+        t_proc = bare_proc.round_trip(img)
         t0 = time.perf_counter()
-        pub.put(msg)
+        pub.put(msg, check=False)  # as the camera publishes its frames (validate_output false)
         with cv:
             cv.wait_for(lambda s=stamp: s in got, timeout=2.0)
         if stamp in got:
@@ -192,9 +199,10 @@ def _round_trips(bus: Any, frames: list[np.ndarray], n: int, bare: Any) -> tuple
             else:
                 rtt.append((got[stamp] - t0) * 1e3)
                 ref.append(t_bare)
+                proc.append(t_proc)
         elif time.monotonic() > deadline:
             break
-    return rtt, ref
+    return rtt, ref, proc
 
 
 def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -> dict[str, Any]:
@@ -215,9 +223,12 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
             bus.serve(keys.camera_info("uav0", "down"), lambda: info_bytes)
             bus.subscribe(keys.health("uav0", "detector"), lambda m, _k: health.append(m))
             bare = _bare(Config())
+            h, w = frames[0].shape
+            bare_proc = BareProcess(w, h)
             try:
-                rtt, ref = _round_trips(bus, frames, n, bare)
+                rtt, ref, bp = _round_trips(bus, frames, n, bare, bare_proc)
             finally:
+                bare_proc.close()
                 _dispose_pupil(bare)
             time.sleep(1.2)
         proc = [h["latency_ms"]["process"]["p50"] for h in health if "process" in h["latency_ms"]]
@@ -230,6 +241,9 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
             "service_n": len(rtt),
             "service_bare_interleaved_ms_p50": float(np.median(ref)) if ref else float("nan"),
             "service_ratio_interleaved": float(np.median(rtt) / np.median(ref)) if rtt else float("nan"),
+            "bare_process_ms_p50": float(np.median(bp)) if bp else float("nan"),
+            "bare_process_over_bare": float(np.median(bp) / np.median(ref)) if bp else float("nan"),
+            "service_ratio_bare_process": float(np.median(rtt) / np.median(bp)) if bp else float("nan"),
         }
     finally:
         if old is None:
@@ -408,6 +422,10 @@ def table(res: dict[str, Any]) -> list[str]:
         f"round trip / bare {res['service_ratio']:.2f}, n={res['service_n']}; "
         f"/ the bare detect run between the round trips ({res.get('service_bare_interleaved_ms_p50', float('nan')):.2f} ms) "
         f"{res.get('service_ratio_interleaved', float('nan')):.2f} (goal <= 1.10)",
+        f"the bare detector in a child process (shared-memory image, a pipe each way), interleaved: "
+        f"{res.get('bare_process_ms_p50', float('nan')):.2f} ms, "
+        f"{res.get('bare_process_over_bare', float('nan')):.2f} x the bare here; "
+        f"service round trip / it {res.get('service_ratio_bare_process', float('nan')):.2f}",
         "",
         f"{'size':>14} {'dec':>4} {'thr':>3} {'tags':>5} {'bare ms':>8} {'core ms':>8} {'ratio':>6} "
         f"{'bare cpu':>8} {'core cpu':>8} {'ratio':>6}",
