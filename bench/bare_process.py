@@ -63,6 +63,8 @@ class BareProcess:
         except subprocess.TimeoutExpired:
             self._proc.kill()
             self._proc.wait()
+        assert self._proc.stdout is not None
+        self._proc.stdout.close()
         del self._img
         self._shm.close()
         self._shm.unlink()

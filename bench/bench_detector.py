@@ -33,6 +33,7 @@ import pupil_apriltags
 
 from bench.bare_process import BareProcess
 from bench.stack import BenchStack
+from bench.zenoh_echo import ZenohEcho
 from services.detector.config import Config
 from services.detector.core import DetectorCore
 from tagvio.camera_model import CameraModel, load_camera
@@ -42,6 +43,8 @@ from tagvio.tagmap import load_map, seed_size_class
 
 REPO = Path(__file__).resolve().parent.parent
 MAP = REPO / "configs" / "maps" / "seed-737.yaml"
+DETECTIONS_BYTES = 27_250
+"""The reply of the Zenoh echo: a 53-tag Detections of the round trip's frames, encoded."""
 CAM720 = REPO / "configs" / "cameras" / "qr01-picam.yaml"
 
 
@@ -150,19 +153,20 @@ def _time_pair(cfg: Config, camera: CameraModel, frames: list[np.ndarray], reps:
 
 
 def _round_trips(
-    bus: Any, frames: list[np.ndarray], n: int, bare: Any, bare_proc: BareProcess
-) -> tuple[list[float], list[float], list[float]]:
+    bus: Any, frames: list[np.ndarray], n: int, bare: Any, bare_proc: BareProcess, echo: ZenohEcho
+) -> dict[str, list[float]]:
     """Publish frames one at a time and time each until its Detections arrive, ms (5 warm-up).
 
     Before each, the bare detector ``bare`` runs once on the same frame here, then
-    ``bare_proc`` (the bare detector in a child process, bench/bare_process.py) once:
-    (round trips, bare ms, bare-process round trips, all interleaved). This VM's speed moves
+    ``bare_proc`` (the bare detector in a child process, bench/bare_process.py) once, then
+    the frame goes to ``echo`` and back (Zenoh alone, bench/zenoh_echo.py): the lists
+    ``rtt``, ``bare``, ``bare_process``, ``echo``, all interleaved. This VM's speed moves
     by 1.4x within seconds (a bare p50 of 10.7 ms just before a 100-frame round trip run,
     7.5 ms just after it, 2026-12-17), so only references taken between the round trips
     make their ratios mean something.
     """
     from services.camera.core import FrameEncoder
-    from tagvio import keys
+    from tagvio import keys, wire
 
     got: dict[int, float] = {}
     cv = threading.Condition()
@@ -178,6 +182,7 @@ def _round_trips(
     rtt: list[float] = []
     ref: list[float] = []
     proc: list[float] = []
+    echoed: list[float] = []
     stamp = 1_700_000_000_000_000_000
     deadline = time.monotonic() + 30.0
     warm = 0
@@ -189,6 +194,7 @@ def _round_trips(
         bare.detect(img)
         t_bare = (time.perf_counter() - tb) * 1e3
         t_proc = bare_proc.round_trip(img)
+        t_echo = echo.round_trip(wire.encode(msg, check=False))
         t0 = time.perf_counter()
         pub.put(msg, check=False)  # as the camera publishes its frames (validate_output false)
         with cv:
@@ -200,9 +206,10 @@ def _round_trips(
                 rtt.append((got[stamp] - t0) * 1e3)
                 ref.append(t_bare)
                 proc.append(t_proc)
+                echoed.append(t_echo)
         elif time.monotonic() > deadline:
             break
-    return rtt, ref, proc
+    return {"rtt": rtt, "bare": ref, "bare_process": proc, "echo": echoed}
 
 
 def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -> dict[str, Any]:
@@ -225,11 +232,16 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
             bare = _bare(Config())
             h, w = frames[0].shape
             bare_proc = BareProcess(w, h)
+            echo = ZenohEcho(bus, DETECTIONS_BYTES)
             try:
-                rtt, ref, bp = _round_trips(bus, frames, n, bare, bare_proc)
+                got = _round_trips(bus, frames, n, bare, bare_proc, echo)
             finally:
+                echo.close()
                 bare_proc.close()
                 _dispose_pupil(bare)
+            rtt, ref, bp = got["rtt"], got["bare"], got["bare_process"]
+            # what is left of each round trip after the bare detect and Zenoh's own round trip
+            own = np.array(rtt) - np.array(ref) - np.array(got["echo"])
             time.sleep(1.2)
         proc = [h["latency_ms"]["process"]["p50"] for h in health if "process" in h["latency_ms"]]
         det = [h["latency_ms"]["detect"]["p50"] for h in health if "detect" in h["latency_ms"]]
@@ -244,6 +256,8 @@ def _service_round_trip(frames: list[np.ndarray], camera: CameraModel, n: int) -
             "bare_process_ms_p50": float(np.median(bp)) if bp else float("nan"),
             "bare_process_over_bare": float(np.median(bp) / np.median(ref)) if bp else float("nan"),
             "service_ratio_bare_process": float(np.median(rtt) / np.median(bp)) if bp else float("nan"),
+            "zenoh_echo_ms_p50": float(np.nanmedian(got["echo"])) if rtt else float("nan"),
+            "service_own_ms_p50": float(np.nanmedian(own)) if rtt else float("nan"),
         }
     finally:
         if old is None:
@@ -425,7 +439,9 @@ def table(res: dict[str, Any]) -> list[str]:
         f"the bare detector in a child process (shared-memory image, a pipe each way), interleaved: "
         f"{res.get('bare_process_ms_p50', float('nan')):.2f} ms, "
         f"{res.get('bare_process_over_bare', float('nan')):.2f} x the bare here; "
-        f"service round trip / it {res.get('service_ratio_bare_process', float('nan')):.2f}",
+        f"service round trip / it {res.get('service_ratio_bare_process', float('nan')):.2f}; "
+        f"Zenoh alone (the frame out, {DETECTIONS_BYTES} B back, no work) {res.get('zenoh_echo_ms_p50', float('nan')):.2f} ms; "
+        f"the round trip - bare - Zenoh alone (the service's own) {res.get('service_own_ms_p50', float('nan')):.2f} ms",
         "",
         f"{'size':>14} {'dec':>4} {'thr':>3} {'tags':>5} {'bare ms':>8} {'core ms':>8} {'ratio':>6} "
         f"{'bare cpu':>8} {'core cpu':>8} {'ratio':>6}",

@@ -240,3 +240,36 @@ def test_mini_px4_gets_odometry_from_a_real_bridge(procs: Any) -> None:
         assert abs(nearest - est) < 2_000_000, "time_usec does not map back to a capture stamp"
         assert arrival > nearest and quality == 80
     assert math.isfinite(odo[-1][0])
+
+
+def test_round_trip_references_answer_and_leave_nothing(zenoh_router: str) -> None:
+    """The round trip's two references: the bare detector in a child process finds the tags
+    of a rendered view (its answer byte: tags found), the Zenoh echo answers a frame-sized
+    payload from shared memory; closed, each child has ended and the shared image is gone."""
+    from multiprocessing import shared_memory
+
+    import numpy as np
+
+    from bench.bare_process import BareProcess
+    from bench.bench_detector import CAM720, _frames
+    from bench.zenoh_echo import ZenohEcho
+    from tagvio.bus import Bus
+    from tagvio.camera_model import load_camera
+
+    img = _frames(load_camera(CAM720), 1)[0]
+    bp = BareProcess(img.shape[1], img.shape[0])
+    try:
+        assert bp.round_trip(img) > 0.0
+        assert bp._ask()[0] > 20  # the second detect of the same image: ~50 tags in view
+    finally:
+        bp.close()
+    assert bp._proc.returncode == 0
+    with pytest.raises(FileNotFoundError):
+        shared_memory.SharedMemory(name=bp._shm.name)
+    with Bus("bench-test") as bus:
+        echo = ZenohEcho(bus, 27_250)
+        try:
+            assert math.isfinite(echo.round_trip(bytes(480 * 720)))
+        finally:
+            echo.close()
+    assert echo._proc.returncode is not None
