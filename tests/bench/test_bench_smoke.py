@@ -248,8 +248,6 @@ def test_round_trip_references_answer_and_leave_nothing(zenoh_router: str) -> No
     payload from shared memory; closed, each child has ended and the shared image is gone."""
     from multiprocessing import shared_memory
 
-    import numpy as np
-
     from bench.bare_process import BareProcess
     from bench.bench_detector import CAM720, _frames
     from bench.zenoh_echo import ZenohEcho
