@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import end_child
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -58,13 +60,7 @@ class BareProcess:
         """End the child (EOF on its stdin) and free the shared memory."""
         assert self._proc.stdin is not None
         self._proc.stdin.close()
-        try:
-            self._proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
-        assert self._proc.stdout is not None
-        self._proc.stdout.close()
+        end_child(self._proc)
         del self._img
         self._shm.close()
         self._shm.unlink()

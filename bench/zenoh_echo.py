@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench import end_child
+
 REPO = Path(__file__).resolve().parent.parent
 FRAME_KEY = "bench/echo/frame"
 REPLY_KEY = "bench/echo/reply"
@@ -69,13 +71,7 @@ class ZenohEcho:
             self._sub.undeclare()
             self._pub.close()
         self._proc.terminate()
-        try:
-            self._proc.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait()
-        assert self._proc.stdout is not None
-        self._proc.stdout.close()
+        end_child(self._proc)
 
 
 def main(argv: list[str]) -> int:
