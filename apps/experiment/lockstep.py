@@ -167,6 +167,14 @@ class _Flight:
     def add_metrics(self, data: Any, metrics: dict[str, Any], notes: list[str]) -> None:
         """Extra metrics and report notes of this kind of flight (none here)."""
 
+    def hand_over(self, msg: dict[str, Any]) -> dict[str, Any]:
+        """What one core hands the next: the message itself, as a composed group does.
+
+        Delivery ``direct``; tests/experiment/test_experiment.py flies with the wire's
+        decoded copy instead (separate processes) and gets the same metrics.json.
+        """
+        return msg
+
     def publish(self, key: str, msg: dict[str, Any], t_ns: int | None = None) -> None:
         """Keep a message (flight log and MCAP) as arriving at ``t_ns`` (default now)."""
         t = self.clock.now_ns() if t_ns is None else t_ns
@@ -188,7 +196,7 @@ class _Flight:
         for d in datagrams:
             for m in self.bridge.receive(d):
                 if m.get("schema") == "tagvio.Odometry/1":
-                    self.latest_ekf = m
+                    self.latest_ekf = self.hand_over(m)
                     self.publish(keys.ekf_odometry(), m)
         self.to_ap.extend(self.bridge.take_outgoing())
 
@@ -236,7 +244,8 @@ class _Flight:
         t_det = ready + round(self.timing.detector_ms * 1e6)
         self.publish(keys.detections(), det, t_det)
         ekf_now = self.latest_ekf
-        self.events.at(t_det, lambda: self._estimate(det, ekf_now, t_det))
+        handed = self.hand_over(det)
+        self.events.at(t_det, lambda: self._estimate(handed, ekf_now, t_det))
 
     def _estimate(self, det: dict[str, Any], ekf_now: dict[str, Any] | None, t_det: int) -> None:
         vp = self.estimator.update(det, ekf_now)
@@ -246,7 +255,7 @@ class _Flight:
 
     def _deliver(self, vp: dict[str, Any]) -> None:
         self.publish(keys.vo(name="main"), vp)
-        self.to_ap.extend(self.bridge.on_vision_pose(vp))
+        self.to_ap.extend(self.bridge.on_vision_pose(self.hand_over(vp)))
 
     def fly(self, progress: bool, wall0: float) -> float:
         """Run the loop to the landing (or the trajectory's end + TAIL_S); simulated seconds flown."""
@@ -284,7 +293,7 @@ class _Flight:
             due["sp"] += periods["sp"]
             sp = self.offboard.tick()
             self.publish(keys.setpoint(), sp)
-            self.to_ap.extend(self.bridge.on_setpoint(sp))
+            self.to_ap.extend(self.bridge.on_setpoint(self.hand_over(sp)))
         if now >= due["truth"]:
             due["truth"] += periods["truth"]
             self.seqs["truth"] += 1

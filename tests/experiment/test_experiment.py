@@ -157,6 +157,40 @@ def test_lockstep_flight_is_complete_and_deterministic(
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("estimator", ["iqr+fir", "multitag"])
+def test_lockstep_flight_through_the_wire_gives_the_same_metrics(
+    short_flight: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, estimator: str
+) -> None:
+    """1. fly the short flight with every message between cores (Detections, VisionPose,
+    setpoints, the EKF's odometry) handed over as the wire's decoded copy, as between
+    separate processes; 2. the same handing over the dicts themselves, as a composed group.
+    Result: metrics.json byte for byte the same either way (iqr+fir: against the fixture's)."""
+    from apps.experiment import lockstep
+    from tagvio import wire
+
+    scn, first = short_flight
+    direct = first
+    if estimator != "iqr+fir":
+        direct = tmp_path / "direct"
+        assert experiment.main([str(scn), "--out", str(direct), "--estimator", estimator, "--seed", "3"]) == 0
+    handed: list[str] = []
+
+    def through_the_wire(_flight: object, msg: dict) -> dict:
+        handed.append(msg["schema"])
+        return wire.decode(wire.encode(msg), msg["schema"])
+
+    monkeypatch.setattr(lockstep._Flight, "hand_over", through_the_wire)
+    separate = tmp_path / "separate"
+    assert experiment.main([str(scn), "--out", str(separate), "--estimator", estimator, "--seed", "3"]) == 0
+    assert {"tagvio.Detections/1", "tagvio.VisionPose/1", "tagvio.Setpoint/1", "tagvio.Odometry/1"} <= set(
+        handed
+    )
+    a, b = ((o / "metrics.json").read_text() for o in (direct, separate))
+    assert json.loads(a)["estimator"] == estimator
+    assert a == b
+
+
+@pytest.mark.slow
 def test_replay_into_another_estimator(short_flight: tuple[Path, Path], tmp_path: Path) -> None:
     """1. replay the lockstep recording without its vo/** (tagvio replay, real time) into a
     multitag estimator process through a private router, recording everything again.
