@@ -7,9 +7,10 @@ stdin, detects on the mono8 image in the shared-memory block ``SHM_NAME`` and an
 one byte on stdout. Nothing else: no Zenoh, no messages, no map, no poses. The round trip to
 it (:class:`BareProcess`) costs what a detector in another process pays on this machine
 whatever its transport: the copy into shared memory, two pipe wake-ups, and the detect
-itself run by a process that slept since its last frame (a core that slept runs the next
-milliseconds slowly on this VM; bench/README.md). The detector service's round trip is
-measured against it as well as against the bare detect run in the bench's own process.
+itself run by a process that slept since its last frame. Whether such a process detects
+slowly on this VM is what it measures (it did not: 0.96-1.15 x the bare in the bench's own
+process; bench/README.md). The detector service's round trip is measured against it as
+well as against the bare detect run in the bench's own process.
 """
 
 from __future__ import annotations
