@@ -56,11 +56,12 @@ def euler_rate_jacobian(roll: float, pitch: float, yaw: float) -> F64:
     """J with d(roll, pitch, yaw) = J dtheta_world (first order), 3x3.
 
     E maps Euler rates to the world-frame rotation vector: columns Rz Ry e_x, Rz e_y, e_z.
+    E's inverse is written out (det E = cos(pitch), which check_vision_pose keeps away from
+    zero): numpy.linalg.inv cost ~20 of the ~155 us the bridge spends on a pose.
     """
     del roll  # E does not depend on roll for world-frame perturbations
     cp, sp, cy, sy = math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
-    E = np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
-    return np.linalg.inv(E)
+    return np.array([[cy / cp, sy / cp, 0.0], [-sy, cy, 0.0], [sp * cy / cp, sp * sy / cp, 1.0]])
 
 
 def pose_covariance_urt(cov36: Sequence[float], q_wxyz: Sequence[float]) -> list[float]:

@@ -194,7 +194,7 @@ def _euler_of(R: np.ndarray) -> np.ndarray:
     return np.array([roll, pitch, yaw])
 
 
-@pytest.mark.parametrize("rpy_deg", [(0, 0, 0), (10, -5, 120), (-25, 30, -70), (5, 60, 10)])
+@pytest.mark.parametrize("rpy_deg", [(0, 0, 0), (10, -5, 120), (-25, 30, -70), (5, 60, 10), (-40, -84, -150)])
 def test_rotation_covariance_matches_euler_finite_differences(rpy_deg: tuple[float, float, float]) -> None:
     """The map-axis -> roll/pitch/yaw covariance equals J C J^T with J from finite differences.
 
@@ -242,6 +242,11 @@ BAD_POSES: list[tuple[str, dict[str, Any], str]] = [
     ("non-unit quaternion", {"q": [2.0, 0.0, 0.0, 0.0]}, "malformed"),
     ("nan quaternion", {"q": [math.nan, 0.0, 0.0, 0.0]}, "malformed"),
     ("string position", {"p": "1,2,3"}, "malformed"),
+    ("boolean in position", {"p": [True, 0.0, 0.0]}, "malformed"),
+    ("string in position", {"p": ["1", 0.0, 0.0]}, "malformed"),
+    ("position beyond float32", {"p": [1e31, 0.0, 0.0]}, "malformed"),
+    ("integer beyond any float", {"p": [10**400, 0.0, 0.0]}, "malformed"),
+    ("inf in position", {"p": [0.0, -math.inf, 0.0]}, "malformed"),
     ("missing quality", {"quality": None}, "malformed"),
     ("wrong schema", {"schema": "tagvio.Setpoint/1"}, "malformed"),
     ("pitch 89 deg", {"q": [math.cos(0.7767), 0.0, math.sin(0.7767), 0.0]}, "malformed"),
